@@ -57,9 +57,78 @@ from ._simulate import (
     simulate_closed_loop as simulate_closed_loop,
     simulate_open_loop as simulate_open_loop,
 )
+from . import io as io
 
 # --- analysis (issue 3) ---
+from ._stiffness import (
+    Assignability as Assignability,
+    Equilibrium as Equilibrium,
+    TipStiffness as TipStiffness,
+    VirtualStiffness as VirtualStiffness,
+    assignability as assignability,
+    closed_loop_equilibrium as closed_loop_equilibrium,
+    closed_loop_joint_stiffness as closed_loop_joint_stiffness,
+    closed_loop_static_force as closed_loop_static_force,
+    closed_loop_tensions as closed_loop_tensions,
+    closed_loop_tip_stiffness as closed_loop_tip_stiffness,
+    fit_kappa as fit_kappa,
+    kappa_linearisation as kappa_linearisation,
+    open_loop_equilibrium as open_loop_equilibrium,
+    open_loop_joint_stiffness as open_loop_joint_stiffness,
+    open_loop_static_force as open_loop_static_force,
+    open_loop_stiffening as open_loop_stiffening,
+    open_loop_stiffness as open_loop_stiffness,
+    tip_stiffness as tip_stiffness,
+    transverse_direction as transverse_direction,
+    transverse_stiffness as transverse_stiffness,
+    virtual_stiffness_experiment as virtual_stiffness_experiment,
+)
+from ._tune import (
+    GammaTuning as GammaTuning,
+    InfeasibleTargetError as InfeasibleTargetError,
+    JointSpec as JointSpec,
+    JointTuning as JointTuning,
+    KdTuning as KdTuning,
+    StepMetrics as StepMetrics,
+    smooth_step_metrics as smooth_step_metrics,
+    step_metrics as step_metrics,
+    stiffness_vs_gamma as stiffness_vs_gamma,
+    tune_gamma as tune_gamma,
+    tune_joint as tune_joint,
+    tune_kd as tune_kd,
+)
 # --- identification (issue 4) ---
+from ._identify import (
+    RunBatch as RunBatch,
+    StaticFit as StaticFit,
+    SteadyStates as SteadyStates,
+    TrajectoryFit as TrajectoryFit,
+    TrajectorySpec as TrajectorySpec,
+    batch_runs as batch_runs,
+    fisher_covariance as fisher_covariance,
+    fit_static as fit_static,
+    fit_trajectory_adam as fit_trajectory_adam,
+    fit_trajectory_lm as fit_trajectory_lm,
+    leave_one_out as leave_one_out,
+    make_spec as make_spec,
+    model_robot as model_robot,
+    predict_static_theta as predict_static_theta,
+    simulate_replay as simulate_replay,
+    static_features as static_features,
+    static_residual as static_residual,
+    steady_states as steady_states,
+    trajectory_loss as trajectory_loss,
+    trajectory_residuals as trajectory_residuals,
+)
+# --- sweeps (issue 5) ---
 # --- export/device (issue 6) ---
+from ._export import (
+    ControllerStep as ControllerStep,
+    LoadedController as LoadedController,
+    NumpyController as NumpyController,
+    export_controller as export_controller,
+    load_controller as load_controller,
+    numpy_control_law as numpy_control_law,
+)
 
 __version__ = "0.1.0"

@@ -37,7 +37,9 @@ PAPER_C2 = -2.9015
 
 
 def _as_float_array(x):
-    return jnp.asarray(x, dtype=jnp.result_type(float))
+    # Keep a floating dtype the caller chose (float32 stays float32); promote the rest.
+    x = jnp.asarray(x)
+    return x if jnp.issubdtype(x.dtype, jnp.floating) else x.astype(jnp.result_type(float))
 
 
 class Robot(eqx.Module):

@@ -24,7 +24,7 @@ from jaxtyping import Array, ArrayLike, Bool, Float, Int, PRNGKeyArray
 from ._checks import check_choice, check_positive
 from ._control import Controller, control_law
 from ._dynamics import vector_field
-from ._robot import Robot, momentum, tip_pose, velocity
+from ._robot import Robot, mass_matrix, momentum, tip_pose, velocity
 
 #: How many times each jitted simulation core was traced (a diagnostic for retracing).
 TRACE_COUNT = {"continuous": 0, "sampled": 0, "open_loop": 0}
@@ -109,21 +109,27 @@ class SolverOptions(eqx.Module):
     - ``solver``: any diffrax solver (default ``Kvaerno5()``);
     - ``rtol``, ``atol``: tolerances of the PID step-size controller (and of the
       implicit solver's Newton iteration);
-    - ``dt0``: first step [s] (``None``: chosen automatically);
+    - ``dt0``: first step [s] (default 1e-4; the PID grows it by up to 10x per step).
+      ``None`` lets diffrax choose, but its automatic choice has NaN derivatives when
+      started from rest (q = p = 0), which breaks ``jax.grad``/``jvp`` through the solve;
     - ``fixed_step``: if set, a constant step [s] instead of adaptive steps;
     - ``max_steps``: the solve fails beyond this many steps (per control period in
       sampled-data mode);
     - ``adjoint``: the diffrax adjoint (default ``RecursiveCheckpointAdjoint``; use
       ``diffrax.ForwardMode()`` for forward-mode derivatives).
+    - ``carry_step_size``: sampled-data only: start each control period with the step
+      size and PID state the previous one ended with (default). ``False`` restarts the
+      step size search every period (for comparison; much slower on stiff plants).
     """
 
     solver: Any = eqx.field(default_factory=diffrax.Kvaerno5)
     rtol: float = 1e-6
     atol: float = 1e-9
-    dt0: float | None = None
+    dt0: float | None = 1e-4
     fixed_step: float | None = None
     max_steps: int = eqx.field(static=True, default=100_000)
     adjoint: Any = eqx.field(default_factory=diffrax.RecursiveCheckpointAdjoint)
+    carry_step_size: bool = eqx.field(static=True, default=True)
 
     def controller(self):
         if self.fixed_step is not None:
@@ -185,13 +191,30 @@ def _finish(robot, ts, ys, u, saturated, n_saturated, num_steps, result):
     )
 
 
+def momentum_scale(robot: Robot) -> Float[Array, ""]:
+    """Typical inertia [kg m^2]: the mean diagonal of M(0).
+
+    The solvers integrate (q, p / momentum_scale) so that both halves of the state have
+    comparable magnitudes (p itself is ~1e-4 of q here): one scalar atol then means
+    the same for both, which float32 needs and which steadies the step control.
+    """
+    return jnp.mean(jnp.diagonal(mass_matrix(robot, jnp.zeros((robot.n,), robot.masses.dtype))))
+
+
 def _solve(plant, u_of, tip_force, joint_torque, ts, y0, options: SolverOptions, throw):
+    """Solve with the scaled state; returns (sol, (q, p)) with p unscaled."""
+    scale = momentum_scale(plant)
+
     def rhs(t, y, args):
-        q, p = y
+        q, pt = y
+        p = scale * pt
         u = u_of(t, q, p)
-        return vector_field(
+        q_dot, p_dot = vector_field(
             plant, q, p, u, _eval_forcing(tip_force, t), _eval_forcing(joint_torque, t)
         )
+        return q_dot, p_dot / scale
+
+    y0 = (y0[0], y0[1] / scale)
 
     sol = diffrax.diffeqsolve(
         diffrax.ODETerm(rhs),
@@ -206,7 +229,8 @@ def _solve(plant, u_of, tip_force, joint_torque, ts, y0, options: SolverOptions,
         max_steps=options.max_steps,
         throw=throw,
     )
-    return sol
+    q, pt = sol.ys
+    return sol, (q, scale * pt)
 
 
 @eqx.filter_jit
@@ -244,10 +268,10 @@ def simulate_open_loop(
     def u_of(t, q, p):
         return _eval_forcing(u, t) * jnp.ones((2,), dtype)
 
-    sol = _solve(plant, u_of, tip_force, joint_torque, ts, y0, options, throw)
+    sol, ys = _solve(plant, u_of, tip_force, joint_torque, ts, y0, options, throw)
     us = jax.vmap(lambda t: u_of(t, None, None))(ts)
     sat = jnp.zeros(ts.shape, bool)
-    return _finish(plant, ts, sol.ys, us, sat, 0, sol.stats["num_accepted_steps"], sol.result._value)
+    return _finish(plant, ts, ys, us, sat, 0, sol.stats["num_accepted_steps"], sol.result._value)
 
 
 def interpolate_tensions(
@@ -345,11 +369,11 @@ def _continuous(plant, controller, ts, y0, tip_force, joint_torque, options, thr
     def u_of(t, q, p):
         return control_law(controller, q, velocity(plant, q, p)).u
 
-    sol = _solve(plant, u_of, tip_force, joint_torque, ts, y0, options, throw)
-    q, p = sol.ys
+    sol, ys = _solve(plant, u_of, tip_force, joint_torque, ts, y0, options, throw)
+    q, p = ys
     outs = jax.vmap(lambda qq, pp: control_law(controller, qq, velocity(plant, qq, pp)))(q, p)
     return _finish(
-        plant, ts, sol.ys, outs.u, outs.saturated, jnp.sum(outs.saturated),
+        plant, ts, ys, outs.u, outs.saturated, jnp.sum(outs.saturated),
         sol.stats["num_accepted_steps"], sol.result._value,
     )
 
@@ -375,12 +399,16 @@ def _sampled(plant, controller, ts, y0, tip_force, joint_torque, noise_std, key,
     else:
         step_ctrl = diffrax.ConstantStepSize()
 
-    def rhs(t, y, u):
-        q, p = y
-        return vector_field(
-            plant, q, p, u, _eval_forcing(tip_force, t), _eval_forcing(joint_torque, t)
-        )
+    scale = momentum_scale(plant)
 
+    def rhs(t, y, u):
+        q, pt = y
+        q_dot, p_dot = vector_field(
+            plant, q, scale * pt, u, _eval_forcing(tip_force, t), _eval_forcing(joint_torque, t)
+        )
+        return q_dot, p_dot / scale
+
+    y0 = (y0[0], y0[1] / scale)
     term = diffrax.ODETerm(rhs)
     dt_init = options.first_step() if options.first_step() is not None else min(1e-4, period)
 
@@ -423,7 +451,8 @@ def _sampled(plant, controller, ts, y0, tip_force, joint_torque, noise_std, key,
     def body(carry, k):
         tk = t0 + k * period
         tk1 = jnp.minimum(t0 + (k + 1) * period, ts[-1])
-        q, p = carry["y"]
+        q, pt = carry["y"]
+        p = scale * pt
         eps = noise[k]
         q_meas = q + eps
         theta_meas = jnp.mean(q_meas)
@@ -444,7 +473,7 @@ def _sampled(plant, controller, ts, y0, tip_force, joint_torque, noise_std, key,
         mask = (ts >= tk) & ((ts < tk1) | last)
         new = dict(carry)
         new["q_buf"] = jnp.where(mask[:, None], qs[:-1], carry["q_buf"])
-        new["p_buf"] = jnp.where(mask[:, None], ps[:-1], carry["p_buf"])
+        new["p_buf"] = jnp.where(mask[:, None], scale * ps[:-1], carry["p_buf"])
         new["u_buf"] = jnp.where(mask[:, None], u_apply, carry["u_buf"])
         new["sat_buf"] = jnp.where(mask, sat_apply, carry["sat_buf"])
         new["y"] = (qs[-1], ps[-1])
@@ -454,7 +483,7 @@ def _sampled(plant, controller, ts, y0, tip_force, joint_torque, noise_std, key,
         new["n_sat"] = carry["n_sat"] + sat_apply.astype(jnp.int32)
         new["n_steps"] = carry["n_steps"] + sol.stats["num_accepted_steps"].astype(jnp.int32)
         new["result"] = jnp.maximum(carry["result"], sol.result._value.astype(jnp.int32))
-        if adaptive:
+        if adaptive and options.carry_step_size:
             new["cstate"] = sol.controller_state
             new["dt"] = jnp.minimum(sol.controller_state[1], period)
         return new, None

@@ -256,6 +256,7 @@ _COMMAND_MODULES: tuple[str, ...] = (
     "tendon_jax._cli_analysis",
     "tendon_jax._cli_identify",
     "tendon_jax._cli_device",
+    "tendon_jax._cli_sweep",
 )
 
 

@@ -1,0 +1,175 @@
+"""``tendon-jax stiffness`` and ``tendon-jax tune``: thin wrappers over _stiffness and _tune.
+
+Units at this edge: degrees, N/mm, N, seconds; the library works in radians and N/m.
+With ``--json`` the last line printed is one JSON object.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+
+from .cli import CliError, finite_float, load_robot, nonneg_float, positive_float, setup_jax
+
+
+def register(subparsers) -> None:
+    """Add the ``stiffness`` and ``tune`` subcommands."""
+    p = subparsers.add_parser(
+        "stiffness",
+        help="closed-loop tip stiffness K_T, K_O eigenvalues and kappa1, kappa2 at a gamma",
+        description=(
+            "Exact model stiffness at the closed-loop equilibrium theta_ref: transverse tip stiffness K_T "
+            "(perpendicular to the tip tangent), the joint stiffness K's eigenvalues, and the tangent line "
+            "K_T ~ kappa1 gamma + kappa2 at this gamma."
+        ),
+    )
+    p.add_argument("--theta-ref", type=finite_float, required=True, metavar="DEG", help="target common link angle [deg]")
+    p.add_argument("--gamma", type=positive_float, required=True, help="energy-shaping gain gamma [N m/rad]")
+    p.add_argument("--tau2", type=nonneg_float, default=0.0, metavar="N", help="stiffening input tau2_star [N] (default 0)")
+    p.add_argument("--params", metavar="FILE.json", help="robot params file (default: the paper's robot)")
+    p.add_argument("--json", action="store_true", help="print one JSON object as the last line")
+    p.set_defaults(func=cmd_stiffness)
+
+    t = subparsers.add_parser(
+        "tune",
+        help="tune gamma for a target tip stiffness (and K_d for a transient spec)",
+        description=(
+            "Find gamma so that the model's transverse tip stiffness at theta_ref equals the target "
+            "(to 0.1 %). With --overshoot and/or --settling, also tune K_d on the 20 Hz sampled-data loop "
+            "with measurement noise. An unreachable target exits with status 2 and the reachable range."
+        ),
+    )
+    t.add_argument("--target-stiffness", type=positive_float, required=True, metavar="N_PER_MM",
+                   help="target transverse tip stiffness [N/mm]")
+    t.add_argument("--theta-ref", type=finite_float, required=True, metavar="DEG", help="target common link angle [deg]")
+    t.add_argument("--tau2", type=nonneg_float, default=0.0, metavar="N", help="stiffening input tau2_star [N] (default 0)")
+    t.add_argument("--kd", type=nonneg_float, default=None, metavar="KD",
+                   help="damping gain K_d [N m s/rad] (default 1, or tuned when --overshoot/--settling are given)")
+    t.add_argument("--overshoot", type=nonneg_float, default=None, metavar="PCT", help="max overshoot [%%]")
+    t.add_argument("--settling", type=positive_float, default=None, metavar="S", help="max 2 %% settling time [s]")
+    t.add_argument("--gamma-min", type=positive_float, default=1e-3, help="smallest gamma searched (default 1e-3)")
+    t.add_argument("--gamma-max", type=positive_float, default=1e3, help="largest gamma searched (default 1e3)")
+    t.add_argument("--noise", type=nonneg_float, default=0.02, metavar="DEG",
+                   help="theta measurement noise std for the transient check [deg] (default 0.02)")
+    t.add_argument("--params", metavar="FILE.json", help="robot params file (default: the paper's robot)")
+    t.add_argument("--json", action="store_true", help="print one JSON object as the last line")
+    t.set_defaults(func=cmd_tune)
+
+
+def _fmt(x: float) -> float | None:
+    return float(x) if math.isfinite(float(x)) else None
+
+
+def cmd_stiffness(args) -> int:
+    """Run ``tendon-jax stiffness``."""
+    setup_jax()
+    import jax.numpy as jnp
+    import numpy as np
+
+    from . import Controller, equilibrium_tensions, is_feasible, min_feasible_tau2
+    from ._stiffness import closed_loop_tip_stiffness, kappa_linearisation
+
+    robot = load_robot(args.params)
+    ctrl = Controller.for_robot(robot, theta_ref=math.radians(args.theta_ref), gamma=args.gamma, tau2=args.tau2)
+    if not bool(is_feasible(ctrl)):
+        u = np.asarray(equilibrium_tensions(ctrl))
+        raise CliError(
+            f"theta_ref = {args.theta_ref:g} deg needs tensions u = ({u[0]:.4g}, {u[1]:.4g}) N < 0 with --tau2 {args.tau2:g}; "
+            f"use --tau2 >= {float(min_feasible_tau2(ctrl)):.4g}"
+        )
+    try:
+        st = closed_loop_tip_stiffness(robot, ctrl)
+        kt, k1, k2 = (float(v) for v in kappa_linearisation(robot, ctrl))
+    except RuntimeError as e:  # eqx.error_if / optimistix failures
+        raise CliError(f"the equilibrium solve failed: {str(e).strip().splitlines()[0]}") from None
+    if not bool(jnp.all(jnp.isfinite(st.K))) or not bool(jnp.isfinite(st.K_T)):
+        raise CliError("the equilibrium solve failed (no finite stiffness at this theta_ref and gamma)")
+    eig = np.linalg.eigvals(np.asarray(st.K))
+    eig = eig[np.argsort(eig.real)]
+    eig_real = bool(np.all(np.abs(eig.imag) <= 1e-9 * np.max(np.abs(eig))))
+    asym = float(st.asymmetry)
+    convex = robot.n * args.gamma < float(ctrl.alpha2)
+    out = {
+        "theta_ref_deg": args.theta_ref,
+        "gamma": args.gamma,
+        "tau2_N": args.tau2,
+        "K_T_N_per_mm": kt * 1e-3,
+        "K_A_N_per_mm": float(st.K_A) * 1e-3,
+        "kappa1_N_per_mm": k1 * 1e-3,
+        "kappa2_N_per_mm": k2 * 1e-3,
+        "K_O_eigenvalues_Nm_per_rad": [float(e.real) for e in eig] if eig_real else [[float(e.real), float(e.imag)] for e in eig],
+        "K_asymmetry": asym,
+        "tensions_N": [float(v) for v in np.asarray(st.u)],
+        "globally_convex": convex,
+    }
+    print(f"K_T = {kt * 1e-3:.6g} N/mm  (transverse, at theta_ref = {args.theta_ref:g} deg, gamma = {args.gamma:g}, "
+          f"tau2 = {args.tau2:g} N)")
+    print("K_O eigenvalues [N m/rad]: " + ", ".join(f"{e.real:.6g}" + (f"{e.imag:+.3g}j" if not eig_real else "") for e in eig)
+          + (f"  (K non-symmetric, rel. asymmetry {asym:.2g})" if asym > 1e-12 else ""))
+    print(f"kappa1 = {k1 * 1e-3:.6g} N/mm per (N m/rad), kappa2 = {k2 * 1e-3:.6g} N/mm  (tangent of K_T(gamma) here)")
+    if not convex:
+        print(f"note: n*gamma = {robot.n * args.gamma:g} >= alpha2 = {float(ctrl.alpha2):g}: stability is local only")
+    if args.json:
+        print(json.dumps(out))
+    return 0
+
+
+def cmd_tune(args) -> int:
+    """Run ``tendon-jax tune``."""
+    setup_jax()
+    import jax
+
+    from . import Controller
+    from ._tune import tune_gamma, tune_kd
+
+    if args.gamma_min >= args.gamma_max:
+        raise CliError(f"--gamma-min {args.gamma_min:g} must be < --gamma-max {args.gamma_max:g}")
+    robot = load_robot(args.params)
+    theta = math.radians(args.theta_ref)
+    target = args.target_stiffness * 1e3
+    t0 = time.perf_counter()
+    res = tune_gamma(robot, target, theta, tau2=args.tau2, gamma_range=(args.gamma_min, args.gamma_max))
+    t_gamma = time.perf_counter() - t0
+    if not res.feasible:
+        raise CliError(res.message)
+    kd = 1.0 if args.kd is None else args.kd
+    transient = None
+    if args.overshoot is not None or args.settling is not None:
+        ctrl = Controller.for_robot(robot, theta_ref=theta, gamma=res.gamma, K_d=kd, tau2=args.tau2)
+        kres = tune_kd(
+            robot, ctrl,
+            overshoot_pct=math.inf if args.overshoot is None else args.overshoot,
+            settling_time=math.inf if args.settling is None else args.settling,
+            noise_std=math.radians(args.noise), key=jax.random.PRNGKey(0),
+        )
+        if not kres.feasible:
+            raise CliError(kres.message)
+        kd = kres.K_d
+        transient = kres
+    out = {
+        "gamma": res.gamma,
+        "K_d": kd,
+        "tau2_N": args.tau2,
+        "theta_ref_deg": args.theta_ref,
+        "K_T_N_per_mm": res.K_T_N_per_mm,
+        "target_N_per_mm": args.target_stiffness,
+        "feasible": True,
+        "reachable_N_per_mm": [res.reachable[0] * 1e-3, res.reachable[1] * 1e-3],
+        "globally_convex": res.globally_convex,
+        "warnings": list(res.warnings),
+        "iterations": res.iterations,
+        "tune_time_s": t_gamma,
+    }
+    if transient is not None:
+        out["overshoot_pct"] = _fmt(transient.overshoot_pct)
+        out["settling_time_s"] = _fmt(transient.settling_time)
+    print(f"gamma = {res.gamma:.6g} N m/rad gives K_T = {res.K_T_N_per_mm:.6g} N/mm (target {args.target_stiffness:g}; "
+          f"reachable [{res.reachable[0] * 1e-3:.4g}, {res.reachable[1] * 1e-3:.4g}] N/mm), {res.iterations} Newton steps")
+    print(f"K_d = {kd:.6g} N m s/rad" + ("" if transient is None else
+          f": overshoot {transient.overshoot_pct:.3g} %, 2 % settling {transient.settling_time:.3g} s (20 Hz, noise)"))
+    for w in res.warnings:
+        print("warning: " + w)
+    if args.json:
+        print(json.dumps(out))
+    return 0

@@ -1,0 +1,220 @@
+"""``tendon-jax run``: the exported controller in the fixed-rate loop, on a device.
+
+The default device is the simulated robot in real time; ``--fast`` runs it as fast as
+possible on a virtual clock. ``--device dynamixel`` (alias ``hardware``) drives the
+real robot (two XM430-W350 + NDI Aurora) and needs the ``[hardware]`` extra. Units at
+this edge: degrees, newtons, seconds, hertz.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import math
+import sys
+from pathlib import Path
+
+from .cli import CliError, finite_float, load_robot, nonneg_float, positive_float, setup_jax
+
+DEVICES = ("sim", "simulated", "dynamixel", "hardware")
+LAWS = ("exported", "numpy", "jit")
+
+
+def _positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {text}")
+    return v
+
+
+def register(subparsers) -> None:
+    """Add the ``run`` subcommand."""
+    p = subparsers.add_parser(
+        "run",
+        help="run the (exported) controller in the fixed-rate loop on a device",
+        description=(
+            "Run the position-and-stiffness controller in a fixed-rate loop with safety limits "
+            "and a safe stop, on the simulated robot (default) or the hardware, logging every "
+            "period to a CSV file."
+        ),
+    )
+    p.add_argument("--device", choices=DEVICES, default="sim",
+                   help="sim/simulated (default) or dynamixel/hardware (needs the [hardware] extra)")
+    p.add_argument("--controller", metavar="FILE.json", help="an exported controller artefact (tendon_jax.export_controller)")
+    p.add_argument("--params", metavar="FILE.json", help="robot params file for the controller's model (default: the paper's robot)")
+    p.add_argument("--theta-ref", type=finite_float, default=None, metavar="DEG", help="target theta_star [deg] (required without --controller)")
+    p.add_argument("--gamma", type=positive_float, default=1.0, help="energy-shaping gain [N m/rad] (default 1)")
+    p.add_argument("--kd", type=nonneg_float, default=1.0, help="damping-injection gain [N m s/rad] (default 1)")
+    p.add_argument("--tau2", type=nonneg_float, default=0.0, metavar="N", help="stiffening input tau2_star [N] (default 0)")
+    p.add_argument("--law", choices=LAWS, default="exported",
+                   help="exported (jax.export, default), numpy (no jax at run time) or jit (library law)")
+    p.add_argument("--rate", type=positive_float, default=200.0, metavar="HZ", help="loop rate [Hz] (default 200)")
+    p.add_argument("--duration", type=positive_float, default=10.0, metavar="S", help="run length [s] (default 10)")
+    p.add_argument("--log", metavar="FILE.csv", help="per-period CSV log (flushed every period)")
+    p.add_argument("--fast", action="store_true", help="simulated robot only: as fast as possible on a virtual clock")
+    p.add_argument("--velocity-cutoff", type=positive_float, default=5.0, metavar="HZ",
+                   help="low-pass cut-off of the theta_dot estimate [Hz] (default 5)")
+    # safety
+    p.add_argument("--u-min", type=nonneg_float, default=0.0, metavar="N", help="lowest tension command [N] (default 0)")
+    p.add_argument("--u-max", type=positive_float, default=20.0, metavar="N", help="highest tension command [N] (default 20)")
+    p.add_argument("--slew", type=positive_float, default=None, metavar="N_PER_S", help="tension slew-rate limit [N/s] (default none)")
+    p.add_argument("--pretension", type=nonneg_float, nargs=2, default=(0.5, 0.5), metavar=("U1", "U2"),
+                   help="safe-stop pretension [N] (default 0.5 0.5)")
+    p.add_argument("--theta-limit", type=positive_float, default=30.0, metavar="DEG", help="workspace |theta| limit [deg] (default 30)")
+    p.add_argument("--overrun-streak", type=_positive_int, default=5, metavar="K",
+                   help="safe-stop after K overruns in a row (0 = never; default 5)")
+    p.add_argument("--rt-priority", type=_positive_int, default=None, metavar="P", help="try SCHED_FIFO priority P (needs privileges)")
+    # simulated robot
+    p.add_argument("--plant-params", metavar="FILE.json", help="params of the simulated plant (default: the controller's robot)")
+    p.add_argument("--noise", type=nonneg_float, default=0.0, metavar="DEG", help="simulated theta noise std [deg]")
+    p.add_argument("--delay", type=_positive_int, default=0, metavar="N", help="simulated actuation delay [periods]")
+    p.add_argument("--tip-force", type=finite_float, nargs=2, default=None, metavar=("FX", "FY"), help="simulated tip force [N]")
+    p.add_argument("--seed", type=int, default=0, help="noise seed")
+    # hardware
+    p.add_argument("--port", default="/dev/ttyUSB0", help="Dynamixel serial port (default /dev/ttyUSB0)")
+    p.add_argument("--baudrate", type=int, default=1_000_000, help="Dynamixel baud rate (default 1000000)")
+    p.add_argument("--ids", type=int, nargs=2, default=(1, 2), metavar=("ID1", "ID2"), help="Dynamixel ids of cables 1 and 2")
+    p.add_argument("--tracker", choices=("aurora",), default="aurora", help="tip tracker (default aurora)")
+    p.add_argument("--tracker-port", default=None, help="Aurora serial port (default: probe)")
+    p.add_argument("--config", metavar="FILE.toml",
+                   help="TOML file: top-level keys set options (e.g. rate = 200), tables [dynamixel], "
+                        "[aurora], [[calibration]] configure the hardware")
+    p.set_defaults(func=cmd_run, _run_parser=p)
+
+
+def _apply_config(args) -> dict:
+    """Top-level TOML keys override options left at their defaults; returns the tables."""
+    if not args.config:
+        return {}
+    import tomllib
+
+    path = Path(args.config)
+    try:
+        doc = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise CliError(f"--config: no such file {path}") from None
+    except tomllib.TOMLDecodeError as e:
+        raise CliError(f"--config: {path}: {e}") from None
+    parser = args._run_parser
+    tables = {}
+    for key, value in doc.items():
+        if isinstance(value, (dict, list)) and key in ("dynamixel", "aurora", "calibration"):
+            tables[key] = value
+            continue
+        dest = key.replace("-", "_")
+        if dest.startswith("_") or not hasattr(args, dest) or dest == "config":
+            raise CliError(f"--config: {path}: unknown key {key!r}")
+        if getattr(args, dest) == parser.get_default(dest):
+            setattr(args, dest, value)
+    return tables
+
+
+def _build_controller(args, robot):
+    from . import Controller
+    from ._export import NumpyController, controller_from_artefact, export_controller, jitted_law, load_controller
+
+    if args.controller:
+        given = [o for o, v in (("--theta-ref", args.theta_ref),) if v is not None]
+        if given:
+            raise CliError(f"{given[0]}: the gains come from --controller {args.controller}; give one or the other")
+        if args.law == "jit":
+            raise CliError("--law jit needs gains, not --controller (use exported or numpy)")
+        backend = "numpy" if args.law == "numpy" else "jax"
+        ctrl = load_controller(args.controller, backend=backend)
+        if ctrl.n != robot.n:
+            raise CliError(f"--controller: it is for {ctrl.n} links, the robot has {robot.n}")
+        return ctrl
+    if args.theta_ref is None:
+        raise CliError("--theta-ref is required (or give --controller FILE.json)")
+    c = Controller.for_robot(robot, theta_ref=math.radians(args.theta_ref), gamma=args.gamma, K_d=args.kd,
+                             tau2=args.tau2, u_max=args.u_max)
+    if args.law == "jit":
+        return jitted_law(c)
+    doc = export_controller(c)
+    if args.law == "numpy":
+        return NumpyController(controller_from_artefact(doc, backend="numpy").params, robot.n)
+    return controller_from_artefact(doc, backend="jax")
+
+
+def _hardware_device(args, robot, tables, clock):
+    missing = [m for m, pkg in (("dynamixel_sdk", "dynamixel-sdk"), ("sksurgerynditracker", "scikit-surgerynditracker"))
+               if importlib.util.find_spec(m) is None]
+    if missing:
+        raise CliError(
+            f"--device {args.device} needs the hardware extra (missing {', '.join(missing)}): "
+            "pip install 'tendon_jax[hardware]'"
+        )
+    import numpy as np
+
+    from .device import AuroraTracker, DriveCalibration, DynamixelCableDrive, HardwareRig
+
+    cals = tables.get("calibration")
+    if cals is None:
+        raise CliError("--device hardware needs the cable calibration: a --config TOML with two [[calibration]] tables "
+                       "(taut_intercept, taut_slope, spool_radius, zero_position, zero_length, direction)")
+    try:
+        calibration = [DriveCalibration(**c) for c in cals]
+        drive = DynamixelCableDrive(args.port, baudrate=args.baudrate, ids=tuple(args.ids), calibration=calibration,
+                                    u_max=args.u_max, clock=clock, **tables.get("dynamixel", {}))
+        aur = dict(tables.get("aurora", {}))
+        if "base_transform" in aur:
+            aur["base_transform"] = np.asarray(aur["base_transform"], float)
+        tracker = AuroraTracker(np.asarray(robot.lengths), port=args.tracker_port, clock=clock, **aur)
+    except TypeError as e:
+        raise CliError(f"--config: {e}") from None
+    return HardwareRig(drive, tracker, clock=clock)
+
+
+def cmd_run(args) -> int:
+    """Run ``tendon-jax run``."""
+    tables = _apply_config(args)
+    setup_jax()
+    import numpy as np
+
+    from .device import ControlLoop, MonotonicClock, SafetyLimits, SimulatedRobot, VirtualClock
+
+    hardware = args.device in ("dynamixel", "hardware")
+    if hardware and args.fast:
+        raise CliError("--fast: only the simulated robot can run on a virtual clock")
+    if args.rate * args.duration > 1e7:
+        raise CliError(f"--rate: {args.rate} Hz for {args.duration} s is more than 1e7 periods")
+    robot = load_robot(args.params)
+    clock = VirtualClock() if args.fast else MonotonicClock()
+    if hardware:
+        device = _hardware_device(args, robot, tables, clock)
+    else:
+        plant = load_robot(args.plant_params) if args.plant_params else robot
+        if plant.n != robot.n:
+            raise CliError(f"--plant-params: the plant has {plant.n} links, the controller's model {robot.n}")
+        device = SimulatedRobot(
+            plant, clock=clock, noise_std=math.radians(args.noise), delay=args.delay,
+            tip_force=None if args.tip_force is None else np.asarray(args.tip_force, float), seed=args.seed,
+            # real time must never compile mid-run; on a virtual clock a late compile only costs time
+            precompile_fallback=not args.fast,
+        )
+    ctrl = _build_controller(args, robot)
+    try:
+        limits = SafetyLimits(
+            u_min=args.u_min, u_max=args.u_max, slew_rate=math.inf if args.slew is None else args.slew,
+            theta_min=-math.radians(args.theta_limit), theta_max=math.radians(args.theta_limit),
+            pretension=tuple(args.pretension),
+        )
+    except ValueError as e:
+        raise CliError(f"safety limits: {e}") from None
+    loop = ControlLoop(device, ctrl, rate=args.rate, limits=limits, clock=clock,
+                       velocity_cutoff=args.velocity_cutoff, overrun_streak=args.overrun_streak,
+                       log=args.log, realtime_priority=args.rt_priority)
+    summary = loop.run(args.duration)
+    print(summary)
+    target = ctrl.params[0]
+    if math.isfinite(summary.theta_final_deg):
+        print(f"theta error at the end: {summary.theta_final_deg - math.degrees(target):+.4f} deg "
+              f"(target {math.degrees(target):g} deg); controller: {ctrl.backend}, "
+              f"clock: {'virtual' if args.fast else 'real time'}")
+    if summary.faults:
+        print(f"tendon-jax: run stopped safely: {summary.stop_reason}", file=sys.stderr)
+        return 1
+    return 0

@@ -1,0 +1,299 @@
+"""``tendon-jax identify`` and ``tendon-jax replay``: identification from run files, and open-loop replay.
+
+Thin: parses, calls :mod:`tendon_jax._identify` and :mod:`tendon_jax.io`, prints.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+from .cli import CliError, finite_float, positive_float, require_matplotlib, setup_jax, write_csv
+
+_CAL_FILES = ("calibration_u2_vs_L2.csv", "calibration_tau1_vs_dL.csv")
+#: replay's actuator lag when the params file has none (static fit): quasi-static replay.
+DEFAULT_LAG_S = 1e-3
+
+
+def _find_calibration_dir(runs: list[str], given: str | None) -> Path:
+    if given is not None:
+        d = Path(given)
+        if not all((d / f).is_file() for f in _CAL_FILES):
+            raise CliError(f"--calibration-dir {given}: expected {' and '.join(_CAL_FILES)} there")
+        return d
+    for r in runs:
+        for d in (Path(r).resolve().parent, Path(r).resolve().parent.parent):
+            if all((d / f).is_file() for f in _CAL_FILES):
+                return d
+    raise CliError(
+        "no calibration files next to the runs (or one folder up): pass --calibration-dir DIR "
+        f"holding {' and '.join(_CAL_FILES)}"
+    )
+
+
+def _scale(text: str) -> tuple[str, float]:
+    import argparse
+
+    from ._identify import STATIC_NAMES
+
+    if "=" not in text:
+        raise argparse.ArgumentTypeError(f"expected NAME=VALUE (NAME in {', '.join(STATIC_NAMES)}), got {text!r}")
+    name, value = text.split("=", 1)
+    name = name.strip()
+    if name not in STATIC_NAMES:
+        raise argparse.ArgumentTypeError(f"unknown parameter {name!r} (allowed: {', '.join(STATIC_NAMES)})")
+    v = finite_float(value)
+    if v == 0:
+        raise argparse.ArgumentTypeError("the scale must be nonzero (the static cost is homogeneous)")
+    return name, v
+
+
+def register(sub) -> None:
+    """Add the ``identify`` and ``replay`` subcommands."""
+    p = sub.add_parser(
+        "identify",
+        help="identify the robot's parameters from measured runs (static and/or trajectory)",
+        description=(
+            "Fit alpha1, alpha2, c1 = g0, c2 = g1_coef from the steady states (4 <= t <= 8 s) of "
+            "regulation runs (paper Sec. 6.3; the scale is fixed by --scale, default c1 = 1.2143), "
+            "and optionally the dynamics (inertia scale, damping, actuator lag and delay) from whole "
+            "trajectories. Prints parameters with standard errors and per-run fit quality, and "
+            "writes a params file."
+        ),
+    )
+    p.add_argument("runs", nargs="+", metavar="RUN.csv", help="run files (time_s, theta_deg, L1_mm, L2_mm)")
+    p.add_argument("--method", choices=("static", "trajectory", "both"), default="static")
+    p.add_argument("--calibration-dir", metavar="DIR", default=None,
+                   help="folder with the calibration CSVs (default: next to the runs, or one folder up)")
+    p.add_argument("--out", required=True, metavar="PARAMS.json", help="params file to write")
+    p.add_argument("--n", type=int, default=6, help="number of links of the model (default 6)")
+    p.add_argument("--scale", type=_scale, default=None, metavar="NAME=VALUE",
+                   help="the parameter fixed to set the scale (default c1=1.2143, the paper's g0)")
+    p.add_argument("--fix-alpha2", type=finite_float, default=None, metavar="VALUE",
+                   help="also fix alpha2 (e.g. the paper's 0.001), which static data barely identify")
+    p.add_argument("--model", choices=("constrained", "free"), default="constrained",
+                   help="which static fit goes into the params file: with the paper's signs "
+                   "(alpha1, alpha2 >= 0, c2 <= 0; default) or unconstrained; both are printed")
+    p.add_argument("--window", type=finite_float, nargs=2, default=(4.0, 8.0), metavar=("T0", "T1"),
+                   help="steady-state window [s] (default 4 8)")
+    p.add_argument("--validate", nargs="*", default=(), metavar="RUN.csv",
+                   help="held-out runs scored by the trajectory fit, not fitted")
+    p.add_argument("--optimizer", choices=("lm", "adam"), default="lm",
+                   help="trajectory optimiser: Levenberg-Marquardt (default) or Adam")
+    p.add_argument("--steps", type=int, default=15, help="trajectory optimiser steps (default 15)")
+    p.add_argument("--starts", type=int, default=1, help="trajectory fit starts (default 1)")
+    p.add_argument("--t-max", type=positive_float, default=8.0, metavar="S",
+                   help="fit each trajectory up to this time [s] (default 8)")
+    p.add_argument("--stride", type=int, default=2, help="use every k-th sample in the trajectory fit (default 2)")
+    p.set_defaults(func=cmd_identify)
+
+    r = sub.add_parser(
+        "replay",
+        help="replay a run's recorded cable lengths through the model, open loop",
+        description=(
+            "Feed the run's recorded cable lengths (through the calibration and the params file's "
+            "actuator lag) to the model open loop from the run's start; write the predicted "
+            "time_s, theta_deg at the run's time stamps; print RMSE and the steady-state error "
+            "over 4 <= t <= 8 s against the measured theta."
+        ),
+    )
+    r.add_argument("run", metavar="RUN.csv")
+    r.add_argument("--params", required=True, metavar="PARAMS.json")
+    r.add_argument("--out", required=True, metavar="PRED.csv")
+    r.add_argument("--plot", metavar="FILE.png")
+    r.add_argument("--calibration-dir", metavar="DIR", default=None,
+                   help="refit the calibration from DIR instead of the params file's")
+    r.add_argument("--lag", type=positive_float, default=None, metavar="S",
+                   help="actuator lag [s] (default: the params file's, else 0.001 = quasi-static)")
+    r.add_argument("--delay", type=finite_float, default=None, metavar="S",
+                   help="input delay [s] (default: the params file's, else 0)")
+    r.set_defaults(func=cmd_replay)
+
+
+def _fmt(v, se):
+    if not math.isfinite(se):
+        return f"{v:11.5g} +- (no dof)"
+    return f"{v:11.5g} +- {se:.3g}"
+
+
+def _print_static(fit, title):
+    from ._identify import STATIC_NAMES
+
+    print(f"{title}  (sigma = {fit.sigma:.3g} N m, dof = {fit.dof}, condition number = {fit.cond:.3g})")
+    for i, k in enumerate(STATIC_NAMES):
+        status = "fixed" if not fit.free[i] else ("at bound" if fit.at_bound[i] else
+                                                   f"95% CI [{fit.ci[i, 0]:.5g}, {fit.ci[i, 1]:.5g}]")
+        print(f"  {k:7s} {_fmt(fit.values[i], fit.se[i])}   {status}")
+    est = [i for i in range(4) if fit.free[i] and not fit.at_bound[i]]
+    for a in range(len(est)):
+        for b in range(a + 1, len(est)):
+            i, j = est[a], est[b]
+            print(f"  corr({STATIC_NAMES[i]}, {STATIC_NAMES[j]}) = {fit.corr[i, j]:+.6f}")
+
+
+def cmd_identify(args) -> int:
+    """Run ``tendon-jax identify``."""
+    setup_jax()
+    import numpy as np
+
+    from . import Robot
+    from ._identify import (
+        STATIC_NAMES, TRAJ_NAMES, fit_static, fit_trajectory_adam, fit_trajectory_lm, leave_one_out,
+        predict_static_theta, steady_states,
+    )
+    from .io import save_params
+    from .io._calibration import check_cable_mapping, fit_calibration
+    from .io._runs import read_run
+
+    if args.n < 1:
+        raise CliError(f"--n: must be >= 1, got {args.n}")
+    if args.steps < 1 or args.starts < 1 or args.stride < 1:
+        raise CliError("--steps, --starts and --stride must be >= 1")
+    if not args.window[0] < args.window[1]:
+        raise CliError(f"--window: need T0 < T1, got {args.window[0]} {args.window[1]}")
+    runs = [read_run(f) for f in args.runs]
+    cal_dir = _find_calibration_dir(args.runs, args.calibration_dir)
+    cal, cal_report = fit_calibration(cal_dir)
+    print(f"calibration from {cal_dir}: u(L) = max({cal_report['refit']['u2_vs_L2']['intercept_N']:.4g} "
+          f"{cal_report['refit']['u2_vs_L2']['slope_N_per_mm']:+.4g} L[mm], "
+          f"{cal_report['lengthened_cable']['intercept_N']:.4g} {cal_report['lengthened_cable']['slope_N_per_mm']:+.4g} L[mm]) N "
+          "per cable; model cable 1 = data cable 2")
+    ss = steady_states(runs, cal, tuple(args.window))
+    check_cable_mapping(ss.theta, ss.lengths)
+    fix = dict([args.scale]) if args.scale is not None else {"c1": 1.2143}
+    if args.fix_alpha2 is not None:
+        fix["alpha2"] = args.fix_alpha2
+    scale_name = next(iter(fix))
+    fits = {}
+    for name, cons in (("constrained", True), ("free", False)):
+        fits[name] = fit_static(ss, n=args.n, fix=fix, constrained=cons)
+    print(f"static identification from {len(runs)} runs, window {args.window[0]:g}..{args.window[1]:g} s, "
+          f"scale fixed: {', '.join(f'{k} = {v:g}' for k, v in fix.items())}")
+    _print_static(fits["constrained"], "constrained (paper's signs alpha1, alpha2 >= 0, c2 <= 0)")
+    _print_static(fits["free"], "free (no sign constraints)")
+    loo = {}
+    if len(runs) >= 2:
+        for name, cons in (("constrained", True), ("free", False)):
+            loo[name] = leave_one_out(ss, n=args.n, fix=fix, constrained=cons)
+    print(f"{'run':36s} {'theta_ss':>9s} {'fit_con':>8s} {'fit_free':>8s} {'loo_con':>8s} {'loo_free':>8s}  [deg]")
+    preds = {k: np.degrees(predict_static_theta(f.values, ss.u, args.n)) for k, f in fits.items()}
+    per_run = []
+    for j, nm in enumerate(ss.names):
+        row = {"run": nm, "theta_ss_deg": float(np.degrees(ss.theta[j])),
+               "static_constrained_deg": float(preds["constrained"][j]), "static_free_deg": float(preds["free"][j])}
+        lc = np.degrees(loo["constrained"]["theta_pred"][j]) if loo else float("nan")
+        lf = np.degrees(loo["free"]["theta_pred"][j]) if loo else float("nan")
+        row.update(loo_constrained_deg=float(lc), loo_free_deg=float(lf))
+        per_run.append(row)
+        print(f"{nm:36s} {row['theta_ss_deg']:9.4f} {row['static_constrained_deg']:8.4f} {row['static_free_deg']:8.4f} "
+              f"{lc:8.4f} {lf:8.4f}")
+    chosen = fits[args.model]
+    robot = chosen.robot(Robot.paper(args.n))
+    meta = {
+        "units": {"alpha1": "N m", "alpha2": "N m/rad", "g0 (c1)": "m", "g1_coef (c2)": "m",
+                  "lag_s": "s", "delay_s": "s", "theta": "rad inside, deg in run files",
+                  "lengths": "m inside, mm in run files", "tensions": "N"},
+        "data_files": [str(Path(f)) for f in args.runs],
+        "method": args.method,
+        "scale": f"{scale_name} fixed to {fix[scale_name]:g}: the identification cost is homogeneous",
+        "steady_state_window_s": list(args.window),
+        "calibration": cal.to_dict(),
+        "calibration_dir": str(cal_dir),
+        "static_model": args.model,
+        "static": {k: f.to_dict() for k, f in fits.items()},
+        "per_run": per_run,
+        "actuator": {"lag_s": None, "delay_s": 0.0, "note": "not identified by the static method"},
+    }
+    if args.method in ("trajectory", "both"):
+        init = {"alpha1": chosen.param("alpha1"), "c1": chosen.param("c1"),
+                "alpha2": max(chosen.param("alpha2"), 1e-4), "c2": min(chosen.param("c2"), -1e-3)}
+        if scale_name != "c1":
+            print(f"note: the trajectory fit keeps c1 fixed at the static fit's value {init['c1']:.5g}")
+        validation = [read_run(f) for f in args.validate]
+        kw = dict(base=Robot.paper(args.n), init=init, n_starts=args.starts, validation=validation,
+                  t_max=args.t_max, stride=args.stride, rtol=1e-5, atol=1e-7)
+        if args.optimizer == "lm":
+            tfit = fit_trajectory_lm(runs, cal, max_steps=args.steps, **kw)
+        else:
+            tfit = fit_trajectory_adam(runs, cal, steps=args.steps, **kw)
+        print(f"trajectory identification ({tfit.method}, {len(runs)} runs to {args.t_max:g} s, stride {args.stride}): "
+              f"RMSE {math.sqrt(tfit.loss):.4g} deg (sigma {tfit.sigma_deg:.3g} deg)"
+              + (f", held-out RMSE {math.sqrt(tfit.validation_loss):.4g} deg" if validation else ""))
+        for i, k in enumerate(TRAJ_NAMES):
+            st = "estimated" if k in tfit.free else "fixed"
+            ci = f"95% CI [{tfit.ci[i, 0]:.4g}, {tfit.ci[i, 1]:.4g}]" if k in tfit.free else ""
+            print(f"  {k:13s} {_fmt(tfit.values[i], tfit.se[i])}   {st} {ci}")
+        robot = tfit.robot(Robot.paper(args.n))
+        meta["trajectory"] = tfit.to_dict()
+        meta["actuator"] = {"lag_s": tfit.param("lag"), "delay_s": tfit.param("delay"),
+                            "note": "first-order lag and delay on the commanded cable lengths"}
+        if args.method == "trajectory":
+            meta["static_model"] = "trajectory fit (static fits kept for reference)"
+    meta["uncertainty"] = {
+        "static": {k: {"se": float(fits[args.model].se[i]), "ci95": [float(x) for x in fits[args.model].ci[i]]}
+                   for i, k in enumerate(STATIC_NAMES)},
+    }
+    if "trajectory" in meta:
+        meta["uncertainty"]["trajectory"] = {k: v for k, v in meta["trajectory"]["parameters"].items()}
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    save_params(out, robot, meta)
+    print(f"wrote {out}")
+    return 0
+
+
+def cmd_replay(args) -> int:
+    """Run ``tendon-jax replay``."""
+    setup_jax()
+    import numpy as np
+
+    from ._identify import replay_theta
+    from .io import load_params
+    from .io._calibration import CableCalibration, fit_calibration
+    from .io._runs import read_run
+
+    run = read_run(args.run)
+    robot, meta = load_params(args.params)
+    if args.calibration_dir is not None:
+        cal, _ = fit_calibration(_find_calibration_dir([args.run], args.calibration_dir))
+    elif "calibration" in meta:
+        cal = CableCalibration.from_dict(meta["calibration"])
+    else:
+        cal, _ = fit_calibration(_find_calibration_dir([args.run], None))
+    act = meta.get("actuator", {}) if isinstance(meta.get("actuator", {}), dict) else {}
+    lag = args.lag if args.lag is not None else (act.get("lag_s") or DEFAULT_LAG_S)
+    delay = args.delay if args.delay is not None else float(act.get("delay_s") or 0.0)
+    if delay < 0:
+        raise CliError(f"--delay: must be >= 0, got {delay}")
+    theta = replay_theta(robot, cal, run, lag=float(lag), delay=float(delay))
+    if not np.all(np.isfinite(theta)):
+        raise CliError("the solver failed on this run (non-finite prediction)")
+    pred = np.degrees(theta)
+    meas = run.theta_deg
+    write_csv(args.out, ["time_s", "theta_deg"], zip(run.t.tolist(), pred.tolist()))
+    rmse = float(np.sqrt(np.mean((pred - meas) ** 2)))
+    m = run.window(4.0, 8.0)
+    if m.sum() >= 1:
+        ss_err = float(np.mean(pred[m] - meas[m]))
+        ss_txt = (f"steady state (4..8 s): predicted {pred[m].mean():.4f} deg, measured {meas[m].mean():.4f} deg, "
+                  f"error {ss_err:+.4f} deg")
+    else:
+        ss_txt = "steady state (4..8 s): the run does not cover the window"
+    print(f"{run.name}: RMSE {rmse:.4f} deg over {run.t.shape[0]} samples (lag {float(lag):.3g} s, delay {float(delay):.3g} s)")
+    print(ss_txt)
+    if args.plot:
+        plt = require_matplotlib()
+        fig, ax = plt.subplots(figsize=(7, 4))
+        ax.plot(run.t, meas, "k.", ms=3, label="measured")
+        ax.plot(run.t, pred, "C0-", label="model replay (open loop)")
+        ax.axvspan(4, 8, color="0.9", zorder=-1)
+        ax.set_xlabel("time [s]")
+        ax.set_ylabel("theta [deg]")
+        ax.set_title(f"{run.name}: RMSE {rmse:.3f} deg")
+        ax.legend()
+        fig.tight_layout()
+        Path(args.plot).parent.mkdir(parents=True, exist_ok=True)
+        fig.savefig(args.plot, dpi=120)
+        plt.close(fig)
+    print(f"wrote {args.out}" + (f" and {args.plot}" if args.plot else ""))
+    return 0

@@ -1,0 +1,37 @@
+"""The device layer: host side only, never traced.
+
+A device life cycle (:class:`Device`: connect -> enable -> read/write -> disable ->
+disconnect, a context manager) with typed :class:`Reading` s; the simulated robot (the
+default device); the Dynamixel cable drives and the NDI Aurora tracker (the
+``[hardware]`` extra, imported lazily: importing this package never needs them); and
+the fixed-rate :class:`ControlLoop` with its safe stop; and :class:`ReplayDevice`, a
+recorded run fed back through the same loop.
+"""
+
+from ._aurora import AuroraTracker as AuroraTracker, theta_from_pose as theta_from_pose
+from ._base import (
+    BusError as BusError,
+    Device as Device,
+    DeviceError as DeviceError,
+    LifecycleError as LifecycleError,
+    MotorFault as MotorFault,
+    MotorStatus as MotorStatus,
+    Reading as Reading,
+    SensorError as SensorError,
+    TensionSensor as TensionSensor,
+)
+from ._clock import MonotonicClock as MonotonicClock, VirtualClock as VirtualClock
+from ._dynamixel import (
+    DriveCalibration as DriveCalibration,
+    DynamixelCableDrive as DynamixelCableDrive,
+    HardwareRig as HardwareRig,
+)
+from ._loop import (
+    FAULTS as FAULTS,
+    LOG_COLUMNS as LOG_COLUMNS,
+    ControlLoop as ControlLoop,
+    LoopSummary as LoopSummary,
+    SafetyLimits as SafetyLimits,
+)
+from ._replay import ReplayDevice as ReplayDevice
+from ._simulated import FAULT_KINDS as FAULT_KINDS, SimFault as SimFault, SimulatedRobot as SimulatedRobot

@@ -1,0 +1,368 @@
+"""Two Dynamixel XM430-W350 cable drives on dynamixel-sdk, protocol 2.0.
+
+The paper's robot winds each cable on a spool; the drives track a commanded *cable
+length* and the tension follows from the length calibration (Sec. 6.1). So a tension
+command u_i goes tension -> length -> motor position (:class:`DriveCalibration`), and the
+drives run in *current-based position mode* (operating mode 5), where Goal Current caps
+the motor current: a mechanical tension limit independent of the software.
+
+``dynamixel_sdk`` is imported lazily in :meth:`DynamixelCableDrive.connect` (the
+``[hardware]`` extra); tests pass fakes with the same API (``port_handler=``,
+``packet_handler=``, see ``_fakes.py``).
+
+Control table (XM430-W350, protocol 2.0; EEPROM written with torque off):
+Operating Mode 11 (1 B), Current Limit 38 (2 B, 2.69 mA), Max/Min Position Limit 48/52
+(4 B, pulses; used in position mode 3 only, not in mode 5, so the position limits here are
+enforced in software on every command), Torque Enable 64 (1 B), Hardware Error Status 70 (1 B), Bus Watchdog 98
+(1 B, 20 ms units, RAM, active with torque on), Goal Current 102 (2 B), Goal Position 116
+(4 B), Present Current 126 (2 B, signed), Present Velocity 128 (4 B), Present Position
+132 (4 B, signed). A status packet's error byte has bit 7 (ALERT) set while the Hardware
+Error Status is non-zero.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Sequence
+
+
+from ._base import BusError, Device, DeviceError, MotorFault, MotorStatus, Reading, TensionSensor
+from ._clock import MonotonicClock
+
+ADDR_OPERATING_MODE = 11
+ADDR_CURRENT_LIMIT = 38
+ADDR_MAX_POSITION_LIMIT = 48
+ADDR_MIN_POSITION_LIMIT = 52
+ADDR_TORQUE_ENABLE = 64
+ADDR_HARDWARE_ERROR_STATUS = 70
+ADDR_BUS_WATCHDOG = 98
+ADDR_GOAL_CURRENT = 102
+ADDR_GOAL_POSITION = 116
+ADDR_PRESENT_CURRENT = 126
+ADDR_PRESENT_POSITION = 132
+#: Present Current (2 B) + Present Velocity (4 B) + Present Position (4 B), read in one packet.
+PRESENT_BLOCK = (ADDR_PRESENT_CURRENT, 10)
+
+MODE_CURRENT_BASED_POSITION = 5
+COMM_SUCCESS = 0
+ERRBIT_ALERT = 0x80
+PULSES_PER_REV = 4096
+CURRENT_UNIT_A = 2.69e-3
+WATCHDOG_UNIT_S = 0.020
+CURRENT_LIMIT_MAX = 1193  # XM430-W350, units of 2.69 mA (3.21 A)
+
+#: Hardware Error Status bits (address 70).
+HARDWARE_ERROR_BITS = {
+    0: "input voltage error",
+    1: "motor hall sensor error",
+    2: "overheating error",
+    3: "motor encoder error",
+    4: "electrical shock error",
+    5: "overload error",
+}
+
+
+def decode_hardware_error(bits: int) -> str:
+    """Human-readable names of the set Hardware Error Status bits."""
+    names = [name for b, name in HARDWARE_ERROR_BITS.items() if bits & (1 << b)]
+    return ", ".join(names) if names else ("none" if bits == 0 else f"unknown bits 0x{bits:02x}")
+
+
+def _signed(value: int, nbytes: int) -> int:
+    value &= (1 << (8 * nbytes)) - 1
+    return value - (1 << (8 * nbytes)) if value >= 1 << (8 * nbytes - 1) else value
+
+
+@dataclasses.dataclass(frozen=True)
+class DriveCalibration:
+    """Tension <-> cable length <-> motor position for one cable (model cable label).
+
+    - ``taut_intercept`` a [N], ``taut_slope`` k [N/m] > 0: u = a - k L on the taut
+      branch (the paper's fig. lvsf: u2 = -0.4364 L2[mm] + 111.0, i.e. k = 436.4 N/m,
+      a = 111 N); a tension command u >= 0 needs L = (a - u) / k.
+    - ``spool_radius`` r [m], ``zero_position`` [pulses] where the length is
+      ``zero_length`` [m], ``direction`` +1 if increasing position winds the cable in.
+
+    ``tension(L)`` is clipped at 0 (a cable cannot push).
+    """
+
+    taut_intercept: float = 111.0
+    taut_slope: float = 436.4
+    spool_radius: float = 0.010
+    zero_position: int = 2048
+    zero_length: float = 0.250
+    direction: int = 1
+
+    def __post_init__(self):
+        if not (math.isfinite(self.taut_slope) and self.taut_slope > 0):
+            raise ValueError(f"taut_slope: must be > 0 N/m, got {self.taut_slope}")
+        if not (math.isfinite(self.spool_radius) and self.spool_radius > 0):
+            raise ValueError(f"spool_radius: must be > 0 m, got {self.spool_radius}")
+        if self.direction not in (1, -1):
+            raise ValueError(f"direction: must be +1 or -1, got {self.direction!r}")
+
+    @property
+    def metres_per_pulse(self) -> float:
+        return self.spool_radius * 2.0 * math.pi / PULSES_PER_REV
+
+    def length_of_tension(self, u: float) -> float:
+        return (self.taut_intercept - u) / self.taut_slope
+
+    def tension_of_length(self, length: float) -> float:
+        return max(self.taut_intercept - self.taut_slope * length, 0.0)
+
+    def position_of_length(self, length: float) -> int:
+        return int(round(self.zero_position + self.direction * (self.zero_length - length) / self.metres_per_pulse))
+
+    def length_of_position(self, position: int) -> float:
+        return self.zero_length - self.direction * (position - self.zero_position) * self.metres_per_pulse
+
+    def position_of_tension(self, u: float) -> int:
+        return self.position_of_length(self.length_of_tension(u))
+
+    def tension_of_position(self, position: int) -> float:
+        return self.tension_of_length(self.length_of_position(position))
+
+
+class DynamixelCableDrive(Device):
+    """Two XM430-W350 winding cables 1 and 2 (model labels), on one protocol-2.0 bus.
+
+    **Arguments:**
+
+    - ``port``, ``baudrate``: the serial port and its rate (XM430 default 57600;
+      1 Mbps or more for a 200 Hz loop).
+    - ``ids``: Dynamixel ids of (cable 1, cable 2); cable 1 bends towards +theta.
+    - ``calibration``: one :class:`DriveCalibration` per cable.
+    - ``u_max``: the tension the position limits allow [N]; ``slack_margin`` [m] of
+      extra length beyond zero tension. Every goal position is clipped to these limits.
+    - ``current_limit``: motor current cap [A] (Current Limit and Goal Current).
+    - ``watchdog``: bus watchdog [s] (multiple of 20 ms, <= 2.54 s): if no instruction
+      reaches a drive for this long it stops; 0 disables.
+    - ``port_handler``, ``packet_handler``: inject objects with the dynamixel-sdk API
+      (tests); default ``dynamixel_sdk.PortHandler(port)``, ``PacketHandler(2.0)``.
+    - ``clock``: time stamps of readings.
+    """
+
+    def __init__(
+        self,
+        port: str = "/dev/ttyUSB0",
+        *,
+        baudrate: int = 1_000_000,
+        ids: Sequence[int] = (1, 2),
+        calibration: Sequence[DriveCalibration] = (DriveCalibration(), DriveCalibration()),
+        u_max: float = 20.0,
+        slack_margin: float = 0.005,
+        current_limit: float = 1.0,
+        watchdog: float = 0.1,
+        port_handler=None,
+        packet_handler=None,
+        clock=None,
+    ):
+        super().__init__()
+        if len(ids) != 2 or len(set(ids)) != 2 or not all(0 <= int(i) <= 252 for i in ids):
+            raise ValueError(f"ids: need two different Dynamixel ids in 0..252, got {tuple(ids)}")
+        if len(calibration) != 2:
+            raise ValueError(f"calibration: need one DriveCalibration per cable, got {len(calibration)}")
+        if not (math.isfinite(u_max) and u_max > 0):
+            raise ValueError(f"u_max: must be a finite tension > 0 N, got {u_max}")
+        units = int(round(current_limit / CURRENT_UNIT_A))
+        if not 1 <= units <= CURRENT_LIMIT_MAX:
+            raise ValueError(
+                f"current_limit: must be in [{CURRENT_UNIT_A}, {CURRENT_LIMIT_MAX * CURRENT_UNIT_A:.2f}] A, got {current_limit}"
+            )
+        ticks = int(round(watchdog / WATCHDOG_UNIT_S))
+        if not (0 <= ticks <= 127):
+            raise ValueError(f"watchdog: must be in [0, 2.54] s (20 ms units), got {watchdog}")
+        self.port = port
+        self.baudrate = int(baudrate)
+        self.ids = tuple(int(i) for i in ids)
+        self.calibration = tuple(calibration)
+        self.u_max = float(u_max)
+        self.current_units = units
+        self.watchdog_ticks = ticks
+        self.clock = clock if clock is not None else MonotonicClock()
+        self._port = port_handler
+        self._packet = packet_handler
+        # Position limits: from the length at u_max (shortest) to zero tension + margin.
+        self.position_limits = []
+        for cal in self.calibration:
+            p_tight = cal.position_of_length(cal.length_of_tension(self.u_max))
+            p_slack = cal.position_of_length(cal.length_of_tension(0.0) + slack_margin)
+            self.position_limits.append((min(p_tight, p_slack), max(p_tight, p_slack)))
+
+    # --- bus primitives ---------------------------------------------------------------
+    def _check(self, dxl_id, what, comm, error, *, allow_alert=False):
+        if comm != COMM_SUCCESS:
+            raise BusError(f"id {dxl_id}: {what}: {self._packet.getTxRxResult(comm)}")
+        if error & ERRBIT_ALERT and not allow_alert:
+            bits = self._hardware_error(dxl_id)
+            raise MotorFault(f"id {dxl_id}: hardware error 0x{bits:02x} ({decode_hardware_error(bits)}) during {what}")
+        if error & 0x7F:
+            raise BusError(f"id {dxl_id}: {what}: {self._packet.getRxPacketError(error & 0x7F)}")
+
+    def _hardware_error(self, dxl_id) -> int:
+        value, comm, error = self._packet.read1ByteTxRx(self._port, dxl_id, ADDR_HARDWARE_ERROR_STATUS)
+        if comm != COMM_SUCCESS:
+            raise BusError(f"id {dxl_id}: reading Hardware Error Status: {self._packet.getTxRxResult(comm)}")
+        return int(value)
+
+    def _write(self, u):  # noqa: D401 - Device hook
+        for i, dxl_id in enumerate(self.ids):
+            ui = min(max(float(u[i]), 0.0), self.u_max)
+            lo, hi = self.position_limits[i]
+            pos = min(max(self.calibration[i].position_of_tension(ui), lo), hi)
+            comm, error = self._packet.write4ByteTxRx(self._port, dxl_id, ADDR_GOAL_POSITION, pos & 0xFFFFFFFF)
+            # A drive in alert still executes the instruction; read() reports the fault, and
+            # the safe stop's pretension must still go out.
+            self._check(dxl_id, "writing Goal Position", comm, error, allow_alert=True)
+
+    def _w(self, nbytes, dxl_id, addr, value, what, *, allow_alert=False):
+        fn = {1: self._packet.write1ByteTxRx, 2: self._packet.write2ByteTxRx, 4: self._packet.write4ByteTxRx}[nbytes]
+        comm, error = fn(self._port, dxl_id, addr, int(value) & ((1 << (8 * nbytes)) - 1))
+        self._check(dxl_id, what, comm, error, allow_alert=allow_alert)
+
+    # --- life cycle -------------------------------------------------------------------
+    def _connect(self):
+        if self._port is None or self._packet is None:
+            try:
+                import dynamixel_sdk
+            except ImportError:
+                raise ImportError(
+                    "DynamixelCableDrive needs dynamixel-sdk: pip install 'tendon_jax[hardware]'"
+                ) from None
+            if self._port is None:
+                self._port = dynamixel_sdk.PortHandler(self.port)
+            if self._packet is None:
+                self._packet = dynamixel_sdk.PacketHandler(2.0)
+        if not self._port.openPort():
+            raise BusError(f"cannot open {self.port}")
+        if not self._port.setBaudRate(self.baudrate):
+            self._port.closePort()
+            raise BusError(f"cannot set {self.port} to {self.baudrate} baud")
+        try:
+            for i, dxl_id in enumerate(self.ids):
+                bits = self._hardware_error(dxl_id)
+                if bits:
+                    raise MotorFault(
+                        f"id {dxl_id}: hardware error 0x{bits:02x} ({decode_hardware_error(bits)}): "
+                        "power-cycle or reboot the drive"
+                    )
+                # EEPROM (torque must be off): mode, current limit, position limits.
+                self._w(1, dxl_id, ADDR_TORQUE_ENABLE, 0, "torque off")
+                self._w(1, dxl_id, ADDR_OPERATING_MODE, MODE_CURRENT_BASED_POSITION, "writing Operating Mode")
+                self._w(2, dxl_id, ADDR_CURRENT_LIMIT, self.current_units, "writing Current Limit")
+                # Min/Max Position Limit (48/52) act in position mode (3) only; in mode 5
+                # (multi-turn) the drive ignores them, so _write clips in software.
+                self._w(1, dxl_id, ADDR_BUS_WATCHDOG, 0, "clearing Bus Watchdog")
+        except BaseException:
+            self._port.closePort()
+            raise
+
+    def _enable(self):
+        for dxl_id in self.ids:
+            self._w(2, dxl_id, ADDR_GOAL_CURRENT, self.current_units, "writing Goal Current")
+            # Hold where the motor is: no jump when the torque comes on.
+            value, comm, error = self._packet.read4ByteTxRx(self._port, dxl_id, ADDR_PRESENT_POSITION)
+            self._check(dxl_id, "reading Present Position", comm, error)
+            self._w(4, dxl_id, ADDR_GOAL_POSITION, _signed(value, 4), "writing Goal Position")
+            self._w(1, dxl_id, ADDR_TORQUE_ENABLE, 1, "torque on")
+            if self.watchdog_ticks:
+                self._w(1, dxl_id, ADDR_BUS_WATCHDOG, self.watchdog_ticks, "writing Bus Watchdog")
+
+    def read_state(self):
+        """Present positions [pulses], currents [A], lengths [m], tensions [N] and status."""
+        positions, currents, hw = [], [], []
+        for dxl_id in self.ids:
+            data, comm, error = self._packet.readTxRx(self._port, dxl_id, *PRESENT_BLOCK)
+            self._check(dxl_id, "reading Present Current/Velocity/Position", comm, error, allow_alert=True)
+            b = bytes(int(x) & 0xFF for x in data)
+            currents.append(_signed(int.from_bytes(b[0:2], "little"), 2) * CURRENT_UNIT_A)
+            positions.append(_signed(int.from_bytes(b[6:10], "little"), 4))
+            hw.append(self._hardware_error(dxl_id) if error & ERRBIT_ALERT else 0)
+        lengths = [c.length_of_position(p) for c, p in zip(self.calibration, positions)]
+        tensions = [c.tension_of_length(L) for c, L in zip(self.calibration, lengths)]
+        ok = not any(hw)
+        msg = "; ".join(
+            f"id {i}: hardware error 0x{b:02x} ({decode_hardware_error(b)})" for i, b in zip(self.ids, hw) if b
+        )
+        status = MotorStatus(ok=ok, hardware_error=tuple(hw), enabled=self.state == "active", message=msg)
+        return positions, currents, lengths, tensions, status
+
+    def _read(self):
+        _, _, lengths, tensions, status = self.read_state()
+        return Reading(t=self.clock.now(), theta=math.nan, tensions=tuple(tensions), lengths=tuple(lengths),
+                       status=status, valid=False)
+
+    def _disable(self):
+        errors = []
+        for dxl_id in self.ids:  # try every drive, even if one fails
+            try:
+                # a drive in alert still turns its torque off: that is no failure here
+                self._w(1, dxl_id, ADDR_TORQUE_ENABLE, 0, "torque off", allow_alert=True)
+            except DeviceError as e:
+                errors.append(str(e))
+        if errors:
+            raise BusError("disabling the drives: " + "; ".join(errors))
+
+    def _disconnect(self):
+        self._port.closePort()
+
+
+class HardwareRig(Device):
+    """The robot as one device: cable drives + tip tracker (+ optional load cells).
+
+    ``read()`` merges the tracker's theta and pose with the drives' lengths, status and
+    tensions (from the load cells if given, else from the length calibration).
+    """
+
+    def __init__(self, drive: DynamixelCableDrive, tracker, tension_sensor: TensionSensor | None = None, *, clock=None):
+        super().__init__()
+        self.drive = drive
+        self.tracker = tracker
+        self.tension_sensor = tension_sensor
+        self.n = getattr(tracker, "n", None)
+        self.clock = clock if clock is not None else getattr(tracker, "clock", None) or MonotonicClock()
+        for part in (drive, tracker):
+            if getattr(part, "clock", self.clock) is not self.clock:
+                part.clock = self.clock
+
+    def _connect(self):
+        self.drive.connect()
+        try:
+            self.tracker.connect()
+            if self.tension_sensor is not None:
+                self.tension_sensor.connect()
+        except BaseException:
+            self.drive.disconnect()
+            raise
+
+    def _enable(self):
+        self.tracker.enable()
+        self.drive.enable()
+
+    def _read(self):
+        r = self.tracker.read()
+        _, _, lengths, tensions, status = self.drive.read_state()
+        if self.tension_sensor is not None:
+            tensions = tuple(float(x) for x in self.tension_sensor.read())
+        return dataclasses.replace(r, tensions=tuple(tensions), lengths=tuple(lengths), status=status)
+
+    def _write(self, u):
+        self.drive.write(u)
+
+    def _disable(self):
+        try:
+            self.drive.disable()
+        finally:
+            self.tracker.disable()
+
+    def _disconnect(self):
+        try:
+            self.drive.disconnect()
+        finally:
+            try:
+                self.tracker.disconnect()
+            finally:
+                if self.tension_sensor is not None:
+                    self.tension_sensor.disconnect()

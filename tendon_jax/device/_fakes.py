@@ -1,0 +1,282 @@
+"""Fakes of the hardware SDKs, answering like the real ones (tests, dry runs).
+
+- :class:`FakePortHandler` / :class:`FakePacketHandler`: the dynamixel-sdk objects of
+  protocol 2.0 over a simulated bus of :class:`FakeXM430` control tables. They return the
+  SDK's tuples (``(comm_result, error)`` for writes, ``(value, comm_result, error)`` for
+  reads), refuse EEPROM writes while the torque is on (access error, as the drive does),
+  set the ALERT bit (0x80) of every status packet while a hardware error is set, and can
+  drop packets (``COMM_RX_TIMEOUT``). Every instruction is logged in ``packets``.
+- :class:`FakeNDITracker`: the sksurgerynditracker ``NDITracker`` API, returning frames
+  of a tip pose (mm), which can be dropped (NaN pose), reported with bad quality, or
+  repeated (a tracker slower than the loop).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Callable
+
+import numpy as np
+
+from ._dynamixel import (
+    ADDR_GOAL_POSITION,
+    ADDR_HARDWARE_ERROR_STATUS,
+    ADDR_PRESENT_POSITION,
+    ADDR_TORQUE_ENABLE,
+    COMM_SUCCESS,
+    ERRBIT_ALERT,
+)
+
+COMM_TX_FAIL = -1001
+COMM_RX_TIMEOUT = -3001
+COMM_RX_CORRUPT = -3002
+ERRNUM_ACCESS = 7
+
+_COMM_TEXT = {
+    COMM_SUCCESS: "[TxRxResult] Communication success!",
+    COMM_TX_FAIL: "[TxRxResult] Failed transmit instruction packet!",
+    COMM_RX_TIMEOUT: "[TxRxResult] There is no status packet!",
+    COMM_RX_CORRUPT: "[TxRxResult] Incorrect status packet!",
+}
+_ERR_TEXT = {
+    1: "[RxPacketError] Failed to process the instruction packet!",
+    2: "[RxPacketError] Undefined instruction or incorrect instruction!",
+    3: "[RxPacketError] CRC doesn't match!",
+    4: "[RxPacketError] The data value is out of range!",
+    5: "[RxPacketError] The data length does not match as expected!",
+    6: "[RxPacketError] The data value exceeds the limit value!",
+    7: "[RxPacketError] Writing or Reading is not available to target address!",
+}
+
+
+class FakePortHandler:
+    """``dynamixel_sdk.PortHandler``: ``openPort()``, ``setBaudRate(b)``, ``closePort()``."""
+
+    def __init__(self, port_name: str = "/dev/ttyFAKE0", *, can_open: bool = True):
+        self.port_name = port_name
+        self.can_open = can_open
+        self.is_open = False
+        self.baudrate = None
+
+    def openPort(self) -> bool:  # noqa: N802 - the SDK's names
+        self.is_open = self.can_open
+        return self.is_open
+
+    def setBaudRate(self, baudrate: int) -> bool:  # noqa: N802
+        self.baudrate = int(baudrate)
+        return self.is_open
+
+    def closePort(self) -> None:  # noqa: N802
+        self.is_open = False
+
+
+class FakeXM430:
+    """The control table of one XM430-W350 (the addresses the drive class uses).
+
+    The present position follows the goal position at once while the torque is on.
+    ``hardware_error`` sets the Hardware Error Status (70); like the real drive, a
+    hardware error turns the torque off.
+    """
+
+    EEPROM_END = 64
+
+    def __init__(self, position: int = 2048):
+        self.table = bytearray(147)
+        self.table[11] = 3  # position mode by default
+        self._set(ADDR_PRESENT_POSITION, 4, position)
+        self._set(ADDR_GOAL_POSITION, 4, position)
+
+    def _set(self, addr, nbytes, value):
+        self.table[addr:addr + nbytes] = int(value & ((1 << (8 * nbytes)) - 1)).to_bytes(nbytes, "little")
+
+    def get(self, addr, nbytes) -> int:
+        return int.from_bytes(self.table[addr:addr + nbytes], "little")
+
+    @property
+    def torque(self) -> bool:
+        return bool(self.table[ADDR_TORQUE_ENABLE])
+
+    @property
+    def hardware_error(self) -> int:
+        return self.table[ADDR_HARDWARE_ERROR_STATUS]
+
+    @hardware_error.setter
+    def hardware_error(self, bits: int) -> None:
+        self.table[ADDR_HARDWARE_ERROR_STATUS] = bits & 0xFF
+        if bits:
+            self.table[ADDR_TORQUE_ENABLE] = 0
+
+    def write(self, addr, nbytes, value) -> int:
+        """Returns the packet error number (0 = ok)."""
+        if addr < self.EEPROM_END and self.torque:
+            return ERRNUM_ACCESS
+        if addr == ADDR_TORQUE_ENABLE and value and self.hardware_error:
+            return 0  # accepted but the drive stays off while in error
+        self._set(addr, nbytes, value)
+        if addr == ADDR_GOAL_POSITION and self.torque:
+            self._set(ADDR_PRESENT_POSITION, 4, value)
+        return 0
+
+
+class FakePacketHandler:
+    """``dynamixel_sdk.PacketHandler(2.0)`` on a bus of :class:`FakeXM430` s.
+
+    - ``motors``: ``{id: FakeXM430}``;
+    - ``packets``: ``[(op, id, address, value)]`` of every instruction received;
+    - ``fail(n, comm)``: the next ``n`` transactions fail with ``comm``;
+    - ``fail_after(k, comm, n)``: transactions number ``k .. k+n-1`` (counted from 0) fail.
+    """
+
+    def __init__(self, motors: dict[int, FakeXM430] | None = None, protocol_version: float = 2.0):
+        if protocol_version != 2.0:
+            raise ValueError("FakePacketHandler speaks protocol 2.0 only")
+        self.motors = motors if motors is not None else {1: FakeXM430(), 2: FakeXM430()}
+        self.packets: list[tuple[str, int, int, int]] = []
+        self.transactions = 0
+        self._fail_window: list[tuple[int, int, int]] = []
+
+    # --- fault injection -----------------------------------------------------------
+    def fail(self, n: int = 1, comm: int = COMM_RX_TIMEOUT) -> None:
+        self._fail_window.append((self.transactions, self.transactions + n, comm))
+
+    def fail_after(self, k: int, comm: int = COMM_RX_TIMEOUT, n: int = 1) -> None:
+        self._fail_window.append((k, k + n, comm))
+
+    def _comm(self) -> int:
+        k = self.transactions
+        self.transactions += 1
+        for a, b, comm in self._fail_window:
+            if a <= k < b:
+                return comm
+        return COMM_SUCCESS
+
+    def _status_error(self, motor: FakeXM430, errnum: int = 0) -> int:
+        return (ERRBIT_ALERT if motor.hardware_error else 0) | errnum
+
+    # --- SDK API -------------------------------------------------------------------
+    def getTxRxResult(self, result: int) -> str:  # noqa: N802
+        return _COMM_TEXT.get(result, f"[TxRxResult] Unknown error code {result}!")
+
+    def getRxPacketError(self, error: int) -> str:  # noqa: N802
+        if error & ERRBIT_ALERT:
+            return "[RxPacketError] Hardware error occurred. Check the error at Control Table (Hardware Error Status)!"
+        return _ERR_TEXT.get(error & 0x7F, "")
+
+    def _write(self, nbytes, port, dxl_id, addr, value):
+        self.packets.append((f"write{nbytes}", dxl_id, addr, int(value)))
+        comm = self._comm()
+        if comm != COMM_SUCCESS or not port.is_open or dxl_id not in self.motors:
+            return (comm if comm != COMM_SUCCESS else COMM_RX_TIMEOUT), 0
+        m = self.motors[dxl_id]
+        errnum = m.write(addr, nbytes, value)
+        return COMM_SUCCESS, self._status_error(m, errnum)
+
+    def _read(self, nbytes, port, dxl_id, addr):
+        self.packets.append((f"read{nbytes}", dxl_id, addr, 0))
+        comm = self._comm()
+        if comm != COMM_SUCCESS or not port.is_open or dxl_id not in self.motors:
+            return 0, (comm if comm != COMM_SUCCESS else COMM_RX_TIMEOUT), 0
+        m = self.motors[dxl_id]
+        return m.get(addr, nbytes), COMM_SUCCESS, self._status_error(m)
+
+    def write1ByteTxRx(self, port, dxl_id, address, data):  # noqa: N802
+        return self._write(1, port, dxl_id, address, data)
+
+    def write2ByteTxRx(self, port, dxl_id, address, data):  # noqa: N802
+        return self._write(2, port, dxl_id, address, data)
+
+    def write4ByteTxRx(self, port, dxl_id, address, data):  # noqa: N802
+        return self._write(4, port, dxl_id, address, data)
+
+    def read1ByteTxRx(self, port, dxl_id, address):  # noqa: N802
+        return self._read(1, port, dxl_id, address)
+
+    def read2ByteTxRx(self, port, dxl_id, address):  # noqa: N802
+        return self._read(2, port, dxl_id, address)
+
+    def read4ByteTxRx(self, port, dxl_id, address):  # noqa: N802
+        return self._read(4, port, dxl_id, address)
+
+    def readTxRx(self, port, dxl_id, address, length):  # noqa: N802
+        self.packets.append(("read", dxl_id, address, int(length)))
+        comm = self._comm()
+        if comm != COMM_SUCCESS or not port.is_open or dxl_id not in self.motors:
+            return [], (comm if comm != COMM_SUCCESS else COMM_RX_TIMEOUT), 0
+        m = self.motors[dxl_id]
+        return list(m.table[address:address + length]), COMM_SUCCESS, self._status_error(m)
+
+
+def pose_for_theta(lengths, theta: float, base_transform=None) -> np.ndarray:
+    """The 4x4 tip pose (tracker frame, mm) of an equal-angle bend theta [rad].
+
+    The sensor's z axis is the tip tangent (as for an Aurora 5-DOF coil).
+    """
+    lengths = np.asarray(lengths, float)
+    k = np.arange(1, lengths.shape[0] + 1)
+    x = float(np.sum(lengths * np.cos(k * theta)))
+    y = float(np.sum(lengths * np.sin(k * theta)))
+    a = lengths.shape[0] * theta
+    t = np.eye(4)
+    # columns: sensor x, y, z axes in the base frame; z = tangent (cos a, sin a, 0)
+    t[:3, 2] = [math.cos(a), math.sin(a), 0.0]
+    t[:3, 0] = [-math.sin(a), math.cos(a), 0.0]
+    t[:3, 1] = np.cross(t[:3, 2], t[:3, 0])
+    t[:3, 3] = [1e3 * x, 1e3 * y, 0.0]
+    base = np.eye(4) if base_transform is None else np.asarray(base_transform, float)
+    return base @ t
+
+
+class FakeNDITracker:
+    """``sksurgerynditracker.nditracker.NDITracker`` returning frames of a tip pose.
+
+    - ``pose``: ``k -> 4x4`` (mm) for frame k, or a fixed 4x4;
+    - ``drop``: frame indices (calls to get_frame, from 0) whose pose is NaN (sensor lost);
+    - ``bad_quality``: frame indices reported with quality ``bad_quality_value``;
+    - ``repeat``: each tracker frame is returned this many times (frame number unchanged);
+    - ``port_handle``: the tool's port handle.
+    """
+
+    def __init__(
+        self,
+        settings: dict | None = None,
+        *,
+        pose: Callable[[int], np.ndarray] | np.ndarray | None = None,
+        drop=(),
+        bad_quality=(),
+        bad_quality_value: float = 5.0,
+        quality: float = 0.1,
+        repeat: int = 1,
+        port_handle: int = 10,
+    ):
+        self.settings = settings or {"tracker type": "aurora"}
+        self.pose = pose if pose is not None else np.eye(4)
+        self.drop = set(drop)
+        self.bad_quality = set(bad_quality)
+        self.bad_quality_value = bad_quality_value
+        self.quality = quality
+        self.repeat = max(int(repeat), 1)
+        self.port_handle = port_handle
+        self.calls = 0
+        self.tracking = False
+        self.closed = False
+
+    def start_tracking(self):
+        self.tracking = True
+
+    def stop_tracking(self):
+        self.tracking = False
+
+    def close(self):
+        self.closed = True
+
+    def get_frame(self):
+        if not self.tracking:
+            raise ValueError("get_frame: start_tracking() first")
+        k = self.calls
+        self.calls += 1
+        frame = k // self.repeat
+        pose = self.pose(frame) if callable(self.pose) else np.asarray(self.pose, float)
+        if k in self.drop:
+            pose = np.full((4, 4), np.nan)
+        q = self.bad_quality_value if k in self.bad_quality else self.quality
+        return [self.port_handle], [float(k)], [frame], [np.array(pose, float)], [q]

@@ -1,0 +1,525 @@
+"""Device layer and control loop: convergence, safe stop on every fault, fakes of the SDKs, CLI.
+
+Loops run on a VirtualClock (as fast as possible, deterministic).
+"""
+
+import csv
+import functools
+import math
+
+import numpy as np
+import pytest
+
+import tendon_jax as tj
+from tendon_jax._export import NumpyController, controller_params, numpy_control_law
+from tendon_jax.device import (
+    AuroraTracker,
+    BusError,
+    ControlLoop,
+    DriveCalibration,
+    DynamixelCableDrive,
+    HardwareRig,
+    LifecycleError,
+    MotorFault,
+    SafetyLimits,
+    SimFault,
+    SimulatedRobot,
+    VirtualClock,
+    theta_from_pose,
+)
+from tendon_jax.device import _dynamixel as dx
+from tendon_jax.device._fakes import (
+    COMM_RX_TIMEOUT,
+    FakeNDITracker,
+    FakePacketHandler,
+    FakePortHandler,
+    FakeXM430,
+    pose_for_theta,
+)
+from tendon_jax.device._simulated import TRACE_COUNT
+
+RATE = 200.0
+T = 1.0 / RATE
+PLANT = tj.Robot.paper(input_model="lumped")  # plant = the controller's model
+THETA_REF = math.radians(10.0)
+LIMITS = SafetyLimits(u_max=20.0, pretension=(0.7, 0.4))
+
+
+def _numpy_ctrl(theta_ref=THETA_REF, K_d=1.0):
+    c = tj.Controller.for_robot(PLANT, theta_ref=theta_ref, gamma=1.0, K_d=K_d)
+    return NumpyController(controller_params(c), PLANT.n)
+
+
+def _rows(path):
+    with open(path, newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+def _sim_loop(tmp_path, faults=(), ctrl=None, **kw):
+    clock = VirtualClock()
+    sim = SimulatedRobot(PLANT, clock=clock, faults=faults, precompile_fallback=False)
+    loop = ControlLoop(sim, ctrl or _numpy_ctrl(), rate=RATE, limits=LIMITS, clock=clock,
+                       log=tmp_path / "log.csv", **kw)
+    return sim, loop
+
+
+# ---------------------------------------------------------------------------------
+# the loop on the simulated robot
+# ---------------------------------------------------------------------------------
+
+
+def test_exported_controller_converges_at_200hz_in_10s(tmp_path):
+    pytest.importorskip("flatbuffers")
+    from tendon_jax._export import export_controller, load_controller
+
+    ctrl = tj.Controller.for_robot(PLANT, theta_ref=THETA_REF, gamma=1.0, K_d=1.0)
+    export_controller(ctrl, tmp_path / "c.json")
+    sim, loop = _sim_loop(tmp_path, ctrl=load_controller(tmp_path / "c.json"))
+    sim.connect()  # compiles the plant's solves (once per process)
+    traces = dict(TRACE_COUNT)
+    summary = loop.run(10.0)
+    assert TRACE_COUNT == traces  # nothing recompiled inside the loop
+    assert loop.controller.fn._cache_size() == 1
+    assert summary.stop_reason == "completed" and summary.periods == 2000 and summary.overruns == 0
+    assert abs(sim.theta_true - THETA_REF) < math.radians(0.1)
+    assert sim.fallbacks == 0
+    rows = _rows(tmp_path / "log.csv")
+    assert [int(r["period"]) for r in rows] == list(range(2000))
+    np.testing.assert_allclose([float(r["time_s"]) for r in rows], np.arange(2000) * T, atol=1e-9)
+    assert abs(float(rows[-1]["theta_deg"]) - 10.0) < 0.1
+    assert all(r["fault"] == "" for r in rows)
+    # a completed run also ends at the pretension, with the drives off
+    assert loop.commands[-1][2] == "safe_stop"
+    np.testing.assert_array_equal(loop.commands[-1][1], LIMITS.pretension)
+    assert sim.state == "finalized"
+
+
+@functools.lru_cache(maxsize=None)
+def _linearised(K_d, rate):
+    import jax
+    import jax.numpy as jnp
+    import scipy.linalg as sl
+
+    n, T_ = PLANT.n, 1.0 / rate
+    c = tj.Controller.for_robot(PLANT, theta_ref=THETA_REF, gamma=1.0, K_d=K_d)
+    u0 = tj.control_law(c, c.q_ref, jnp.zeros(n)).u
+
+    def f(x, u):
+        return jnp.concatenate(tj.vector_field(PLANT, x[:n], x[n:], u))
+
+    x0 = jnp.concatenate([c.q_ref, jnp.zeros(n)])
+    A, B = (np.asarray(m) for m in jax.jit(jax.jacfwd(f, (0, 1)))(x0, u0))
+    big = np.zeros((2 * n + 2, 2 * n + 2))
+    big[: 2 * n, : 2 * n], big[: 2 * n, 2 * n:] = A * T_, B * T_
+    E = sl.expm(big)
+    law = lambda th, thd: tj.control_law(c, th * jnp.ones(n), thd * jnp.ones(n)).u_raw  # noqa: E731
+    k_th, k_thd = (np.asarray(m) for m in jax.jacfwd(law, (0, 1))(c.theta_ref, 0.0))
+    return E[: 2 * n, : 2 * n], E[: 2 * n, 2 * n:], k_th, k_thd
+
+
+def _sampled_spectral_radius(cutoff_hz, K_d=1.0, rate=RATE):
+    """Spectral radius of the loop linearised at q_star: ZOH plant, theta = mean(q), theta_dot
+    the first-order-filtered finite difference of theta (the loop's estimator)."""
+    n, T_ = PLANT.n, 1.0 / rate
+    phi, gam, k_th, k_thd = _linearised(K_d, rate)
+    a = 0.0 if math.isinf(cutoff_hz) else math.exp(-2 * math.pi * cutoff_hz * T_)
+    N = 2 * n + 2  # state: (q, p, theta_prev, theta_dot_prev)
+    th = np.zeros(N)
+    th[:n] = 1.0 / n
+    vf = (1 - a) * th / T_
+    vf[2 * n], vf[2 * n + 1] = -(1 - a) / T_, a
+    acl = np.zeros((N, N))
+    acl[: 2 * n] = np.hstack([phi, np.zeros((2 * n, 2))]) + gam @ (np.outer(k_th, th) + np.outer(k_thd, vf))
+    acl[2 * n], acl[2 * n + 1] = th, vf
+    return float(np.max(np.abs(np.linalg.eigvals(acl))))
+
+
+def test_the_velocity_filter_is_what_makes_kd_1_stable_at_200hz():
+    # K_d = 1 at 200 Hz: the raw finite difference (and a too-wide filter) give an unstable
+    # sampled loop, the loop's default 5 Hz filter a stable one (the 10 s run converges).
+    assert _sampled_spectral_radius(math.inf) > 2.0
+    assert _sampled_spectral_radius(50.0) > 1.0
+    assert _sampled_spectral_radius(5.0) < 1.0
+    assert _sampled_spectral_radius(math.inf, K_d=0.1) < 1.0  # small K_d needs no filter
+
+
+@pytest.mark.parametrize(
+    "fault, expected, extra",
+    [
+        (SimFault("drop", 20), "invalid_reading", 0),
+        (SimFault("nan", 20), "nan_reading", 0),
+        (SimFault("bus_error", 20), "bus_error", 0),
+        (SimFault("motor_fault", 20), "motor_fault", 0),
+        (SimFault("exception", 20), "exception", 0),
+        (SimFault("keyboard_interrupt", 20), "keyboard_interrupt", 0),
+        (SimFault("sigterm", 20), "sigterm", 1),  # seen at the next wake-up: within one period
+        (SimFault("freeze", 20), "stale_reading", 3),  # stale after 3 periods
+        (SimFault("slow", 20, value=1.5 * T), "overrun_streak", 4),  # 5 overruns in a row
+    ],
+)
+def test_every_fault_safe_stops_within_one_period(tmp_path, fault, expected, extra):
+    sim, loop = _sim_loop(tmp_path, faults=[fault])
+    summary = loop.run(1.0)
+    assert summary.stop_reason == expected
+    k_stop = summary.faults[0][0]
+    rows = _rows(tmp_path / "log.csv")
+    if fault.kind == "slow":
+        # every slow period overruns (and skips the missed deadline): the 5th in a row stops
+        assert [r["overrun"] for r in rows[-5:]] == ["1"] * 5 and rows[-6]["overrun"] == "0"
+        assert int(rows[-5]["period"]) == 20
+    else:
+        assert k_stop == 20 + extra
+        assert [int(r["period"]) for r in rows] == list(range(len(rows)))
+    # the pretension went out in the faulting period, then the drives were disabled
+    t, u, kind = loop.commands[-1]
+    assert kind == "safe_stop"
+    np.testing.assert_array_equal(u, LIMITS.pretension)
+    np.testing.assert_array_equal(sim.writes[-1], LIMITS.pretension)
+    assert 0 <= summary.safe_stop_latency_ms < 1e3 * T or fault.kind == "slow"
+    assert sim.state == "finalized" and np.all(sim._u_applied == 0)
+    # every period up to the fault is in the log, the last one with the fault and the pretension
+    last = rows[-1]
+    assert int(last["period"]) == k_stop and last["fault"] == expected and last["safe_stop"] == "1"
+    assert (float(last["u1_N"]), float(last["u2_N"])) == LIMITS.pretension
+    assert all(r["fault"] == "" for r in rows[:-1])
+
+
+def test_write_error_still_disables(tmp_path):
+    sim, loop = _sim_loop(tmp_path, faults=[SimFault("write_error", 10, 11)])
+    summary = loop.run(1.0)
+    assert summary.stop_reason == "bus_error" and summary.faults[0][0] == 10
+    assert "pretension failed too" in summary.faults[0][2]  # the bus was still down
+    assert sim.state == "finalized"
+    assert len(_rows(tmp_path / "log.csv")) == 11
+
+
+def test_controller_exception_safe_stops(tmp_path):
+    class Broken:
+        n = PLANT.n
+        calls = 0
+
+        def warmup(self):
+            pass
+
+        def __call__(self, q, q_dot):
+            Broken.calls += 1
+            if Broken.calls > 5:
+                raise ZeroDivisionError("bug")
+            return numpy_control_law(_numpy_ctrl().params, q, q_dot)
+
+    sim, loop = _sim_loop(tmp_path, ctrl=Broken())
+    summary = loop.run(1.0)
+    assert summary.stop_reason == "exception" and "ZeroDivisionError" in summary.faults[0][2]
+    assert len(_rows(tmp_path / "log.csv")) == 6 and sim.state == "finalized"
+
+
+def test_safety_limits_clip_and_slew(tmp_path):
+    limits = SafetyLimits(u_min=0.2, u_max=2.0, slew_rate=40.0, pretension=(0.5, 0.5))
+    clock = VirtualClock()
+    sim = SimulatedRobot(PLANT, clock=clock, precompile_fallback=False)
+    loop = ControlLoop(sim, _numpy_ctrl(), rate=RATE, limits=limits, clock=clock, log=tmp_path / "l.csv")
+    loop.run(periods=40)
+    u = np.array([c[1] for c in loop.commands if c[2] == "law"])
+    assert np.all(u >= 0.2 - 1e-15) and np.all(u <= 2.0 + 1e-15)
+    steps = np.abs(np.diff(np.vstack([[0.5, 0.5], u]), axis=0))
+    assert np.all(steps <= 40.0 * T + 1e-12)
+    assert np.any(u[:, 0] == 2.0) or np.any(steps > 40.0 * T - 1e-9)  # a limit was active
+    rows = _rows(tmp_path / "l.csv")
+    assert any(r["limited"] == "1" for r in rows)
+
+
+def test_bad_loop_arguments():
+    with pytest.raises(ValueError, match="u_min"):
+        SafetyLimits(u_min=-1.0)
+    with pytest.raises(ValueError, match="pretension"):
+        SafetyLimits(u_max=1.0, pretension=(2.0, 0.5))
+    clock = VirtualClock()
+    sim = SimulatedRobot(PLANT, clock=clock)
+    with pytest.raises(ValueError, match="rate"):
+        ControlLoop(sim, _numpy_ctrl(), rate=0.0, clock=clock)
+    with pytest.raises(ValueError, match="clock"):
+        ControlLoop(sim, _numpy_ctrl(), clock=VirtualClock())
+    with pytest.raises(ValueError, match="kind"):
+        SimFault("gremlin", 1)
+    with pytest.raises(LifecycleError):
+        sim.write([0.0, 0.0])
+
+
+# ---------------------------------------------------------------------------------
+# fake Dynamixel bus
+# ---------------------------------------------------------------------------------
+
+
+def _drive(clock=None, **kw):
+    ph = FakePacketHandler({1: FakeXM430(), 2: FakeXM430()})
+    port = FakePortHandler()
+    cal = (DriveCalibration(), DriveCalibration(zero_position=1000, direction=-1))
+    drive = DynamixelCableDrive("/dev/ttyFAKE0", calibration=cal, port_handler=port, packet_handler=ph,
+                                clock=clock or VirtualClock(), **kw)
+    return drive, ph, port
+
+
+def test_drive_configures_the_bus_in_the_right_order():
+    drive, ph, port = _drive(watchdog=0.1, current_limit=1.0)
+    with drive:
+        assert port.is_open and port.baudrate == 1_000_000
+        for i in (1, 2):
+            m = ph.motors[i]
+            assert m.get(dx.ADDR_OPERATING_MODE, 1) == dx.MODE_CURRENT_BASED_POSITION
+            assert m.get(dx.ADDR_CURRENT_LIMIT, 2) == round(1.0 / dx.CURRENT_UNIT_A)
+            assert m.get(dx.ADDR_GOAL_CURRENT, 2) == round(1.0 / dx.CURRENT_UNIT_A)
+            assert m.torque and m.get(dx.ADDR_BUS_WATCHDOG, 1) == 5  # 100 ms in 20 ms units
+            ops = [(op, a, v) for op, dxl, a, v in ph.packets if dxl == i and op.startswith("write")]
+            # torque off, then EEPROM (mode, current limit), ..., torque on, then the watchdog
+            assert ops[0] == ("write1", dx.ADDR_TORQUE_ENABLE, 0)
+            assert ops[1][:2] == ("write1", dx.ADDR_OPERATING_MODE) and ops[2][:2] == ("write2", dx.ADDR_CURRENT_LIMIT)
+            on = ops.index(("write1", dx.ADDR_TORQUE_ENABLE, 1))
+            assert ops[on + 1] == ("write1", dx.ADDR_BUS_WATCHDOG, 5)
+            # the goal position before torque on is the present one: no jump
+            assert ops[on - 1] == ("write4", dx.ADDR_GOAL_POSITION, 2048)
+        drive.write([3.0, 1.0])
+        _, _, lengths, tensions, status = drive.read_state()
+        assert status.ok
+        # tension -> length -> position -> length -> tension, to one encoder pulse (~7 mN)
+        np.testing.assert_allclose(tensions, [3.0, 1.0], atol=436.4 * drive.calibration[0].metres_per_pulse)
+        np.testing.assert_allclose(lengths, [(111 - 3.0) / 436.4, (111 - 1.0) / 436.4], atol=2e-5)
+    assert not ph.motors[1].torque and not ph.motors[2].torque and not port.is_open
+    assert ph.packets[-1][0:3] == ("write1", 2, dx.ADDR_TORQUE_ENABLE) and ph.packets[-1][3] == 0
+
+
+def test_drive_position_limits_clip_commands():
+    drive, ph, _ = _drive(u_max=5.0)
+    with drive:
+        drive.write([50.0, 0.0])
+        lo, hi = drive.position_limits[0]
+        assert ph.motors[1].get(dx.ADDR_GOAL_POSITION, 4) in (lo, hi)
+        assert drive.read_state()[3][0] == pytest.approx(5.0, abs=0.01)
+
+
+def test_drive_reports_comm_failure_and_hardware_error():
+    drive, ph, _ = _drive()
+    with drive:
+        ph.fail(1, COMM_RX_TIMEOUT)
+        with pytest.raises(BusError, match="no status packet"):
+            drive.read_state()
+        ph.motors[2].hardware_error = 0x20 | 0x04
+        status = drive.read_state()[4]
+        assert not status.ok and status.hardware_error == (0, 0x24)
+        assert "overload" in status.message and "overheating" in status.message
+    # a drive already in error refuses to be configured
+    drive2, ph2, port2 = _drive()
+    ph2.motors[1].hardware_error = 0x01
+    with pytest.raises(MotorFault, match="input voltage"):
+        drive2.connect()
+    assert not port2.is_open
+
+
+def test_fake_refuses_eeprom_writes_with_torque_on():
+    drive, ph, _ = _drive()
+    with drive:
+        comm, err = ph.write1ByteTxRx(drive._port, 1, dx.ADDR_OPERATING_MODE, 3)
+        assert comm == dx.COMM_SUCCESS and err == 7
+        with pytest.raises(BusError, match="not available"):
+            drive._w(1, 1, dx.ADDR_OPERATING_MODE, 3, "mode")
+
+
+def test_missing_sdk_gives_a_clear_error():
+    import importlib.util
+
+    if importlib.util.find_spec("dynamixel_sdk") is not None:
+        pytest.skip("dynamixel_sdk is installed")
+    with pytest.raises(ImportError, match=r"tendon_jax\[hardware\]"):
+        DynamixelCableDrive().connect()
+
+
+# ---------------------------------------------------------------------------------
+# fake NDI tracker and the pose -> theta estimate
+# ---------------------------------------------------------------------------------
+
+
+def _base():
+    c, s = math.cos(0.3), math.sin(0.3)
+    b = np.eye(4)
+    b[:3, :3] = [[c, -s, 0], [s, c, 0], [0, 0, 1]]  # a rotated, shifted base (mm)
+    b[:3, 3] = [12.0, -40.0, 250.0]
+    return b
+
+
+@pytest.mark.parametrize("theta_deg", [-12.0, 0.0, 3.0, 15.0])
+def test_theta_from_pose_inverts_the_bend(theta_deg):
+    th = math.radians(theta_deg)
+    est = theta_from_pose(pose_for_theta(PLANT.lengths, th, _base()), _base(), PLANT.lengths)
+    assert est["theta_angle"] == pytest.approx(th, abs=1e-12)
+    assert est["theta_position"] == pytest.approx(th, abs=1e-10) and est["residual"] < 1e-12
+    # the tip matches the model's kinematics of q = theta 1
+    tip = np.asarray(tj.tip_pose(PLANT, np.full(PLANT.n, th)))
+    np.testing.assert_allclose([est["x"], est["y"], est["angle"]], tip, atol=1e-12)
+
+
+def test_tracker_quality_checks():
+    th = math.radians(5.0)
+    fake = FakeNDITracker(pose=pose_for_theta(PLANT.lengths, th, _base()), drop={2}, bad_quality={3}, repeat=1)
+    tr = AuroraTracker(PLANT.lengths, base_transform=_base(), tracker=fake, clock=VirtualClock())
+    with tr:
+        r = [tr.read() for _ in range(4)]
+    assert r[0].valid and r[0].theta == pytest.approx(th, abs=1e-12)
+    assert not r[2].valid and math.isnan(r[2].theta)  # dropped frame (NaN pose)
+    assert not r[3].valid and "quality" in r[3].extra["why"]
+    assert fake.closed and not fake.tracking
+    # a pose off the bending plane is rejected
+    off = pose_for_theta(PLANT.lengths, th, _base())
+    off[:3, 3] += 10.0 * _base()[:3, 2]  # 10 mm along the base z axis
+    tr2 = AuroraTracker(PLANT.lengths, base_transform=_base(), tracker=FakeNDITracker(pose=off), clock=VirtualClock())
+    with tr2:
+        assert not tr2.read().valid
+
+
+def _rig(tmp_path, *, drop=(), repeat=1, fail_after=None, error_at=None):
+    clock = VirtualClock()
+    drive, ph, port = _drive(clock)
+    th = math.radians(4.0)
+
+    def pose(frame):
+        if error_at is not None and frame == error_at:
+            ph.motors[1].hardware_error = 0x20
+        return pose_for_theta(PLANT.lengths, th + 1e-3 * math.sin(frame))
+
+    fake = FakeNDITracker(pose=pose, drop=drop, repeat=repeat)
+    tracker = AuroraTracker(PLANT.lengths, tracker=fake, clock=clock)
+    rig = HardwareRig(drive, tracker, clock=clock)
+    if fail_after is not None:
+        ph.fail_after(fail_after, COMM_RX_TIMEOUT, n=1000)
+    loop = ControlLoop(rig, _numpy_ctrl(), rate=RATE, limits=LIMITS, clock=clock, log=tmp_path / "rig.csv")
+    return loop, ph, port, fake, drive
+
+
+def _assert_rig_safe_stop(ph, drive, *, bus_ok=True):
+    if bus_ok:
+        # the last goal positions written are those of the pretension, then torque off on both
+        goals = {dxl: v for op, dxl, a, v in ph.packets if op == "write4" and a == dx.ADDR_GOAL_POSITION}
+        for i, dxl in enumerate(drive.ids):
+            assert goals[dxl] == drive.calibration[i].position_of_tension(LIMITS.pretension[i]) & 0xFFFFFFFF
+    offs = [dxl for op, dxl, a, v in ph.packets if op == "write1" and a == dx.ADDR_TORQUE_ENABLE and v == 0]
+    assert set(offs[-2:]) == set(drive.ids)
+    assert drive.state == "finalized"
+
+
+def test_rig_runs_and_stops_cleanly(tmp_path):
+    loop, ph, port, fake, drive = _rig(tmp_path)
+    summary = loop.run(periods=50)
+    assert summary.stop_reason == "completed" and summary.periods == 50
+    rows = _rows(tmp_path / "rig.csv")
+    assert len(rows) == 50 and abs(float(rows[-1]["theta_deg"]) - 4.0) < 0.1
+    assert all(math.isfinite(float(r["meas_u1_N"])) for r in rows)  # tensions from the calibration
+    _assert_rig_safe_stop(ph, drive)
+    assert fake.closed and not port.is_open
+
+
+def test_rig_dropped_frame_safe_stops(tmp_path):
+    loop, ph, _, _, drive = _rig(tmp_path, drop={15})
+    summary = loop.run(periods=100)
+    assert summary.stop_reason == "invalid_reading" and summary.faults[0][0] == 15
+    assert len(_rows(tmp_path / "rig.csv")) == 16
+    _assert_rig_safe_stop(ph, drive)
+
+
+def test_rig_stale_frames_safe_stop(tmp_path):
+    # the tracker repeats every frame 10 times (20 Hz): older than 3 periods is stale
+    loop, ph, _, _, drive = _rig(tmp_path, repeat=10)
+    summary = loop.run(periods=100)
+    assert summary.stop_reason == "stale_reading" and summary.faults[0][0] == 4
+    _assert_rig_safe_stop(ph, drive)
+
+
+def test_rig_hardware_error_safe_stops(tmp_path):
+    loop, ph, _, _, drive = _rig(tmp_path, error_at=12)
+    summary = loop.run(periods=100)
+    assert summary.stop_reason == "motor_fault" and summary.faults[0][0] == 12
+    assert "overload" in summary.faults[0][2]
+    _assert_rig_safe_stop(ph, drive)
+
+
+def test_rig_bus_failure_safe_stops(tmp_path):
+    # count the bus transactions of set-up, of one period and of the stop on fault-free runs
+    counts = []
+    for periods in (1, 2):
+        probe, ph0, _, _, _ = _rig(tmp_path)
+        probe.run(periods=periods)
+        counts.append(ph0.transactions)
+    per_period = counts[1] - counts[0]
+    setup = counts[0] - per_period - 4  # the stop: 2 pretension writes + 2 torque off
+    loop, ph, _, _, drive = _rig(tmp_path, fail_after=setup + 10 * per_period)
+    summary = loop.run(periods=100)
+    assert summary.stop_reason == "bus_error" and summary.faults[0][0] == 10
+    assert "no status packet" in summary.faults[0][2] and "disabling the device failed" in summary.faults[0][2]
+    assert len(_rows(tmp_path / "rig.csv")) == 11
+    _assert_rig_safe_stop(ph, drive, bus_ok=False)
+
+
+# ---------------------------------------------------------------------------------
+# CLI
+# ---------------------------------------------------------------------------------
+
+
+def test_cli_run_fast_writes_a_complete_log(tmp_path, capsys):
+    from tendon_jax.cli import main
+
+    from tendon_jax.io import save_params
+
+    log = tmp_path / "run.csv"
+    save_params(tmp_path / "lumped.json", PLANT)  # the same plant as above: no new compile
+    rc = main(["run", "--fast", "--params", str(tmp_path / "lumped.json"), "--theta-ref", "5",
+               "--duration", "0.25", "--log", str(log)])
+    out = capsys.readouterr().out
+    assert rc == 0 and "periods 50 at 200 Hz" in out and "stop: completed" in out
+    rows = _rows(log)
+    assert len(rows) == 50
+    for col in ("time_s", "theta_deg", "u1_N", "u2_N", "overrun", "fault"):
+        assert col in rows[0]
+
+
+def test_cli_hardware_without_the_extra_is_one_line(capsys):
+    import importlib.util
+
+    from tendon_jax.cli import main
+
+    if importlib.util.find_spec("dynamixel_sdk") and importlib.util.find_spec("sksurgerynditracker"):
+        pytest.skip("the hardware extra is installed")
+    rc = main(["run", "--device", "hardware", "--theta-ref", "5", "--duration", "1"])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and len(err.splitlines()) == 1 and "pip install 'tendon_jax[hardware]'" in err
+
+
+def test_replay_reproduces_a_logged_run(tmp_path):
+    from tendon_jax.device import ReplayDevice
+
+    sim, loop = _sim_loop(tmp_path)
+    loop.run(periods=80)
+    rows = _rows(tmp_path / "log.csv")
+    clock = VirtualClock(123.0)
+    replay = ReplayDevice(tmp_path / "log.csv", n=PLANT.n, clock=clock)
+    loop2 = ControlLoop(replay, _numpy_ctrl(), rate=RATE, limits=LIMITS, clock=clock, log=tmp_path / "replay.csv")
+    loop2.run(periods=80)
+    u_log = np.array([[float(r["u1_N"]), float(r["u2_N"])] for r in rows])
+    u_rep = np.array([c[1] for c in loop2.commands if c[2] == "law"])
+    np.testing.assert_allclose(u_rep, u_log, rtol=0, atol=1e-9)  # same loop, same law, same theta
+    assert replay.state == "finalized"
+    with pytest.raises(ValueError, match="theta_deg"):
+        bad = tmp_path / "bad.csv"
+        bad.write_text("a,b\n1,2\n")
+        ReplayDevice(bad)
+
+
+def test_cli_config_file_sets_options(tmp_path, capsys):
+    from tendon_jax.cli import main
+    from tendon_jax.io import save_params
+
+    save_params(tmp_path / "lumped.json", PLANT)
+    cfg = tmp_path / "run.toml"
+    cfg.write_text(f'rate = 100.0\nduration = 0.2\ntheta_ref = 3.0\nlaw = "numpy"\nparams = "{tmp_path / "lumped.json"}"\n')
+    rc = main(["run", "--fast", "--config", str(cfg), "--duration", "0.1"])  # the command line wins
+    out = capsys.readouterr().out
+    assert rc == 0 and "periods 10 at 100 Hz" in out and "controller: numpy" in out
+    cfg.write_text("bogus = 1\n")
+    assert main(["run", "--fast", "--config", str(cfg)]) == 2
+    assert "unknown key 'bogus'" in capsys.readouterr().err

@@ -1,0 +1,219 @@
+"""Static and trajectory identification (issue 4): synthetic recovery, scale fix, gradients, real data."""
+
+import diffrax
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from conftest import DATA
+
+import tendon_jax as tj
+import tendon_jax.io  # noqa: F401  (tj.io)
+from tendon_jax._identify import SteadyStates, _t_quantile
+
+TRUE = np.array([9.0, 0.05, 1.2, -2.4])  # alpha1, alpha2, c1, c2
+N = 6
+
+
+def _synthetic(theta_deg, w=TRUE, u2=1.6, rng=None, theta_noise_deg=0.0, u_noise=0.0):
+    """Exact equilibrium tensions for given theta (u2 fixed, u1 solved), plus optional noise."""
+    th = np.radians(np.asarray(theta_deg, float))
+    lhs = w[0] * np.sin(N * th) + w[1] * th
+    s = np.sin(th)
+    u1 = (lhs + w[2] * u2 - w[3] * s * u2) / (w[2] + w[3] * s)
+    u = np.stack([u1, np.full_like(u1, u2)], 1)
+    if rng is not None:
+        th = th + np.radians(theta_noise_deg) * rng.standard_normal(th.shape)
+        u = u + u_noise * rng.standard_normal(u.shape)
+    k = th.shape[0]
+    return SteadyStates(th, np.zeros(k), u, np.zeros((k, 2)), np.full(k, 80), tuple(f"s{i}" for i in range(k)))
+
+
+THETAS = np.linspace(1.0, 15.0, 15)
+
+
+def test_static_residual_is_grad_u_minus_g_u():
+    """r of Sec. 6.3 is row i of grad U(q) - G(q) u at q = theta 1, for the core model."""
+    robot = tj.Robot.paper(alpha1=TRUE[0], alpha2=TRUE[1], g0=TRUE[2], g1_coef=TRUE[3])
+    for th, u in ((0.13, np.array([5.0, 1.5])), (-0.2, np.array([0.3, 7.0]))):
+        q = jnp.full(N, th)
+        ref = tj.potential_gradient(robot, q) - tj.input_matrix(robot, q) @ u
+        r = tj.static_residual(TRUE, jnp.array([th]), jnp.array([u]), N)
+        np.testing.assert_allclose(np.asarray(ref), float(r[0]) * np.ones(N), rtol=1e-12, atol=1e-12)
+
+
+def test_static_recovery_clean_within_2_percent():
+    data = _synthetic(THETAS)
+    fit = tj.fit_static(data, fix={"c1": TRUE[2]})
+    assert fit.param("alpha1") == pytest.approx(TRUE[0], rel=0.02)
+    assert fit.param("c2") == pytest.approx(TRUE[3], rel=0.02)
+    fit = tj.fit_static(data, fix={"alpha1": TRUE[0]})
+    assert fit.param("c1") == pytest.approx(TRUE[2], rel=0.02)
+    np.testing.assert_allclose(tj.predict_static_theta(fit.values, data.u, N), data.theta, atol=1e-8)
+
+
+def test_static_scale_fix():
+    data = _synthetic(THETAS, rng=np.random.default_rng(1), theta_noise_deg=0.02, u_noise=0.05)
+    a = tj.fit_static(data, fix={"c1": 1.0})
+    b = tj.fit_static(data, fix={"c1": 3.0})
+    np.testing.assert_allclose(b.values, 3.0 * a.values, rtol=1e-9)  # homogeneous: same fit, scaled
+    np.testing.assert_allclose(b.se, 3.0 * a.se, rtol=1e-9)
+    np.testing.assert_allclose(tj.predict_static_theta(a.values, data.u, N), tj.predict_static_theta(b.values, data.u, N))
+    for bad in ({}, {"c1": 0.0}, {"nope": 1.0}):
+        with pytest.raises(ValueError, match="fix"):
+            tj.fit_static(data, fix=bad)
+
+
+def test_static_confidence_intervals_cover_the_truth():
+    """~95 % of the 95 % intervals contain the true values (robot-like noise, 100 replicates)."""
+    rng = np.random.default_rng(0)
+    hits = np.zeros(4)
+    for _ in range(100):
+        data = _synthetic(THETAS, rng=rng, theta_noise_deg=0.005, u_noise=0.1)
+        fit = tj.fit_static(data, fix={"c1": TRUE[2]})
+        hits += (fit.ci[:, 0] <= TRUE) & (TRUE <= fit.ci[:, 1])
+    cover = hits[[0, 1, 3]] / 100
+    assert np.all(cover > 0.85) and np.all(cover <= 1.0), cover
+
+
+def test_static_uncertainty_reports_collinearity():
+    data = _synthetic(THETAS, rng=np.random.default_rng(3), theta_noise_deg=0.01, u_noise=0.05)
+    fit = tj.fit_static(data)
+    assert fit.cond > 100  # sin(n theta) and theta nearly collinear over 0..15 deg
+    assert abs(fit.corr[0, 1]) > 0.99
+    assert fit.se[1] / abs(TRUE[1]) > 5 * fit.se[0] / TRUE[0]  # alpha2 far worse determined than alpha1
+
+
+def test_constrained_fit_respects_signs():
+    data = _synthetic(THETAS, w=np.array([9.0, -0.5, 1.2, -2.4]), rng=np.random.default_rng(2), u_noise=0.02)
+    free = tj.fit_static(data)
+    con = tj.fit_static(data, constrained=True)
+    assert free.param("alpha2") < 0
+    assert con.param("alpha1") >= 0 and con.param("alpha2") >= 0 and con.param("c2") <= 0
+    assert con.at_bound[1] and con.se[1] == 0
+    assert np.sum(con.residual**2) >= np.sum(free.residual**2) - 1e-12
+
+
+def test_t_quantile():
+    assert _t_quantile(0.95, 10**6) == pytest.approx(1.95996, abs=1e-3)
+    assert _t_quantile(0.95, 5) == pytest.approx(2.5706, abs=1e-3)
+
+
+# ---------------------------------------------------------------------------------
+# real data
+# ---------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def real():
+    cal, _ = tj.io.fit_calibration(DATA)
+    runs = [tj.io.read_run(p) for p in sorted((DATA / "closed_loop").glob("regulation_*.csv"))]
+    return cal, runs, tj.steady_states(runs, cal)
+
+
+def test_real_data_static_fit_and_leave_one_out(real):
+    cal, runs, ss = real
+    fit = tj.fit_static(ss, constrained=True)
+    pred = tj.predict_static_theta(fit.values, ss.u, N)
+    assert np.max(np.abs(np.degrees(pred - ss.theta))) < 0.2
+    loo = tj.leave_one_out(ss, constrained=True)
+    five = np.abs(np.degrees(ss.theta) - 5) < 1
+    # held-out 5-deg runs are predicted to 0.2 deg; the single 15-deg run is an extrapolation
+    assert np.max(np.abs(np.degrees(loo["error"][five]))) < 0.2
+    free = tj.fit_static(ss)
+    assert free.cond > 100 * fit.cond  # free fit ill-conditioned: alpha2 barely identifiable
+
+
+def test_paper_values_reproduced_under_paper_assumptions(real):
+    """Paper's difference calibration + c1 = 1.2143 and alpha2 = 0.001 fixed -> alpha1, c2 near 8.61, -2.90."""
+    cal, runs, ss = real
+    ud = np.asarray(tj.io.paper_difference_tensions(ss.lengths))
+    data = SteadyStates(ss.theta, ss.theta_sd, ud, ss.lengths, ss.n_samples, ss.names)
+    fit = tj.fit_static(data, fix={"c1": 1.2143, "alpha2": 0.001})
+    assert fit.param("alpha1") == pytest.approx(8.6114, rel=0.02)
+    assert fit.param("c2") == pytest.approx(-2.9015, rel=0.02)
+
+
+# ---------------------------------------------------------------------------------
+# trajectory identification (tiny: 2 links, non-stiff plant, 1 s horizon)
+# ---------------------------------------------------------------------------------
+
+BASE = tj.Robot.paper(2, link_mass=0.05, disk_radius=0.2, damping=0.5)
+CAL = tj.io.CableCalibration(111.04, 436.4, -1.9, 13.5)
+TRUE_TRAJ = {"alpha1": 2.0, "alpha2": 0.05, "c1": 1.2, "c2": -1.0, "inertia_scale": 1.0, "damping": 0.5,
+             "lag": 0.15, "delay": 0.02}
+SOLVER = diffrax.Tsit5()
+
+
+def _synthetic_runs(noise_deg=0.0, seed=0, cal=CAL, l1_share=0.7):
+    t = np.linspace(0.0, 1.0, 26)
+    ramp = (1 - np.exp(-t / 0.2)) ** 2  # smooth start: no kink in the interpolated input at t = delay
+    out = []
+    for amp in (6.0, 12.0):
+        lengths = 1e-3 * np.stack([252 + l1_share * amp * ramp, 252 - amp * ramp], 1)
+        theta = tj.simulate_replay(tj.model_robot(BASE, [TRUE_TRAJ[k] for k in tj._identify.TRAJ_NAMES]), cal,
+                                   TRUE_TRAJ["lag"], TRUE_TRAJ["delay"], t, lengths, solver=SOLVER,
+                                   rtol=1e-10, atol=1e-12)
+        theta = np.asarray(theta) + np.radians(noise_deg) * np.random.default_rng(seed + int(amp)).standard_normal(t.shape)
+        out.append(tj.io.Run(t, theta, lengths, name=f"syn{amp:g}"))
+    return out
+
+
+def test_gradient_through_the_solve_matches_finite_differences():
+    # Hooke law on both cables, L1 held: both stay on one branch, so the loss is smooth in the
+    # parameters (the max() of the two-branch calibration puts a kink in the right-hand side
+    # at a parameter-dependent time, which a discrete gradient only approximates).
+    cal = tj.io.CableCalibration(111.04, 436.4, 0.0, 0.0)
+    runs = _synthetic_runs(cal=cal, l1_share=0.0)
+    start = {**TRUE_TRAJ, "alpha1": 2.3, "lag": 0.1}
+    spec = tj.make_spec(start, free=("alpha1", "lag", "delay"))
+    batch = tj.batch_runs(runs[1:])
+    z = spec.pack(spec.values)
+    loss = jax.jit(lambda zz: tj.trajectory_loss(zz, spec, BASE, cal, batch, rtol=1e-10, atol=1e-12, solver=SOLVER))
+    g = np.asarray(jax.jit(jax.grad(lambda zz: tj.trajectory_loss(zz, spec, BASE, cal, batch, rtol=1e-10, atol=1e-12,
+                                                                  solver=SOLVER)))(z))
+    h = 1e-5
+    fd = np.array([(float(loss(z.at[i].add(h))) - float(loss(z.at[i].add(-h)))) / (2 * h) for i in range(z.shape[0])])
+    # adaptive steps make the discrete loss piecewise smooth in z: agree to 0.1 % of the gradient's scale
+    np.testing.assert_allclose(g, fd, rtol=2e-3, atol=1e-3 * np.max(np.abs(fd)))
+    assert np.all(np.abs(g) > 0)
+
+
+def test_trajectory_lm_recovers_known_parameters():
+    runs = _synthetic_runs(noise_deg=0.02)
+    free = ("alpha1", "c2", "lag")
+    start = {**TRUE_TRAJ, "alpha1": 2.6, "c2": -0.7, "lag": 0.08}
+    fit = tj.fit_trajectory_lm(runs[1:], CAL, base=BASE, init=start, free=free, max_steps=30, solver=SOLVER,
+                               rtol=1e-8, atol=1e-10)
+    for k in free:
+        i = tj._identify.TRAJ_NAMES.index(k)
+        assert fit.ci[i, 0] <= TRUE_TRAJ[k] <= fit.ci[i, 1], (k, fit.values[i], fit.ci[i])
+        assert fit.values[i] == pytest.approx(TRUE_TRAJ[k], rel=0.1)
+    assert np.sqrt(fit.loss) < 0.03  # ~ the 0.02 deg noise
+    assert fit.sigma_deg == pytest.approx(0.02, rel=0.5)
+
+
+# ---------------------------------------------------------------------------------
+# CLI (static path only: no ODE compile)
+# ---------------------------------------------------------------------------------
+
+
+def test_cli_identify_static_writes_params(tmp_path, capsys):
+    from tendon_jax.cli import main
+
+    files = [str(p) for p in sorted((DATA / "closed_loop").glob("regulation_*.csv"))]
+    out = tmp_path / "p.json"
+    assert main(["identify", *files, "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "alpha1" in text and "corr(alpha1, c2)" in text and "regulation_15deg" in text
+    robot, meta = tj.io.load_params(out)
+    assert meta["method"] == "static" and len(meta["data_files"]) == 9
+    assert meta["static"]["constrained"]["parameters"]["c1"]["status"] == "fixed (scale)"
+    assert float(robot.alpha1) == pytest.approx(meta["static"]["constrained"]["parameters"]["alpha1"]["value"])
+    assert tj.io.CableCalibration.from_dict(meta["calibration"]).to_dict() == meta["calibration"]
+    # errors are one line, exit 2
+    assert main(["identify", files[0], "--out", str(out), "--calibration-dir", str(tmp_path)]) == 2
+    assert main(["identify", files[0], "--out", str(out), "--scale", "c1=0"]) == 2
+    assert main(["replay", files[0], "--params", str(tmp_path / "missing.json"), "--out", str(tmp_path / "x.csv")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("tendon-jax") >= 3 and "Traceback" not in err
