@@ -136,7 +136,7 @@ def main(argv: list[str] | None = None) -> int:
     common = ["--theta-ref", "8", "--gamma", repr(gamma), "--kd", repr(kd), "--params", params,
               "--rate", "0", "--duration", "3", "--dt-save", "0.5"]
     run_cli(["simulate", *common, "--out", str(out / "stiff_free.csv")], log)
-    run_cli(["simulate", *common, "--tip-force", repr(force[0]), repr(force[1]),
+    run_cli(["simulate", *common, "--tip-force", repr(float(force[0])), repr(float(force[1])),
              "--out", str(out / "stiff_pushed.csv")], log)
     k_meas = tip_stiffness_from_runs(out / "stiff_free.csv", out / "stiff_pushed.csv", force)
 

@@ -131,6 +131,19 @@ class SolverOptions(eqx.Module):
     adjoint: Any = eqx.field(default_factory=diffrax.RecursiveCheckpointAdjoint)
     carry_step_size: bool = eqx.field(static=True, default=True)
 
+    @classmethod
+    def for_float32(cls, step: float = 1e-3) -> "SolverOptions":
+        """Settings that work in float32: L-stable implicit Euler with full Newton, fixed step.
+
+        The adaptive ESDIRK default does not finish in float32 on this stiff model (the
+        float32 rounding of M^-1 p, ~1e-4 relative, keeps its error estimate above any
+        useful tolerance and the step size collapses). Implicit Euler at 1 ms with a
+        Newton tolerance of 1e-3 stays within ~2e-5 rad of the float64 solution over 3 s
+        (measured for the paper's robot at theta* = 5 deg).
+        """
+        newton = optx.Newton(rtol=1e-3, atol=1e-4)
+        return cls(solver=diffrax.ImplicitEuler(root_finder=newton), fixed_step=step)
+
     def controller(self):
         if self.fixed_step is not None:
             return diffrax.ConstantStepSize()

@@ -149,12 +149,11 @@ def test_gradient_from_rest_at_zero_forward_equals_reverse(robot):
     np.testing.assert_allclose(float(g), float(t), rtol=1e-6)
 
 
-def test_float32_model_and_law(robot):
-    """The model and the law run in float32 (and agree with float64 to float32 accuracy).
+def test_float32_runs(robot):
+    """The model, the law and a closed-loop simulation run in float32.
 
-    Known limitation, kept visible: the adaptive implicit diffrax solve of this stiff model
-    does not finish in float32 (its step size collapses; see CHANGELOG), so full float32
-    trajectories are not supported by ``simulate_closed_loop`` yet.
+    The adaptive implicit default does not finish in float32 on this stiff model (see
+    SolverOptions.for_float32); the float32 settings stay close to the float64 solution.
     """
     cast = lambda t: jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float32) if eqx.is_array(x) else x, t)
     r32 = cast(robot)
@@ -166,10 +165,12 @@ def test_float32_model_and_law(robot):
                     tj.vector_field(r32, q.astype(jnp.float32), p.astype(jnp.float32), jnp.array([3.0, 1.0], jnp.float32))):
         assert b.dtype == jnp.float32
         np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=2e-3, atol=1e-6)
-    u64 = tj.control_law(c64, q, q * 0).u
-    u32 = jax.jit(tj.control_law)(c32, q.astype(jnp.float32), q.astype(jnp.float32) * 0).u
-    assert u32.dtype == jnp.float32
-    np.testing.assert_allclose(np.asarray(u32), np.asarray(u64), rtol=1e-5)
+    ts = jnp.linspace(0.0, 1.0, 11, dtype=jnp.float32)
+    tr = tj.simulate_closed_loop(r32, c32, ts, options=tj.SolverOptions.for_float32())
+    ref = tj.simulate_closed_loop(robot, c64, ts.astype(jnp.float64))
+    assert tr.q.dtype == jnp.float32 and tr.u.dtype == jnp.float32 and bool(tr.ok)
+    assert float(jnp.max(jnp.abs(tr.q - ref.q))) < 1e-4
+    assert float(jnp.min(tr.u)) >= 0.0
 
 
 class TestSampledData:
