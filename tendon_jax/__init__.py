@@ -121,6 +121,24 @@ from ._identify import (
     trajectory_residuals as trajectory_residuals,
 )
 # --- sweeps (issue 5) ---
+from ._fast import (
+    SAMPLED_OPTIONS as SAMPLED_OPTIONS,
+    FastOptions as FastOptions,
+    FastTrajectory as FastTrajectory,
+    closed_loop_field_fast as closed_loop_field_fast,
+    fast_closed_loop as fast_closed_loop,
+    mass_matrix_fast as mass_matrix_fast,
+    step_times as step_times,
+    vector_field_fast as vector_field_fast,
+)
+from ._sweep import (
+    METRICS as SWEEP_METRICS,
+    SweepResult as SweepResult,
+    initialize_distributed as initialize_distributed,
+    parse_range as parse_range,
+    plot_heatmap as plot_heatmap,
+    sweep as sweep,
+)
 # --- export/device (issue 6) ---
 from ._export import (
     ControllerStep as ControllerStep,

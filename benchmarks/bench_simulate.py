@@ -1,0 +1,337 @@
+"""Closed-loop simulation throughput: tendon_jax (fixed-step ROS2, vmapped) against scipy and the core.
+
+Prints, in one run on one machine (``--json`` for machines to read):
+
+* tendon_jax ``_fast`` trajectories/s at B = 1, 64, 1024, 4096 (float64 and float32), after
+  compilation, and the compile time separately;
+* the core ``tj.simulate_closed_loop`` (diffrax Kvaerno5 + PID), one run, as a baseline;
+* ``scipy.integrate.solve_ivp`` (LSODA, Radau, BDF) on a numpy right-hand side written
+  independently here, at matched accuracy: for each method the loosest tolerance whose
+  max |dq| against a tight-tolerance reference is no worse than tendon_jax's; RK45 only over
+  a short horizon (the model is stiff), to show why; and the ratio to the best scipy method;
+* the cost of the gradient of a trajectory loss relative to the forward solve (forward and
+  reverse mode);
+* the sampled-data 20 Hz ZOH loop, single and batched;
+* scaling with n = 6, 12, 24 links;
+* a 100 x 100 gamma x K_d sweep (1e4 runs of 10 s) with ``tendon_jax._sweep.sweep``, compile included.
+
+    python benchmarks/bench_simulate.py [--smoke] [--json] [--no-sweep]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import sys
+import time
+
+import numpy as np
+
+DEG = math.pi / 180
+
+
+# ---------------------------------------------------------------------------------
+# An independent numpy model (velocity form of the kinetic energy, the paper's law)
+# ---------------------------------------------------------------------------------
+
+
+class NumpyModel:
+    """The planar n-link model and the PBC law in plain numpy, derived separately from the library.
+
+    Mass i at mid-link i; c_i_dot = sum_k w_ik l_k omega_k (-sin phi_k, cos phi_k) with
+    w_ik = 1 (k < i), 1/2 (k = i); M(q) from the Jacobians; dT/dphi_j = sum_i m_i c_i_dot .
+    (w_ij l_j omega_j (-cos phi_j, -sin phi_j)); grad_q = suffix sums over links.
+    """
+
+    def __init__(self, robot, ctrl):
+        self.n = n = robot.n
+        self.l = np.asarray(robot.lengths, float)
+        self.m = np.asarray(robot.masses, float)
+        self.I = np.asarray(robot.inertias, float)
+        self.D = np.asarray(robot.damping, float)
+        self.a1, self.a2 = float(robot.alpha1), float(robot.alpha2)
+        self.g0, self.g1c = float(robot.g0), float(robot.g1_coef)
+        i, k = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
+        self.w = np.where(k < i, 1.0, np.where(k == i, 0.5, 0.0))
+        self.A = np.tril(np.ones((n, n)))
+        self.c = dict(theta=float(ctrl.theta_ref), gamma=float(ctrl.gamma), kd=float(ctrl.K_d),
+                      tau2=float(ctrl.tau2), a1=float(ctrl.alpha1), a2=float(ctrl.alpha2),
+                      g0=float(ctrl.g0), g1c=float(ctrl.g1_coef))
+
+    def mass(self, q):
+        phi = np.cumsum(q)
+        ex = -np.sin(phi) * self.l
+        ey = np.cos(phi) * self.l
+        # Jacobian of c_i wrt phi: (w_ik ex_k, w_ik ey_k); wrt q: times A
+        jx = (self.w * ex) @ self.A
+        jy = (self.w * ey) @ self.A
+        return (jx.T * self.m) @ jx + (jy.T * self.m) @ jy + (self.A.T * self.I) @ self.A
+
+    def law(self, q, qd):
+        c = self.c
+        n = self.n
+        th = q.mean()
+        g1 = c["g1c"] * np.sin(th)
+        g = c["g0"] + g1
+        grad_u = c["a1"] * np.sin(q.sum()) + c["a2"] * q
+        grad_ud = c["gamma"] * np.sin(q.sum() - n * c["theta"]) + c["a2"] * (q - c["theta"])
+        tau1 = np.mean(grad_u - grad_ud) / g - c["kd"] * qd.sum() / g - 2 * g1 * c["tau2"] / g
+        u = np.array([tau1 + c["tau2"], c["tau2"]])
+        return np.maximum(u, 0.0)
+
+    def rhs(self, t, y):
+        n = self.n
+        q, p = y[:n], y[n:]
+        v = np.linalg.solve(self.mass(q), p)
+        phi = np.cumsum(q)
+        om = np.cumsum(v)
+        sx, cy = -np.sin(phi) * self.l * om, np.cos(phi) * self.l * om
+        cdx, cdy = self.w @ sx, self.w @ cy  # mass-point velocities
+        # dT/dphi_j = sum_i m_i w_ij l_j om_j (cdx_i (-cos phi_j) + cdy_i (-sin phi_j))
+        dT = -self.l * om * (np.cos(phi) * ((self.m * cdx) @ self.w) + np.sin(phi) * ((self.m * cdy) @ self.w))
+        grad_q_t = np.cumsum(dT[::-1])[::-1]
+        u = self.law(q, v)
+        G = np.stack([self.g1c * np.sin(q) + self.g0, self.g1c * np.sin(q) - self.g0], axis=1)
+        grad_u = self.a1 * np.sin(q.sum()) + self.a2 * q
+        pdot = grad_q_t - grad_u - self.D * v + G @ u
+        return np.concatenate([v, pdot])
+
+
+# ---------------------------------------------------------------------------------
+
+
+def timeit(fn, repeat=3, min_time=0.2):
+    best = math.inf
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        k = 0
+        while True:
+            fn()
+            k += 1
+            el = time.perf_counter() - t0
+            if el >= min_time or k >= 50:
+                break
+        best = min(best, el / k)
+    return best
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--smoke", action="store_true", help="tiny sizes, seconds (CI)")
+    ap.add_argument("--json", action="store_true", help="print one JSON object at the end")
+    ap.add_argument("--no-sweep", action="store_true", help="skip the 1e4-run sweep")
+    args = ap.parse_args(argv)
+
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    import diffrax
+    import equinox as eqx
+    import jax.numpy as jnp
+    from scipy.integrate import solve_ivp
+
+    import tendon_jax as tj
+    from tendon_jax import _fast as F
+    from tendon_jax import _sweep as S
+
+    smoke = args.smoke
+    T = 0.2 if smoke else 10.0
+    batches = [2] if smoke else [1, 64, 1024, 4096]
+    out = {"machine": {"platform": platform.platform(), "cpus": os.cpu_count(),
+                       "loadavg_at_start": os.getloadavg(), "jax": jax.__version__,
+                       "devices": [str(d) for d in jax.devices()]},
+           "horizon_s": T, "smoke": smoke}
+    log = (lambda *a: print(*a, file=sys.stderr)) if args.json else print
+    log(f"machine: {platform.node()} {os.cpu_count()} cpus, load {os.getloadavg()[0]:.2f}; horizon {T} s")
+
+    robot = tj.Robot.paper()
+    ctrl = tj.Controller.for_robot(robot, theta_ref=5 * DEG, gamma=1.0, K_d=1.0)
+    opts = F.FastOptions()
+    n_steps = len(F.graded_steps(T, opts))
+    out["fast_steps_per_run"] = n_steps
+
+    # ---------------- tendon_jax fast, batched
+    def batched_fn(dtype, n=6, rate=0.0, options=opts):
+        rob = jax.tree.map(lambda x: jnp.asarray(x, dtype), tj.Robot.paper(n))
+        c0 = jax.tree.map(lambda x: jnp.asarray(x, dtype), tj.Controller.for_robot(rob, theta_ref=5 * DEG))
+
+        def one(g, kd):
+            c = eqx.tree_at(lambda c: (c.gamma, c.K_d), c0, (g, kd))
+            recs, _ = F.integrate(rob, c, jnp.zeros(2 * n, dtype), T, rate=rate, options=options,
+                                  record=lambda y, u, s: jnp.mean(y[:n]))
+            return recs
+
+        return jax.jit(jax.vmap(one))
+
+    def gains(B, dtype):
+        rng = np.random.default_rng(B)
+        return (jnp.asarray(10 ** rng.uniform(-1, 1, B), dtype), jnp.asarray(10 ** rng.uniform(-1, 1, B), dtype))
+
+    fast = {}
+    for name, dtype in (("float64", jnp.float64), ("float32", jnp.float32)):
+        fn = batched_fn(dtype)
+        rows = []
+        for B in batches:
+            g, kd = gains(B, dtype)
+            t0 = time.perf_counter()
+            fn(g, kd).block_until_ready()
+            compile_s = time.perf_counter() - t0
+            run_s = timeit(lambda: fn(g, kd).block_until_ready(), repeat=1 if B >= 1024 else 3, min_time=0.1)
+            rows.append({"B": B, "compile_s": compile_s, "run_s": run_s, "traj_per_s": B / run_s})
+            log(f"fast ROS2 {name} B={B:5d}: {B / run_s:9.1f} traj/s  ({run_s * 1e3:8.1f} ms/batch; first call {compile_s:.2f} s)")
+        fast[name] = rows
+    out["fast"] = fast
+
+    # ---------------- the core (diffrax Kvaerno5 + PID), one run
+    ts_fast = jnp.asarray(F.step_times(T, 0.0, opts))
+    t0 = time.perf_counter()
+    core = tj.simulate_closed_loop(robot, ctrl, ts_fast)
+    core.q.block_until_ready()
+    core_compile = time.perf_counter() - t0
+    core_s = timeit(lambda: tj.simulate_closed_loop(robot, ctrl, ts_fast).q.block_until_ready(), repeat=2, min_time=0.1)
+    out["core"] = {"run_s": core_s, "compile_s": core_compile, "steps": int(core.num_steps)}
+    log(f"core Kvaerno5 (rtol 1e-6) single run: {core_s * 1e3:.1f} ms, {int(core.num_steps)} steps, first call {core_compile:.1f} s")
+
+    # ---------------- accuracy: a tight reference
+    ref = core if smoke else tj.simulate_closed_loop(
+        robot, ctrl, ts_fast, options=tj.SolverOptions(rtol=1e-10, atol=1e-12, max_steps=400_000))
+    q_ref = np.asarray(ref.q)
+    fast1 = F.fast_closed_loop(robot, ctrl, T)
+    err_fast = float(np.max(np.abs(np.asarray(fast1.q) - q_ref)))
+    r32 = jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), robot)
+    c32 = jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), ctrl)
+    err_fast32 = float(np.max(np.abs(np.asarray(F.fast_closed_loop(r32, c32, T).q, float) - q_ref)))
+    err_core = float(np.max(np.abs(np.asarray(core.q) - q_ref)))
+    out["accuracy"] = {"fast_float64_max_dq": err_fast, "fast_float32_max_dq": err_fast32, "core_default_max_dq": err_core}
+    log(f"max |dq| vs reference (Kvaerno5 rtol 1e-10): fast f64 {err_fast:.2e}, f32 {err_fast32:.2e}, core default {err_core:.2e} rad")
+
+    # ---------------- scipy on the independent numpy model
+    model = NumpyModel(robot, ctrl)
+    y0 = np.zeros(2 * robot.n)
+    qt, pt = np.random.default_rng(0).normal(size=(2, 6)) * np.array([[0.3], [1e-3]])
+    want = np.concatenate(tj.vector_field(robot, qt, pt, tj.control_law(ctrl, qt, tj.velocity(robot, qt, pt)).u))
+    rhs_check = float(np.max(np.abs(model.rhs(0, np.concatenate([qt, pt])) - np.asarray(want))) / np.max(np.abs(want)))
+    out["numpy_rhs_rel_diff"] = rhs_check
+    log(f"numpy rhs vs tj.vector_field + control_law: rel. diff {rhs_check:.1e}")
+    t_eval = np.asarray(ts_fast)
+    scipy_rows = {}
+    for method in ("LSODA", "Radau", "BDF"):
+        chosen = None
+        for rtol in (1e-3, 1e-4, 1e-5, 1e-6, 1e-7, 1e-8):
+            t0 = time.perf_counter()
+            sol = solve_ivp(model.rhs, (0, T), y0, method=method, rtol=rtol, atol=rtol * 1e-3, t_eval=t_eval)
+            el = time.perf_counter() - t0
+            if not sol.success:
+                continue
+            err = float(np.max(np.abs(sol.y[:6].T - q_ref)))
+            chosen = {"rtol": rtol, "run_s": el, "max_dq": err, "nfev": int(sol.nfev), "traj_per_s": 1 / el}
+            if err <= err_fast:
+                break
+        scipy_rows[method] = chosen
+        log(f"scipy {method:5s}: rtol {chosen['rtol']:.0e}: {chosen['run_s'] * 1e3:8.1f} ms/run "
+            f"({chosen['traj_per_s']:.1f}/s), max |dq| {chosen['max_dq']:.1e}, nfev {chosen['nfev']}")
+    T_rk = 0.02 if not smoke else 0.005
+    t0 = time.perf_counter()
+    sol = solve_ivp(model.rhs, (0, T_rk), y0, method="RK45", rtol=1e-4, atol=1e-7)
+    el = time.perf_counter() - t0
+    scipy_rows["RK45_short"] = {"horizon_s": T_rk, "run_s": el, "nfev": int(sol.nfev),
+                                "extrapolated_run_s_full_horizon": el * T / T_rk}
+    log(f"scipy RK45 over {T_rk} s only: {el:.2f} s, nfev {sol.nfev} (explicit: stability-limited steps; "
+        f"~{el * T / T_rk:.0f} s for {T} s)")
+    out["scipy"] = scipy_rows
+    best = max(v["traj_per_s"] for k, v in scipy_rows.items() if k != "RK45_short")
+    best_name = [k for k, v in scipy_rows.items() if k != "RK45_short" and v["traj_per_s"] == best][0]
+    big = fast["float64"][-1]
+    big32 = fast["float32"][-1]
+    out["ratio"] = {"best_scipy": best_name, "best_scipy_traj_per_s": best,
+                    "fast64_at_B": big["B"], "fast64_over_best_scipy": big["traj_per_s"] / best,
+                    "fast32_over_best_scipy": big32["traj_per_s"] / best,
+                    "fast64_B1_over_core_single": (1 / fast["float64"][0]["run_s"]) / (1 / core_s),
+                    "fast64_batch_over_core_single": big["traj_per_s"] * core_s}
+    log(f"RATIO at B={big['B']}: fast f64 {big['traj_per_s'] / best:.1f}x, f32 {big32['traj_per_s'] / best:.1f}x "
+        f"the best scipy ({best_name}, {best:.1f}/s); {big['traj_per_s'] * core_s:.0f}x the core's single-run rate")
+
+    # ---------------- gradient cost (fast integrator), single run
+    def loss(params, options=opts):
+        c = eqx.tree_at(lambda c: (c.gamma, c.K_d), ctrl, (params[0], params[1]))
+        recs, _ = F.integrate(robot, c, jnp.zeros(12), T, options=options, record=lambda y, u, s: jnp.mean(y[:6]))
+        return jnp.mean((recs - ctrl.theta_ref) ** 2)
+
+    x = jnp.array([1.0, 1.0])
+    fwd = jax.jit(loss)
+    jf = jax.jit(jax.jacfwd(loss))
+    jr = jax.jit(jax.grad(loss))
+    for f in (fwd, jf, jr):
+        jax.block_until_ready(f(x))
+    t_f = timeit(lambda: fwd(x).block_until_ready())
+    t_jf = timeit(lambda: jf(x).block_until_ready())
+    t_jr = timeit(lambda: jr(x).block_until_ready())
+    frozen = F.FastOptions(differentiate_jacobian=False)
+    jr0 = jax.jit(jax.grad(lambda p: loss(p, frozen)))
+    jax.block_until_ready(jr0(x))
+    t_jr0 = timeit(lambda: jr0(x).block_until_ready())
+    eps = 1e-5
+    fd = np.array([(fwd(x + eps * e) - fwd(x - eps * e)) / (2 * eps) for e in jnp.eye(2)])
+    out["gradient"] = {"forward_s": t_f, "jacfwd_2_params_s": t_jf, "grad_reverse_s": t_jr,
+                       "jacfwd_over_forward": t_jf / t_f, "reverse_over_forward": t_jr / t_f,
+                       "reverse_frozen_W_over_forward": t_jr0 / t_f,
+                       "rel_err_vs_fd_exact": float(np.max(np.abs(np.asarray(jr(x)) - fd) / np.abs(fd))),
+                       "rel_err_vs_fd_frozen_W": float(np.max(np.abs(np.asarray(jr0(x)) - fd) / np.abs(fd)))}
+    log(f"  frozen-W reverse mode {t_jr0 / t_f:.2f}x; rel. error vs central differences: exact "
+        f"{out['gradient']['rel_err_vs_fd_exact']:.1e}, frozen W {out['gradient']['rel_err_vs_fd_frozen_W']:.1e}")
+    log(f"gradient of a trajectory loss (2 params): forward-mode {t_jf / t_f:.2f}x, reverse-mode {t_jr / t_f:.2f}x the forward solve ({t_f * 1e3:.1f} ms)")
+
+    # ---------------- sampled-data 20 Hz
+    sd = {}
+    fn_sd = batched_fn(jnp.float64, rate=20.0, options=F.SAMPLED_OPTIONS)
+    for B in ([2] if smoke else [1, 64]):
+        g, kd = gains(B, jnp.float64)
+        fn_sd(g, kd).block_until_ready()
+        run_s = timeit(lambda: fn_sd(g, kd).block_until_ready(), repeat=1, min_time=0.05)
+        sd[f"fast_B{B}"] = {"run_s": run_s, "traj_per_s": B / run_s}
+        log(f"sampled-data 20 Hz fast B={B}: {B / run_s:.1f} runs/s")
+    ts_sd = jnp.linspace(0, T, int(T * 20) + 1)
+    if not smoke:
+        tj.simulate_closed_loop(robot, ctrl, ts_sd, rate=20.0).q.block_until_ready()
+        t_core_sd = timeit(lambda: tj.simulate_closed_loop(robot, ctrl, ts_sd, rate=20.0).q.block_until_ready(),
+                           repeat=2, min_time=0.1)
+        sd["core_single_s"] = t_core_sd
+        log(f"sampled-data 20 Hz core (Kvaerno5, step size carried): {t_core_sd * 1e3:.1f} ms/run")
+    sd["fast_steps_per_run"] = int(F.step_times(T, 20.0, F.SAMPLED_OPTIONS).size - 1)
+    out["sampled_20Hz"] = sd
+
+    # ---------------- scaling with n
+    scal = []
+    Bn = 8 if smoke else 64
+    for n in ((3,) if smoke else (6, 12, 24)):
+        fn = batched_fn(jnp.float64, n=n)
+        g, kd = gains(Bn, jnp.float64)
+        t0 = time.perf_counter()
+        fn(g, kd).block_until_ready()
+        comp = time.perf_counter() - t0
+        run_s = timeit(lambda: fn(g, kd).block_until_ready(), repeat=1, min_time=0.05)
+        scal.append({"n": n, "B": Bn, "traj_per_s": Bn / run_s, "compile_s": comp})
+        log(f"n={n:2d} B={Bn}: {Bn / run_s:.1f} traj/s (compile {comp:.1f} s)")
+    out["scaling_n"] = scal
+
+    # ---------------- a 1e4-run sweep, compile included
+    if not args.no_sweep:
+        k = 2 if smoke else 100
+        t0 = time.perf_counter()
+        res = S.sweep(robot, ctrl, {"gamma": np.logspace(-2, 1, k), "K_d": np.logspace(-2, 1, k)},
+                      duration=T, chunk=1024, progress=not args.json)
+        wall = time.perf_counter() - t0
+        out["sweep"] = {"runs": k * k, "wall_s_incl_compile": wall, "first_chunk_s": res.compile_s,
+                        "finite": int(np.sum(res.metrics["ok"]))}
+        log(f"sweep {k}x{k} = {k * k} runs of {T} s: {wall:.1f} s including compilation ({k * k / wall:.0f} runs/s)")
+    out["machine"]["loadavg_at_end"] = os.getloadavg()
+    if args.json:
+        print(json.dumps(out, indent=1, default=float))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,103 @@
+"""``tendon-jax sweep``: a grid of closed-loop step responses, a CSV (and npz) and a heat map.
+
+Units at this edge: degrees (theta_ref, noise), N m/rad (gamma), N m s/rad (K_d), N (tau2),
+seconds, Hz.
+"""
+
+from __future__ import annotations
+
+import math
+
+from .cli import CliError, load_robot, nonneg_float, positive_float, setup_jax
+
+
+def register(subparsers) -> None:
+    """Add the ``sweep`` subcommand."""
+    p = subparsers.add_parser(
+        "sweep",
+        help="batch-simulate a grid of gains (fixed-step ROS2, vmapped, sharded over devices)",
+        description=(
+            "Simulate a grid of closed-loop step responses from rest at q = 0 and write one CSV row "
+            "per run with its metrics (rise and 2 %% settling time, overshoot, steady-state error, "
+            "Table 1 statistics over 4-8 s, tension extremes, saturated fraction). Ranges: "
+            "START:STOP:COUNT (add :log, or --log for all), A,B,C, or one value."
+        ),
+    )
+    p.add_argument("--gamma", default="1", metavar="RANGE", help="gamma [N m/rad] (default 1)")
+    p.add_argument("--kd", default="1", metavar="RANGE", help="K_d [N m s/rad] (default 1)")
+    p.add_argument("--tau2", default="0", metavar="RANGE", help="tau2_star [N] (default 0)")
+    p.add_argument("--theta-ref", default="5", metavar="RANGE", help="theta_star [deg] (default 5)")
+    p.add_argument("--param", action="append", default=[], metavar="NAME=RANGE",
+                   help="sweep any Robot/controller field too, e.g. alpha1=8:9:5, plant.damping=0.1,0.3 "
+                        "(plant. or ctrl. prefix: mismatch); repeatable")
+    p.add_argument("--log", action="store_true", help="log spacing for every START:STOP:COUNT range")
+    p.add_argument("--rate", type=nonneg_float, default=0.0, metavar="HZ",
+                   help="control rate [Hz], 0 = continuous law (default 0); the robot runs at 20")
+    p.add_argument("--noise", type=nonneg_float, default=0.0, metavar="DEG",
+                   help="std of measurement noise on theta [deg] (needs --rate > 0)")
+    p.add_argument("--seed", type=int, default=0, help="noise seed")
+    p.add_argument("--duration", type=positive_float, default=10.0, metavar="S", help="run length [s] (default 10)")
+    p.add_argument("--chunk", type=int, default=1024, metavar="N", help="runs per compiled batch (default 1024)")
+    p.add_argument("--h-max", type=positive_float, default=None, metavar="S",
+                   help="largest fixed step [s] (default 0.05; smaller = more accurate)")
+    p.add_argument("--stiffness", action="store_true", help="add K_T at the closed-loop equilibrium [N/mm]")
+    p.add_argument("--float32", action="store_true", help="compute in float32 (faster, less accurate)")
+    p.add_argument("--params", metavar="FILE.json", help="robot params file (default: the paper's robot)")
+    p.add_argument("--out", required=True, metavar="FILE.csv", help="output CSV (one row per run)")
+    p.add_argument("--npz", metavar="FILE.npz", help="also write every column as arrays")
+    p.add_argument("--plot", metavar="FILE.png", help="heat map of --metric over the first two swept axes")
+    p.add_argument("--metric", default="settling_time_s", help="metric of the heat map (default settling_time_s)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_sweep)
+
+
+def cmd_sweep(args) -> int:
+    """Run ``tendon-jax sweep``."""
+    setup_jax()
+    import dataclasses
+
+    import jax.numpy as jnp
+    import numpy as np
+
+    from . import Controller
+    from ._fast import FastOptions
+    from ._sweep import METRICS, parse_range, plot_heatmap, sweep
+
+    if args.chunk < 1:
+        raise CliError(f"--chunk: must be >= 1, got {args.chunk}")
+    if args.noise > 0 and args.rate == 0:
+        raise CliError("--noise needs a sampled-data loop: set --rate > 0")
+    if args.metric not in METRICS:
+        raise CliError(f"--metric: unknown {args.metric!r}; allowed: {', '.join(METRICS)}")
+    robot = load_robot(args.params)
+    axes = {}
+    try:
+        axes["gamma"] = parse_range(args.gamma, log=args.log)
+        axes["K_d"] = parse_range(args.kd, log=args.log)
+        axes["tau2"] = parse_range(args.tau2, log=args.log)
+        axes["theta_ref"] = np.radians(parse_range(args.theta_ref, log=args.log))
+        for item in args.param:
+            if "=" not in item:
+                raise CliError(f"--param: expected NAME=RANGE, got {item!r}")
+            name, text = item.split("=", 1)
+            axes[name.strip()] = parse_range(text, log=args.log)
+    except ValueError as e:
+        raise CliError(str(e)) from None
+    options = FastOptions() if args.h_max is None else dataclasses.replace(
+        FastOptions(), h_max=args.h_max, h0=min(FastOptions().h0, args.h_max))
+    dtype = jnp.float32 if args.float32 else jnp.float64
+    ctrl = Controller.for_robot(robot, theta_ref=float(axes["theta_ref"][0]))
+    n_runs = int(np.prod([len(v) for v in axes.values()]))
+    res = sweep(robot, ctrl, axes, duration=args.duration, rate=args.rate, noise_std=math.radians(args.noise),
+                seed=args.seed, chunk=args.chunk, options=options, stiffness=args.stiffness,
+                progress=not args.no_progress, dtype=dtype)
+    res.to_csv(args.out)
+    if args.npz:
+        res.to_npz(args.npz)
+    if args.plot:
+        plot_heatmap(res, args.metric, args.plot)
+    ok = int(np.sum(res.metrics["ok"]))
+    print(f"{n_runs} runs in {res.wall_s:.2f} s ({n_runs / res.wall_s:.0f} runs/s, first batch incl. compile "
+          f"{res.compile_s:.2f} s); {ok}/{n_runs} finite")
+    print(f"wrote {args.out}" + (f", {args.npz}" if args.npz else "") + (f" and {args.plot}" if args.plot else ""))
+    return 0
