@@ -10,7 +10,6 @@ from __future__ import annotations
 import argparse
 import csv
 import importlib
-import importlib.util
 import math
 import sys
 from pathlib import Path
@@ -266,8 +265,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     _add_simulate(sub)
     for mod in _COMMAND_MODULES:
-        if importlib.util.find_spec(mod) is not None:
-            importlib.import_module(mod).register(sub)
+        importlib.import_module(mod).register(sub)
     return parser
 
 
