@@ -214,18 +214,27 @@ def momentum_scale(robot: Robot) -> Float[Array, ""]:
     return jnp.mean(jnp.diagonal(mass_matrix(robot, jnp.zeros((robot.n,), robot.masses.dtype))))
 
 
+def _scaled_field(plant, scale, tip_force, joint_torque):
+    """The vector field in the scaled state (q, p / scale), for tensions u = u_of(t, q, p)."""
+
+    def field(t, y, u_of):
+        q, pt = y
+        p = scale * pt
+        q_dot, p_dot = vector_field(
+            plant, q, p, u_of(t, q, p), _eval_forcing(tip_force, t), _eval_forcing(joint_torque, t)
+        )
+        return q_dot, p_dot / scale
+
+    return field
+
+
 def _solve(plant, u_of, tip_force, joint_torque, ts, y0, options: SolverOptions, throw):
     """Solve with the scaled state; returns (sol, (q, p)) with p unscaled."""
     scale = momentum_scale(plant)
+    field = _scaled_field(plant, scale, tip_force, joint_torque)
 
     def rhs(t, y, args):
-        q, pt = y
-        p = scale * pt
-        u = u_of(t, q, p)
-        q_dot, p_dot = vector_field(
-            plant, q, p, u, _eval_forcing(tip_force, t), _eval_forcing(joint_torque, t)
-        )
-        return q_dot, p_dot / scale
+        return field(t, y, u_of)
 
     y0 = (y0[0], y0[1] / scale)
 
@@ -414,12 +423,10 @@ def _sampled(plant, controller, ts, y0, tip_force, joint_torque, noise_std, key,
 
     scale = momentum_scale(plant)
 
-    def rhs(t, y, u):
-        q, pt = y
-        q_dot, p_dot = vector_field(
-            plant, q, scale * pt, u, _eval_forcing(tip_force, t), _eval_forcing(joint_torque, t)
-        )
-        return q_dot, p_dot / scale
+    field = _scaled_field(plant, scale, tip_force, joint_torque)
+
+    def rhs(t, y, u):  # u: the tension held over this period
+        return field(t, y, lambda t_, q_, p_: u)
 
     y0 = (y0[0], y0[1] / scale)
     term = diffrax.ODETerm(rhs)

@@ -189,15 +189,7 @@ def open_loop_equilibrium(
         return open_loop_static_force(rob, q, uu, ff)
 
     sol = _root(fn, q0, (robot, u, f), rtol, atol, max_steps, throw)
-    q = sol.value
-    return Equilibrium(
-        q=q,
-        u=u,
-        tip=tip_pose(robot, q),
-        residual=jnp.max(jnp.abs(fn(q, (robot, u, f)))),
-        ok=sol.result == optx.RESULTS.successful,
-        num_steps=jnp.asarray(sol.stats["num_steps"]),
-    )
+    return _equilibrium(sol, fn, (robot, u, f), robot, u)
 
 
 def closed_loop_equilibrium(
@@ -233,12 +225,17 @@ def _closed_loop_equilibrium(plant, ctrl, f, q0, rtol, atol, max_steps, throw):
         return closed_loop_static_force(rob, c, q, ff)
 
     sol = _root(fn, q0, (plant, ctrl, f), rtol, atol, max_steps, throw)
+    return _equilibrium(sol, fn, (plant, ctrl, f), plant, closed_loop_tensions(ctrl, sol.value))
+
+
+def _equilibrium(sol, fn, args, robot, u) -> Equilibrium:
+    """Package a root-find solution of ``fn(q, args) = 0`` as an :class:`Equilibrium`."""
     q = sol.value
     return Equilibrium(
         q=q,
-        u=closed_loop_tensions(ctrl, q),
-        tip=tip_pose(plant, q),
-        residual=jnp.max(jnp.abs(fn(q, (plant, ctrl, f)))),
+        u=u,
+        tip=tip_pose(robot, q),
+        residual=jnp.max(jnp.abs(fn(q, args))),
         ok=sol.result == optx.RESULTS.successful,
         num_steps=jnp.asarray(sol.stats["num_steps"]),
     )
