@@ -21,6 +21,7 @@ Prints, in one run on one machine (``--json`` for machines to read):
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -170,23 +171,30 @@ def main(argv=None):
         rng = np.random.default_rng(B)
         return (jnp.asarray(10 ** rng.uniform(-1, 1, B), dtype), jnp.asarray(10 ** rng.uniform(-1, 1, B), dtype))
 
+    # ros2: the sweep default (305 graded steps); exp: EXP_OPTIONS (47 steps); exp_h1: the
+    # same scheme with steps up to 1 s (20 steps, 20 output times: coarser output, same accuracy class)
+    schemes = {"ros2": opts, "exp": F.EXP_OPTIONS, "exp_h1": dataclasses.replace(F.EXP_OPTIONS, h_max=1.0)}
+    out["fast_steps_per_run"] = {k: len(F.graded_steps(T, o)) for k, o in schemes.items()}
     fast = {}
-    for name, dtype in (("float64", jnp.float64), ("float32", jnp.float32)):
-        fn = batched_fn(dtype)
-        rows = []
-        for B in batches:
-            g, kd = gains(B, dtype)
-            t0 = time.perf_counter()
-            fn(g, kd).block_until_ready()
-            compile_s = time.perf_counter() - t0
-            run_s = timeit(lambda: fn(g, kd).block_until_ready(), repeat=1 if B >= 1024 else 3, min_time=0.1)
-            rows.append({"B": B, "compile_s": compile_s, "run_s": run_s, "traj_per_s": B / run_s})
-            log(f"fast ROS2 {name} B={B:5d}: {B / run_s:9.1f} traj/s  ({run_s * 1e3:8.1f} ms/batch; first call {compile_s:.2f} s)")
-        fast[name] = rows
+    for scheme, o in schemes.items():
+        for name, dtype in (("float64", jnp.float64), ("float32", jnp.float32)):
+            fn = batched_fn(dtype, options=o)
+            rows = []
+            for B in batches:
+                g, kd = gains(B, dtype)
+                t0 = time.perf_counter()
+                fn(g, kd).block_until_ready()
+                compile_s = time.perf_counter() - t0
+                run_s = timeit(lambda: fn(g, kd).block_until_ready(), repeat=1 if B >= 1024 else 3, min_time=0.1)
+                rows.append({"B": B, "compile_s": compile_s, "run_s": run_s, "traj_per_s": B / run_s})
+                log(f"fast {scheme:4s} {name} B={B:5d}: {B / run_s:9.1f} traj/s  ({run_s * 1e3:8.1f} ms/batch; "
+                    f"first call {compile_s:.2f} s; {len(F.graded_steps(T, o))} steps)")
+            fast[f"{scheme}_{name}"] = rows
     out["fast"] = fast
 
     # ---------------- the core (diffrax Kvaerno5 + PID), one run
-    ts_fast = jnp.asarray(F.step_times(T, 0.0, opts))
+    # every scheme's grid times, so that each is compared with the reference at its own times
+    ts_fast = jnp.asarray(np.unique(np.concatenate([F.step_times(T, 0.0, o) for o in schemes.values()])))
     t0 = time.perf_counter()
     core = tj.simulate_closed_loop(robot, ctrl, ts_fast)
     core.q.block_until_ready()
@@ -199,14 +207,21 @@ def main(argv=None):
     ref = core if smoke else tj.simulate_closed_loop(
         robot, ctrl, ts_fast, options=tj.SolverOptions(rtol=1e-10, atol=1e-12, max_steps=400_000))
     q_ref = np.asarray(ref.q)
-    fast1 = F.fast_closed_loop(robot, ctrl, T)
-    err_fast = float(np.max(np.abs(np.asarray(fast1.q) - q_ref)))
     r32 = jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), robot)
     c32 = jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), ctrl)
-    err_fast32 = float(np.max(np.abs(np.asarray(F.fast_closed_loop(r32, c32, T).q, float) - q_ref)))
-    err_core = float(np.max(np.abs(np.asarray(core.q) - q_ref)))
-    out["accuracy"] = {"fast_float64_max_dq": err_fast, "fast_float32_max_dq": err_fast32, "core_default_max_dq": err_core}
-    log(f"max |dq| vs reference (Kvaerno5 rtol 1e-10): fast f64 {err_fast:.2e}, f32 {err_fast32:.2e}, core default {err_core:.2e} rad")
+    t_ref = np.asarray(ts_fast)
+
+    def err_of(traj):  # against the reference at the trajectory's own grid times
+        idx = np.abs(t_ref[None, :] - np.asarray(traj.ts, float)[:, None]).argmin(axis=1)  # float32 times round
+        return float(np.max(np.abs(np.asarray(traj.q, float) - q_ref[idx])))
+
+    acc = {"core_default_max_dq": float(np.max(np.abs(np.asarray(core.q) - q_ref)))}
+    for scheme, o in schemes.items():
+        acc[f"{scheme}_float64_max_dq"] = err_of(F.fast_closed_loop(robot, ctrl, T, options=o))
+        acc[f"{scheme}_float32_max_dq"] = err_of(F.fast_closed_loop(r32, c32, T, options=o))
+    out["accuracy"] = acc
+    log("max |dq| vs reference (Kvaerno5 rtol 1e-10) at the common grid times: "
+        + ", ".join(f"{k.replace('_max_dq', '')} {v:.2e}" for k, v in acc.items()) + " rad")
 
     # ---------------- scipy on the independent numpy model
     model = NumpyModel(robot, ctrl)
@@ -217,9 +232,13 @@ def main(argv=None):
     out["numpy_rhs_rel_diff"] = rhs_check
     log(f"numpy rhs vs tj.vector_field + control_law: rel. diff {rhs_check:.1e}")
     t_eval = np.asarray(ts_fast)
-    scipy_rows = {}
+    # every method at rtol 1e-3 .. 1e-8 (atol = rtol * 1e-3); each tendon_jax scheme is then
+    # compared with the fastest scipy run that is at least as accurate as it (matched accuracy)
+    head = "exp"  # the headline: the default exponential grid
+    targets = {k: acc[f"{k}_float64_max_dq"] for k in schemes}
+    out["headline_scheme"] = head
+    scipy_rows, trials = {}, []
     for method in ("LSODA", "Radau", "BDF"):
-        chosen = None
         for rtol in (1e-3, 1e-4, 1e-5, 1e-6, 1e-7, 1e-8):
             t0 = time.perf_counter()
             sol = solve_ivp(model.rhs, (0, T), y0, method=method, rtol=rtol, atol=rtol * 1e-3, t_eval=t_eval)
@@ -227,12 +246,17 @@ def main(argv=None):
             if not sol.success:
                 continue
             err = float(np.max(np.abs(sol.y[:6].T - q_ref)))
-            chosen = {"rtol": rtol, "run_s": el, "max_dq": err, "nfev": int(sol.nfev), "traj_per_s": 1 / el}
-            if err <= err_fast:
+            row = {"method": method, "rtol": rtol, "run_s": el, "max_dq": err, "nfev": int(sol.nfev), "traj_per_s": 1 / el}
+            trials.append(row)
+            log(f"scipy {method:5s}: rtol {rtol:.0e}: {el * 1e3:8.1f} ms/run ({1 / el:.1f}/s), max |dq| {err:.1e}, nfev {sol.nfev}")
+            if err <= min(targets.values()):
                 break
-        scipy_rows[method] = chosen
-        log(f"scipy {method:5s}: rtol {chosen['rtol']:.0e}: {chosen['run_s'] * 1e3:8.1f} ms/run "
-            f"({chosen['traj_per_s']:.1f}/s), max |dq| {chosen['max_dq']:.1e}, nfev {chosen['nfev']}")
+        scipy_rows[method] = [t for t in trials if t["method"] == method]
+
+    def best_scipy(target):
+        ok = [t for t in trials if t["max_dq"] <= target]
+        return max(ok, key=lambda t: t["traj_per_s"]) if ok else None
+
     T_rk = 0.02 if not smoke else 0.005
     t0 = time.perf_counter()
     sol = solve_ivp(model.rhs, (0, T_rk), y0, method="RK45", rtol=1e-4, atol=1e-7)
@@ -242,72 +266,96 @@ def main(argv=None):
     log(f"scipy RK45 over {T_rk} s only: {el:.2f} s, nfev {sol.nfev} (explicit: stability-limited steps; "
         f"~{el * T / T_rk:.0f} s for {T} s)")
     out["scipy"] = scipy_rows
-    best = max(v["traj_per_s"] for k, v in scipy_rows.items() if k != "RK45_short")
-    best_name = [k for k, v in scipy_rows.items() if k != "RK45_short" and v["traj_per_s"] == best][0]
-    big = fast["float64"][-1]
-    big32 = fast["float32"][-1]
-    out["ratio"] = {"best_scipy": best_name, "best_scipy_traj_per_s": best,
-                    "fast64_at_B": big["B"], "fast64_over_best_scipy": big["traj_per_s"] / best,
-                    "fast32_over_best_scipy": big32["traj_per_s"] / best,
-                    "fast64_B1_over_core_single": (1 / fast["float64"][0]["run_s"]) / (1 / core_s),
-                    "fast64_batch_over_core_single": big["traj_per_s"] * core_s}
-    log(f"RATIO at B={big['B']}: fast f64 {big['traj_per_s'] / best:.1f}x, f32 {big32['traj_per_s'] / best:.1f}x "
-        f"the best scipy ({best_name}, {best:.1f}/s); {big['traj_per_s'] * core_s:.0f}x the core's single-run rate")
+    ratio = {"at_B": batches[-1], "headline_scheme": head}
+    parts = []
+    for key, rows in fast.items():
+        scheme = key.rsplit("_", 1)[0]
+        err = acc[f"{key}_max_dq"]
+        b = best_scipy(err)
+        if b is None:
+            continue
+        ratio[f"{key}_over_best_scipy"] = rows[-1]["traj_per_s"] / b["traj_per_s"]
+        ratio[f"{key}_matched_scipy"] = f"{b['method']} rtol {b['rtol']:.0e} ({b['traj_per_s']:.1f}/s, max |dq| {b['max_dq']:.1e})"
+        parts.append(f"{key} (max |dq| {err:.1e}, {len(F.graded_steps(T, schemes[scheme]))} steps): "
+                     f"{rows[-1]['traj_per_s']:.0f}/s = {rows[-1]['traj_per_s'] / b['traj_per_s']:.1f}x "
+                     f"{b['method']} at rtol {b['rtol']:.0e} ({b['traj_per_s']:.1f}/s)")
+    big = fast[f"{head}_float64"]
+    ratio["headline_B1_over_core_single"] = (1 / big[0]["run_s"]) / (1 / core_s)
+    ratio["headline_batch_over_core_single"] = big[-1]["traj_per_s"] * core_s
+    out["ratio"] = ratio
+    log(f"RATIO at B={batches[-1]} against the fastest scipy run at least as accurate:")
+    for line in parts:
+        log("  " + line)
+    log(f"  headline ({head} float64) {big[-1]['traj_per_s'] * core_s:.0f}x the core's single-run rate")
 
-    # ---------------- gradient cost (fast integrator), single run
-    def loss(params, options=opts):
+    # ---------------- gradient cost (fast integrator), single run, both schemes
+    def loss(params, options):
         c = eqx.tree_at(lambda c: (c.gamma, c.K_d), ctrl, (params[0], params[1]))
         recs, _ = F.integrate(robot, c, jnp.zeros(12), T, options=options, record=lambda y, u, s: jnp.mean(y[:6]))
         return jnp.mean((recs - ctrl.theta_ref) ** 2)
 
     x = jnp.array([1.0, 1.0])
-    fwd = jax.jit(loss)
-    jf = jax.jit(jax.jacfwd(loss))
-    jr = jax.jit(jax.grad(loss))
-    for f in (fwd, jf, jr):
-        jax.block_until_ready(f(x))
-    t_f = timeit(lambda: fwd(x).block_until_ready())
-    t_jf = timeit(lambda: jf(x).block_until_ready())
-    t_jr = timeit(lambda: jr(x).block_until_ready())
-    frozen = F.FastOptions(differentiate_jacobian=False)
-    jr0 = jax.jit(jax.grad(lambda p: loss(p, frozen)))
-    jax.block_until_ready(jr0(x))
-    t_jr0 = timeit(lambda: jr0(x).block_until_ready())
-    eps = 1e-5
-    fd = np.array([(fwd(x + eps * e) - fwd(x - eps * e)) / (2 * eps) for e in jnp.eye(2)])
-    out["gradient"] = {"forward_s": t_f, "jacfwd_2_params_s": t_jf, "grad_reverse_s": t_jr,
-                       "jacfwd_over_forward": t_jf / t_f, "reverse_over_forward": t_jr / t_f,
-                       "reverse_frozen_W_over_forward": t_jr0 / t_f,
-                       "rel_err_vs_fd_exact": float(np.max(np.abs(np.asarray(jr(x)) - fd) / np.abs(fd))),
-                       "rel_err_vs_fd_frozen_W": float(np.max(np.abs(np.asarray(jr0(x)) - fd) / np.abs(fd)))}
-    log(f"  frozen-W reverse mode {t_jr0 / t_f:.2f}x; rel. error vs central differences: exact "
-        f"{out['gradient']['rel_err_vs_fd_exact']:.1e}, frozen W {out['gradient']['rel_err_vs_fd_frozen_W']:.1e}")
-    log(f"gradient of a trajectory loss (2 params): forward-mode {t_jf / t_f:.2f}x, reverse-mode {t_jr / t_f:.2f}x the forward solve ({t_f * 1e3:.1f} ms)")
+    grad_rows = {}
+    for scheme, o in schemes.items():
+        fwd = jax.jit(lambda p, o=o: loss(p, o))
+        jf = jax.jit(jax.jacfwd(lambda p, o=o: loss(p, o)))
+        o_rev = o if o.scheme != "exp" else dataclasses.replace(o, max_squarings=40)  # grad needs a fixed loop
+        jr = jax.jit(jax.grad(lambda p, o=o_rev: loss(p, o)))
+        frozen = dataclasses.replace(o_rev, differentiate_jacobian=False)
+        jr0 = jax.jit(jax.grad(lambda p: loss(p, frozen)))
+        for f in (fwd, jf, jr, jr0):
+            jax.block_until_ready(f(x))
+        t_f = timeit(lambda: fwd(x).block_until_ready())
+        t_jf = timeit(lambda: jf(x).block_until_ready())
+        t_jr = timeit(lambda: jr(x).block_until_ready())
+        t_jr0 = timeit(lambda: jr0(x).block_until_ready())
+        eps = 1e-6
+        fd = np.array([(fwd(x + eps * e) - fwd(x - eps * e)) / (2 * eps) for e in jnp.eye(2)])
+        row = {"forward_s": t_f, "jacfwd_2_params_s": t_jf, "grad_reverse_s": t_jr,
+               "jacfwd_over_forward": t_jf / t_f, "reverse_over_forward": t_jr / t_f,
+               "reverse_frozen_jacobian_over_forward": t_jr0 / t_f,
+               "rel_err_vs_fd_exact": float(np.max(np.abs(np.asarray(jr(x)) - fd) / np.abs(fd))),
+               "rel_err_vs_fd_frozen_jacobian": float(np.max(np.abs(np.asarray(jr0(x)) - fd) / np.abs(fd)))}
+        grad_rows[scheme] = row
+        log(f"gradient of a trajectory loss (2 params), {scheme}: forward-mode {t_jf / t_f:.2f}x, reverse-mode "
+            f"{t_jr / t_f:.2f}x (frozen Jacobian {t_jr0 / t_f:.2f}x) the forward solve ({t_f * 1e3:.1f} ms); "
+            f"rel. error vs central differences {row['rel_err_vs_fd_exact']:.1e} (frozen {row['rel_err_vs_fd_frozen_jacobian']:.1e})")
+    out["gradient"] = grad_rows
 
     # ---------------- sampled-data 20 Hz
     sd = {}
-    fn_sd = batched_fn(jnp.float64, rate=20.0, options=F.SAMPLED_OPTIONS)
-    for B in ([2] if smoke else [1, 64]):
-        g, kd = gains(B, jnp.float64)
-        fn_sd(g, kd).block_until_ready()
-        run_s = timeit(lambda: fn_sd(g, kd).block_until_ready(), repeat=1, min_time=0.05)
-        sd[f"fast_B{B}"] = {"run_s": run_s, "traj_per_s": B / run_s}
-        log(f"sampled-data 20 Hz fast B={B}: {B / run_s:.1f} runs/s")
-    ts_sd = jnp.linspace(0, T, int(T * 20) + 1)
+    ts_sd = jnp.linspace(0, T, int(round(T * 20)) + 1)
+    ref_sd = tj.simulate_closed_loop(robot, ctrl, ts_sd, rate=20.0, options=tj.SolverOptions(
+        solver=diffrax.Kvaerno3(), rtol=1e-6 if smoke else 1e-9, atol=1e-9 if smoke else 1e-11, max_steps=400_000))
+    for name, o, sizes in (("ros2", F.SAMPLED_OPTIONS, [2] if smoke else [1, 64]),
+                           ("exp", F.EXP_SAMPLED_OPTIONS, [2] if smoke else [1, 64, 1024]),
+                           ("exp_fine", F.EXP_SAMPLED_FINE, [2] if smoke else [1, 64, 1024])):
+        one = F.fast_closed_loop(robot, ctrl, T, rate=20.0, options=o)
+        at_period = np.abs(np.asarray(ts_sd)[:, None] - np.asarray(one.ts)[None, :]).argmin(axis=1)
+        err = float(np.max(np.abs(np.asarray(one.q)[at_period] - np.asarray(ref_sd.q))))
+        fn_sd = batched_fn(jnp.float64, rate=20.0, options=o)
+        rows = []
+        for B in sizes:
+            g, kd = gains(B, jnp.float64)
+            fn_sd(g, kd).block_until_ready()
+            run_s = timeit(lambda: fn_sd(g, kd).block_until_ready(), repeat=1, min_time=0.05)
+            rows.append({"B": B, "run_s": run_s, "traj_per_s": B / run_s})
+            log(f"sampled-data 20 Hz {name:8s} B={B:5d}: {B / run_s:8.1f} runs/s "
+                f"({int(F.step_times(T, 20.0, o).size - 1)} steps/run, max |dq| {err:.1e} rad)")
+        sd[name] = {"rows": rows, "max_dq": err, "steps_per_run": int(F.step_times(T, 20.0, o).size - 1)}
     if not smoke:
         tj.simulate_closed_loop(robot, ctrl, ts_sd, rate=20.0).q.block_until_ready()
         t_core_sd = timeit(lambda: tj.simulate_closed_loop(robot, ctrl, ts_sd, rate=20.0).q.block_until_ready(),
                            repeat=2, min_time=0.1)
         sd["core_single_s"] = t_core_sd
         log(f"sampled-data 20 Hz core (Kvaerno5, step size carried): {t_core_sd * 1e3:.1f} ms/run")
-    sd["fast_steps_per_run"] = int(F.step_times(T, 20.0, F.SAMPLED_OPTIONS).size - 1)
     out["sampled_20Hz"] = sd
 
     # ---------------- scaling with n
     scal = []
     Bn = 8 if smoke else 64
     for n in ((3,) if smoke else (6, 12, 24)):
-        fn = batched_fn(jnp.float64, n=n)
+        fn = batched_fn(jnp.float64, n=n, options=F.EXP_OPTIONS)
         g, kd = gains(Bn, jnp.float64)
         t0 = time.perf_counter()
         fn(g, kd).block_until_ready()

@@ -4,7 +4,7 @@ Writes into experiments/out/identify/: calibration.json, static_fits.json, table
 replay.csv per model, trajectory fits (JSON, loss curves) and plots; prints the tables.
 
     python experiments/identify_paper.py            # full (~15-30 min on 2 busy cores)
-    python experiments/identify_paper.py --quick    # a few minutes: short horizons, few steps
+    python experiments/identify_paper.py --quick    # CI: one training run, 1.5 s horizons, 2 LM steps, no Adam
 
 What it measures:
 1. the calibration: why the two published Hooke fits disagree, the chosen per-cable law;
@@ -169,28 +169,30 @@ def main(argv=None) -> int:
 
     # ---------------------------------------------------------------- trajectory fits
     quick = args.quick
-    t_max = 3.0 if quick else 8.0
+    t_max = 1.5 if quick else 8.0
     stride = 3 if quick else 2
     hold = "regulation_5deg_Kd1_gamma1"
     train = [r for r in runs if r.name != hold]
     val = [r for r in runs if r.name == hold]
     if quick:
-        train = [r for r in train if "15deg" in r.name or "Kd10_" in r.name]
+        train = [r for r in train if "15deg" in r.name]
     con = fits["constrained (c1 fixed)"]
     init = {"alpha1": con.param("alpha1"), "alpha2": max(con.param("alpha2"), 1e-3), "c1": con.param("c1"),
             "c2": con.param("c2")}
     t0 = time.time()
-    lm = tj.fit_trajectory_lm(train, cal, init=init, max_steps=4 if quick else 15, validation=val, t_max=t_max,
+    lm = tj.fit_trajectory_lm(train, cal, init=init, max_steps=2 if quick else 15, validation=val, t_max=t_max,
                               stride=stride, rtol=1e-5, atol=1e-7, n_starts=1 if quick else 2)
     t_lm = time.time() - t0
     (out / "trajectory_lm.json").write_text(json.dumps(lm.to_dict(), indent=2))
     t0 = time.time()
     adam_free = ("alpha1", "c2", "lag", "delay")
-    adam = tj.fit_trajectory_adam(train[:2], cal, init={**init, "lag": 0.1, "delay": 0.05}, free=adam_free,
-                                  steps=8 if quick else 30, learning_rate=0.02, validation=val, t_max=min(t_max, 4.0),
-                                  stride=3, rtol=1e-5, atol=1e-7, uncertainty=False)
+    adam = None
+    if not quick:  # reverse mode through diffrax: its compilation alone takes minutes on 2 cores
+        adam = tj.fit_trajectory_adam(train[:2], cal, init={**init, "lag": 0.1, "delay": 0.05}, free=adam_free,
+                                      steps=30, learning_rate=0.02, validation=val, t_max=min(t_max, 4.0),
+                                      stride=3, rtol=1e-5, atol=1e-7, uncertainty=False)
+        (out / "trajectory_adam.json").write_text(json.dumps(adam.to_dict(), indent=2))
     t_adam = time.time() - t0
-    (out / "trajectory_adam.json").write_text(json.dumps(adam.to_dict(), indent=2))
 
     md_t = ["## Trajectory identification", "",
             f"Levenberg-Marquardt (optimistix, forward mode through the diffrax solve), {len(train)} runs batched "
@@ -204,9 +206,10 @@ def main(argv=None) -> int:
                 f"{lm.free[i]}/{lm.free[j]} {lm.corr[i, j]:+.3f}"
                 for i, j in sorted(((i, j) for i in range(len(lm.free)) for j in range(i + 1, len(lm.free))),
                                    key=lambda ij: -abs(lm.corr[ij]))[:5]), "",
-            f"Adam (optax, cosine-decayed lr 0.02, reverse mode), free {', '.join(adam_free)}, "
-            f"{len(train[:2])} runs to {min(t_max, 4.0):g} s; {t_adam:.0f} s. Loss curve [deg^2]: "
-            + ", ".join(f"{x:.4g}" for x in adam.loss_curve) + f"; held-out RMSE {math.sqrt(adam.validation_loss):.4f} deg.", ""]
+            (f"Adam (optax, cosine-decayed lr 0.02, reverse mode), free {', '.join(adam_free)}, "
+             f"{len(train[:2])} runs to {min(t_max, 4.0):g} s; {t_adam:.0f} s. Loss curve [deg^2]: "
+             + ", ".join(f"{x:.4g}" for x in adam.loss_curve) + f"; held-out RMSE {math.sqrt(adam.validation_loss):.4f} deg."
+             if adam is not None else "Adam: skipped in --quick (its reverse-mode compilation takes minutes)."), ""]
     print("\n".join(md_t))
     md += md_t
 
@@ -218,14 +221,16 @@ def main(argv=None) -> int:
     }
     rows = []
     replay = {}
+    replay_runs = [r for r in runs if r.name == hold or "15deg" in r.name] if quick else runs
     for mname, (robot, lag, delay) in models.items():
-        for r in runs:
+        for r in replay_runs:
             th = np.degrees(tj._identify.replay_theta(robot, cal, r, lag=lag, delay=delay, rtol=1e-6, atol=1e-8))
             replay[(mname, r.name)] = th
             m = r.window(4.0, 8.0)
             rows.append([mname, r.name, float(np.sqrt(np.mean((th - r.theta_deg) ** 2))),
                          float(np.mean(th[m] - r.theta_deg[m])), float(th[m].mean()), float(r.theta_deg[m].mean())])
-    md_r = ["## Open-loop replay of every run (recorded lengths -> calibration -> model)", "",
+    md_r = ["## Open-loop replay " + ("of two runs (--quick)" if quick else "of every run")
+            + " (recorded lengths -> calibration -> model)", "",
             _md_table(["model", "run", "RMSE [deg]", "ss error [deg]", "ss predicted", "ss measured"], rows), ""]
     print("\n".join(md_r))
     md += md_r
@@ -236,7 +241,7 @@ def main(argv=None) -> int:
         import matplotlib.pyplot as plt
 
         fig, axes = plt.subplots(3, 3, figsize=(13, 10), sharex=True)
-        for ax, r in zip(axes.ravel(), runs):
+        for ax, r in zip(axes.ravel(), replay_runs):
             ax.plot(r.t, r.theta_deg, "k.", ms=2, label="measured")
             for mname in models:
                 ax.plot(r.t, replay[(mname, r.name)], lw=1, label=mname)
@@ -245,13 +250,14 @@ def main(argv=None) -> int:
         fig.tight_layout()
         fig.savefig(out / "replay.png", dpi=110)
         plt.close(fig)
-        fig, ax = plt.subplots(figsize=(5, 3.5))
-        ax.semilogy(adam.loss_curve)
-        ax.set_xlabel("Adam step")
-        ax.set_ylabel("loss [deg^2]")
-        fig.tight_layout()
-        fig.savefig(out / "adam_loss.png", dpi=110)
-        plt.close(fig)
+        if adam is not None:
+            fig, ax = plt.subplots(figsize=(5, 3.5))
+            ax.semilogy(adam.loss_curve)
+            ax.set_xlabel("Adam step")
+            ax.set_ylabel("loss [deg^2]")
+            fig.tight_layout()
+            fig.savefig(out / "adam_loss.png", dpi=110)
+            plt.close(fig)
     except ImportError:
         pass
     md.append(f"Total time {time.time() - t_start:.0f} s ({'quick' if quick else 'full'}).")

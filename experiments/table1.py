@@ -8,9 +8,10 @@ For every bundled run that maps to a Table 1 cell it computes, from the measured
 4 <= t <= 8 s (plain sample statistics, as the paper's data README found), puts them next to
 the printed values and flags every printed cell that the data contradict (|difference| >
 5e-4 deg, i.e. more than the printed rounding) or that is inconsistent by itself (RMS outside
-[min, max]). Then it simulates each run with a model of the robot (the identified static
-parameters from the bundled runs, the paper's controller with the run's gains, the robot's
-~18 Hz loop and 0.02 deg measurement noise) and gives the same statistics.
+[min, max]). Then it simulates each run with the model of ``experiments/_common.py`` (the
+static parameters identified from the bundled runs, the paper's controller with the run's
+gains, the robot's ~18 Hz loop, 0.02 deg measurement noise, a one-period command delay) and
+gives the same statistics.
 
 Writes experiments/out/table1/{table1.csv, table1.md}.
 """
@@ -19,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import math
 import sys
 from pathlib import Path
 
@@ -27,6 +27,11 @@ import numpy as np
 
 HERE = Path(__file__).resolve().parent
 DATA = HERE / "data" / "closed_loop"
+try:
+    from experiments import _common as C
+except ImportError:  # run as a script: python experiments/table1.py
+    sys.path.insert(0, str(HERE.parent))
+    from experiments import _common as C
 
 #: The paper's Table 1 cells that have a bundled run: (theta*, gamma, K_d) -> (min, max, RMS, MAE).
 PRINTED = {
@@ -40,26 +45,11 @@ PRINTED = {
     (15, 1.0, 1.0): (14.7499, 14.7794, 14.7632, 0.2368),
 }
 
-#: Bundled run -> (theta*, gamma, K_d). The 15-deg run is captioned gamma = 0.1 in the paper,
-#: but its statistics equal the gamma = 1 row (data README): it is compared with both.
-RUNS = {
-    "regulation_5deg_Kd10_gamma1.csv": (5, 1.0, 10.0),
-    "regulation_5deg_Kd5_gamma1.csv": (5, 1.0, 5.0),
-    "regulation_5deg_Kd0p1_gamma1.csv": (5, 1.0, 0.1),
-    "regulation_5deg_Kd0p01_gamma1.csv": (5, 1.0, 0.01),
-    "regulation_5deg_Kd1_gamma0p01.csv": (5, 0.01, 1.0),
-    "regulation_5deg_Kd1_gamma0p1.csv": (5, 0.1, 1.0),
-    "regulation_5deg_Kd1_gamma1.csv": (5, 1.0, 1.0),
-    "regulation_5deg_Kd1_gamma5.csv": (5, 5.0, 1.0),
-    "regulation_15deg_Kd1_gamma0p1.csv": (15, 0.1, 1.0),
-}
-
-
-def window_stats(t: np.ndarray, theta_deg: np.ndarray, theta_ref: float) -> tuple[float, float, float, float]:
-    """(min, max, RMS of theta, MAE) over 4 <= t <= 8 s [deg]."""
-    w = (t >= 4.0) & (t <= 8.0)
-    x = theta_deg[w]
-    return float(x.min()), float(x.max()), float(np.sqrt(np.mean(x**2))), float(np.mean(np.abs(x - theta_ref)))
+#: Bundled run -> (theta*, gamma, K_d) (shared with regulation.py). The 15-deg run is captioned
+#: gamma = 0.1 in the paper, but its statistics equal the gamma = 1 row (data README): it is
+#: compared with both.
+RUNS = C.RUNS
+window_stats = C.window_stats
 
 
 def flags_for(printed, measured) -> list[str]:
@@ -71,33 +61,20 @@ def flags_for(printed, measured) -> list[str]:
 
 
 def simulate_runs(keys, quick: bool):
-    """Model statistics: identified plant, the paper's controller, 18 Hz, 0.02 deg noise."""
+    """Model statistics of each ``(name, (theta*, gamma, K_d))``: the shared model of ``_common.py``.
+
+    Identified plant, the paper's controller, 18 Hz, 0.02 deg noise, one-period delay; one
+    vmapped fixed-grid batch. Returns ``({name: stats or None}, fit)``.
+    """
     import jax
 
     jax.config.update("jax_enable_x64", True)
-    import jax.numpy as jnp
-
-    import tendon_jax as tj
-    from tendon_jax.io import read_run
-
-    runs = [read_run(DATA / name) for name in RUNS]
-    from tendon_jax.io import fit_calibration
-
-    cal, _ = fit_calibration(HERE / "data")
-    ss = tj.steady_states(runs, cal)
-    fit = tj.fit_static(ss)
-    plant = fit.robot()
-    paper = tj.Robot.paper()
-    ts = jnp.linspace(0.0, 8.0 if quick else 10.0, 401 if quick else 501)
+    fit, plant, _ = C.identified_plant()
+    keys = list(keys)
+    ts, theta, _, ok = C.simulate_runs([k for _, k in keys], 8.0 if quick else 10.0, plant=plant)
     out = {}
-    for name, (th, gamma, kd) in keys:
-        ctrl = tj.Controller.for_robot(paper, theta_ref=math.radians(th), gamma=gamma, K_d=kd)
-        tr = tj.simulate_closed_loop(plant, ctrl, ts, rate=18.0, noise_std=math.radians(0.02),
-                                     key=jax.random.PRNGKey(0), throw=False)
-        if not bool(tr.ok):
-            out[name] = None
-            continue
-        out[name] = window_stats(np.asarray(ts), np.degrees(np.asarray(tr.theta)), th)
+    for i, (name, (th, _, _)) in enumerate(keys):
+        out[name] = window_stats(ts, np.degrees(theta[i]), th) if ok[i] else None
     return out, fit
 
 
@@ -141,7 +118,8 @@ def main(argv: list[str] | None = None) -> int:
                 w.writerow([r["run"], th, g, kd, src, *[f"{x:.4f}" for x in v], "; ".join(r["flags"]) if src == "printed" else ""])
     md = ["# Table 1: steady-state statistics over 4 <= t <= 8 s (deg)", "",
           "Printed = the paper's Table 1; measured = the bundled run; model = simulated with the identified "
-          "static parameters, the paper's controller with the run's gains, 18 Hz and 0.02 deg noise.", "",
+          "static parameters, the paper's controller with the run's gains, 18 Hz, 0.02 deg noise and a one-period "
+          "command delay (experiments/_common.py).", "",
           "| run | (theta*, gamma, K_d) | printed [min, max] RMS MAE | measured | model | printed cells the data contradict |",
           "|---|---|---|---|---|---|"]
 
@@ -156,12 +134,15 @@ def main(argv: list[str] | None = None) -> int:
     md += ["", f"{n_flag} of {sum(bool(r['printed']) for r in table)} printed rows have at least one cell the data contradict."]
     if fit is not None:
         a1, a2, c1, c2 = (float(v) for v in fit.values)
-        md += ["", f"Identified static parameters used for the model column (fit_static, paper's signs, scale c1 fixed): "
+        md += ["", f"Identified static parameters used for the model column (fit_static on the commanded tensions, "
+               f"paper's signs, scale c1 fixed): "
                f"alpha1 = {a1:.4g}, alpha2 = {a2:.4g}, c1 = {c1:.4g}, c2 = {c2:.4g}."]
-    md += ["", "Where model and robot disagree: the model's steady state is exact up to noise (it has no friction, "
-           "hysteresis or calibration drift), so its min/max band is the noise band; the robot's offset from theta* "
-           "(0.05-0.08 deg at 5 deg, ~0.24 deg at 15 deg) comes from its controller's model error (the paper's "
-           "static parameters vs the robot), which the identified plant reproduces only as far as the static fit does."]
+    md += ["", "Where model and robot disagree: the model has no friction, hysteresis or calibration drift. For "
+           "gamma >= 1 it settles 0.03-0.2 deg below theta* (the mismatch between the controller's paper parameters "
+           "and the fitted plant, over a shaped stiffness ~ gamma) with a noise band of a few 0.01 deg; for gamma = 0.01 "
+           "and 0.1 the shaped stiffness is so small that the model is still far from theta* at 8 s, while the robot "
+           "sits at 4.95 deg for every gamma (see experiments/regulation.py: the robot's response is already in its "
+           "commanded lengths and barely depends on the gains)."]
     (out / "table1.md").write_text("\n".join(md) + "\n")
     print("\n".join(md))
     return 0

@@ -21,6 +21,10 @@ from ._control import (
     model_potential_gradient as model_potential_gradient,
 )
 from ._dynamics import (
+    AbstractTipForce as AbstractTipForce,
+    ContactForce as ContactForce,
+    StateTipForce as StateTipForce,
+    tip_force_at as tip_force_at,
     generalised_force as generalised_force,
     hamiltonian as hamiltonian,
     passive_output as passive_output,
@@ -56,6 +60,7 @@ from ._simulate import (
     interpolate_tensions as interpolate_tensions,
     simulate_closed_loop as simulate_closed_loop,
     simulate_open_loop as simulate_open_loop,
+    tip_force_history as tip_force_history,
 )
 from . import io as io
 
@@ -122,6 +127,9 @@ from ._identify import (
 )
 # --- sweeps (issue 5) ---
 from ._fast import (
+    EXP_OPTIONS as EXP_OPTIONS,
+    EXP_SAMPLED_FINE as EXP_SAMPLED_FINE,
+    EXP_SAMPLED_OPTIONS as EXP_SAMPLED_OPTIONS,
     SAMPLED_OPTIONS as SAMPLED_OPTIONS,
     FastOptions as FastOptions,
     FastTrajectory as FastTrajectory,

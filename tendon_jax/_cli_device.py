@@ -1,9 +1,13 @@
-"""``tendon-jax run``: the exported controller in the fixed-rate loop, on a device.
+"""``tendon-jax run`` and ``tendon-jax export``: the exported controller and the hardware loop.
 
-The default device is the simulated robot in real time; ``--fast`` runs it as fast as
-possible on a virtual clock. ``--device dynamixel`` (alias ``hardware``) drives the
-real robot (two XM430-W350 + NDI Aurora) and needs the ``[hardware]`` extra. Units at
-this edge: degrees, newtons, seconds, hertz.
+``export`` writes the controller artefact (:func:`tendon_jax.export_controller`) for given
+gains and model; ``run`` runs the fixed-rate loop with it (``--controller FILE``) or with
+gains given on the command line. The default device is the simulated robot in real
+time; ``--fast`` runs it as fast as possible on a virtual clock. ``--device dynamixel``
+(alias ``hardware``) drives the real robot (two XM430-W350 + NDI Aurora) and needs the
+``[hardware]`` extra; its cable calibration comes from ``--calibration`` (the
+identification's per-cable law) or the ``--config`` TOML. Units at this edge: degrees,
+newtons, seconds, hertz.
 """
 
 from __future__ import annotations
@@ -30,8 +34,34 @@ def _positive_int(text: str) -> int:
     return v
 
 
+def _add_gains(p, *, theta_required: bool) -> None:
+    p.add_argument("--params", metavar="FILE.json", help="robot params file for the controller's model (default: the paper's robot)")
+    p.add_argument("--theta-ref", type=finite_float, default=None, metavar="DEG",
+                   required=theta_required,
+                   help="target theta_star [deg]" + ("" if theta_required else " (required without --controller)"))
+    p.add_argument("--gamma", type=positive_float, default=1.0, help="energy-shaping gain [N m/rad] (default 1)")
+    p.add_argument("--kd", type=nonneg_float, default=1.0, help="damping-injection gain [N m s/rad] (default 1)")
+    p.add_argument("--tau2", type=nonneg_float, default=0.0, metavar="N", help="stiffening input tau2_star [N] (default 0)")
+
+
 def register(subparsers) -> None:
-    """Add the ``run`` subcommand."""
+    """Add the ``run`` and ``export`` subcommands."""
+    e = subparsers.add_parser(
+        "export",
+        help="write the exported controller artefact (jax.export + JSON metadata)",
+        description=(
+            "Export the position-and-stiffness control law with its gains and model parameters to one "
+            "JSON artefact (tendon_jax.export_controller), for `tendon-jax run --controller FILE` or "
+            "tendon_jax.load_controller on a machine without the model code."
+        ),
+    )
+    _add_gains(e, theta_required=True)
+    e.add_argument("--u-max", type=positive_float, default=None, metavar="N",
+                   help="tension limit the law clips to [N] (default: none)")
+    e.add_argument("--out", required=True, metavar="FILE.json", help="where to write the artefact")
+    e.add_argument("--platforms", nargs="+", default=["cpu"], metavar="P", help="jax.export platforms (default cpu)")
+    e.set_defaults(func=cmd_export)
+
     p = subparsers.add_parser(
         "run",
         help="run the (exported) controller in the fixed-rate loop on a device",
@@ -43,17 +73,15 @@ def register(subparsers) -> None:
     )
     p.add_argument("--device", choices=DEVICES, default="sim",
                    help="sim/simulated (default) or dynamixel/hardware (needs the [hardware] extra)")
-    p.add_argument("--controller", metavar="FILE.json", help="an exported controller artefact (tendon_jax.export_controller)")
-    p.add_argument("--params", metavar="FILE.json", help="robot params file for the controller's model (default: the paper's robot)")
-    p.add_argument("--theta-ref", type=finite_float, default=None, metavar="DEG", help="target theta_star [deg] (required without --controller)")
-    p.add_argument("--gamma", type=positive_float, default=1.0, help="energy-shaping gain [N m/rad] (default 1)")
-    p.add_argument("--kd", type=nonneg_float, default=1.0, help="damping-injection gain [N m s/rad] (default 1)")
-    p.add_argument("--tau2", type=nonneg_float, default=0.0, metavar="N", help="stiffening input tau2_star [N] (default 0)")
+    p.add_argument("--controller", metavar="FILE.json",
+                   help="an exported controller artefact (tendon-jax export / tendon_jax.export_controller)")
+    _add_gains(p, theta_required=False)
     p.add_argument("--law", choices=LAWS, default="exported",
                    help="exported (jax.export, default), numpy (no jax at run time) or jit (library law)")
     p.add_argument("--rate", type=positive_float, default=200.0, metavar="HZ", help="loop rate [Hz] (default 200)")
     p.add_argument("--duration", type=positive_float, default=10.0, metavar="S", help="run length [s] (default 10)")
-    p.add_argument("--log", metavar="FILE.csv", help="per-period CSV log (flushed every period)")
+    p.add_argument("--log", metavar="FILE", help="per-period log, flushed every period: CSV, or HDF5 for "
+                   ".h5/.hdf5 (needs h5py: pip install 'tendon_jax[hdf5]')")
     p.add_argument("--fast", action="store_true", help="simulated robot only: as fast as possible on a virtual clock")
     p.add_argument("--velocity-cutoff", type=positive_float, default=5.0, metavar="HZ",
                    help="low-pass cut-off of the theta_dot estimate [Hz] (default 5)")
@@ -66,22 +94,34 @@ def register(subparsers) -> None:
     p.add_argument("--theta-limit", type=positive_float, default=30.0, metavar="DEG", help="workspace |theta| limit [deg] (default 30)")
     p.add_argument("--overrun-streak", type=_positive_int, default=5, metavar="K",
                    help="safe-stop after K overruns in a row (0 = never; default 5)")
-    p.add_argument("--rt-priority", type=_positive_int, default=None, metavar="P", help="try SCHED_FIFO priority P (needs privileges)")
+    p.add_argument("--rt-priority", type=_positive_int, default=50, metavar="P",
+                   help="real time: try SCHED_FIFO priority P (1-99) for the run's threads, as ros2_control's "
+                        "controller manager does; without the privilege the run goes on at normal priority "
+                        "(the summary says which); 0 = off (default 50)")
     # simulated robot
     p.add_argument("--plant-params", metavar="FILE.json", help="params of the simulated plant (default: the controller's robot)")
     p.add_argument("--noise", type=nonneg_float, default=0.0, metavar="DEG", help="simulated theta noise std [deg]")
     p.add_argument("--delay", type=_positive_int, default=0, metavar="N", help="simulated actuation delay [periods]")
     p.add_argument("--tip-force", type=finite_float, nargs=2, default=None, metavar=("FX", "FY"), help="simulated tip force [N]")
     p.add_argument("--seed", type=int, default=0, help="noise seed")
+    p.add_argument("--integrator", choices=("ros2", "diffrax"), default="ros2",
+                   help="simulated plant integrator: ros2 (fixed-step L-stable Rosenbrock, default) or diffrax")
     # hardware
     p.add_argument("--port", default="/dev/ttyUSB0", help="Dynamixel serial port (default /dev/ttyUSB0)")
     p.add_argument("--baudrate", type=int, default=1_000_000, help="Dynamixel baud rate (default 1000000)")
     p.add_argument("--ids", type=int, nargs=2, default=(1, 2), metavar=("ID1", "ID2"), help="Dynamixel ids of cables 1 and 2")
     p.add_argument("--tracker", choices=("aurora",), default="aurora", help="tip tracker (default aurora)")
     p.add_argument("--tracker-port", default=None, help="Aurora serial port (default: probe)")
+    p.add_argument("--calibration", metavar="PATH",
+                   help="hardware: the cable tension law u(L) = max(a - k L, b + m L) from the identification: a "
+                        "directory with the calibration CSVs (fitted here), a params file with meta.calibration "
+                        "(tendon-jax identify), or a CableCalibration JSON; the motor geometry comes from two "
+                        "[[cable]] tables in --config")
     p.add_argument("--config", metavar="FILE.toml",
-                   help="TOML file: top-level keys set options (e.g. rate = 200), tables [dynamixel], "
-                        "[aurora], [[calibration]] configure the hardware")
+                   help="TOML file: top-level keys set options (e.g. rate = 200, calibration = \"dir\"), tables "
+                        "[dynamixel], [aurora], two [[cable]] (spool_radius, zero_position, zero_length, direction) "
+                        "or two [[calibration]] (the same plus taut_intercept, taut_slope, slack_intercept, "
+                        "slack_slope) configure the hardware")
     p.set_defaults(func=cmd_run, _run_parser=p)
 
 
@@ -101,7 +141,7 @@ def _apply_config(args) -> dict:
     parser = args._run_parser
     tables = {}
     for key, value in doc.items():
-        if isinstance(value, (dict, list)) and key in ("dynamixel", "aurora", "calibration"):
+        if isinstance(value, (dict, list)) and key in ("dynamixel", "aurora", "calibration", "cable"):
             tables[key] = value
             continue
         dest = key.replace("-", "_")
@@ -139,9 +179,93 @@ def _build_controller(args, robot):
     return controller_from_artefact(doc, backend="jax")
 
 
+def _hardware_backends() -> dict:
+    """The SDK objects of the hardware device; ``{}`` = the real ones (tests substitute fakes).
+
+    Keys: ``port_handler``, ``packet_handler``, ``group_sync_write``, ``group_sync_read``
+    (passed to :class:`DynamixelCableDrive`) and ``tracker`` (to :class:`AuroraTracker`).
+    """
+    return {}
+
+
+def load_cable_calibration(path: str):
+    """The identification's :class:`tendon_jax.io.CableCalibration` from ``path``.
+
+    ``path``: a directory with the calibration CSVs (:func:`tendon_jax.io.fit_calibration`),
+    a params file whose ``meta`` holds ``calibration`` (``tendon-jax identify``), or a JSON
+    object of :meth:`~tendon_jax.io.CableCalibration.to_dict`.
+    """
+    import json
+
+    from .io import CableCalibration, fit_calibration
+
+    p = Path(path)
+    if p.is_dir():
+        return fit_calibration(p)[0]
+    try:
+        doc = json.loads(p.read_text())
+    except FileNotFoundError:
+        raise CliError(f"--calibration: no such file or directory {p}") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise CliError(f"--calibration: {p}: not a calibration directory nor valid JSON ({e})") from None
+    if isinstance(doc, dict) and isinstance(doc.get("meta"), dict) and "calibration" in doc["meta"]:
+        doc = doc["meta"]["calibration"]
+    elif isinstance(doc, dict) and "robot" in doc:
+        raise CliError(f"--calibration: {p} is a params file without meta.calibration (fit one with tendon-jax identify)")
+    try:
+        return CableCalibration.from_dict(doc)
+    except ValueError as e:
+        raise CliError(f"--calibration: {p}: {e}") from None
+
+
+_LAW_FIELDS = ("taut_intercept", "taut_slope", "slack_intercept", "slack_slope")
+
+
+def drive_calibrations(args, tables) -> list:
+    """The two :class:`DriveCalibration` s (model cables 1, 2) from ``--calibration`` and the TOML tables."""
+    from .device import DriveCalibration
+
+    cable, full = tables.get("cable"), tables.get("calibration")
+    if cable is not None and full is not None:
+        raise CliError("--config: give either [[cable]] (motor geometry) or [[calibration]] tables, not both")
+    rows = cable if cable is not None else full
+    name = "[[cable]]" if cable is not None else "[[calibration]]"
+    if rows is not None and (not isinstance(rows, list) or len(rows) != 2 or not all(isinstance(r, dict) for r in rows)):
+        raise CliError(f"--config: need two {name} tables (model cable 1, then cable 2), got {rows!r}")
+    cal_path = args.calibration
+    if cal_path is None and args.params and rows is not None and not any(k in r for r in rows for k in _LAW_FIELDS):
+        # the identification's params file carries its calibration
+        from .io import load_params
+
+        meta = load_params(args.params)[1]
+        if "calibration" in meta:
+            cal_path = args.params
+    try:
+        if cal_path is not None:
+            if rows is None:
+                raise CliError(
+                    "--calibration: the motor geometry is robot-specific: add two [[cable]] tables "
+                    "(spool_radius, zero_position, zero_length, direction) to --config"
+                )
+            law = load_cable_calibration(cal_path)
+            return [DriveCalibration.from_cable_calibration(law, **r) for r in rows]
+        if full is None:
+            raise CliError(
+                "--device hardware needs the cable calibration: --calibration PATH (the identification's law) with "
+                "two [[cable]] tables in --config, or two [[calibration]] tables (taut_intercept, taut_slope, "
+                "[slack_intercept, slack_slope,] spool_radius, zero_position, zero_length, direction)"
+            )
+        return [DriveCalibration(**c) for c in full]
+    except (TypeError, ValueError) as e:
+        raise CliError(f"calibration: {e}") from None
+
+
 def _hardware_device(args, robot, tables, clock):
-    missing = [m for m, pkg in (("dynamixel_sdk", "dynamixel-sdk"), ("sksurgerynditracker", "scikit-surgerynditracker"))
-               if importlib.util.find_spec(m) is None]
+    backends = _hardware_backends()
+    need = [("dynamixel_sdk", "dynamixel-sdk", ("port_handler", "packet_handler", "group_sync_write", "group_sync_read")),
+            ("sksurgerynditracker", "scikit-surgerynditracker", ("tracker",))]
+    missing = [pkg for m, pkg, keys in need
+               if not all(k in backends for k in keys) and importlib.util.find_spec(m) is None]
     if missing:
         raise CliError(
             f"--device {args.device} needs the hardware extra (missing {', '.join(missing)}): "
@@ -149,23 +273,43 @@ def _hardware_device(args, robot, tables, clock):
         )
     import numpy as np
 
-    from .device import AuroraTracker, DriveCalibration, DynamixelCableDrive, HardwareRig
+    from .device import AuroraTracker, DynamixelCableDrive, HardwareRig
 
-    cals = tables.get("calibration")
-    if cals is None:
-        raise CliError("--device hardware needs the cable calibration: a --config TOML with two [[calibration]] tables "
-                       "(taut_intercept, taut_slope, spool_radius, zero_position, zero_length, direction)")
+    calibration = drive_calibrations(args, tables)
+    drive_kw = {k: backends[k] for k in ("port_handler", "packet_handler", "group_sync_write", "group_sync_read")
+                if k in backends}
     try:
-        calibration = [DriveCalibration(**c) for c in cals]
         drive = DynamixelCableDrive(args.port, baudrate=args.baudrate, ids=tuple(args.ids), calibration=calibration,
-                                    u_max=args.u_max, clock=clock, **tables.get("dynamixel", {}))
+                                    u_max=args.u_max, clock=clock, **drive_kw, **tables.get("dynamixel", {}))
         aur = dict(tables.get("aurora", {}))
         if "base_transform" in aur:
             aur["base_transform"] = np.asarray(aur["base_transform"], float)
+        if "tracker" in backends:
+            aur["tracker"] = backends["tracker"]
         tracker = AuroraTracker(np.asarray(robot.lengths), port=args.tracker_port, clock=clock, **aur)
     except TypeError as e:
         raise CliError(f"--config: {e}") from None
     return HardwareRig(drive, tracker, clock=clock)
+
+
+def cmd_export(args) -> int:
+    """Run ``tendon-jax export``."""
+    setup_jax()
+    from . import Controller
+    from ._export import export_controller
+
+    robot = load_robot(args.params)
+    ctrl = Controller.for_robot(robot, theta_ref=math.radians(args.theta_ref), gamma=args.gamma, K_d=args.kd,
+                                tau2=args.tau2, u_max=math.inf if args.u_max is None else args.u_max)
+    doc = export_controller(ctrl, args.out, platforms=tuple(args.platforms),
+                            extra_meta={"params_file": args.params, "command": "tendon-jax export"})
+    p = doc["params"]
+    u_max = "none" if p["u_max"] is None else f"{p['u_max']:g} N"
+    print(f"wrote {args.out}: n = {doc['n']}, {doc['dtype']}, platforms {', '.join(doc['platforms'])}; "
+          f"theta* = {math.degrees(p['theta_ref']):g} deg, gamma = {p['gamma']:g} N m/rad, K_d = {p['K_d']:g} N m s/rad, "
+          f"tau2* = {p['tau2']:g} N, u_max = {u_max}")
+    print(f"run it: tendon-jax run --controller {args.out} [--device sim|dynamixel ...]")
+    return 0
 
 
 def cmd_run(args) -> int:
@@ -177,6 +321,9 @@ def cmd_run(args) -> int:
     from .device import ControlLoop, MonotonicClock, SafetyLimits, SimulatedRobot, VirtualClock
 
     hardware = args.device in ("dynamixel", "hardware")
+    if args.log and Path(args.log).suffix.lower() in (".h5", ".hdf5") and importlib.util.find_spec("h5py") is None:
+        raise CliError(f"--log: {Path(args.log).name} is an HDF5 log, which needs h5py: pip install 'tendon_jax[hdf5]' "
+                       "(or log to a .csv file)")
     if hardware and args.fast:
         raise CliError("--fast: only the simulated robot can run on a virtual clock")
     if args.rate * args.duration > 1e7:
@@ -192,8 +339,10 @@ def cmd_run(args) -> int:
         device = SimulatedRobot(
             plant, clock=clock, noise_std=math.radians(args.noise), delay=args.delay,
             tip_force=None if args.tip_force is None else np.asarray(args.tip_force, float), seed=args.seed,
-            # real time must never compile mid-run; on a virtual clock a late compile only costs time
-            precompile_fallback=not args.fast,
+            integrator=args.integrator,
+            # real time: the integrator's default (diffrax: precompile its fallback, never compile
+            # mid-run); on a virtual clock a late compile only costs time
+            precompile_fallback=False if args.fast else None,
         )
     ctrl = _build_controller(args, robot)
     try:
@@ -204,9 +353,14 @@ def cmd_run(args) -> int:
         )
     except ValueError as e:
         raise CliError(f"safety limits: {e}") from None
-    loop = ControlLoop(device, ctrl, rate=args.rate, limits=limits, clock=clock,
-                       velocity_cutoff=args.velocity_cutoff, overrun_streak=args.overrun_streak,
-                       log=args.log, realtime_priority=args.rt_priority)
+    try:
+        loop = ControlLoop(device, ctrl, rate=args.rate, limits=limits, clock=clock,
+                           velocity_cutoff=args.velocity_cutoff, overrun_streak=args.overrun_streak,
+                           log=args.log, realtime_priority=None if args.fast else args.rt_priority)
+    except ImportError as e:  # an HDF5 log without h5py
+        raise CliError(f"--log: {e}") from None
+    except ValueError as e:
+        raise CliError(str(e)) from None
     summary = loop.run(args.duration)
     print(summary)
     target = ctrl.params[0]

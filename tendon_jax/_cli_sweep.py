@@ -15,7 +15,7 @@ def register(subparsers) -> None:
     """Add the ``sweep`` subcommand."""
     p = subparsers.add_parser(
         "sweep",
-        help="batch-simulate a grid of gains (fixed-step ROS2, vmapped, sharded over devices)",
+        help="batch-simulate a grid of gains (fixed-step ROS2 or exponential scheme, vmapped, sharded over devices)",
         description=(
             "Simulate a grid of closed-loop step responses from rest at q = 0 and write one CSV row "
             "per run with its metrics (rise and 2 %% settling time, overshoot, steady-state error, "
@@ -38,8 +38,11 @@ def register(subparsers) -> None:
     p.add_argument("--seed", type=int, default=0, help="noise seed")
     p.add_argument("--duration", type=positive_float, default=10.0, metavar="S", help="run length [s] (default 10)")
     p.add_argument("--chunk", type=int, default=1024, metavar="N", help="runs per compiled batch (default 1024)")
+    p.add_argument("--scheme", choices=("ros2", "exp"), default=None,
+                   help="integration scheme: ros2 (default for --rate 0: L-stable Rosenbrock on ~300 graded "
+                        "steps) or exp (exponential Rosenbrock-Euler: default for --rate > 0, one step per period)")
     p.add_argument("--h-max", type=positive_float, default=None, metavar="S",
-                   help="largest fixed step [s] (default 0.05; smaller = more accurate)")
+                   help="largest fixed step [s] (default 0.05 for ros2; smaller = more accurate)")
     p.add_argument("--stiffness", action="store_true", help="add K_T at the closed-loop equilibrium [N/mm]")
     p.add_argument("--float32", action="store_true", help="compute in float32 (faster, less accurate)")
     p.add_argument("--params", metavar="FILE.json", help="robot params file (default: the paper's robot)")
@@ -60,7 +63,7 @@ def cmd_sweep(args) -> int:
     import numpy as np
 
     from . import Controller
-    from ._fast import FastOptions
+    from ._fast import EXP_OPTIONS, EXP_SAMPLED_OPTIONS, SAMPLED_OPTIONS, FastOptions
     from ._sweep import METRICS, parse_range, plot_heatmap, sweep
 
     if args.chunk < 1:
@@ -83,8 +86,13 @@ def cmd_sweep(args) -> int:
             axes[name.strip()] = parse_range(text, log=args.log)
     except ValueError as e:
         raise CliError(str(e)) from None
-    options = FastOptions() if args.h_max is None else dataclasses.replace(
-        FastOptions(), h_max=args.h_max, h0=min(FastOptions().h0, args.h_max))
+    scheme = args.scheme or ("ros2" if args.rate == 0 else "exp")
+    if scheme == "ros2":
+        base = FastOptions() if args.rate == 0 else SAMPLED_OPTIONS
+    else:
+        base = EXP_OPTIONS if args.rate == 0 else EXP_SAMPLED_OPTIONS
+    options = base if args.h_max is None else dataclasses.replace(
+        base, h_max=args.h_max, h0=min(base.h0, args.h_max))
     dtype = jnp.float32 if args.float32 else jnp.float64
     ctrl = Controller.for_robot(robot, theta_ref=float(axes["theta_ref"][0]))
     n_runs = int(np.prod([len(v) for v in axes.values()]))

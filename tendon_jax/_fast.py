@@ -16,31 +16,49 @@ this module offers the same physics and the same control law on a *fixed* step g
   :func:`~tendon_jax.control_law`), so the physics cannot drift; tests check M, the
   vector field and the closed-loop field against :func:`~tendon_jax.mass_matrix` and
   :func:`~tendon_jax.vector_field`.
-* **A fixed-step L-stable Rosenbrock scheme** (ROS2, Verwer et al. 1999, gamma = 1 + 1/sqrt 2,
-  order 2) with the exact Jacobian (``jax.jacfwd`` of the closed-loop vector field) and one
-  small LU per step. L-stability damps the fast inertial modes (eigenvalues down to about
-  -1e6 for the paper's robot) in one step, so the step only has to resolve the slow
-  closed-loop response. The step grid is *graded*: it starts at ``h0`` right after the
-  set-point step and grows geometrically (``growth``) up to ``h_max``, as an adaptive
-  solver would do for a step response, but the same grid for every member of a batch,
-  so a vmapped batch never waits for its stiffest member.
+* **The exact Jacobian in closed form** (:func:`force_jacobian`): the kinetic terms (M, the
+  velocity term and their q- and v-derivatives) are written out; only the cheap local part
+  (potential, damping, input matrix, the law, tip force) goes through ``jax.jacfwd``
+  (tested equal to autodiff of the whole field to 1e-10).
+* **Two fixed-step schemes** (``FastOptions.scheme``), both exact-Jacobian and
+  vmap-friendly, on a *graded* grid that starts at ``h0`` after the set-point step and
+  grows geometrically (``growth``) up to ``h_max`` -- the same grid for every member of a
+  batch, so a vmapped batch never waits for its stiffest member:
+
+  - ``"ros2"`` (default): the L-stable Rosenbrock scheme ROS2 (Verwer et al. 1999,
+    gamma = 1 + 1/sqrt 2, order 2, :func:`ros2_step_fast`), one 6x6 LU per step.
+    L-stability damps the fast inertial modes (eigenvalues to about -1e6 1/s) in one
+    step; the steps must still resolve the slow response (305 steps over 10 s).
+  - ``"exp"``: exponential Rosenbrock-Euler (order 2, :func:`exp_step_fast`),
+    y_{n+1} = y_n + h phi_1(h J) f(y_n) with phi_1 from one 13x13 matrix exponential
+    (:func:`expm_fixed`). Exact for the linearised dynamics whatever h, so the steps only
+    follow the (weak) nonlinearity: 47 steps over 10 s (:data:`EXP_OPTIONS`), and one step
+    per control period in the sampled-data loop (:data:`EXP_SAMPLED_OPTIONS`), where the held
+    tensions make the plant autonomous. Its coarse grid is its output grid: rise and
+    settling times read off it are resolved to its step, which is why sweeps default to
+    ROS2 for the continuous loop.
 * **Sampled-data (zero-order hold)**: the law is evaluated every ``1/rate`` s on the
   measured state (noise on theta as in the core, same PRNG draws), the tensions are
-  held, and every period is integrated on its own graded sub-grid (the held tensions
-  jump at each period start).
+  held, and every period is integrated on its own sub-grid (the held tensions jump at
+  each period start).
 
-Accuracy (documented check, ``tests/test_fast.py`` and ``benchmarks/bench_simulate.py``;
-use :func:`fast_closed_loop` against ``simulate_closed_loop`` at tight tolerance for your
-gains). Max |dq| over a 10 s, 5 deg step of the paper's robot against Kvaerno5 at
-rtol 1e-9 .. 1e-10, default grid (``h0 = 1e-6``, ``growth = 1.1``, ``h_max = 0.05``, 305 steps):
-6e-5 rad for gamma = 1, K_d = 1; 3e-5 for (0.1, 0.1); 3e-4 for (3, 0.3); 2e-3 rad (in the
-first 30 ms) for the fastest corner gamma = 10, K_d = 0.01, whose closed-loop mode
-(~ -170 1/s) the graded steps resolve only coarsely; far inside a 2 % band of the step
-except in that corner. Second order: halving every step divides the error by ~4.
-float32 gives the same error on the default case (1.9e-5 rad on a 0.5 s run). The
-sampled-data loop needs the finer :data:`SAMPLED_OPTIONS` (see there), which makes it
-~50x dearer per run than the continuous loop: inside each period the held tensions
-drive the open-loop plant, whose ~ -170 1/s mode must be resolved by every period.
+Accuracy (``tests/test_fast.py``, ``tests/test_fast_exp.py``, ``benchmarks/bench_simulate.py``;
+check :func:`fast_closed_loop` against ``simulate_closed_loop`` at tight tolerance for your
+gains). Max |dq| over a 10 s, 5 deg step of the paper's robot against Kvaerno3 at rtol 1e-9
+(measured with a script like the benchmark's accuracy section):
+
+=================  ==========  ==========  ===================  ========================
+(gamma, K_d)       ros2 (305)  exp (47)    20 Hz: ros2 (1640)   20 Hz: exp 1 / 2 per period
+=================  ==========  ==========  ===================  ========================
+(1, 1)             6.0e-5      2.1e-5      5.3e-4               2.6e-4 / 3.8e-5
+(0.1, 0.1)         3.4e-5      1.5e-5      1.1e-4               1.1e-5 / 4.9e-7
+=================  ==========  ==========  ===================  ========================
+
+The fastest corner gamma = 10, K_d = 0.01 (closed-loop mode ~ -170 1/s) is resolved only
+coarsely by the ROS2 grid (2e-3 rad in the first 30 ms). Both schemes are second order
+(halving h divides the error by ~4: tested). float32: ROS2 stays within 1e-7 rad of float64;
+the exponential scheme's ~18 squarings amplify float32 rounding to ~3e-4 rad, so use it in
+float64 (its float64 rounding noise is ~1e-11 relative).
 """
 
 from __future__ import annotations
@@ -57,6 +75,9 @@ from jaxtyping import Array, ArrayLike, Bool, Float, PRNGKeyArray
 from ._control import Controller, control_law
 from ._robot import Robot, input_matrix, potential_gradient
 
+#: The integration schemes of :class:`FastOptions`.
+SCHEMES = ("ros2", "exp")
+
 #: ROS2's gamma (L-stable for gamma = 1 + 1/sqrt(2)).
 ROS2_GAMMA = 1.0 + 1.0 / math.sqrt(2.0)
 
@@ -69,6 +90,14 @@ class FastOptions:
     - ``growth``: factor between consecutive steps (>= 1);
     - ``h_max``: largest step [s];
     - ``linear_solve``: ``"lu"`` (the unrolled block LU of :func:`ros2_step_mechanical`);
+    - ``scheme``: ``"ros2"`` (the L-stable Rosenbrock scheme, see :func:`ros2_step_fast`) or
+      ``"exp"`` (the exponential Rosenbrock-Euler scheme of :func:`exp_step_fast`: exact for the
+      linearised dynamics, so its steps need not resolve the plant's fast modes at all; see
+      :data:`EXP_OPTIONS`, :data:`EXP_SAMPLED_OPTIONS`);
+    - ``max_squarings``: ``"exp"`` only: ``None`` (default) squares its matrix exponential exactly
+      as often as the norm needs (a ``while_loop``: values and forward-mode derivatives such as
+      ``jax.jacfwd``, but not ``jax.grad``); an integer runs that many masked squarings (a
+      ``scan``: reverse-mode differentiable; 40 covers ||h J|| up to 5e11), NaN if too few;
     - ``differentiate_jacobian``: under ``jax.grad``/``jvp``, also differentiate the
       Jacobian inside W: the exact derivative of the discrete map (default). ``False``
       holds W fixed: a second-order accurate sensitivity (ROS2 is a W-method), ~1.35x
@@ -80,8 +109,14 @@ class FastOptions:
     h_max: float = 0.05
     linear_solve: str = "lu"
     differentiate_jacobian: bool = True
+    scheme: str = "ros2"
+    max_squarings: int | None = None
 
     def __post_init__(self):
+        if self.scheme not in SCHEMES:
+            raise ValueError(f"scheme: expected one of {', '.join(SCHEMES)}, got {self.scheme!r}")
+        if self.max_squarings is not None and not (isinstance(self.max_squarings, int) and 0 <= self.max_squarings <= 64):
+            raise ValueError(f"max_squarings: expected None or an integer in [0, 64], got {self.max_squarings!r}")
         for name in ("h0", "h_max"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
@@ -98,6 +133,18 @@ class FastOptions:
 #: plant, whose slow mode (about -170 1/s for the paper's robot: alpha1 n^2 / (n D)) must be
 #: resolved, so ~80 steps per 50 ms period (max |dq| ~ 4e-4 rad after 6 periods of a 5 deg step).
 SAMPLED_OPTIONS = FastOptions(h0=1e-6, growth=1.2, h_max=1e-3)
+
+#: The exponential scheme on a short graded grid for continuous runs: 1e-2 s growing 1.5x to
+#: 0.25 s (47 steps over 10 s). Exact for the linearised dynamics, so the steps only follow
+#: the nonlinearity; see the module notes for its measured accuracy.
+EXP_OPTIONS = FastOptions(scheme="exp", h0=1e-2, growth=1.5, h_max=0.25)
+
+#: The exponential scheme for sampled-data runs: one step per control period (for rates >= 1 Hz):
+#: inside a period the held tensions make the plant autonomous and nearly linear.
+EXP_SAMPLED_OPTIONS = FastOptions(scheme="exp", h0=1.0, growth=1.0, h_max=1.0)
+
+#: As :data:`EXP_SAMPLED_OPTIONS` with steps of at most 25 ms (two per period at 20 Hz), ~7x more accurate.
+EXP_SAMPLED_FINE = FastOptions(scheme="exp", h0=0.025, growth=1.0, h_max=0.025)
 
 
 def graded_steps(length: float, options: FastOptions = FastOptions()) -> np.ndarray:
@@ -323,6 +370,12 @@ def ros2_step_mechanical(mass, force, y, h, differentiate_jacobian: bool = True)
     else:
         m_w = m
     g_q, g_v, nn = jac[:n, :n], jac[:n, n:], jac[n:, :n]
+    return _ros2_blocks(mass, lambda qq, vv: force(qq, vv)[0], q, p, v, g, m_w, g_q, g_v, nn, h), aux
+
+
+def _ros2_blocks(mass, force_at, q, p, v, g, m_w, g_q, g_v, nn, h):
+    # The two ROS2 stages, each one n x n solve with M + c (N - G_v) - c^2 G_q (c = gamma h),
+    # from the Jacobian blocks at (q, v); force_at(q, v) -> p_dot at the second stage point.
     c = ROS2_GAMMA * h
     lu = lu_nopivot(m_w + c * (nn - g_v) - (c * c) * g_q)
 
@@ -334,9 +387,199 @@ def ros2_step_mechanical(mass, force, y, h, differentiate_jacobian: bool = True)
     k1q, k1p = stage(v, g)
     q2, p2 = q + h * k1q, p + h * k1p
     v2 = _solve(mass(q2), p2)
-    g2, _ = force(q2, v2)
-    k2q, k2p = stage(v2 - 2.0 * k1q, g2 - 2.0 * k1p)
-    return jnp.concatenate([q + h * (1.5 * k1q + 0.5 * k2q), p + h * (1.5 * k1p + 0.5 * k2p)]), aux
+    k2q, k2p = stage(v2 - 2.0 * k1q, force_at(q2, v2) - 2.0 * k1p)
+    return jnp.concatenate([q + h * (1.5 * k1q + 0.5 * k2q), p + h * (1.5 * k1p + 0.5 * k2p)])
+
+
+# ---------------------------------------------------------------------------------
+# The analytic Jacobian and the two production steps
+# ---------------------------------------------------------------------------------
+
+
+def _kinetic(geo, q, v):
+    # M(q), the velocity term A^T dT/dphi of p_dot and its exact derivatives (closed form).
+    # With phi = A q, omega = A v, Sc_kl = S_kl cos(phi_k - phi_l), Sn_kl = S_kl sin(phi_k - phi_l):
+    #   dT/dphi_k = -omega_k (Sn omega)_k,
+    #   d(dT/dphi)/dphi = -diag(omega o Sc omega) + diag(omega) Sc diag(omega),
+    #   d(dT/dphi)/domega = -diag(Sn omega) - diag(omega) Sn,
+    #   N_phi = d(M_phi omega)/dphi = -diag(Sn omega) + Sn diag(omega),
+    # and every q- or v-derivative is A^T (.) A (A the lower-triangular ones).
+    n = q.shape[0]
+    a = jnp.tril(jnp.ones((n, n), q.dtype))
+    phi, om = a @ q, a @ v
+    c, s = jnp.cos(phi), jnp.sin(phi)
+    sc = geo.S * (c[:, None] * c[None, :] + s[:, None] * s[None, :])
+    sn = geo.S * (s[:, None] * c[None, :] - c[:, None] * s[None, :])
+    m = a.T @ (sc + jnp.diag(geo.inertias)) @ a
+    snw, scw = sn @ om, sc @ om
+    kin = a.T @ (-om * snw)
+    kin_q = a.T @ (om[:, None] * sc * om[None, :] - jnp.diag(om * scw)) @ a
+    kin_v = a.T @ (-jnp.diag(snw) - om[:, None] * sn) @ a
+    nn = a.T @ (sn * om[None, :] - jnp.diag(snw)) @ a
+    return 0.5 * (m + m.T), kin, kin_q, kin_v, nn
+
+
+def _local_force(plant, q, v, u_of, tip_force):
+    # The cheap (O(n)) part of p_dot: -grad U - D v + G(q) u(q, v) + J_tip^T f.
+    g = -potential_gradient(plant, q) - plant.damping * v
+    u, aux = u_of(q, v)
+    g = g + input_matrix(plant, q) @ u
+    if tip_force is not None:
+        f = jnp.asarray(tip_force)
+        phi = jnp.cumsum(q)
+        g = g + _rcumsum(plant.lengths * (-jnp.sin(phi) * f[0] + jnp.cos(phi) * f[1]), 0)
+    return g, aux
+
+
+def force_jacobian(plant: Robot, geo: Geometry, q, v, u_of, tip_force=None):
+    """p_dot = g(q, v) of eq. (1) (u = ``u_of(q, v)``, written without a linear solve) and its exact Jacobian.
+
+    ``u_of(q, v) -> (u (2,), aux)`` gives the tensions [N] (a law, or a held constant).
+    The kinetic terms (M(q), the velocity term and their derivatives) are in closed form
+    (see :func:`_kinetic`); only the cheap local part (potential, damping, input matrix,
+    the law, tip force) goes through ``jax.jacfwd``. Returns
+    ``(M, g, G_q, G_v, N, aux)`` with G_q = dg/dq, G_v = dg/dv, N = d(M v)/dq, all ``(n, n)``.
+    """
+    n = q.shape[0]
+    m, kin, kin_q, kin_v, nn = _kinetic(geo, q, v)
+
+    def local(z):
+        g, aux = _local_force(plant, z[:n], z[n:], u_of, tip_force)
+        return g, (g, aux)
+
+    jac, (g, aux) = jax.jacfwd(local, has_aux=True)(jnp.concatenate([q, v]))
+    return m, g + kin, jac[:, :n] + kin_q, jac[:, n:] + kin_v, nn, aux
+
+
+def ros2_step_fast(plant: Robot, geo: Geometry, u_of, tip_force, y, h, differentiate_jacobian: bool = True):
+    """One ROS2 step (as :func:`ros2_step_mechanical`) with the analytic Jacobian of :func:`force_jacobian`.
+
+    ``y = (q, p)`` ``(2n,)``, ``h`` [s]; ``u_of(q, v) -> (u, aux)``. Returns ``(y_next, aux(y))``.
+    """
+    n = y.shape[0] // 2
+    q, p = y[:n], y[n:]
+    m = _mass(geo, q)
+    v = _solve(m, p)
+    m, g, g_q, g_v, nn, aux = force_jacobian(plant, geo, q, v, u_of, tip_force)
+    if not differentiate_jacobian:
+        m_w, g_q, g_v, nn = (jax.lax.stop_gradient(x) for x in (m, g_q, g_v, nn))
+    else:
+        m_w = m
+    def g_only(qq, vv):
+        return _kinetic_force(geo, qq, vv) + _local_force(plant, qq, vv, u_of, tip_force)[0]
+
+    return _ros2_blocks(lambda qq: _mass(geo, qq), g_only, q, p, v, g, m_w, g_q, g_v, nn, h), aux
+
+
+def _kinetic_force(geo, q, v):
+    # A^T dT/dphi alone (the velocity term of p_dot), as in _drift_qv.
+    phi = jnp.cumsum(q)
+    c, s = jnp.cos(phi), jnp.sin(phi)
+    omega = jnp.cumsum(v)
+    return -_rcumsum(omega * (s * (geo.S @ (c * omega)) - c * (geo.S @ (s * omega))), 0)
+
+
+def _taylor8(a):
+    # exp(a) ~ sum_{k<=8} a^k / k!, four matrix products (Paterson-Stockmeyer).
+    eye = jnp.eye(a.shape[-1], dtype=a.dtype)
+    a2 = a @ a
+    a3 = a2 @ a
+    a4 = a2 @ a2
+    low = eye + a + a2 / 2.0 + a3 / 6.0
+    high = eye / 24.0 + a / 120.0 + a2 / 720.0 + a3 / 5040.0 + a4 / 40320.0
+    return low + a4 @ high
+
+
+def _scaling(a, theta):
+    norm = jnp.max(jnp.sum(jnp.abs(a), axis=0))
+    return jnp.maximum(0.0, jnp.ceil(jnp.log2(jax.lax.stop_gradient(norm) / theta)))
+
+
+def _theta(dtype):
+    # Scaled 1-norm bound of the degree-8 Taylor polynomial: truncation (backward) error
+    # theta^9 / 9! = 5e-9 (float64; well below the schemes' ~1e-5 step error), 1.4e-6 (float32).
+    return 0.5 if dtype == jnp.float64 else 1.0
+
+
+def _square_loop(step, init, s, max_squarings):
+    # ``step`` applied s times: a while loop (exactly s squarings; under vmap the batch's
+    # largest s) when max_squarings is None, else a fixed-length masked scan (reverse-mode
+    # differentiable) and NaN when s exceeds it.
+    if max_squarings is None:
+        _, out = jax.lax.while_loop(lambda c: c[0] < s, lambda c: (c[0] + 1.0, step(c[1])),
+                                    (jnp.zeros((), s.dtype), init))
+        return out
+
+    def masked(x, i):
+        return jax.tree.map(lambda new, old: jnp.where(i < s, new, old), step(x), x), None
+
+    out, _ = jax.lax.scan(masked, init, jnp.arange(max_squarings, dtype=s.dtype))
+    return jax.tree.map(lambda x: jnp.where(s > max_squarings, jnp.nan, x), out)
+
+
+def expm_fixed(a: Float[Array, "k k"], max_squarings: int | None = None) -> Float[Array, "k k"]:
+    """exp(a) by scaling and squaring with a degree-8 Taylor polynomial, vmap-friendly.
+
+    The matrix is scaled by 2^-s to a 1-norm <= theta (0.5 in float64: truncation
+    error theta^9 / 9! = 5e-9; 1 in float32), the polynomial costs four matrix products
+    and no linear solve, then it is squared s times. Unlike ``jax.scipy.linalg.expm`` it
+    evaluates one branch (not all five Pade degrees under ``vmap``). ``max_squarings``:
+    ``None`` = exactly s squarings in a ``while_loop`` (values and forward-mode
+    derivatives; ``jax.grad`` is not supported through it); an integer = a fixed-length
+    masked ``scan`` (reverse-mode differentiable), NaN when s would exceed it.
+    """
+    s = _scaling(a, _theta(a.dtype))
+    r = _taylor8(a / (2.0 ** s).astype(a.dtype))
+    return _square_loop(lambda x: x @ x, r, s, max_squarings)
+
+
+def phi1_times(a: Float[Array, "k k"], b: Float[Array, " k"], max_squarings: int | None = None) -> Float[Array, " k"]:
+    """phi_1(a) b = a^-1 (e^a - I) b without inverting a: the last column of exp([[a, b], [0, 0]]).
+
+    As :func:`expm_fixed` on the augmented matrix, but the squarings act on its blocks,
+    [[E, w], [0, 1]]^2 = [[E E, E w + w], [0, 1]], i.e. k x k products instead of
+    (k + 1) x (k + 1). ``max_squarings`` as in :func:`expm_fixed`.
+    """
+    k = a.shape[-1]
+    aug = jnp.zeros((k + 1, k + 1), a.dtype).at[:k, :k].set(a).at[:k, k].set(b)
+    s = _scaling(aug, _theta(a.dtype))
+    r = _taylor8(aug / (2.0 ** s).astype(a.dtype))
+    _, w = _square_loop(lambda ew: (ew[0] @ ew[0], ew[0] @ ew[1] + ew[1]), (r[:k, :k], r[:k, k]), s, max_squarings)
+    return w
+
+
+def exp_step_fast(plant: Robot, geo: Geometry, u_of, tip_force, y, h, differentiate_jacobian: bool = True,
+                  max_squarings: int | None = None):
+    """One exponential Rosenbrock-Euler step y_{n+1} = y_n + h phi_1(h J) f(y_n) (order 2).
+
+    J is the exact Jacobian of the (q, p) field (from :func:`force_jacobian`:
+    J = [[-M^-1 N, M^-1], [G_q - G_v M^-1 N, G_v M^-1]]), phi_1(z) = (e^z - 1)/z, evaluated
+    as the last column of exp([[h J, h f], [0, 0]]) (:func:`phi1_times`) on the state
+    balanced by the momentum scale (p / mean diag M). The step is exact for linear
+    dynamics whatever h, so the fast inertial modes (eigenvalues to about -1e6 1/s) and the
+    plant's lightly damped -83 +- 114i 1/s mode need no resolution; the error comes only
+    from the nonlinearity (the bend angles, the law's saturation). Returns ``(y_next, aux(y))``.
+    ``differentiate_jacobian=False`` holds J fixed under differentiation.
+    """
+    n = y.shape[0] // 2
+    q, p = y[:n], y[n:]
+    m0 = _mass(geo, q)
+    lu_m = lu_nopivot(m0)
+    v = lu_solve_nopivot(lu_m, p)
+    m, g, g_q, g_v, nn, aux = force_jacobian(plant, geo, q, v, u_of, tip_force)
+    if not differentiate_jacobian:
+        lu_j, g_q, g_v, nn = (jax.lax.stop_gradient(x) for x in (lu_m, g_q, g_v, nn))
+    else:
+        lu_j = lu_m
+    eye = jnp.eye(n, dtype=y.dtype)
+    minv = jax.vmap(lambda col: lu_solve_nopivot(lu_j, col), in_axes=1, out_axes=1)(eye)
+    mn = minv @ nn
+    sigma = jax.lax.stop_gradient(jnp.mean(jnp.diag(m0)))
+    # Balanced state (q, p / sigma): J_qp * sigma, J_pq / sigma.
+    jac = jnp.block([[-mn, sigma * minv], [(g_q - g_v @ mn) / sigma, g_v @ minv]])
+    f = jnp.concatenate([v, g / sigma])
+    w = phi1_times(h * jac, h * f, max_squarings)
+    return y + jnp.concatenate([w[:n], sigma * w[n:]]), aux
 
 
 class FastTrajectory(eqx.Module):
@@ -415,19 +658,24 @@ def integrate(
     if record is None:
         record = lambda y, u, sat: (y, u, sat)  # noqa: E731
 
+    def step(u_of, y, h):
+        if options.scheme == "exp":
+            return exp_step_fast(plant, geo, u_of, tip_force, y, h, options.differentiate_jacobian,
+                                 options.max_squarings)
+        return ros2_step_fast(plant, geo, u_of, tip_force, y, h, options.differentiate_jacobian)
+
     if rate == 0:
-        def force(q, v):
+        def law(q, v):
             out = control_law(ctrl, q, v)
-            g = _drift_qv(plant, geo, q, v, tip_force) + input_matrix(plant, q) @ out.u
-            return g, (out.u, out.saturated)
+            return out.u, (out.u, out.saturated)
 
         def body(y, h):
-            y_new, (u, sat) = ros2_step_mechanical(mass, force, y, h, options.differentiate_jacobian)
+            y_new, (u, sat) = step(law, y, h)
             return y_new, record(y, u, sat)
 
         y_end, recs = jax.lax.scan(body, y0, dts)
         v_end = _solve(mass(y_end[:n]), y_end[n:])
-        _, (u_end, sat_end) = force(y_end[:n], v_end)
+        _, (u_end, sat_end) = law(y_end[:n], v_end)
     else:
         period = 1.0 / rate
         if key is None:
@@ -451,11 +699,11 @@ def integrate(
             else:
                 u_apply, sat_apply = out.u, out.saturated
 
-            def force(qq, vv):
-                return _drift_qv(plant, geo, qq, vv, tip_force) + input_matrix(plant, qq) @ u_apply, None
+            def held(qq, vv):
+                return u_apply, None
 
             def sub_body(z, h):
-                z_new, _ = ros2_step_mechanical(mass, force, z, h, options.differentiate_jacobian)
+                z_new, _ = step(held, z, h)
                 return z_new, record(z, u_apply, sat_apply)
 
             y_new, recs = jax.lax.scan(sub_body, y, hs)
@@ -505,11 +753,12 @@ def fast_closed_loop(
     mean there (the noise draws are the same for the same key). ``duration`` [s] and the
     ``options`` grid are structural (a new value recompiles); every array leaf of ``plant``
     and ``ctrl`` may change without a retrace, and the call is vmap-able over them.
-    ``options`` default: ``FastOptions()`` (continuous) or :data:`SAMPLED_OPTIONS` (``rate > 0``).
+    ``options`` default: ``FastOptions()`` (ROS2, continuous) or :data:`EXP_SAMPLED_OPTIONS`
+    (``rate > 0``: one exponential step per period); :data:`EXP_OPTIONS` for the fewest steps.
     Returns a :class:`FastTrajectory` on the grid :func:`step_times` (``(T,)``).
     """
     if options is None:
-        options = FastOptions() if rate == 0 else SAMPLED_OPTIONS
+        options = FastOptions() if rate == 0 else EXP_SAMPLED_OPTIONS
     _check_args(plant, ctrl, duration, rate, noise_std)
     if velocity_estimate not in ("true", "finite_difference"):
         raise ValueError(f"velocity_estimate: expected 'true' or 'finite_difference', got {velocity_estimate!r}")
@@ -525,3 +774,4 @@ def fast_closed_loop(
     tf = None if tip_force is None else jnp.asarray(tip_force, dtype)
     return _fast_jit(plant, ctrl, y, tf, key, float(duration), float(rate), float(noise_std),
                      bool(delay), velocity_estimate, options)
+

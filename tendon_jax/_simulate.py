@@ -23,13 +23,15 @@ from jaxtyping import Array, ArrayLike, Bool, Float, Int, PRNGKeyArray
 
 from ._checks import check_choice, check_positive
 from ._control import Controller, control_law
-from ._dynamics import vector_field
+from ._dynamics import AbstractTipForce, tip_force_at, vector_field
 from ._robot import Robot, mass_matrix, momentum, tip_pose, velocity
 
 #: How many times each jitted simulation core was traced (a diagnostic for retracing).
 TRACE_COUNT = {"continuous": 0, "sampled": 0, "open_loop": 0}
 
 Forcing = Float[ArrayLike, " k"] | Callable[[Any], Float[Array, " k"]] | None
+#: A tip force: constant ``(2,)``, ``t -> (2,)``, or state-dependent (:class:`AbstractTipForce`).
+TipForce = Forcing | AbstractTipForce
 
 
 class Trajectory(eqx.Module):
@@ -215,14 +217,20 @@ def momentum_scale(robot: Robot) -> Float[Array, ""]:
 
 
 def _scaled_field(plant, scale, tip_force, joint_torque):
-    """The vector field in the scaled state (q, p / scale), for tensions u = u_of(t, q, p)."""
+    """The vector field in the scaled state (q, p / scale), for tensions u = u_of(t, q, p).
+
+    A state-dependent ``tip_force`` (:class:`AbstractTipForce`) is evaluated here, at
+    every solver stage, from the current tip position and velocity.
+    """
 
     def field(t, y, u_of):
         q, pt = y
         p = scale * pt
-        q_dot, p_dot = vector_field(
-            plant, q, p, u_of(t, q, p), _eval_forcing(tip_force, t), _eval_forcing(joint_torque, t)
-        )
+        if isinstance(tip_force, AbstractTipForce):
+            f_tip = tip_force_at(plant, tip_force, t, q, velocity(plant, q, p))
+        else:
+            f_tip = _eval_forcing(tip_force, t)
+        q_dot, p_dot = vector_field(plant, q, p, u_of(t, q, p), f_tip, _eval_forcing(joint_torque, t))
         return q_dot, p_dot / scale
 
     return field
@@ -262,7 +270,7 @@ def simulate_open_loop(
     ts: Float[ArrayLike, " T"],
     y0: tuple[ArrayLike, ArrayLike] | None = None,
     *,
-    tip_force: Forcing = None,
+    tip_force: TipForce = None,
     joint_torque: Forcing = None,
     options: SolverOptions = SolverOptions(),
     throw: bool = True,
@@ -276,7 +284,11 @@ def simulate_open_loop(
       (see :func:`interpolate_tensions` for recorded tensions).
     - ``ts``: ``(T,)`` save times [s]; the run starts at ``ts[0]``.
     - ``y0``: initial ``(q, p)``; default rest at q = 0.
-    - ``tip_force``: world-frame tip force [N], ``(2,)`` or ``t -> (2,)``.
+    - ``tip_force``: world-frame tip force [N]: ``(2,)``, ``t -> (2,)``, or a
+      state-dependent :class:`~tendon_jax.AbstractTipForce` ``f(t, x, x_dot)`` (e.g.
+      :class:`~tendon_jax.ContactForce`), evaluated at every solver stage from the tip
+      position x and velocity x_dot = J(q) q_dot; :func:`tip_force_history` recovers it
+      along the result.
     - ``joint_torque``: external joint torque [N m], ``(n,)`` or ``t -> (n,)``.
     - ``options``: :class:`SolverOptions`.
 
@@ -327,7 +339,7 @@ def simulate_closed_loop(
     y0: tuple[ArrayLike, ArrayLike] | None = None,
     *,
     rate: float = 0.0,
-    tip_force: Forcing = None,
+    tip_force: TipForce = None,
     joint_torque: Forcing = None,
     noise_std: float = 0.0,
     key: PRNGKeyArray | None = None,
@@ -348,7 +360,9 @@ def simulate_closed_loop(
     - ``rate``: control rate [Hz]. ``0`` evaluates the law continuously inside the
       solver; ``> 0`` runs it every ``1/rate`` s with a zero-order hold (the paper's
       robot: ~20 Hz), carrying the solver's step size and PID state across periods.
-    - ``tip_force``, ``joint_torque``: disturbances as in :func:`simulate_open_loop`.
+    - ``tip_force``, ``joint_torque``: disturbances as in :func:`simulate_open_loop`;
+      a state-dependent tip force (contact) acts on the plant continuously, also inside
+      the sampled-data periods (the law sees only the measured theta, as on the robot).
     - ``noise_std``: std of white measurement noise on theta [rad] (sampled-data only;
       the law sees q + eps 1, as on the robot where q = theta 1 is estimated).
     - ``key``: PRNG key for the noise (required when ``noise_std > 0``).
@@ -513,6 +527,22 @@ def _sampled(plant, controller, ts, y0, tip_force, joint_torque, noise_std, key,
         plant, ts, (final["q_buf"], final["p_buf"]), final["u_buf"], final["sat_buf"],
         final["n_sat"], final["n_steps"], final["result"],
     )
+
+
+def tip_force_history(
+    robot: Robot, tip_force: TipForce, trajectory: Trajectory
+) -> Float[Array, "T 2"]:
+    """The world-frame tip force [N] ``(T, 2)`` that acted along a simulated ``trajectory``.
+
+    ``tip_force`` as passed to the simulation (``None`` gives zeros); ``robot`` is the
+    plant. For a :class:`~tendon_jax.ContactForce` this is the contact force at each save
+    time, from the saved q and q_dot.
+    """
+    ts, q, q_dot = trajectory.ts, trajectory.q, trajectory.q_dot
+    if tip_force is None:
+        return jnp.zeros(ts.shape + (2,), q.dtype)
+    f = jax.vmap(lambda t, qq, vv: tip_force_at(robot, tip_force, t, qq, vv))(ts, q, q_dot)
+    return jnp.broadcast_to(f, ts.shape + (2,))
 
 
 def initial_state(

@@ -45,7 +45,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._control import Controller
-from ._fast import SAMPLED_OPTIONS, FastOptions, integrate, step_times
+from ._fast import EXP_SAMPLED_OPTIONS, FastOptions, integrate, step_times
 from ._robot import Robot
 
 CTRL_GAINS = ("theta_ref", "gamma", "K_d", "tau2", "u_max")
@@ -361,7 +361,9 @@ def sweep(
     ``duration`` [s]; ``rate`` [Hz] (0 = continuous law, else sampled-data ZOH);
     ``noise_std`` [rad] on theta (sampled-data; run i uses ``fold_in(PRNGKey(seed), i)``);
     ``chunk`` runs per compiled call (memory bound; rounded up to the device count);
-    ``options`` the fixed step grid (default ``FastOptions()``, or ``SAMPLED_OPTIONS`` when ``rate > 0``); ``window`` [s] of the Table 1 statistics; ``band``
+    ``options`` the scheme and fixed step grid (default ``FastOptions()``: ROS2 on its graded
+    grid, whose ~300 output times resolve the rise and settling times; when ``rate > 0``
+    ``EXP_SAMPLED_OPTIONS``: one exponential step per control period); ``window`` [s] of the Table 1 statistics; ``band``
     the settling band (0.02 = 2 %); ``stiffness`` adds ``K_T_N_per_mm`` (transverse tip
     stiffness at the closed-loop equilibrium, :mod:`tendon_jax._stiffness`);
     ``devices`` (default all local devices) the batch is sharded over. Under
@@ -381,7 +383,7 @@ def sweep(
     if noise_std > 0 and rate == 0:
         raise ValueError("noise_std: measurement noise needs a sampled-data loop (rate > 0)")
     if options is None:
-        options = FastOptions() if rate == 0 else SAMPLED_OPTIONS
+        options = FastOptions() if rate == 0 else EXP_SAMPLED_OPTIONS
     spec = axes if axes is not None else runs
     checked = {name: _check_name_and_values(name, vals) for name, vals in spec.items()}
     if axes is not None:

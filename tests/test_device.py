@@ -30,6 +30,8 @@ from tendon_jax.device import (
 from tendon_jax.device import _dynamixel as dx
 from tendon_jax.device._fakes import (
     COMM_RX_TIMEOUT,
+    FakeGroupSyncRead,
+    FakeGroupSyncWrite,
     FakeNDITracker,
     FakePacketHandler,
     FakePortHandler,
@@ -255,12 +257,68 @@ def _drive(clock=None, **kw):
     port = FakePortHandler()
     cal = (DriveCalibration(), DriveCalibration(zero_position=1000, direction=-1))
     drive = DynamixelCableDrive("/dev/ttyFAKE0", calibration=cal, port_handler=port, packet_handler=ph,
+                                group_sync_write=FakeGroupSyncWrite, group_sync_read=FakeGroupSyncRead,
                                 clock=clock or VirtualClock(), **kw)
     return drive, ph, port
 
 
+def _goal_positions(ph):
+    """The last Goal Position sent to each id, from per-id writes and Sync Writes alike."""
+    goals = {}
+    for op, dxl, a, v in ph.packets:
+        if a != dx.ADDR_GOAL_POSITION:
+            continue
+        if op == "write4":
+            goals[dxl] = v
+        elif op == "sync_write":
+            goals.update(zip(dxl, v))
+    return goals
+
+
 def test_drive_configures_the_bus_in_the_right_order():
     drive, ph, port = _drive(watchdog=0.1, current_limit=1.0)
+    with drive:
+        assert port.is_open and port.baudrate == 1_000_000
+        for i in (1, 2):
+            m = ph.motors[i]
+            assert m.get(dx.ADDR_OPERATING_MODE, 1) == dx.MODE_CURRENT_BASED_POSITION
+            assert m.get(dx.ADDR_CURRENT_LIMIT, 2) == round(1.0 / dx.CURRENT_UNIT_A)
+            assert m.get(dx.ADDR_GOAL_CURRENT, 2) == round(1.0 / dx.CURRENT_UNIT_A)
+            assert m.torque and m.get(dx.ADDR_BUS_WATCHDOG, 1) == 5  # 100 ms in 20 ms units
+            # Indirect Address 1..7 map Hardware Error, Present Current, Present Position
+            assert [m.get(dx.ADDR_INDIRECT_ADDRESS_1 + 2 * k, 2) for k in range(7)] == [70, 126, 127, 132, 133, 134, 135]
+            ops = [(op, a, v) for op, dxl, a, v in ph.packets if dxl == i and op.startswith("write")]
+            assert ops[0] == ("write1", dx.ADDR_TORQUE_ENABLE, 0)
+            assert ops[1][:2] == ("write1", dx.ADDR_OPERATING_MODE) and ops[2][:2] == ("write2", dx.ADDR_CURRENT_LIMIT)
+            on = ops.index(("write1", dx.ADDR_TORQUE_ENABLE, 1))
+            assert ops[on + 1] == ("write1", dx.ADDR_BUS_WATCHDOG, 5)
+        # enable: one Sync Write of both goal currents, one Sync Read of the present state, one
+        # Sync Write of the present positions as goals (no jump), then torque on per drive
+        syncs = [(op, ids, a, v) for op, ids, a, v in ph.packets if op.startswith("sync")]
+        units = round(1.0 / dx.CURRENT_UNIT_A)
+        assert syncs == [("sync_write", (1, 2), dx.ADDR_GOAL_CURRENT, (units, units)),
+                         ("sync_read", (1, 2), dx.ADDR_INDIRECT_DATA_1, 7),
+                         ("sync_write", (1, 2), dx.ADDR_GOAL_POSITION, (2048, 2048))]
+        first_on = next(k for k, pk in enumerate(ph.packets) if pk[0] == "write1" and pk[2:] == (dx.ADDR_TORQUE_ENABLE, 1))
+        assert ph.packets.index(("sync_write", (1, 2), dx.ADDR_GOAL_POSITION, (2048, 2048))) < first_on
+        # one period = one Sync Write and one Sync Read, nothing else on the bus
+        n0, t0, tx0 = len(ph.packets), drive.transactions, ph.transactions
+        drive.write([3.0, 1.0])
+        _, _, lengths, tensions, status = drive.read_state()
+        assert drive.transactions - t0 == 2 and ph.transactions - tx0 == 2
+        pos = [drive.calibration[i].position_of_tension(u) for i, u in enumerate((3.0, 1.0))]
+        assert ph.packets[n0:] == [("sync_write", (1, 2), dx.ADDR_GOAL_POSITION, tuple(pos)),
+                                   ("sync_read", (1, 2), dx.ADDR_INDIRECT_DATA_1, 7)]
+        assert status.ok
+        # tension -> length -> position -> length -> tension, to one encoder pulse (~7 mN)
+        np.testing.assert_allclose(tensions, [3.0, 1.0], atol=436.4 * drive.calibration[0].metres_per_pulse)
+        np.testing.assert_allclose(lengths, [(111 - 3.0) / 436.4, (111 - 1.0) / 436.4], atol=2e-5)
+    assert not ph.motors[1].torque and not ph.motors[2].torque and not port.is_open
+    assert ph.packets[-1][0:3] == ("write1", 2, dx.ADDR_TORQUE_ENABLE) and ph.packets[-1][3] == 0
+
+
+def test_drive_without_sync_configures_and_talks_per_drive():
+    drive, ph, port = _drive(watchdog=0.1, current_limit=1.0, sync=False)
     with drive:
         assert port.is_open and port.baudrate == 1_000_000
         for i in (1, 2):
@@ -312,6 +370,42 @@ def test_drive_reports_comm_failure_and_hardware_error():
     with pytest.raises(MotorFault, match="input voltage"):
         drive2.connect()
     assert not port2.is_open
+
+
+def test_sync_read_missing_status_packet_is_a_bus_error():
+    drive, ph, _ = _drive()
+    with drive:
+        ph.silence(2, 1)  # drive 2 does not answer the next Sync Read
+        with pytest.raises(BusError, match=r"sync read.*no status packet"):
+            drive.read_state()
+        assert drive.read_state()[4].ok  # the next one is answered again
+        # an id that is not on the bus never answers
+        m2 = ph.motors.pop(2)
+        with pytest.raises(BusError, match="no status packet"):
+            drive.read_state()
+        ph.motors[2] = m2
+
+
+def test_sync_read_sees_the_hardware_error_in_the_data():
+    # the SDK's GroupSyncRead drops the ALERT bit: the error must come from the mapped byte
+    drive, ph, _ = _drive()
+    with drive:
+        ph.motors[1].hardware_error = 0x08
+        n0 = len(ph.packets)
+        status = drive.read_state()[4]
+        assert not status.ok and status.hardware_error == (0x08, 0) and "encoder" in status.message
+        assert [pk[0] for pk in ph.packets[n0:]] == ["sync_read"]  # no extra read of address 70
+
+
+def test_sync_needs_protocol_2():
+    class V1(FakePacketHandler):
+        def getProtocolVersion(self):  # noqa: N802
+            return 1.0
+
+    drive = DynamixelCableDrive(port_handler=FakePortHandler(), packet_handler=V1(),
+                                group_sync_write=FakeGroupSyncWrite, group_sync_read=FakeGroupSyncRead)
+    with pytest.raises(ValueError, match="protocol 2.0"):
+        drive.connect()
 
 
 def test_fake_refuses_eeprom_writes_with_torque_on():
@@ -396,7 +490,7 @@ def _rig(tmp_path, *, drop=(), repeat=1, fail_after=None, error_at=None):
 def _assert_rig_safe_stop(ph, drive, *, bus_ok=True):
     if bus_ok:
         # the last goal positions written are those of the pretension, then torque off on both
-        goals = {dxl: v for op, dxl, a, v in ph.packets if op == "write4" and a == dx.ADDR_GOAL_POSITION}
+        goals = _goal_positions(ph)
         for i, dxl in enumerate(drive.ids):
             assert goals[dxl] == drive.calibration[i].position_of_tension(LIMITS.pretension[i]) & 0xFFFFFFFF
     offs = [dxl for op, dxl, a, v in ph.packets if op == "write1" and a == dx.ADDR_TORQUE_ENABLE and v == 0]
@@ -447,7 +541,7 @@ def test_rig_bus_failure_safe_stops(tmp_path):
         probe.run(periods=periods)
         counts.append(ph0.transactions)
     per_period = counts[1] - counts[0]
-    setup = counts[0] - per_period - 4  # the stop: 2 pretension writes + 2 torque off
+    setup = counts[0] - per_period - 3  # the stop: 1 Sync Write of the pretension + 2 torque off
     loop, ph, _, _, drive = _rig(tmp_path, fail_after=setup + 10 * per_period)
     summary = loop.run(periods=100)
     assert summary.stop_reason == "bus_error" and summary.faults[0][0] == 10

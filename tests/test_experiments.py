@@ -32,3 +32,40 @@ def test_table1_errata_are_flagged():
 def test_table1_script_writes_its_outputs(tmp_path):
     assert table1.main(["--no-sim", "--out", str(tmp_path)]) == 0
     assert (tmp_path / "table1.csv").exists() and "Table 1" in (tmp_path / "table1.md").read_text()
+
+
+# --- every experiment script's --quick mode (CI) -------------------------------------------
+import importlib  # noqa: E402
+import re  # noqa: E402
+
+import pytest  # noqa: E402
+
+#: script -> the files its --quick run must write (relative to --out)
+QUICK_OUTPUTS = {
+    "table1": ["table1.csv", "table1.md"],
+    "stiffness_vs_gamma": ["stiffness_vs_gamma.csv", "stiffness_vs_gamma.md"],
+    "stiffness_vs_mu": ["stiffness_vs_mu.csv", "stiffness_vs_mu.md"],
+    "identify_paper": ["identify.md", "static_fits.json", "trajectory_lm.json"],
+    "regulation": ["regulation.csv", "regulation.md"],
+    "scenarios": ["scenarios.csv", "scenarios.md"],
+}
+_NUMBER = re.compile(r"[-+]?\d+\.\d+(?:[eE][-+]?\d+)?")
+
+
+@pytest.mark.parametrize("script", list(QUICK_OUTPUTS))
+def test_experiment_quick_mode_writes_numbers(script, tmp_path):
+    mod = importlib.import_module(f"experiments.{script}")
+    assert mod.main(["--quick", "--out", str(tmp_path)]) == 0
+    for name in QUICK_OUTPUTS[script]:
+        path = tmp_path / name
+        assert path.exists(), f"{script} --quick did not write {name}"
+        text = path.read_text()
+        numbers = [float(x) for x in _NUMBER.findall(text)]
+        assert numbers and all(np.isfinite(numbers)), f"{name} holds no finite decimal numbers"
+
+    if script == "regulation":  # one row per bundled run (+ the 15-deg run as gamma = 1), all finite
+        import csv
+
+        rows = list(csv.DictReader((tmp_path / "regulation.csv").open()))
+        assert len(rows) == len(table1.RUNS) + 1 and all(r["ok"] == "True" for r in rows)
+        assert all(np.isfinite(float(r[k])) for r in rows for k in ("rmse_theta_deg", "rmse_dL_mm"))

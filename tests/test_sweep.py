@@ -114,8 +114,8 @@ def test_mismatch_names_and_list_mode(robot, base, small):
     both = S.sweep(robot, base, runs={"gamma": [0.5] * 3, "K_d": [0.2] * 3,
                                       "alpha1": [1.1 * float(robot.alpha1)] * 3},
                    duration=DUR, chunk=3, stiffness=True, progress=False)
-    for m, v in both.metrics.items():
-        np.testing.assert_array_equal(v, lst.metrics[m][2], err_msg=m)
+    for m, v in both.metrics.items():  # equal up to rounding (two compilations of the same runs)
+        np.testing.assert_allclose(v, lst.metrics[m][2], rtol=1e-12, atol=1e-15, err_msg=m)
 
 
 def test_bad_sweeps(robot, base):

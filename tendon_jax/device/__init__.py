@@ -32,6 +32,7 @@ from ._loop import (
     ControlLoop as ControlLoop,
     LoopSummary as LoopSummary,
     SafetyLimits as SafetyLimits,
+    read_log as read_log,
 )
 from ._replay import ReplayDevice as ReplayDevice
 from ._simulated import FAULT_KINDS as FAULT_KINDS, SimFault as SimFault, SimulatedRobot as SimulatedRobot

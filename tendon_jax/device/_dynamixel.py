@@ -8,7 +8,17 @@ the motor current: a mechanical tension limit independent of the software.
 
 ``dynamixel_sdk`` is imported lazily in :meth:`DynamixelCableDrive.connect` (the
 ``[hardware]`` extra); tests pass fakes with the same API (``port_handler=``,
-``packet_handler=``, see ``_fakes.py``).
+``packet_handler=``, ``group_sync_write=``, ``group_sync_read=``, see ``_fakes.py``).
+
+**One bus transaction each way per period** (protocol 2.0, ``sync=True``, the default):
+``write`` sends one Sync Write instruction with both Goal Positions (``GroupSyncWrite``,
+no status packet), ``read`` one Sync Read (``GroupSyncRead``: one instruction, one status
+packet per drive) of a 7-byte Indirect Data block that :meth:`DynamixelCableDrive.connect`
+maps onto Hardware Error Status (70), Present Current (126-127) and Present Position
+(132-135) through Indirect Addresses 1-7 (168-180). The SDK's ``GroupSyncRead`` drops the
+status packets' error byte, so the hardware error is read as data, in the same packet.
+A missing status packet fails the whole read (a :class:`BusError`). ``sync=False``
+falls back to one read and one write per drive.
 
 Control table (XM430-W350, protocol 2.0; EEPROM written with torque off):
 Operating Mode 11 (1 B), Current Limit 38 (2 B, 2.69 mA), Max/Min Position Limit 48/52
@@ -17,7 +27,8 @@ enforced in software on every command), Torque Enable 64 (1 B), Hardware Error S
 (1 B, 20 ms units, RAM, active with torque on), Goal Current 102 (2 B), Goal Position 116
 (4 B), Present Current 126 (2 B, signed), Present Velocity 128 (4 B), Present Position
 132 (4 B, signed). A status packet's error byte has bit 7 (ALERT) set while the Hardware
-Error Status is non-zero.
+Error Status is non-zero. Indirect Address k (168 + 2 (k - 1), 2 B, RAM, range 64-251)
+makes Indirect Data k (224 + k - 1) an alias of the address it holds.
 """
 
 from __future__ import annotations
@@ -43,6 +54,15 @@ ADDR_PRESENT_CURRENT = 126
 ADDR_PRESENT_POSITION = 132
 #: Present Current (2 B) + Present Velocity (4 B) + Present Position (4 B), read in one packet.
 PRESENT_BLOCK = (ADDR_PRESENT_CURRENT, 10)
+ADDR_INDIRECT_ADDRESS_1 = 168
+ADDR_INDIRECT_DATA_1 = 224
+#: The addresses mapped into Indirect Data 1.. (the sync-read block), in order:
+#: Hardware Error Status (1 B), Present Current (2 B), Present Position (4 B).
+INDIRECT_SOURCES = (ADDR_HARDWARE_ERROR_STATUS, ADDR_PRESENT_CURRENT, ADDR_PRESENT_CURRENT + 1,
+                    ADDR_PRESENT_POSITION, ADDR_PRESENT_POSITION + 1, ADDR_PRESENT_POSITION + 2,
+                    ADDR_PRESENT_POSITION + 3)
+#: The sync-read block: (start address, length) of the Indirect Data it reads.
+SYNC_READ_BLOCK = (ADDR_INDIRECT_DATA_1, len(INDIRECT_SOURCES))
 
 MODE_CURRENT_BASED_POSITION = 5
 COMM_SUCCESS = 0
@@ -78,13 +98,23 @@ def _signed(value: int, nbytes: int) -> int:
 class DriveCalibration:
     """Tension <-> cable length <-> motor position for one cable (model cable label).
 
-    - ``taut_intercept`` a [N], ``taut_slope`` k [N/m] > 0: u = a - k L on the taut
-      branch (the paper's fig. lvsf: u2 = -0.4364 L2[mm] + 111.0, i.e. k = 436.4 N/m,
-      a = 111 N); a tension command u >= 0 needs L = (a - u) / k.
+    The tension law is the identification's per-cable two-branch law
+    (:class:`tendon_jax.io.CableCalibration`, paper Sec. 6.1, fig. lvsf):
+
+        u(L) = max(a - k L, b + m L)  [N], L [m],
+
+    - ``taut_intercept`` a [N], ``taut_slope`` k [N/m] > 0: the taut branch (the paper's
+      u2 = -0.4364 L2[mm] + 111.0, i.e. k = 436.4 N/m, a = 111 N);
+    - ``slack_intercept`` b [N], ``slack_slope`` m [N/m]: the residual tension of a
+      lengthened cable (default 0, 0: u = max(a - k L, 0), a cable cannot push);
     - ``spool_radius`` r [m], ``zero_position`` [pulses] where the length is
       ``zero_length`` [m], ``direction`` +1 if increasing position winds the cable in.
 
-    ``tension(L)`` is clipped at 0 (a cable cannot push).
+    The two branches meet at L_c = (a - b) / (k + m), u_c = a - k L_c. A command
+    u >= u_c is met on the taut branch, L = (a - u) / k; a command below u_c on the slack
+    branch if it falls with length (m < 0), else (m >= 0: the cable keeps u_c at least)
+    by L_c: the least tension the calibration says the cable holds.
+    Build one from the identification with :meth:`from_cable_calibration`.
     """
 
     taut_intercept: float = 111.0
@@ -93,24 +123,76 @@ class DriveCalibration:
     zero_position: int = 2048
     zero_length: float = 0.250
     direction: int = 1
+    slack_intercept: float = 0.0
+    slack_slope: float = 0.0
 
     def __post_init__(self):
+        for name in ("taut_intercept", "slack_intercept", "slack_slope", "zero_length"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise ValueError(f"{name}: must be a finite number, got {v!r}")
         if not (math.isfinite(self.taut_slope) and self.taut_slope > 0):
             raise ValueError(f"taut_slope: must be > 0 N/m, got {self.taut_slope}")
+        if not self.taut_slope + self.slack_slope > 0:
+            raise ValueError(
+                f"slack_slope: the branches must cross (taut_slope + slack_slope > 0 N/m), got "
+                f"{self.slack_slope} with taut_slope {self.taut_slope}"
+            )
         if not (math.isfinite(self.spool_radius) and self.spool_radius > 0):
             raise ValueError(f"spool_radius: must be > 0 m, got {self.spool_radius}")
         if self.direction not in (1, -1):
             raise ValueError(f"direction: must be +1 or -1, got {self.direction!r}")
+        if isinstance(self.zero_position, bool) or int(self.zero_position) != self.zero_position:
+            raise ValueError(f"zero_position: must be an integer [pulses], got {self.zero_position!r}")
+
+    @classmethod
+    def from_cable_calibration(cls, cal, **motor) -> "DriveCalibration":
+        """The drive calibration of one cable with the tension law of the identification.
+
+        ``cal``: a :class:`tendon_jax.io.CableCalibration` (e.g. from
+        :func:`tendon_jax.io.fit_calibration`) or its :meth:`~tendon_jax.io.CableCalibration.to_dict`
+        form (a params file's ``meta["calibration"]``). Its law is per cable and the same
+        for both cables (model labels are the drive's ``ids`` order). ``motor``: the spool
+        geometry, ``spool_radius`` [m], ``zero_position`` [pulses], ``zero_length`` [m],
+        ``direction`` (defaults as the class). Returns a :class:`DriveCalibration`.
+        """
+        if isinstance(cal, dict):
+            from ..io import CableCalibration
+
+            cal = CableCalibration.from_dict(cal)
+        law = ("taut_intercept", "taut_slope", "slack_intercept", "slack_slope")
+        clash = [k for k in motor if k in law]
+        if clash:
+            raise ValueError(f"{clash[0]}: the tension law comes from the cable calibration; give only the motor geometry")
+        unknown = [k for k in motor if k not in ("spool_radius", "zero_position", "zero_length", "direction")]
+        if unknown:
+            raise ValueError(
+                f"{unknown[0]}: not a motor geometry field (allowed: spool_radius, zero_position, zero_length, direction)"
+            )
+        return cls(**{k: float(getattr(cal, k)) for k in law}, **motor)
 
     @property
     def metres_per_pulse(self) -> float:
         return self.spool_radius * 2.0 * math.pi / PULSES_PER_REV
 
+    @property
+    def crossing(self) -> tuple[float, float]:
+        """(L_c [m], u_c [N]) where the taut and slack branches meet."""
+        lc = (self.taut_intercept - self.slack_intercept) / (self.taut_slope + self.slack_slope)
+        return lc, self.taut_intercept - self.taut_slope * lc
+
     def length_of_tension(self, u: float) -> float:
-        return (self.taut_intercept - u) / self.taut_slope
+        """The cable length [m] that gives tension ``u`` [N] (see the class docstring)."""
+        lc, uc = self.crossing
+        if u >= uc:
+            return (self.taut_intercept - u) / self.taut_slope
+        if self.slack_slope < 0:
+            return (u - self.slack_intercept) / self.slack_slope
+        return lc
 
     def tension_of_length(self, length: float) -> float:
-        return max(self.taut_intercept - self.taut_slope * length, 0.0)
+        """u(L) = max(a - k L, b + m L), and never below 0 [N]."""
+        return max(self.taut_intercept - self.taut_slope * length, self.slack_intercept + self.slack_slope * length, 0.0)
 
     def position_of_length(self, length: float) -> int:
         return int(round(self.zero_position + self.direction * (self.zero_length - length) / self.metres_per_pulse))
@@ -139,9 +221,16 @@ class DynamixelCableDrive(Device):
     - ``current_limit``: motor current cap [A] (Current Limit and Goal Current).
     - ``watchdog``: bus watchdog [s] (multiple of 20 ms, <= 2.54 s): if no instruction
       reaches a drive for this long it stops; 0 disables.
-    - ``port_handler``, ``packet_handler``: inject objects with the dynamixel-sdk API
-      (tests); default ``dynamixel_sdk.PortHandler(port)``, ``PacketHandler(2.0)``.
+    - ``sync``: one Sync Write / Sync Read per period for both drives (default, protocol
+      2.0); ``False``: one write and one read per drive.
+    - ``port_handler``, ``packet_handler``, ``group_sync_write``, ``group_sync_read``:
+      inject objects / classes with the dynamixel-sdk API (tests); default
+      ``dynamixel_sdk.PortHandler(port)``, ``PacketHandler(2.0)``, ``GroupSyncWrite``,
+      ``GroupSyncRead``.
     - ``clock``: time stamps of readings.
+
+    ``transactions`` counts the bus transactions of :meth:`read_state` and ``write``
+    (one each with ``sync``).
     """
 
     def __init__(
@@ -155,8 +244,11 @@ class DynamixelCableDrive(Device):
         slack_margin: float = 0.005,
         current_limit: float = 1.0,
         watchdog: float = 0.1,
+        sync: bool = True,
         port_handler=None,
         packet_handler=None,
+        group_sync_write=None,
+        group_sync_read=None,
         clock=None,
     ):
         super().__init__()
@@ -182,8 +274,12 @@ class DynamixelCableDrive(Device):
         self.current_units = units
         self.watchdog_ticks = ticks
         self.clock = clock if clock is not None else MonotonicClock()
+        self.sync = bool(sync)
         self._port = port_handler
         self._packet = packet_handler
+        self._group_classes = (group_sync_write, group_sync_read)
+        self._gsw_position = self._gsw_current = self._gsr = None
+        self.transactions = 0
         # Position limits: from the length at u_max (shortest) to zero tension + margin.
         self.position_limits = []
         for cal in self.calibration:
@@ -207,14 +303,33 @@ class DynamixelCableDrive(Device):
             raise BusError(f"id {dxl_id}: reading Hardware Error Status: {self._packet.getTxRxResult(comm)}")
         return int(value)
 
-    def _write(self, u):  # noqa: D401 - Device hook
-        for i, dxl_id in enumerate(self.ids):
+    def _goal_positions(self, u) -> list[int]:
+        out = []
+        for i in range(2):
             ui = min(max(float(u[i]), 0.0), self.u_max)
             lo, hi = self.position_limits[i]
-            pos = min(max(self.calibration[i].position_of_tension(ui), lo), hi)
+            out.append(min(max(self.calibration[i].position_of_tension(ui), lo), hi))
+        return out
+
+    def _sync_write(self, group, values, nbytes, what):
+        for dxl_id, v in zip(self.ids, values):
+            data = list((int(v) & ((1 << (8 * nbytes)) - 1)).to_bytes(nbytes, "little"))
+            if not (group.changeParam(dxl_id, data) or group.addParam(dxl_id, data)):
+                raise BusError(f"id {dxl_id}: {what}: the sync write refused the parameter")
+        comm = group.txPacket()
+        if comm != COMM_SUCCESS:
+            raise BusError(f"ids {self.ids}: {what} (sync write): {self._packet.getTxRxResult(comm)}")
+
+    def _write(self, u):  # noqa: D401 - Device hook
+        goals = self._goal_positions(u)
+        self.transactions += 1 if self.sync else 2
+        if self.sync:
+            # One instruction, no status packet: a drive in alert still executes it, read()
+            # reports the fault, and the safe stop's pretension must still go out.
+            self._sync_write(self._gsw_position, goals, 4, "writing Goal Position")
+            return
+        for dxl_id, pos in zip(self.ids, goals):
             comm, error = self._packet.write4ByteTxRx(self._port, dxl_id, ADDR_GOAL_POSITION, pos & 0xFFFFFFFF)
-            # A drive in alert still executes the instruction; read() reports the fault, and
-            # the safe stop's pretension must still go out.
             self._check(dxl_id, "writing Goal Position", comm, error, allow_alert=True)
 
     def _w(self, nbytes, dxl_id, addr, value, what, *, allow_alert=False):
@@ -235,6 +350,27 @@ class DynamixelCableDrive(Device):
                 self._port = dynamixel_sdk.PortHandler(self.port)
             if self._packet is None:
                 self._packet = dynamixel_sdk.PacketHandler(2.0)
+        gsw, gsr = self._group_classes
+        if self.sync and (gsw is None or gsr is None):
+            try:
+                import dynamixel_sdk
+            except ImportError:
+                raise ImportError(
+                    "DynamixelCableDrive(sync=True) needs dynamixel-sdk's GroupSyncWrite/GroupSyncRead: "
+                    "pip install 'tendon_jax[hardware]' (or pass group_sync_write=, group_sync_read=)"
+                ) from None
+            gsw = gsw or dynamixel_sdk.GroupSyncWrite
+            gsr = gsr or dynamixel_sdk.GroupSyncRead
+        if self.sync:
+            version = getattr(self._packet, "getProtocolVersion", lambda: 2.0)()
+            if version != 2.0:
+                raise ValueError(f"sync: Sync Read needs protocol 2.0, the packet handler speaks {version}; use sync=False")
+            self._gsw_position = gsw(self._port, self._packet, ADDR_GOAL_POSITION, 4)
+            self._gsw_current = gsw(self._port, self._packet, ADDR_GOAL_CURRENT, 2)
+            self._gsr = gsr(self._port, self._packet, *SYNC_READ_BLOCK)
+            for dxl_id in self.ids:
+                if not self._gsr.addParam(dxl_id):
+                    raise ValueError(f"ids: id {dxl_id} refused by GroupSyncRead (duplicate or protocol 1.0)")
         if not self._port.openPort():
             raise BusError(f"cannot open {self.port}")
         if not self._port.setBaudRate(self.baudrate):
@@ -255,31 +391,65 @@ class DynamixelCableDrive(Device):
                 # Min/Max Position Limit (48/52) act in position mode (3) only; in mode 5
                 # (multi-turn) the drive ignores them, so _write clips in software.
                 self._w(1, dxl_id, ADDR_BUS_WATCHDOG, 0, "clearing Bus Watchdog")
+                if self.sync:
+                    # Indirect Data 1-7 <- Hardware Error Status, Present Current, Present Position.
+                    for k, src in enumerate(INDIRECT_SOURCES):
+                        self._w(2, dxl_id, ADDR_INDIRECT_ADDRESS_1 + 2 * k, src, f"writing Indirect Address {k + 1}")
         except BaseException:
             self._port.closePort()
             raise
 
     def _enable(self):
+        if self.sync:
+            self._sync_write(self._gsw_current, [self.current_units] * 2, 2, "writing Goal Current")
+            # Hold where the motors are: no jump when the torque comes on.
+            positions = self.read_state()[0]
+            self._sync_write(self._gsw_position, positions, 4, "writing Goal Position")
+        else:
+            for dxl_id in self.ids:
+                self._w(2, dxl_id, ADDR_GOAL_CURRENT, self.current_units, "writing Goal Current")
+                value, comm, error = self._packet.read4ByteTxRx(self._port, dxl_id, ADDR_PRESENT_POSITION)
+                self._check(dxl_id, "reading Present Position", comm, error)
+                self._w(4, dxl_id, ADDR_GOAL_POSITION, _signed(value, 4), "writing Goal Position")
         for dxl_id in self.ids:
-            self._w(2, dxl_id, ADDR_GOAL_CURRENT, self.current_units, "writing Goal Current")
-            # Hold where the motor is: no jump when the torque comes on.
-            value, comm, error = self._packet.read4ByteTxRx(self._port, dxl_id, ADDR_PRESENT_POSITION)
-            self._check(dxl_id, "reading Present Position", comm, error)
-            self._w(4, dxl_id, ADDR_GOAL_POSITION, _signed(value, 4), "writing Goal Position")
             self._w(1, dxl_id, ADDR_TORQUE_ENABLE, 1, "torque on")
             if self.watchdog_ticks:
                 self._w(1, dxl_id, ADDR_BUS_WATCHDOG, self.watchdog_ticks, "writing Bus Watchdog")
 
-    def read_state(self):
-        """Present positions [pulses], currents [A], lengths [m], tensions [N] and status."""
+    def _read_sync(self):
+        self.transactions += 1
+        start, length = SYNC_READ_BLOCK
+        comm = self._gsr.txRxPacket()
+        if comm != COMM_SUCCESS:
+            raise BusError(f"ids {self.ids}: sync read of Hardware Error/Present Current/Position: "
+                           f"{self._packet.getTxRxResult(comm)}")
         positions, currents, hw = [], [], []
         for dxl_id in self.ids:
+            if not self._gsr.isAvailable(dxl_id, start, length):
+                raise BusError(f"id {dxl_id}: sync read: no data in the status packet")
+            hw.append(int(self._gsr.getData(dxl_id, start, 1)))
+            currents.append(_signed(int(self._gsr.getData(dxl_id, start + 1, 2)), 2) * CURRENT_UNIT_A)
+            positions.append(_signed(int(self._gsr.getData(dxl_id, start + 3, 4)), 4))
+        return positions, currents, hw
+
+    def _read_each(self):
+        positions, currents, hw = [], [], []
+        for dxl_id in self.ids:
+            self.transactions += 1
             data, comm, error = self._packet.readTxRx(self._port, dxl_id, *PRESENT_BLOCK)
             self._check(dxl_id, "reading Present Current/Velocity/Position", comm, error, allow_alert=True)
             b = bytes(int(x) & 0xFF for x in data)
             currents.append(_signed(int.from_bytes(b[0:2], "little"), 2) * CURRENT_UNIT_A)
             positions.append(_signed(int.from_bytes(b[6:10], "little"), 4))
             hw.append(self._hardware_error(dxl_id) if error & ERRBIT_ALERT else 0)
+        return positions, currents, hw
+
+    def read_state(self):
+        """Present positions [pulses], currents [A], lengths [m], tensions [N] and status.
+
+        With ``sync`` one Sync Read (one instruction, a status packet from each drive).
+        """
+        positions, currents, hw = self._read_sync() if self.sync else self._read_each()
         lengths = [c.length_of_position(p) for c, p in zip(self.calibration, positions)]
         tensions = [c.tension_of_length(L) for c, L in zip(self.calibration, lengths)]
         ok = not any(hw)

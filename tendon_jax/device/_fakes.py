@@ -5,7 +5,14 @@
   SDK's tuples (``(comm_result, error)`` for writes, ``(value, comm_result, error)`` for
   reads), refuse EEPROM writes while the torque is on (access error, as the drive does),
   set the ALERT bit (0x80) of every status packet while a hardware error is set, and can
-  drop packets (``COMM_RX_TIMEOUT``). Every instruction is logged in ``packets``.
+  drop packets (``COMM_RX_TIMEOUT``). Every instruction is logged in ``packets``. Sync
+  Write (no status packet) and Sync Read (one status packet per addressed drive, in
+  order; a drive that is absent or told to stay silent sends none, and the read fails
+  with ``COMM_RX_TIMEOUT``) are answered at the packet handler's level
+  (``syncWriteTxOnly``, ``syncReadTx``, ``readRx``), as by the SDK's.
+- :class:`FakeGroupSyncWrite` / :class:`FakeGroupSyncRead`: the SDK's ``GroupSyncWrite`` /
+  ``GroupSyncRead`` API on any packet handler (for machines without dynamixel-sdk).
+- The fake drives resolve Indirect Data (224..) through Indirect Address (168..).
 - :class:`FakeNDITracker`: the sksurgerynditracker ``NDITracker`` API, returning frames
   of a tip pose (mm), which can be dropped (NaN pose), reported with bad quality, or
   repeated (a tracker slower than the loop).
@@ -21,11 +28,16 @@ import numpy as np
 from ._dynamixel import (
     ADDR_GOAL_POSITION,
     ADDR_HARDWARE_ERROR_STATUS,
+    ADDR_INDIRECT_ADDRESS_1,
+    ADDR_INDIRECT_DATA_1,
     ADDR_PRESENT_POSITION,
     ADDR_TORQUE_ENABLE,
     COMM_SUCCESS,
     ERRBIT_ALERT,
 )
+
+N_INDIRECT = 28
+COMM_NOT_AVAILABLE = -9000
 
 COMM_TX_FAIL = -1001
 COMM_RX_TIMEOUT = -3001
@@ -81,16 +93,30 @@ class FakeXM430:
     EEPROM_END = 64
 
     def __init__(self, position: int = 2048):
-        self.table = bytearray(147)
+        self.table = bytearray(ADDR_INDIRECT_DATA_1 + N_INDIRECT)
         self.table[11] = 3  # position mode by default
+        for k in range(N_INDIRECT):  # factory default: Indirect Address k -> Indirect Data k
+            self._set(ADDR_INDIRECT_ADDRESS_1 + 2 * k, 2, ADDR_INDIRECT_DATA_1 + k)
         self._set(ADDR_PRESENT_POSITION, 4, position)
         self._set(ADDR_GOAL_POSITION, 4, position)
 
+    def _resolve(self, addr: int) -> int:
+        # Indirect Data k is an alias of the address in Indirect Address k.
+        k = addr - ADDR_INDIRECT_DATA_1
+        if 0 <= k < N_INDIRECT:
+            a = ADDR_INDIRECT_ADDRESS_1 + 2 * k
+            return int.from_bytes(self.table[a:a + 2], "little")
+        return addr
+
     def _set(self, addr, nbytes, value):
-        self.table[addr:addr + nbytes] = int(value & ((1 << (8 * nbytes)) - 1)).to_bytes(nbytes, "little")
+        for j, b in enumerate(int(value & ((1 << (8 * nbytes)) - 1)).to_bytes(nbytes, "little")):
+            self.table[self._resolve(addr + j)] = b
 
     def get(self, addr, nbytes) -> int:
-        return int.from_bytes(self.table[addr:addr + nbytes], "little")
+        return int.from_bytes(self.read_bytes(addr, nbytes), "little")
+
+    def read_bytes(self, addr, nbytes) -> bytes:
+        return bytes(self.table[self._resolve(addr + j)] for j in range(nbytes))
 
     @property
     def torque(self) -> bool:
@@ -113,8 +139,8 @@ class FakeXM430:
         if addr == ADDR_TORQUE_ENABLE and value and self.hardware_error:
             return 0  # accepted but the drive stays off while in error
         self._set(addr, nbytes, value)
-        if addr == ADDR_GOAL_POSITION and self.torque:
-            self._set(ADDR_PRESENT_POSITION, 4, value)
+        if self._resolve(addr) == ADDR_GOAL_POSITION and self.torque:
+            self._set(ADDR_PRESENT_POSITION, 4, self.get(ADDR_GOAL_POSITION, 4))
         return 0
 
 
@@ -124,7 +150,11 @@ class FakePacketHandler:
     - ``motors``: ``{id: FakeXM430}``;
     - ``packets``: ``[(op, id, address, value)]`` of every instruction received;
     - ``fail(n, comm)``: the next ``n`` transactions fail with ``comm``;
-    - ``fail_after(k, comm, n)``: transactions number ``k .. k+n-1`` (counted from 0) fail.
+    - ``fail_after(k, comm, n)``: transactions number ``k .. k+n-1`` (counted from 0) fail;
+    - ``silence(dxl_id, n)``: the drive sends no status packet to the next ``n`` Sync Reads.
+
+    A transaction is one instruction with its status packets (a Sync Read is one). A
+    failing Sync Write (no status packet to miss) fails only with ``COMM_TX_FAIL``.
     """
 
     def __init__(self, motors: dict[int, FakeXM430] | None = None, protocol_version: float = 2.0):
@@ -134,6 +164,15 @@ class FakePacketHandler:
         self.packets: list[tuple[str, int, int, int]] = []
         self.transactions = 0
         self._fail_window: list[tuple[int, int, int]] = []
+        self._silent: dict[int, int] = {}
+        self._pending: list[tuple[int, bytes | None, int]] = []
+
+    def getProtocolVersion(self) -> float:  # noqa: N802
+        return 2.0
+
+    def silence(self, dxl_id: int, n: int = 1) -> None:
+        """Drive ``dxl_id`` answers none of the next ``n`` Sync Reads (a missing status packet)."""
+        self._silent[dxl_id] = self._silent.get(dxl_id, 0) + int(n)
 
     # --- fault injection -----------------------------------------------------------
     def fail(self, n: int = 1, comm: int = COMM_RX_TIMEOUT) -> None:
@@ -197,13 +236,144 @@ class FakePacketHandler:
     def read4ByteTxRx(self, port, dxl_id, address):  # noqa: N802
         return self._read(4, port, dxl_id, address)
 
+    # --- sync instructions (what GroupSyncWrite / GroupSyncRead call) ---------------
+    def syncWriteTxOnly(self, port, start_address, data_length, param, param_length):  # noqa: N802
+        """Sync Write: ``param`` = [id, data bytes..., id, data bytes...]; no status packet."""
+        step = 1 + int(data_length)
+        items = [(int(param[i]), int.from_bytes(bytes(int(b) & 0xFF for b in param[i + 1:i + step]), "little"))
+                 for i in range(0, int(param_length), step)]
+        self.packets.append(("sync_write", tuple(i for i, _ in items), int(start_address), tuple(v for _, v in items)))
+        comm = self._comm()
+        if not port.is_open:
+            return COMM_TX_FAIL
+        if comm == COMM_TX_FAIL:
+            return comm
+        for dxl_id, value in items:  # no status packet: an error (e.g. EEPROM with torque on) goes unseen
+            if dxl_id in self.motors:
+                self.motors[dxl_id].write(int(start_address), int(data_length), value)
+        return COMM_SUCCESS
+
+    def syncReadTx(self, port, start_address, data_length, param, param_length, *fast_option):  # noqa: N802
+        """Sync Read instruction: ``param`` = [id, id, ...]; queues the drives' status packets."""
+        ids = tuple(int(i) for i in list(param)[: int(param_length)])
+        self.packets.append(("sync_read", ids, int(start_address), int(data_length)))
+        comm = self._comm()
+        self._pending = []
+        if not port.is_open or comm == COMM_TX_FAIL:
+            return COMM_TX_FAIL
+        for dxl_id in ids:
+            m = self.motors.get(dxl_id)
+            if comm != COMM_SUCCESS or m is None or self._silent.get(dxl_id, 0) > 0:
+                if self._silent.get(dxl_id, 0) > 0:
+                    self._silent[dxl_id] -= 1
+                self._pending.append((dxl_id, None, comm if comm != COMM_SUCCESS else COMM_RX_TIMEOUT))
+            else:
+                self._pending.append((dxl_id, m.read_bytes(int(start_address), int(data_length)), self._status_error(m)))
+        return COMM_SUCCESS
+
+    def readRx(self, port, dxl_id, length):  # noqa: N802
+        """The next status packet of ``dxl_id`` after a Sync Read: ``(data, comm, error)``."""
+        for j, (pid, data, err) in enumerate(self._pending):
+            if pid == dxl_id:
+                del self._pending[j]
+                if data is None:
+                    return [], err, 0
+                return list(data[: int(length)]), COMM_SUCCESS, err
+        return [], COMM_RX_TIMEOUT, 0
+
     def readTxRx(self, port, dxl_id, address, length):  # noqa: N802
         self.packets.append(("read", dxl_id, address, int(length)))
         comm = self._comm()
         if comm != COMM_SUCCESS or not port.is_open or dxl_id not in self.motors:
             return [], (comm if comm != COMM_SUCCESS else COMM_RX_TIMEOUT), 0
         m = self.motors[dxl_id]
-        return list(m.table[address:address + length]), COMM_SUCCESS, self._status_error(m)
+        return list(m.read_bytes(address, length)), COMM_SUCCESS, self._status_error(m)
+
+
+class FakeGroupSyncWrite:
+    """``dynamixel_sdk.GroupSyncWrite(port, ph, start_address, data_length)``: ``addParam``,
+    ``changeParam``, ``removeParam``, ``clearParam``, ``txPacket`` (one Sync Write)."""
+
+    def __init__(self, port, ph, start_address, data_length):
+        self.port, self.ph = port, ph
+        self.start_address, self.data_length = int(start_address), int(data_length)
+        self.data_dict: dict[int, list[int]] = {}
+
+    def addParam(self, dxl_id, data) -> bool:  # noqa: N802
+        if dxl_id in self.data_dict or len(data) > self.data_length:
+            return False
+        self.data_dict[dxl_id] = list(data)
+        return True
+
+    def changeParam(self, dxl_id, data) -> bool:  # noqa: N802
+        if dxl_id not in self.data_dict or len(data) > self.data_length:
+            return False
+        self.data_dict[dxl_id] = list(data)
+        return True
+
+    def removeParam(self, dxl_id) -> None:  # noqa: N802
+        self.data_dict.pop(dxl_id, None)
+
+    def clearParam(self) -> None:  # noqa: N802
+        self.data_dict.clear()
+
+    def txPacket(self) -> int:  # noqa: N802
+        if not self.data_dict:
+            return COMM_NOT_AVAILABLE
+        param = []
+        for dxl_id, data in self.data_dict.items():
+            param += [dxl_id] + data
+        return self.ph.syncWriteTxOnly(self.port, self.start_address, self.data_length, param, len(param))
+
+
+class FakeGroupSyncRead:
+    """``dynamixel_sdk.GroupSyncRead(port, ph, start_address, data_length)``: ``addParam``,
+    ``txRxPacket`` (one Sync Read; fails on the first missing status packet),
+    ``isAvailable``, ``getData``. Like the SDK's, it drops the status packets' error byte."""
+
+    def __init__(self, port, ph, start_address, data_length):
+        self.port, self.ph = port, ph
+        self.start_address, self.data_length = int(start_address), int(data_length)
+        self.data_dict: dict[int, list[int]] = {}
+        self.last_result = False
+
+    def addParam(self, dxl_id) -> bool:  # noqa: N802
+        if self.ph.getProtocolVersion() == 1.0 or dxl_id in self.data_dict:
+            return False
+        self.data_dict[dxl_id] = []
+        return True
+
+    def removeParam(self, dxl_id) -> None:  # noqa: N802
+        self.data_dict.pop(dxl_id, None)
+
+    def clearParam(self) -> None:  # noqa: N802
+        self.data_dict.clear()
+
+    def txRxPacket(self) -> int:  # noqa: N802
+        self.last_result = False
+        if not self.data_dict:
+            return COMM_NOT_AVAILABLE
+        ids = list(self.data_dict)
+        comm = self.ph.syncReadTx(self.port, self.start_address, self.data_length, ids, len(ids), False)
+        if comm != COMM_SUCCESS:
+            return comm
+        for dxl_id in ids:
+            data, comm, _ = self.ph.readRx(self.port, dxl_id, self.data_length)
+            self.data_dict[dxl_id] = data
+            if comm != COMM_SUCCESS:
+                return comm
+        self.last_result = True
+        return COMM_SUCCESS
+
+    def isAvailable(self, dxl_id, address, data_length) -> bool:  # noqa: N802
+        return (self.last_result and dxl_id in self.data_dict and self.start_address <= address
+                and address + data_length <= self.start_address + self.data_length)
+
+    def getData(self, dxl_id, address, data_length) -> int:  # noqa: N802
+        if not self.isAvailable(dxl_id, address, data_length):
+            return 0
+        i = address - self.start_address
+        return int.from_bytes(bytes(self.data_dict[dxl_id][i:i + data_length]), "little")
 
 
 def pose_for_theta(lengths, theta: float, base_transform=None) -> np.ndarray:

@@ -18,8 +18,12 @@ raw difference is not usable with K_d ~ 1 at 200 Hz: the linearised sampled-data
 the paper's robot is unstable (spectral radius ~7) with the raw or even the true
 velocity, and stable (0.995) with a 5 Hz first-order filter (see the tests).
 
-Log: one CSV row per executed period, flushed as it goes (a crash loses no sample),
-columns :data:`LOG_COLUMNS`; skipped (missed) deadlines show as gaps in ``period``.
+Log: one row per executed period, flushed as it goes (a crash loses no sample),
+columns :data:`LOG_COLUMNS`; skipped (missed) deadlines show as gaps in ``period``. The
+format follows the file name: CSV, or HDF5 for ``.h5``/``.hdf5`` (needs ``h5py``, the
+``[hdf5]`` extra): one float table ``"log"`` with the same fields (attribute ``columns``;
+``fault`` as a code into attribute ``fault_codes``), grown and flushed every period.
+:func:`read_log` reads either back as columns.
 """
 
 from __future__ import annotations
@@ -60,6 +64,134 @@ LOG_COLUMNS = (
     "meas_u1_N", "meas_u2_N", "saturated", "limited", "jitter_ms", "latency_ms", "overrun",
     "fault", "safe_stop",
 )
+_INT_COLUMNS = ("period", "saturated", "limited", "overrun", "safe_stop")
+HDF5_SUFFIXES = (".h5", ".hdf5")
+
+
+class _CsvLog:
+    def __init__(self, path: Path):
+        self.fh = path.open("w", newline="")
+        self.writer = csv.writer(self.fh)
+        self.writer.writerow(LOG_COLUMNS)
+        self.fh.flush()
+
+    def write(self, row: dict) -> None:
+        self.writer.writerow([_fmt(row[c]) for c in LOG_COLUMNS])
+        self.fh.flush()
+
+    def close(self) -> None:
+        self.fh.close()
+
+
+class _Hdf5Log:
+    """Dataset ``log`` ``(P, len(LOG_COLUMNS))`` float64, one row added and flushed per period.
+
+    Attribute ``columns`` names the columns (:data:`LOG_COLUMNS`); the ``fault`` column
+    holds a code into attribute ``fault_codes`` (0 = ""). A plain float table: a compound
+    dataset costs ~4x more per row in h5py (~0.2 ms against ~0.05 ms), too much at 200 Hz.
+    """
+
+    def __init__(self, path: Path, attrs: dict):
+        try:
+            import h5py
+        except ImportError:
+            raise ImportError(
+                f"log: {path.name} is an HDF5 log, which needs h5py: pip install 'tendon_jax[hdf5]' "
+                "(or log to a .csv file)"
+            ) from None
+        from h5py import h5s
+
+        self._h5s = h5s
+        self.f = h5py.File(path, "w")
+        m = len(LOG_COLUMNS)
+        self.ds = self.f.create_dataset("log", shape=(0, m), maxshape=(None, m), dtype="f8", chunks=(256, m))
+        self.ds.attrs["columns"] = list(LOG_COLUMNS)
+        self.codes = ["", *FAULTS]
+        self.ds.attrs["fault_codes"] = self.codes
+        for k, v in attrs.items():
+            self.f.attrs[k] = v
+        self.f.flush()
+        self.n = 0
+        self.buf = np.empty((1, m))
+        self.mem = h5s.create_simple((1, m))
+        self.i_fault = LOG_COLUMNS.index("fault")
+
+    def write(self, row: dict) -> None:
+        buf = self.buf[0]
+        for j, c in enumerate(LOG_COLUMNS):
+            if j == self.i_fault:
+                kind = row[c]
+                if kind not in self.codes:
+                    self.codes.append(kind)
+                    self.ds.attrs["fault_codes"] = self.codes
+                buf[j] = self.codes.index(kind)
+            else:
+                buf[j] = row[c]
+        self.ds.resize((self.n + 1, buf.shape[0]))
+        space = self.ds.id.get_space()
+        space.select_hyperslab((self.n, 0), (1, buf.shape[0]))
+        self.ds.id.write(self.mem, space, self.buf)
+        self.n += 1
+        self.f.flush()
+
+    def close(self) -> None:
+        self.f.close()
+
+
+def _open_log(path: Path, attrs: dict):
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if path.suffix.lower() in HDF5_SUFFIXES:
+        return _Hdf5Log(path, attrs)
+    return _CsvLog(path)
+
+
+def read_log(path) -> dict[str, np.ndarray]:
+    """A loop log (CSV, or HDF5 for ``.h5``/``.hdf5``) as ``{column: (P,) array}``.
+
+    Numeric columns are float (``period`` and the flags int), ``fault`` is str. Raises
+    ``ValueError`` for a missing file, ``ImportError`` (naming the extra) for HDF5 without h5py.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"{path}: no such log file")
+    if path.suffix.lower() in HDF5_SUFFIXES:
+        try:
+            import h5py
+        except ImportError:
+            raise ImportError(f"{path.name}: reading an HDF5 log needs h5py: pip install 'tendon_jax[hdf5]'") from None
+        with h5py.File(path, "r") as f:
+            if "log" not in f or "columns" not in f["log"].attrs:
+                raise ValueError(f"{path}: no 'log' dataset with its columns (not a tendon_jax loop log)")
+            ds = f["log"]
+            data = ds[:]
+            columns = [str(c) for c in ds.attrs["columns"]]
+            codes = [str(c) for c in ds.attrs.get("fault_codes", [""])]
+        out = {}
+        for j, c in enumerate(columns):
+            col = data[:, j]
+            if c == "fault":
+                out[c] = np.array([codes[int(k)] for k in col], dtype=object)
+            elif c in _INT_COLUMNS:
+                out[c] = col.astype(int)
+            else:
+                out[c] = col
+        return out
+    with path.open(newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    if not rows:
+        return {}
+    out = {}
+    for c in rows[0]:
+        if c == "fault":
+            out[c] = np.array([r[c] for r in rows], dtype=object)
+        else:
+            try:
+                out[c] = np.array([float(r[c]) for r in rows])
+            except ValueError:
+                out[c] = np.array([r[c] for r in rows], dtype=object)
+            if c in _INT_COLUMNS and out[c].dtype.kind == "f":
+                out[c] = out[c].astype(int)
+    return out
 
 
 @dataclasses.dataclass(frozen=True)
@@ -114,6 +246,8 @@ class LoopSummary:
     theta_final_deg: float
     rate: float
     log: str | None
+    #: SCHED_FIFO priority obtained for the run's threads (``None``: normal scheduling).
+    realtime_priority: int | None = None
 
     @property
     def overrun_fraction(self) -> float:
@@ -129,6 +263,8 @@ class LoopSummary:
             + (f" (safe pretension written {self.safe_stop_latency_ms:.3f} ms after the period's deadline)"
                if self.faults else ""),
             f"theta(end) = {self.theta_final_deg:.4f} deg",
+            "scheduling: " + (f"SCHED_FIFO priority {self.realtime_priority}" if self.realtime_priority
+                              else "normal (no real-time priority)"),
         ]
         for k, kind, msg in self.faults:
             lines.append(f"fault at period {k}: {kind}: {msg}")
@@ -159,9 +295,13 @@ class ControlLoop:
       (``inf`` = raw finite difference).
     - ``stale_after``: a reading older than this [s] safe-stops (default 3 periods).
     - ``overrun_streak``: this many overruns in a row safe-stop (0 = never).
-    - ``log``: CSV path (``None`` = no file).
+    - ``log``: log path (``None`` = no file): CSV, or HDF5 if it ends in ``.h5``/``.hdf5``
+      (needs h5py; checked here, before the run).
     - ``handle_signals``: catch SIGINT/SIGTERM (main thread only) to safe-stop.
-    - ``realtime_priority``: try SCHED_FIFO with this priority (1-99) during the run.
+    - ``realtime_priority``: try SCHED_FIFO with this priority (1-99) during the run, for
+      every thread of the process (the XLA runtime's worker threads run the jitted plant
+      and controller: on a loaded machine they wait behind other processes otherwise);
+      falls back to normal scheduling without the privilege (``LoopSummary.realtime_priority``).
     """
 
     def __init__(
@@ -183,6 +323,8 @@ class ControlLoop:
             raise ValueError(f"rate: must be a finite rate > 0 Hz, got {rate}")
         if not velocity_cutoff > 0:
             raise ValueError(f"velocity_cutoff: must be > 0 Hz (inf = raw), got {velocity_cutoff}")
+        if realtime_priority is not None and not (isinstance(realtime_priority, int) and 0 <= realtime_priority <= 99):
+            raise ValueError(f"realtime_priority: must be an integer in 0..99 (0 or None = off), got {realtime_priority!r}")
         if not (isinstance(overrun_streak, int) and overrun_streak >= 0):
             raise ValueError(f"overrun_streak: must be an integer >= 0, got {overrun_streak!r}")
         n_dev = getattr(device, "n", None)
@@ -203,6 +345,14 @@ class ControlLoop:
             raise ValueError(f"stale_after: must be > 0 s, got {stale_after}")
         self.overrun_streak = overrun_streak
         self.log_path = None if log is None else Path(log)
+        if self.log_path is not None and self.log_path.suffix.lower() in HDF5_SUFFIXES:
+            import importlib.util
+
+            if importlib.util.find_spec("h5py") is None:
+                raise ImportError(
+                    f"log: {self.log_path.name} is an HDF5 log, which needs h5py: pip install 'tendon_jax[hdf5]' "
+                    "(or log to a .csv file)"
+                )
         self.handle_signals = handle_signals
         self.realtime_priority = realtime_priority
         self._signal = None
@@ -222,14 +372,32 @@ class ControlLoop:
         return old
 
     def _set_priority(self):
-        if self.realtime_priority is None or not hasattr(os, "sched_setscheduler"):
+        """SCHED_FIFO for every thread of the process (the XLA runtime's worker threads
+        run the jitted plant and controller); returns the old policies to restore, or None."""
+        if not self.realtime_priority or not hasattr(os, "sched_setscheduler"):
             return None
         try:
-            old = (os.sched_getscheduler(0), os.sched_getparam(0))
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(self.realtime_priority)))
-            return old
-        except (PermissionError, OSError):
-            return None
+            tids = [int(t) for t in os.listdir("/proc/self/task")]
+        except OSError:
+            tids = [0]
+        old = []
+        param = os.sched_param(int(self.realtime_priority))
+        for tid in tids:
+            try:
+                prev = (os.sched_getscheduler(tid), os.sched_getparam(tid))
+                os.sched_setscheduler(tid, os.SCHED_FIFO, param)
+                old.append((tid, prev))
+            except (PermissionError, OSError, ProcessLookupError):
+                continue
+        return old or None
+
+    @staticmethod
+    def _restore_priority(old):
+        for tid, (policy, param) in old:
+            try:
+                os.sched_setscheduler(tid, policy, param)
+            except (PermissionError, OSError, ProcessLookupError):
+                pass
 
     def _write(self, u, kind):
         self.device.write(u)
@@ -259,13 +427,10 @@ class ControlLoop:
         safe_latency = math.nan
         theta = theta_dot = math.nan
         n_rows = 0
-        fh = writer = None
+        log = None
         if self.log_path is not None:
-            self.log_path.parent.mkdir(parents=True, exist_ok=True)
-            fh = self.log_path.open("w", newline="")
-            writer = csv.writer(fh)
-            writer.writerow(LOG_COLUMNS)
-            fh.flush()
+            log = _open_log(self.log_path, {"rate_hz": self.rate, "columns": ",".join(LOG_COLUMNS),
+                                            "format": "tendon_jax.loop_log/1"})
         old_signals = self._install_signals()
         old_prio = self._set_priority()
         self._signal = None
@@ -368,11 +533,10 @@ class ControlLoop:
                     jitter_ms=1e3 * jitter, latency_ms=1e3 * (end - wake), overrun=int(overrun),
                     fault="" if fault is None else fault[0], safe_stop=int(fault is not None),
                 )
-                if writer is not None:
+                if log is not None:
                     meas = row.pop("meas", None) or (math.nan, math.nan)
                     row["meas_u1_N"], row["meas_u2_N"] = meas
-                    writer.writerow([_fmt(row[c]) for c in LOG_COLUMNS])
-                    fh.flush()
+                    log.write(row)
                 n_rows += 1
                 u_prev = u_cmd
                 if fault is not None:
@@ -404,16 +568,13 @@ class ControlLoop:
                     dev.disconnect()
                 except DeviceError as e:
                     disable_error = (disable_error + "; " if disable_error else "") + f"disconnect failed ({e})"
-                if fh is not None:
-                    fh.close()
+                if log is not None:
+                    log.close()
                 if old_signals:
                     for s, h in old_signals.items():
                         signal.signal(s, h)
                 if old_prio is not None:
-                    try:
-                        os.sched_setscheduler(0, old_prio[0], old_prio[1])
-                    except OSError:
-                        pass
+                    self._restore_priority(old_prio)
         if disable_error:
             if faults:
                 k, kind, msg = faults[-1]
@@ -431,6 +592,7 @@ class ControlLoop:
             safe_stop_latency_ms=1e3 * safe_latency,
             theta_final_deg=math.degrees(theta) if math.isfinite(theta) else math.nan,
             rate=self.rate, log=None if self.log_path is None else str(self.log_path),
+            realtime_priority=int(self.realtime_priority) if old_prio else None,
         )
 
 

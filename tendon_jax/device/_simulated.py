@@ -1,11 +1,28 @@
-"""The simulated robot: the diffrax plant behind the device protocol (the default device).
+"""The simulated robot: the plant of eq. (1) behind the device protocol (the default device).
 
 The plant has its own :class:`tendon_jax.Robot` (never the controller's model), and is
 integrated on each :meth:`SimulatedRobot.read` from the previous read's time to the
-clock's present time with the commanded tensions held constant (zero-order hold). The
-step is one jitted diffrax solve, compiled once (in the first :meth:`connect`, shared by
-all robots of the same structure); values change, shapes never do, so the loop never
-recompiles (:data:`TRACE_COUNT` does not move during a run).
+clock's present time with the commanded tensions held constant (zero-order hold).
+
+Two integrators (``integrator=``):
+
+- ``"ros2"`` (default): one jitted ``lax.scan`` of the fixed-step L-stable Rosenbrock
+  scheme of :mod:`tendon_jax._fast` (ROS2 with the exact Jacobian, closed-form M(q),
+  the core's potential and input matrix) per gap between reads, on the fixed sub-grid
+  :data:`SIM_ROS2_OPTIONS` (10 steps of 0.5 ms per 5 ms period). Under the held
+  tensions the open-loop plant has modes from ~ -6e5 1/s down to ~ -100 1/s and a
+  -64 +- 121i 1/s pair (the paper's robot at theta* = 10 deg); L-stability damps the
+  stiff inertial modes in one step and the 0.5 ms steps resolve the slow ones.
+- ``"diffrax"``: one jitted diffrax solve per gap (fixed-step Kvaerno3, adaptive
+  Kvaerno5 fallback), several times dearer per read.
+
+Accuracy and cost of the default against an adaptive Kvaerno5 solve at rtol 1e-10 in the
+same 200 Hz loop (max |dq| ~1e-4 rad over a 10 deg step, ~2x cheaper per period than the
+diffrax path): see :data:`SIM_ROS2_OPTIONS`.
+
+Both are compiled once (in the first :meth:`connect`, shared by all robots of the same
+structure); values change, shapes never do, so the loop never recompiles
+(:data:`TRACE_COUNT` does not move during a run).
 
 Approximation: the command written after a read is applied from that read's time (not
 from the write time, a controller latency of ~0.1 ms later), i.e. the plant sees an
@@ -24,6 +41,7 @@ from typing import Any
 
 import numpy as np
 
+from .._fast import FastOptions
 from ._base import BusError, Device, DeviceError, MotorStatus, Reading
 from ._clock import MonotonicClock
 
@@ -65,8 +83,11 @@ class SimFault:
         return self.start <= k and (self.stop is None or k < self.stop)
 
 
+#: The plant integrators of :class:`SimulatedRobot`.
+INTEGRATORS = ("ros2", "diffrax")
+
 #: How many times the simulated robot's solves were traced (compiled), by kind.
-TRACE_COUNT = {"fixed": 0, "adaptive": 0}
+TRACE_COUNT = {"ros2": 0, "fixed": 0, "adaptive": 0}
 _JIT_CACHE: dict = {}
 
 
@@ -89,6 +110,75 @@ def _term():
         return vector_field(plant, q, p, u, f)
 
     return diffrax.ODETerm(rhs)
+
+
+def ros2_grid(chunk: float, options=None) -> np.ndarray:
+    """The ROS2 sub-grid of one chunk, as fractions ``(m,)`` of the chunk that sum to 1.
+
+    ``options`` (:class:`tendon_jax._fast.FastOptions`, default :data:`SIM_ROS2_OPTIONS`)
+    grades the steps over a chunk of ``chunk`` [s]: ``h0`` after the tension jump at the
+    chunk's start, growing by ``growth`` up to ``h_max``. A shorter gap between reads uses
+    the same fractions (the same compiled solve), so its steps shrink in proportion.
+    """
+    from .._fast import graded_steps
+
+    h = graded_steps(float(chunk), SIM_ROS2_OPTIONS if options is None else options)
+    return h / h.sum()
+
+
+def _jitted_ros2():
+    """The jitted fixed-grid ROS2 advance of (q, p) over one chunk, shared by every SimulatedRobot.
+
+    ``advance(plant, q, p, u, f, dt, fractions)``: held tensions ``u`` [N] and tip force
+    ``f`` [N] over ``[t, t + dt]``, steps ``dt * fractions`` (a ``lax.scan`` of
+    :func:`tendon_jax._fast.ros2_step_mechanical`, eq. (1) with the closed-form M(q)).
+    Returns one flat array ``(3n + 4,)``: ``(q, p, q_dot, tip pose (x, y, angle), 1.0 if all
+    finite else 0.0)`` (one device-to-host transfer per chunk). The plant and the grid
+    are arguments: one trace per grid length, values never retrace.
+    """
+    key = ("ros2",)
+    if key not in _JIT_CACHE:
+        import jax
+        import jax.numpy as jnp
+
+        from .._fast import _drift_qv, _mass, _solve, geometry, ros2_step_mechanical
+        from .._robot import input_matrix, tip_pose
+
+        def advance(plant, q, p, u, f, dt, fractions):
+            TRACE_COUNT["ros2"] += 1  # runs at trace time only
+            geo = geometry(plant)
+            n = q.shape[0]
+
+            def mass(qq):
+                return _mass(geo, qq)
+
+            def force(qq, vv):
+                return _drift_qv(plant, geo, qq, vv, f) + input_matrix(plant, qq) @ u, None
+
+            def body(y, h):
+                return ros2_step_mechanical(mass, force, y, h)[0], None
+
+            y, _ = jax.lax.scan(body, jnp.concatenate([q, p]), dt * fractions)
+            q1, p1 = y[:n], y[n:]
+            ok = jnp.all(jnp.isfinite(y)).astype(y.dtype)[None]
+            return jnp.concatenate([y, _solve(mass(q1), p1), tip_pose(plant, q1), ok])
+
+        _JIT_CACHE[key] = jax.jit(advance)
+    return _JIT_CACHE[key]
+
+
+#: The default ROS2 chunk grid (see :func:`ros2_grid`): 10 equal steps of 0.5 ms per 5 ms chunk.
+#:
+#: Measured (``benchmarks/bench_controller.py --accuracy``: the paper's robot, theta* = 10 deg,
+#: gamma = 1, K_d = 1, the 200 Hz loop for 1.5 s, against adaptive Kvaerno5 at rtol 1e-10):
+#: max |dq| 9.5e-5 rad (at t = 10 ms, in the step's first periods; 1.7e-5 rad after 0.2 s),
+#: theta(end) error -8e-4 deg; 20 x 0.25 ms: 2.6e-5 rad (second order: halving the step
+#: divides the error by ~3.6); 5 x 1 ms: 3.1e-4 rad; the diffrax fixed-step path (one
+#: Kvaerno3 step per period): 1.3e-4 rad. Grading the steps (small after each tension
+#: jump, the stiff modes' transient) bought less than the same number of equal steps.
+#: Cost per 5 ms period, read + write, same process: p50 0.43 ms against 0.96 ms for the
+#: diffrax path (2 shared CPUs at load ~6).
+SIM_ROS2_OPTIONS = FastOptions(h0=5e-4, growth=1.0, h_max=5e-4)
 
 
 def _jitted_fixed(max_steps: int):
@@ -170,24 +260,36 @@ class SimulatedRobot(Device):
       simulated time (held constant over each step).
     - ``faults``: :class:`SimFault` s to inject.
     - ``seed``: noise seed.
-    - ``fixed_step``: longest step [s] of the fast path: each gap between reads is
-      integrated by ceil(gap / fixed_step) equal steps of the L-stable ESDIRK Kvaerno3
-      (one step per period at 200 Hz). The plant is stiff (modes to ~1e6 1/s), but those
-      modes are damped within a step and the slow ones are integrated to within ~4e-3 deg
-      of an adaptive rtol 1e-7 Kvaerno5 solve on a 10 deg step (measured), at ~1 ms per
-      period instead of ~6 ms for an adaptive rtol 1e-4 solve: what real time at 200 Hz
-      needs. If a fixed-step solve fails (the implicit stage solve does not converge) the
-      gap is solved again adaptively with ``options`` (counted in ``fallbacks``).
-      ``None``: adaptive only.
-    - ``precompile_fallback``: compile the adaptive fallback in :meth:`connect` too (the
-      default: a real-time loop must never compile), else on its first use (tests).
+    - ``integrator``: ``"ros2"`` (default) or ``"diffrax"`` (:data:`INTEGRATORS`).
+      ``"ros2"``: each gap between reads is cut into ceil(gap / ``ros2_chunk``) equal
+      chunks, each integrated by one jitted ``lax.scan`` of the fixed-step L-stable ROS2
+      scheme of :mod:`tendon_jax._fast` (exact Jacobian, closed-form M(q)) on the graded
+      sub-grid :func:`ros2_grid` (``ros2_options``, default :data:`SIM_ROS2_OPTIONS`).
+      L-stability damps the stiff inertial modes (~ -1e6 1/s) in one step; the graded
+      steps resolve the open-loop ~ -170 1/s mode the held tensions drive. Accuracy and
+      cost: see :data:`SIM_ROS2_OPTIONS`. A non-finite result is solved again adaptively
+      with diffrax (``options``, counted in ``fallbacks``).
+      ``"diffrax"``: the diffrax path below (``fixed_step``, ``options``).
+    - ``ros2_chunk``: longest ROS2 chunk [s] (default 5 ms: one chunk per period at 200 Hz).
+    - ``ros2_options``: the :class:`tendon_jax._fast.FastOptions` of the chunk grid.
+    - ``fixed_step``: diffrax only: longest step [s] of the fixed-step path: each gap
+      between reads is integrated by ceil(gap / fixed_step) equal steps of the L-stable
+      ESDIRK Kvaerno3 (one step per period at 200 Hz), ~3 ms per period. If a fixed-step
+      solve fails (the implicit stage solve does not converge) the gap is solved again
+      adaptively with ``options`` (counted in ``fallbacks``). ``None``: adaptive only.
+    - ``precompile_fallback``: compile the adaptive diffrax fallback in :meth:`connect` too
+      (a real-time loop must never compile), else on its first use (tests). Default
+      ``None``: True for ``integrator="diffrax"`` (its fixed-step solve can fail), False
+      for ``"ros2"``, whose fallback runs only after a non-finite step (a plant that has
+      blown up): then the late compile overruns and the loop safe-stops.
     - ``options``: :class:`tendon_jax.SolverOptions` of the adaptive solve (default
       Kvaerno5 + PID, rtol 1e-6, atol 1e-9).
     - ``max_step_time``: longest single integration [s]; a longer gap between reads (a
       stalled loop) is integrated in several solves.
 
     Readings: ``theta`` = mean(q) + noise, ``pose`` = the true tip pose, ``tensions`` = the
-    applied command, ``extra = {"q", "q_dot", "theta_true", "solver_steps"}``.
+    applied command, ``extra = {"q", "q_dot", "theta_true"}``; ``solver_steps`` counts
+    the integrator's steps.
     """
 
     def __init__(
@@ -202,8 +304,11 @@ class SimulatedRobot(Device):
         tip_force: Any = None,
         faults: tuple[SimFault, ...] | list[SimFault] = (),
         seed: int = 0,
+        integrator: str = "ros2",
+        ros2_chunk: float = 0.005,
+        ros2_options=None,
         fixed_step: float | None = 0.005,
-        precompile_fallback: bool = True,
+        precompile_fallback: bool | None = None,
         options=None,
         max_step_time: float = 0.1,
     ):
@@ -227,9 +332,18 @@ class SimulatedRobot(Device):
         self.faults = tuple(faults)
         self.options = options if options is not None else default_solver_options()
         self.max_step_time = float(max_step_time)
+        if integrator not in INTEGRATORS:
+            raise ValueError(f"integrator: must be one of {', '.join(INTEGRATORS)}, got {integrator!r}")
+        if not (math.isfinite(ros2_chunk) and ros2_chunk > 0):
+            raise ValueError(f"ros2_chunk: must be a finite time > 0 s, got {ros2_chunk}")
+        self.integrator = integrator
+        self.ros2_chunk = float(ros2_chunk)
+        self.ros2_options = SIM_ROS2_OPTIONS if ros2_options is None else ros2_options
         if fixed_step is not None and not fixed_step > 0:
             raise ValueError(f"fixed_step: must be > 0 s or None, got {fixed_step}")
         self.fixed_step = fixed_step
+        if precompile_fallback is None:
+            precompile_fallback = integrator == "diffrax"
         self.precompile_fallback = bool(precompile_fallback)
         self.fallbacks = 0
         self._rng = np.random.default_rng(seed)
@@ -248,6 +362,8 @@ class SimulatedRobot(Device):
         self._max_fixed_steps = 1 if self.fixed_step is None else int(math.ceil(self.max_step_time / self.fixed_step)) + 1
         self._step_fixed = _jitted_fixed(self._max_fixed_steps)
         self._step = _jitted_adaptive(self.options)
+        self._step_ros2 = _jitted_ros2()
+        self._fractions = np.asarray(ros2_grid(self.ros2_chunk, self.ros2_options), self._dtype)
         self._jnp = jnp
 
     def _solve(self, fn, t0, te, dt):
@@ -255,11 +371,36 @@ class SimulatedRobot(Device):
         return fn(self.plant, self._q, self._p, self._u_applied, self._force(t0), np.asarray(t0, d), np.asarray(te, d),
                   np.asarray(dt, d))
 
+    def _ros2(self, t0, dt):
+        d = self._dtype
+        return self._step_ros2(self.plant, self._q, self._p, self._u_applied, self._force(t0), np.asarray(dt, d),
+                               self._fractions)
+
     def _integrate(self, t0: float, t1: float) -> None:
+        if self.integrator == "ros2":
+            gap = t1 - t0
+            if gap <= 1e-12:
+                return
+            m = int(math.ceil(gap / self.ros2_chunk - 1e-9))
+            h = gap / m
+            n = self.n
+            for j in range(m):
+                ta = t0 + j * h
+                out = np.asarray(self._ros2(ta, h))
+                if out[-1] != 1.0:
+                    self.fallbacks += 1
+                    self._integrate_diffrax(ta, ta + h, fixed=False)
+                    continue
+                self.solver_steps += self._fractions.shape[0]
+                self._q, self._p, self._q_dot, self._tip = out[:n], out[n:2 * n], out[2 * n:3 * n], out[3 * n:3 * n + 3]
+            return
+        self._integrate_diffrax(t0, t1, fixed=self.fixed_step is not None)
+
+    def _integrate_diffrax(self, t0: float, t1: float, fixed: bool) -> None:
         while t1 - t0 > 1e-12:
             te = min(t1, t0 + self.max_step_time)
             out = None
-            if self.fixed_step is not None:
+            if fixed:
                 m = int(math.ceil((te - t0) / self.fixed_step - 1e-9))
                 out = self._solve(self._step_fixed, t0, te, (te - t0) / max(m, 1))
                 if int(out[4]) != 0:
@@ -300,9 +441,13 @@ class SimulatedRobot(Device):
         self._dt = 1e-4
         # Compile both solves now (on a 1 us throw-away solve), never in the loop.
         self._t_start = 0.0
-        fns = [self._step_fixed] if self.fixed_step is not None else []
-        if self.fixed_step is None or self.precompile_fallback:
-            fns.append(self._step)
+        if self.integrator == "ros2":
+            np.asarray(self._ros2(0.0, 1e-6))
+            fns = [self._step] if self.precompile_fallback else []
+        else:
+            fns = [self._step_fixed] if self.fixed_step is not None else []
+            if self.fixed_step is None or self.precompile_fallback:
+                fns.append(self._step)
         for fn in fns:
             _ = [np.asarray(o) for o in self._solve(fn, 0.0, 1e-6, 1e-6)]
         from .._robot import tip_pose
