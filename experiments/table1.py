@@ -53,6 +53,7 @@ window_stats = C.window_stats
 
 
 def flags_for(printed, measured) -> list[str]:
+    """Printed Table 1 cells (min, max, RMS, MAE) [deg] that the measured statistics contradict (> 5e-4 deg)."""
     names = ("min", "max", "RMS", "MAE")
     out = [f"{n}: printed {p:.4f}, data {m:.4f}" for n, p, m in zip(names, printed, measured) if abs(p - m) > 5e-4]
     if not (printed[0] <= printed[2] <= printed[1]):

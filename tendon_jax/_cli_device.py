@@ -24,6 +24,16 @@ DEVICES = ("sim", "simulated", "dynamixel", "hardware")
 LAWS = ("exported", "numpy", "jit")
 
 
+def _rt_priority(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer priority 0..99, got {text!r}") from None
+    if not 0 <= v <= 99:
+        raise argparse.ArgumentTypeError(f"expected a SCHED_FIFO priority in 1..99 (0 = off), got {v}")
+    return v
+
+
 def _positive_int(text: str) -> int:
     try:
         v = int(text)
@@ -94,10 +104,10 @@ def register(subparsers) -> None:
     p.add_argument("--theta-limit", type=positive_float, default=30.0, metavar="DEG", help="workspace |theta| limit [deg] (default 30)")
     p.add_argument("--overrun-streak", type=_positive_int, default=5, metavar="K",
                    help="safe-stop after K overruns in a row (0 = never; default 5)")
-    p.add_argument("--rt-priority", type=_positive_int, default=50, metavar="P",
+    p.add_argument("--rt-priority", type=_rt_priority, default=50, metavar="P",
                    help="real time: try SCHED_FIFO priority P (1-99) for the run's threads, as ros2_control's "
                         "controller manager does; without the privilege the run goes on at normal priority "
-                        "(the summary says which); 0 = off (default 50)")
+                        "(the summary says which); 0 = off (default 50); ignored with --fast (virtual clock)")
     # simulated robot
     p.add_argument("--plant-params", metavar="FILE.json", help="params of the simulated plant (default: the controller's robot)")
     p.add_argument("--noise", type=nonneg_float, default=0.0, metavar="DEG", help="simulated theta noise std [deg]")

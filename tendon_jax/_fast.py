@@ -28,7 +28,7 @@ this module offers the same physics and the same control law on a *fixed* step g
   - ``"ros2"`` (default): the L-stable Rosenbrock scheme ROS2 (Verwer et al. 1999,
     gamma = 1 + 1/sqrt 2, order 2, :func:`ros2_step_fast`), one 6x6 LU per step.
     L-stability damps the fast inertial modes (eigenvalues to about -1e6 1/s) in one
-    step; the steps must still resolve the slow response (305 steps over 10 s).
+    step; the steps must still resolve the slow response (304 steps over 10 s).
   - ``"exp"``: exponential Rosenbrock-Euler (order 2, :func:`exp_step_fast`),
     y_{n+1} = y_n + h phi_1(h J) f(y_n) with phi_1 from one 13x13 matrix exponential
     (:func:`expm_fixed`). Exact for the linearised dynamics whatever h, so the steps only
@@ -44,11 +44,11 @@ this module offers the same physics and the same control law on a *fixed* step g
 
 Accuracy (``tests/test_fast.py``, ``tests/test_fast_exp.py``, ``benchmarks/bench_simulate.py``;
 check :func:`fast_closed_loop` against ``simulate_closed_loop`` at tight tolerance for your
-gains). Max |dq| over a 10 s, 5 deg step of the paper's robot against Kvaerno3 at rtol 1e-9
-(measured with a script like the benchmark's accuracy section):
+gains). Max |dq| over a 10 s, 5 deg step of the paper's robot against a tight-tolerance core run
+(continuous: Kvaerno5 rtol 1e-10, the benchmark; 20 Hz: Kvaerno3 rtol 1e-9) at each scheme's grid times:
 
 =================  ==========  ==========  ===================  ========================
-(gamma, K_d)       ros2 (305)  exp (47)    20 Hz: ros2 (1640)   20 Hz: exp 1 / 2 per period
+(gamma, K_d)       ros2 (304)  exp (47)    20 Hz: ros2 (16600)  20 Hz: exp 1 / 2 per period
 =================  ==========  ==========  ===================  ========================
 (1, 1)             6.0e-5      2.1e-5      5.3e-4               2.6e-4 / 3.8e-5
 (0.1, 0.1)         3.4e-5      1.5e-5      1.1e-4               1.1e-5 / 4.9e-7
@@ -57,7 +57,7 @@ gains). Max |dq| over a 10 s, 5 deg step of the paper's robot against Kvaerno3 a
 The fastest corner gamma = 10, K_d = 0.01 (closed-loop mode ~ -170 1/s) is resolved only
 coarsely by the ROS2 grid (2e-3 rad in the first 30 ms). Both schemes are second order
 (halving h divides the error by ~4: tested). float32: ROS2 stays within 1e-7 rad of float64;
-the exponential scheme's ~18 squarings amplify float32 rounding to ~3e-4 rad, so use it in
+the exponential scheme's ~19 squarings amplify float32 rounding to 2e-4 .. 5e-4 rad, so use it in
 float64 (its float64 rounding noise is ~1e-11 relative).
 """
 
@@ -115,13 +115,15 @@ class FastOptions:
     def __post_init__(self):
         if self.scheme not in SCHEMES:
             raise ValueError(f"scheme: expected one of {', '.join(SCHEMES)}, got {self.scheme!r}")
-        if self.max_squarings is not None and not (isinstance(self.max_squarings, int) and 0 <= self.max_squarings <= 64):
+        if self.max_squarings is not None and not (isinstance(self.max_squarings, int) and not isinstance(self.max_squarings, bool)
+                                                   and 0 <= self.max_squarings <= 64):
             raise ValueError(f"max_squarings: expected None or an integer in [0, 64], got {self.max_squarings!r}")
         for name in ("h0", "h_max"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"{name}: expected a step > 0 [s], got {v!r}")
-        if not (math.isfinite(self.growth) and self.growth >= 1.0):
+        if not (isinstance(self.growth, (int, float)) and not isinstance(self.growth, bool)
+                and math.isfinite(self.growth) and self.growth >= 1.0):
             raise ValueError(f"growth: expected a factor >= 1, got {self.growth!r}")
         if self.h0 > self.h_max:
             raise ValueError(f"h0: must be <= h_max = {self.h_max}, got {self.h0}")
@@ -136,7 +138,9 @@ SAMPLED_OPTIONS = FastOptions(h0=1e-6, growth=1.2, h_max=1e-3)
 
 #: The exponential scheme on a short graded grid for continuous runs: 1e-2 s growing 1.5x to
 #: 0.25 s (47 steps over 10 s). Exact for the linearised dynamics, so the steps only follow
-#: the nonlinearity; see the module notes for its measured accuracy.
+#: the nonlinearity; see the module notes for its measured accuracy. Its squarings run in a
+#: while loop (values and forward mode); for ``jax.grad`` use
+#: ``dataclasses.replace(EXP_OPTIONS, max_squarings=40)``.
 EXP_OPTIONS = FastOptions(scheme="exp", h0=1e-2, growth=1.5, h_max=0.25)
 
 #: The exponential scheme for sampled-data runs: one step per control period (for rates >= 1 Hz):
@@ -497,7 +501,7 @@ def _scaling(a, theta):
 
 def _theta(dtype):
     # Scaled 1-norm bound of the degree-8 Taylor polynomial: truncation (backward) error
-    # theta^9 / 9! = 5e-9 (float64; well below the schemes' ~1e-5 step error), 1.4e-6 (float32).
+    # theta^9 / 9! = 5e-9 (float64; well below the schemes' ~1e-5 step error), 2.8e-6 (float32).
     return 0.5 if dtype == jnp.float64 else 1.0
 
 
@@ -746,20 +750,23 @@ def fast_closed_loop(
     velocity_estimate: str = "true",
     options: FastOptions | None = None,
 ) -> FastTrajectory:
-    """Simulate the closed loop of :func:`~tendon_jax.simulate_closed_loop` on a fixed graded grid (ROS2).
+    """Simulate the closed loop of :func:`~tendon_jax.simulate_closed_loop` on a fixed graded grid.
 
     Same physics (eq. (1)) and law (eqs. (u:control)-(tau:3), clipped to [0, u_max]) as the
     core; ``rate``, ``noise_std`` [rad], ``key``, ``delay``, ``velocity_estimate`` mean what they
     mean there (the noise draws are the same for the same key). ``duration`` [s] and the
     ``options`` grid are structural (a new value recompiles); every array leaf of ``plant``
     and ``ctrl`` may change without a retrace, and the call is vmap-able over them.
-    ``options`` default: ``FastOptions()`` (ROS2, continuous) or :data:`EXP_SAMPLED_OPTIONS`
-    (``rate > 0``: one exponential step per period); :data:`EXP_OPTIONS` for the fewest steps.
+    ``options`` default: ``FastOptions()`` (ROS2) for the continuous loop, :data:`EXP_SAMPLED_OPTIONS`
+    (one exponential step per period) when ``rate > 0``; :data:`EXP_OPTIONS` for the fewest steps.
     Returns a :class:`FastTrajectory` on the grid :func:`step_times` (``(T,)``).
     """
     if options is None:
         options = FastOptions() if rate == 0 else EXP_SAMPLED_OPTIONS
     _check_args(plant, ctrl, duration, rate, noise_std)
+    if tip_force is not None and not hasattr(tip_force, "shape") and not isinstance(tip_force, (list, tuple)):
+        raise ValueError(f"tip_force: fast_closed_loop (and sweep) take only a constant (2,) force [N], got "
+                         f"{type(tip_force).__name__}; simulate a ContactForce or t -> f with tj.simulate_closed_loop")
     if velocity_estimate not in ("true", "finite_difference"):
         raise ValueError(f"velocity_estimate: expected 'true' or 'finite_difference', got {velocity_estimate!r}")
     if noise_std > 0 and key is None:

@@ -333,7 +333,7 @@ def test_cli_export_then_run_the_artefact(tmp_path, capsys):
     capsys.readouterr()
 
 
-def test_realtime_priority_is_restored_after_the_run():
+def test_realtime_priority_is_restored_after_the_run(monkeypatch):
     import os
 
     if not hasattr(os, "sched_getscheduler"):
@@ -349,3 +349,23 @@ def test_realtime_priority_is_restored_after_the_run():
     assert os.sched_getscheduler(0) == before
     with pytest.raises(ValueError, match="realtime_priority"):
         ControlLoop(sim, _ctrl(), clock=clock, realtime_priority=120)
+    with pytest.raises(ValueError, match="realtime_priority"):
+        ControlLoop(sim, _ctrl(), clock=clock, realtime_priority=True)
+
+    # With a fake scheduler (no privilege needed): every thread is raised, and afterwards the
+    # threads seen at the start get their old policy back and a thread created during the
+    # run (which inherited SCHED_FIFO) goes back to normal scheduling.
+    reset = getattr(os, "SCHED_RESET_ON_FORK", 0)
+    sched = {101: (os.SCHED_OTHER, 0), 102: (os.SCHED_BATCH, 0)}
+    tasks = [["101", "102"]]
+    real_listdir = os.listdir
+    monkeypatch.setattr(os, "listdir", lambda p=".": tasks[0] if p == "/proc/self/task" else real_listdir(p))
+    monkeypatch.setattr(os, "sched_getscheduler", lambda tid: sched[tid][0])
+    monkeypatch.setattr(os, "sched_getparam", lambda tid: os.sched_param(sched[tid][1]))
+    monkeypatch.setattr(os, "sched_setscheduler", lambda tid, pol, par: sched.__setitem__(tid, (pol, par.sched_priority)))
+    old = loop._set_priority()
+    assert sched == {101: (os.SCHED_FIFO | reset, 10), 102: (os.SCHED_FIFO | reset, 10)}
+    sched[103] = (os.SCHED_FIFO, 10)  # started by XLA during the run
+    tasks[0] = ["101", "102", "103"]
+    loop._restore_priority(old)
+    assert sched == {101: (os.SCHED_OTHER, 0), 102: (os.SCHED_BATCH, 0), 103: (os.SCHED_OTHER, 0)}

@@ -61,7 +61,8 @@ def test_contact_energy_is_conserved_without_damping_and_dissipated_with_it():
     wall = _wall_at(robot, 1.0, k=2000.0)
     tr = tj.simulate_open_loop(robot, jnp.zeros(2), ts, y0, tip_force=wall, options=opts)
     pen = np.asarray(wall.penetration(tr.tip[:, :2]))
-    assert pen.max() > 1e-3 and pen.min() < 0  # it hits the wall and comes off it
+    hit = int(np.argmax(pen > 1e-3))
+    assert pen[hit] > 1e-3 and np.any(pen[hit:] < 0)  # it hits the wall and later comes off it
     e = energy(wall, tr)
     assert np.max(np.abs(e - e[0])) < 1e-5 * e[0]
     soft = _wall_at(robot, 1.0, k=2000.0, d=5.0)

@@ -35,7 +35,7 @@ def test_paper_values_need_the_paper_difference_calibration(steady):
     """The published (alpha1, c2) follow from the runs only through the controller's own difference fit.
 
     With the per-cable calibration (the tensions the cables actually carry) and the same
-    assumptions (c1, alpha2 fixed) the fit is ~9 % / ~23 % away from the paper's values.
+    assumptions (c1, alpha2 fixed) the fit is ~9 % (alpha1) / ~18 % (c2) away from the paper's values.
     """
     fix = {"c1": 1.2143, "alpha2": 0.001}
     per_cable = tj.fit_static(steady, fix=fix)

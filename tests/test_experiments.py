@@ -61,7 +61,16 @@ def test_experiment_quick_mode_writes_numbers(script, tmp_path):
         assert path.exists(), f"{script} --quick did not write {name}"
         text = path.read_text()
         numbers = [float(x) for x in _NUMBER.findall(text)]
-        assert numbers and all(np.isfinite(numbers)), f"{name} holds no finite decimal numbers"
+        assert numbers, f"{name} holds no decimal numbers"  # finiteness: the per-script checks below
+
+    if script == "scenarios":  # the union table leaves n/a columns as nan; each row's own results are finite
+        import csv
+
+        rows = list(csv.DictReader((tmp_path / "scenarios.csv").open()))
+        own = {"pulse": ("deflection_deg", "deflection_static_deg"),
+               "foam": ("penetration_mm", "penetration_static_mm", "contact_force_N")}
+        assert {r["scenario"] for r in rows} == set(own) and all(r["ok"] == "True" for r in rows)
+        assert all(np.isfinite(float(r[k])) for r in rows for k in own[r["scenario"]])
 
     if script == "regulation":  # one row per bundled run (+ the 15-deg run as gamma = 1), all finite
         import csv

@@ -74,7 +74,7 @@ def test_expm_fixed_against_scipy():
         want = scipy.linalg.expm(a)
         np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-12)
     # too few squarings for the norm: NaN, never a silently wrong exponential
-    assert np.isnan(np.asarray(F.expm_fixed(jnp.asarray(1e5 * np.eye(3)), 4))).all()
+    assert np.isnan(np.asarray(F.expm_fixed(jnp.asarray(-1e5 * np.eye(3)), 4))).all()  # e^-1e5 = 0: only the mask gives NaN
 
 
 def test_exp_step_is_second_order_and_exact_in_the_linear_limit(robot):
@@ -154,7 +154,7 @@ def test_exp_gradient_matches_finite_differences(robot):
 
 
 def test_exp_high_gain_needs_and_gets_more_squarings(robot):
-    # K_d = 10 raises ||h J|| past 2^24: the adaptive default squares as often as needed, a
+    # K_d = 10 raises ||h J|| so that a step needs more than 20 squarings: the adaptive default squares as often as needed, a
     # fixed budget that is too small says so with NaN instead of a wrong answer.
     ctrl = tj.Controller.for_robot(robot, theta_ref=5 * DEG, gamma=10.0, K_d=10.0)
     run = F.fast_closed_loop(robot, ctrl, 2.0, options=F.EXP_OPTIONS)

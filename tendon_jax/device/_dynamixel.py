@@ -173,6 +173,7 @@ class DriveCalibration:
 
     @property
     def metres_per_pulse(self) -> float:
+        """Cable length wound per encoder pulse [m]: 2 pi r / 4096."""
         return self.spool_radius * 2.0 * math.pi / PULSES_PER_REV
 
     @property
@@ -195,15 +196,19 @@ class DriveCalibration:
         return max(self.taut_intercept - self.taut_slope * length, self.slack_intercept + self.slack_slope * length, 0.0)
 
     def position_of_length(self, length: float) -> int:
+        """Goal position [pulses] for a cable length [m] (linear spool model)."""
         return int(round(self.zero_position + self.direction * (self.zero_length - length) / self.metres_per_pulse))
 
     def length_of_position(self, position: int) -> float:
+        """Cable length [m] at a motor position [pulses]."""
         return self.zero_length - self.direction * (position - self.zero_position) * self.metres_per_pulse
 
     def position_of_tension(self, u: float) -> int:
+        """Goal position [pulses] for a tension [N], through the calibration law."""
         return self.position_of_length(self.length_of_tension(u))
 
     def tension_of_position(self, position: int) -> float:
+        """Tension [N] the calibration law gives at a motor position [pulses]."""
         return self.tension_of_length(self.length_of_position(position))
 
 

@@ -323,7 +323,8 @@ class ControlLoop:
             raise ValueError(f"rate: must be a finite rate > 0 Hz, got {rate}")
         if not velocity_cutoff > 0:
             raise ValueError(f"velocity_cutoff: must be > 0 Hz (inf = raw), got {velocity_cutoff}")
-        if realtime_priority is not None and not (isinstance(realtime_priority, int) and 0 <= realtime_priority <= 99):
+        if realtime_priority is not None and not (isinstance(realtime_priority, int) and not isinstance(realtime_priority, bool)
+                                                  and 0 <= realtime_priority <= 99):
             raise ValueError(f"realtime_priority: must be an integer in 0..99 (0 or None = off), got {realtime_priority!r}")
         if not (isinstance(overrun_streak, int) and overrun_streak >= 0):
             raise ValueError(f"overrun_streak: must be an integer >= 0, got {overrun_streak!r}")
@@ -382,10 +383,12 @@ class ControlLoop:
             tids = [0]
         old = []
         param = os.sched_param(int(self.realtime_priority))
+        # SCHED_RESET_ON_FORK: processes forked meanwhile start at normal priority
+        policy = os.SCHED_FIFO | getattr(os, "SCHED_RESET_ON_FORK", 0)
         for tid in tids:
             try:
                 prev = (os.sched_getscheduler(tid), os.sched_getparam(tid))
-                os.sched_setscheduler(tid, os.SCHED_FIFO, param)
+                os.sched_setscheduler(tid, policy, param)
                 old.append((tid, prev))
             except (PermissionError, OSError, ProcessLookupError):
                 continue
@@ -393,8 +396,18 @@ class ControlLoop:
 
     @staticmethod
     def _restore_priority(old):
-        for tid, (policy, param) in old:
+        """Put every thread back: the ones seen at the start to their old policy, threads
+        created during the run (which inherited SCHED_FIFO) to normal scheduling."""
+        known = dict(old)
+        try:
+            tids = [int(t) for t in os.listdir("/proc/self/task")]
+        except OSError:
+            tids = list(known)
+        for tid in sorted(set(tids) | set(known)):
+            policy, param = known.get(tid, (os.SCHED_OTHER, os.sched_param(0)))
             try:
+                if tid not in known and os.sched_getscheduler(tid) & ~getattr(os, "SCHED_RESET_ON_FORK", 0) == os.SCHED_OTHER:
+                    continue
                 os.sched_setscheduler(tid, policy, param)
             except (PermissionError, OSError, ProcessLookupError):
                 pass

@@ -264,9 +264,9 @@ class SimulatedRobot(Device):
       ``"ros2"``: each gap between reads is cut into ceil(gap / ``ros2_chunk``) equal
       chunks, each integrated by one jitted ``lax.scan`` of the fixed-step L-stable ROS2
       scheme of :mod:`tendon_jax._fast` (exact Jacobian, closed-form M(q)) on the graded
-      sub-grid :func:`ros2_grid` (``ros2_options``, default :data:`SIM_ROS2_OPTIONS`).
-      L-stability damps the stiff inertial modes (~ -1e6 1/s) in one step; the graded
-      steps resolve the open-loop ~ -170 1/s mode the held tensions drive. Accuracy and
+      sub-grid :func:`ros2_grid` (``ros2_options``, default :data:`SIM_ROS2_OPTIONS`: equal
+      0.5 ms steps). L-stability damps the stiff inertial modes (~ -1e6 1/s) in one step; the
+      steps resolve the open-loop oscillation (~ -83 +- 114i 1/s) the held tensions drive. Accuracy and
       cost: see :data:`SIM_ROS2_OPTIONS`. A non-finite result is solved again adaptively
       with diffrax (``options``, counted in ``fallbacks``).
       ``"diffrax"``: the diffrax path below (``fixed_step``, ``options``).
