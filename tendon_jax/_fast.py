@@ -469,6 +469,7 @@ def ros2_step_fast(plant: Robot, geo: Geometry, u_of, tip_force, y, h, different
         m_w, g_q, g_v, nn = (jax.lax.stop_gradient(x) for x in (m, g_q, g_v, nn))
     else:
         m_w = m
+
     def g_only(qq, vv):
         return _kinetic_force(geo, qq, vv) + _local_force(plant, qq, vv, u_of, tip_force)[0]
 
