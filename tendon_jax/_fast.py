@@ -251,23 +251,31 @@ def _mass(geo, q):
     return 0.5 * (m + m.T)
 
 
-def _drift_qv(robot, geo, q, v, tip_force):
-    # The part of p_dot (eq. (1)) that does not depend on u, as a function of (q, v):
-    # no linear solve, so its Jacobian is cheap.
+def _kinetic_force(geo, q, v):
+    # The velocity term of p_dot: grad_q H at fixed p = -grad_q T at fixed v (as
+    # _dynamics.kinetic_gradient_q), grad_q T = A^T dT/dphi, and
+    # dT/dphi_k = -omega_k sum_l S_kl sin(phi_k - phi_l) omega_l, T = 1/2 v^T M(q) v.
     phi = jnp.cumsum(q)
     c, s = jnp.cos(phi), jnp.sin(phi)
     omega = jnp.cumsum(v)
-    # dT/dphi_k = -omega_k sum_l S_kl sin(phi_k - phi_l) omega_l, T = 1/2 v^T M(q) v
-    dt_dphi = -omega * (s * (geo.S @ (c * omega)) - c * (geo.S @ (s * omega)))
-    # grad_q H at fixed p = -grad_q T at fixed v (as _dynamics.kinetic_gradient_q),
-    # and grad_q T = A^T dT/dphi.
-    grad_q_h = -_rcumsum(dt_dphi, 0) + potential_gradient(robot, q)
-    drift = -grad_q_h - robot.damping * v
+    return -_rcumsum(omega * (s * (geo.S @ (c * omega)) - c * (geo.S @ (s * omega))), 0)
+
+
+def _passive_local_force(robot, q, v, tip_force):
+    # -grad U - D v + J_tip^T f: the O(n) part of p_dot that does not depend on u.
+    g = -potential_gradient(robot, q) - robot.damping * v
     if tip_force is not None:
         f = jnp.asarray(tip_force)
+        phi = jnp.cumsum(q)
         # J_tip^T f: d tip / d phi_k = l_k (-sin phi_k, cos phi_k), then A^T.
-        drift = drift + _rcumsum(robot.lengths * (-s * f[0] + c * f[1]), 0)
-    return drift
+        g = g + _rcumsum(robot.lengths * (-jnp.sin(phi) * f[0] + jnp.cos(phi) * f[1]), 0)
+    return g
+
+
+def _drift_qv(robot, geo, q, v, tip_force):
+    # The part of p_dot (eq. (1)) that does not depend on u, as a function of (q, v):
+    # no linear solve, so its Jacobian is cheap.
+    return _kinetic_force(geo, q, v) + _passive_local_force(robot, q, v, tip_force)
 
 
 def _velocity_and_drift(robot, geo, q, p, tip_force):
@@ -425,14 +433,8 @@ def _kinetic(geo, q, v):
 
 def _local_force(plant, q, v, u_of, tip_force):
     # The cheap (O(n)) part of p_dot: -grad U - D v + G(q) u(q, v) + J_tip^T f.
-    g = -potential_gradient(plant, q) - plant.damping * v
     u, aux = u_of(q, v)
-    g = g + input_matrix(plant, q) @ u
-    if tip_force is not None:
-        f = jnp.asarray(tip_force)
-        phi = jnp.cumsum(q)
-        g = g + _rcumsum(plant.lengths * (-jnp.sin(phi) * f[0] + jnp.cos(phi) * f[1]), 0)
-    return g, aux
+    return _passive_local_force(plant, q, v, tip_force) + input_matrix(plant, q) @ u, aux
 
 
 def force_jacobian(plant: Robot, geo: Geometry, q, v, u_of, tip_force=None):
@@ -474,14 +476,6 @@ def ros2_step_fast(plant: Robot, geo: Geometry, u_of, tip_force, y, h, different
         return _kinetic_force(geo, qq, vv) + _local_force(plant, qq, vv, u_of, tip_force)[0]
 
     return _ros2_blocks(lambda qq: _mass(geo, qq), g_only, q, p, v, g, m_w, g_q, g_v, nn, h), aux
-
-
-def _kinetic_force(geo, q, v):
-    # A^T dT/dphi alone (the velocity term of p_dot), as in _drift_qv.
-    phi = jnp.cumsum(q)
-    c, s = jnp.cos(phi), jnp.sin(phi)
-    omega = jnp.cumsum(v)
-    return -_rcumsum(omega * (s * (geo.S @ (c * omega)) - c * (geo.S @ (s * omega))), 0)
 
 
 def _taylor8(a):
