@@ -158,3 +158,36 @@ from ._export import (
 )
 
 __version__ = "0.1.0"
+# --- the rig plant: length-driven elastic cables (issue 11) ---
+from ._rig import (
+    LengthCommand as LengthCommand,
+    Estimator as Estimator,
+    PeriodState as PeriodState,
+    RigPlant as RigPlant,
+    RigTrajectory as RigTrajectory,
+    cable_path_change as cable_path_change,
+    cable_stretch as cable_stretch,
+    cable_tensions as cable_tensions,
+    closed_loop_theta as closed_loop_theta,
+    commanded_lengths as commanded_lengths,
+    control_period as control_period,
+    initial_period_state as initial_period_state,
+    rig_closed_loop as rig_closed_loop,
+    rig_closed_loop_stiffness as rig_closed_loop_stiffness,
+    rig_joint_stiffness as rig_joint_stiffness,
+    rig_open_loop_stiffness as rig_open_loop_stiffness,
+    rig_replay as rig_replay,
+    static_residual as rig_static_residual,
+    static_tensions as static_tensions,
+    static_theta as static_theta,
+)
+from ._rig_identify import (
+    RigData as RigData,
+    RigFit as RigFit,
+    Structure as Structure,
+    cross_validate as cross_validate,
+    fit_length_command as fit_length_command,
+    fit_rig as fit_rig,
+    load_rig_data as load_rig_data,
+    paper_controller as paper_controller,
+)

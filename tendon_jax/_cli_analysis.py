@@ -27,7 +27,11 @@ def register(subparsers) -> None:
     p.add_argument("--theta-ref", type=finite_float, required=True, metavar="DEG", help="target common link angle [deg]")
     p.add_argument("--gamma", type=positive_float, required=True, help="energy-shaping gain gamma [N m/rad]")
     p.add_argument("--tau2", type=nonneg_float, default=0.0, metavar="N", help="stiffening input tau2_star [N] (default 0)")
-    p.add_argument("--params", metavar="FILE.json", help="robot params file (default: the paper's robot)")
+    p.add_argument("--params", metavar="FILE.json", help="robot params file (default: the paper's robot); a rig "
+                   "params file (from identify with stiffness data) gives the rig's K_T")
+    p.add_argument("--controller-params", metavar="C.json", default=None,
+                   help="params file whose model (alpha1, alpha2, g0, g1_coef) the controller uses "
+                   "(default: the --params file's controller model, i.e. the controller that ran its experiments)")
     p.add_argument("--json", action="store_true", help="print one JSON object as the last line")
     p.set_defaults(func=cmd_stiffness)
 
@@ -52,7 +56,10 @@ def register(subparsers) -> None:
     t.add_argument("--gamma-max", type=positive_float, default=1e3, help="largest gamma searched (default 1e3)")
     t.add_argument("--noise", type=nonneg_float, default=0.02, metavar="DEG",
                    help="theta measurement noise std for the transient check [deg] (default 0.02)")
-    t.add_argument("--params", metavar="FILE.json", help="robot params file (default: the paper's robot)")
+    t.add_argument("--params", metavar="FILE.json", help="robot params file (default: the paper's robot); with a rig "
+                   "params file gamma is tuned on the rig plant")
+    t.add_argument("--controller-params", metavar="C.json", default=None,
+                   help="params file whose model the controller uses (default: the --params file's controller model)")
     t.add_argument("--json", action="store_true", help="print one JSON object as the last line")
     t.set_defaults(func=cmd_tune)
 
@@ -61,9 +68,70 @@ def _fmt(x: float) -> float | None:
     return float(x) if math.isfinite(float(x)) else None
 
 
+def _rig_setup(args):
+    """``(spec, template controller, command)`` for a rig params file, or ``None`` for a tension-input one."""
+    from . import Controller
+    from .io import load_plant
+
+    if args.params is None:
+        return None
+    try:
+        spec = load_plant(args.params)
+    except ValueError as e:
+        raise CliError(str(e)) from None
+    if spec.rig is None:
+        if args.controller_params is not None:
+            raise CliError("--controller-params: only meaningful with a rig params file (--params from identify with "
+                           "stiffness data); a tension-input plant's controller uses its own model")
+        return None
+    model = spec.controller_model
+    if args.controller_params is not None:
+        try:
+            cspec = load_plant(args.controller_params)
+        except ValueError as e:
+            raise CliError(str(e)) from None
+        model = cspec.controller_model or {f: float(getattr(cspec.robot, f)) for f in ("alpha1", "alpha2", "g0", "g1_coef")}
+    if model is None:
+        model = {f: float(getattr(spec.robot, f)) for f in ("alpha1", "alpha2", "g0", "g1_coef")}
+    template = Controller(theta_ref=math.radians(args.theta_ref), gamma=1.0, K_d=1.0, tau2=args.tau2,
+                          n=spec.robot.n, **model)
+    return spec, template, spec.length_command
+
+
+def _rig_stiffness(args, spec, template, command) -> int:
+    import equinox as eqx
+    import jax.numpy as jnp
+    import numpy as np
+
+    from ._rig import cable_tensions, commanded_lengths, rig_closed_loop_stiffness
+
+    ctrl = eqx.tree_at(lambda c: c.gamma, template, jnp.asarray(args.gamma, dtype=template.gamma.dtype))
+    K_T, th = rig_closed_loop_stiffness(spec.rig, ctrl, command)
+    K_T, th = float(K_T), float(th)
+    if not (math.isfinite(K_T) and K_T > 0 and math.isfinite(th)):
+        raise CliError(f"the rig has no stable closed-loop equilibrium near theta_ref = {args.theta_ref:g} deg "
+                       f"at gamma = {args.gamma:g} (K_T = {K_T:.3g} N/m)")
+    L = np.asarray(commanded_lengths(ctrl, command, th))
+    u = np.asarray(cable_tensions(spec.rig, th * jnp.ones(spec.rig.n), L))
+    out = {"plant": "rig", "theta_ref_deg": args.theta_ref, "gamma": args.gamma, "tau2_N": args.tau2,
+           "K_T_N_per_mm": K_T * 1e-3, "theta_ss_deg": math.degrees(th),
+           "tensions_N": [float(x) for x in u], "lengths_mm": [float(x) * 1e3 for x in L],
+           "controller_model": {f: float(getattr(ctrl, f)) for f in ("alpha1", "alpha2", "g0", "g1_coef")}}
+    print(f"K_T = {K_T * 1e-3:.6g} N/mm  (rig plant, transverse, at theta_ref = {args.theta_ref:g} deg, "
+          f"gamma = {args.gamma:g}; the rig settles at {math.degrees(th):.4f} deg)")
+    print(f"cable tensions {u[0]:.4g}, {u[1]:.4g} N at commanded lengths {L[0] * 1e3:.3f}, {L[1] * 1e3:.3f} mm "
+          "(model labels: cable 1 bends towards +theta)")
+    if args.json:
+        print(json.dumps(out))
+    return 0
+
+
 def cmd_stiffness(args) -> int:
     """Run ``tendon-jax stiffness``."""
     setup_jax()
+    rig = _rig_setup(args)
+    if rig is not None:
+        return _rig_stiffness(args, *rig)
     import jax.numpy as jnp
     import numpy as np
 
@@ -115,6 +183,33 @@ def cmd_stiffness(args) -> int:
     return 0
 
 
+def _rig_tune(args, spec, template, command) -> int:
+    from ._rig_tune import tune_gamma_rig
+
+    if args.overshoot is not None or args.settling is not None:
+        raise CliError("--overshoot/--settling: transient tuning on the rig plant is not available yet; tune gamma "
+                       "alone (the rig's static stiffness) or use a tension-input params file")
+    t0 = time.perf_counter()
+    res = tune_gamma_rig(spec.rig, template, command, args.target_stiffness * 1e3,
+                         gamma_range=(args.gamma_min, args.gamma_max))
+    if not res.feasible:
+        raise CliError(res.message)
+    kd = 1.0 if args.kd is None else args.kd
+    out = {"plant": "rig", "gamma": res.gamma, "K_d": kd, "tau2_N": args.tau2, "theta_ref_deg": args.theta_ref,
+           "K_T_N_per_mm": res.K_T_N_per_mm, "target_N_per_mm": args.target_stiffness, "feasible": True,
+           "reachable_N_per_mm": [res.reachable[0] * 1e-3, res.reachable[1] * 1e-3],
+           "theta_ss_deg": math.degrees(res.theta_ss), "monotone": res.monotone,
+           "tune_time_s": time.perf_counter() - t0}
+    print(f"gamma = {res.gamma:.6g} N m/rad gives K_T = {res.K_T_N_per_mm:.6g} N/mm on the rig (target "
+          f"{args.target_stiffness:g}; reachable [{res.reachable[0] * 1e-3:.4g}, {res.reachable[1] * 1e-3:.4g}] N/mm "
+          f"for gamma in [{args.gamma_min:g}, {args.gamma_max:g}]); the rig settles at {math.degrees(res.theta_ss):.4f} deg")
+    if not res.monotone:
+        print("warning: K_T(gamma) is not monotone on the search grid; the smallest gamma reaching the target was taken")
+    if args.json:
+        print(json.dumps(out))
+    return 0
+
+
 def cmd_tune(args) -> int:
     """Run ``tendon-jax tune``."""
     setup_jax()
@@ -125,6 +220,9 @@ def cmd_tune(args) -> int:
 
     if args.gamma_min >= args.gamma_max:
         raise CliError(f"--gamma-min {args.gamma_min:g} must be < --gamma-max {args.gamma_max:g}")
+    rig = _rig_setup(args)
+    if rig is not None:
+        return _rig_tune(args, *rig)
     robot = load_robot(args.params)
     theta = math.radians(args.theta_ref)
     target = args.target_stiffness * 1e3

@@ -48,6 +48,21 @@ def _scale(text: str) -> tuple[str, float]:
     return name, v
 
 
+def _stiffness_arg(text: str) -> tuple[str, float]:
+    import argparse
+
+    if ":" not in text:
+        raise argparse.ArgumentTypeError(f"expected FILE.csv:THETA_DEG, got {text!r}")
+    path, deg = text.rsplit(":", 1)
+    try:
+        d = finite_float(deg)
+    except argparse.ArgumentTypeError:
+        raise argparse.ArgumentTypeError(f"expected FILE.csv:THETA_DEG with a number of degrees, got {text!r}") from None
+    if not path:
+        raise argparse.ArgumentTypeError(f"expected FILE.csv:THETA_DEG, got {text!r}")
+    return path, d
+
+
 def register(sub) -> None:
     """Add the ``identify`` and ``replay`` subcommands."""
     p = sub.add_parser(
@@ -85,6 +100,20 @@ def register(sub) -> None:
     p.add_argument("--t-max", type=positive_float, default=8.0, metavar="S",
                    help="fit each trajectory up to this time [s] (default 8)")
     p.add_argument("--stride", type=int, default=2, help="use every k-th sample in the trajectory fit (default 2)")
+    p.add_argument("--plant", choices=("auto", "tension", "rig"), default="auto",
+                   help="which plant to identify: the paper's tension-input model, or the rig (length-driven "
+                   "elastic cables, identified from every experiment at once); auto = rig when stiffness "
+                   "files are given, else tension")
+    p.add_argument("--stiffness-closed-loop", action="append", default=[], type=_stiffness_arg,
+                   metavar="FILE.csv:THETA_DEG",
+                   help="closed-loop K_T vs gamma at set-point THETA_DEG (columns gamma, stiffness_N_per_mm), "
+                   "measured under the paper's controller; repeatable")
+    p.add_argument("--stiffness-open-loop", metavar="FILE.csv", default=None,
+                   help="open-loop K_T vs equal tensions mu at theta = 0 (columns mu_N, stiffness_mean_N_per_mm, "
+                   "stiffness_minus_1sd_N_per_mm, stiffness_plus_1sd_N_per_mm)")
+    p.add_argument("--compare", choices=("all", "none"), default="all",
+                   help="rig: fit and cross-validate every candidate structure and keep the one with the lowest "
+                   "held-out error (all, default), or fit the default structure only (none)")
     p.set_defaults(func=cmd_identify)
 
     r = sub.add_parser(
@@ -154,6 +183,11 @@ def cmd_identify(args) -> int:
     runs = [read_run(f) for f in args.runs]
     cal_dir = _find_calibration_dir(args.runs, args.calibration_dir)
     cal, cal_report = fit_calibration(cal_dir)
+    plant = args.plant
+    if plant == "auto":
+        plant = "rig" if (args.stiffness_closed_loop or args.stiffness_open_loop) else "tension"
+    if plant == "rig":
+        return _identify_rig(args, runs, cal, cal_dir)
     print(f"calibration from {cal_dir}: u(L) = max({cal_report['refit']['u2_vs_L2']['intercept_N']:.4g} "
           f"{cal_report['refit']['u2_vs_L2']['slope_N_per_mm']:+.4g} L[mm], "
           f"{cal_report['lengthened_cable']['intercept_N']:.4g} {cal_report['lengthened_cable']['slope_N_per_mm']:+.4g} L[mm]) N "
@@ -242,6 +276,164 @@ def cmd_identify(args) -> int:
     return 0
 
 
+def _identify_rig(args, runs, cal, cal_dir) -> int:
+    """``identify --plant rig``: every experiment at once, model comparison, params file."""
+    import dataclasses
+    import time
+
+    import numpy as np
+
+    from ._rig_identify import (
+        CANDIDATES, PAPER_CONTROLLER_MODEL, Structure, anchor_scores, compare_structures, fit_motor_lag,
+        load_rig_data, tension_model_scores,
+    )
+    from .io import save_params
+
+    t0 = time.perf_counter()
+    for path, _ in args.stiffness_closed_loop:
+        if not Path(path).is_file():
+            raise CliError(f"--stiffness-closed-loop {path}: no such file")
+    if args.stiffness_open_loop is not None and not Path(args.stiffness_open_loop).is_file():
+        raise CliError(f"--stiffness-open-loop {args.stiffness_open_loop}: no such file")
+    try:
+        data = load_rig_data(runs, calibration_dir=cal_dir, open_loop=args.stiffness_open_loop,
+                             closed_loop=args.stiffness_closed_loop, window=tuple(args.window), n=args.n)
+    except ValueError as e:
+        raise CliError(str(e)) from None
+    print(f"rig identification from {len(runs)} run(s), calibration {cal_dir}, "
+          f"{len(data.cl_sets)} closed-loop and {1 if len(data.ol_mu) else 0} open-loop stiffness file(s)")
+    est, rep = data.estimator, data.controller_report or {}
+    print(f"controller as run (read back from the runs' recorded commands): the paper's model and gains, "
+          f"taut cable L = {float(data.command.L_taut0) * 1e3:.3f} mm - u / {float(data.command.k_taut) * 1e-3:.4f} N/mm, "
+          f"the paper's difference law; velocity filter {float(est.velocity_filter):.2g} s, damping applied as "
+          f"{float(est.damping_scale):+.3g} K_d, {est.delay} period(s) of delay"
+          + (f" (recorded L1 - L2 to {rep['chosen']['rms_mm']:.3g} mm rms; the paper's estimator "
+             f"{rep['paper_estimator_rms_mm']:.3g} mm)" if rep else ""))
+    if args.compare == "all":
+        print("model comparison (leave one experiment out; held-out cost = geometric mean of the held-out errors "
+              "in measurement sigmas):")
+        rows = compare_structures(data, CANDIDATES, progress=print)
+    else:
+        from ._rig_identify import fit_rig
+
+        f = fit_rig(data, Structure())
+        rows = [{"label": Structure().label, "structure": dataclasses.asdict(Structure()), "fit": f.scores, "cv": None,
+                 "held_out_cost": float("nan"), "n_params": len(Structure().names()), "_fit": f}]
+    best = min(rows, key=lambda r: r["held_out_cost"] if np.isfinite(r["held_out_cost"]) else np.inf)
+    fit = best["_fit"]
+    lag, lag_rmse = fit_motor_lag(fit.rig, runs)
+    rig = eqx_replace_lag(fit.rig, lag)
+    baseline = tension_model_scores(runs, data, cal)
+    anchors = anchor_scores(data)
+    _print_comparison(rows, baseline, anchors, data.groups(), best["label"])
+    print(f"kept: {best['label']}" + (" (lowest held-out cost)" if best["cv"] is not None else " (--compare none)")
+          + "; drives' lag {lag * 1e3:.1f} ms from the runs' "
+          f"trajectories (replay RMSE {lag_rmse:.3f} deg)")
+    for name, v in fit.params().items():
+        print(f"  {name:12s} {v['value']:12.5g} +- {v['se']:.3g}")
+    meta = {
+        "plant": "rig: length-driven elastic unilateral cables (tendon_jax.RigPlant)",
+        "data_files": [str(Path(f)) for f in args.runs],
+        "calibration_dir": str(cal_dir),
+        "stiffness_closed_loop": [[str(p), d] for p, d in args.stiffness_closed_loop],
+        "stiffness_open_loop": None if args.stiffness_open_loop is None else str(args.stiffness_open_loop),
+        "structure": best["structure"],
+        "parameters": fit.params(),
+        "scores_in_sample": fit.scores,
+        "scores_held_out": best["cv"],
+        "model_comparison": [{k: v for k, v in r.items() if k != "_fit"} for r in rows]
+        + [{"label": "tension-input (static fit, paper's signs, c1 fixed)", "fit": baseline},
+           {"label": "anchors", "fit": anchors}],
+        "motor_lag": {"value_s": lag, "replay_rmse_deg": lag_rmse},
+        "controller_of_the_experiments": "the paper's: alpha1 8.6114, alpha2 0.001, c1 1.2143, c2 -2.9015, ~18 Hz",
+        "time_s": time.perf_counter() - t0,
+        "calibration": cal.to_dict(),
+    }
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    meta["controller_identification"] = data.controller_report
+    save_params(out, rig.robot, meta, rig=rig, length_command=data.command, controller_model=PAPER_CONTROLLER_MODEL,
+                estimator=data.estimator)
+    print(f"wrote {out} ({time.perf_counter() - t0:.1f} s)")
+    return 0
+
+
+def eqx_replace_lag(rig, lag: float):
+    """``rig`` with another drives' lag [s]."""
+    import equinox as eqx
+    import jax.numpy as jnp
+
+    return eqx.tree_at(lambda r: r.motor_lag, rig, jnp.asarray(lag, dtype=rig.motor_lag.dtype))
+
+
+def _cell(s: dict | None, group: str) -> str:
+    if s is None or group not in s or s[group] is None:
+        return "      n/a"
+    v = s[group]
+    if group == "calibration":
+        return f"{v['rms_N']:7.3f} N"
+    if group.startswith("regulation"):
+        return f"{v['max_abs_deg']:6.3f} deg"
+    return f"{100 * v['mean_rel']:7.1f} %"
+
+
+def _print_comparison(rows, baseline, anchors, groups, best_label):
+    head = "  " + f"{'model':36s}" + "".join(f"{g[:14]:>22s}" for g in groups) + "   held-out cost"
+    print(head)
+    print("  " + " " * 36 + "".join(f"{'fit / held-out':>22s}" for _ in groups))
+    for r in rows:
+        mark = "*" if r["label"] == best_label else " "
+        cells = "".join(f"{_cell(r['fit'], g)}/{_cell(r['cv'], g).strip():>11s}" for g in groups)
+        print(f" {mark}{r['label']:36s}{cells}   " + ("not run" if r["cv"] is None else f"{r['held_out_cost']:.4g}"))
+    cells = "".join(f"{_cell(baseline, g)}/{'':>11s}" for g in groups)
+    print(f"  {'tension-input (paper plant)':36s}{cells}")
+    for name, a in anchors.items():
+        print(f"  anchors on {name}: paper's affine fit 0.0288 gamma + 0.2332 (in-sample) "
+              f"{100 * a['paper_affine_mean_rel']:.1f} %, constant (in-sample) {100 * a['constant_mean_rel']:.1f} %")
+    print("  (calibration: rms tension error; regulation: max |theta| error over the runs' steady states; "
+          "stiffness: mean relative error)")
+
+
+def _replay_rig(args, run, spec) -> int:
+    import jax.numpy as jnp
+    import numpy as np
+
+    from ._rig import rig_replay
+
+    # model labels: cable 1 = data cable 2 (the one shortened for theta > 0)
+    cmds = np.asarray(run.lengths)[:, ::-1]
+    rig = spec.rig if args.lag is None else eqx_replace_lag(spec.rig, args.lag)
+    tr = rig_replay(rig, jnp.asarray(run.t), jnp.asarray(cmds))
+    pred = np.degrees(np.asarray(tr.theta))
+    if not np.all(np.isfinite(pred)):
+        raise CliError("the rig replay failed on this run (non-finite prediction)")
+    meas = run.theta_deg
+    write_csv(args.out, ["time_s", "theta_deg", "u1_N", "u2_N"],
+              zip(run.t.tolist(), pred.tolist(), np.asarray(tr.u)[:, 0].tolist(), np.asarray(tr.u)[:, 1].tolist()))
+    rmse = float(np.sqrt(np.mean((pred - meas) ** 2)))
+    m = run.window(4.0, 8.0)
+    print(f"{run.name}: rig replay (commanded lengths -> drives' lag {float(rig.motor_lag) * 1e3:.1f} ms -> "
+          f"elastic cables -> mechanics): RMSE {rmse:.4f} deg over {run.t.shape[0]} samples")
+    if m.sum() >= 1:
+        print(f"steady state (4..8 s): predicted {pred[m].mean():.4f} deg, measured {meas[m].mean():.4f} deg, "
+              f"error {pred[m].mean() - meas[m].mean():+.4f} deg")
+    if args.plot:
+        plt = require_matplotlib()
+        fig, ax = plt.subplots(figsize=(7, 4))
+        ax.plot(run.t, meas, "k.", ms=3, label="measured")
+        ax.plot(run.t, pred, "C1-", label="rig replay (commanded lengths)")
+        ax.set_xlabel("time [s]")
+        ax.set_ylabel("theta [deg]")
+        ax.set_title(f"{run.name}: RMSE {rmse:.3f} deg")
+        ax.legend()
+        fig.tight_layout()
+        Path(args.plot).parent.mkdir(parents=True, exist_ok=True)
+        fig.savefig(args.plot, dpi=120)
+        plt.close(fig)
+    print(f"wrote {args.out}" + (f" and {args.plot}" if args.plot else ""))
+    return 0
+
+
 def cmd_replay(args) -> int:
     """Run ``tendon-jax replay``."""
     setup_jax()
@@ -253,6 +445,11 @@ def cmd_replay(args) -> int:
     from .io._runs import read_run
 
     run = read_run(args.run)
+    from .io import load_plant
+
+    spec = load_plant(args.params)
+    if spec.rig is not None:
+        return _replay_rig(args, run, spec)
     robot, meta = load_params(args.params)
     if args.calibration_dir is not None:
         cal, _ = fit_calibration(_find_calibration_dir([args.run], args.calibration_dir))

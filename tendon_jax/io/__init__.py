@@ -2,7 +2,9 @@
 
 from ._params import (
     PARAMS_FORMAT as PARAMS_FORMAT,
+    PlantSpec as PlantSpec,
     load_params as load_params,
+    load_plant as load_plant,
     robot_from_dict as robot_from_dict,
     robot_to_dict as robot_to_dict,
     save_params as save_params,

@@ -45,7 +45,10 @@ UNITS = {
     "g1_coef": "m",
     "k_spring": "N/m",
 }
-_TOP_LEVEL = ("format", "robot", "units", "meta")
+_TOP_LEVEL = ("format", "robot", "units", "meta", "plant", "rig", "length_command", "controller_model", "estimator")
+PLANTS = ("tension", "rig")
+_CONTROLLER_FIELDS = ("alpha1", "alpha2", "g0", "g1_coef")
+_COMMAND_FIELDS = ("k_taut", "L_taut0", "k_diff", "b_diff")
 
 
 def robot_to_dict(robot: Robot) -> dict[str, Any]:
@@ -94,9 +97,32 @@ def robot_from_dict(d: dict[str, Any], *, where: str = "robot") -> Robot:
         raise ValueError(f"{where}.{e}") from None
 
 
-def save_params(path: str | Path, robot: Robot, meta: dict[str, Any] | None = None) -> None:
-    """Write a params file for ``robot`` (and optional ``meta`` data) to ``path``."""
-    doc = {"format": PARAMS_FORMAT, "robot": robot_to_dict(robot), "units": UNITS}
+def save_params(path: str | Path, robot: Robot, meta: dict[str, Any] | None = None, *, rig=None,
+                length_command=None, controller_model: dict[str, float] | None = None, estimator=None) -> None:
+    """Write a params file for ``robot`` (and optional ``meta`` data) to ``path``.
+
+    With ``rig`` (a :class:`tendon_jax.RigPlant` whose ``robot`` is ``robot``) the file
+    describes the length-driven rig plant (``"plant": "rig"``); ``length_command`` is the
+    controller's tension -> length law (:class:`tendon_jax.LengthCommand`) and
+    ``controller_model`` the model (alpha1, alpha2, g0, g1_coef) of the controller that ran
+    the experiments, the default controller model of every command that reads the file;
+    ``estimator`` (:class:`tendon_jax.Estimator`) how that controller estimated the velocity.
+    """
+    from .._rig import RIG_UNITS, rig_to_dict
+
+    doc: dict[str, Any] = {"format": PARAMS_FORMAT, "plant": "rig" if rig is not None else "tension",
+                           "robot": robot_to_dict(robot), "units": dict(UNITS)}
+    if rig is not None:
+        doc["rig"] = rig_to_dict(rig)
+        doc["units"].update(RIG_UNITS)
+    if length_command is not None:
+        doc["length_command"] = {f: float(getattr(length_command, f)) for f in _COMMAND_FIELDS}
+        doc["units"].update({"k_taut": "N/m", "L_taut0": "m", "k_diff": "N/m", "b_diff": "N"})
+    if controller_model is not None:
+        doc["controller_model"] = {f: float(controller_model[f]) for f in _CONTROLLER_FIELDS}
+    if estimator is not None:
+        doc["estimator"] = {"velocity_filter": float(estimator.velocity_filter),
+                            "damping_scale": float(estimator.damping_scale), "delay": int(estimator.delay)}
     if meta is not None:
         doc["meta"] = meta
     Path(path).write_text(json.dumps(doc, indent=2) + "\n")
@@ -123,3 +149,84 @@ def load_params(path: str | Path) -> tuple[Robot, dict[str, Any]]:
     robot = robot_from_dict(doc["robot"], where=f"{path}: robot")
     meta = doc.get("meta", {})
     return robot, meta
+
+
+class PlantSpec:
+    """Everything a params file says about the plant and its controller.
+
+    - ``robot``: the mechanics (:class:`tendon_jax.Robot`);
+    - ``rig``: the :class:`tendon_jax.RigPlant` or ``None`` (a tension-input plant);
+    - ``length_command``: the controller's tension -> length law or ``None``;
+    - ``controller_model``: dict alpha1, alpha2, g0, g1_coef of the controller (default: the robot's);
+    - ``estimator``: the controller's :class:`tendon_jax.Estimator` (or ``None``: the paper's);
+    - ``meta``: the file's meta data; ``path``.
+    """
+
+    def __init__(self, robot, rig, length_command, controller_model, meta, path, estimator=None):
+        self.robot, self.rig, self.length_command = robot, rig, length_command
+        self.controller_model, self.meta, self.path = controller_model, meta, path
+        self.estimator = estimator
+
+    @property
+    def plant(self) -> str:
+        """``"rig"`` or ``"tension"``."""
+        return "rig" if self.rig is not None else "tension"
+
+
+def _numbers(obj, fields, where):
+    if not isinstance(obj, dict):
+        raise ValueError(f"{where}: expected an object with {', '.join(fields)}")
+    missing = [f for f in fields if f not in obj]
+    extra = [f for f in obj if f not in fields]
+    if missing or extra:
+        raise ValueError(f"{where}: " + (f"missing field(s) {', '.join(missing)}" if missing else
+                                         f"unknown field(s) {', '.join(extra)} (allowed: {', '.join(fields)})"))
+    for f in fields:
+        v = obj[f]
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise ValueError(f"{where}.{f}: expected a finite number, got {v!r}")
+    return {f: float(obj[f]) for f in fields}
+
+
+def load_plant(path: str | Path) -> PlantSpec:
+    """Read a params file with its plant (tension-input or rig); raises ``ValueError`` on a bad file."""
+    from .._rig import LengthCommand, rig_from_dict
+
+    robot, meta = load_params(path)
+    doc = json.loads(Path(path).read_text())
+    plant = doc.get("plant", "tension")
+    if plant not in PLANTS:
+        raise ValueError(f"{path}: plant must be one of {', '.join(PLANTS)}, got {plant!r}")
+    rig = None
+    if plant == "rig":
+        if "rig" not in doc:
+            raise ValueError(f"{path}: plant is 'rig' but the file has no rig section")
+        rig = rig_from_dict(robot, doc["rig"], where=f"{path}: rig")
+    cmd = None
+    if "length_command" in doc:
+        c = _numbers(doc["length_command"], _COMMAND_FIELDS, f"{path}: length_command")
+        try:
+            cmd = LengthCommand(**c)
+        except ValueError as e:
+            raise ValueError(f"{path}: length_command.{e}") from None
+    if rig is not None and cmd is None:
+        raise ValueError(f"{path}: a rig plant needs a length_command section (the controller's tension -> length law)")
+    model = None
+    if "controller_model" in doc:
+        model = _numbers(doc["controller_model"], _CONTROLLER_FIELDS, f"{path}: controller_model")
+    est = None
+    if "estimator" in doc:
+        from .._rig import Estimator
+
+        e = doc["estimator"]
+        if not isinstance(e, dict) or sorted(e) != ["damping_scale", "delay", "velocity_filter"]:
+            raise ValueError(f"{path}: estimator: expected exactly velocity_filter, damping_scale, delay")
+        if isinstance(e["delay"], bool) or not isinstance(e["delay"], int):
+            raise ValueError(f"{path}: estimator.delay: expected an integer >= 1, got {e['delay']!r}")
+        v = _numbers({k: e[k] for k in ("velocity_filter", "damping_scale")}, ("velocity_filter", "damping_scale"),
+                     f"{path}: estimator")
+        try:
+            est = Estimator(delay=e["delay"], **v)
+        except ValueError as err:
+            raise ValueError(f"{path}: estimator.{err}") from None
+    return PlantSpec(robot, rig, cmd, model, meta, str(path), est)

@@ -1,0 +1,289 @@
+"""The rig model against every measurement: stiffness vs gamma and vs mu, calibration, regulation.
+
+Identifies the rig plant (length-driven elastic cables, :class:`tendon_jax.RigPlant`) from
+all bundled experiments at once, compares model structures by leave-one-experiment-out
+cross-validation (and the tension-input plant, the paper's affine fit and a constant as
+anchors), then shows what the kept model predicts: the closed-loop K_T vs gamma at 8 deg
+(measured) and at other set-points (predictions), the open-loop K_T vs mu, both calibration
+branches, regulation replays (commanded lengths in) and closed-loop simulations (the
+controller as it ran), gamma for 0.3 N/mm at 8 deg. Writes ``rig_model.{md,json,csv}`` and
+figures into ``--out``.
+
+    python experiments/rig_model.py [--quick] [--out DIR]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+if str(HERE.parent) not in sys.path:
+    sys.path.insert(0, str(HERE.parent))
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="one structure, no cross-validation (smoke run)")
+    ap.add_argument("--out", default=str(HERE / "out" / "rig_model"), help="output folder")
+    args = ap.parse_args(argv)
+
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    import numpy as np
+
+    import tendon_jax as tj
+    from experiments._common import DATA, load_runs
+    from tendon_jax._rig_identify import (
+        CANDIDATES, Structure, anchor_scores, compare_structures, fit_motor_lag, load_rig_data,
+        paper_controller, predict, sensor_setup, tension_model_scores,
+    )
+    from tendon_jax._rig_tune import rig_stiffness_vs_gamma, tune_gamma_rig
+    from tendon_jax.io import fit_calibration
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    runs = load_runs()
+    data = load_rig_data(runs, calibration_dir=DATA, open_loop=DATA / "openloop_stiffness_vs_mu.csv",
+                         closed_loop=[(DATA / "closedloop_stiffness_vs_gamma_8deg.csv", 8.0)])
+    structures = (Structure(),) if args.quick else CANDIDATES
+    if args.quick:
+        fit = tj.fit_rig(data, structures[0])
+        rows = [{"label": structures[0].label, "fit": fit.scores, "cv": {}, "held_out_cost": math.nan, "_fit": fit}]
+    else:
+        rows = compare_structures(data, structures, progress=print)
+    best = min(rows, key=lambda r: r["held_out_cost"] if np.isfinite(r["held_out_cost"]) else np.inf) if not args.quick \
+        else rows[0]
+    fit = best["_fit"]
+    lag, lag_rmse = fit_motor_lag(fit.rig, runs, iters=4 if args.quick else 14)
+    rig = tj.RigPlant(robot=fit.rig.robot, k_cable=fit.rig.k_cable, taut_length=fit.rig.taut_length,
+                      u_floor=fit.rig.u_floor, sigma=fit.rig.sigma, motor_lag=lag, knee=fit.rig.knee)
+    rig_cal = sensor_setup(rig, fit.z, fit.structure)
+    cal, _ = fit_calibration(DATA)
+    baseline = tension_model_scores(runs, data, cal)
+    anchors = anchor_scores(data)
+    pred = {k: np.asarray(v) for k, v in predict(rig, data, rig_cal).items()}
+
+    # --- closed-loop stiffness vs gamma: 8 deg (measured) and other set-points (predicted)
+    gam = np.geomspace(0.05, 20.0, 9 if args.quick else 41)
+    curves = {}
+    for deg in ((8.0,) if args.quick else (5.0, 8.0, 10.0, 12.0, 15.0)):
+        K, th = rig_stiffness_vs_gamma(rig, paper_controller(math.radians(deg)), data.command, gam)
+        curves[deg] = (np.asarray(K) * 1e-3, np.degrees(np.asarray(th)))
+    tension_plant = tj.fit_static(tj.steady_states(runs, cal), constrained=True).robot(tj.Robot.paper(6))
+    kt_tension = []
+    for g in data.cl_sets[0][1]:
+        try:
+            kt_tension.append(float(tj.closed_loop_tip_stiffness(tension_plant, paper_controller(math.radians(8), float(g))).K_T) * 1e-3)
+        except Exception:  # noqa: BLE001
+            kt_tension.append(math.nan)
+    # --- tuning: gamma for 0.3 N/mm at 8 deg on the rig, against the measured series
+    tuned = tune_gamma_rig(rig, paper_controller(math.radians(8)), data.command, 300.0, gamma_range=(1e-3, 1e2))
+    g_meas, k_meas = data.cl_sets[0][1], data.cl_sets[0][2] * 1e-3
+    near = np.abs(g_meas - tuned.gamma) <= 1.0 if tuned.feasible else np.zeros_like(g_meas, bool)
+    affine = np.polyfit(g_meas, k_meas, 1)
+    resid_sd = float(np.std(k_meas - np.polyval(affine, g_meas), ddof=2))
+    at_tuned = float(np.polyval(affine, tuned.gamma)) if tuned.feasible else math.nan
+    # --- closed-loop steady states at the runs' set-points and beyond (static, controller as run)
+    ss_pred = {}
+    for deg in (5.0, 10.0, 15.0) if not args.quick else (5.0,):
+        th = float(tj.closed_loop_theta(rig, paper_controller(math.radians(deg)), data.command))
+        ss_pred[deg] = math.degrees(th)
+    # --- regulation: replay (commanded lengths in) and closed loop (controller as run)
+    gains = []
+    for r in runs:
+        th_, kd_, g_ = tj._rig_identify.gains_from_name(r.name)
+        gains.append((th_, 1.0 if th_ == 15 else g_, kd_))
+    sim = jax.jit(lambda c: tj.rig_closed_loop(rig, c, data.command, 11.0, 18.0, noise_std=math.radians(0.02),
+                                               estimator=data.estimator))
+    reg_rows = []
+    traces = []
+    for r, (th_, g_, kd_) in zip(runs if not args.quick else runs[:2], gains):
+        rp = tj.rig_replay(rig, r.t, np.asarray(r.lengths)[:, ::-1])
+        rep_deg = np.degrees(np.asarray(rp.theta))
+        cl = sim(paper_controller(math.radians(th_), g_, kd_))
+        cl_t, cl_deg = np.asarray(cl.t), np.degrees(np.asarray(cl.theta))
+        w = (r.t >= 4) & (r.t <= 8)
+        wc = (cl_t >= 4) & (cl_t <= 8)
+        meas_ss = float(r.theta_deg[w].mean())
+        rise = lambda tt, x, ss: float(tt[np.argmax(x >= 0.9 * ss)]) if np.any(x >= 0.9 * ss) else math.nan  # noqa: E731
+        reg_rows.append({
+            "run": r.name, "theta_ref_deg": th_, "gamma": g_, "K_d": kd_, "measured_ss_deg": meas_ss,
+            "replay_rmse_deg": float(np.sqrt(np.mean((rep_deg - r.theta_deg) ** 2))),
+            "replay_ss_err_deg": float(rep_deg[w].mean() - meas_ss),
+            "closed_loop_ss_deg": float(np.mean(cl_deg[wc])) if np.all(np.isfinite(cl_deg)) else math.nan,
+            "closed_loop_std_deg": float(np.std(cl_deg[wc])) if np.all(np.isfinite(cl_deg)) else math.nan,
+            "rise_measured_s": rise(r.t, r.theta_deg, meas_ss),
+            "rise_closed_loop_s": rise(cl_t, cl_deg, float(np.mean(cl_deg[wc]))) if np.all(np.isfinite(cl_deg)) else math.nan,
+        })
+        traces.append((r, rep_deg, cl_t, cl_deg))
+    # gamma at 5 deg, K_d = 1: settles or oscillates?
+    osc = {}
+    for g_ in (1.0, 5.0, 10.0) if not args.quick else (10.0,):
+        cl = sim(paper_controller(math.radians(5), g_, 1.0))
+        x = np.degrees(np.asarray(cl.theta))[-54:]
+        osc[g_] = {"std_last_3s_deg": float(np.std(x)), "ptp_last_3s_deg": float(np.ptp(x))}
+
+    report = {
+        "kept": best["label"], "parameters": fit.params(), "motor_lag_s": lag, "replay_rmse_deg": lag_rmse,
+        "comparison": [{k: v for k, v in r.items() if k != "_fit"} for r in rows],
+        "tension_input": baseline, "anchors": anchors,
+        "controller": data.controller_report, "estimator": {"velocity_filter_s": float(data.estimator.velocity_filter),
+                                                          "damping_scale": float(data.estimator.damping_scale),
+                                                          "delay": data.estimator.delay},
+        "closedloop_8deg": {"gamma": g_meas.tolist(), "measured_N_per_mm": k_meas.tolist(),
+                            "rig_N_per_mm": (pred["closedloop_8deg"] * 1e-3).tolist(), "tension_N_per_mm": kt_tension},
+        "openloop": {"mu_N": data.ol_mu.tolist(), "measured_N_per_mm": (data.ol_K * 1e-3).tolist(),
+                     "rig_N_per_mm": (pred["openloop"] * 1e-3).tolist()},
+        "predicted_K_T_vs_gamma": {f"{d:g}deg": {"gamma": gam.tolist(), "K_T_N_per_mm": c[0].tolist(),
+                                                 "theta_ss_deg": c[1].tolist()} for d, c in curves.items()},
+        "tune_0p3_at_8deg": {"gamma": tuned.gamma, "K_T_N_per_mm": tuned.K_T_N_per_mm, "feasible": tuned.feasible,
+                             "reachable_N_per_mm": [x * 1e-3 for x in tuned.reachable],
+                             "measured_affine_at_gamma": at_tuned, "measured_scatter_sd": resid_sd,
+                             "measured_near": [[float(a), float(b)] for a, b in zip(g_meas[near], k_meas[near])]},
+        "closed_loop_steady_state_deg": ss_pred, "regulation": reg_rows, "oscillation_5deg_Kd1": osc,
+        "time_s": time.perf_counter() - t0,
+    }
+    (out / "rig_model.json").write_text(json.dumps(report, indent=1, default=float) + "\n")
+    with open(out / "rig_model.csv", "w") as f:
+        f.write("gamma,measured_N_per_mm,rig_N_per_mm,tension_input_N_per_mm\n")
+        for g_, km, kr, kt in zip(g_meas, k_meas, pred["closedloop_8deg"] * 1e-3, kt_tension):
+            f.write(f"{g_:.6g},{km:.6g},{kr:.6g},{kt:.6g}\n")
+    _write_md(out / "rig_model.md", report, rows, data)
+    _plots(out, report, curves, traces, data, pred, rig, rig_cal)
+    print(f"kept {best['label']}; K_T at 8 deg: mean relative error "
+          f"{100 * fit.scores['closedloop_8deg']['mean_rel']:.1f} % (tension-input "
+          f"{100 * baseline['closedloop_8deg']['mean_rel']:.1f} %); wrote {out / 'rig_model.md'} "
+          f"({time.perf_counter() - t0:.1f} s)")
+    return 0
+
+
+def _pct(x):
+    return "n/a" if x is None or not math.isfinite(x) else f"{100 * x:.1f} %"
+
+
+def _write_md(path, rep, rows, data):
+    groups = data.groups()
+
+    def cell(s, g):
+        if not s or g not in s or s[g] is None:
+            return "n/a"
+        v = s[g]
+        if g == "calibration":
+            return f"{v['rms_N']:.3f} N"
+        if g.startswith("regulation"):
+            return f"{v['max_abs_deg']:.3f} deg"
+        return _pct(v["mean_rel"])
+
+    lines = ["# The rig model against every measurement", "",
+             f"Kept: **{rep['kept']}** (lowest held-out cost). Drives' lag {rep['motor_lag_s'] * 1e3:.1f} ms "
+             f"(replay RMSE {rep['replay_rmse_deg']:.3f} deg).", "",
+             "## Model comparison (in-sample / held out: leave one experiment out)", "",
+             "| model | " + " | ".join(groups) + " | held-out cost |", "|---" * (len(groups) + 2) + "|"]
+    for r in rows:
+        lines.append(f"| {r['label']} | " + " | ".join(f"{cell(r['fit'], g)} / {cell(r['cv'], g)}" for g in groups)
+                     + f" | {r['held_out_cost']:.3g} |")
+    lines.append("| tension-input plant (static fit) | " + " | ".join(cell(rep["tension_input"], g) for g in groups) + " | |")
+    for name, a in rep["anchors"].items():
+        lines.append(f"| paper's affine fit 0.0288 gamma + 0.2332 (in-sample) | " +
+                     " | ".join(_pct(a["paper_affine_mean_rel"]) if g == name else "" for g in groups) + " | |")
+        lines.append("| constant (in-sample mean) | " +
+                     " | ".join(_pct(a["constant_mean_rel"]) if g == name else "" for g in groups) + " | |")
+    lines += ["", "Cells: calibration = rms tension error; regulation = max |steady-state theta error|; stiffness = "
+              "mean relative error. Held-out cost = median over experiments of the held-out error in measurement "
+              "sigmas (0.15 N, 0.05 deg, 12 %).", "", "## Parameters", "", "| parameter | value | se |", "|---|---|---|"]
+    for k, v in rep["parameters"].items():
+        lines.append(f"| {k} | {v['value']:.5g} | {v['se']:.3g} |")
+    t = rep["tune_0p3_at_8deg"]
+    lines += ["", "## Tuning on the rig", "",
+              f"gamma for 0.3 N/mm at 8 deg: {t['gamma']:.4g} (rig K_T {t['K_T_N_per_mm']:.4g} N/mm; reachable "
+              f"[{t['reachable_N_per_mm'][0]:.4g}, {t['reachable_N_per_mm'][1]:.4g}] N/mm). The measured series' "
+              f"affine fit gives {t['measured_affine_at_gamma']:.4g} N/mm there (scatter sd {t['measured_scatter_sd']:.3g}); "
+              f"measured points within 1 of that gamma: {t['measured_near']}.", "",
+              "## Closed-loop steady states (controller as run, static)", ""]
+    for d, th in rep["closed_loop_steady_state_deg"].items():
+        lines.append(f"- theta* = {d:g} deg: the rig settles at {th:.4f} deg")
+    lines += ["", "## Regulation runs", "", "| run | measured ss | replay RMSE | replay ss err | closed-loop ss | "
+              "closed-loop std | rise measured | rise closed loop |", "|---|---|---|---|---|---|---|---|"]
+    for r in rep["regulation"]:
+        lines.append(f"| {r['run']} | {r['measured_ss_deg']:.3f} | {r['replay_rmse_deg']:.3f} | {r['replay_ss_err_deg']:+.3f} | "
+                     f"{r['closed_loop_ss_deg']:.3f} | {r['closed_loop_std_deg']:.3g} | {r['rise_measured_s']:.2f} | "
+                     f"{r['rise_closed_loop_s']:.2f} |")
+    lines += ["", "theta* = 5 deg, K_d = 1, last 3 s of the simulated closed loop: " +
+              ", ".join(f"gamma {g:g}: std {v['std_last_3s_deg']:.3g} deg" for g, v in rep["oscillation_5deg_Kd1"].items()),
+              "", f"({rep['time_s']:.1f} s)"]
+    path.write_text("\n".join(lines) + "\n")
+
+
+def _plots(out, rep, curves, traces, data, pred, rig, rig_cal):
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return
+    import numpy as np
+
+    c = rep["closedloop_8deg"]
+    fig, ax = plt.subplots(1, 2, figsize=(11, 4))
+    ax[0].plot(c["gamma"], c["measured_N_per_mm"], "ko", label="measured (8 deg)")
+    for d, (K, _) in curves.items():
+        g = rep["predicted_K_T_vs_gamma"][f"{d:g}deg"]["gamma"]
+        ax[0].plot(g, K, "-" if d == 8.0 else "--", label=f"rig model {d:g} deg" + ("" if d == 8.0 else " (prediction)"))
+    ax[0].plot(c["gamma"], c["tension_N_per_mm"], "x:", color="0.5", label="tension-input model")
+    gg = np.asarray(c["gamma"])
+    ax[0].plot(gg, 0.0288 * gg + 0.2332, color="0.7", label="paper's affine fit")
+    ax[0].set_xscale("log")
+    ax[0].set_xlabel("gamma [N m/rad]")
+    ax[0].set_ylabel("K_T [N/mm]")
+    ax[0].legend(fontsize=7)
+    o = rep["openloop"]
+    sd = data.ol_rel_sd * data.ol_K * 1e-3
+    ax[1].errorbar(o["mu_N"], o["measured_N_per_mm"], yerr=sd, fmt="ko", label="measured +- 1 sd")
+    mu = np.linspace(0, 46, 60)
+    import jax
+
+    ax[1].plot(mu, np.asarray(jax.vmap(lambda m: __import__("tendon_jax").rig_open_loop_stiffness(rig_cal, m))(mu)) * 1e-3,
+               label="rig model")
+    ax[1].set_xlabel("mu [N]")
+    ax[1].set_ylabel("K_T [N/mm]")
+    ax[1].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out / "stiffness.png", dpi=110)
+    plt.close(fig)
+    fig, axs = plt.subplots(3, 3, figsize=(12, 8), sharex=True)
+    for a, (r, rep_deg, cl_t, cl_deg) in zip(axs.ravel(), traces):
+        a.plot(r.t, r.theta_deg, "k.", ms=2, label="measured")
+        a.plot(r.t, rep_deg, "C1-", label="replay (commanded lengths)")
+        a.plot(cl_t, cl_deg, "C0-", lw=0.8, label="closed loop (controller as run)")
+        a.set_title(r.name.replace("regulation_", ""), fontsize=8)
+        lo, hi = np.nanmin(r.theta_deg), np.nanmax(r.theta_deg)
+        a.set_ylim(lo - 0.5 - 0.2 * (hi - lo), hi + 0.5 + 0.2 * (hi - lo))
+    axs[0, 0].legend(fontsize=6)
+    fig.tight_layout()
+    fig.savefig(out / "regulation.png", dpi=100)
+    plt.close(fig)
+    fig, a = plt.subplots(figsize=(6, 4))
+    L, u = data.cal_lengths * 1e3, data.cal_tensions
+    pu = pred["calibration"]
+    a.plot(L[:, 0], u[:, 0], "ko", ms=3, label="shortened cable (measured)")
+    a.plot(L[:, 1], u[:, 1], "ks", ms=3, mfc="none", label="lengthened cable (measured)")
+    a.plot(L[:, 0], pu[:, 0], "C0.", label="rig model")
+    a.plot(L[:, 1], pu[:, 1], "C1.", label="rig model")
+    a.set_xlabel("drive length [mm]")
+    a.set_ylabel("tension [N]")
+    a.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out / "calibration.png", dpi=110)
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

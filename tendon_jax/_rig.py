@@ -1,0 +1,543 @@
+"""The rig plant: length-driven, elastic, unilateral cables (what the real robot commands).
+
+The paper's plant (:class:`~tendon_jax.Robot` with ``u`` as input) takes cable *tensions*.
+The rig does not: in closed loop "we removed force sensors on the platform and directly
+regulated the cable lengths" (Sec. 6). Its input is a commanded cable length per drive
+(a motor position), the motor follows it with a lag, and each cable between spool and
+robot is an elastic, one-sided spring whose stretch depends on the configuration:
+
+    s_j(q, L_j) = Lambda_j + dP_j(q) - L_j                       (stretch [m])
+    u_j        = u_floor + k_j w softplus(s_j / w)                (tension [N] >= u_floor)
+
+``dP_j(q)`` is the change of the cable's path length with the configuration. Virtual work
+ties it to the input matrix: a tension u_j does work -u_j dP_j, so
+
+    d P_j / d q = -G_j(q)                                         (tested)
+
+which integrates in closed form for both input models of :class:`~tendon_jax.Robot`.
+``Lambda_j`` is the commanded length at which cable j is just taut at q = 0, ``w`` the
+width of the knee (the slack/taut transition is a C-infinity softplus, so the model stays
+differentiable), ``u_floor`` the residual tension that the calibration shows in the
+lengthened cable (1.5-2.2 N whatever its length: the slack branch).
+
+The calibration's two branches are therefore *outputs* of this model: drive both lengths,
+solve the statics, read the tensions (:func:`static_tensions`).
+
+Candidate extra (kept because the held-out error supports it, see ``experiments/rig_model.py``):
+``sigma``, a pre-sliding (Dahl-type, small-displacement) joint friction whose stiffness is
+proportional to the cable load: each joint resists a small displacement from where it
+stuck with sigma (u1 + u2) [N m/rad]. It enters the small-displacement stiffness (the
+paper's stiffness protocols push the tip by a small delta_x); it does not move a static
+equilibrium and is not in the dynamic solves (see :func:`rig_joint_stiffness`).
+
+Everything here is a pure function of equinox modules: jit, vmap and grad go through.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, ArrayLike, Float
+
+from ._checks import check_finite, check_positive
+from ._control import Controller, control_law
+from ._robot import Robot, _as_float_array, input_matrix, potential_gradient, tip_jacobian
+from ._fast import ros2_step_fast
+from ._stiffness import transverse_direction
+
+#: The paper's controller turned its tensions into lengths with its own Hooke fits (Sec. 6.1,
+#: fig. lvsf): tau1 = -0.2238 dL + 0.5622 (dL = L1 - L2 in the data's labels) and the taut
+#: cable's 0.4364 N/mm. Checked against the runs: the difference law reproduces the recorded
+#: L1 - L2 from the law's tensions (computed from the recorded theta, one period late) to
+#: 0.03 mm rms (runs with K_d <= 0.1).
+PAPER_DIFF_SLOPE = 223.8  # N/m
+PAPER_DIFF_OFFSET = 0.5622  # N
+PAPER_TAUT_SLOPE = 436.4  # N/m
+
+
+class LengthCommand(eqx.Module):
+    """How a controller turns its tensions into commanded cable lengths (its calibration).
+
+    Model labels (cable 1 bends towards +theta and is the shortened one):
+
+        L1 = L_taut0 - u1 / k_taut
+        L2 = L1 + (u1 - u2 + b_diff) / k_diff
+
+    **Fields**: ``k_taut`` [N/m], ``L_taut0`` [m] (the taut cable's length at zero commanded
+    tension), ``k_diff`` [N/m], ``b_diff`` [N]. :meth:`paper` gives the paper's law, whose
+    ``L_taut0`` is read back from the bundled runs (:func:`tendon_jax.fit_length_command`).
+    """
+
+    k_taut: Float[Array, ""] = eqx.field(converter=_as_float_array)
+    L_taut0: Float[Array, ""] = eqx.field(converter=_as_float_array)
+    k_diff: Float[Array, ""] = eqx.field(converter=_as_float_array)
+    b_diff: Float[Array, ""] = eqx.field(converter=_as_float_array)
+
+    def __check_init__(self):
+        check_positive("k_taut", self.k_taut)
+        check_positive("k_diff", self.k_diff)
+        check_finite("L_taut0", self.L_taut0)
+        check_finite("b_diff", self.b_diff)
+
+    @classmethod
+    def paper(cls, L_taut0: float = 0.2492) -> "LengthCommand":
+        """The paper's tension -> length law (its two Hooke fits); ``L_taut0`` [m]."""
+        return cls(k_taut=PAPER_TAUT_SLOPE, L_taut0=L_taut0, k_diff=PAPER_DIFF_SLOPE, b_diff=PAPER_DIFF_OFFSET)
+
+    def lengths(self, u: Float[ArrayLike, "... 2"]) -> Float[Array, "... 2"]:
+        """Commanded lengths (L1, L2) [m] for tensions ``u`` [N] (model labels)."""
+        u = jnp.asarray(u)
+        l1 = self.L_taut0 - u[..., 0] / self.k_taut
+        l2 = l1 + (u[..., 0] - u[..., 1] + self.b_diff) / self.k_diff
+        return jnp.stack([l1, l2], axis=-1)
+
+
+class RigPlant(eqx.Module):
+    """The robot as the rig drives it: mechanics plus length-driven elastic unilateral cables.
+
+    **Fields** (SI):
+
+    - ``robot``: the mechanics and the routing (:class:`~tendon_jax.Robot`: M(q), U(q), D,
+      and G(q), whose ``g0``/``g1_coef`` are now physical lever arms in metres, since the
+      cables' stretch fixes the scale);
+    - ``k_cable``: ``(2,)`` series stiffness of each cable (cable + spine compression) [N/m];
+    - ``taut_length``: ``(2,)`` Lambda_j, commanded length at which cable j is just taut at q = 0 [m];
+    - ``u_floor``: residual tension of a slack cable [N];
+    - ``sigma``: pre-sliding joint-friction stiffness per newton of total cable load [N m/rad/N];
+    - ``motor_lag``: first-order time constant of the drives' position loop [s];
+    - ``knee``: width w of the slack/taut transition [m] (a softplus knee: 0.2 mm is a sharp
+      one-sided spring; a wider knee is a progressive cable, soft at low tension).
+    """
+
+    robot: Robot
+    k_cable: Float[Array, " 2"] = eqx.field(converter=_as_float_array)
+    taut_length: Float[Array, " 2"] = eqx.field(converter=_as_float_array)
+    u_floor: Float[Array, ""] = eqx.field(converter=_as_float_array)
+    sigma: Float[Array, ""] = eqx.field(converter=_as_float_array, default=0.0)
+    motor_lag: Float[Array, ""] = eqx.field(converter=_as_float_array, default=0.05)
+    knee: Float[Array, ""] = eqx.field(converter=lambda x: _as_float_array(2e-4 if x is None else x), default=2e-4)
+
+    def __check_init__(self):
+        if jnp.shape(self.k_cable) != (2,) or jnp.shape(self.taut_length) != (2,):
+            raise ValueError(
+                f"k_cable, taut_length: expected shape (2,) (one per cable), got "
+                f"{jnp.shape(self.k_cable)} and {jnp.shape(self.taut_length)}"
+            )
+        check_positive("k_cable", self.k_cable)
+        check_finite("taut_length", self.taut_length)
+        check_positive("u_floor", self.u_floor, allow_zero=True)
+        check_positive("sigma", self.sigma, allow_zero=True)
+        check_positive("motor_lag", self.motor_lag)
+        check_positive("knee", self.knee)
+
+    @property
+    def n(self) -> int:
+        """Number of links (static)."""
+        return self.robot.n
+
+
+# ---------------------------------------------------------------------------------
+# Routing and cables
+# ---------------------------------------------------------------------------------
+
+
+def cable_path_change(robot: Robot, q: Float[ArrayLike, " n"]) -> Float[Array, " 2"]:
+    """dP_j(q) = P_j(q) - P_j(0), the change of each cable's path length [m], shape ``(2,)``.
+
+    The integral of -G_j(q) (virtual work; ``jax.jacfwd`` of this equals ``-G(q).T``):
+
+    - ``per_link``: dP_1 = -sum_i [g0 q_i + g1 (1 - cos q_i)], dP_2 = sum_i [g0 q_i - g1 (1 - cos q_i)];
+    - ``lumped``: the same with n (1 - cos(q_sum / n)) for sum_i (1 - cos q_i).
+
+    (g1 = ``g1_coef``.) Cable 1 shortens when the robot bends towards +theta.
+    """
+    q = jnp.asarray(q)
+    if robot.input_model == "per_link":
+        bend = jnp.sum(1.0 - jnp.cos(q))
+    else:
+        bend = robot.n * (1.0 - jnp.cos(jnp.sum(q) / robot.n))
+    s = jnp.sum(q)
+    return jnp.stack([-(robot.g0 * s + robot.g1_coef * bend), robot.g0 * s - robot.g1_coef * bend])
+
+
+def cable_stretch(rig: RigPlant, q: Float[ArrayLike, " n"], lengths: Float[ArrayLike, " 2"]) -> Float[Array, " 2"]:
+    """s_j = Lambda_j + dP_j(q) - L_j [m] (positive: taut)."""
+    return rig.taut_length + cable_path_change(rig.robot, q) - jnp.asarray(lengths)
+
+
+def tension_of_stretch(rig: RigPlant, s: Float[ArrayLike, " 2"]) -> Float[Array, " 2"]:
+    """u_j = u_floor + k_j w softplus(s_j / w) [N]: a one-sided spring with a smooth knee."""
+    w = rig.knee
+    return rig.u_floor + rig.k_cable * w * jax.nn.softplus(jnp.asarray(s) / w)
+
+
+def stretch_of_tension(rig: RigPlant, u: Float[ArrayLike, " 2"]) -> Float[Array, " 2"]:
+    """The inverse of :func:`tension_of_stretch` for u > u_floor [m]; -inf-safe below (10 w slack)."""
+    w = rig.knee
+    x = (jnp.asarray(u) - rig.u_floor) / (rig.k_cable * w)
+    xs = jnp.maximum(x, 1e-12)
+    # log(expm1(x)) = x + log(-expm1(-x)), stable for large x.
+    s = w * (xs + jnp.log(-jnp.expm1(-xs)))
+    return jnp.where(x > 1e-6, s, -10.0 * w)
+
+
+def cable_tensions(rig: RigPlant, q: Float[ArrayLike, " n"], lengths: Float[ArrayLike, " 2"]) -> Float[Array, " 2"]:
+    """Tensions (u1, u2) [N] of the cables at configuration ``q`` [rad] for drive lengths ``lengths`` [m]."""
+    return tension_of_stretch(rig, cable_stretch(rig, q, lengths))
+
+
+def static_residual(
+    rig: RigPlant,
+    q: Float[ArrayLike, " n"],
+    lengths: Float[ArrayLike, " 2"],
+    tip_force: Float[ArrayLike, " 2"] | None = None,
+) -> Float[Array, " n"]:
+    """-grad U(q) + G(q) u(q, L) + J_tip^T f [N m]: zero at a static equilibrium of the rig."""
+    q = jnp.asarray(q)
+    r = -potential_gradient(rig.robot, q) + input_matrix(rig.robot, q) @ cable_tensions(rig, q, lengths)
+    if tip_force is not None:
+        r = r + tip_jacobian(rig.robot, q).T @ jnp.asarray(tip_force)
+    return r
+
+
+def _newton_theta(residual, theta0, iters: int = 20, max_step: float = 0.1):
+    # Scalar Newton with a step limit; residual(theta) -> scalar. Unrolled under lax.scan so
+    # that gradients with respect to the parameters flow (they converge with the iterates).
+    def body(th, _):
+        r, dr = jax.value_and_grad(residual)(th)
+        step = jnp.clip(-r / jnp.where(jnp.abs(dr) > 1e-12, dr, -1e-12), -max_step, max_step)
+        return th + step, None
+
+    th, _ = jax.lax.scan(body, jnp.asarray(theta0, dtype=jnp.result_type(float)), None, length=iters)
+    return th
+
+
+def static_theta(rig: RigPlant, lengths: Float[ArrayLike, " 2"], theta0: float = 0.05) -> Float[Array, ""]:
+    """The uniform static equilibrium theta [rad] (q = theta 1) for drive lengths ``lengths`` [m].
+
+    With no tip load every row of the statics is the same at a uniform q (both input
+    models), so this 1-d root is an equilibrium of the n-link rig.
+    """
+    n = rig.n
+    lengths = jnp.asarray(lengths)
+
+    def res(th):
+        return static_residual(rig, th * jnp.ones((n,), lengths.dtype), lengths)[0]
+
+    return _newton_theta(res, theta0)
+
+
+def static_tensions(rig: RigPlant, lengths: Float[ArrayLike, " 2"], theta0: float = 0.05):
+    """``(theta, u)``: the static equilibrium [rad] and the cable tensions there [N] for lengths [m].
+
+    This is the model's calibration curve: a load-cell sweep of the drives reads ``u``.
+    """
+    th = static_theta(rig, lengths, theta0)
+    return th, cable_tensions(rig, th * jnp.ones((rig.n,), th.dtype), lengths)
+
+
+# ---------------------------------------------------------------------------------
+# The controller as the rig ran it, statically
+# ---------------------------------------------------------------------------------
+
+
+def commanded_lengths(ctrl: Controller, command: LengthCommand, theta_hat, theta_dot_hat=0.0) -> Float[Array, " 2"]:
+    """Lengths [m] the controller commands for an estimated theta [rad] and theta_dot [rad/s].
+
+    The law sees q_hat = theta_hat 1 (the tip angle / n: what the tracker gives).
+    """
+    n = ctrl.n
+    th = jnp.asarray(theta_hat)
+    q_hat = th * jnp.ones((n,), th.dtype)
+    out = control_law(ctrl, q_hat, jnp.asarray(theta_dot_hat) * jnp.ones((n,), th.dtype))
+    return command.lengths(out.u)
+
+
+def closed_loop_theta(rig: RigPlant, ctrl: Controller, command: LengthCommand, theta0=None) -> Float[Array, ""]:
+    """The rig's closed-loop steady state theta [rad] under ``ctrl`` (lengths from ``command``).
+
+    theta solves the statics with L = L_cmd(theta): where the real robot settles, which is
+    not theta_star when the controller's model is not the rig.
+    """
+    n = rig.n
+
+    def res(th):
+        q = th * jnp.ones((n,), jnp.result_type(th))
+        return static_residual(rig, q, commanded_lengths(ctrl, command, th))[0]
+
+    return _newton_theta(res, ctrl.theta_ref if theta0 is None else theta0)
+
+
+def rig_joint_stiffness(rig: RigPlant, q, lengths_of_q) -> Float[Array, "n n"]:
+    """Joint stiffness K = -d/dq [static_residual(q, L(q))] + sigma (u1 + u2) I [N m/rad].
+
+    ``lengths_of_q(q) -> (2,)``: fixed drives (open loop) or the controller's command from
+    the tip angle (closed loop). The sigma term is the pre-sliding joint friction (small
+    displacements only).
+    """
+    q = jnp.asarray(q)
+    K = -jax.jacfwd(lambda qq: static_residual(rig, qq, lengths_of_q(qq)))(q)
+    u = cable_tensions(rig, q, lengths_of_q(q))
+    return K + rig.sigma * jnp.sum(u) * jnp.eye(rig.n, dtype=q.dtype)
+
+
+def _transverse(robot, q, K):
+    J = tip_jacobian(robot, q)
+    d = J.T @ transverse_direction(q)
+    return 1.0 / (d @ jnp.linalg.solve(K, d))
+
+
+def rig_closed_loop_stiffness(rig: RigPlant, ctrl: Controller, command: LengthCommand, theta0=None):
+    """``(K_T [N/m], theta [rad])``: transverse tip stiffness of the rig under ``ctrl`` at its steady state.
+
+    The paper's protocol (Sec. 6.3): a linear actuator displaces the tip by a small delta_x
+    perpendicular to the tangent while the controller runs; K_T = f_ext / delta_x. For a
+    small delta_x the controller settles (theta from the tip angle, theta_dot = 0), so this
+    is the static linearisation of the rig's closed loop, its lengths L_cmd(q_sum / n).
+    """
+    th = closed_loop_theta(rig, ctrl, command, theta0)
+    q = th * jnp.ones((rig.n,), th.dtype)
+    K = rig_joint_stiffness(rig, q, lambda qq: commanded_lengths(ctrl, command, jnp.mean(qq)))
+    return _transverse(rig.robot, q, K), th
+
+
+def rig_open_loop_stiffness(rig: RigPlant, mu) -> Float[Array, ""]:
+    """Transverse tip stiffness K_T [N/m] at q = 0 with both cables held at tension ``mu`` [N], drives fixed.
+
+    The paper's open-loop stiffening experiment (Sec. 6.2, fig. OpenStiff). A tension at or
+    below ``u_floor`` is a slack cable (no stretch stiffness).
+    """
+    n = rig.n
+    mu = jnp.asarray(mu, dtype=jnp.result_type(float))
+    q = jnp.zeros((n,), mu.dtype)
+    s = stretch_of_tension(rig, jnp.stack([mu, mu]))
+    lengths = rig.taut_length - s
+    K = rig_joint_stiffness(rig, q, lambda qq: lengths)
+    return _transverse(rig.robot, q, K)
+
+
+def rig_to_dict(rig: RigPlant) -> dict:
+    """The rig's own fields (not the robot's) as JSON-able values (SI)."""
+    return {
+        "k_cable": [float(x) for x in np.asarray(rig.k_cable)],
+        "taut_length": [float(x) for x in np.asarray(rig.taut_length)],
+        "u_floor": float(rig.u_floor),
+        "sigma": float(rig.sigma),
+        "motor_lag": float(rig.motor_lag),
+        "knee": float(rig.knee),
+    }
+
+
+RIG_FIELDS = ("k_cable", "taut_length", "u_floor", "sigma", "motor_lag", "knee")
+RIG_UNITS = {"k_cable": "N/m", "taut_length": "m", "u_floor": "N", "sigma": "N m/rad/N",
+             "motor_lag": "s", "knee": "m"}
+
+
+def rig_from_dict(robot: Robot, d: dict, *, where: str = "rig") -> RigPlant:
+    """Build a :class:`RigPlant` from ``robot`` and a dict with exactly :data:`RIG_FIELDS`."""
+    if not isinstance(d, dict):
+        raise ValueError(f"{where}: expected an object with the rig's fields, got {type(d).__name__}")
+    missing = [f for f in RIG_FIELDS if f not in d]
+    extra = [f for f in d if f not in RIG_FIELDS]
+    if missing:
+        raise ValueError(f"{where}: missing field(s) {', '.join(missing)}")
+    if extra:
+        raise ValueError(f"{where}: unknown field(s) {', '.join(extra)} (allowed: {', '.join(RIG_FIELDS)})")
+    for f in ("k_cable", "taut_length"):
+        v = d[f]
+        if not (isinstance(v, list) and len(v) == 2 and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v)):
+            raise ValueError(f"{where}.{f}: expected a list of 2 numbers, got {v!r}")
+    for f in ("u_floor", "sigma", "motor_lag", "knee"):
+        v = d[f]
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v):
+            raise ValueError(f"{where}.{f}: expected a finite number, got {v!r}")
+    try:
+        return RigPlant(robot=robot, k_cable=np.asarray(d["k_cable"], float),
+                        taut_length=np.asarray(d["taut_length"], float), u_floor=float(d["u_floor"]),
+                        sigma=float(d["sigma"]), motor_lag=float(d["motor_lag"]),
+                        knee=float(d["knee"]))
+    except ValueError as e:
+        raise ValueError(f"{where}.{e}") from None
+
+
+# ---------------------------------------------------------------------------------
+# One control period, and the quasi-static sampled-data rig
+# ---------------------------------------------------------------------------------
+
+
+class Estimator(eqx.Module):
+    """How the rig's controller estimates the velocity and delays its command.
+
+    - ``velocity_filter``: time constant of a first-order filter on the finite-difference
+      velocity [s] (0 = the raw difference);
+    - ``damping_scale``: the damping term is applied as ``damping_scale * K_d`` (1 = the paper's
+      law; the bundled runs' recorded commands show -1, see ``experiments/rig_model.py``);
+    - ``delay``: periods between the measurement and the command reaching the drives (static, >= 1).
+    """
+
+    velocity_filter: Float[Array, ""] = eqx.field(converter=_as_float_array, default=0.0)
+    damping_scale: Float[Array, ""] = eqx.field(converter=_as_float_array, default=1.0)
+    delay: int = eqx.field(static=True, default=1)
+
+    def __check_init__(self):
+        check_positive("velocity_filter", self.velocity_filter, allow_zero=True)
+        check_finite("damping_scale", self.damping_scale)
+        if not (isinstance(self.delay, int) and self.delay >= 1):
+            raise ValueError(f"delay: periods of command delay, an integer >= 1, got {self.delay!r}")
+
+
+class PeriodState(eqx.Module):
+    """What the rig's controller carries from one period to the next.
+
+    - ``theta_prev``: the previous tracker angle [rad] (for the finite-difference velocity);
+    - ``v_filt``: the filtered velocity estimate [rad/s];
+    - ``pending``: ``(delay, 2)`` commands computed but not yet applied [m], oldest first.
+    """
+
+    theta_prev: Float[Array, ""]
+    v_filt: Float[Array, ""]
+    pending: Float[Array, "d 2"]
+
+
+def initial_period_state(theta0, lengths0, estimator: Estimator = Estimator()) -> PeriodState:
+    """The state before the first period: at rest at ``theta0`` [rad], drives at ``lengths0`` [m]."""
+    th = jnp.asarray(theta0, dtype=jnp.result_type(float))
+    L = jnp.asarray(lengths0, dtype=th.dtype)
+    return PeriodState(th, jnp.zeros_like(th), jnp.broadcast_to(L, (estimator.delay, 2)))
+
+
+def control_period(ctrl: Controller, command: LengthCommand, state: PeriodState, theta_meas, period,
+                   estimator: Estimator = Estimator()):
+    """One period of the rig's controller: measure -> estimate -> law -> command.
+
+    ``theta_meas`` [rad] is the tracker's tip angle / n, ``period`` [s]. The velocity is the
+    finite difference of two tracker angles (optionally filtered, see :class:`Estimator`); the
+    law's tensions become lengths through ``command``; the command reaches the drives
+    ``estimator.delay`` periods later. Returns ``(lengths to apply now [m], new state, law
+    tensions [N])``. Pure: the same function runs in every simulation of the rig (and is what a
+    hardware loop must run).
+    """
+    theta_meas = jnp.asarray(theta_meas)
+    v_raw = (theta_meas - state.theta_prev) / period
+    a = jnp.where(estimator.velocity_filter > 0, jnp.exp(-period / jnp.maximum(estimator.velocity_filter, 1e-12)), 0.0)
+    v = a * state.v_filt + (1.0 - a) * v_raw
+    n = ctrl.n
+    # tree_at bypasses Controller's K_d >= 0 check on purpose: a reversed damping term
+    # (damping_scale < 0) is what some of the bundled runs ran
+    c = eqx.tree_at(lambda x: x.K_d, ctrl, ctrl.K_d * estimator.damping_scale)
+    out = control_law(c, theta_meas * jnp.ones((n,), theta_meas.dtype), v * jnp.ones((n,), theta_meas.dtype))
+    new = command.lengths(out.u)
+    apply = state.pending[0]
+    pending = jnp.concatenate([state.pending[1:], new[None, :]], axis=0)
+    return apply, PeriodState(theta_meas, v, pending), out.u
+
+
+def _motor(lengths_act, lengths_cmd, h, lag):
+    # exact first-order lag over h for a held command
+    a = jnp.exp(-h / lag)
+    return lengths_cmd + (lengths_act - lengths_cmd) * a
+
+
+class RigTrajectory(eqx.Module):
+    """A sampled rig run: ``t`` ``(T,)`` [s], ``theta`` [rad], drive lengths ``lengths`` ``(T, 2)``
+    [m] (model labels, the motors' actual positions), ``command`` ``(T, 2)`` [m] (applied
+    command), ``u`` ``(T, 2)`` cable tensions [N]."""
+
+    t: Float[Array, " T"]
+    theta: Float[Array, " T"]
+    lengths: Float[Array, "T 2"]
+    command: Float[Array, "T 2"]
+    u: Float[Array, "T 2"]
+
+
+def _rig_substeps(rig: RigPlant, geo, state, L_app, h, substeps: int, dynamic: bool):
+    # The rig over one held command: the drives' lag (exact), then the mechanics. ``dynamic``:
+    # one ROS2 step of the full port-Hamiltonian mechanics per substep (L-stable, exact
+    # Jacobian; the cables' stiffness is in it through u(q, L)); otherwise quasi-static
+    # (the robot at its static equilibrium for the drives' lengths).
+    n = rig.n
+
+    def sub(c, _):
+        L_act, y = c
+        L_act = _motor(L_act, L_app, h, rig.motor_lag)
+        if dynamic:
+            u_of = lambda q, v: (cable_tensions(rig, q, L_act), None)  # noqa: E731
+            y, _ = ros2_step_fast(rig.robot, geo, u_of, None, y, h)
+        else:
+            th = static_theta(rig, L_act, jnp.mean(y[:n]))
+            y = jnp.concatenate([th * jnp.ones((n,), y.dtype), jnp.zeros((n,), y.dtype)])
+        return (L_act, y), None
+
+    return jax.lax.scan(sub, state, None, length=substeps)[0]
+
+
+def _rest_state(rig: RigPlant, lengths, theta0=0.0):
+    th = static_theta(rig, lengths, theta0)
+    n = rig.n
+    return jnp.concatenate([th * jnp.ones((n,), th.dtype), jnp.zeros((n,), th.dtype)])
+
+
+def rig_replay(rig: RigPlant, t: Float[ArrayLike, " T"], commands: Float[ArrayLike, "T 2"],
+               substeps: int = 8, dynamic: bool = True) -> RigTrajectory:
+    """Drive the rig open loop with recorded commanded lengths (model labels, each held until the next sample).
+
+    The drives follow the command with :attr:`RigPlant.motor_lag`; the robot's mechanics
+    (M, D, U, the cables as springs) are integrated by ROS2 (``dynamic=True``, ``substeps``
+    steps per sample interval) or taken quasi-static. Starts at rest at the static
+    equilibrium of the first command. ``theta`` is the tip angle / n.
+    """
+    from ._fast import geometry
+
+    t = jnp.asarray(t)
+    cmds = jnp.asarray(commands)
+    n = rig.n
+    geo = geometry(rig.robot)
+    h = jnp.diff(t, append=t[-1:])
+
+    def step(carry, x):
+        hk, cmd = x
+        L_act, y = carry
+        out = (jnp.mean(y[:n]), L_act, cable_tensions(rig, y[:n], L_act))
+        carry = _rig_substeps(rig, geo, (L_act, y), cmd, hk / substeps, substeps, dynamic)
+        return carry, out
+
+    y0 = _rest_state(rig, cmds[0])
+    _, (th, L, u) = jax.lax.scan(step, (cmds[0], y0), (h, cmds))
+    return RigTrajectory(t=t, theta=th, lengths=L, command=cmds, u=u)
+
+
+def rig_closed_loop(rig: RigPlant, ctrl: Controller, command: LengthCommand, duration: float, rate: float = 18.0,
+                    substeps: int = 8, noise_std: float = 0.0, key=None, lengths0=None,
+                    dynamic: bool = True, estimator: Estimator = Estimator()) -> RigTrajectory:
+    """The rig under ``ctrl`` as it ran: tracker angle, finite-difference velocity, one period of delay,
+    tensions -> lengths through ``command``, the drives' lag, the robot's mechanics.
+
+    Each period runs :func:`control_period` (with ``estimator``) on the tracker angle (tip angle / n, plus white
+    noise of ``noise_std`` [rad]), then ``substeps`` ROS2 steps of the plant under the held
+    command. ``duration`` [s], ``rate`` [Hz]. Starts at rest with the drives at ``lengths0``
+    [m] (default: the command for zero tension). Sampled once per period (``t = k / rate``).
+    """
+    from ._fast import geometry
+
+    n = rig.n
+    period = 1.0 / rate
+    steps = int(round(duration * rate)) + 1
+    geo = geometry(rig.robot)
+    L0 = command.lengths(jnp.zeros(2)) if lengths0 is None else jnp.asarray(lengths0)
+    y0 = _rest_state(rig, L0)
+    key = jax.random.PRNGKey(0) if key is None else key
+    noise = noise_std * jax.random.normal(key, (steps,))
+
+    def step(carry, e):
+        L_act, y, st = carry
+        th = jnp.mean(y[:n])
+        L_app, st, _ = control_period(ctrl, command, st, th + e, period, estimator)
+        out = (th, L_act, L_app, cable_tensions(rig, y[:n], L_act))
+        L_act, y = _rig_substeps(rig, geo, (L_act, y), L_app, period / substeps, substeps, dynamic)
+        return (L_act, y, st), out
+
+    st0 = initial_period_state(jnp.mean(y0[:n]), L0, estimator)
+    _, (th, L, Lc, u) = jax.lax.scan(step, (L0, y0, st0), noise)
+    return RigTrajectory(t=jnp.arange(steps) * period, theta=th, lengths=L, command=Lc, u=u)

@@ -1,0 +1,883 @@
+"""Identification of the rig plant from every kind of measurement at once, with cross-validation.
+
+Experiments (each simulated with the controller that ran it, never with the model being fitted):
+
+- ``calibration``: load-cell sweeps of both drives; the model predicts both tensions from
+  both lengths through the statics (:func:`~tendon_jax.static_tensions`);
+- ``regulation``: the steady states of closed-loop runs; the recorded (commanded) lengths
+  are the input, the model predicts theta (:func:`~tendon_jax.static_theta`);
+- ``openloop``: transverse tip stiffness vs equal tensions mu at theta = 0, drives fixed;
+- ``closedloop``: transverse tip stiffness vs gamma at a set-point, under the controller
+  that ran (the paper's model and gains, its tension -> length law), the paper's protocol.
+
+One weighted least-squares problem (Levenberg-Marquardt through the solves, jit-compiled,
+:mod:`optimistix`), Gauss-Newton covariance, leave-one-experiment-out cross-validation and
+a comparison of model structures (:func:`compare_structures`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import re
+from pathlib import Path
+from typing import Sequence
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._control import Controller, control_law
+from ._rig import (
+    LengthCommand,
+    RigPlant,
+    closed_loop_theta,
+    rig_closed_loop_stiffness,
+    rig_open_loop_stiffness,
+    static_tensions,
+    static_theta,
+)
+from ._robot import PAPER_ALPHA1, PAPER_ALPHA2, PAPER_C1, PAPER_C2, Robot
+
+#: The controller that ran every bundled experiment (Sec. 6.3): the paper's model.
+PAPER_CONTROLLER_MODEL = dict(alpha1=PAPER_ALPHA1, alpha2=PAPER_ALPHA2, g0=PAPER_C1, g1_coef=PAPER_C2)
+
+#: measurement scales of the residuals (one sigma): tension [N], theta [rad], log stiffness.
+SIGMA_U = 0.15
+SIGMA_THETA = math.radians(0.05)
+SIGMA_LOG_K = 0.12
+
+
+def paper_controller(theta_ref: float, gamma: float = 1.0, K_d: float = 1.0, tau2: float = 0.0, n: int = 6) -> Controller:
+    """The paper's controller (its model alpha1, alpha2, c1, c2) with gains; angles in rad."""
+    return Controller(theta_ref=theta_ref, gamma=gamma, K_d=K_d, tau2=tau2, n=n, **PAPER_CONTROLLER_MODEL)
+
+
+# ---------------------------------------------------------------------------------
+# Data
+# ---------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class RigData:
+    """Every experiment, SI units, model cable labels (cable 1 = the one shortened for theta > 0).
+
+    - ``cal_lengths`` ``(m, 2)`` [m], ``cal_tensions`` ``(m, 2)`` [N];
+    - ``ss_lengths`` ``(k, 2)`` [m], ``ss_theta`` ``(k,)`` [rad], ``ss_names``;
+    - ``ol_mu`` [N], ``ol_K`` [N/m], ``ol_rel_sd`` (relative 1 sd);
+    - ``cl_sets``: list of ``(theta_ref [rad], gammas, K_T [N/m], name)``;
+    - ``command``: the :class:`~tendon_jax.LengthCommand` of the controller that ran.
+    """
+
+    cal_lengths: np.ndarray
+    cal_tensions: np.ndarray
+    ss_lengths: np.ndarray
+    ss_theta: np.ndarray
+    ss_names: list
+    ol_mu: np.ndarray
+    ol_K: np.ndarray
+    ol_rel_sd: np.ndarray
+    cl_sets: list
+    command: LengthCommand
+    ss_setpoint: np.ndarray = None
+    estimator: object = None
+    controller_report: dict = None
+
+    def __post_init__(self):
+        if self.ss_setpoint is None:
+            self.ss_setpoint = np.round(np.degrees(np.asarray(self.ss_theta, float)))
+
+    def regulation_groups(self) -> list[str]:
+        """One regulation experiment per set-point (``regulation_5deg``, ...)."""
+        return [f"regulation_{d:g}deg" for d in sorted(set(float(x) for x in self.ss_setpoint))]
+
+    def ss_group_index(self) -> np.ndarray:
+        """Per steady state, the index of its regulation group in :meth:`regulation_groups`."""
+        keys = sorted(set(float(x) for x in self.ss_setpoint))
+        return np.asarray([keys.index(float(x)) for x in self.ss_setpoint], int)
+
+    def groups(self) -> list[str]:
+        """Experiment names for cross-validation (non-empty ones), in residual order."""
+        g = []
+        if len(self.cal_tensions):
+            g.append("calibration")
+        g += self.regulation_groups()
+        if len(self.ol_mu):
+            g.append("openloop")
+        g += [s[3] for s in self.cl_sets]
+        return g
+
+    def without(self, group: str) -> "RigData":
+        """A copy with one experiment removed."""
+        d = dataclasses.replace(self)
+        if group == "calibration":
+            d.cal_lengths, d.cal_tensions = self.cal_lengths[:0], self.cal_tensions[:0]
+        elif group.startswith("regulation_"):
+            keep = np.asarray([f"regulation_{x:g}deg" != group for x in self.ss_setpoint])
+            d.ss_lengths, d.ss_theta = self.ss_lengths[keep], self.ss_theta[keep]
+            d.ss_names = [nm for nm, k in zip(self.ss_names, keep) if k]
+            d.ss_setpoint = self.ss_setpoint[keep]
+        elif group == "openloop":
+            d.ol_mu, d.ol_K, d.ol_rel_sd = self.ol_mu[:0], self.ol_K[:0], self.ol_rel_sd[:0]
+        else:
+            d.cl_sets = [s for s in self.cl_sets if s[3] != group]
+        return d
+
+
+def read_calibration_pairs(directory: str | Path) -> tuple[np.ndarray, np.ndarray]:
+    """``(lengths, tensions)`` in model labels [m, N] from the two paired calibration CSVs.
+
+    The files are the same samples (see :func:`tendon_jax.io.fit_calibration`): row i gives
+    the shortened cable (L2, u2) and the difference (dL, tau1), so the lengthened cable has
+    L1 = L2 + dL and u1 = tau1 + u2. Model cable 1 = data cable 2.
+    """
+    from .io._calibration import TAU1_FILE, U2_FILE, _read_two_columns
+
+    directory = Path(directory)
+    a = _read_two_columns(directory / U2_FILE, ("L2_mm", "u2_N"))
+    b = _read_two_columns(directory / TAU1_FILE, ("dL_mm", "tau1_N"))
+    if a.shape[0] != b.shape[0]:
+        raise ValueError(f"{directory}: the calibration files have {a.shape[0]} and {b.shape[0]} rows; they must pair")
+    l_taut, u_taut = a[:, 0] * 1e-3, a[:, 1]
+    l_slack, u_slack = l_taut + b[:, 0] * 1e-3, b[:, 1] + a[:, 1]
+    return np.stack([l_taut, l_slack], 1), np.stack([u_taut, u_slack], 1)
+
+
+def read_stiffness_open_loop(path: str | Path):
+    """``(mu [N], K [N/m], relative sd)`` from an open-loop stiffness CSV (the bundled columns)."""
+    d = _read_csv(path, ("mu_N", "stiffness_mean_N_per_mm", "stiffness_minus_1sd_N_per_mm",
+                         "stiffness_plus_1sd_N_per_mm"))
+    mean = d[:, 1]
+    if np.any(mean <= 0):
+        raise ValueError(f"{path}: stiffness_mean_N_per_mm must be > 0")
+    sd = 0.5 * (d[:, 3] - d[:, 2])
+    return d[:, 0], mean * 1e3, np.maximum(sd / mean, 0.1)
+
+
+def read_stiffness_closed_loop(path: str | Path):
+    """``(gamma, K_T [N/m])`` from a closed-loop stiffness CSV (columns gamma, stiffness_N_per_mm)."""
+    d = _read_csv(path, ("gamma", "stiffness_N_per_mm"))
+    if np.any(d[:, 0] <= 0) or np.any(d[:, 1] <= 0):
+        raise ValueError(f"{path}: gamma and stiffness_N_per_mm must be > 0")
+    return d[:, 0], d[:, 1] * 1e3
+
+
+def _read_csv(path, cols):
+    path = Path(path)
+    try:
+        lines = [ln for ln in path.read_text().splitlines() if ln.strip()]
+    except FileNotFoundError:
+        raise ValueError(f"{path}: no such file") from None
+    if not lines:
+        raise ValueError(f"{path}: empty file")
+    header = [h.strip() for h in lines[0].split(",")]
+    missing = [c for c in cols if c not in header]
+    if missing:
+        raise ValueError(f"{path}: missing column(s) {', '.join(missing)} (has {', '.join(header)})")
+    idx = [header.index(c) for c in cols]
+    rows = []
+    for k, ln in enumerate(lines[1:], start=2):
+        parts = ln.split(",")
+        try:
+            rows.append([float(parts[i]) for i in idx])
+        except (ValueError, IndexError):
+            raise ValueError(f"{path}: line {k}: expected numbers in columns {', '.join(cols)}") from None
+    arr = np.asarray(rows, float)
+    if arr.size == 0 or not np.all(np.isfinite(arr)):
+        raise ValueError(f"{path}: expected at least one row of finite numbers")
+    return arr
+
+
+_GAINS = re.compile(r"(?P<th>[0-9p.]+)deg_Kd(?P<kd>[0-9p.]+)_gamma(?P<g>[0-9p.]+)")
+
+
+def gains_from_name(name: str):
+    """``(theta_ref [deg], K_d, gamma)`` from a run name like ``regulation_5deg_Kd1_gamma0p1``, or ``None``."""
+    m = _GAINS.search(name)
+    if not m:
+        return None
+    f = lambda s: float(s.replace("p", "."))  # noqa: E731
+    return f(m["th"]), f(m["kd"]), f(m["g"])
+
+
+def fit_length_command(runs: Sequence, gains: Sequence, n: int = 6) -> tuple[LengthCommand, float]:
+    """The paper's tension -> length law, its taut-cable zero ``L_taut0`` read back from recorded runs.
+
+    ``gains``: per run ``(theta_ref [rad], gamma, K_d)``. For each sample the law's tensions
+    are computed from the recorded theta one period earlier (finite-difference velocity, as the
+    rig ran), and L_taut0 = mean(L1 + u1 / k_taut) over the runs' samples after 0.5 s.
+    Returns ``(command, rms [m])`` where rms is the residual of the taut cable's length.
+    """
+    base = LengthCommand.paper()
+    res, uu, ll = [], [], []
+    for run, (thr, g, kd) in zip(runs, gains):
+        t, th = np.asarray(run.t), np.asarray(run.theta)
+        thd = np.gradient(th, t)
+        ctrl = paper_controller(thr, g, kd, n=n)
+        u = np.asarray(jax.vmap(lambda a, b: control_law(ctrl, a * jnp.ones(n), b * jnp.ones(n)).u)(
+            jnp.asarray(th[:-1]), jnp.asarray(thd[:-1])))
+        l_taut = np.asarray(run.lengths)[1:, 1]  # data cable 2 = model cable 1
+        keep = t[1:] > 0.5
+        uu.append(u[keep, 0])
+        ll.append(l_taut[keep])
+    u1, l1 = np.concatenate(uu), np.concatenate(ll)
+    A = np.stack([np.ones_like(u1), -u1], 1)
+    (l0, inv_k), *_ = np.linalg.lstsq(A, l1, rcond=None)
+    r = l1 - A @ np.array([l0, inv_k])
+    cmd = LengthCommand(k_taut=1.0 / inv_k, L_taut0=l0, k_diff=base.k_diff, b_diff=base.b_diff)
+    return cmd, float(np.sqrt(np.mean(r**2)))
+
+
+def load_rig_data(runs: Sequence, *, calibration_dir=None, open_loop=None, closed_loop=(), window=(4.0, 8.0),
+                  n: int = 6) -> RigData:
+    """Gather every experiment into a :class:`RigData` (host side).
+
+    ``runs``: :class:`tendon_jax.io.Run` objects (steady states from ``window`` [s]); runs whose
+    names carry the gains (``<deg>deg_Kd<kd>_gamma<g>``) also fix the controller's length law;
+    ``calibration_dir``: folder with the two calibration CSVs; ``open_loop``: path of the
+    open-loop stiffness CSV; ``closed_loop``: ``[(path, theta_ref_deg), ...]``.
+    """
+    ss_l, ss_t, names, gl_runs, gl, setp = [], [], [], [], [], []
+    for r in runs:
+        th, _, _ = r.steady_state(*window)
+        m = (r.t >= window[0]) & (r.t <= window[1])
+        L = np.asarray(r.lengths)[m].mean(0)
+        ss_l.append([L[1], L[0]])
+        ss_t.append(th)
+        names.append(r.name)
+        gg = gains_from_name(r.name)
+        setp.append(round(math.degrees(th)) if gg is None else gg[0])
+        if gg is not None:
+            gl_runs.append(r)
+            # the 15-deg run's caption says gamma = 0.1, its statistics gamma = 1 (data README)
+            g = 1.0 if (abs(gg[0] - 15) < 1e-9 and abs(gg[2] - 0.1) < 1e-9) else gg[2]
+            gl.append((math.radians(gg[0]), g, gg[1]))
+    if gl_runs:
+        command, estimator, ctrl_report = fit_rig_controller(gl_runs, gl, n)
+    else:
+        from ._rig import Estimator
+
+        command, estimator, ctrl_report = LengthCommand.paper(), Estimator(), None
+    if calibration_dir is not None:
+        cal_l, cal_u = read_calibration_pairs(calibration_dir)
+    else:
+        cal_l, cal_u = np.zeros((0, 2)), np.zeros((0, 2))
+    if open_loop is not None:
+        mu, K, rel = read_stiffness_open_loop(open_loop)
+    else:
+        mu, K, rel = np.zeros(0), np.zeros(0), np.zeros(0)
+    cl = []
+    for path, deg in closed_loop:
+        g, K_T = read_stiffness_closed_loop(path)
+        cl.append((math.radians(deg), g, K_T, f"closedloop_{deg:g}deg"))
+    return RigData(np.asarray(cal_l, float), np.asarray(cal_u, float), np.asarray(ss_l, float).reshape(-1, 2),
+                   np.asarray(ss_t, float), names, mu, K, rel, cl, command, np.asarray(setp, float), estimator,
+                   ctrl_report)
+
+
+# ---------------------------------------------------------------------------------
+# Model structures and their parameters
+# ---------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class Structure:
+    """Which candidate extras a rig model has (each kept only if held-out error says so).
+
+    - ``friction``: the pre-sliding joint friction sigma (u1 + u2);
+    - ``geometric``: a free g1_coef (the routing's curvature term); ``False`` pins it to 0;
+    - ``potential``: ``"quadratic"`` or ``"nonlinear"`` U_E (its k_spring is fitted);
+    - ``two_cables``: a stiffness per cable (else one shared k);
+    - ``knee``: fit the width w of the cables' slack/taut transition (a progressive cable
+      law: soft at low tension, k once taut), else w = 0.2 mm;
+    - ``setups``: the calibration and the open-loop stiffness were measured with load cells in
+      the cables, the closed-loop runs without (Sec. 6.1): ``"shared"`` = one cable model for
+      both, ``"offsets"`` = the load-cell setup has its own taut lengths Lambda (the sensors'
+      length), ``"offsets+k"`` = and its own series stiffness.
+    """
+
+    friction: bool = True
+    geometric: bool = True
+    potential: str = "quadratic"
+    two_cables: bool = False
+    knee: bool = False
+    setups: str = "offsets+k"
+
+    @property
+    def label(self) -> str:
+        """A short name for tables."""
+        bits = ["rig"]
+        bits.append("+friction" if self.friction else "")
+        bits.append("" if self.geometric else " g1=0")
+        bits.append(" +nonlinear U_E" if self.potential == "nonlinear" else "")
+        bits.append(" +2k" if self.two_cables else "")
+        bits.append(" +knee" if self.knee else "")
+        bits.append({"shared": " shared-setup", "offsets": " sensor-offsets", "offsets+k": ""}[self.setups])
+        return "".join(bits)
+
+    def names(self) -> list[str]:
+        """The free parameters, in the order of the unconstrained vector."""
+        nm = ["alpha1", "log_alpha2", "log_g0"]
+        if self.geometric:
+            nm.append("g1_coef")
+        nm += ["log_k1"] + (["log_k2"] if self.two_cables else [])
+        nm += ["Lambda1", "Lambda2", "log_u_floor"]
+        if self.friction:
+            nm.append("log_sigma")
+        if self.potential == "nonlinear":
+            nm.append("k_spring")
+        if self.knee:
+            nm.append("log_knee")
+        if self.setups in ("offsets", "offsets+k"):
+            nm += ["Lambda_cal1", "Lambda_cal2"]
+        if self.setups == "offsets+k":
+            nm.append("log_k_cal")
+        return nm
+
+
+#: Weak physical priors (mean, sd) on the unconstrained parameters: they keep a fit with an
+#: experiment held out from wandering into unphysical values, and barely move a full fit.
+#: Lever ~ the robot's 25 mm radius (factor 2), cable + spine series stiffness 0.5-50 N/mm,
+#: joint stiffness 0.1-10 N m/rad, "gravity" |alpha1| ~ 1 N m, taut lengths near 252 mm.
+PRIORS = dict(alpha1=(0.0, 1.0), log_alpha2=(0.0, math.log(10.0)), log_g0=(math.log(0.025), math.log(2.0)),
+              g1_coef=(0.0, 0.02), log_k1=(math.log(5000.0), math.log(10.0)), log_k2=(math.log(5000.0), math.log(10.0)),
+              Lambda1=(0.252, 0.02), Lambda2=(0.252, 0.02), log_u_floor=(math.log(1.5), math.log(3.0)),
+              log_sigma=(math.log(0.1), math.log(10.0)), k_spring=(0.0, 1000.0), log_knee=(math.log(1e-3), math.log(10.0)),
+              Lambda_cal1=(0.252, 0.02), Lambda_cal2=(0.252, 0.02), log_k_cal=(math.log(1000.0), math.log(10.0)))
+
+
+def initial_vector(structure: Structure) -> np.ndarray:
+    """A physically plausible start: 20 mm lever, 1 N/mm cables, taut 3 mm past 252 mm."""
+    init = dict(alpha1=0.05, log_alpha2=math.log(0.5), log_g0=math.log(0.02), g1_coef=-0.005,
+                log_k1=math.log(1000.0), log_k2=math.log(1000.0), Lambda1=0.255, Lambda2=0.255,
+                log_u_floor=math.log(1.5), log_sigma=math.log(0.01), k_spring=0.0,
+                log_knee=math.log(1e-3), Lambda_cal1=0.255, Lambda_cal2=0.255, log_k_cal=math.log(1000.0))
+    return np.array([init[k] for k in structure.names()])
+
+
+#: Every parameter any structure can have, in the order of the general vector. A structure
+#: fixes some and ties others (one shared k, one setup), so that every structure is the same
+#: compiled program: z_general = c + E z_free.
+GENERAL = ("alpha1", "log_alpha2", "log_g0", "g1_coef", "log_k1", "log_k2", "Lambda1", "Lambda2", "log_u_floor",
+           "log_sigma", "k_spring", "log_knee", "Lambda_cal1", "Lambda_cal2", "log_k_cal")
+#: values of the parameters a structure leaves out
+_FIXED = dict(g1_coef=0.0, log_sigma=math.log(1e-12), k_spring=0.0, log_knee=math.log(2e-4))
+#: a left-out parameter that equals another one (one shared cable stiffness, one setup)
+_TIED = dict(log_k2="log_k1", Lambda_cal1="Lambda1", Lambda_cal2="Lambda2", log_k_cal="log_k1")
+
+
+def expansion(structure: Structure) -> tuple[np.ndarray, np.ndarray]:
+    """``(E, c)`` with z_general = c + E z_free (padded to ``len(GENERAL)`` free slots); host side."""
+    names = structure.names()
+    m = len(GENERAL)
+    E = np.zeros((m, m))
+    c = np.zeros(m)
+    for i, g in enumerate(GENERAL):
+        if g in names:
+            E[i, names.index(g)] = 1.0
+        elif g in _TIED and _TIED[g] in names:
+            E[i, names.index(_TIED[g])] = 1.0
+        else:
+            c[i] = _FIXED.get(g, 0.0)
+    return E, c
+
+
+def _general(z, structure: Structure):
+    E, c = expansion(structure)
+    z = jnp.asarray(z)
+    zp = jnp.zeros(len(GENERAL), z.dtype).at[: z.shape[0]].set(z)
+    return jnp.asarray(c) + jnp.asarray(E) @ zp
+
+
+def _rig_general(zg, base: Robot, motor_lag: float = 0.05) -> tuple[RigPlant, RigPlant]:
+    # (the rig as in the closed-loop runs, the rig as calibrated with load cells) from a general vector
+    d = dict(zip(GENERAL, [zg[i] for i in range(len(GENERAL))]))
+    robot = eqx.tree_at(lambda r: (r.alpha1, r.alpha2, r.g0, r.g1_coef, r.k_spring), base,
+                        (d["alpha1"], jnp.exp(d["log_alpha2"]), jnp.exp(d["log_g0"]), d["g1_coef"], d["k_spring"]))
+    if robot.potential != "nonlinear":
+        robot = dataclasses.replace(robot, potential="nonlinear")  # k_spring = 0 is the quadratic U_E
+    rig = RigPlant(robot=robot, k_cable=jnp.stack([jnp.exp(d["log_k1"]), jnp.exp(d["log_k2"])]),
+                   taut_length=jnp.stack([d["Lambda1"], d["Lambda2"]]), u_floor=jnp.exp(d["log_u_floor"]),
+                   sigma=jnp.exp(d["log_sigma"]), motor_lag=motor_lag, knee=jnp.exp(d["log_knee"]))
+    k_cal = jnp.exp(d["log_k_cal"])
+    cal = eqx.tree_at(lambda x: (x.taut_length, x.k_cable), rig,
+                      (jnp.stack([d["Lambda_cal1"], d["Lambda_cal2"]]), jnp.stack([k_cal, k_cal * jnp.exp(d["log_k2"] - d["log_k1"])])))
+    return rig, cal
+
+
+def sensor_setup(rig: RigPlant, z, structure: Structure) -> RigPlant:
+    """The rig as calibrated: with load cells in the cables (own taut lengths and stiffness per ``structure``)."""
+    return _rig_general(_general(z, structure), rig.robot, rig.motor_lag)[1] if structure.setups != "shared" else rig
+
+
+def make_rig(z, structure: Structure, base: Robot, motor_lag: float = 0.05) -> RigPlant:
+    """The :class:`RigPlant` (as in the closed-loop runs) of free vector ``z`` (traceable) on ``base``'s mechanics."""
+    return _rig_general(_general(z, structure), base, motor_lag)[0]
+
+
+# ---------------------------------------------------------------------------------
+# Residuals, per experiment
+# ---------------------------------------------------------------------------------
+
+
+class _Arrays(eqx.Module):
+    # The traced part of RigData (arrays only), so that one compiled fit serves every mask.
+    cal_lengths: jax.Array
+    cal_tensions: jax.Array
+    ss_lengths: jax.Array
+    ss_theta: jax.Array
+    ss_group: jax.Array
+    ol_mu: jax.Array
+    ol_K: jax.Array
+    ol_rel_sd: jax.Array
+    cl: tuple
+    command: LengthCommand
+    n_reg: int = eqx.field(static=True, default=0)
+
+
+def _arrays(data: RigData) -> _Arrays:
+    f = lambda x: jnp.asarray(x, dtype=jnp.result_type(float))  # noqa: E731
+    return _Arrays(f(data.cal_lengths), f(data.cal_tensions), f(data.ss_lengths), f(data.ss_theta),
+                   jnp.asarray(data.ss_group_index(), dtype=jnp.int32), f(data.ol_mu), f(data.ol_K), f(data.ol_rel_sd),
+                   tuple((f(th), f(g), f(K)) for th, g, K, _ in data.cl_sets), data.command,
+                   len(data.regulation_groups()) if len(data.ss_theta) else 0)
+
+
+def _predict(rig: RigPlant, a: _Arrays, rig_cal: RigPlant | None = None) -> list:
+    # One prediction per experiment (empty ones skipped); ``rig_cal``: the load-cell setup.
+    rig_cal = rig if rig_cal is None else rig_cal
+    out = []
+    if a.cal_tensions.shape[0]:
+        out.append(jax.vmap(lambda L: static_tensions(rig_cal, L)[1])(a.cal_lengths))
+    if a.ss_theta.shape[0]:
+        out.append(jax.vmap(lambda L, th: static_theta(rig, L, th))(a.ss_lengths, a.ss_theta))
+    if a.ol_mu.shape[0]:
+        out.append(jax.vmap(lambda m: rig_open_loop_stiffness(rig_cal, m))(a.ol_mu))
+    for thr, gammas, _ in a.cl:
+        def one(g, thr=thr):
+            return rig_closed_loop_stiffness(rig, paper_controller(thr, g, 1.0, n=rig.n), a.command)[0]
+        out.append(jax.vmap(one)(gammas))
+    return out
+
+
+def _weighted_residuals(rig: RigPlant, a: _Arrays, w, rig_cal=None) -> jax.Array:
+    # Residuals of every experiment, each scaled by its group's weight w[group] (0 = held out).
+    p = _predict(rig, a, rig_cal)
+    r, i, gi = [], 0, 0
+    if a.cal_tensions.shape[0]:
+        r.append(((p[i] - a.cal_tensions) / SIGMA_U).ravel() * w[gi]); i += 1; gi += 1
+    if a.ss_theta.shape[0]:
+        r.append((p[i] - a.ss_theta) / SIGMA_THETA * w[gi + a.ss_group]); i += 1
+        gi += a.n_reg
+    if a.ol_mu.shape[0]:
+        r.append(jnp.log(jnp.maximum(p[i], 1e-6) / a.ol_K) / a.ol_rel_sd * w[gi]); i += 1; gi += 1
+    for _, _, K in a.cl:
+        r.append(jnp.log(jnp.maximum(p[i], 1e-6) / K) / SIGMA_LOG_K * w[gi]); i += 1; gi += 1
+    return jnp.concatenate(r)
+
+
+def predict(rig: RigPlant, data: RigData, rig_cal: RigPlant | None = None) -> dict:
+    """The model's prediction of every experiment in ``data`` (SI): keys ``calibration``,
+    ``regulation`` (all steady states, in ``data.ss_names`` order), ``openloop``, ``closedloop_*``."""
+    keys = (["calibration"] if len(data.cal_tensions) else []) + (["regulation"] if len(data.ss_theta) else []) \
+        + (["openloop"] if len(data.ol_mu) else []) + [c[3] for c in data.cl_sets]
+    return dict(zip(keys, _predict(rig, _arrays(data), rig_cal)))
+
+
+def residuals(rig: RigPlant, data: RigData, weights=None):
+    """Weighted residuals of every experiment, concatenated (dimensionless); ``weights`` per group (default 1)."""
+    w = jnp.ones(len(data.groups())) if weights is None else jnp.asarray(weights)
+    return _weighted_residuals(rig, _arrays(data), w)
+
+
+def scores(rig: RigPlant, data: RigData, rig_cal: RigPlant | None = None) -> dict:
+    """Per experiment, the error a user reads: rms tension [N], max |theta error| [deg], mean relative stiffness error.
+
+    ``rig_cal``: the rig as calibrated (load cells in the cables; default ``rig``)."""
+    p = {k: np.asarray(v) for k, v in predict(rig, data, rig_cal).items()}
+    s = {}
+    if "calibration" in p:
+        s["calibration"] = {"rms_N": float(np.sqrt(np.mean((p["calibration"] - data.cal_tensions) ** 2)))}
+    if "regulation" in p:
+        e = np.degrees(p["regulation"] - data.ss_theta)
+        gi = data.ss_group_index()
+        for j, g in enumerate(data.regulation_groups()):
+            m = gi == j
+            s[g] = {"max_abs_deg": float(np.max(np.abs(e[m]))), "errors_deg": [float(x) for x in e[m]],
+                    "runs": [nm for nm, k in zip(data.ss_names, m) if k]}
+    if "openloop" in p:
+        s["openloop"] = {"mean_rel": float(np.mean(np.abs(p["openloop"] / data.ol_K - 1)))}
+    for _, _, K, name in data.cl_sets:
+        s[name] = {"mean_rel": float(np.mean(np.abs(p[name] / K - 1)))}
+    return s
+
+
+# ---------------------------------------------------------------------------------
+# The fit
+# ---------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class RigFit:
+    """A fitted rig model: parameters, covariance, per-experiment scores and the solver's report."""
+
+    structure: Structure
+    z: np.ndarray
+    covariance: np.ndarray
+    rig: RigPlant
+    cost: float
+    n_residuals: int
+    scores: dict
+    steps: int
+
+    def params(self) -> dict:
+        """Physical parameters with standard errors (delta method on the log-parameters)."""
+        out = {}
+        se = np.sqrt(np.maximum(np.diag(self.covariance), 0.0))
+        for name, v, s in zip(self.structure.names(), self.z, se):
+            if name.startswith("log_"):
+                out[name[4:]] = {"value": float(math.exp(v)), "se": float(math.exp(v) * s)}
+            else:
+                out[name] = {"value": float(v), "se": float(s)}
+        return out
+
+
+def levenberg_marquardt(fn, z0, args, max_steps: int = 300, lam0: float = 1e-2, tol: float = 1e-12, free=None):
+    """Levenberg-Marquardt on ``fn(z, args) -> residuals`` with a forward-mode Jacobian (traceable).
+
+    Each accepted step solves (J^T J + lam diag(J^T J)) dz = -J^T r; lam shrinks by 3 on
+    success and grows by 4 on failure. Forward mode only (``jax.jacfwd``): the residuals run
+    through fixed-iteration Newton solves, whose transposes would cost far more to compile than
+    to run. ``free`` (0/1 per entry, default all 1) freezes the entries marked 0. Returns
+    ``(z, residuals, J, accepted steps)``.
+    """
+    z0 = jnp.asarray(z0)
+    free = jnp.ones_like(z0) if free is None else jnp.asarray(free, z0.dtype)
+    jac = jax.jacfwd(fn)
+    r0 = fn(z0, args)
+    J0 = jac(z0, args)
+
+    def cond(c):
+        z, r, J, lam, k, acc, done = c
+        return (k < max_steps) & ~done
+
+    def body(c):
+        z, r, J, lam, k, acc, done = c
+        Jm = J * free[None, :]
+        A = Jm.T @ Jm
+        g = Jm.T @ r
+        d = jnp.diag(A)
+        dz = -jnp.linalg.solve(A + lam * jnp.diag(jnp.maximum(d, 1e-12)) + jnp.diag(1.0 - free), g) * free
+        z_new = z + dz
+        r_new = fn(z_new, args)
+        c_old, c_new = jnp.sum(r**2), jnp.sum(r_new**2)
+        ok = jnp.isfinite(c_new) & (c_new < c_old)
+        J_new = jax.lax.cond(ok, lambda: jac(z_new, args), lambda: J)
+        small = ok & ((c_old - c_new) <= tol * c_old)
+        stuck = lam > 1e12
+        return (jnp.where(ok, z_new, z), jnp.where(ok, r_new, r), J_new, jnp.where(ok, lam / 3.0, lam * 4.0),
+                k + 1, acc + ok.astype(jnp.int32), small | stuck)
+
+    init = (z0, r0, J0, jnp.asarray(lam0, z0.dtype), jnp.asarray(0), jnp.asarray(0), jnp.asarray(False))
+    z, r, J, _, _, acc, _ = jax.lax.while_loop(cond, body, init)
+    return z, r, J, acc
+
+
+@eqx.filter_jit
+def _lm(y0, weights, E, c, mask, prior_mu, prior_sd, arrays: _Arrays, base: Robot, max_steps: int):
+    # One compiled program for every structure (E, c, mask are data): y holds the free values.
+    def fn(y, w):
+        rig, cal = _rig_general(c + E @ y, base)
+        return jnp.concatenate([_weighted_residuals(rig, arrays, w, cal), mask * (y - prior_mu) / prior_sd])
+
+    return levenberg_marquardt(fn, y0, weights, max_steps, free=mask)
+
+
+def fit_rig(data: RigData, structure: Structure = Structure(), base: Robot | None = None,
+            z0=None, max_steps: int = 300, weights=None) -> RigFit:
+    """Fit the rig's static parameters to every experiment in ``data`` (Levenberg-Marquardt).
+
+    Gradient-based through the equilibrium and stiffness solves. One compiled program serves
+    every structure and every ``weights`` (per experiment, 0 = held out) for data of one shape.
+    ``z0``: start (free parameters in ``structure.names()`` order). Returns a :class:`RigFit`
+    with the Gauss-Newton covariance s^2 (J^T J)^-1 (s^2 = cost / dof) of the free parameters.
+    """
+    base = Robot.paper() if base is None else base
+    names = structure.names()
+    m, k = len(GENERAL), len(names)
+    z0 = np.asarray(initial_vector(structure) if z0 is None else z0, float)
+    dt = jnp.result_type(float)
+    y0 = jnp.zeros(m, dt).at[:k].set(jnp.asarray(z0, dt))
+    mask = jnp.zeros(m, dt).at[:k].set(1.0)
+    mu = jnp.zeros(m, dt).at[:k].set(jnp.asarray([PRIORS[n][0] for n in names], dt))
+    sd = jnp.ones(m, dt).at[:k].set(jnp.asarray([PRIORS[n][1] for n in names], dt))
+    E, c = (jnp.asarray(x, dt) for x in expansion(structure))
+    w = jnp.ones(len(data.groups()), dt) if weights is None else jnp.asarray(weights, dt)
+    y, r, J, steps = _lm(y0, w, E, c, mask, mu, sd, _arrays(data), base, max_steps)
+    z = np.asarray(y)[:k]
+    Jf = np.asarray(J)[:, :k]
+    cost = float(jnp.sum(r**2))
+    used = int(np.sum(np.asarray(r) != 0)) - k
+    dof = max(used - k, 1)
+    cov = np.linalg.pinv(Jf.T @ Jf) * cost / dof
+    rig = make_rig(z, structure, base)
+    return RigFit(structure, z, cov, rig, cost, used, scores(rig, data, sensor_setup(rig, z, structure)), int(steps))
+
+
+def cross_validate(data: RigData, structure: Structure = Structure(), base: Robot | None = None,
+                   full: RigFit | None = None) -> dict:
+    """Leave-one-experiment-out: for each experiment, fit on the others (warm start) and score it.
+
+    Returns ``{experiment: held-out score}`` (the keys of :func:`scores`).
+    """
+    groups = data.groups()
+    full = fit_rig(data, structure, base) if full is None else full
+    out = {}
+    for i, g in enumerate(groups):
+        w = np.ones(len(groups))
+        w[i] = 0.0
+        f = fit_rig(data, structure, base, z0=full.z, weights=w)
+        out[g] = f.scores[g]
+    return out
+
+
+# ---------------------------------------------------------------------------------
+# Model comparison
+# ---------------------------------------------------------------------------------
+
+#: The candidate structures compared by default (each extra kept only if held-out error says so).
+CANDIDATES = (
+    Structure(friction=False),
+    Structure(friction=True, setups="shared"),
+    Structure(friction=True, setups="offsets"),
+    Structure(friction=True),
+    Structure(friction=True, knee=True),
+    Structure(friction=True, potential="nonlinear"),
+)
+
+
+def held_out_cost(cv: dict) -> float:
+    """One number per structure for model selection: the geometric mean over experiments of the
+    held-out error in units of its measurement scale (tension / 0.15 N, theta / 0.05 deg, relative
+    stiffness / 0.12). Lower is better. (Geometric: an experiment that no other experiment informs,
+    e.g. the closed-loop stiffness, fails by orders of magnitude when held out and must not decide
+    alone, but a model that is poor everywhere must not win either.)"""
+    vals = []
+    for g, s in cv.items():
+        if g == "calibration":
+            vals.append(s["rms_N"] / SIGMA_U)
+        elif g.startswith("regulation"):
+            vals.append(s["max_abs_deg"] / math.degrees(SIGMA_THETA))
+        else:
+            vals.append(s["mean_rel"] / SIGMA_LOG_K)
+    vals = np.maximum(np.asarray(vals, float), 1e-3)
+    return float(np.exp(np.mean(np.log(vals)))) if vals.size else math.nan
+
+
+def tension_model_scores(runs, data: RigData, calibration) -> dict:
+    """The tension-input plant (static fit of the runs' steady states, paper's signs, c1 fixed,
+    the per-cable calibration) scored on the same experiments, driven by the paper's controller.
+
+    The calibration experiment has no counterpart (the tension-input model has no lengths).
+    """
+    from ._identify import fit_static, steady_states
+    from ._stiffness import closed_loop_tip_stiffness, open_loop_stiffening
+
+    ss = steady_states(runs, calibration)
+    plant = fit_static(ss, constrained=True).robot(Robot.paper(6))
+    out = {"calibration": None}
+    from ._identify import predict_static_theta
+
+    p = np.asarray([float(plant.alpha1), float(plant.alpha2), float(plant.g0), float(plant.g1_coef)])
+    th = predict_static_theta(p, ss.u, plant.n)
+    e = np.degrees(th - data.ss_theta) if len(data.ss_theta) == len(th) else np.full(len(data.ss_theta), np.nan)
+    gi = data.ss_group_index()
+    for j, g in enumerate(data.regulation_groups()):
+        m = gi == j
+        out[g] = {"max_abs_deg": float(np.nanmax(np.abs(e[m]))), "errors_deg": [float(x) for x in e[m]]}
+    if len(data.ol_mu):
+        try:
+            K = np.asarray(open_loop_stiffening(plant, jnp.asarray(data.ol_mu)).K_T)
+        except Exception:  # noqa: BLE001 - the tension-input model's solve fails: a miss
+            K = np.full(len(data.ol_mu), np.nan)
+        bad = ~np.isfinite(K) | (K <= 0)
+        out["openloop"] = {"mean_rel": float(np.mean(np.where(bad, 1.0, np.abs(K / data.ol_K - 1)))),
+                           "failed_points": int(bad.sum())}
+    for thr, gammas, Kmeas, name in data.cl_sets:
+        Ks = []
+        for g in gammas:
+            try:
+                Ks.append(float(closed_loop_tip_stiffness(plant, paper_controller(thr, float(g), 1.0, n=plant.n)).K_T))
+            except Exception:  # noqa: BLE001 - a failed equilibrium counts as a miss
+                Ks.append(math.nan)
+        Ks = np.asarray(Ks)
+        bad = ~np.isfinite(Ks) | (Ks <= 0)
+        rel = np.where(bad, 1.0, np.abs(Ks / Kmeas - 1))
+        out[name] = {"mean_rel": float(np.mean(rel)), "failed_points": int(bad.sum())}
+    return out
+
+
+def anchor_scores(data: RigData) -> dict:
+    """The two anchors for the closed-loop stiffness: the paper's affine fit 0.0288 gamma + 0.2332
+    N/mm (fitted to the 8-deg series itself) and a constant (the series' mean, in-sample)."""
+    out = {}
+    for _, gammas, K, name in data.cl_sets:
+        aff = (0.0288 * gammas + 0.2332) * 1e3
+        out[name] = {"paper_affine_mean_rel": float(np.mean(np.abs(aff / K - 1))),
+                     "constant_mean_rel": float(np.mean(np.abs(np.mean(K) / K - 1)))}
+    return out
+
+
+def compare_structures(data: RigData, structures=CANDIDATES, base: Robot | None = None, progress=None) -> list[dict]:
+    """Fit and cross-validate (leave one experiment out) each structure; rows sorted as given.
+
+    Each row: ``label``, ``structure`` (dict), ``fit`` (in-sample scores), ``cv`` (held-out
+    scores), ``held_out_cost`` (:func:`held_out_cost`), ``n_params``, ``fit`` object under ``_fit``.
+    ``progress(msg)`` is called per structure.
+    """
+    rows = []
+    best = None
+    for st in structures:
+        z0 = initial_vector(st)
+        if best is not None:  # warm start from the best fit so far, by parameter name
+            prev = dict(zip(best["_fit"].structure.names(), best["_fit"].z))
+            z0 = np.array([prev.get(k, v) for k, v in zip(st.names(), z0)])
+            if "Lambda_cal1" in st.names() and "Lambda_cal1" not in prev:
+                z0[st.names().index("Lambda_cal1")] = prev["Lambda1"]
+                z0[st.names().index("Lambda_cal2")] = prev["Lambda2"]
+        f = fit_rig(data, st, base, z0=z0)
+        if best is not None:  # and from the structure's own start: keep the better optimum
+            f2 = fit_rig(data, st, base)
+            f = f2 if f2.cost < f.cost else f
+        cv = cross_validate(data, st, base, full=f)
+        rows.append({"label": st.label, "structure": dataclasses.asdict(st), "fit": f.scores, "cv": cv,
+                     "held_out_cost": held_out_cost(cv), "n_params": len(st.names()), "_fit": f})
+        if best is None or f.cost < best["_fit"].cost:
+            best = rows[-1]
+        if progress is not None:
+            progress(f"  {st.label:34s} in-sample cost {f.cost:10.4g}  held-out cost {rows[-1]['held_out_cost']:.4g}")
+    return rows
+
+
+@eqx.filter_jit
+def _replay_sse(rig: RigPlant, lag, t, cmds, theta):
+    from ._rig import rig_replay
+
+    r = eqx.tree_at(lambda x: x.motor_lag, rig, lag)
+    pred = rig_replay(r, t, cmds).theta
+    return jnp.sum((pred - theta) ** 2), pred.shape[0]
+
+
+def fit_motor_lag(rig: RigPlant, runs, bounds=(0.005, 0.5), iters: int = 14) -> tuple[float, float]:
+    """The drives' first-order lag [s] that best replays the runs' recorded commanded lengths.
+
+    Golden-section search on log(lag) of the summed squared theta error of
+    :func:`~tendon_jax.rig_replay` (the trajectories' own information: the static
+    experiments do not see the lag). Returns ``(lag [s], rms error [deg])``.
+    """
+    data = [(jnp.asarray(r.t), jnp.asarray(np.asarray(r.lengths)[:, ::-1]), jnp.asarray(r.theta)) for r in runs]
+    if not data:
+        return float(rig.motor_lag), math.nan
+
+    def cost(loglag):
+        lag = jnp.asarray(math.exp(loglag), dtype=rig.motor_lag.dtype)
+        tot, cnt = 0.0, 0
+        for t, c, th in data:
+            sse, k = _replay_sse(rig, lag, t, c, th)
+            tot += float(sse)
+            cnt += int(k)
+        return tot / cnt
+
+    a, b = math.log(bounds[0]), math.log(bounds[1])
+    gr = (math.sqrt(5) - 1) / 2
+    c, d = b - gr * (b - a), a + gr * (b - a)
+    fc, fd = cost(c), cost(d)
+    for _ in range(iters):
+        if fc < fd:
+            b, d, fd = d, c, fc
+            c = b - gr * (b - a)
+            fc = cost(c)
+        else:
+            a, c, fc = c, d, fd
+            d = a + gr * (b - a)
+            fd = cost(d)
+    x = c if fc < fd else d
+    return float(math.exp(x)), float(math.degrees(math.sqrt(min(fc, fd))))
+
+
+def fit_rig_controller(runs, gains, n: int = 6, delays=(1, 2), filters=(0.0, 0.1, 0.2, 0.5, 1.0)):
+    """Identify the controller that ran from its own recorded commands: the tension -> length law,
+    the command delay, the velocity filter and the damping term's effective scale.
+
+    For each (delay, filter) on the grid, the law's tensions are recomputed from the recorded
+    theta (the paper's model and the run's gains, damping on the filtered finite-difference
+    velocity) and the difference law's prediction of L1 - L2 is compared with the recording;
+    the damping term's scale is the pooled least-squares factor. The best (delay, filter) is
+    kept, then (L_taut0, k_taut) is the taut cable's least-squares line. Returns
+    ``(command, estimator, report)``; ``report`` has the rms residuals [mm] per candidate.
+    """
+    from ._rig import Estimator
+
+    base = LengthCommand.paper()
+    kd_ = float(base.k_diff)
+    per_run = []
+    for run, (thr, g, kd) in zip(runs, gains):
+        t, th = np.asarray(run.t, float), np.asarray(run.theta, float)
+        dl = (np.asarray(run.lengths)[:, 0] - np.asarray(run.lengths)[:, 1])  # data L1 - L2 [m]
+        per_run.append((t, th, dl, np.asarray(run.lengths)[:, 1], thr, g, kd))
+
+    def static_tau(th, thr, g):
+        # tau1 of the paper's law with theta_dot = 0 at q = theta 1
+        qs = n * th
+        m = PAPER_CONTROLLER_MODEL
+        grad = m["alpha1"] * np.sin(qs) + m["alpha2"] * th - (g * np.sin(qs - n * thr) + m["alpha2"] * (th - thr))
+        return grad / (m["g0"] + m["g1_coef"] * np.sin(th)), m["g0"] + m["g1_coef"] * np.sin(th)
+
+    def filt(v, t, tau):
+        if tau <= 0:
+            return v
+        out = np.zeros_like(v)
+        for i in range(1, len(v)):
+            a = math.exp(-(t[i] - t[i - 1]) / tau)
+            out[i] = a * out[i - 1] + (1 - a) * v[i]
+        return out
+
+    table = []
+    for delay in delays:
+        for tau in filters:
+            xs, rs = [], []
+            for t, th, dl, _, thr, g, kd in per_run:
+                v = filt(np.r_[0.0, np.diff(th) / np.diff(t)], t, tau)
+                N = len(th) - delay
+                s, gg = static_tau(th[:N], thr, g)
+                r = dl[delay:] - (s + float(base.b_diff)) / kd_
+                x = -kd * n * v[:N] / gg / kd_
+                keep = t[delay:] > 0.2
+                xs.append(x[keep])
+                rs.append(r[keep])
+            x, r = np.concatenate(xs), np.concatenate(rs)
+            scale = float(np.sum(x * r) / np.sum(x * x)) if np.sum(x * x) > 0 else 0.0
+            rms = float(np.sqrt(np.mean((r - scale * x) ** 2)))
+            table.append({"delay": delay, "velocity_filter_s": tau, "damping_scale": scale, "rms_mm": rms * 1e3})
+    best = min(table, key=lambda row: row["rms_mm"])
+    est = Estimator(velocity_filter=best["velocity_filter_s"], damping_scale=best["damping_scale"], delay=best["delay"])
+    # the taut cable's law with that estimator
+    uu, ll = [], []
+    for t, th, dl, l2, thr, g, kd in per_run:
+        v = filt(np.r_[0.0, np.diff(th) / np.diff(t)], t, est.velocity_filter.item())
+        N = len(th) - est.delay
+        s, gg = static_tau(th[:N], thr, g)
+        u1 = s - float(est.damping_scale) * kd * n * v[:N] / gg
+        keep = t[est.delay:] > 0.5
+        uu.append(np.maximum(u1, 0.0)[keep])
+        ll.append(l2[est.delay:][keep])
+    u1, l1 = np.concatenate(uu), np.concatenate(ll)
+    A = np.stack([np.ones_like(u1), -u1], 1)
+    (l0, inv_k), *_ = np.linalg.lstsq(A, l1, rcond=None)
+    taut_rms = float(np.sqrt(np.mean((l1 - A @ np.array([l0, inv_k])) ** 2)))
+    cmd = LengthCommand(k_taut=1.0 / inv_k, L_taut0=l0, k_diff=base.k_diff, b_diff=base.b_diff)
+    nominal = next(r for r in table if r["delay"] == 1 and r["velocity_filter_s"] == 0.0)
+    report = {"candidates": table, "chosen": best, "paper_estimator_rms_mm": nominal["rms_mm"],
+              "taut_law": {"L_taut0_mm": l0 * 1e3, "k_taut_N_per_mm": 1e-3 / inv_k, "rms_mm": taut_rms * 1e3}}
+    return cmd, est, report

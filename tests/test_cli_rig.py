@@ -1,0 +1,107 @@
+"""The rig plant's command-line contract: identify from every experiment, then stiffness, replay, tune.
+
+The identification runs once per session (``--compare none``: the default structure, no
+cross-validation) on copies of the bundled files in a temporary folder, named as a user's
+files would be, so that nothing depends on the repository's paths.
+"""
+
+import csv
+import json
+import math
+import shutil
+
+import numpy as np
+import pytest
+
+from conftest import DATA
+from tendon_jax.cli import main
+
+
+@pytest.fixture(scope="session")
+def rig_params(tmp_path_factory):
+    d = tmp_path_factory.mktemp("rigdata")
+    runs = sorted((DATA / "closed_loop").glob("*.csv"))
+    for p in runs:
+        shutil.copy(p, d / p.name)
+    cal = d / "cal"
+    cal.mkdir()
+    for name in ("calibration_u2_vs_L2.csv", "calibration_tau1_vs_dL.csv"):
+        shutil.copy(DATA / name, cal / name)
+    shutil.copy(DATA / "closedloop_stiffness_vs_gamma_8deg.csv", d / "k_cl.csv")
+    shutil.copy(DATA / "openloop_stiffness_vs_mu.csv", d / "k_ol.csv")
+    out = d / "P.json"
+    rc = main(["identify", *[str(d / p.name) for p in runs], "--stiffness-closed-loop", f"{d / 'k_cl.csv'}:8",
+               "--stiffness-open-loop", str(d / "k_ol.csv"), "--calibration-dir", str(cal), "--compare", "none",
+               "--out", str(out)])
+    assert rc == 0
+    return d, out
+
+
+def _json_last(capsys):
+    return json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+
+
+def test_identify_writes_a_rig_params_file(rig_params):
+    _, out = rig_params
+    doc = json.loads(out.read_text())
+    assert doc["plant"] == "rig"
+    assert set(doc["rig"]) == {"k_cable", "taut_length", "u_floor", "sigma", "motor_lag", "knee"}
+    assert 0.005 < doc["robot"]["g0"] < 0.1  # a lever arm in metres: the cables' stretch fixes the scale
+    assert doc["controller_model"]["g0"] == pytest.approx(1.2143)
+    assert doc["meta"]["model_comparison"]
+    assert doc["meta"]["scores_in_sample"]["closedloop_8deg"]["mean_rel"] < 0.20
+
+
+def test_stiffness_of_the_rig_matches_the_measured_8deg_curve(rig_params, capsys):
+    _, out = rig_params
+    meas = np.loadtxt(DATA / "closedloop_stiffness_vs_gamma_8deg.csv", delimiter=",", skiprows=1)
+    errs = []
+    for g, k in meas[[0, 5, 10]]:
+        assert main(["stiffness", "--theta-ref", "8", "--gamma", f"{g:g}", "--params", str(out), "--json"]) == 0
+        res = _json_last(capsys)
+        assert res["plant"] == "rig"
+        errs.append(abs(res["K_T_N_per_mm"] / k - 1))
+    assert np.mean(errs) < 0.25
+    # the paper's controller as an explicit --controller-params file gives the same numbers
+    paper = out.parent / "paper.json"
+    from tendon_jax import Robot
+    from tendon_jax.io import save_params
+
+    save_params(paper, Robot.paper())
+    assert main(["stiffness", "--theta-ref", "8", "--gamma", "5", "--params", str(out), "--controller-params",
+                 str(paper), "--json"]) == 0
+    a = _json_last(capsys)["K_T_N_per_mm"]
+    assert main(["stiffness", "--theta-ref", "8", "--gamma", "5", "--params", str(out), "--json"]) == 0
+    assert _json_last(capsys)["K_T_N_per_mm"] == pytest.approx(a, rel=1e-9)
+
+
+def test_replay_through_the_rig_keeps_every_row(rig_params, capsys):
+    d, out = rig_params
+    run = d / "regulation_5deg_Kd1_gamma1.csv"
+    pred = d / "pred.csv"
+    assert main(["replay", str(run), "--params", str(out), "--out", str(pred)]) == 0
+    rows = list(csv.DictReader(pred.open()))
+    n_run = sum(1 for _ in open(run)) - 1
+    assert len(rows) == n_run
+    th = np.array([float(r["theta_deg"]) for r in rows])
+    meas = np.loadtxt(run, delimiter=",", skiprows=1)[:, 1]
+    assert np.sqrt(np.mean((th - meas) ** 2)) < 0.5
+
+
+def test_tune_on_the_rig_and_an_unreachable_target(rig_params, capsys):
+    _, out = rig_params
+    assert main(["tune", "--target-stiffness", "0.3", "--theta-ref", "8", "--params", str(out), "--json"]) == 0
+    res = _json_last(capsys)
+    assert res["plant"] == "rig" and res["K_T_N_per_mm"] == pytest.approx(0.3, rel=1e-3)
+    assert res["reachable_N_per_mm"][0] > 0.05  # the rig is stiff whatever gamma is
+    assert 0.3 < res["gamma"] < 20
+    capsys.readouterr()
+    assert main(["tune", "--target-stiffness", "50", "--theta-ref", "8", "--params", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "not reachable" in err and "N/mm" in err
+
+
+def test_bad_stiffness_argument_is_one_line(tmp_path, capsys):
+    assert main(["identify", str(DATA / "closed_loop" / "regulation_5deg_Kd1_gamma1.csv"), "--stiffness-closed-loop",
+                 "nofile.csv", "--out", str(tmp_path / "p.json")]) == 2
+    assert "FILE.csv:THETA_DEG" in capsys.readouterr().err

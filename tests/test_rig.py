@@ -1,0 +1,147 @@
+"""The rig plant: routing, one-sided elastic cables, statics, stiffness, the rig's control period, replay."""
+
+import math
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+import pytest
+from scipy.optimize import brentq
+
+import tendon_jax as tj
+from tendon_jax._rig import stretch_of_tension, tension_of_stretch
+
+
+def make_rig(input_model="per_link", sigma=0.0, knee=2e-4, lag=0.05):
+    robot = tj.Robot.paper(alpha1=-0.3, alpha2=3.4, g0=0.029, g1_coef=-0.008, input_model=input_model)
+    return tj.RigPlant(robot=robot, k_cable=[20000.0, 15000.0], taut_length=[0.2535, 0.2456], u_floor=1.6,
+                       sigma=sigma, motor_lag=lag, knee=knee)
+
+
+@pytest.mark.parametrize("input_model", ["per_link", "lumped"])
+def test_virtual_work_path_derivative_is_minus_G(input_model):
+    # dL_j/dq = -G_j(q): a tension u_j does work -u_j dP_j, so G u is the generalised force.
+    rig = make_rig(input_model)
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        q = jnp.asarray(rng.uniform(-0.3, 0.3, rig.n))
+        dP = jax.jacfwd(lambda qq: tj.cable_path_change(rig.robot, qq))(q)
+        np.testing.assert_allclose(np.asarray(dP), -np.asarray(tj.input_matrix(rig.robot, q)).T, atol=1e-14)
+    # and the sign convention: cable 1 shortens when the robot bends towards +theta
+    d = np.asarray(tj.cable_path_change(rig.robot, 0.05 * jnp.ones(rig.n)))
+    assert d[0] < 0 < d[1]
+
+
+def test_cable_is_one_sided_spring_and_inverse():
+    rig = make_rig()
+    s = jnp.array([-5e-3, 10e-3])
+    u = np.asarray(tension_of_stretch(rig, s))
+    assert u[0] == pytest.approx(1.6, abs=1e-9)  # slack: the residual tension only
+    assert u[1] == pytest.approx(1.6 + 15000.0 * 10e-3, rel=1e-6)  # taut: Hooke
+    back = np.asarray(stretch_of_tension(rig, jnp.array([5.0, 40.0])))
+    np.testing.assert_allclose(np.asarray(tension_of_stretch(rig, jnp.asarray(back))), [5.0, 40.0], rtol=1e-10)
+
+
+def _uniform_residual_numpy(theta, L, p):
+    # independent re-implementation of the uniform statics: row i of -grad U + G u at q = theta 1
+    n, g0, g1, a1, a2 = 6, 0.029, -0.008, -0.3, 3.4
+    dP1 = -(g0 * n * theta + g1 * n * (1 - math.cos(theta)))
+    dP2 = g0 * n * theta - g1 * n * (1 - math.cos(theta))
+    w = p["knee"]
+    sp = lambda x: w * math.log1p(math.exp(x / w)) if x / w < 50 else x  # noqa: E731
+    u1 = 1.6 + 20000.0 * sp(0.2535 + dP1 - L[0])
+    u2 = 1.6 + 15000.0 * sp(0.2456 + dP2 - L[1])
+    return -(a1 * math.sin(n * theta) + a2 * theta) + (g0 + g1 * math.sin(theta)) * u1 + (g1 * math.sin(theta) - g0) * u2
+
+
+@pytest.mark.parametrize("L", [(0.2490, 0.2540), (0.2387, 0.2611), (0.2300, 0.2700)])
+def test_static_theta_matches_independent_root(L):
+    rig = make_rig()
+    th = float(tj.static_theta(rig, jnp.asarray(L)))
+    ref = brentq(_uniform_residual_numpy, -0.5, 0.8, args=(L, {"knee": 2e-4}), xtol=1e-14)
+    assert th == pytest.approx(ref, abs=1e-9)
+    r = tj.rig_static_residual(rig, th * jnp.ones(rig.n), jnp.asarray(L))
+    assert float(jnp.max(jnp.abs(r))) < 1e-9
+
+
+def test_calibration_branches_come_out_of_the_model():
+    # A load-cell sweep as in the paper's calibration: shorten one drive by 2 mm steps, lengthen
+    # the other by 1.9 mm: the shortened cable gives a taut branch (slope below k: part of the
+    # shortening bends the robot), the lengthened one a flat slack branch at the residual tension.
+    rig = make_rig()
+    k = np.arange(1, 15)
+    L = np.stack([0.252 - 2e-3 * k, 0.252 + 1.9e-3 * k], 1)
+    th, u = jax.vmap(lambda l: tj.static_tensions(rig, l))(jnp.asarray(L))
+    u = np.asarray(u)
+    assert np.all(np.diff(np.asarray(th)) > 0)
+    slope = -np.polyfit(L[:, 0], u[:, 0], 1)[0]
+    assert 0 < slope < 20000.0
+    np.testing.assert_allclose(u[:, 1], 1.6, atol=1e-2)  # flat: the residual tension (within 10 mN)
+
+
+def _tip_equilibrium(rig, ctrl, command, f, q0):
+    # independent n-dim root find of the closed loop under a tip force (no linearisation)
+    def fn(q, _):
+        L = tj.commanded_lengths(ctrl, command, jnp.mean(q))
+        return tj.rig_static_residual(rig, q, L, f)
+
+    return optx.root_find(fn, optx.Newton(rtol=1e-10, atol=1e-12), q0, max_steps=200, throw=False).value
+
+
+def test_closed_loop_stiffness_equals_finite_force_response():
+    rig = make_rig(sigma=0.0)
+    ctrl = tj.paper_controller(math.radians(8), gamma=3.0)
+    command = tj.LengthCommand.paper(L_taut0=0.2485)
+    K_T, th = tj.rig_closed_loop_stiffness(rig, ctrl, command)
+    q0 = th * jnp.ones(rig.n)
+    n_perp = np.asarray(tj.transverse_direction(q0))
+    eps = 1e-4  # N
+    q1 = _tip_equilibrium(rig, ctrl, command, jnp.asarray(eps * n_perp), q0)
+    q2 = _tip_equilibrium(rig, ctrl, command, jnp.asarray(-eps * n_perp), q0)
+    x = lambda q: np.asarray(tj.tip_pose(rig.robot, q))[:2]  # noqa: E731
+    delta = (x(q1) - x(q2)) @ n_perp / 2
+    assert float(K_T) == pytest.approx(eps / delta, rel=1e-5)
+
+
+def test_friction_adds_load_proportional_joint_stiffness():
+    rig0, rig1 = make_rig(sigma=0.0), make_rig(sigma=0.4)
+    q = 0.1 * jnp.ones(6)
+    L = jnp.array([0.240, 0.262])
+    K0 = tj.rig_joint_stiffness(rig0, q, lambda qq: L)
+    K1 = tj.rig_joint_stiffness(rig1, q, lambda qq: L)
+    u = np.asarray(tj.cable_tensions(rig0, q, L))
+    np.testing.assert_allclose(np.asarray(K1 - K0), 0.4 * u.sum() * np.eye(6), atol=1e-12)
+    # and stiffening with the load in the open-loop experiment
+    ks = [float(tj.rig_open_loop_stiffness(rig1, mu)) for mu in (5.0, 20.0, 40.0)]
+    assert ks[0] < ks[1] < ks[2]
+
+
+def test_control_period_delay_and_velocity():
+    ctrl = tj.paper_controller(math.radians(5), gamma=1.0, K_d=0.5)
+    command = tj.LengthCommand.paper(L_taut0=0.2485)
+    st = tj.initial_period_state(0.0, jnp.array([0.25, 0.25]))  # delay 1, raw velocity
+    out1, st, u1 = tj.control_period(ctrl, command, st, 0.01, 0.05)
+    np.testing.assert_allclose(np.asarray(out1), [0.25, 0.25])  # one period of delay
+    expect = tj.control_law(ctrl, 0.01 * jnp.ones(6), (0.01 / 0.05) * jnp.ones(6)).u
+    np.testing.assert_allclose(np.asarray(u1), np.asarray(expect), rtol=1e-12)
+    out2, st, _ = tj.control_period(ctrl, command, st, 0.012, 0.05)
+    np.testing.assert_allclose(np.asarray(out2), np.asarray(command.lengths(expect)), rtol=1e-12)
+
+
+def test_replay_settles_at_static_equilibrium_with_the_drives_lag():
+    rig = make_rig(lag=0.1)
+    t = jnp.arange(0, 3.0, 0.05)
+    L_a, L_b = jnp.array([0.2490, 0.2540]), jnp.array([0.2390, 0.2610])
+    cmds = jnp.where((t >= 0.5)[:, None], L_b, L_a)
+    tr = tj.rig_replay(rig, t, cmds)
+    th_end = float(tj.static_theta(rig, L_b))
+    assert float(tr.theta[-1]) == pytest.approx(th_end, abs=1e-6)
+    # the drives are first order: 1 - e^-1 of the step one lag after it was applied (held from t = 0.5)
+    i = int(np.argmin(np.abs(np.asarray(t) - 0.65)))
+    frac = (np.asarray(tr.lengths)[i, 0] - 0.2490) / (0.2390 - 0.2490)
+    assert frac == pytest.approx(1 - math.exp(-(float(t[i]) - 0.5) / 0.1), abs=1e-9)
+    # the dynamic mechanics and the quasi-static limit agree once settled
+    tq = tj.rig_replay(rig, t, cmds, dynamic=False)
+    assert float(jnp.max(jnp.abs(tq.theta[-10:] - tr.theta[-10:]))) < 1e-5

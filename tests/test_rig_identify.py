@@ -1,0 +1,86 @@
+"""Rig identification: recovery of known parameters from synthetic experiments, and the controller read-back."""
+
+import math
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import tendon_jax as tj
+from tendon_jax._rig_identify import (
+    RigData, Structure, fit_rig, fit_rig_controller, initial_vector, make_rig, predict, sensor_setup,
+)
+
+
+def _synthetic(structure, z_true):
+    """Noise-free experiments simulated by the rig of ``z_true`` (the paper's protocols)."""
+    base = tj.Robot.paper()
+    rig = make_rig(jnp.asarray(z_true), structure, base)
+    rig_cal = sensor_setup(rig, jnp.asarray(z_true), structure)
+    k = np.arange(1, 15)
+    cal_L = np.stack([0.252 - 2e-3 * k, 0.252 + 1.9e-3 * k], 1)
+    ss_L = np.array([[0.2387, 0.2611], [0.2390, 0.2609], [0.2200, 0.2800], [0.2056, 0.2892]])
+    command = tj.LengthCommand.paper(L_taut0=0.2495)
+    empty = RigData(cal_L, np.zeros((len(k), 2)), ss_L, np.zeros(4), ["a", "b", "c", "d"],
+                    np.array([0.0, 5.0, 15.0, 30.0, 45.0]), np.ones(5), np.full(5, 0.1),
+                    [(math.radians(8.0), np.array([0.1, 1.0, 3.0, 10.0]), np.ones(4), "closedloop_8deg")], command,
+                    np.array([5.0, 5.0, 10.0, 15.0]))
+    p = {key: np.asarray(v) for key, v in predict(rig, empty, rig_cal).items()}
+    return RigData(cal_L, p["calibration"], ss_L, p["regulation"], empty.ss_names, empty.ol_mu, p["openloop"],
+                   empty.ol_rel_sd, [(empty.cl_sets[0][0], empty.cl_sets[0][1], p["closedloop_8deg"], "closedloop_8deg")],
+                   command, empty.ss_setpoint)
+
+
+def test_fit_recovers_known_rig_from_synthetic_experiments():
+    st = Structure(friction=True, setups="shared")
+    names = st.names()
+    truth = dict(alpha1=-0.2, log_alpha2=math.log(2.5), log_g0=math.log(0.027), g1_coef=-0.006,
+                 log_k1=math.log(12000.0), Lambda1=0.2535, Lambda2=0.2465, log_u_floor=math.log(1.7),
+                 log_sigma=math.log(0.3))
+    z_true = np.array([truth[k] for k in names])
+    data = _synthetic(st, z_true)
+    start = z_true + np.where([n.startswith("log_") for n in names], 0.15, 0.0) \
+        + np.where([n.startswith("Lambda") for n in names], 5e-4, 0.0)
+    fit = fit_rig(data, st, z0=start)
+    got = fit.params()
+    for k, v in truth.items():
+        name, val = (k[4:], math.exp(v)) if k.startswith("log_") else (k, v)
+        assert got[name]["value"] == pytest.approx(val, rel=0.03, abs=2e-4), name
+    # the fitted model reproduces every experiment (noise-free data: all errors tiny)
+    assert fit.scores["calibration"]["rms_N"] < 0.01
+    assert fit.scores["closedloop_8deg"]["mean_rel"] < 0.01
+
+
+def test_initial_vector_names_and_priors_cover_every_structure():
+    from tendon_jax._rig_identify import CANDIDATES, PRIORS
+
+    for st in CANDIDATES:
+        assert len(initial_vector(st)) == len(st.names())
+        assert all(k in PRIORS for k in st.names())
+
+
+def test_controller_read_back_recovers_a_synthetic_estimator():
+    # Commands produced by a known controller (filtered velocity, reversed damping, 2 periods
+    # of delay) are read back to the same estimator and taut-cable law.
+    from tendon_jax.io import Run
+
+    n = 6
+    t = np.arange(0, 6.0, 0.05)
+    theta = math.radians(5) * (1 - np.exp(-t / 0.4)) + 0.002 * np.sin(7 * t)
+    ctrl = tj.paper_controller(math.radians(5), gamma=1.0, K_d=5.0)
+    command = tj.LengthCommand(k_taut=420.0, L_taut0=0.2494, k_diff=223.8, b_diff=0.5622)
+    est = tj.Estimator(velocity_filter=0.2, damping_scale=-0.7, delay=2)
+    st = tj.initial_period_state(theta[0], command.lengths(jnp.zeros(2)), est)
+    L = []
+    for th in theta:
+        _, st, u = tj.control_period(ctrl, command, st, th, 0.05, est)
+        L.append(np.asarray(command.lengths(u)))
+    L = np.asarray(L)
+    # the recorded commands leave the controller `delay` periods late (data labels: L1 = model cable 2)
+    rec = np.concatenate([np.repeat(L[:1], 2, 0), L[:-2]], 0)[:, ::-1]
+    run = Run(t=t, theta=theta, lengths=rec, name="synthetic_5deg_Kd5_gamma1")
+    cmd, got, rep = fit_rig_controller([run], [(math.radians(5), 1.0, 5.0)], n, filters=(0.0, 0.1, 0.2, 0.5))
+    assert got.delay == 2 and float(got.velocity_filter) == pytest.approx(0.2)
+    assert float(got.damping_scale) == pytest.approx(-0.7, rel=0.05)
+    assert rep["chosen"]["rms_mm"] < 0.05
+    assert float(cmd.k_taut) == pytest.approx(420.0, rel=0.02)
