@@ -103,7 +103,8 @@ def main(argv: list[str] | None = None) -> int:
     if not runs:
         raise SystemExit(f"no bundled runs in {DATA / 'closed_loop'}")
     params = str(out / "params.json")
-    steps = 7
+    rig_params = str(out / "rig_params.json")
+    steps = 8
 
     def step(i, msg):
         print(f"\n[main-job] {i}/{steps} {msg}", flush=True)
@@ -126,7 +127,17 @@ def main(argv: list[str] | None = None) -> int:
     tuned = last_json(tune_out)
     gamma, kd = tuned["gamma"], tuned["K_d"]
 
-    step(4, "simulate the tuned closed loop (20 Hz, noise) and measure its tip stiffness")
+    step(4, "identify the rig plant (length-driven elastic cables) from every experiment, and tune gamma on it")
+    run_cli(["identify", *runs, "--stiffness-closed-loop", f"{DATA / 'closedloop_stiffness_vs_gamma_8deg.csv'}:8",
+             "--stiffness-open-loop", str(DATA / "openloop_stiffness_vs_mu.csv"), "--calibration-dir", str(DATA),
+             "--compare", "none" if args.quick else "standard", "--out", rig_params], log)
+    _, rig_tune_out = run_cli(["tune", "--target-stiffness", str(args.target_stiffness), "--theta-ref", "8",
+                               "--params", rig_params, "--json"], log)
+    rig_tuned = last_json(rig_tune_out)
+    run_cli(["replay", replay_run, "--params", rig_params, "--out", str(out / "rig_replay.csv"),
+             "--plot", str(out / "rig_replay.png")], log)
+
+    step(5, "simulate the tuned closed loop (20 Hz, noise) and measure its tip stiffness")
     dur = "4" if args.quick else "10"
     run_cli(["simulate", "--theta-ref", "8", "--gamma", repr(gamma), "--kd", repr(kd), "--params", params,
              "--duration", dur, "--noise", "0.02", "--out", str(out / "tuned_20Hz.csv"),
@@ -140,7 +151,7 @@ def main(argv: list[str] | None = None) -> int:
              "--out", str(out / "stiff_pushed.csv")], log)
     k_meas = tip_stiffness_from_runs(out / "stiff_free.csv", out / "stiff_pushed.csv", force)
 
-    step(5, "a small gain sweep")
+    step(6, "a small gain sweep")
     sweep_ok = True
     try:
         n = "4" if args.quick else "8"
@@ -151,19 +162,20 @@ def main(argv: list[str] | None = None) -> int:
         sweep_ok = False
         print(f"[main-job] sweep skipped: {e}")
 
-    step(6, "run the exported controller in the hardware loop against the simulated robot")
+    step(7, "run the exported controller in the hardware loop against the simulated robot")
     run_cli(["run", "--device", "sim", "--fast", "--params", params, "--theta-ref", "8",
              "--gamma", repr(gamma), "--kd", repr(min(kd, 0.1)), "--rate", "20",
              "--duration", "4" if args.quick else "10", "--noise", "0.02", "--log", str(out / "loop.csv")], log)
 
-    step(7, "write the report")
+    step(8, "write the report")
     total = time.perf_counter() - t_start
-    write_report(out, log, tuned, k_meas, args.target_stiffness, sweep_ok, total)
+    write_report(out, log, tuned, k_meas, args.target_stiffness, sweep_ok, total, rig_tuned)
     print(f"\n[main-job] done in {total:.0f} s: {out / 'report.md'}")
     return 0
 
 
-def write_report(out: Path, log: list, tuned: dict, k_meas: float, target: float, sweep_ok: bool, total: float) -> None:
+def write_report(out: Path, log: list, tuned: dict, k_meas: float, target: float, sweep_ok: bool, total: float,
+                 rig_tuned: dict | None = None) -> None:
     lines = ["# tendon_jax main job report", "",
              "Every step is a `tendon-jax` command run in-process on the bundled data "
              "(`experiments/data/`, the paper's measured runs) and on the simulated robot.", ""]
@@ -173,7 +185,13 @@ def write_report(out: Path, log: list, tuned: dict, k_meas: float, target: float
               f"- tip stiffness measured in simulation (5 mN transverse push): **{k_meas:.5g} N/mm** "
               f"({100 * (k_meas / target - 1):+.2f} % from the spec)",
               f"- total time {total:.0f} s", ""]
-    pics = ["replay.png", "tuned_20Hz.png"] + (["sweep.png"] if sweep_ok else [])
+    if rig_tuned is not None:
+        lines.insert(-2, f"- on the **rig plant** (identified from every experiment; the model that predicts the "
+                         f"real robot's stiffness): gamma = {rig_tuned['gamma']:.5g} N m/rad for K_T = {target} N/mm "
+                         f"(reachable [{rig_tuned['reachable_N_per_mm'][0]:.3g}, {rig_tuned['reachable_N_per_mm'][1]:.3g}] "
+                         f"N/mm); the tension-input model's gamma above gives the real robot about "
+                         f"{'twice' if tuned['gamma'] > rig_tuned['gamma'] else 'a different'} stiffness")
+    pics = ["replay.png", "rig_replay.png", "tuned_20Hz.png"] + (["sweep.png"] if sweep_ok else [])
     for p in pics:
         if (out / p).exists():
             lines += [f"![{p}]({p})", ""]

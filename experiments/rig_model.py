@@ -41,7 +41,7 @@ def main(argv: list[str] | None = None) -> int:
     from experiments._common import DATA, load_runs
     from tendon_jax._rig_identify import (
         CANDIDATES, Structure, anchor_scores, compare_structures, fit_motor_lag, load_rig_data,
-        paper_controller, predict, sensor_setup, tension_model_scores,
+        paper_controller, predict, select, sensor_setup, tension_model_scores,
     )
     from tendon_jax._rig_tune import rig_stiffness_vs_gamma, tune_gamma_rig
     from tendon_jax.io import fit_calibration
@@ -58,8 +58,7 @@ def main(argv: list[str] | None = None) -> int:
         rows = [{"label": structures[0].label, "fit": fit.scores, "cv": {}, "held_out_cost": math.nan, "_fit": fit}]
     else:
         rows = compare_structures(data, structures, progress=print)
-    best = min(rows, key=lambda r: r["held_out_cost"] if np.isfinite(r["held_out_cost"]) else np.inf) if not args.quick \
-        else rows[0]
+    best = select(rows) if not args.quick else rows[0]
     fit = best["_fit"]
     lag, lag_rmse = fit_motor_lag(fit.rig, runs, iters=4 if args.quick else 14)
     rig = tj.RigPlant(robot=fit.rig.robot, k_cable=fit.rig.k_cable, taut_length=fit.rig.taut_length,
@@ -182,7 +181,7 @@ def _write_md(path, rep, rows, data):
         return _pct(v["mean_rel"])
 
     lines = ["# The rig model against every measurement", "",
-             f"Kept: **{rep['kept']}** (lowest held-out cost). Drives' lag {rep['motor_lag_s'] * 1e3:.1f} ms "
+             f"Kept: **{rep['kept']}** (the fewest parameters within 5 % of the lowest held-out cost). Drives' lag {rep['motor_lag_s'] * 1e3:.1f} ms "
              f"(replay RMSE {rep['replay_rmse_deg']:.3f} deg).", "",
              "## Model comparison (in-sample / held out: leave one experiment out)", "",
              "| model | " + " | ".join(groups) + " | held-out cost |", "|---" * (len(groups) + 2) + "|"]
@@ -196,7 +195,7 @@ def _write_md(path, rep, rows, data):
         lines.append("| constant (in-sample mean) | " +
                      " | ".join(_pct(a["constant_mean_rel"]) if g == name else "" for g in groups) + " | |")
     lines += ["", "Cells: calibration = rms tension error; regulation = max |steady-state theta error|; stiffness = "
-              "mean relative error. Held-out cost = median over experiments of the held-out error in measurement "
+              "mean relative error. Held-out cost = geometric mean over experiments of the held-out error in measurement "
               "sigmas (0.15 N, 0.05 deg, 12 %).", "", "## Parameters", "", "| parameter | value | se |", "|---|---|---|"]
     for k, v in rep["parameters"].items():
         lines.append(f"| {k} | {v['value']:.5g} | {v['se']:.3g} |")

@@ -103,22 +103,25 @@ def _rig_stiffness(args, spec, template, command) -> int:
     import jax.numpy as jnp
     import numpy as np
 
-    from ._rig import cable_tensions, commanded_lengths, rig_closed_loop_stiffness
+    from ._rig import cable_tensions, closed_loop_theta, commanded_lengths, rig_closed_loop_stiffness, taut_offset_at
 
     ctrl = eqx.tree_at(lambda c: c.gamma, template, jnp.asarray(args.gamma, dtype=template.gamma.dtype))
     K_T, th = rig_closed_loop_stiffness(spec.rig, ctrl, command)
     K_T, th = float(K_T), float(th)
+    th_model = float(closed_loop_theta(spec.rig, ctrl, command))
+    b = float(taut_offset_at(spec.rig, ctrl, command, th))
     if not (math.isfinite(K_T) and K_T > 0 and math.isfinite(th)):
         raise CliError(f"the rig has no stable closed-loop equilibrium near theta_ref = {args.theta_ref:g} deg "
                        f"at gamma = {args.gamma:g} (K_T = {K_T:.3g} N/m)")
-    L = np.asarray(commanded_lengths(ctrl, command, th))
+    L = np.asarray(commanded_lengths(ctrl, command, th)) + np.array([b, 0.0])
     u = np.asarray(cable_tensions(spec.rig, th * jnp.ones(spec.rig.n), L))
     out = {"plant": "rig", "theta_ref_deg": args.theta_ref, "gamma": args.gamma, "tau2_N": args.tau2,
-           "K_T_N_per_mm": K_T * 1e-3, "theta_ss_deg": math.degrees(th),
+           "K_T_N_per_mm": K_T * 1e-3, "theta_ss_deg": math.degrees(th_model), "drive_offset_mm": b * 1e3,
            "tensions_N": [float(x) for x in u], "lengths_mm": [float(x) * 1e3 for x in L],
            "controller_model": {f: float(getattr(ctrl, f)) for f in ("alpha1", "alpha2", "g0", "g1_coef")}}
-    print(f"K_T = {K_T * 1e-3:.6g} N/mm  (rig plant, transverse, at theta_ref = {args.theta_ref:g} deg, "
-          f"gamma = {args.gamma:g}; the rig settles at {math.degrees(th):.4f} deg)")
+    print(f"K_T = {K_T * 1e-3:.6g} N/mm  (rig plant, transverse, pushed at theta_ref = {args.theta_ref:g} deg, "
+          f"gamma = {args.gamma:g}; a {b * 1e3:+.3f} mm drive offset holds it there; without it the model's loop "
+          f"would settle at {math.degrees(th_model):.4f} deg)")
     print(f"cable tensions {u[0]:.4g}, {u[1]:.4g} N at commanded lengths {L[0] * 1e3:.3f}, {L[1] * 1e3:.3f} mm "
           "(model labels: cable 1 bends towards +theta)")
     if args.json:
@@ -202,7 +205,7 @@ def _rig_tune(args, spec, template, command) -> int:
            "tune_time_s": time.perf_counter() - t0}
     print(f"gamma = {res.gamma:.6g} N m/rad gives K_T = {res.K_T_N_per_mm:.6g} N/mm on the rig (target "
           f"{args.target_stiffness:g}; reachable [{res.reachable[0] * 1e-3:.4g}, {res.reachable[1] * 1e-3:.4g}] N/mm "
-          f"for gamma in [{args.gamma_min:g}, {args.gamma_max:g}]); the rig settles at {math.degrees(res.theta_ss):.4f} deg")
+          f"for gamma in [{args.gamma_min:g}, {args.gamma_max:g}]), pushed at {math.degrees(res.theta_ss):.4g} deg")
     if not res.monotone:
         print("warning: K_T(gamma) is not monotone on the search grid; the smallest gamma reaching the target was taken")
     if args.json:

@@ -111,9 +111,10 @@ def register(sub) -> None:
     p.add_argument("--stiffness-open-loop", metavar="FILE.csv", default=None,
                    help="open-loop K_T vs equal tensions mu at theta = 0 (columns mu_N, stiffness_mean_N_per_mm, "
                    "stiffness_minus_1sd_N_per_mm, stiffness_plus_1sd_N_per_mm)")
-    p.add_argument("--compare", choices=("all", "none"), default="all",
-                   help="rig: fit and cross-validate every candidate structure and keep the one with the lowest "
-                   "held-out error (all, default), or fit the default structure only (none)")
+    p.add_argument("--compare", choices=("standard", "all", "none"), default="standard",
+                   help="rig: fit and cross-validate (leave one experiment out) the candidate structures and keep "
+                   "the one with the lowest held-out error: standard (3 structures, default), all (6), or none "
+                   "(the default structure, no cross-validation)")
     p.set_defaults(func=cmd_identify)
 
     r = sub.add_parser(
@@ -284,7 +285,7 @@ def _identify_rig(args, runs, cal, cal_dir) -> int:
     import numpy as np
 
     from ._rig_identify import (
-        CANDIDATES, PAPER_CONTROLLER_MODEL, Structure, anchor_scores, compare_structures, fit_motor_lag,
+        CANDIDATES, PAPER_CONTROLLER_MODEL, STANDARD, Structure, select, anchor_scores, compare_structures, fit_motor_lag,
         load_rig_data, tension_model_scores,
     )
     from .io import save_params
@@ -309,17 +310,17 @@ def _identify_rig(args, runs, cal, cal_dir) -> int:
           f"{float(est.damping_scale):+.3g} K_d, {est.delay} period(s) of delay"
           + (f" (recorded L1 - L2 to {rep['chosen']['rms_mm']:.3g} mm rms; the paper's estimator "
              f"{rep['paper_estimator_rms_mm']:.3g} mm)" if rep else ""))
-    if args.compare == "all":
+    if args.compare in ("standard", "all"):
         print("model comparison (leave one experiment out; held-out cost = geometric mean of the held-out errors "
               "in measurement sigmas):")
-        rows = compare_structures(data, CANDIDATES, progress=print)
+        rows = compare_structures(data, CANDIDATES if args.compare == "all" else STANDARD, progress=print)
     else:
         from ._rig_identify import fit_rig
 
         f = fit_rig(data, Structure())
         rows = [{"label": Structure().label, "structure": dataclasses.asdict(Structure()), "fit": f.scores, "cv": None,
                  "held_out_cost": float("nan"), "n_params": len(Structure().names()), "_fit": f}]
-    best = min(rows, key=lambda r: r["held_out_cost"] if np.isfinite(r["held_out_cost"]) else np.inf)
+    best = select(rows)
     fit = best["_fit"]
     lag, lag_rmse = fit_motor_lag(fit.rig, runs)
     rig = eqx_replace_lag(fit.rig, lag)

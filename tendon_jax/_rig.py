@@ -289,17 +289,48 @@ def _transverse(robot, q, K):
     return 1.0 / (d @ jnp.linalg.solve(K, d))
 
 
-def rig_closed_loop_stiffness(rig: RigPlant, ctrl: Controller, command: LengthCommand, theta0=None):
-    """``(K_T [N/m], theta [rad])``: transverse tip stiffness of the rig under ``ctrl`` at its steady state.
+def taut_offset_at(rig: RigPlant, ctrl: Controller, command: LengthCommand, theta) -> Float[Array, ""]:
+    """The length offset b [m] on cable 1's command that makes q = theta 1 a steady state of the rig.
+
+    A small bias of the drives' zero or of the calibration, which is how the real loop sits at
+    its set-point (the runs settle within 0.07-0.24 deg of theta*): solved by Newton in b.
+    """
+    n = rig.n
+    th = jnp.asarray(theta)
+    q = th * jnp.ones((n,), th.dtype)
+    L = commanded_lengths(ctrl, command, th)
+
+    def res(b):
+        return static_residual(rig, q, L + jnp.stack([b, jnp.zeros_like(b)]))[0]
+
+    return _newton_theta(res, jnp.zeros_like(th), iters=20, max_step=5e-3)
+
+
+def rig_closed_loop_stiffness(rig: RigPlant, ctrl: Controller, command: LengthCommand, theta0=None,
+                              at: str = "set_point"):
+    """``(K_T [N/m], theta [rad])``: transverse tip stiffness of the rig under ``ctrl``.
 
     The paper's protocol (Sec. 6.3): a linear actuator displaces the tip by a small delta_x
     perpendicular to the tangent while the controller runs; K_T = f_ext / delta_x. For a
     small delta_x the controller settles (theta from the tip angle, theta_dot = 0), so this
     is the static linearisation of the rig's closed loop, its lengths L_cmd(q_sum / n).
+
+    ``at``: where the loop sits when it is pushed: ``"set_point"`` (default: at theta*, with the
+    small drive offset :func:`taut_offset_at` that puts it there, as the robot was) or
+    ``"steady_state"`` (where the model's closed loop settles, :func:`closed_loop_theta`; between
+    the runs' set-points the model's loop gain is near 1 and that prediction is fragile).
     """
-    th = closed_loop_theta(rig, ctrl, command, theta0)
+    if at == "steady_state":
+        th = closed_loop_theta(rig, ctrl, command, theta0)
+        b = jnp.zeros_like(th)
+    elif at == "set_point":
+        th = jnp.asarray(ctrl.theta_ref)
+        b = taut_offset_at(rig, ctrl, command, th)
+    else:
+        raise ValueError(f"at: expected 'set_point' or 'steady_state', got {at!r}")
     q = th * jnp.ones((rig.n,), th.dtype)
-    K = rig_joint_stiffness(rig, q, lambda qq: commanded_lengths(ctrl, command, jnp.mean(qq)))
+    off = jnp.stack([b, jnp.zeros_like(b)])
+    K = rig_joint_stiffness(rig, q, lambda qq: commanded_lengths(ctrl, command, jnp.mean(qq)) + off)
     return _transverse(rig.robot, q, K), th
 
 

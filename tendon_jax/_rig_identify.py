@@ -47,6 +47,10 @@ PAPER_CONTROLLER_MODEL = dict(alpha1=PAPER_ALPHA1, alpha2=PAPER_ALPHA2, g0=PAPER
 SIGMA_U = 0.15
 SIGMA_THETA = math.radians(0.05)
 SIGMA_LOG_K = 0.12
+#: the paper's identified statics read as closed-loop steady states (see :func:`load_rig_data`)
+SIGMA_PAPER_STATICS = math.radians(0.2)
+#: the paper's identification experiment: 15 equilibria (Sec. 6.3), here 1 .. 15 deg
+PAPER_STATICS_DEG = tuple(float(d) for d in range(1, 16))
 
 
 def paper_controller(theta_ref: float, gamma: float = 1.0, K_d: float = 1.0, tau2: float = 0.0, n: int = 6) -> Controller:
@@ -83,8 +87,11 @@ class RigData:
     ss_setpoint: np.ndarray = None
     estimator: object = None
     controller_report: dict = None
+    ps_theta: np.ndarray = None
 
     def __post_init__(self):
+        if self.ps_theta is None:
+            self.ps_theta = np.zeros(0)
         if self.ss_setpoint is None:
             self.ss_setpoint = np.round(np.degrees(np.asarray(self.ss_theta, float)))
 
@@ -102,6 +109,8 @@ class RigData:
         g = []
         if len(self.cal_tensions):
             g.append("calibration")
+        if len(self.ps_theta):
+            g.append("paper_statics")
         g += self.regulation_groups()
         if len(self.ol_mu):
             g.append("openloop")
@@ -113,6 +122,8 @@ class RigData:
         d = dataclasses.replace(self)
         if group == "calibration":
             d.cal_lengths, d.cal_tensions = self.cal_lengths[:0], self.cal_tensions[:0]
+        elif group == "paper_statics":
+            d.ps_theta = self.ps_theta[:0]
         elif group.startswith("regulation_"):
             keep = np.asarray([f"regulation_{x:g}deg" != group for x in self.ss_setpoint])
             d.ss_lengths, d.ss_theta = self.ss_lengths[keep], self.ss_theta[keep]
@@ -230,13 +241,21 @@ def fit_length_command(runs: Sequence, gains: Sequence, n: int = 6) -> tuple[Len
 
 
 def load_rig_data(runs: Sequence, *, calibration_dir=None, open_loop=None, closed_loop=(), window=(4.0, 8.0),
-                  n: int = 6) -> RigData:
+                  n: int = 6, paper_statics: bool = False) -> RigData:
     """Gather every experiment into a :class:`RigData` (host side).
 
     ``runs``: :class:`tendon_jax.io.Run` objects (steady states from ``window`` [s]); runs whose
     names carry the gains (``<deg>deg_Kd<kd>_gamma<g>``) also fix the controller's length law;
     ``calibration_dir``: folder with the two calibration CSVs; ``open_loop``: path of the
     open-loop stiffness CSV; ``closed_loop``: ``[(path, theta_ref_deg), ...]``.
+
+    ``paper_statics``: also use the paper's own identification experiment (15 equilibria,
+    Sec. 6.3) through its published fit: the controller that ran is that fit, turned into
+    lengths by the law read back here, so each equilibrium theta in 1 .. 15 deg is a
+    closed-loop steady state at theta* = theta (sigma 0.2 deg: the two measured set-points land
+    0.07 and 0.24 deg short). It is the only information between the runs' two set-points.
+    Off by default: no candidate structure fits it together with the measurements (max error
+    ~3.6 deg after the fit; see the README's rig section).
     """
     ss_l, ss_t, names, gl_runs, gl, setp = [], [], [], [], [], []
     for r in runs:
@@ -273,7 +292,7 @@ def load_rig_data(runs: Sequence, *, calibration_dir=None, open_loop=None, close
         cl.append((math.radians(deg), g, K_T, f"closedloop_{deg:g}deg"))
     return RigData(np.asarray(cal_l, float), np.asarray(cal_u, float), np.asarray(ss_l, float).reshape(-1, 2),
                    np.asarray(ss_t, float), names, mu, K, rel, cl, command, np.asarray(setp, float), estimator,
-                   ctrl_report)
+                   ctrl_report, np.radians(PAPER_STATICS_DEG) if (paper_statics and gl_runs) else np.zeros(0))
 
 
 # ---------------------------------------------------------------------------------
@@ -349,7 +368,7 @@ PRIORS = dict(alpha1=(0.0, 1.0), log_alpha2=(0.0, math.log(10.0)), log_g0=(math.
 
 def initial_vector(structure: Structure) -> np.ndarray:
     """A physically plausible start: 20 mm lever, 1 N/mm cables, taut 3 mm past 252 mm."""
-    init = dict(alpha1=0.05, log_alpha2=math.log(0.5), log_g0=math.log(0.02), g1_coef=-0.005,
+    init = dict(alpha1=0.05, log_alpha2=math.log(0.5), log_g0=math.log(0.02), g1_coef=-0.008,
                 log_k1=math.log(1000.0), log_k2=math.log(1000.0), Lambda1=0.255, Lambda2=0.255,
                 log_u_floor=math.log(1.5), log_sigma=math.log(0.01), k_spring=0.0,
                 log_knee=math.log(1e-3), Lambda_cal1=0.255, Lambda_cal2=0.255, log_k_cal=math.log(1000.0))
@@ -425,6 +444,7 @@ class _Arrays(eqx.Module):
     # The traced part of RigData (arrays only), so that one compiled fit serves every mask.
     cal_lengths: jax.Array
     cal_tensions: jax.Array
+    ps_theta: jax.Array
     ss_lengths: jax.Array
     ss_theta: jax.Array
     ss_group: jax.Array
@@ -438,7 +458,7 @@ class _Arrays(eqx.Module):
 
 def _arrays(data: RigData) -> _Arrays:
     f = lambda x: jnp.asarray(x, dtype=jnp.result_type(float))  # noqa: E731
-    return _Arrays(f(data.cal_lengths), f(data.cal_tensions), f(data.ss_lengths), f(data.ss_theta),
+    return _Arrays(f(data.cal_lengths), f(data.cal_tensions), f(data.ps_theta), f(data.ss_lengths), f(data.ss_theta),
                    jnp.asarray(data.ss_group_index(), dtype=jnp.int32), f(data.ol_mu), f(data.ol_K), f(data.ol_rel_sd),
                    tuple((f(th), f(g), f(K)) for th, g, K, _ in data.cl_sets), data.command,
                    len(data.regulation_groups()) if len(data.ss_theta) else 0)
@@ -450,6 +470,8 @@ def _predict(rig: RigPlant, a: _Arrays, rig_cal: RigPlant | None = None) -> list
     out = []
     if a.cal_tensions.shape[0]:
         out.append(jax.vmap(lambda L: static_tensions(rig_cal, L)[1])(a.cal_lengths))
+    if a.ps_theta.shape[0]:
+        out.append(jax.vmap(lambda th: closed_loop_theta(rig, paper_controller(th, 1.0, 1.0, n=rig.n), a.command))(a.ps_theta))
     if a.ss_theta.shape[0]:
         out.append(jax.vmap(lambda L, th: static_theta(rig, L, th))(a.ss_lengths, a.ss_theta))
     if a.ol_mu.shape[0]:
@@ -467,6 +489,8 @@ def _weighted_residuals(rig: RigPlant, a: _Arrays, w, rig_cal=None) -> jax.Array
     r, i, gi = [], 0, 0
     if a.cal_tensions.shape[0]:
         r.append(((p[i] - a.cal_tensions) / SIGMA_U).ravel() * w[gi]); i += 1; gi += 1
+    if a.ps_theta.shape[0]:
+        r.append((p[i] - a.ps_theta) / SIGMA_PAPER_STATICS * w[gi]); i += 1; gi += 1
     if a.ss_theta.shape[0]:
         r.append((p[i] - a.ss_theta) / SIGMA_THETA * w[gi + a.ss_group]); i += 1
         gi += a.n_reg
@@ -480,7 +504,8 @@ def _weighted_residuals(rig: RigPlant, a: _Arrays, w, rig_cal=None) -> jax.Array
 def predict(rig: RigPlant, data: RigData, rig_cal: RigPlant | None = None) -> dict:
     """The model's prediction of every experiment in ``data`` (SI): keys ``calibration``,
     ``regulation`` (all steady states, in ``data.ss_names`` order), ``openloop``, ``closedloop_*``."""
-    keys = (["calibration"] if len(data.cal_tensions) else []) + (["regulation"] if len(data.ss_theta) else []) \
+    keys = (["calibration"] if len(data.cal_tensions) else []) + (["paper_statics"] if len(data.ps_theta) else []) \
+        + (["regulation"] if len(data.ss_theta) else []) \
         + (["openloop"] if len(data.ol_mu) else []) + [c[3] for c in data.cl_sets]
     return dict(zip(keys, _predict(rig, _arrays(data), rig_cal)))
 
@@ -499,6 +524,9 @@ def scores(rig: RigPlant, data: RigData, rig_cal: RigPlant | None = None) -> dic
     s = {}
     if "calibration" in p:
         s["calibration"] = {"rms_N": float(np.sqrt(np.mean((p["calibration"] - data.cal_tensions) ** 2)))}
+    if "paper_statics" in p:
+        e = np.degrees(p["paper_statics"] - data.ps_theta)
+        s["paper_statics"] = {"max_abs_deg": float(np.max(np.abs(e))), "errors_deg": [float(x) for x in e]}
     if "regulation" in p:
         e = np.degrees(p["regulation"] - data.ss_theta)
         gi = data.ss_group_index()
@@ -606,6 +634,7 @@ def fit_rig(data: RigData, structure: Structure = Structure(), base: Robot | Non
     base = Robot.paper() if base is None else base
     names = structure.names()
     m, k = len(GENERAL), len(names)
+    z0_given = z0
     z0 = np.asarray(initial_vector(structure) if z0 is None else z0, float)
     dt = jnp.result_type(float)
     y0 = jnp.zeros(m, dt).at[:k].set(jnp.asarray(z0, dt))
@@ -613,8 +642,15 @@ def fit_rig(data: RigData, structure: Structure = Structure(), base: Robot | Non
     mu = jnp.zeros(m, dt).at[:k].set(jnp.asarray([PRIORS[n][0] for n in names], dt))
     sd = jnp.ones(m, dt).at[:k].set(jnp.asarray([PRIORS[n][1] for n in names], dt))
     E, c = (jnp.asarray(x, dt) for x in expansion(structure))
-    w = jnp.ones(len(data.groups()), dt) if weights is None else jnp.asarray(weights, dt)
-    y, r, J, steps = _lm(y0, w, E, c, mask, mu, sd, _arrays(data), base, max_steps)
+    groups = data.groups()
+    w = jnp.ones(len(groups), dt) if weights is None else jnp.asarray(weights, dt)
+    arrays = _arrays(data)
+    if "paper_statics" in groups and z0_given is None:
+        # the closed-loop roots are only smooth in the parameters near a good model: start
+        # from the fit without them (same compiled program: the weights are data)
+        w0 = w.at[groups.index("paper_statics")].set(0.0)
+        y0, _, _, _ = _lm(y0, w0, E, c, mask, mu, sd, arrays, base, max_steps)
+    y, r, J, steps = _lm(y0, w, E, c, mask, mu, sd, arrays, base, max_steps)
     z = np.asarray(y)[:k]
     Jf = np.asarray(J)[:, :k]
     cost = float(jnp.sum(r**2))
@@ -657,6 +693,10 @@ CANDIDATES = (
 )
 
 
+#: The structures ``identify`` compares by default: without friction, one shared setup, and the default.
+STANDARD = (Structure(friction=False), Structure(friction=True, setups="shared"), Structure())
+
+
 def held_out_cost(cv: dict) -> float:
     """One number per structure for model selection: the geometric mean over experiments of the
     held-out error in units of its measurement scale (tension / 0.15 N, theta / 0.05 deg, relative
@@ -667,6 +707,8 @@ def held_out_cost(cv: dict) -> float:
     for g, s in cv.items():
         if g == "calibration":
             vals.append(s["rms_N"] / SIGMA_U)
+        elif g == "paper_statics":
+            vals.append(s["max_abs_deg"] / math.degrees(SIGMA_PAPER_STATICS))
         elif g.startswith("regulation"):
             vals.append(s["max_abs_deg"] / math.degrees(SIGMA_THETA))
         else:
@@ -727,6 +769,16 @@ def anchor_scores(data: RigData) -> dict:
         out[name] = {"paper_affine_mean_rel": float(np.mean(np.abs(aff / K - 1))),
                      "constant_mean_rel": float(np.mean(np.abs(np.mean(K) / K - 1)))}
     return out
+
+
+def select(rows: list[dict], tolerance: float = 0.05) -> dict:
+    """The row to keep: the fewest parameters among those within ``tolerance`` of the lowest held-out cost."""
+    finite = [r for r in rows if r.get("cv") is not None and np.isfinite(r["held_out_cost"])]
+    if not finite:
+        return rows[0]
+    best = min(r["held_out_cost"] for r in finite)
+    near = [r for r in finite if r["held_out_cost"] <= best * (1 + tolerance)]
+    return min(near, key=lambda r: (r["n_params"], r["held_out_cost"]))
 
 
 def compare_structures(data: RigData, structures=CANDIDATES, base: Robot | None = None, progress=None) -> list[dict]:

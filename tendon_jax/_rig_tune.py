@@ -101,5 +101,5 @@ def tune_gamma_rig(rig: RigPlant, template: Controller, command: LengthCommand, 
             break
     g = math.exp(0.5 * (a + b))
     Kg, thg = (float(np.asarray(x)[0]) for x in rig_stiffness_vs_gamma(rig, template, command, np.array([g])))
-    msg = f"gamma = {g:.6g} gives K_T = {Kg * 1e-3:.6g} N/mm on the rig (settles at {math.degrees(thg):.4g} deg)"
+    msg = f"gamma = {g:.6g} gives K_T = {Kg * 1e-3:.6g} N/mm on the rig at {math.degrees(thg):.4g} deg"
     return RigGammaTuning(g, Kg, target, True, reach, thg, msg, monotone, (gs, K))

@@ -78,3 +78,17 @@ def test_experiment_quick_mode_writes_numbers(script, tmp_path):
         rows = list(csv.DictReader((tmp_path / "regulation.csv").open()))
         assert len(rows) == len(table1.RUNS) + 1 and all(r["ok"] == "True" for r in rows)
         assert all(np.isfinite(float(r[k])) for r in rows for k in ("rmse_theta_deg", "rmse_dL_mm"))
+
+
+def test_rig_model_quick_predicts_the_8deg_stiffness(tmp_path):
+    """The rig model identified from every bundled experiment: in-sample K_T error at 8 deg <= 20 %."""
+    import json
+
+    from experiments import rig_model
+
+    assert rig_model.main(["--quick", "--out", str(tmp_path)]) == 0
+    rep = json.loads((tmp_path / "rig_model.json").read_text())
+    c = rep["closedloop_8deg"]
+    err = np.mean(np.abs(np.asarray(c["rig_N_per_mm"]) / np.asarray(c["measured_N_per_mm"]) - 1))
+    assert err < 0.20
+    assert rep["tune_0p3_at_8deg"]["feasible"]

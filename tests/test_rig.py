@@ -94,7 +94,7 @@ def test_closed_loop_stiffness_equals_finite_force_response():
     rig = make_rig(sigma=0.0)
     ctrl = tj.paper_controller(math.radians(8), gamma=3.0)
     command = tj.LengthCommand.paper(L_taut0=0.2485)
-    K_T, th = tj.rig_closed_loop_stiffness(rig, ctrl, command)
+    K_T, th = tj.rig_closed_loop_stiffness(rig, ctrl, command, at="steady_state")
     q0 = th * jnp.ones(rig.n)
     n_perp = np.asarray(tj.transverse_direction(q0))
     eps = 1e-4  # N
@@ -103,6 +103,28 @@ def test_closed_loop_stiffness_equals_finite_force_response():
     x = lambda q: np.asarray(tj.tip_pose(rig.robot, q))[:2]  # noqa: E731
     delta = (x(q1) - x(q2)) @ n_perp / 2
     assert float(K_T) == pytest.approx(eps / delta, rel=1e-5)
+
+
+def test_stiffness_at_the_set_point_uses_the_drive_offset_that_holds_it_there():
+    # at="set_point" linearises at theta* with the small offset b of cable 1's command that makes
+    # theta* a steady state (the robot sat at its set-point when pushed)
+    from tendon_jax._rig import taut_offset_at
+
+    rig = make_rig(sigma=0.2)
+    command = tj.LengthCommand.paper(L_taut0=0.2485)
+    ctrl = tj.paper_controller(math.radians(8), gamma=3.0)
+    th = math.radians(8)
+    b = float(taut_offset_at(rig, ctrl, command, th))
+    r = tj.rig_static_residual(rig, th * jnp.ones(6), tj.commanded_lengths(ctrl, command, th) + jnp.array([b, 0.0]))
+    assert float(jnp.max(jnp.abs(r))) < 1e-9
+    k_sp, th_sp = tj.rig_closed_loop_stiffness(rig, ctrl, command)
+    assert float(th_sp) == pytest.approx(th) and float(k_sp) > 0
+    # with that offset in the command, the steady-state reading at theta* is the same number
+    off = jnp.array([b, 0.0])
+    K = tj.rig_joint_stiffness(rig, th * jnp.ones(6), lambda qq: tj.commanded_lengths(ctrl, command, jnp.mean(qq)) + off)
+    from tendon_jax._rig import _transverse
+
+    assert float(_transverse(rig.robot, th * jnp.ones(6), K)) == pytest.approx(float(k_sp), rel=1e-12)
 
 
 def test_friction_adds_load_proportional_joint_stiffness():
