@@ -10,7 +10,38 @@ import json
 import math
 import time
 
-from .cli import CliError, finite_float, load_robot, nonneg_float, positive_float, setup_jax
+from .cli import CliError, check_model, finite_float, load_robot, nonneg_float, positive_float, setup_jax
+
+
+def _stiffness_report(robot, ctrl):
+    """K_T, kappa1, kappa2 and the tip stiffness at the closed-loop equilibrium, in one compiled program.
+
+    One jit unit instead of two (the equilibrium root find and its implicit derivative are traced
+    and compiled once, and the persistent cache keeps the executable for the next call).
+    """
+    import equinox as eqx
+
+    from ._stiffness import closed_loop_tip_stiffness, kappa_linearisation
+
+    @eqx.filter_jit
+    def report(r, c):
+        return closed_loop_tip_stiffness(r, c), kappa_linearisation(r, c)
+
+    return report(robot, ctrl)
+
+
+def infeasible_tension_message(ctrl, theta_ref_deg: float, tau2: float) -> str:
+    """Why theta_ref cannot be held with these tensions, and the tau2 that would hold it (never 'inf')."""
+    import numpy as np
+
+    from . import equilibrium_tensions, min_feasible_tau2
+
+    u = np.asarray(equilibrium_tensions(ctrl))
+    need = float(min_feasible_tau2(ctrl))
+    msg = f"theta_ref = {theta_ref_deg:g} deg needs tensions u = ({u[0]:.4g}, {u[1]:.4g}) N < 0 with --tau2 {tau2:g}"
+    if math.isfinite(need):
+        return msg + f"; use --tau2 >= {need:.4g}"
+    return msg + " and no --tau2 can hold it (cable 2 cannot pull it back there)"
 
 
 def register(subparsers) -> None:
@@ -67,21 +98,17 @@ def cmd_stiffness(args) -> int:
     import jax.numpy as jnp
     import numpy as np
 
-    from . import Controller, equilibrium_tensions, is_feasible, min_feasible_tau2
-    from ._stiffness import closed_loop_tip_stiffness, kappa_linearisation
+    from . import Controller, is_feasible
 
     robot = load_robot(args.params)
     ctrl = Controller.for_robot(robot, theta_ref=math.radians(args.theta_ref), gamma=args.gamma, tau2=args.tau2)
+    check_model(robot, ctrl)
     if not bool(is_feasible(ctrl)):
-        u = np.asarray(equilibrium_tensions(ctrl))
-        raise CliError(
-            f"theta_ref = {args.theta_ref:g} deg needs tensions u = ({u[0]:.4g}, {u[1]:.4g}) N < 0 with --tau2 {args.tau2:g}; "
-            f"use --tau2 >= {float(min_feasible_tau2(ctrl)):.4g}"
-        )
+        raise CliError(infeasible_tension_message(ctrl, args.theta_ref, args.tau2))
     try:
-        st = closed_loop_tip_stiffness(robot, ctrl)
-        kt, k1, k2 = (float(v) for v in kappa_linearisation(robot, ctrl))
-    except RuntimeError as e:  # eqx.error_if / optimistix failures
+        st, kap = _stiffness_report(robot, ctrl)
+        kt, k1, k2 = (float(v) for v in kap)
+    except RuntimeError as e:  # eqx.error_if / optimistix failures (the root find has a 64-step budget)
         raise CliError(f"the equilibrium solve failed: {str(e).strip().splitlines()[0]}") from None
     if not bool(jnp.all(jnp.isfinite(st.K))) or not bool(jnp.isfinite(st.K_T)):
         raise CliError("the equilibrium solve failed (no finite stiffness at this theta_ref and gamma)")
@@ -127,6 +154,7 @@ def cmd_tune(args) -> int:
         raise CliError(f"--gamma-min {args.gamma_min:g} must be < --gamma-max {args.gamma_max:g}")
     robot = load_robot(args.params)
     theta = math.radians(args.theta_ref)
+    check_model(robot, Controller.for_robot(robot, theta_ref=theta))
     target = args.target_stiffness * 1e3
     t0 = time.perf_counter()
     res = tune_gamma(robot, target, theta, tau2=args.tau2, gamma_range=(args.gamma_min, args.gamma_max))

@@ -8,7 +8,7 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
-from .cli import CliError, finite_float, positive_float, require_matplotlib, setup_jax, write_csv
+from .cli import CliError, finite_float, positive_float, require_matplotlib, save_figure, setup_jax, write_csv
 
 _CAL_FILES = ("calibration_u2_vs_L2.csv", "calibration_tau1_vs_dL.csv")
 #: replay's actuator lag when the params file has none (static fit): quasi-static replay.
@@ -292,8 +292,7 @@ def cmd_replay(args) -> int:
         ax.set_title(f"{run.name}: RMSE {rmse:.3f} deg")
         ax.legend()
         fig.tight_layout()
-        Path(args.plot).parent.mkdir(parents=True, exist_ok=True)
-        fig.savefig(args.plot, dpi=120)
+        save_figure(fig, args.plot)
         plt.close(fig)
     print(f"wrote {args.out}" + (f" and {args.plot}" if args.plot else ""))
     return 0

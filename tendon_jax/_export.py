@@ -383,9 +383,9 @@ def export_controller(ctrl, path: str | Path | None = None, *, platforms=("cpu",
         "exported": blob,
     }
     if path is not None:
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps(doc, indent=1, allow_nan=False) + "\n")
+        from .io._atomic import write_text_atomic
+
+        write_text_atomic(path, json.dumps(doc, indent=1, allow_nan=False) + "\n")  # never a partial file
     return doc
 
 

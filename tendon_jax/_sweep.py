@@ -134,9 +134,9 @@ class SweepResult:
         """One row per run: the swept parameters (degrees for angles) then :data:`METRICS`."""
         import csv
 
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        with path.open("w", newline="") as fh:
+        from .io._atomic import atomic_write
+
+        with atomic_write(path, "w", newline="") as fh:  # a failure leaves no partial file
             w = csv.writer(fh)
             w.writerow(self.columns())
             for row in self.rows():
@@ -147,7 +147,11 @@ class SweepResult:
         data = {c: np.asarray(v) for c, v in zip(self.columns(), zip(*self.rows()))}
         if self.axes:
             data.update({f"axis_{_column_name(k)}": _to_io(k, v) for k, v in self.axes.items()})
-        np.savez(path, **data)
+        from .io._atomic import atomic_write
+
+        path = str(path) if str(path).endswith(".npz") else f"{path}.npz"  # np.savez's naming
+        with atomic_write(path, "wb") as fh:
+            np.savez(fh, **data)
 
     def grid(self, metric: str) -> np.ndarray:
         """A metric reshaped to the grid's axes (C order)."""
@@ -515,8 +519,10 @@ def plot_heatmap(result: SweepResult, metric: str, path, *, x: str | None = None
     ax.set_ylabel(_column_name(y))
     ax.set_title(title or f"{metric} over {_column_name(y)} x {_column_name(x)} ({result.n_runs} runs)")
     fig.tight_layout()
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
+    from .io._atomic import atomic_write
+
+    with atomic_write(path, "wb") as fh:
+        fig.savefig(fh, format=Path(path).suffix.lstrip(".").lower() or "png", dpi=120)
     plt.close(fig)
 
 

@@ -37,7 +37,9 @@ from ._checks import check_positive
 from ._control import Controller, control_law, equilibrium_tensions, is_feasible, min_feasible_tau2
 from ._robot import Robot
 from ._simulate import SolverOptions, Trajectory, simulate_closed_loop
-from ._stiffness import closed_loop_equilibrium, closed_loop_joint_stiffness, tip_stiffness, transverse_stiffness
+from ._stiffness import (
+    closed_loop_equilibrium, closed_loop_joint_stiffness, closed_loop_static_force, tip_stiffness, transverse_stiffness,
+)
 
 __all__ = [
     "GammaTuning",
@@ -118,11 +120,19 @@ def _kt_report(plant, ctrl, log_gamma):
 
     def kt(lg):
         c = _with(ctrl, gamma=jnp.exp(lg))
-        eq = closed_loop_equilibrium(plant, c, throw=False)
-        K = closed_loop_joint_stiffness(plant, c, eq.q)
-        st = tip_stiffness(plant, eq.q, K, eq.u)
-        out = control_law(c, eq.q, jnp.zeros_like(eq.q))
-        return st.K_T, (eq.ok, out.saturated, jnp.min(jnp.real(jnp.linalg.eigvals(K))), out.u_raw)
+        # The root find runs without derivatives; a failed solve (NaN or a diverged Newton) is
+        # replaced by q_star, so that no NaN reaches a linear solve (lineax refuses them), and
+        # reported as not ok. One differentiable Newton correction from the stopped root gives
+        # the implicit-function derivative dq/dlog(gamma) = -J^-1 dF/dlog(gamma) exactly.
+        eq = closed_loop_equilibrium(plant, jax.lax.stop_gradient(c), throw=False)
+        ok = eq.ok & jnp.all(jnp.isfinite(eq.q))
+        q0 = jax.lax.stop_gradient(jnp.where(ok, eq.q, c.q_ref))
+        F = lambda q: closed_loop_static_force(plant, c, q, jnp.zeros((2,), q.dtype))  # noqa: E731
+        q = q0 - jnp.linalg.solve(jax.lax.stop_gradient(jax.jacfwd(F)(q0)), F(q0))
+        K = closed_loop_joint_stiffness(plant, c, q)
+        out = control_law(c, q, jnp.zeros_like(q))
+        st = tip_stiffness(plant, q, K, out.u)
+        return st.K_T, (ok, out.saturated, jnp.min(jnp.real(jnp.linalg.eigvals(K))), out.u_raw)
 
     (val, aux), grad = jax.value_and_grad(kt, has_aux=True)(log_gamma)
     return val, grad, aux
@@ -131,17 +141,37 @@ def _kt_report(plant, ctrl, log_gamma):
 _kt_batch = eqx.filter_jit(eqx.filter_vmap(_kt_report, in_axes=(None, None, 0)))
 
 
-def stiffness_vs_gamma(plant: Robot, ctrl: Controller, gammas: Float[Array, " m"]):
+def _why_not(ok, sat, eigmin, val) -> str:
+    """The reason one K_T evaluation is not usable ('' if it is)."""
+    if not ok:
+        return "the closed-loop equilibrium solve failed (no rest state near theta_ref)"
+    if sat:
+        return "the equilibrium tensions leave [0, u_max]"
+    if not eigmin > 0:
+        return f"the joint stiffness K is not positive (min eigenvalue {eigmin:.3g} N m/rad): unstable equilibrium"
+    if not np.isfinite(val):
+        return "K_T is not finite"
+    if not val > 0:
+        return f"K_T = {val:.4g} N/m <= 0: the tip yields to a transverse push (the plant differs too much from the model)"
+    return ""
+
+
+def stiffness_vs_gamma(plant: Robot, ctrl: Controller, gammas: Float[Array, " m"], *, reasons: bool = False):
     """Exact model K_T [N/m] and dK_T/dgamma for each gamma in ``gammas`` (other gains from ``ctrl``).
 
-    Returns numpy arrays ``(K_T, dK_T_dgamma, ok)`` of shape ``(m,)``; ``ok`` is False where
-    the equilibrium solve failed, tensions saturate or K is not positive (unstable).
+    Returns numpy arrays ``(K_T, dK_T_dgamma, ok)`` of shape ``(m,)`` (and, with ``reasons``, a
+    tuple of ``m`` strings: why each point is not ok, '' where it is). ``ok`` is False where the
+    equilibrium solve failed (never an exception), tensions saturate, K is not positive
+    (unstable) or K_T <= 0.
     """
     g = jnp.asarray(gammas, ctrl.gamma.dtype)
     val, dlog, (ok, sat, eigmin, _) = _kt_batch(plant, ctrl, jnp.log(g))
     val, dlog = np.asarray(val), np.asarray(dlog)
-    good = np.asarray(ok) & ~np.asarray(sat) & (np.asarray(eigmin) > 0) & np.isfinite(val)
-    return val, dlog / np.asarray(g), good
+    why = tuple(_why_not(bool(o), bool(s), float(e), float(v))
+                for o, s, e, v in zip(np.atleast_1d(ok), np.atleast_1d(sat), np.atleast_1d(eigmin), np.atleast_1d(val)))
+    good = np.array([w == "" for w in why], bool).reshape(np.shape(val))
+    out = (val, dlog / np.asarray(g), good)
+    return out + (why,) if reasons else out
 
 
 def tune_gamma(

@@ -64,10 +64,16 @@ class _Parser(argparse.ArgumentParser):
 
 
 def setup_jax() -> None:
-    """Scripts use float64 (the library itself works in float32 and float64)."""
+    """float64, and the persistent compilation cache (``TENDON_JAX_CACHE``; see :mod:`tendon_jax._cli_cache`).
+
+    Only the command line changes ``jax.config``; the library works in float32 and float64.
+    """
     import jax
 
+    from ._cli_cache import enable_compilation_cache
+
     jax.config.update("jax_enable_x64", True)
+    enable_compilation_cache()
 
 
 def load_robot(params: str | None, n: int | None = None):
@@ -81,16 +87,93 @@ def load_robot(params: str | None, n: int | None = None):
     return robot
 
 
+#: ``--help`` text of ``--solver`` (the accuracy of each path is tested in tests/test_fast_run.py).
+SOLVER_HELP = (
+    "fast (default): the exact-Jacobian exponential Rosenbrock-Euler scheme on a fixed grid (steps <= 2.5 ms "
+    "dividing the save interval and the control period; max |dtheta| <= 1e-4 rad = 0.006 deg against the "
+    "diffrax core for the paper's robot, a fixed step budget, so it cannot stall); diffrax: the adaptive "
+    "Kvaerno5 core (rtol 1e-6, atol 1e-9), any plant, with a step budget"
+)
+
+#: Step budgets of the diffrax path on the command line (continuous run; per control period).
+DIFFRAX_MAX_STEPS = (20_000, 4_000)
+
+
+def check_model(robot, ctrl=None, *, allow_outside: bool = False) -> None:
+    """Refuse (``CliError``) a non-physical robot, or a ``ctrl.theta_ref`` outside the assignable workspace."""
+    from ._diagnose import check_workspace, physical_problems
+
+    probs = physical_problems(robot)
+    if probs:
+        raise CliError("the robot is not physical or not stabilisable: " + "; ".join(probs))
+    if ctrl is not None and not allow_outside:
+        try:
+            check_workspace(ctrl)
+        except ValueError as e:
+            raise CliError(f"--theta-ref: {e}") from None
+
+
+def check_loop_stability(robot, ctrl, rate: float, *, delay: bool = False) -> None:
+    """Refuse (``CliError``) gains whose loop, linearised at theta_ref, is unstable at ``rate`` [Hz] (0: continuous)."""
+    from ._diagnose import loop_stability
+
+    st = loop_stability(robot, ctrl, rate, delay=delay)
+    if st.stable:
+        return
+    if rate > 0:
+        raise CliError(
+            f"the {rate:g} Hz loop is unstable with gamma = {float(ctrl.gamma):g}, K_d = {float(ctrl.K_d):g} "
+            f"(spectral radius {st.radius:.3g} > 1 of the loop linearised at theta_ref): gains too high for the "
+            "rate; lower --gamma/--kd or raise --rate")
+    raise CliError(
+        f"the continuous loop is unstable with gamma = {float(ctrl.gamma):g}, K_d = {float(ctrl.K_d):g} "
+        f"(eigenvalue real part {st.radius:.3g} > 0 at theta_ref): lower --gamma or check the robot's parameters")
+
+
 def write_csv(path: str | Path, header: list[str], rows) -> None:
-    """Write a CSV file with a header row."""
-    path = Path(path)
-    if path.parent and not path.parent.exists():
-        path.parent.mkdir(parents=True, exist_ok=True)
-    with path.open("w", newline="") as fh:
+    """Write a CSV file with a header row, atomically (a temporary file renamed: never a partial file)."""
+    from .io._atomic import atomic_write
+
+    with atomic_write(path, "w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(header)
         for row in rows:
             w.writerow(row)
+
+
+def save_figure(fig, path: str | Path, dpi: int = 120) -> None:
+    """Save a matplotlib figure atomically; the format follows the file name's extension."""
+    from .io._atomic import atomic_write
+
+    fmt = Path(path).suffix.lstrip(".").lower() or "png"
+    with atomic_write(path, "wb") as fh:
+        fig.savefig(fh, format=fmt, dpi=dpi)
+
+
+#: argparse destinations that name files a command writes, and those it reads.
+OUTPUT_ARGS = ("out", "plot", "npz", "log")
+INPUT_ARGS = ("params", "controller", "run", "runs", "config", "calibration", "validate")
+
+
+def check_outputs(args) -> None:
+    """Refuse (``CliError``) an output path equal to an input file of the same command, e.g. ``--out`` = ``--params``."""
+    from .io._atomic import same_file
+
+    inputs = []
+    for name in INPUT_ARGS:
+        v = getattr(args, name, None)
+        for p in (v if isinstance(v, (list, tuple)) else [v]):
+            if isinstance(p, (str, Path)) and str(p):
+                inputs.append((name, p))
+    for oname in OUTPUT_ARGS:
+        out = getattr(args, oname, None)
+        if not isinstance(out, (str, Path)) or not str(out):
+            continue
+        for iname, p in inputs:
+            if same_file(out, p):
+                flag = "RUN.csv" if iname in ("run", "runs") else "--" + iname.replace("_", "-")
+                raise CliError(f"--{oname} {out} is also the input {flag}: refusing to overwrite an input file "
+                               "(choose another output path)")
 
 
 def require_matplotlib():
@@ -149,6 +232,9 @@ def _add_simulate(sub) -> None:
                    help="write only these columns (default: all; see README)")
     p.add_argument("--out", required=True, metavar="FILE.csv", help="output CSV")
     p.add_argument("--plot", metavar="FILE.png", help="also write a plot")
+    p.add_argument("--solver", choices=("fast", "diffrax"), default="fast", help=SOLVER_HELP)
+    p.add_argument("--allow-unstable", action="store_true",
+                   help="run even if the loop linearised at theta_ref is unstable (default: refuse)")
     p.set_defaults(func=cmd_simulate)
 
 
@@ -159,7 +245,8 @@ def cmd_simulate(args) -> int:
     import jax.numpy as jnp
     import numpy as np
 
-    from . import Controller, simulate_closed_loop
+    from . import Controller, SolverOptions, simulate_closed_loop
+    from ._fast_run import simulate_fast
 
     robot = load_robot(args.params)
     n = robot.n
@@ -185,16 +272,27 @@ def cmd_simulate(args) -> int:
         tau2=args.tau2,
         u_max=math.inf if args.u_max is None else args.u_max,
     )
+    check_model(robot, ctrl)
+    if not args.allow_unstable:
+        check_loop_stability(robot, ctrl, args.rate, delay=args.delay)
     n_save = int(round(args.duration / args.dt_save)) + 1
+    if n_save > 1_000_000:
+        raise CliError(f"--dt-save: {args.duration:g} s / {args.dt_save:g} s is more than 1e6 saved samples")
     ts = jnp.linspace(0.0, args.duration, n_save)
     tip_force = None if args.tip_force is None else jnp.asarray(args.tip_force)
-    traj = simulate_closed_loop(
-        robot, ctrl, ts, rate=args.rate, tip_force=tip_force,
-        noise_std=math.radians(args.noise), key=jax.random.PRNGKey(args.seed), delay=args.delay,
-        throw=False,
-    )
+    kw = dict(rate=args.rate, tip_force=tip_force, noise_std=math.radians(args.noise),
+              key=jax.random.PRNGKey(args.seed), delay=args.delay)
+    if args.solver == "fast":
+        traj = simulate_fast(robot, ctrl, ts, **kw)
+    else:
+        budget = DIFFRAX_MAX_STEPS[0] if args.rate == 0 else DIFFRAX_MAX_STEPS[1]
+        traj = simulate_closed_loop(robot, ctrl, ts, options=SolverOptions(max_steps=budget), throw=False, **kw)
     if not bool(traj.ok):
-        raise CliError("the solver failed (try a smaller --dt-save, a lower --rate, or other gains)")
+        what = ("the fast scheme produced non-finite values" if args.solver == "fast" else
+                f"the diffrax solver failed or hit its step budget ({budget} steps"
+                + (" per control period)" if args.rate > 0 else ")"))
+        raise CliError(f"{what}: the closed loop diverged or is too stiff for these gains "
+                       "(lower --gamma/--kd, or try the other --solver)")
     data = {
         "time_s": np.asarray(traj.ts),
         "theta_deg": np.degrees(np.asarray(traj.theta)),
@@ -241,8 +339,7 @@ def _plot_simulation(path, data, args) -> None:
     rate = "continuous" if args.rate == 0 else f"{args.rate:g} Hz"
     fig.suptitle(f"theta*={args.theta_ref:g} deg, gamma={args.gamma:g}, K_d={args.kd:g}, tau2*={args.tau2:g} N, {rate}")
     fig.tight_layout()
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
+    save_figure(fig, path)
     plt.close(fig)
 
 
@@ -277,6 +374,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.command is None:
             parser.print_help()
             return 2
+        check_outputs(args)
         return int(args.func(args) or 0)
     except CliError as e:
         msg = str(e)

@@ -4,6 +4,9 @@ import os
 from pathlib import Path
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
+# The CLI caches compiled programs per user (tendon_jax._cli_cache); in-process CLI tests must
+# neither read a stale entry nor pay for writing one: tests that exercise the cache set their own.
+os.environ["TENDON_JAX_CACHE"] = "off"
 
 import jax  # noqa: E402
 

@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from .._robot import Robot
+from ._atomic import write_text_atomic
 
 PARAMS_FORMAT = "tendon_jax.params/1"
 
@@ -99,7 +100,7 @@ def save_params(path: str | Path, robot: Robot, meta: dict[str, Any] | None = No
     doc = {"format": PARAMS_FORMAT, "robot": robot_to_dict(robot), "units": UNITS}
     if meta is not None:
         doc["meta"] = meta
-    Path(path).write_text(json.dumps(doc, indent=2) + "\n")
+    write_text_atomic(path, json.dumps(doc, indent=2) + "\n")  # a failure leaves the old file whole
 
 
 def load_params(path: str | Path) -> tuple[Robot, dict[str, Any]]:

@@ -198,9 +198,9 @@ def read_run(
 
 def write_run(path: str | Path, run: Run) -> None:
     """Write a run in the run-file format (``time_s, theta_deg, L1_mm, L2_mm``)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with path.open("w", newline="") as fh:
+    from ._atomic import atomic_write
+
+    with atomic_write(path, "w", newline="") as fh:  # a failure leaves no partial file
         w = csv.writer(fh)
         w.writerow(RUN_COLUMNS)
         for t, th, (l1, l2) in zip(run.t, np.degrees(run.theta), 1e3 * run.lengths):

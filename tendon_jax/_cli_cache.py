@@ -1,0 +1,95 @@
+"""The command line's persistent compilation cache (the library itself never touches ``jax.config``).
+
+Each ``tendon-jax`` command compiles a handful of XLA programs (a fixed-grid run, an
+equilibrium root find, ...). JAX can keep the compiled executables on disk, keyed by a hash
+of the program, the compile options, the jax/jaxlib version and the backend, so that a
+repeated command loads them instead of compiling again. The CLI turns this on by default:
+
+- folder: ``$TENDON_JAX_CACHE`` if set, else ``$XDG_CACHE_HOME/tendon_jax/jax``, else
+  ``~/.cache/tendon_jax/jax``; ``TENDON_JAX_CACHE=off`` (or ``0``, ``none``, ``""``) disables it;
+- every program is cached, however small or quick to compile (JAX's defaults skip programs
+  compiled in under a second, which are most of ours);
+- writes are atomic: JAX's own file cache writes an entry in place, so a second process
+  reading the same key at that moment sees a truncated file (JAX then warns and compiles);
+  here each entry is written to a temporary file and renamed, so two processes sharing the
+  folder each see either no entry or a whole one. Entries are never evicted: delete the
+  folder to reclaim the space (a few MB per command).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+#: Values of ``TENDON_JAX_CACHE`` that disable the cache.
+OFF_VALUES = ("off", "0", "none", "false", "no", "")
+
+_SUFFIX = "-cache"
+
+
+def cache_dir(environ=None) -> Path | None:
+    """The folder of the CLI's compilation cache, or None when ``TENDON_JAX_CACHE`` disables it."""
+    env = os.environ if environ is None else environ
+    if "TENDON_JAX_CACHE" in env:
+        value = env["TENDON_JAX_CACHE"].strip()
+        if value.lower() in OFF_VALUES:
+            return None
+        return Path(value).expanduser()
+    base = env.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base).expanduser() / "tendon_jax" / "jax"
+
+
+def _atomic_cache_class():
+    from jax._src.compilation_cache_interface import CacheInterface
+
+    from .io._atomic import write_bytes_atomic
+
+    class AtomicFileCache(CacheInterface):
+        """A flat folder of ``<key>-cache`` files, each written to a temporary file and renamed."""
+
+        def __init__(self, path: Path):
+            self._path = Path(path)
+            self._path.mkdir(parents=True, exist_ok=True)
+
+        def get(self, key: str):
+            try:
+                return (self._path / f"{key}{_SUFFIX}").read_bytes()
+            except FileNotFoundError:
+                return None
+
+        def put(self, key: str, value: bytes) -> None:
+            target = self._path / f"{key}{_SUFFIX}"
+            if not target.exists():
+                write_bytes_atomic(target, value)
+
+    return AtomicFileCache
+
+
+def enable_compilation_cache(environ=None) -> Path | None:
+    """Turn on JAX's persistent compilation cache for this process (the CLI calls it once).
+
+    Returns the folder, or None when disabled (``TENDON_JAX_CACHE=off``) or when the folder
+    cannot be created (then the command runs uncached rather than failing).
+    """
+    import jax
+
+    path = cache_dir(environ)
+    if path is None:
+        return None
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError:
+        return None
+    jax.config.update("jax_compilation_cache_dir", str(path))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
+    try:  # atomic entries; JAX's in-place file cache stays the fallback on other jax versions
+        from jax._src import compilation_cache as cc
+
+        with cc._cache_initialized_mutex:
+            if not cc._cache_initialized:
+                cc._cache = _atomic_cache_class()(path)
+                cc._cache_initialized = True
+    except (ImportError, AttributeError, TypeError):
+        pass
+    return path
