@@ -61,6 +61,7 @@ def register(subparsers) -> None:
     p.add_argument("--params", metavar="FILE.json", help="robot params file (default: the paper's robot)")
     p.add_argument("--json", action="store_true", help="print one JSON object as the last line")
     p.set_defaults(func=cmd_stiffness)
+    # (stiffness has no --solver: it is a static root find, exact to the Newton tolerance, no time stepping)
 
     t = subparsers.add_parser(
         "tune",
@@ -84,6 +85,11 @@ def register(subparsers) -> None:
     t.add_argument("--noise", type=nonneg_float, default=0.02, metavar="DEG",
                    help="theta measurement noise std for the transient check [deg] (default 0.02)")
     t.add_argument("--params", metavar="FILE.json", help="robot params file (default: the paper's robot)")
+    t.add_argument("--solver", choices=("fast", "diffrax"), default="fast",
+                   help="transient check: fast (default): 2 x 32 K_d as vmapped batches on the exact-Jacobian "
+                        "exponential scheme (steps of 1/60 s, settling resolved to one step; overshoot within ~0.01 "
+                        "percentage points of the diffrax core); diffrax: grid + forward-mode Adam through the "
+                        "Kvaerno3 core (rtol 1e-5; slower to compile)")
     t.add_argument("--json", action="store_true", help="print one JSON object as the last line")
     t.set_defaults(func=cmd_tune)
 
@@ -169,7 +175,7 @@ def cmd_tune(args) -> int:
             robot, ctrl,
             overshoot_pct=math.inf if args.overshoot is None else args.overshoot,
             settling_time=math.inf if args.settling is None else args.settling,
-            noise_std=math.radians(args.noise), key=jax.random.PRNGKey(0),
+            noise_std=math.radians(args.noise), key=jax.random.PRNGKey(0), solver=args.solver,
         )
         if not kres.feasible:
             raise CliError(kres.message)

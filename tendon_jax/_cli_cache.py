@@ -9,6 +9,11 @@ repeated command loads them instead of compiling again. The CLI turns this on by
   ``~/.cache/tendon_jax/jax``; ``TENDON_JAX_CACHE=off`` (or ``0``, ``none``, ``""``) disables it;
 - every program is cached, however small or quick to compile (JAX's defaults skip programs
   compiled in under a second, which are most of ours);
+- runtime checks become NaN: equinox's ``error_if`` (used by diffrax, optimistix, lineax and
+  this library) raises through a host callback by default, and JAX never caches a program
+  with a host callback; so the CLI sets equinox's error mode to ``"nan"`` (unless the user
+  set ``EQX_ON_ERROR``), and every command checks its results for NaN and ``ok`` flags instead,
+  ending with its one-line error;
 - writes are atomic: JAX's own file cache writes an entry in place, so a second process
   reading the same key at that moment sees a truncated file (JAX then warns and compiles);
   here each entry is written to a temporary file and renamed, so two processes sharing the
@@ -80,6 +85,13 @@ def enable_compilation_cache(environ=None) -> Path | None:
         path.mkdir(parents=True, exist_ok=True)
     except OSError:
         return None
+    if "EQX_ON_ERROR" not in os.environ:
+        try:
+            import equinox._errors as eqx_errors
+
+            eqx_errors.EQX_ON_ERROR = "nan"  # no host callback: the program can be cached
+        except (ImportError, AttributeError):
+            pass
     jax.config.update("jax_compilation_cache_dir", str(path))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)

@@ -11,6 +11,18 @@ import math
 from .cli import CliError, load_robot, nonneg_float, positive_float, setup_jax
 
 
+#: Sweeps above these need --yes: the estimate is printed before any compilation.
+MAX_RUNS = 1_000_000
+MAX_EST_S = 600.0
+#: Seconds per run and grid step on 2 CPU cores (1e4 runs x 304 ROS2 steps in ~17 s): the estimate's scale.
+S_PER_RUN_STEP = 5.5e-6
+
+
+def estimate_seconds(n_runs: int, steps_per_run: int, n_devices: int = 1) -> float:
+    """A rough wall-time estimate [s] of a sweep on CPU (compilation excluded)."""
+    return n_runs * steps_per_run * S_PER_RUN_STEP / max(1, n_devices)
+
+
 def register(subparsers) -> None:
     """Add the ``sweep`` subcommand."""
     p = subparsers.add_parser(
@@ -51,6 +63,8 @@ def register(subparsers) -> None:
     p.add_argument("--plot", metavar="FILE.png", help="heat map of --metric over the first two swept axes")
     p.add_argument("--metric", default="settling_time_s", help="metric of the heat map (default settling_time_s)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--yes", "--force", dest="yes", action="store_true",
+                   help=f"run even when the up-front estimate exceeds {MAX_RUNS:.0e} runs or {MAX_EST_S:g} s")
     p.set_defaults(func=cmd_sweep)
 
 
@@ -95,7 +109,15 @@ def cmd_sweep(args) -> int:
         base, h_max=args.h_max, h0=min(base.h0, args.h_max))
     dtype = jnp.float32 if args.float32 else jnp.float64
     ctrl = Controller.for_robot(robot, theta_ref=float(axes["theta_ref"][0]))
-    n_runs = int(np.prod([len(v) for v in axes.values()]))
+    n_runs = int(np.prod([float(len(v)) for v in axes.values()]))
+    from ._fast import step_times
+
+    steps = int(step_times(args.duration, args.rate, options).size - 1)
+    est = estimate_seconds(n_runs, steps)
+    if (n_runs > MAX_RUNS or est > MAX_EST_S) and not args.yes:
+        raise CliError(f"{n_runs:.3g} runs x {steps} steps is estimated at {est:.3g} s ({est / 3600:.3g} h) on the CPU, "
+                       f"above the budget ({MAX_RUNS:.0e} runs or {MAX_EST_S:g} s): narrow the ranges, or pass --yes")
+    print(f"estimate: {n_runs} runs x {steps} steps ~ {est:.3g} s plus compilation", flush=True)
     res = sweep(robot, ctrl, axes, duration=args.duration, rate=args.rate, noise_std=math.radians(args.noise),
                 seed=args.seed, chunk=args.chunk, options=options, stiffness=args.stiffness,
                 progress=not args.no_progress, dtype=dtype)

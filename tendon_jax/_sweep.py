@@ -93,6 +93,8 @@ def parse_range(text: str, *, log: bool = False) -> np.ndarray:
             start, stop, count = float(parts[0]), float(parts[1]), int(parts[2])
             if count < 1 or not (math.isfinite(start) and math.isfinite(stop)):
                 raise ValueError
+            if count > 10_000_000:  # checked before allocating
+                raise ValueError(f"range {text!r}: {count} values, more than 1e7 on one axis")
             if log:
                 if start <= 0 or stop <= 0:
                     raise ValueError(f"range {text!r}: log spacing needs start and stop > 0")

@@ -33,7 +33,7 @@ import numpy as np
 import optax
 from jaxtyping import Array, Float
 
-from ._checks import check_positive
+from ._checks import check_choice, check_positive
 from ._control import Controller, control_law, equilibrium_tensions, is_feasible, min_feasible_tau2
 from ._robot import Robot
 from ._simulate import SolverOptions, Trajectory, simulate_closed_loop
@@ -423,6 +423,62 @@ def _transient_eval(plant, ctrl, log_kd, ts, rate, noise_std, key, options, band
     return cost, dcost, true, ok
 
 
+class _GridRun(eqx.Module):
+    # what step_metrics reads of a Trajectory: times, theta, tensions
+    ts: Float[Array, " T"]
+    theta: Float[Array, " T"]
+    u: Float[Array, "T 2"]
+
+
+@eqx.filter_jit
+def _kd_batch(plant, ctrl, log_kds, duration, rate, noise_std, key, options, band):
+    """True step metrics for a batch of K_d on the fast exponential scheme: one compiled, vmapped program."""
+    from ._fast import integrate, step_times
+
+    n = plant.n
+    ts = jnp.asarray(step_times(duration, rate, options), ctrl.gamma.dtype)
+    y0 = jnp.zeros((2 * n,), ctrl.gamma.dtype)
+
+    def one(lkd):
+        c = _with(ctrl, K_d=jnp.exp(lkd))
+        (theta, u), _ = integrate(plant, c, y0, duration, rate=rate, noise_std=noise_std, key=key, options=options,
+                                  record=lambda y, uu, sat: (jnp.mean(y[:n]), uu))
+        m = step_metrics(_GridRun(ts=ts, theta=theta, u=u), c.theta_ref, band)
+        ok = jnp.all(jnp.isfinite(theta)) & jnp.all(jnp.isfinite(u))
+        return m, ok
+
+    return jax.vmap(one)(log_kds)
+
+
+def _tune_kd_fast(plant, ctrl, spec, lo, hi, rate, noise_std, key, horizon, dt_save, band, n_batch):
+    """Grid search in log K_d on the fast scheme: a batch of ``n_batch``, then a second batch around the best."""
+    from ._fast import FastOptions
+
+    period = 1.0 / rate
+    m = max(1, math.ceil(period / dt_save - 1e-9))
+    h = period / m
+    options = FastOptions(scheme="exp", h0=h, growth=1.0, h_max=h)
+    dtype = ctrl.gamma.dtype
+
+    def evaluate(xs):
+        met, ok = _kd_batch(plant, ctrl, jnp.asarray(xs, dtype), float(horizon), float(rate), float(noise_std), key,
+                            options, band)
+        over = np.where(np.asarray(ok), np.asarray(met.overshoot_pct), np.inf)
+        settle = np.where(np.asarray(ok), np.asarray(met.settling_time), np.inf)
+        r_o, r_s = _ratios(over, settle, spec[0], spec[1], np)
+        return over, settle, np.maximum(r_o, r_s)
+
+    xs1 = np.linspace(math.log(lo), math.log(hi), n_batch)
+    o1, s1, r1 = evaluate(xs1)
+    i = int(np.argmin(r1))
+    dx = xs1[1] - xs1[0]
+    xs2 = np.linspace(max(math.log(lo), xs1[i] - dx), min(math.log(hi), xs1[i] + dx), n_batch)  # same shape: no recompile
+    o2, s2, r2 = evaluate(xs2)
+    xs, o, s, r = (np.concatenate(a) for a in ((xs1, xs2), (o1, o2), (s1, s2), (r1, r2)))
+    nan = float("nan")
+    return [(math.exp(x), float(oo), float(ss), float(rr), nan, float(rr)) for x, oo, ss, rr in zip(xs, o, s, r)], h
+
+
 def tune_kd(
     plant: Robot,
     ctrl: Controller,
@@ -441,6 +497,8 @@ def tune_kd(
     band: float = 0.02,
     sharpness: float = 1000.0,
     options: SolverOptions = TRANSIENT_OPTIONS,
+    solver: str = "diffrax",
+    n_batch: int = 32,
 ) -> KdTuning:
     """K_d [N m s/rad] meeting overshoot <= ``overshoot_pct`` % and 2 % settling <= ``settling_time`` s.
 
@@ -455,6 +513,14 @@ def tune_kd(
     forward mode through diffrax; every iterate is checked on the true metric and the
     best candidate is returned. ``feasible`` is False, with a message giving the best
     candidate, when none meets the spec. Use ``inf`` to leave a spec term out.
+
+    ``solver="fast"``: instead, the true metrics of ``n_batch`` log-spaced K_d as one vmapped
+    batch on the exponential scheme of :mod:`tendon_jax._fast` (uniform steps that divide the
+    period, at most ``dt_save``; the same noise draws), then a second batch of ``n_batch``
+    between the best point's neighbours: one compiled program, evaluated twice, so the cost is
+    computing, not compiling (``n_grid``, ``n_iter``, ``learning_rate``, ``sharpness`` and
+    ``options`` are unused; the candidates' surrogate cost is the true worst ratio and its
+    derivative nan). Settling times are resolved to the grid step (<= ``dt_save``).
     """
     check_positive("horizon", horizon)
     check_positive("dt_save", dt_save)
@@ -466,8 +532,15 @@ def tune_kd(
         raise ValueError(f"kd_range: need 0 < K_d_min < K_d_max < inf, got {kd_range}")
     if key is None:
         key = jax.random.PRNGKey(0)
-    ts = np.linspace(0.0, horizon, int(round(horizon / dt_save)) + 1)
+    check_choice("solver", solver, ("diffrax", "fast"))
     spec = (float(overshoot_pct), float(settling_time))
+    if solver == "fast":
+        if not (isinstance(n_batch, int) and n_batch >= 3):
+            raise ValueError(f"n_batch: expected an integer >= 3, got {n_batch!r}")
+        cands, _ = _tune_kd_fast(plant, ctrl, spec, lo, hi, float(rate), float(noise_std), key, float(horizon),
+                                 float(dt_save), band, n_batch)
+        return _kd_result(cands, spec, lo, hi, rate, noise_std, 0)
+    ts = np.linspace(0.0, horizon, int(round(horizon / dt_save)) + 1)
     dtype = ctrl.gamma.dtype
     spec_arr = (jnp.asarray(spec[0], dtype), jnp.asarray(spec[1], dtype))
 
@@ -496,6 +569,10 @@ def tune_kd(
         x = jnp.clip(optax.apply_updates(x, upd), math.log(lo), math.log(hi))
         c, d, o, s, r = evaluate(float(x))
         cands.append((math.exp(float(x)), o, s, c, d, r))
+    return _kd_result(cands, spec, lo, hi, rate, noise_std, n_iter)
+
+
+def _kd_result(cands, spec, lo, hi, rate, noise_std, n_iter) -> KdTuning:
     best = min(cands, key=lambda t: t[5])
     feasible = best[5] <= 1.0
     msg = "" if feasible else (

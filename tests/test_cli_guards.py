@@ -1,0 +1,117 @@
+"""Never stuck, never destructive: every bad input of issue 13 ends quickly with one line, exit 2, no file touched."""
+
+import hashlib
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+
+import pytest
+
+import tendon_jax as tj
+from tendon_jax._cli_cache import cache_dir
+from tendon_jax.cli import main
+from tendon_jax.io import PARAMS_FORMAT, robot_to_dict, save_params
+from tendon_jax.io._atomic import atomic_write, write_text_atomic
+
+from conftest import DATA
+
+RUN = DATA / "closed_loop" / "regulation_5deg_Kd1_gamma1.csv"
+
+
+def _digest(folder):
+    return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(folder.iterdir())}
+
+
+def _setup(tmp_path):
+    save_params(tmp_path / "paper.json", tj.Robot.paper())
+    d = robot_to_dict(tj.Robot.paper())
+    d["alpha2"] = -5.0
+    (tmp_path / "alpha2.json").write_text(json.dumps({"format": PARAMS_FORMAT, "robot": d}))
+    shutil.copy(RUN, tmp_path / "run.csv")
+    (tmp_path / "ctrl.json").write_text("{}")
+
+
+# (argv with {tmp} for the temporary folder, a phrase the one-line error must contain)
+CASES = [
+    (["simulate", "--theta-ref", "5", "--gamma", "1e9", "--out", "{tmp}/o.csv"], "gains too high for the rate"),
+    (["simulate", "--theta-ref", "5", "--kd", "1e9", "--out", "{tmp}/o.csv"], "gains too high for the rate"),
+    (["simulate", "--theta-ref", "90", "--out", "{tmp}/o.csv"], "assignable workspace |theta_ref| < 24.74 deg"),
+    (["simulate", "--theta-ref", "40", "--out", "{tmp}/o.csv"], "assignable workspace |theta_ref| < 24.74 deg"),
+    (["simulate", "--theta-ref", "5", "--params", "{tmp}/alpha2.json", "--out", "{tmp}/o.csv"], "alpha2 = -5 < 0"),
+    (["tune", "--target-stiffness", "0.25", "--theta-ref", "40"], "assignable workspace"),
+    (["stiffness", "--theta-ref", "40", "--gamma", "1"], "assignable workspace"),
+    (["stiffness", "--theta-ref", "-30", "--gamma", "1"], "assignable workspace |theta_ref| < 24.74 deg"),
+    (["sweep", "--gamma", "0.1:10:10000", "--kd", "0.1:10:10000", "--out", "{tmp}/o.csv"], "pass --yes"),
+    (["export", "--theta-ref", "5", "--params", "{tmp}/paper.json", "--out", "{tmp}/paper.json"],
+     "refusing to overwrite an input"),
+    (["identify", "{tmp}/run.csv", "--calibration-dir", str(DATA), "--out", "{tmp}/run.csv"],
+     "refusing to overwrite an input"),
+    (["replay", "{tmp}/run.csv", "--params", "{tmp}/paper.json", "--out", "{tmp}/paper.json"],
+     "refusing to overwrite an input"),
+    (["replay", "{tmp}/run.csv", "--params", "{tmp}/paper.json", "--out", "{tmp}/run.csv"],
+     "refusing to overwrite an input"),
+    (["run", "--controller", "{tmp}/ctrl.json", "--log", "{tmp}/ctrl.json"], "refusing to overwrite an input"),
+]
+
+
+@pytest.mark.parametrize("argv, phrase", CASES, ids=[" ".join(a[:2]) + f" #{i}" for i, (a, _) in enumerate(CASES)])
+def test_bad_input_one_line_exit_2_no_file_touched(tmp_path, capsys, argv, phrase):
+    _setup(tmp_path)
+    before = _digest(tmp_path)
+    t0 = time.perf_counter()
+    rc = main([a.replace("{tmp}", str(tmp_path)) for a in argv])
+    elapsed = time.perf_counter() - t0
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2
+    assert len(err) == 1 and err[0].startswith("tendon-jax"), err
+    assert phrase in err[0], err[0]
+    assert "inf" not in err[0].split("--tau2")[-1] or "--tau2 >=" not in err[0]
+    assert _digest(tmp_path) == before  # no input damaged, no output (not even a partial one) written
+    assert elapsed < 15.0
+
+
+def test_stiffness_minus_8_still_advises_a_finite_tau2(capsys):
+    assert main(["stiffness", "--theta-ref", "-8", "--gamma", "1"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "use --tau2 >= 7.896" in err and "inf" not in err
+
+
+def test_atomic_write_failure_leaves_old_file_and_no_temporary(tmp_path):
+    target = tmp_path / "out.csv"
+    target.write_text("old\n")
+    with pytest.raises(RuntimeError):
+        with atomic_write(target, "w") as fh:
+            fh.write("partial")
+            raise RuntimeError("disk full")
+    assert target.read_text() == "old\n"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out.csv"]
+    write_text_atomic(target, "new\n")
+    assert target.read_text() == "new\n" and sorted(p.name for p in tmp_path.iterdir()) == ["out.csv"]
+
+
+def test_cache_dir_environment():
+    assert cache_dir({"TENDON_JAX_CACHE": "off"}) is None
+    assert cache_dir({"TENDON_JAX_CACHE": "0"}) is None
+    assert str(cache_dir({"TENDON_JAX_CACHE": "/x/y"})) == "/x/y"
+    assert str(cache_dir({"XDG_CACHE_HOME": "/c"})) == "/c/tendon_jax/jax"
+    assert str(cache_dir({})).endswith(os.path.join(".cache", "tendon_jax", "jax"))
+
+
+def test_cli_fills_and_reuses_the_persistent_cache(tmp_path):
+    """Two processes on one cache folder: the first writes whole entries (no temporaries left), the second reads them."""
+    env = dict(os.environ, TENDON_JAX_CACHE=str(tmp_path / "cache"), JAX_PLATFORMS="cpu")
+    code = "import sys; from tendon_jax.cli import main; sys.exit(main(sys.argv[1:]))"
+    argv = [sys.executable, "-c", code, "stiffness", "--theta-ref", "8", "--gamma", "1", "--json"]
+    first = subprocess.run(argv, env=env, capture_output=True, text=True, timeout=300)
+    assert first.returncode == 0, first.stderr
+    entries = sorted((tmp_path / "cache").iterdir())
+    assert entries and all(p.name.endswith("-cache") for p in entries)
+    assert any(p.stat().st_size > 10_000 for p in entries)  # the equilibrium program itself, not just tiny ops
+    second = subprocess.run(argv + ["--tau2", "0"], env=dict(env, JAX_LOG_COMPILES="1"),
+                            capture_output=True, text=True, timeout=300)
+    assert second.returncode == 0, second.stderr
+    assert json.loads(second.stdout.strip().splitlines()[-1]) == json.loads(first.stdout.strip().splitlines()[-1])
+    assert sorted(p.name for p in (tmp_path / "cache").iterdir()) == [p.name for p in entries]  # nothing new compiled
