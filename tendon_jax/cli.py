@@ -114,7 +114,10 @@ def check_model(robot, ctrl=None, *, allow_outside: bool = False) -> None:
 
 
 def check_loop_stability(robot, ctrl, rate: float, *, delay: bool = False) -> None:
-    """Refuse (``CliError``) gains whose loop, linearised at theta_ref, is unstable at ``rate`` [Hz] (0: continuous)."""
+    """Raise ``CliError`` if the loop linearised at theta_ref is unstable at ``rate`` [Hz] (0: continuous).
+
+    ``simulate`` calls it when a run diverges, to say whether the gains are the cause.
+    """
     from ._diagnose import loop_stability
 
     st = loop_stability(robot, ctrl, rate, delay=delay)
@@ -233,8 +236,6 @@ def _add_simulate(sub) -> None:
     p.add_argument("--out", required=True, metavar="FILE.csv", help="output CSV")
     p.add_argument("--plot", metavar="FILE.png", help="also write a plot")
     p.add_argument("--solver", choices=("fast", "diffrax"), default="fast", help=SOLVER_HELP)
-    p.add_argument("--allow-unstable", action="store_true",
-                   help="run even if the loop linearised at theta_ref is unstable (default: refuse)")
     p.set_defaults(func=cmd_simulate)
 
 
@@ -273,8 +274,6 @@ def cmd_simulate(args) -> int:
         u_max=math.inf if args.u_max is None else args.u_max,
     )
     check_model(robot, ctrl)
-    if not args.allow_unstable:
-        check_loop_stability(robot, ctrl, args.rate, delay=args.delay)
     n_save = int(round(args.duration / args.dt_save)) + 1
     if n_save > 1_000_000:
         raise CliError(f"--dt-save: {args.duration:g} s / {args.dt_save:g} s is more than 1e6 saved samples")
@@ -287,11 +286,15 @@ def cmd_simulate(args) -> int:
     else:
         budget = DIFFRAX_MAX_STEPS[0] if args.rate == 0 else DIFFRAX_MAX_STEPS[1]
         traj = simulate_closed_loop(robot, ctrl, ts, options=SolverOptions(max_steps=budget), throw=False, **kw)
-    if not bool(traj.ok):
-        what = ("the fast scheme produced non-finite values" if args.solver == "fast" else
+    # A link folded beyond +-180 deg is outside any use of the model: the run diverged.
+    diverged = bool(traj.ok) and not bool(jnp.all(jnp.abs(traj.q) <= math.pi))
+    if not bool(traj.ok) or diverged:
+        check_loop_stability(robot, ctrl, args.rate, delay=args.delay)  # names the cause when it is the gains
+        what = ("the run diverged (a joint angle beyond 180 deg)" if diverged else
+                "the fast scheme produced non-finite values" if args.solver == "fast" else
                 f"the diffrax solver failed or hit its step budget ({budget} steps"
                 + (" per control period)" if args.rate > 0 else ")"))
-        raise CliError(f"{what}: the closed loop diverged or is too stiff for these gains "
+        raise CliError(f"{what}: the closed loop is unstable or too stiff for these gains "
                        "(lower --gamma/--kd, or try the other --solver)")
     data = {
         "time_s": np.asarray(traj.ts),
