@@ -237,6 +237,13 @@ def cmd_identify(args) -> int:
         meta["uncertainty"]["trajectory"] = {k: v for k, v in meta["trajectory"]["parameters"].items()}
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
+    from .io import robot_to_dict
+
+    bad = [k for k, v in robot_to_dict(robot).items()
+           if isinstance(v, (int, float, list)) and not np.all(np.isfinite(np.asarray(v, float)))]
+    if bad:  # a failed solve must not become a params file
+        raise CliError(f"the fit produced non-finite {', '.join(bad)} (a solve failed or hit its budget): "
+                       "no params file written; try --method static, fewer --steps or a shorter --t-max")
     save_params(out, robot, meta)
     print(f"wrote {out}")
     return 0
