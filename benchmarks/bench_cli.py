@@ -10,6 +10,10 @@ a Brent search over gamma on that for ``tune``, ten 1.5 s ZOH runs for the K_d p
 ``tune --overshoot``. Ratios are command / baseline.
 
     python benchmarks/bench_cli.py [--smoke] [--json] [--only simulate,stiffness]
+    python benchmarks/bench_cli.py --bad-inputs     # issue 13's bad inputs: time, exit status, message
+
+``--bad-inputs`` runs each bad input of issue 13 as a subprocess with a fresh (cold) cache and
+prints its wall time, exit status and one-line message, and whether any file in its folder changed.
 """
 
 from __future__ import annotations
@@ -150,13 +154,65 @@ def _baselines(names, smoke):
     return out
 
 
+def bad_inputs() -> int:
+    """Run issue 13's bad inputs cold; print time, exit status, message; 1 if any is not a clean exit 2."""
+    import hashlib
+    import shutil
+
+    import tendon_jax as tj
+    from tendon_jax.io import PARAMS_FORMAT, robot_to_dict, save_params
+
+    worst = 0
+    with tempfile.TemporaryDirectory() as td:
+        tmp = Path(td)
+        save_params(tmp / "paper.json", tj.Robot.paper())
+        d = robot_to_dict(tj.Robot.paper())
+        d["alpha2"] = -5.0
+        (tmp / "alpha2.json").write_text(json.dumps({"format": PARAMS_FORMAT, "robot": d}))
+        shutil.copy(DATA / "closed_loop" / "regulation_5deg_Kd1_gamma1.csv", tmp / "run.csv")
+        (tmp / "ctrl.json").write_text("{}")
+        o = str(tmp / "o.csv")
+        cases = [
+            ["simulate", "--theta-ref", "5", "--gamma", "1e9", "--out", o],
+            ["simulate", "--theta-ref", "5", "--kd", "1e9", "--out", o],
+            ["simulate", "--theta-ref", "90", "--out", o],
+            ["simulate", "--theta-ref", "5", "--params", str(tmp / "alpha2.json"), "--out", o],
+            ["simulate", "--theta-ref", "40", "--out", o],
+            ["tune", "--target-stiffness", "0.25", "--theta-ref", "40"],
+            ["stiffness", "--theta-ref", "40", "--gamma", "1"],
+            ["stiffness", "--theta-ref", "-30", "--gamma", "1"],
+            ["sweep", "--gamma", "0.1:10:10000", "--kd", "0.1:10:10000", "--out", o],
+            ["export", "--theta-ref", "5", "--params", str(tmp / "paper.json"), "--out", str(tmp / "paper.json")],
+            ["identify", str(tmp / "run.csv"), "--out", str(tmp / "run.csv")],
+            ["replay", str(tmp / "run.csv"), "--params", str(tmp / "paper.json"), "--out", str(tmp / "paper.json")],
+            ["run", "--controller", str(tmp / "ctrl.json"), "--log", str(tmp / "ctrl.json")],
+        ]
+
+        def digest():
+            return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in tmp.iterdir() if p.is_file()}
+
+        for i, argv in enumerate(cases):
+            before = digest()
+            wall, rc, msg = _time_cli(argv, tmp / f"cache_{i}")
+            touched = digest() != before
+            ok = rc == 2 and msg.startswith("tendon-jax") and not touched and wall <= 15.0
+            worst = max(worst, 0 if ok else 1)
+            shown = " ".join(a.replace(str(tmp) + "/", "") for a in argv)
+            print(f"{wall:6.2f} s  rc {rc}  {'files unchanged' if not touched else 'FILES CHANGED'}  "
+                  f"tendon-jax {shown}\n          {msg}", flush=True)
+    return worst
+
+
 def main(argv=None) -> int:
     """Print cold/warm wall times per command and the ratio to the scipy equivalent."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--smoke", action="store_true", help="simulate and stiffness only (CI; well under a minute)")
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--only", default=None, help="comma-separated command names")
+    ap.add_argument("--bad-inputs", action="store_true", help="time issue 13's bad inputs instead")
     a = ap.parse_args(argv)
+    if a.bad_inputs:
+        return bad_inputs()
     with tempfile.TemporaryDirectory() as td:
         tmp = Path(td)
         cmds = _commands(tmp)
