@@ -16,16 +16,24 @@ from .cli import CliError, check_model, finite_float, load_robot, nonneg_float, 
 def _stiffness_report(robot, ctrl):
     """K_T, kappa1, kappa2 and the tip stiffness at the closed-loop equilibrium, in one compiled program.
 
-    One jit unit instead of two (the equilibrium root find and its implicit derivative are traced
-    and compiled once, and the persistent cache keeps the executable for the next call).
+    One jit unit with one root find: K_T and its slope in gamma (implicit differentiation, as
+    :func:`~tendon_jax.kappa_linearisation`) come from one ``value_and_grad`` whose auxiliary
+    output is the tip stiffness itself, instead of two separately traced and compiled solves
+    (and the persistent cache keeps the executable for the next call).
     """
     import equinox as eqx
+    import jax
 
-    from ._stiffness import closed_loop_tip_stiffness, kappa_linearisation
+    from ._stiffness import closed_loop_tip_stiffness
 
     @eqx.filter_jit
     def report(r, c):
-        return closed_loop_tip_stiffness(r, c), kappa_linearisation(r, c)
+        def kt(g):
+            st = closed_loop_tip_stiffness(r, eqx.tree_at(lambda cc: cc.gamma, c, g))
+            return st.K_T, st
+
+        (val, st), slope = jax.value_and_grad(kt, has_aux=True)(c.gamma)
+        return st, (val, slope, val - slope * c.gamma)
 
     return report(robot, ctrl)
 
