@@ -26,16 +26,20 @@ def _stiffness_report(robot, ctrl):
 
     from ._stiffness import closed_loop_tip_stiffness
 
-    @eqx.filter_jit
-    def report(r, c):
+    from ._cli_cache import cached_program
+
+    def report(args):
+        r, c = args
+
         def kt(g):
             st = closed_loop_tip_stiffness(r, eqx.tree_at(lambda cc: cc.gamma, c, g))
             return st.K_T, st
 
         (val, st), slope = jax.value_and_grad(kt, has_aux=True)(c.gamma)
-        return st, (val, slope, val - slope * c.gamma)
+        return {"K": st.K, "K_T": st.K_T, "K_A": st.K_A, "asymmetry": st.asymmetry, "u": st.u,
+                "kappa": (val, slope, val - slope * c.gamma)}
 
-    return report(robot, ctrl)
+    return cached_program("stiffness", report, (robot, ctrl))
 
 
 def infeasible_tension_message(ctrl, theta_ref_deg: float, tau2: float) -> str:
@@ -120,28 +124,28 @@ def cmd_stiffness(args) -> int:
     if not bool(is_feasible(ctrl)):
         raise CliError(infeasible_tension_message(ctrl, args.theta_ref, args.tau2))
     try:
-        st, kap = _stiffness_report(robot, ctrl)
-        kt, k1, k2 = (float(v) for v in kap)
+        st = _stiffness_report(robot, ctrl)
+        kt, k1, k2 = (float(v) for v in st["kappa"])
     except RuntimeError as e:  # eqx.error_if / optimistix failures (the root find has a 64-step budget)
         raise CliError(f"the equilibrium solve failed: {str(e).strip().splitlines()[0]}") from None
-    if not bool(jnp.all(jnp.isfinite(st.K))) or not bool(jnp.isfinite(st.K_T)):
+    if not bool(jnp.all(jnp.isfinite(st["K"]))) or not bool(jnp.isfinite(st["K_T"])):
         raise CliError("the equilibrium solve failed (no finite stiffness at this theta_ref and gamma)")
-    eig = np.linalg.eigvals(np.asarray(st.K))
+    eig = np.linalg.eigvals(np.asarray(st["K"]))
     eig = eig[np.argsort(eig.real)]
     eig_real = bool(np.all(np.abs(eig.imag) <= 1e-9 * np.max(np.abs(eig))))
-    asym = float(st.asymmetry)
+    asym = float(st["asymmetry"])
     convex = robot.n * args.gamma < float(ctrl.alpha2)
     out = {
         "theta_ref_deg": args.theta_ref,
         "gamma": args.gamma,
         "tau2_N": args.tau2,
         "K_T_N_per_mm": kt * 1e-3,
-        "K_A_N_per_mm": float(st.K_A) * 1e-3,
+        "K_A_N_per_mm": float(st["K_A"]) * 1e-3,
         "kappa1_N_per_mm": k1 * 1e-3,
         "kappa2_N_per_mm": k2 * 1e-3,
         "K_O_eigenvalues_Nm_per_rad": [float(e.real) for e in eig] if eig_real else [[float(e.real), float(e.imag)] for e in eig],
         "K_asymmetry": asym,
-        "tensions_N": [float(v) for v in np.asarray(st.u)],
+        "tensions_N": [float(v) for v in np.asarray(st["u"])],
         "globally_convex": convex,
     }
     print(f"K_T = {kt * 1e-3:.6g} N/mm  (transverse, at theta_ref = {args.theta_ref:g} deg, gamma = {args.gamma:g}, "
@@ -171,7 +175,10 @@ def cmd_tune(args) -> int:
     check_model(robot, Controller.for_robot(robot, theta_ref=theta))
     target = args.target_stiffness * 1e3
     t0 = time.perf_counter()
-    res = tune_gamma(robot, target, theta, tau2=args.tau2, gamma_range=(args.gamma_min, args.gamma_max))
+    from ._cli_cache import cached_program
+
+    res = tune_gamma(robot, target, theta, tau2=args.tau2, gamma_range=(args.gamma_min, args.gamma_max),
+                     runner=cached_program)
     t_gamma = time.perf_counter() - t0
     if not res.feasible:
         raise CliError(res.message)
@@ -184,6 +191,7 @@ def cmd_tune(args) -> int:
             overshoot_pct=math.inf if args.overshoot is None else args.overshoot,
             settling_time=math.inf if args.settling is None else args.settling,
             noise_std=math.radians(args.noise), key=jax.random.PRNGKey(0), solver=args.solver,
+            runner=cached_program,
         )
         if not kres.feasible:
             raise CliError(kres.message)

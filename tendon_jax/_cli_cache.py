@@ -105,3 +105,84 @@ def enable_compilation_cache(environ=None) -> Path | None:
     except (ImportError, AttributeError, TypeError):
         pass
     return path
+
+
+# ---------------------------------------------------------------------------------
+# Traced programs: jax.export artefacts, so that a repeated command skips Python tracing too
+# ---------------------------------------------------------------------------------
+
+_SOURCE_HASH: list[str] = []
+#: key -> the loaded program, jitted once per process (a command calls one program many times).
+_LOADED: dict = {}
+
+
+def _source_hash() -> str:
+    # The package's own source: an edited library must never run a stale program.
+    if not _SOURCE_HASH:
+        import hashlib
+
+        h = hashlib.sha256()
+        root = Path(__file__).resolve().parent
+        for p in sorted(root.rglob("*.py")):
+            h.update(str(p.relative_to(root)).encode())
+            h.update(p.read_bytes())
+        _SOURCE_HASH.append(h.hexdigest()[:24])
+    return _SOURCE_HASH[0]
+
+
+def cached_program(name: str, fn, args, *, static: str = ""):
+    """``fn(args)`` through a ``jax.export`` artefact kept in the cache folder (or plainly when disabled).
+
+    ``args`` is a pytree (equinox modules allowed): its arrays are the program's inputs, the rest
+    (and ``static``, a string of host-side settings) goes into the key with the shapes, dtypes,
+    the jax version and a hash of tendon_jax's source. ``fn`` must return builtin containers
+    (dict/tuple/list) of arrays. The first call traces and exports; a later process loads the
+    artefact, so only the (persistently cached) XLA compilation of the loaded module remains.
+    """
+    import hashlib
+
+    import equinox as eqx
+    import jax
+    from jax._src import compilation_cache as cc
+
+    folder = cache_dir()
+    enabled = folder is not None and cc.is_persistent_cache_enabled()
+    dyn, stat = eqx.partition(args, eqx.is_array)
+    leaves, treedef = jax.tree_util.tree_flatten(dyn)
+
+    def flat(*lv):
+        return fn(eqx.combine(jax.tree_util.tree_unflatten(treedef, list(lv)), stat))
+
+    if not enabled:
+        return jax.jit(flat)(*leaves)
+    sig = repr((name, static, str(treedef), str(jax.tree_util.tree_structure(stat)),
+                [(tuple(x.shape), str(x.dtype)) for x in leaves], jax.__version__, _source_hash(),
+                jax.config.jax_enable_x64, jax.default_backend()))
+    key = hashlib.sha256(sig.encode()).hexdigest()[:32]
+    if key in _LOADED:
+        return _LOADED[key](*leaves)
+    path = folder / "programs" / f"{name}-{key}.jaxexport"
+    call = None
+    if path.exists():
+        try:
+            call = jax.jit(jax.export.deserialize(bytearray(path.read_bytes())).call)
+            out = call(*leaves)
+        except Exception:  # noqa: BLE001 -- a damaged or incompatible artefact: rebuild it
+            call = None
+    if call is None:
+        try:
+            exp = jax.export.export(jax.jit(flat))(*leaves)
+        except Exception:  # noqa: BLE001 -- not exportable (e.g. a host callback with EQX_ON_ERROR=raise)
+            call = jax.jit(flat)
+            _LOADED[key] = call
+            return call(*leaves)
+        from .io._atomic import write_bytes_atomic
+
+        try:
+            write_bytes_atomic(path, exp.serialize())
+        except OSError:
+            pass
+        call = jax.jit(exp.call)
+        out = call(*leaves)
+    _LOADED[key] = call
+    return out

@@ -194,6 +194,7 @@ def intended_force(
     return (shaped - ctrl.K_d * jnp.sum(jnp.asarray(q_dot))) * ones
 
 
+@eqx.filter_jit  # one small program, not a dozen op-by-op compilations
 def equilibrium_tensions(ctrl: Controller) -> Float[Array, " 2"]:
     """Tensions (u1, u2) [N] that hold q_star at rest (before clipping).
 
@@ -203,6 +204,7 @@ def equilibrium_tensions(ctrl: Controller) -> Float[Array, " 2"]:
     return out.u_raw
 
 
+@eqx.filter_jit  # one small program, not a dozen op-by-op compilations
 def min_feasible_tau2(ctrl: Controller) -> Float[Array, ""]:
     """The smallest tau2_star [N] for which the equilibrium tensions are >= 0.
 
@@ -218,6 +220,7 @@ def min_feasible_tau2(ctrl: Controller) -> Float[Array, ""]:
     return jnp.where(u1_0 >= 0, 0.0, need)
 
 
+@eqx.filter_jit  # one small program, not a dozen op-by-op compilations
 def is_feasible(ctrl: Controller) -> Bool[Array, ""]:
     """Whether q_star is held with 0 <= u <= u_max by this tau2_star (Prop. 2 with u >= 0)."""
     u = equilibrium_tensions(ctrl)

@@ -74,6 +74,13 @@ def _resample(plant, ctrl, grid, q, p, u, sat, ts):
                       result=jnp.where(finite, 0, 1).astype(jnp.int32))
 
 
+def _direct(name, fn, args, static=""):
+    return fn(args)
+
+
+_FIELDS = ("ts", "q", "p", "q_dot", "u", "tip", "saturated", "n_saturated", "num_steps", "result")
+
+
 def simulate_fast(
     plant: Robot,
     ctrl: Controller,
@@ -85,6 +92,7 @@ def simulate_fast(
     key: PRNGKeyArray | None = None,
     delay: bool = False,
     velocity_estimate: str = "true",
+    runner=None,
 ) -> Trajectory:
     """:func:`~tendon_jax.simulate_closed_loop` from rest at q = 0 on the fast exponential scheme.
 
@@ -92,7 +100,9 @@ def simulate_fast(
     ``tip_force`` ``(2,)`` [N]; ``noise_std`` [rad] with the same noise draws for the same
     ``key``; ``delay``; ``velocity_estimate``) and the same :class:`Trajectory`, with
     ``num_steps`` the grid steps and ``result`` 0 when every value is finite (1 otherwise).
-    Accurate to :data:`FAST_THETA_TOL` against the core (module notes).
+    Accurate to :data:`FAST_THETA_TOL` against the core (module notes). ``runner(name, fn, args,
+    static=...)``: how to run the traced program ``fn(args)`` (default: directly; the CLI passes
+    :func:`tendon_jax._cli_cache.cached_program`, which keeps the traced program on disk).
     """
     t = np.asarray(ts, float)
     if t.ndim != 1 or t.shape[0] < 2 or t[0] != 0.0 or not np.all(np.diff(t) > 0):
@@ -105,7 +115,15 @@ def simulate_fast(
     tf = None if tip_force is None else jnp.asarray(tip_force, dtype)
     if noise_std > 0 and key is None:
         raise ValueError("key: a PRNG key is required when noise_std > 0")
-    tr = _fast_jit(plant, ctrl, y0, tf, key, duration, float(rate), float(noise_std), bool(delay),
-                   velocity_estimate, options)
+    statics = (duration, float(rate), float(noise_std), bool(delay), velocity_estimate, options)
+
+    def program(args):
+        pl, c, y, f, k, grid, save = args
+        tr = _fast_jit(pl, c, y, f, k, *statics)
+        out = _resample(pl, c, grid, tr.q, tr.p, tr.u, tr.saturated, save)
+        return {name: getattr(out, name) for name in _FIELDS}
+
     grid = jnp.asarray(step_times(duration, float(rate), options), dtype)
-    return _resample(plant, ctrl, grid, tr.q, tr.p, tr.u, tr.saturated, jnp.asarray(t, dtype))
+    args = (plant, ctrl, y0, tf, key, grid, jnp.asarray(t, dtype))
+    out = (runner or _direct)("simulate_fast", program, args, static=repr(statics))
+    return Trajectory(**out)

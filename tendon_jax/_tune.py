@@ -185,6 +185,7 @@ def tune_gamma(
     n_grid: int = 25,
     rtol: float = 1e-6,
     max_iter: int = 50,
+    runner=None,
 ) -> GammaTuning:
     """gamma [N m/rad] such that the closed-loop transverse tip stiffness equals ``target_K_T`` [N/m].
 
@@ -198,7 +199,9 @@ def tune_gamma(
     Infeasible when the target lies outside the reachable range, when the equilibrium
     tensions would leave [0, u_max] (tau2 below :func:`min_feasible_tau2`), or when
     the solver fails; then ``feasible`` is False, ``gamma`` is nan and ``message`` says
-    why with the reachable range. Returns :class:`GammaTuning`.
+    why with the reachable range. Returns :class:`GammaTuning`. ``runner(name, fn, args, static=...)``
+    runs the one traced evaluation ``fn(args)`` (default: directly; the CLI keeps it on disk with
+    :func:`tendon_jax._cli_cache.cached_program`).
     """
     check_positive("target_K_T", target_K_T)
     check_positive("tau2", tau2, allow_zero=True)
@@ -211,6 +214,11 @@ def tune_gamma(
         ctrl = _with(controller, theta_ref=theta_ref, tau2=tau2)
     n = ctrl.n
     alpha2 = float(ctrl.alpha2)
+    if runner is None:
+        kt_report = _kt_report
+    else:
+        def kt_report(pl, c, lg):
+            return runner("kt_report", lambda a: _kt_report(*a), (pl, c, lg))
     # K_T cannot be resolved below a few hundred ulps of its own precision
     rtol = max(float(rtol), 100 * float(jnp.finfo(ctrl.gamma.dtype).eps))
 
@@ -241,7 +249,7 @@ def tune_gamma(
     xs = np.linspace(math.log(g_lo), math.log(g_hi), int(n_grid))
     # The grid reuses the one compiled scalar evaluation that the Newton steps need
     # (a loop over a few dozen gains, ~1 ms each, instead of a second, vmapped compile).
-    reps = [_kt_report(plant, ctrl, jnp.asarray(x, ctrl.gamma.dtype)) for x in xs]
+    reps = [kt_report(plant, ctrl, jnp.asarray(x, ctrl.gamma.dtype)) for x in xs]
     val, dlog, (ok, sat, eigmin, u_raw) = jax.tree.map(lambda *a: np.stack([np.asarray(v) for v in a]), *reps)
     val = np.asarray(val)
     good = np.asarray(ok) & ~np.asarray(sat) & (np.asarray(eigmin) > 0) & np.isfinite(val)
@@ -282,7 +290,7 @@ def tune_gamma(
         x_new = x - fx / gx if step_ok else 0.5 * (a + b)
         if not (min(a, b) < x_new < max(a, b)):
             x_new = 0.5 * (a + b)
-        v, d, (okx, satx, eigx, ux) = _kt_report(plant, ctrl, jnp.asarray(x_new, ctrl.gamma.dtype))
+        v, d, (okx, satx, eigx, ux) = kt_report(plant, ctrl, jnp.asarray(x_new, ctrl.gamma.dtype))
         iters += 1
         if not (bool(okx) and not bool(satx) and float(eigx) > 0 and np.isfinite(float(v))):
             return finish(nan, nan, False, reach, "the equilibrium solve failed inside the bracket "
@@ -450,7 +458,7 @@ def _kd_batch(plant, ctrl, log_kds, duration, rate, noise_std, key, options, ban
     return jax.vmap(one)(log_kds)
 
 
-def _tune_kd_fast(plant, ctrl, spec, lo, hi, rate, noise_std, key, horizon, dt_save, band, n_batch):
+def _tune_kd_fast(plant, ctrl, spec, lo, hi, rate, noise_std, key, horizon, dt_save, band, n_batch, runner=None):
     """Grid search in log K_d on the fast scheme: a batch of ``n_batch``, then a second batch around the best."""
     from ._fast import FastOptions
 
@@ -460,11 +468,20 @@ def _tune_kd_fast(plant, ctrl, spec, lo, hi, rate, noise_std, key, horizon, dt_s
     options = FastOptions(scheme="exp", h0=h, growth=1.0, h_max=h)
     dtype = ctrl.gamma.dtype
 
+    statics = (float(horizon), float(rate), float(noise_std))
+
+    def program(args):
+        pl, c, lkd, k = args
+        met, ok = _kd_batch(pl, c, lkd, *statics, k, options, band)
+        return {"over": met.overshoot_pct, "settle": met.settling_time, "ok": ok}
+
     def evaluate(xs):
-        met, ok = _kd_batch(plant, ctrl, jnp.asarray(xs, dtype), float(horizon), float(rate), float(noise_std), key,
-                            options, band)
-        over = np.where(np.asarray(ok), np.asarray(met.overshoot_pct), np.inf)
-        settle = np.where(np.asarray(ok), np.asarray(met.settling_time), np.inf)
+        args = (plant, ctrl, jnp.asarray(xs, dtype), key)
+        out = program(args) if runner is None else runner("kd_batch", program, args,
+                                                          static=repr((statics, options, band)))
+        over_arr, settle_arr, ok = out["over"], out["settle"], out["ok"]
+        over = np.where(np.asarray(ok), np.asarray(over_arr), np.inf)
+        settle = np.where(np.asarray(ok), np.asarray(settle_arr), np.inf)
         r_o, r_s = _ratios(over, settle, spec[0], spec[1], np)
         return over, settle, np.maximum(r_o, r_s)
 
@@ -499,6 +516,7 @@ def tune_kd(
     options: SolverOptions = TRANSIENT_OPTIONS,
     solver: str = "diffrax",
     n_batch: int = 32,
+    runner=None,
 ) -> KdTuning:
     """K_d [N m s/rad] meeting overshoot <= ``overshoot_pct`` % and 2 % settling <= ``settling_time`` s.
 
@@ -520,7 +538,8 @@ def tune_kd(
     between the best point's neighbours: one compiled program, evaluated twice, so the cost is
     computing, not compiling (``n_grid``, ``n_iter``, ``learning_rate``, ``sharpness`` and
     ``options`` are unused; the candidates' surrogate cost is the true worst ratio and its
-    derivative nan). Settling times are resolved to the grid step (<= ``dt_save``).
+    derivative nan). Settling times are resolved to the grid step (<= ``dt_save``). ``runner`` as
+    in :func:`tune_gamma` (fast path only).
     """
     check_positive("horizon", horizon)
     check_positive("dt_save", dt_save)
@@ -538,7 +557,7 @@ def tune_kd(
         if not (isinstance(n_batch, int) and n_batch >= 3):
             raise ValueError(f"n_batch: expected an integer >= 3, got {n_batch!r}")
         cands, _ = _tune_kd_fast(plant, ctrl, spec, lo, hi, float(rate), float(noise_std), key, float(horizon),
-                                 float(dt_save), band, n_batch)
+                                 float(dt_save), band, n_batch, runner)
         return _kd_result(cands, spec, lo, hi, rate, noise_std, 0)
     ts = np.linspace(0.0, horizon, int(round(horizon / dt_save)) + 1)
     dtype = ctrl.gamma.dtype

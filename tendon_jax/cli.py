@@ -282,7 +282,9 @@ def cmd_simulate(args) -> int:
     kw = dict(rate=args.rate, tip_force=tip_force, noise_std=math.radians(args.noise),
               key=jax.random.PRNGKey(args.seed), delay=args.delay)
     if args.solver == "fast":
-        traj = simulate_fast(robot, ctrl, ts, **kw)
+        from ._cli_cache import cached_program
+
+        traj = simulate_fast(robot, ctrl, ts, runner=cached_program, **kw)
     else:
         budget = DIFFRAX_MAX_STEPS[0] if args.rate == 0 else DIFFRAX_MAX_STEPS[1]
         traj = simulate_closed_loop(robot, ctrl, ts, options=SolverOptions(max_steps=budget), throw=False, **kw)

@@ -107,11 +107,14 @@ def test_cli_fills_and_reuses_the_persistent_cache(tmp_path):
     argv = [sys.executable, "-c", code, "stiffness", "--theta-ref", "8", "--gamma", "1", "--json"]
     first = subprocess.run(argv, env=env, capture_output=True, text=True, timeout=300)
     assert first.returncode == 0, first.stderr
-    entries = sorted((tmp_path / "cache").iterdir())
-    assert entries and all(p.name.endswith("-cache") for p in entries)
+    entries = sorted((tmp_path / "cache").glob("*-cache"))
+    assert entries and not list((tmp_path / "cache").rglob("*.tmp"))
     assert any(p.stat().st_size > 10_000 for p in entries)  # the equilibrium program itself, not just tiny ops
+    programs = sorted(p.name for p in (tmp_path / "cache" / "programs").iterdir())
+    assert len(programs) == 1 and programs[0].startswith("stiffness-")  # the traced program, kept too
     second = subprocess.run(argv + ["--tau2", "0"], env=dict(env, JAX_LOG_COMPILES="1"),
                             capture_output=True, text=True, timeout=300)
     assert second.returncode == 0, second.stderr
     assert json.loads(second.stdout.strip().splitlines()[-1]) == json.loads(first.stdout.strip().splitlines()[-1])
-    assert sorted(p.name for p in (tmp_path / "cache").iterdir()) == [p.name for p in entries]  # nothing new compiled
+    assert sorted((tmp_path / "cache").glob("*-cache")) == entries  # nothing new compiled
+    assert sorted(p.name for p in (tmp_path / "cache" / "programs").iterdir()) == programs  # nor traced
