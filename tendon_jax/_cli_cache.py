@@ -5,6 +5,9 @@ equilibrium root find, ...). JAX can keep the compiled executables on disk, keye
 of the program, the compile options, the jax/jaxlib version and the backend, so that a
 repeated command loads them instead of compiling again. The CLI turns this on by default:
 
+- traced programs: :func:`cached_program` keeps a ``jax.export`` artefact per program in
+  ``programs/`` (keyed on shapes, settings, jax version and a hash of the package source), so a
+  warm command skips Python tracing as well as XLA compilation;
 - folder: ``$TENDON_JAX_CACHE`` if set, else ``$XDG_CACHE_HOME/tendon_jax/jax``, else
   ``~/.cache/tendon_jax/jax``; ``TENDON_JAX_CACHE=off`` (or ``0``, ``none``, ``""``) disables it;
 - every program is cached, however small or quick to compile (JAX's defaults skip programs
