@@ -118,17 +118,21 @@ def _linearisation(plant, ctrl):
     return A, B, K, input_matrix(plant, q_star)
 
 
-def loop_stability(plant: Robot, ctrl: Controller, rate: float = 0.0, *, delay: bool = False) -> LoopStability:
+def loop_stability(plant: Robot, ctrl: Controller, rate: float = 0.0, *, delay: bool = False,
+                   runner=None) -> LoopStability:
     """Stability of the closed loop linearised at q_star: continuous (``rate`` = 0) or ZOH at ``rate`` [Hz].
 
     The sampled loop is x_{k+1} = (Phi + Gamma K) x_k (with ``delay``: the command applied one
     period late, an augmented state), Phi = exp(A h), Gamma = int_0^h exp(A s) ds B, h = 1/rate,
     A, B the plant's Jacobians at (q_star, 0) under the equilibrium tensions and K the law's
     Jacobian in (q, p) (true velocity). Not valid far from q_star or under saturation.
+    ``runner(name, fn, args)`` runs the traced Jacobians (default directly; the CLI caches them).
     """
     import scipy.linalg
 
-    A, B, K, _ = (np.asarray(x, float) for x in _linearisation(plant, ctrl))
+    lin = _linearisation(plant, ctrl) if runner is None else runner("linearisation", lambda a: _linearisation(*a),
+                                                                     (plant, ctrl))
+    A, B, K, _ = (np.asarray(x, float) for x in lin)
     if not (np.all(np.isfinite(A)) and np.all(np.isfinite(B)) and np.all(np.isfinite(K))):
         return LoopStability(rate=float(rate), radius=float("inf"), stable=False, fastest=float("inf"))
     ev_c = np.linalg.eigvals(A + B @ K)

@@ -113,15 +113,22 @@ def check_model(robot, ctrl=None, *, allow_outside: bool = False) -> None:
             raise CliError(f"--theta-ref: {e}") from None
 
 
-def check_loop_stability(robot, ctrl, rate: float, *, delay: bool = False) -> None:
+#: ``simulate`` refuses up front a sampled loop whose linearisation grows faster than this per period
+#: (certain overflow within a few periods, whatever the clipping); milder instability is simulated.
+MAX_RADIUS = 1e3
+
+
+def check_loop_stability(robot, ctrl, rate: float, *, delay: bool = False, max_radius: float = 1.0) -> None:
     """Raise ``CliError`` if the loop linearised at theta_ref is unstable at ``rate`` [Hz] (0: continuous).
 
-    ``simulate`` calls it when a run diverges, to say whether the gains are the cause.
+    With ``max_radius`` > 1, only a sampled loop whose spectral radius exceeds it. ``simulate``
+    calls it up front with :data:`MAX_RADIUS`, and with 1 when a run diverges, to name the cause.
     """
+    from ._cli_cache import cached_program
     from ._diagnose import loop_stability
 
-    st = loop_stability(robot, ctrl, rate, delay=delay)
-    if st.stable:
+    st = loop_stability(robot, ctrl, rate, delay=delay, runner=cached_program)
+    if st.stable or (rate > 0 and st.radius <= max_radius) or (rate == 0 and max_radius > 1):
         return
     if rate > 0:
         raise CliError(
@@ -274,6 +281,8 @@ def cmd_simulate(args) -> int:
         u_max=math.inf if args.u_max is None else args.u_max,
     )
     check_model(robot, ctrl)
+    if args.rate > 0:
+        check_loop_stability(robot, ctrl, args.rate, delay=args.delay, max_radius=MAX_RADIUS)
     n_save = int(round(args.duration / args.dt_save)) + 1
     if n_save > 1_000_000:
         raise CliError(f"--dt-save: {args.duration:g} s / {args.dt_save:g} s is more than 1e6 saved samples")
