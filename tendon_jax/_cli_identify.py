@@ -254,7 +254,6 @@ def cmd_replay(args) -> int:
     setup_jax()
     import numpy as np
 
-    from ._identify import replay_theta
     from .io import load_params
     from .io._calibration import CableCalibration, fit_calibration
     from .io._runs import read_run
@@ -272,7 +271,14 @@ def cmd_replay(args) -> int:
     delay = args.delay if args.delay is not None else float(act.get("delay_s") or 0.0)
     if delay < 0:
         raise CliError(f"--delay: must be >= 0, got {delay}")
-    theta = replay_theta(robot, cal, run, lag=float(lag), delay=float(delay))
+    import jax.numpy as jnp
+
+    from ._cli_cache import cached_program
+    from ._identify import simulate_replay
+
+    # replay_theta's solve, kept as a traced program in the CLI's cache (a warm replay skips tracing)
+    theta = np.asarray(cached_program("replay", lambda a: simulate_replay(*a), (
+        robot, cal, jnp.asarray(float(lag)), jnp.asarray(float(delay)), jnp.asarray(run.t), jnp.asarray(run.lengths))))
     if not np.all(np.isfinite(theta)):
         raise CliError("the solver failed on this run (non-finite prediction)")
     pred = np.degrees(theta)

@@ -118,3 +118,4 @@ def test_cli_fills_and_reuses_the_persistent_cache(tmp_path):
     assert json.loads(second.stdout.strip().splitlines()[-1]) == json.loads(first.stdout.strip().splitlines()[-1])
     assert sorted((tmp_path / "cache").glob("*-cache")) == entries  # nothing new compiled
     assert sorted(p.name for p in (tmp_path / "cache" / "programs").iterdir()) == programs  # nor traced
+
