@@ -156,13 +156,17 @@ def cached_program(name: str, fn, args, *, static: str = ""):
     def flat(*lv):
         return fn(eqx.combine(jax.tree_util.tree_unflatten(treedef, list(lv)), stat))
 
-    if not enabled:
-        return jax.jit(flat)(*leaves)
+    # Same name, settings, structure, static values and shapes: the same program (the caller's
+    # contract), so one jitted callable per key serves every later call in this process.
     sig = repr((name, static, str(treedef), str(jax.tree_util.tree_structure(stat)),
+                [repr(x) for x in jax.tree_util.tree_leaves(stat)],
                 [(tuple(x.shape), str(x.dtype)) for x in leaves], jax.__version__, _source_hash(),
                 jax.config.jax_enable_x64, jax.default_backend()))
     key = hashlib.sha256(sig.encode()).hexdigest()[:32]
     if key in _LOADED:
+        return _LOADED[key](*leaves)
+    if not enabled:
+        _LOADED[key] = jax.jit(flat)
         return _LOADED[key](*leaves)
     path = folder / "programs" / f"{name}-{key}.jaxexport"
     call = None
