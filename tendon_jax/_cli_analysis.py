@@ -10,7 +10,50 @@ import json
 import math
 import time
 
-from .cli import CliError, finite_float, load_robot, nonneg_float, positive_float, setup_jax
+from .cli import CliError, check_model, finite_float, load_robot, nonneg_float, positive_float, setup_jax
+
+
+def _stiffness_report(robot, ctrl):
+    """K_T, kappa1, kappa2 and the tip stiffness at the closed-loop equilibrium, in one compiled program.
+
+    One jit unit with one root find: K_T and its slope in gamma (implicit differentiation, as
+    :func:`~tendon_jax.kappa_linearisation`) come from one ``value_and_grad`` whose auxiliary
+    output is the tip stiffness itself, instead of two separately traced and compiled solves
+    (and the persistent cache keeps the executable for the next call).
+    """
+    import equinox as eqx
+    import jax
+
+    from ._stiffness import closed_loop_tip_stiffness
+
+    from ._cli_cache import cached_program
+
+    def report(args):
+        r, c = args
+
+        def kt(g):
+            st = closed_loop_tip_stiffness(r, eqx.tree_at(lambda cc: cc.gamma, c, g))
+            return st.K_T, st
+
+        (val, st), slope = jax.value_and_grad(kt, has_aux=True)(c.gamma)
+        return {"K": st.K, "K_T": st.K_T, "K_A": st.K_A, "asymmetry": st.asymmetry, "u": st.u,
+                "kappa": (val, slope, val - slope * c.gamma)}
+
+    return cached_program("stiffness", report, (robot, ctrl))
+
+
+def infeasible_tension_message(ctrl, theta_ref_deg: float, tau2: float) -> str:
+    """Why theta_ref cannot be held with these tensions, and the tau2 that would hold it (never 'inf')."""
+    import numpy as np
+
+    from . import equilibrium_tensions, min_feasible_tau2
+
+    u = np.asarray(equilibrium_tensions(ctrl))
+    need = float(min_feasible_tau2(ctrl))
+    msg = f"theta_ref = {theta_ref_deg:g} deg needs tensions u = ({u[0]:.4g}, {u[1]:.4g}) N < 0 with --tau2 {tau2:g}"
+    if math.isfinite(need):
+        return msg + f"; use --tau2 >= {need:.4g}"
+    return msg + " and no --tau2 can hold it (cable 2 cannot pull it back there)"
 
 
 def register(subparsers) -> None:
@@ -34,6 +77,7 @@ def register(subparsers) -> None:
                    "(default: the --params file's controller model, i.e. the controller that ran its experiments)")
     p.add_argument("--json", action="store_true", help="print one JSON object as the last line")
     p.set_defaults(func=cmd_stiffness)
+    # (stiffness has no --solver: it is a static root find, exact to the Newton tolerance, no time stepping)
 
     t = subparsers.add_parser(
         "tune",
@@ -60,6 +104,11 @@ def register(subparsers) -> None:
                    "params file gamma is tuned on the rig plant")
     t.add_argument("--controller-params", metavar="C.json", default=None,
                    help="params file whose model the controller uses (default: the --params file's controller model)")
+    t.add_argument("--solver", choices=("fast", "diffrax"), default="fast",
+                   help="transient check: fast (default): 2 x 32 K_d as vmapped batches on the exact-Jacobian "
+                        "exponential scheme (steps of 1/60 s, settling resolved to one step; overshoot within ~0.01 "
+                        "percentage points of the diffrax core); diffrax: grid + forward-mode Adam through the "
+                        "Kvaerno3 core (rtol 1e-5; slower to compile)")
     t.add_argument("--json", action="store_true", help="print one JSON object as the last line")
     t.set_defaults(func=cmd_tune)
 
@@ -95,6 +144,12 @@ def _rig_setup(args):
         model = {f: float(getattr(spec.robot, f)) for f in ("alpha1", "alpha2", "g0", "g1_coef")}
     template = Controller(theta_ref=math.radians(args.theta_ref), gamma=1.0, K_d=1.0, tau2=args.tau2,
                           n=spec.robot.n, **model)
+    from ._diagnose import check_workspace
+
+    try:
+        check_workspace(template)  # the controller's own input map must hold the set-point
+    except ValueError as e:
+        raise CliError(f"--theta-ref: {e}") from None
     return spec, template, spec.length_command
 
 
@@ -138,40 +193,36 @@ def cmd_stiffness(args) -> int:
     import jax.numpy as jnp
     import numpy as np
 
-    from . import Controller, equilibrium_tensions, is_feasible, min_feasible_tau2
-    from ._stiffness import closed_loop_tip_stiffness, kappa_linearisation
+    from . import Controller, is_feasible
 
     robot = load_robot(args.params)
     ctrl = Controller.for_robot(robot, theta_ref=math.radians(args.theta_ref), gamma=args.gamma, tau2=args.tau2)
+    check_model(robot, ctrl)
     if not bool(is_feasible(ctrl)):
-        u = np.asarray(equilibrium_tensions(ctrl))
-        raise CliError(
-            f"theta_ref = {args.theta_ref:g} deg needs tensions u = ({u[0]:.4g}, {u[1]:.4g}) N < 0 with --tau2 {args.tau2:g}; "
-            f"use --tau2 >= {float(min_feasible_tau2(ctrl)):.4g}"
-        )
+        raise CliError(infeasible_tension_message(ctrl, args.theta_ref, args.tau2))
     try:
-        st = closed_loop_tip_stiffness(robot, ctrl)
-        kt, k1, k2 = (float(v) for v in kappa_linearisation(robot, ctrl))
-    except RuntimeError as e:  # eqx.error_if / optimistix failures
+        st = _stiffness_report(robot, ctrl)
+        kt, k1, k2 = (float(v) for v in st["kappa"])
+    except RuntimeError as e:  # eqx.error_if / optimistix failures (the root find has a 64-step budget)
         raise CliError(f"the equilibrium solve failed: {str(e).strip().splitlines()[0]}") from None
-    if not bool(jnp.all(jnp.isfinite(st.K))) or not bool(jnp.isfinite(st.K_T)):
+    if not bool(jnp.all(jnp.isfinite(st["K"]))) or not bool(jnp.isfinite(st["K_T"])):
         raise CliError("the equilibrium solve failed (no finite stiffness at this theta_ref and gamma)")
-    eig = np.linalg.eigvals(np.asarray(st.K))
+    eig = np.linalg.eigvals(np.asarray(st["K"]))
     eig = eig[np.argsort(eig.real)]
     eig_real = bool(np.all(np.abs(eig.imag) <= 1e-9 * np.max(np.abs(eig))))
-    asym = float(st.asymmetry)
+    asym = float(st["asymmetry"])
     convex = robot.n * args.gamma < float(ctrl.alpha2)
     out = {
         "theta_ref_deg": args.theta_ref,
         "gamma": args.gamma,
         "tau2_N": args.tau2,
         "K_T_N_per_mm": kt * 1e-3,
-        "K_A_N_per_mm": float(st.K_A) * 1e-3,
+        "K_A_N_per_mm": float(st["K_A"]) * 1e-3,
         "kappa1_N_per_mm": k1 * 1e-3,
         "kappa2_N_per_mm": k2 * 1e-3,
         "K_O_eigenvalues_Nm_per_rad": [float(e.real) for e in eig] if eig_real else [[float(e.real), float(e.imag)] for e in eig],
         "K_asymmetry": asym,
-        "tensions_N": [float(v) for v in np.asarray(st.u)],
+        "tensions_N": [float(v) for v in np.asarray(st["u"])],
         "globally_convex": convex,
     }
     print(f"K_T = {kt * 1e-3:.6g} N/mm  (transverse, at theta_ref = {args.theta_ref:g} deg, gamma = {args.gamma:g}, "
@@ -228,9 +279,13 @@ def cmd_tune(args) -> int:
         return _rig_tune(args, *rig)
     robot = load_robot(args.params)
     theta = math.radians(args.theta_ref)
+    check_model(robot, Controller.for_robot(robot, theta_ref=theta))
     target = args.target_stiffness * 1e3
     t0 = time.perf_counter()
-    res = tune_gamma(robot, target, theta, tau2=args.tau2, gamma_range=(args.gamma_min, args.gamma_max))
+    from ._cli_cache import cached_program
+
+    res = tune_gamma(robot, target, theta, tau2=args.tau2, gamma_range=(args.gamma_min, args.gamma_max),
+                     runner=cached_program)
     t_gamma = time.perf_counter() - t0
     if not res.feasible:
         raise CliError(res.message)
@@ -242,7 +297,8 @@ def cmd_tune(args) -> int:
             robot, ctrl,
             overshoot_pct=math.inf if args.overshoot is None else args.overshoot,
             settling_time=math.inf if args.settling is None else args.settling,
-            noise_std=math.radians(args.noise), key=jax.random.PRNGKey(0),
+            noise_std=math.radians(args.noise), key=jax.random.PRNGKey(0), solver=args.solver,
+            runner=cached_program,
         )
         if not kres.feasible:
             raise CliError(kres.message)

@@ -8,7 +8,7 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
-from .cli import CliError, finite_float, positive_float, require_matplotlib, setup_jax, write_csv
+from .cli import CliError, finite_float, positive_float, require_matplotlib, save_figure, setup_jax, write_csv
 
 _CAL_FILES = ("calibration_u2_vs_L2.csv", "calibration_tau1_vs_dL.csv")
 #: replay's actuator lag when the params file has none (static fit): quasi-static replay.
@@ -272,6 +272,13 @@ def cmd_identify(args) -> int:
         meta["uncertainty"]["trajectory"] = {k: v for k, v in meta["trajectory"]["parameters"].items()}
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
+    from .io import robot_to_dict
+
+    bad = [k for k, v in robot_to_dict(robot).items()
+           if isinstance(v, (int, float, list)) and not np.all(np.isfinite(np.asarray(v, float)))]
+    if bad:  # a failed solve must not become a params file
+        raise CliError(f"the fit produced non-finite {', '.join(bad)} (a solve failed or hit its budget): "
+                       "no params file written; try --method static, fewer --steps or a shorter --t-max")
     save_params(out, robot, meta)
     print(f"wrote {out}")
     return 0
@@ -440,7 +447,6 @@ def cmd_replay(args) -> int:
     setup_jax()
     import numpy as np
 
-    from ._identify import replay_theta
     from .io import load_params
     from .io._calibration import CableCalibration, fit_calibration
     from .io._runs import read_run
@@ -463,7 +469,14 @@ def cmd_replay(args) -> int:
     delay = args.delay if args.delay is not None else float(act.get("delay_s") or 0.0)
     if delay < 0:
         raise CliError(f"--delay: must be >= 0, got {delay}")
-    theta = replay_theta(robot, cal, run, lag=float(lag), delay=float(delay))
+    import jax.numpy as jnp
+
+    from ._cli_cache import cached_program
+    from ._identify import simulate_replay
+
+    # replay_theta's solve, kept as a traced program in the CLI's cache (a warm replay skips tracing)
+    theta = np.asarray(cached_program("replay", lambda a: simulate_replay(*a), (
+        robot, cal, jnp.asarray(float(lag)), jnp.asarray(float(delay)), jnp.asarray(run.t), jnp.asarray(run.lengths))))
     if not np.all(np.isfinite(theta)):
         raise CliError("the solver failed on this run (non-finite prediction)")
     pred = np.degrees(theta)
@@ -490,8 +503,7 @@ def cmd_replay(args) -> int:
         ax.set_title(f"{run.name}: RMSE {rmse:.3f} deg")
         ax.legend()
         fig.tight_layout()
-        Path(args.plot).parent.mkdir(parents=True, exist_ok=True)
-        fig.savefig(args.plot, dpi=120)
+        save_figure(fig, args.plot)
         plt.close(fig)
     print(f"wrote {args.out}" + (f" and {args.plot}" if args.plot else ""))
     return 0

@@ -33,11 +33,13 @@ import numpy as np
 import optax
 from jaxtyping import Array, Float
 
-from ._checks import check_positive
+from ._checks import check_choice, check_positive
 from ._control import Controller, control_law, equilibrium_tensions, is_feasible, min_feasible_tau2
 from ._robot import Robot
 from ._simulate import SolverOptions, Trajectory, simulate_closed_loop
-from ._stiffness import closed_loop_equilibrium, closed_loop_joint_stiffness, tip_stiffness, transverse_stiffness
+from ._stiffness import (
+    closed_loop_equilibrium, closed_loop_joint_stiffness, closed_loop_static_force, tip_stiffness, transverse_stiffness,
+)
 
 __all__ = [
     "GammaTuning",
@@ -118,11 +120,19 @@ def _kt_report(plant, ctrl, log_gamma):
 
     def kt(lg):
         c = _with(ctrl, gamma=jnp.exp(lg))
-        eq = closed_loop_equilibrium(plant, c, throw=False)
-        K = closed_loop_joint_stiffness(plant, c, eq.q)
-        st = tip_stiffness(plant, eq.q, K, eq.u)
-        out = control_law(c, eq.q, jnp.zeros_like(eq.q))
-        return st.K_T, (eq.ok, out.saturated, jnp.min(jnp.real(jnp.linalg.eigvals(K))), out.u_raw)
+        # The root find runs without derivatives; a failed solve (NaN or a diverged Newton) is
+        # replaced by q_star, so that no NaN reaches a linear solve (lineax refuses them), and
+        # reported as not ok. One differentiable Newton correction from the stopped root gives
+        # the implicit-function derivative dq/dlog(gamma) = -J^-1 dF/dlog(gamma) exactly.
+        eq = closed_loop_equilibrium(plant, jax.lax.stop_gradient(c), throw=False)
+        ok = eq.ok & jnp.all(jnp.isfinite(eq.q))
+        q0 = jax.lax.stop_gradient(jnp.where(ok, eq.q, c.q_ref))
+        F = lambda q: closed_loop_static_force(plant, c, q, jnp.zeros((2,), q.dtype))  # noqa: E731
+        q = q0 - jnp.linalg.solve(jax.lax.stop_gradient(jax.jacfwd(F)(q0)), F(q0))
+        K = closed_loop_joint_stiffness(plant, c, q)
+        out = control_law(c, q, jnp.zeros_like(q))
+        st = tip_stiffness(plant, q, K, out.u)
+        return st.K_T, (ok, out.saturated, jnp.min(jnp.real(jnp.linalg.eigvals(K))), out.u_raw)
 
     (val, aux), grad = jax.value_and_grad(kt, has_aux=True)(log_gamma)
     return val, grad, aux
@@ -131,17 +141,37 @@ def _kt_report(plant, ctrl, log_gamma):
 _kt_batch = eqx.filter_jit(eqx.filter_vmap(_kt_report, in_axes=(None, None, 0)))
 
 
-def stiffness_vs_gamma(plant: Robot, ctrl: Controller, gammas: Float[Array, " m"]):
+def _why_not(ok, sat, eigmin, val) -> str:
+    """The reason one K_T evaluation is not usable ('' if it is)."""
+    if not ok:
+        return "the closed-loop equilibrium solve failed (no rest state near theta_ref)"
+    if sat:
+        return "the equilibrium tensions leave [0, u_max]"
+    if not eigmin > 0:
+        return f"the joint stiffness K is not positive (min eigenvalue {eigmin:.3g} N m/rad): unstable equilibrium"
+    if not np.isfinite(val):
+        return "K_T is not finite"
+    if not val > 0:
+        return f"K_T = {val:.4g} N/m <= 0: the tip yields to a transverse push (the plant differs too much from the model)"
+    return ""
+
+
+def stiffness_vs_gamma(plant: Robot, ctrl: Controller, gammas: Float[Array, " m"], *, reasons: bool = False):
     """Exact model K_T [N/m] and dK_T/dgamma for each gamma in ``gammas`` (other gains from ``ctrl``).
 
-    Returns numpy arrays ``(K_T, dK_T_dgamma, ok)`` of shape ``(m,)``; ``ok`` is False where
-    the equilibrium solve failed, tensions saturate or K is not positive (unstable).
+    Returns numpy arrays ``(K_T, dK_T_dgamma, ok)`` of shape ``(m,)`` (and, with ``reasons``, a
+    tuple of ``m`` strings: why each point is not ok, '' where it is). ``ok`` is False where the
+    equilibrium solve failed (never an exception), tensions saturate, K is not positive
+    (unstable) or K_T <= 0.
     """
     g = jnp.asarray(gammas, ctrl.gamma.dtype)
     val, dlog, (ok, sat, eigmin, _) = _kt_batch(plant, ctrl, jnp.log(g))
     val, dlog = np.asarray(val), np.asarray(dlog)
-    good = np.asarray(ok) & ~np.asarray(sat) & (np.asarray(eigmin) > 0) & np.isfinite(val)
-    return val, dlog / np.asarray(g), good
+    why = tuple(_why_not(bool(o), bool(s), float(e), float(v))
+                for o, s, e, v in zip(np.atleast_1d(ok), np.atleast_1d(sat), np.atleast_1d(eigmin), np.atleast_1d(val)))
+    good = np.array([w == "" for w in why], bool).reshape(np.shape(val))
+    out = (val, dlog / np.asarray(g), good)
+    return out + (why,) if reasons else out
 
 
 def tune_gamma(
@@ -155,6 +185,7 @@ def tune_gamma(
     n_grid: int = 25,
     rtol: float = 1e-6,
     max_iter: int = 50,
+    runner=None,
 ) -> GammaTuning:
     """gamma [N m/rad] such that the closed-loop transverse tip stiffness equals ``target_K_T`` [N/m].
 
@@ -168,7 +199,9 @@ def tune_gamma(
     Infeasible when the target lies outside the reachable range, when the equilibrium
     tensions would leave [0, u_max] (tau2 below :func:`min_feasible_tau2`), or when
     the solver fails; then ``feasible`` is False, ``gamma`` is nan and ``message`` says
-    why with the reachable range. Returns :class:`GammaTuning`.
+    why with the reachable range. Returns :class:`GammaTuning`. ``runner(name, fn, args, static=...)``
+    runs the one traced evaluation ``fn(args)`` (default: directly; the CLI keeps it on disk with
+    :func:`tendon_jax._cli_cache.cached_program`).
     """
     check_positive("target_K_T", target_K_T)
     check_positive("tau2", tau2, allow_zero=True)
@@ -181,6 +214,11 @@ def tune_gamma(
         ctrl = _with(controller, theta_ref=theta_ref, tau2=tau2)
     n = ctrl.n
     alpha2 = float(ctrl.alpha2)
+    if runner is None:
+        kt_report = _kt_report
+    else:
+        def kt_report(pl, c, lg):
+            return runner("kt_report", lambda a: _kt_report(*a), (pl, c, lg))
     # K_T cannot be resolved below a few hundred ulps of its own precision
     rtol = max(float(rtol), 100 * float(jnp.finfo(ctrl.gamma.dtype).eps))
 
@@ -211,7 +249,7 @@ def tune_gamma(
     xs = np.linspace(math.log(g_lo), math.log(g_hi), int(n_grid))
     # The grid reuses the one compiled scalar evaluation that the Newton steps need
     # (a loop over a few dozen gains, ~1 ms each, instead of a second, vmapped compile).
-    reps = [_kt_report(plant, ctrl, jnp.asarray(x, ctrl.gamma.dtype)) for x in xs]
+    reps = [kt_report(plant, ctrl, jnp.asarray(x, ctrl.gamma.dtype)) for x in xs]
     val, dlog, (ok, sat, eigmin, u_raw) = jax.tree.map(lambda *a: np.stack([np.asarray(v) for v in a]), *reps)
     val = np.asarray(val)
     good = np.asarray(ok) & ~np.asarray(sat) & (np.asarray(eigmin) > 0) & np.isfinite(val)
@@ -252,7 +290,7 @@ def tune_gamma(
         x_new = x - fx / gx if step_ok else 0.5 * (a + b)
         if not (min(a, b) < x_new < max(a, b)):
             x_new = 0.5 * (a + b)
-        v, d, (okx, satx, eigx, ux) = _kt_report(plant, ctrl, jnp.asarray(x_new, ctrl.gamma.dtype))
+        v, d, (okx, satx, eigx, ux) = kt_report(plant, ctrl, jnp.asarray(x_new, ctrl.gamma.dtype))
         iters += 1
         if not (bool(okx) and not bool(satx) and float(eigx) > 0 and np.isfinite(float(v))):
             return finish(nan, nan, False, reach, "the equilibrium solve failed inside the bracket "
@@ -393,6 +431,71 @@ def _transient_eval(plant, ctrl, log_kd, ts, rate, noise_std, key, options, band
     return cost, dcost, true, ok
 
 
+class _GridRun(eqx.Module):
+    # what step_metrics reads of a Trajectory: times, theta, tensions
+    ts: Float[Array, " T"]
+    theta: Float[Array, " T"]
+    u: Float[Array, "T 2"]
+
+
+@eqx.filter_jit
+def _kd_batch(plant, ctrl, log_kds, duration, rate, noise_std, key, options, band):
+    """True step metrics for a batch of K_d on the fast exponential scheme: one compiled, vmapped program."""
+    from ._fast import integrate, step_times
+
+    n = plant.n
+    ts = jnp.asarray(step_times(duration, rate, options), ctrl.gamma.dtype)
+    y0 = jnp.zeros((2 * n,), ctrl.gamma.dtype)
+
+    def one(lkd):
+        c = _with(ctrl, K_d=jnp.exp(lkd))
+        (theta, u), _ = integrate(plant, c, y0, duration, rate=rate, noise_std=noise_std, key=key, options=options,
+                                  record=lambda y, uu, sat: (jnp.mean(y[:n]), uu))
+        m = step_metrics(_GridRun(ts=ts, theta=theta, u=u), c.theta_ref, band)
+        ok = jnp.all(jnp.isfinite(theta)) & jnp.all(jnp.isfinite(u))
+        return m, ok
+
+    return jax.vmap(one)(log_kds)
+
+
+def _tune_kd_fast(plant, ctrl, spec, lo, hi, rate, noise_std, key, horizon, dt_save, band, n_batch, runner=None):
+    """Grid search in log K_d on the fast scheme: a batch of ``n_batch``, then a second batch around the best."""
+    from ._fast import FastOptions
+
+    period = 1.0 / rate
+    m = max(1, math.ceil(period / dt_save - 1e-9))
+    h = period / m
+    options = FastOptions(scheme="exp", h0=h, growth=1.0, h_max=h)
+    dtype = ctrl.gamma.dtype
+
+    statics = (float(horizon), float(rate), float(noise_std))
+
+    def program(args):
+        pl, c, lkd, k = args
+        met, ok = _kd_batch(pl, c, lkd, *statics, k, options, band)
+        return {"over": met.overshoot_pct, "settle": met.settling_time, "ok": ok}
+
+    def evaluate(xs):
+        args = (plant, ctrl, jnp.asarray(xs, dtype), key)
+        out = program(args) if runner is None else runner("kd_batch", program, args,
+                                                          static=repr((statics, options, band)))
+        over_arr, settle_arr, ok = out["over"], out["settle"], out["ok"]
+        over = np.where(np.asarray(ok), np.asarray(over_arr), np.inf)
+        settle = np.where(np.asarray(ok), np.asarray(settle_arr), np.inf)
+        r_o, r_s = _ratios(over, settle, spec[0], spec[1], np)
+        return over, settle, np.maximum(r_o, r_s)
+
+    xs1 = np.linspace(math.log(lo), math.log(hi), n_batch)
+    o1, s1, r1 = evaluate(xs1)
+    i = int(np.argmin(r1))
+    dx = xs1[1] - xs1[0]
+    xs2 = np.linspace(max(math.log(lo), xs1[i] - dx), min(math.log(hi), xs1[i] + dx), n_batch)  # same shape: no recompile
+    o2, s2, r2 = evaluate(xs2)
+    xs, o, s, r = (np.concatenate(a) for a in ((xs1, xs2), (o1, o2), (s1, s2), (r1, r2)))
+    nan = float("nan")
+    return [(math.exp(x), float(oo), float(ss), float(rr), nan, float(rr)) for x, oo, ss, rr in zip(xs, o, s, r)], h
+
+
 def tune_kd(
     plant: Robot,
     ctrl: Controller,
@@ -411,6 +514,9 @@ def tune_kd(
     band: float = 0.02,
     sharpness: float = 1000.0,
     options: SolverOptions = TRANSIENT_OPTIONS,
+    solver: str = "diffrax",
+    n_batch: int = 32,
+    runner=None,
 ) -> KdTuning:
     """K_d [N m s/rad] meeting overshoot <= ``overshoot_pct`` % and 2 % settling <= ``settling_time`` s.
 
@@ -425,6 +531,15 @@ def tune_kd(
     forward mode through diffrax; every iterate is checked on the true metric and the
     best candidate is returned. ``feasible`` is False, with a message giving the best
     candidate, when none meets the spec. Use ``inf`` to leave a spec term out.
+
+    ``solver="fast"``: instead, the true metrics of ``n_batch`` log-spaced K_d as one vmapped
+    batch on the exponential scheme of :mod:`tendon_jax._fast` (uniform steps that divide the
+    period, at most ``dt_save``; the same noise draws), then a second batch of ``n_batch``
+    between the best point's neighbours: one compiled program, evaluated twice, so the cost is
+    computing, not compiling (``n_grid``, ``n_iter``, ``learning_rate``, ``sharpness`` and
+    ``options`` are unused; the candidates' surrogate cost is the true worst ratio and its
+    derivative nan). Settling times are resolved to the grid step (<= ``dt_save``). ``runner`` as
+    in :func:`tune_gamma` (fast path only).
     """
     check_positive("horizon", horizon)
     check_positive("dt_save", dt_save)
@@ -436,8 +551,15 @@ def tune_kd(
         raise ValueError(f"kd_range: need 0 < K_d_min < K_d_max < inf, got {kd_range}")
     if key is None:
         key = jax.random.PRNGKey(0)
-    ts = np.linspace(0.0, horizon, int(round(horizon / dt_save)) + 1)
+    check_choice("solver", solver, ("diffrax", "fast"))
     spec = (float(overshoot_pct), float(settling_time))
+    if solver == "fast":
+        if not (isinstance(n_batch, int) and n_batch >= 3):
+            raise ValueError(f"n_batch: expected an integer >= 3, got {n_batch!r}")
+        cands, _ = _tune_kd_fast(plant, ctrl, spec, lo, hi, float(rate), float(noise_std), key, float(horizon),
+                                 float(dt_save), band, n_batch, runner)
+        return _kd_result(cands, spec, lo, hi, rate, noise_std, 0)
+    ts = np.linspace(0.0, horizon, int(round(horizon / dt_save)) + 1)
     dtype = ctrl.gamma.dtype
     spec_arr = (jnp.asarray(spec[0], dtype), jnp.asarray(spec[1], dtype))
 
@@ -466,6 +588,10 @@ def tune_kd(
         x = jnp.clip(optax.apply_updates(x, upd), math.log(lo), math.log(hi))
         c, d, o, s, r = evaluate(float(x))
         cands.append((math.exp(float(x)), o, s, c, d, r))
+    return _kd_result(cands, spec, lo, hi, rate, noise_std, n_iter)
+
+
+def _kd_result(cands, spec, lo, hi, rate, noise_std, n_iter) -> KdTuning:
     best = min(cands, key=lambda t: t[5])
     feasible = best[5] <= 1.0
     msg = "" if feasible else (

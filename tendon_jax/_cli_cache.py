@@ -1,0 +1,195 @@
+"""The command line's persistent compilation cache (the library itself never touches ``jax.config``).
+
+Each ``tendon-jax`` command compiles a handful of XLA programs (a fixed-grid run, an
+equilibrium root find, ...). JAX can keep the compiled executables on disk, keyed by a hash
+of the program, the compile options, the jax/jaxlib version and the backend, so that a
+repeated command loads them instead of compiling again. The CLI turns this on by default:
+
+- traced programs: :func:`cached_program` keeps a ``jax.export`` artefact per program in
+  ``programs/`` (keyed on shapes, settings, jax version and a hash of the package source), so a
+  warm command skips Python tracing as well as XLA compilation;
+- folder: ``$TENDON_JAX_CACHE`` if set, else ``$XDG_CACHE_HOME/tendon_jax/jax``, else
+  ``~/.cache/tendon_jax/jax``; ``TENDON_JAX_CACHE=off`` (or ``0``, ``none``, ``""``) disables it;
+- every program is cached, however small or quick to compile (JAX's defaults skip programs
+  compiled in under a second, which are most of ours);
+- runtime checks become NaN: equinox's ``error_if`` (used by diffrax, optimistix, lineax and
+  this library) raises through a host callback by default, and JAX never caches a program
+  with a host callback; so the CLI sets equinox's error mode to ``"nan"`` (unless the user
+  set ``EQX_ON_ERROR``), and every command checks its results for NaN and ``ok`` flags instead,
+  ending with its one-line error;
+- writes are atomic: JAX's own file cache writes an entry in place, so a second process
+  reading the same key at that moment sees a truncated file (JAX then warns and compiles);
+  here each entry is written to a temporary file and renamed, so two processes sharing the
+  folder each see either no entry or a whole one. Entries are never evicted: delete the
+  folder to reclaim the space (a few MB per command).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+#: Values of ``TENDON_JAX_CACHE`` that disable the cache.
+OFF_VALUES = ("off", "0", "none", "false", "no", "")
+
+_SUFFIX = "-cache"
+
+
+def cache_dir(environ=None) -> Path | None:
+    """The folder of the CLI's compilation cache, or None when ``TENDON_JAX_CACHE`` disables it."""
+    env = os.environ if environ is None else environ
+    if "TENDON_JAX_CACHE" in env:
+        value = env["TENDON_JAX_CACHE"].strip()
+        if value.lower() in OFF_VALUES:
+            return None
+        return Path(value).expanduser()
+    base = env.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base).expanduser() / "tendon_jax" / "jax"
+
+
+def _atomic_cache_class():
+    from jax._src.compilation_cache_interface import CacheInterface
+
+    from .io._atomic import write_bytes_atomic
+
+    class AtomicFileCache(CacheInterface):
+        """A flat folder of ``<key>-cache`` files, each written to a temporary file and renamed."""
+
+        def __init__(self, path: Path):
+            self._path = Path(path)
+            self._path.mkdir(parents=True, exist_ok=True)
+
+        def get(self, key: str):
+            try:
+                return (self._path / f"{key}{_SUFFIX}").read_bytes()
+            except FileNotFoundError:
+                return None
+
+        def put(self, key: str, value: bytes) -> None:
+            target = self._path / f"{key}{_SUFFIX}"
+            if not target.exists():
+                write_bytes_atomic(target, value)
+
+    return AtomicFileCache
+
+
+def enable_compilation_cache(environ=None) -> Path | None:
+    """Turn on JAX's persistent compilation cache for this process (the CLI calls it once).
+
+    Returns the folder, or None when disabled (``TENDON_JAX_CACHE=off``) or when the folder
+    cannot be created (then the command runs uncached rather than failing).
+    """
+    import jax
+
+    path = cache_dir(environ)
+    if path is None:
+        return None
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError:
+        return None
+    if "EQX_ON_ERROR" not in os.environ:
+        try:
+            import equinox._errors as eqx_errors
+
+            eqx_errors.EQX_ON_ERROR = "nan"  # no host callback: the program can be cached
+        except (ImportError, AttributeError):
+            pass
+    jax.config.update("jax_compilation_cache_dir", str(path))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
+    try:  # atomic entries; JAX's in-place file cache stays the fallback on other jax versions
+        from jax._src import compilation_cache as cc
+
+        with cc._cache_initialized_mutex:
+            if not cc._cache_initialized:
+                cc._cache = _atomic_cache_class()(path)
+                cc._cache_initialized = True
+    except (ImportError, AttributeError, TypeError):
+        pass
+    return path
+
+
+# ---------------------------------------------------------------------------------
+# Traced programs: jax.export artefacts, so that a repeated command skips Python tracing too
+# ---------------------------------------------------------------------------------
+
+_SOURCE_HASH: list[str] = []
+#: key -> the loaded program, jitted once per process (a command calls one program many times).
+_LOADED: dict = {}
+
+
+def _source_hash() -> str:
+    # The package's own source: an edited library must never run a stale program.
+    if not _SOURCE_HASH:
+        import hashlib
+
+        h = hashlib.sha256()
+        root = Path(__file__).resolve().parent
+        for p in sorted(root.rglob("*.py")):
+            h.update(str(p.relative_to(root)).encode())
+            h.update(p.read_bytes())
+        _SOURCE_HASH.append(h.hexdigest()[:24])
+    return _SOURCE_HASH[0]
+
+
+def cached_program(name: str, fn, args, *, static: str = ""):
+    """``fn(args)`` through a ``jax.export`` artefact kept in the cache folder (or plainly when disabled).
+
+    ``args`` is a pytree (equinox modules allowed): its arrays are the program's inputs, the rest
+    (and ``static``, a string of host-side settings) goes into the key with the shapes, dtypes,
+    the jax version and a hash of tendon_jax's source. ``fn`` must return builtin containers
+    (dict/tuple/list) of arrays. The first call traces and exports; a later process loads the
+    artefact, so only the (persistently cached) XLA compilation of the loaded module remains.
+    """
+    import hashlib
+
+    import equinox as eqx
+    import jax
+    from jax._src import compilation_cache as cc
+
+    folder = cache_dir()
+    enabled = folder is not None and cc.is_persistent_cache_enabled()
+    dyn, stat = eqx.partition(args, eqx.is_array)
+    leaves, treedef = jax.tree_util.tree_flatten(dyn)
+
+    def flat(*lv):
+        return fn(eqx.combine(jax.tree_util.tree_unflatten(treedef, list(lv)), stat))
+
+    # Same name, settings, structure, static values and shapes: the same program (the caller's
+    # contract), so one jitted callable per key serves every later call in this process.
+    sig = repr((name, static, str(treedef), str(jax.tree_util.tree_structure(stat)),
+                [repr(x) for x in jax.tree_util.tree_leaves(stat)],
+                [(tuple(x.shape), str(x.dtype)) for x in leaves], jax.__version__, _source_hash(),
+                jax.config.jax_enable_x64, jax.default_backend()))
+    key = hashlib.sha256(sig.encode()).hexdigest()[:32]
+    if key in _LOADED:
+        return _LOADED[key](*leaves)
+    if not enabled:
+        _LOADED[key] = jax.jit(flat)
+        return _LOADED[key](*leaves)
+    path = folder / "programs" / f"{name}-{key}.jaxexport"
+    call = None
+    if path.exists():
+        try:
+            call = jax.jit(jax.export.deserialize(bytearray(path.read_bytes())).call)
+            out = call(*leaves)
+        except Exception:  # noqa: BLE001 -- a damaged or incompatible artefact: rebuild it
+            call = None
+    if call is None:
+        try:
+            exp = jax.export.export(jax.jit(flat))(*leaves)
+        except Exception:  # noqa: BLE001 -- not exportable (e.g. a host callback with EQX_ON_ERROR=raise)
+            call = jax.jit(flat)
+            _LOADED[key] = call
+            return call(*leaves)
+        from .io._atomic import write_bytes_atomic
+
+        try:
+            write_bytes_atomic(path, exp.serialize())
+        except OSError:
+            pass
+        call = jax.jit(exp.call)
+        out = call(*leaves)
+    _LOADED[key] = call
+    return out
