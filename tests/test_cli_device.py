@@ -56,7 +56,8 @@ def _run_sim(periods, log=None, faults=(), **kw):
         return r
 
     sim._read = rec
-    loop = ControlLoop(sim, _ctrl(), rate=200.0, limits=LIMITS, clock=clock, log=log, handle_signals=False)
+    loop = ControlLoop(sim, _ctrl(), rate=200.0, limits=LIMITS, clock=clock, log=log, handle_signals=False,
+                       hold_time=0.0, ramp_time=0.0)  # the periods of the run only
     return loop.run(periods=periods), np.asarray(qs), sim, loop
 
 
@@ -185,8 +186,12 @@ def test_cli_dynamixel_takes_the_identifications_calibration(tmp_path, capsys, f
     # every period: one Sync Write of both goals from the identified law, one Sync Read
     writes = [pk for pk in ph.packets if pk[0] == "sync_write" and pk[2] == dx.ADDR_GOAL_POSITION]
     rows = read_log(log)
+    n_stop = int(np.sum(rows["stop_phase"] > 0))  # the safe stop's hold and ramp, one write each
+    assert n_stop == 300  # 1 s hold + 0.5 s ramp at 200 Hz
+    # + the hold at enable and the pretension at the end of the run
+    assert len(writes) == len(rows["period"]) + 2
+    rows = {c: v[rows["stop_phase"] == 0] for c, v in rows.items()}
     u = np.stack([rows["u1_N"], rows["u2_N"]], 1)
-    assert len(writes) == len(rows["period"]) + 2  # + the hold at enable and the pretension at the end
     for (_, ids, _, goals), uk in zip(writes[1:], u):
         assert ids == (1, 2)
         assert goals[0] == cal[0].position_of_tension(uk[0]) & 0xFFFFFFFF
@@ -352,20 +357,18 @@ def test_realtime_priority_is_restored_after_the_run(monkeypatch):
     with pytest.raises(ValueError, match="realtime_priority"):
         ControlLoop(sim, _ctrl(), clock=clock, realtime_priority=True)
 
-    # With a fake scheduler (no privilege needed): every thread is raised, and afterwards the
-    # threads seen at the start get their old policy back and a thread created during the
-    # run (which inherited SCHED_FIFO) goes back to normal scheduling.
+    # With a fake scheduler (no privilege needed): only the loop's own thread is raised (a
+    # FIFO XLA pool or serial thread could starve the USB-serial link on a small machine),
+    # and it gets its old policy back afterwards; the other threads are never touched.
+    import threading
+
     reset = getattr(os, "SCHED_RESET_ON_FORK", 0)
-    sched = {101: (os.SCHED_OTHER, 0), 102: (os.SCHED_BATCH, 0)}
-    tasks = [["101", "102"]]
-    real_listdir = os.listdir
-    monkeypatch.setattr(os, "listdir", lambda p=".": tasks[0] if p == "/proc/self/task" else real_listdir(p))
+    me = threading.get_native_id()
+    sched = {me: (os.SCHED_OTHER, 0), 102: (os.SCHED_BATCH, 0)}
     monkeypatch.setattr(os, "sched_getscheduler", lambda tid: sched[tid][0])
     monkeypatch.setattr(os, "sched_getparam", lambda tid: os.sched_param(sched[tid][1]))
     monkeypatch.setattr(os, "sched_setscheduler", lambda tid, pol, par: sched.__setitem__(tid, (pol, par.sched_priority)))
     old = loop._set_priority()
-    assert sched == {101: (os.SCHED_FIFO | reset, 10), 102: (os.SCHED_FIFO | reset, 10)}
-    sched[103] = (os.SCHED_FIFO, 10)  # started by XLA during the run
-    tasks[0] = ["101", "102", "103"]
+    assert sched == {me: (os.SCHED_FIFO | reset, 10), 102: (os.SCHED_BATCH, 0)}
     loop._restore_priority(old)
-    assert sched == {101: (os.SCHED_OTHER, 0), 102: (os.SCHED_BATCH, 0), 103: (os.SCHED_OTHER, 0)}
+    assert sched == {me: (os.SCHED_OTHER, 0), 102: (os.SCHED_BATCH, 0)}

@@ -52,9 +52,10 @@ def _numpy_ctrl(theta_ref=THETA_REF, K_d=1.0):
     return NumpyController(controller_params(c), PLANT.n)
 
 
-def _rows(path):
+def _rows(path, phase="0"):
+    """The log's rows of the run (``phase="0"``), or every row (``phase=None``, the safe stop's hold and ramp too)."""
     with open(path, newline="") as fh:
-        return list(csv.DictReader(fh))
+        return [r for r in csv.DictReader(fh) if phase is None or r.get("stop_phase", "0") == phase]
 
 
 def _sim_loop(tmp_path, faults=(), ctrl=None, **kw):
@@ -83,16 +84,24 @@ def test_exported_controller_converges_at_200hz_in_10s(tmp_path):
     assert TRACE_COUNT == traces  # nothing recompiled inside the loop
     assert loop.controller.fn._cache_size() == 1
     assert summary.stop_reason == "completed" and summary.periods == 2000 and summary.overruns == 0
-    assert abs(sim.theta_true - THETA_REF) < math.radians(0.1)
+    # theta at the end of the run (the safe stop's hold and ramp follow it)
+    assert abs(math.radians(summary.theta_final_deg) - THETA_REF) < math.radians(0.1)
     assert sim.fallbacks == 0
-    rows = _rows(tmp_path / "log.csv")
+    all_rows = _rows(tmp_path / "log.csv", None)
+    rows = [r for r in all_rows if r["stop_phase"] == "0"]
     assert [int(r["period"]) for r in rows] == list(range(2000))
     np.testing.assert_allclose([float(r["time_s"]) for r in rows], np.arange(2000) * T, atol=1e-9)
     assert abs(float(rows[-1]["theta_deg"]) - 10.0) < 0.1
-    assert all(r["fault"] == "" for r in rows)
-    # a completed run also ends at the pretension, with the drives off
-    assert loop.commands[-1][2] == "safe_stop"
-    np.testing.assert_array_equal(loop.commands[-1][1], LIMITS.pretension)
+    assert all(r["fault"] == "" for r in all_rows)
+    # a completed run also ends at the pretension, held 1 s (200 periods), then ramped down
+    # over 0.5 s, with the drives off
+    kinds = [c[2] for c in loop.commands]
+    assert kinds.count("safe_stop") == 1 and kinds.count("hold") == 200 and kinds.count("ramp") == 100
+    hold = [c[1] for c in loop.commands if c[2] == "hold"]
+    np.testing.assert_array_equal(hold[-1], LIMITS.pretension)
+    np.testing.assert_allclose(loop.commands[-1][1], 0.0, atol=1e-12)
+    assert summary.pretension_written and summary.hold_verified and abs(summary.hold_s - 1.0) < 2 * T
+    assert len([r for r in all_rows if r["stop_phase"] == "1"]) == 200
     assert sim.state == "finalized"
 
 
@@ -154,7 +163,7 @@ def test_the_velocity_filter_is_what_makes_kd_1_stable_at_200hz():
         (SimFault("motor_fault", 20), "motor_fault", 0),
         (SimFault("exception", 20), "exception", 0),
         (SimFault("keyboard_interrupt", 20), "keyboard_interrupt", 0),
-        (SimFault("sigterm", 20), "sigterm", 1),  # seen at the next wake-up: within one period
+        (SimFault("sigterm", 20, 21), "sigterm", 1),  # seen at the next wake-up: within one period
         (SimFault("freeze", 20), "stale_reading", 3),  # stale after 3 periods
         (SimFault("slow", 20, value=1.5 * T), "overrun_streak", 4),  # 5 overruns in a row
     ],
@@ -164,7 +173,8 @@ def test_every_fault_safe_stops_within_one_period(tmp_path, fault, expected, ext
     summary = loop.run(1.0)
     assert summary.stop_reason == expected
     k_stop = summary.faults[0][0]
-    rows = _rows(tmp_path / "log.csv")
+    all_rows = _rows(tmp_path / "log.csv", None)
+    rows = [r for r in all_rows if r["stop_phase"] == "0"]
     if fault.kind == "slow":
         # every slow period overruns (and skips the missed deadline): the 5th in a row stops
         assert [r["overrun"] for r in rows[-5:]] == ["1"] * 5 and rows[-6]["overrun"] == "0"
@@ -172,25 +182,32 @@ def test_every_fault_safe_stops_within_one_period(tmp_path, fault, expected, ext
     else:
         assert k_stop == 20 + extra
         assert [int(r["period"]) for r in rows] == list(range(len(rows)))
-    # the pretension went out in the faulting period, then the drives were disabled
-    t, u, kind = loop.commands[-1]
-    assert kind == "safe_stop"
-    np.testing.assert_array_equal(u, LIMITS.pretension)
-    np.testing.assert_array_equal(sim.writes[-1], LIMITS.pretension)
+    # the pretension went out in the faulting period, was held (or the hold ended on the
+    # device's own failure), ramped down, then the drives were disabled
+    kinds = [c[2] for c in loop.commands]
+    i = kinds.index("safe_stop")
+    assert kinds.count("safe_stop") == 1 and "law" not in kinds[i:]
+    np.testing.assert_array_equal(loop.commands[i][1], LIMITS.pretension)
+    assert summary.pretension_written
+    if fault.kind in ("bus_error", "exception", "keyboard_interrupt"):  # the device keeps failing: no hold
+        assert kinds[i + 1:] == [] and "the hold ended" in summary.faults[0][2]
+    else:
+        assert kinds[i + 1:] == ["hold"] * 200 + ["ramp"] * 100
     assert 0 <= summary.safe_stop_latency_ms < 1e3 * T or fault.kind == "slow"
-    assert sim.state == "finalized" and np.all(sim._u_applied == 0)
+    assert sim.state == "finalized" and np.all(sim._u_applied == 0) and summary.disabled
     # every period up to the fault is in the log, the last one with the fault and the pretension
     last = rows[-1]
     assert int(last["period"]) == k_stop and last["fault"] == expected and last["safe_stop"] == "1"
     assert (float(last["u1_N"]), float(last["u2_N"])) == LIMITS.pretension
-    assert all(r["fault"] == "" for r in rows[:-1])
+    assert all(r["fault"] == "" for r in all_rows if r is not last)
 
 
 def test_write_error_still_disables(tmp_path):
     sim, loop = _sim_loop(tmp_path, faults=[SimFault("write_error", 10, 11)])
     summary = loop.run(1.0)
     assert summary.stop_reason == "bus_error" and summary.faults[0][0] == 10
-    assert "pretension failed too" in summary.faults[0][2]  # the bus was still down
+    assert "writing the pretension failed" in summary.faults[0][2]  # the bus was still down
+    assert not summary.pretension_written and "NOT written" in str(summary)
     assert sim.state == "finalized"
     assert len(_rows(tmp_path / "log.csv")) == 11
 
@@ -253,7 +270,8 @@ def test_bad_loop_arguments():
 
 
 def _drive(clock=None, **kw):
-    ph = FakePacketHandler({1: FakeXM430(), 2: FakeXM430()})
+    # each drive sits at its calibrated zero (inside its position window: enable checks)
+    ph = FakePacketHandler({1: FakeXM430(), 2: FakeXM430(position=1000)})
     port = FakePortHandler()
     cal = (DriveCalibration(), DriveCalibration(zero_position=1000, direction=-1))
     drive = DynamixelCableDrive("/dev/ttyFAKE0", calibration=cal, port_handler=port, packet_handler=ph,
@@ -276,14 +294,17 @@ def _goal_positions(ph):
 
 
 def test_drive_configures_the_bus_in_the_right_order():
-    drive, ph, port = _drive(watchdog=0.1, current_limit=1.0)
+    drive, ph, port = _drive(watchdog=0.1)
+    # the current cap is the tension limit: 1.5 u_max r / k_t = 0.168 A (not 1 A = ~178 N)
+    units = drive.current_units
+    assert units == round(1.5 * 20.0 * 0.010 / dx.XM430_W350_TORQUE_CONSTANT / dx.CURRENT_UNIT_A) == 63
     with drive:
         assert port.is_open and port.baudrate == 1_000_000
         for i in (1, 2):
             m = ph.motors[i]
             assert m.get(dx.ADDR_OPERATING_MODE, 1) == dx.MODE_CURRENT_BASED_POSITION
-            assert m.get(dx.ADDR_CURRENT_LIMIT, 2) == round(1.0 / dx.CURRENT_UNIT_A)
-            assert m.get(dx.ADDR_GOAL_CURRENT, 2) == round(1.0 / dx.CURRENT_UNIT_A)
+            assert m.get(dx.ADDR_CURRENT_LIMIT, 2) == units
+            assert m.get(dx.ADDR_GOAL_CURRENT, 2) == units
             assert m.torque and m.get(dx.ADDR_BUS_WATCHDOG, 1) == 5  # 100 ms in 20 ms units
             # Indirect Address 1..7 map Hardware Error, Present Current, Present Position
             assert [m.get(dx.ADDR_INDIRECT_ADDRESS_1 + 2 * k, 2) for k in range(7)] == [70, 126, 127, 132, 133, 134, 135]
@@ -292,15 +313,16 @@ def test_drive_configures_the_bus_in_the_right_order():
             assert ops[1][:2] == ("write1", dx.ADDR_OPERATING_MODE) and ops[2][:2] == ("write2", dx.ADDR_CURRENT_LIMIT)
             on = ops.index(("write1", dx.ADDR_TORQUE_ENABLE, 1))
             assert ops[on + 1] == ("write1", dx.ADDR_BUS_WATCHDOG, 5)
-        # enable: one Sync Write of both goal currents, one Sync Read of the present state, one
-        # Sync Write of the present positions as goals (no jump), then torque on per drive
+        # enable: one Sync Read to check the position limits, one Sync Write of both goal
+        # currents, one Sync Read of the present state, one Sync Write of the present
+        # positions as goals (no jump), then torque on per drive
         syncs = [(op, ids, a, v) for op, ids, a, v in ph.packets if op.startswith("sync")]
-        units = round(1.0 / dx.CURRENT_UNIT_A)
-        assert syncs == [("sync_write", (1, 2), dx.ADDR_GOAL_CURRENT, (units, units)),
+        assert syncs == [("sync_read", (1, 2), dx.ADDR_INDIRECT_DATA_1, 7),
+                         ("sync_write", (1, 2), dx.ADDR_GOAL_CURRENT, (units, units)),
                          ("sync_read", (1, 2), dx.ADDR_INDIRECT_DATA_1, 7),
-                         ("sync_write", (1, 2), dx.ADDR_GOAL_POSITION, (2048, 2048))]
+                         ("sync_write", (1, 2), dx.ADDR_GOAL_POSITION, (2048, 1000))]
         first_on = next(k for k, pk in enumerate(ph.packets) if pk[0] == "write1" and pk[2:] == (dx.ADDR_TORQUE_ENABLE, 1))
-        assert ph.packets.index(("sync_write", (1, 2), dx.ADDR_GOAL_POSITION, (2048, 2048))) < first_on
+        assert ph.packets.index(("sync_write", (1, 2), dx.ADDR_GOAL_POSITION, (2048, 1000))) < first_on
         # one period = one Sync Write and one Sync Read, nothing else on the bus
         n0, t0, tx0 = len(ph.packets), drive.transactions, ph.transactions
         drive.write([3.0, 1.0])
@@ -318,14 +340,15 @@ def test_drive_configures_the_bus_in_the_right_order():
 
 
 def test_drive_without_sync_configures_and_talks_per_drive():
-    drive, ph, port = _drive(watchdog=0.1, current_limit=1.0, sync=False)
+    drive, ph, port = _drive(watchdog=0.1, sync=False)
+    units = drive.current_units
     with drive:
         assert port.is_open and port.baudrate == 1_000_000
         for i in (1, 2):
             m = ph.motors[i]
             assert m.get(dx.ADDR_OPERATING_MODE, 1) == dx.MODE_CURRENT_BASED_POSITION
-            assert m.get(dx.ADDR_CURRENT_LIMIT, 2) == round(1.0 / dx.CURRENT_UNIT_A)
-            assert m.get(dx.ADDR_GOAL_CURRENT, 2) == round(1.0 / dx.CURRENT_UNIT_A)
+            assert m.get(dx.ADDR_CURRENT_LIMIT, 2) == units
+            assert m.get(dx.ADDR_GOAL_CURRENT, 2) == units
             assert m.torque and m.get(dx.ADDR_BUS_WATCHDOG, 1) == 5  # 100 ms in 20 ms units
             ops = [(op, a, v) for op, dxl, a, v in ph.packets if dxl == i and op.startswith("write")]
             # torque off, then EEPROM (mode, current limit), ..., torque on, then the watchdog
@@ -334,7 +357,7 @@ def test_drive_without_sync_configures_and_talks_per_drive():
             on = ops.index(("write1", dx.ADDR_TORQUE_ENABLE, 1))
             assert ops[on + 1] == ("write1", dx.ADDR_BUS_WATCHDOG, 5)
             # the goal position before torque on is the present one: no jump
-            assert ops[on - 1] == ("write4", dx.ADDR_GOAL_POSITION, 2048)
+            assert ops[on - 1] == ("write4", dx.ADDR_GOAL_POSITION, 2048 if i == 1 else 1000)
         drive.write([3.0, 1.0])
         _, _, lengths, tensions, status = drive.read_state()
         assert status.ok
@@ -468,7 +491,7 @@ def test_tracker_quality_checks():
         assert not tr2.read().valid
 
 
-def _rig(tmp_path, *, drop=(), repeat=1, fail_after=None, error_at=None):
+def _rig(tmp_path, *, drop=(), repeat=None, fail_after=None, error_at=None):
     clock = VirtualClock()
     drive, ph, port = _drive(clock)
     th = math.radians(4.0)
@@ -478,21 +501,26 @@ def _rig(tmp_path, *, drop=(), repeat=1, fail_after=None, error_at=None):
             ph.motors[1].hardware_error = 0x20
         return pose_for_theta(PLANT.lengths, th + 1e-3 * math.sin(frame))
 
-    fake = FakeNDITracker(pose=pose, drop=drop, repeat=repeat)
+    # the fake tracker delivers frames at the Aurora's 40 Hz on the loop's clock (``repeat``:
+    # that many reads per frame instead)
+    fake = FakeNDITracker(pose=pose, drop=drop, repeat=repeat, clock=clock)
     tracker = AuroraTracker(PLANT.lengths, tracker=fake, clock=clock)
     rig = HardwareRig(drive, tracker, clock=clock)
     if fail_after is not None:
         ph.fail_after(fail_after, COMM_RX_TIMEOUT, n=1000)
-    loop = ControlLoop(rig, _numpy_ctrl(), rate=RATE, limits=LIMITS, clock=clock, log=tmp_path / "rig.csv")
+    loop = ControlLoop(rig, _numpy_ctrl(), rate=RATE, limits=LIMITS, clock=clock, log=tmp_path / "rig.csv",
+                       hold_time=0.05, ramp_time=0.05)
     return loop, ph, port, fake, drive
 
 
 def _assert_rig_safe_stop(ph, drive, *, bus_ok=True):
     if bus_ok:
-        # the last goal positions written are those of the pretension, then torque off on both
+        # the pretension was held 10 periods, then ramped down to u_min = 0 (the last goal
+        # positions written), then torque off on both
         goals = _goal_positions(ph)
         for i, dxl in enumerate(drive.ids):
-            assert goals[dxl] == drive.calibration[i].position_of_tension(LIMITS.pretension[i]) & 0xFFFFFFFF
+            lo, hi = drive.position_limits[i]
+            assert goals[dxl] == min(max(drive.calibration[i].position_of_tension(0.0), lo), hi) & 0xFFFFFFFF
     offs = [dxl for op, dxl, a, v in ph.packets if op == "write1" and a == dx.ADDR_TORQUE_ENABLE and v == 0]
     assert set(offs[-2:]) == set(drive.ids)
     assert drive.state == "finalized"
@@ -518,17 +546,32 @@ def test_rig_dropped_frame_safe_stops(tmp_path):
 
 
 def test_rig_stale_frames_safe_stop(tmp_path):
-    # the tracker repeats every frame 10 times (20 Hz): older than 3 periods is stale
-    loop, ph, _, _, drive = _rig(tmp_path, repeat=10)
+    # the Aurora declares 40 Hz: a sample older than 3 frames (75 ms) is stale. A 10 Hz
+    # tracker (each frame for 20 periods) goes stale at its 16th repeat (80 ms).
+    loop, ph, _, _, drive = _rig(tmp_path, repeat=20)
+    assert loop.stale_after == pytest.approx(3 / 40.0)
     summary = loop.run(periods=100)
-    assert summary.stop_reason == "stale_reading" and summary.faults[0][0] == 4
+    assert summary.stop_reason == "stale_reading" and summary.faults[0][0] == 16
+    _assert_rig_safe_stop(ph, drive)
+
+
+def test_rig_at_the_aurora_rate_is_not_stale(tmp_path):
+    # the bug of the old default (stale after 3 periods = 15 ms): a 40 Hz tracker stopped the rig
+    loop, ph, _, fake, drive = _rig(tmp_path)
+    summary = loop.run(periods=400)
+    assert summary.stop_reason == "completed" and summary.periods == 400
+    rows = _rows(tmp_path / "rig.csv")
+    # the estimate is held between frames: theta changes only every 5th period (40 Hz)
+    th = np.array([float(r["theta_deg"]) for r in rows])
+    assert np.count_nonzero(np.diff(th)) <= 400 // 5 + 1
     _assert_rig_safe_stop(ph, drive)
 
 
 def test_rig_hardware_error_safe_stops(tmp_path):
     loop, ph, _, _, drive = _rig(tmp_path, error_at=12)
     summary = loop.run(periods=100)
-    assert summary.stop_reason == "motor_fault" and summary.faults[0][0] == 12
+    # frame 12 of the 40 Hz tracker comes at t = 0.3 s: period 59 (the loop starts one period in)
+    assert summary.stop_reason == "motor_fault" and summary.faults[0][0] == round((12 / 40 - T) / T)
     assert "overload" in summary.faults[0][2]
     _assert_rig_safe_stop(ph, drive)
 
@@ -541,7 +584,9 @@ def test_rig_bus_failure_safe_stops(tmp_path):
         probe.run(periods=periods)
         counts.append(ph0.transactions)
     per_period = counts[1] - counts[0]
-    setup = counts[0] - per_period - 3  # the stop: 1 Sync Write of the pretension + 2 torque off
+    # the stop: 1 Sync Write of the pretension, 20 periods of hold/ramp (a read and a write
+    # each) and 2 torque off
+    setup = counts[0] - per_period - 43
     loop, ph, _, _, drive = _rig(tmp_path, fail_after=setup + 10 * per_period)
     summary = loop.run(periods=100)
     assert summary.stop_reason == "bus_error" and summary.faults[0][0] == 10

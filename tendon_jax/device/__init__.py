@@ -11,6 +11,8 @@ recorded run fed back through the same loop.
 from ._aurora import AuroraTracker as AuroraTracker, theta_from_pose as theta_from_pose
 from ._base import (
     BusError as BusError,
+    Cancelled as Cancelled,
+    PositionLimitError as PositionLimitError,
     Device as Device,
     DeviceError as DeviceError,
     LifecycleError as LifecycleError,
@@ -25,14 +27,20 @@ from ._dynamixel import (
     DriveCalibration as DriveCalibration,
     DynamixelCableDrive as DynamixelCableDrive,
     HardwareRig as HardwareRig,
+    XM430_W350_TORQUE_CONSTANT as XM430_W350_TORQUE_CONSTANT,
+    goal_current_for_tension as goal_current_for_tension,
 )
 from ._loop import (
     FAULTS as FAULTS,
     LOG_COLUMNS as LOG_COLUMNS,
     ControlLoop as ControlLoop,
     LoopSummary as LoopSummary,
+    STOP_PHASES as STOP_PHASES,
     SafetyLimits as SafetyLimits,
     read_log as read_log,
+    workspace_limit as workspace_limit,
 )
+from ._ndi import NDISerialTracker as NDISerialTracker
+from ._signals import EXIT_CODES as EXIT_CODES, SignalGuard as SignalGuard
 from ._replay import ReplayDevice as ReplayDevice
 from ._simulated import FAULT_KINDS as FAULT_KINDS, SimFault as SimFault, SimulatedRobot as SimulatedRobot

@@ -107,6 +107,11 @@ class AuroraTracker(Device):
     - ``max_quality``: largest acceptable NDI quality figure (lower is better).
     - ``max_off_plane`` [m], ``max_disagreement`` [rad]: consistency checks (``inf`` = off).
     - ``tracker``: inject an object with the NDITracker API (tests).
+    - ``client``: ``"sksurgerynditracker"`` (default, ndicapi) or ``"serial"``: this
+      library's own client of the Aurora's serial protocol
+      (:class:`tendon_jax.device.NDISerialTracker`, on ``port``; the one ``rig-sim`` serves).
+    - ``frame_rate``: the tracker's update rate [Hz] (Aurora: ~40); the loop's staleness
+      limit is a few frames of it (``sample_rate``).
     """
 
     def __init__(
@@ -123,6 +128,8 @@ class AuroraTracker(Device):
         max_off_plane: float = 0.005,
         max_disagreement: float = math.radians(1.0),
         tracker=None,
+        client: str = "sksurgerynditracker",
+        frame_rate: float = 40.0,
         clock=None,
     ):
         super().__init__()
@@ -133,6 +140,12 @@ class AuroraTracker(Device):
             raise ValueError(f"method: must be 'angle' or 'position', got {method!r}")
         if tip_axis not in (0, 1, 2):
             raise ValueError(f"tip_axis: must be 0, 1 or 2, got {tip_axis!r}")
+        if client not in ("sksurgerynditracker", "serial"):
+            raise ValueError(f"client: must be 'sksurgerynditracker' or 'serial', got {client!r}")
+        if not (math.isfinite(frame_rate) and frame_rate > 0):
+            raise ValueError(f"frame_rate: must be the tracker's update rate > 0 Hz, got {frame_rate}")
+        self.client = client
+        self.sample_rate = float(frame_rate)
         self.n = int(self.lengths.shape[0])
         self.settings = dict(settings) if settings is not None else {"tracker type": "aurora"}
         if port is not None:
@@ -152,6 +165,16 @@ class AuroraTracker(Device):
         self._last_t = None
 
     def _connect(self):
+        if self._tracker is None and self.client == "serial":
+            from ._ndi import NDISerialTracker
+
+            port = self.settings.get("serial port")
+            if port is None:
+                raise SensorError("client 'serial': give the Aurora's serial port (tracker port)")
+            try:
+                self._tracker = NDISerialTracker(port)
+            except Exception as e:  # noqa: BLE001 - pyserial raises SerialException/OSError
+                raise SensorError(f"cannot connect to the Aurora on {port} ({type(e).__name__}: {e})") from None
         if self._tracker is None:
             try:
                 from sksurgerynditracker.nditracker import NDITracker

@@ -47,6 +47,18 @@ class SensorError(DeviceError):
     kind = "sensor_error"
 
 
+class PositionLimitError(DeviceError):
+    """A drive is outside its calibrated position window: refusing to enable."""
+
+    kind = "position_limit"
+
+
+class Cancelled(DeviceError):
+    """A stop (SIGINT/SIGTERM) was asked for during connect or enable."""
+
+    kind = "cancelled"
+
+
 class LifecycleError(DeviceError):
     """A life-cycle call out of order (e.g. write before enable)."""
 
@@ -83,6 +95,8 @@ class Reading:
     - ``valid``: False when the sensor had no usable sample (missing frame, bad quality);
     - ``quality``: tracker quality figure (lower is better; NaN when not reported);
     - ``sample_id``: increases when the sensor delivered a new sample (frame number);
+    - ``current_tensions``: cable tensions [N] that the drives' present currents hold
+      (torque constant x current / spool radius), or ``None`` (no current sensing);
     - ``extra``: device-specific diagnostics (e.g. the simulated robot's true state).
     """
 
@@ -95,6 +109,7 @@ class Reading:
     valid: bool = True
     quality: float = math.nan
     sample_id: int = 0
+    current_tensions: tuple[float, float] | None = None
     extra: dict[str, Any] = dataclasses.field(default_factory=dict)
 
 
@@ -107,15 +122,25 @@ class Device:
     """
 
     n: int | None = None
+    #: Rate [Hz] at which the sensor delivers new samples (``None``: every read is new).
+    sample_rate: float | None = None
 
     def __init__(self):
         self.state = "unconfigured"
+        self.cancel = None
 
     # --- life cycle -------------------------------------------------------------
     def connect(self) -> None:
         """Open the ports and configure the hardware (drives stay off)."""
         if self.state == "unconfigured":
-            self._connect()
+            try:
+                self._connect()
+            except BaseException:
+                try:  # undo a partial connect: close what was opened
+                    self._disconnect()
+                except Exception:  # noqa: BLE001 - the first error is the one to report
+                    pass
+                raise
             self.state = "inactive"
 
     def enable(self) -> None:
@@ -123,7 +148,14 @@ class Device:
         if self.state == "unconfigured":
             raise LifecycleError("enable: connect() first")
         if self.state == "inactive":
-            self._enable()
+            try:
+                self._enable()
+            except BaseException:
+                try:  # undo a partial enable: whatever came on goes off
+                    self._disable()
+                except Exception:  # noqa: BLE001 - the first error is the one to report
+                    pass
+                raise
             self.state = "active"
 
     def read(self) -> Reading:

@@ -38,7 +38,8 @@ import math
 from typing import Sequence
 
 
-from ._base import BusError, Device, DeviceError, MotorFault, MotorStatus, Reading, TensionSensor
+from ._base import (BusError, Cancelled, Device, DeviceError, MotorFault, MotorStatus, PositionLimitError, Reading,
+                    TensionSensor)
 from ._clock import MonotonicClock
 
 ADDR_OPERATING_MODE = 11
@@ -71,6 +72,26 @@ PULSES_PER_REV = 4096
 CURRENT_UNIT_A = 2.69e-3
 WATCHDOG_UNIT_S = 0.020
 CURRENT_LIMIT_MAX = 1193  # XM430-W350, units of 2.69 mA (3.21 A)
+ADDR_HOMING_OFFSET = 20
+ADDR_RETURN_DELAY_TIME = 9
+#: XM430-W350 torque constant at the output shaft [N m/A]: stall torque 4.1 N m at stall
+#: current 2.3 A, 12.0 V (ROBOTIS e-manual, XM430-W350 "Specifications", performance data).
+XM430_W350_TORQUE_CONSTANT = 4.1 / 2.3
+#: Goal Current = this margin x the current that holds u_max on the spool (the position loop
+#: needs headroom above the static load to move; friction takes ~0.1 A of it).
+CURRENT_MARGIN = 1.5
+
+
+def goal_current_for_tension(u_max: float, spool_radius: float, margin: float = CURRENT_MARGIN,
+                             torque_constant: float = XM430_W350_TORQUE_CONSTANT) -> float:
+    """The Goal Current [A] that caps the cable tension near ``u_max`` [N].
+
+    I = margin u_max r / k_t: the motor torque k_t I balances the cable's u r on a spool of
+    radius ``spool_radius`` r [m]; ``torque_constant`` k_t [N m/A] (default
+    :data:`XM430_W350_TORQUE_CONSTANT`). With the paper's u_max = 20 N on a 10 mm spool:
+    0.168 A (63 units of 2.69 mA), against the ~150-180 N that 1 A would allow.
+    """
+    return margin * u_max * spool_radius / torque_constant
 
 #: Hardware Error Status bits (address 70).
 HARDWARE_ERROR_BITS = {
@@ -212,6 +233,23 @@ class DriveCalibration:
         return self.tension_of_length(self.length_of_position(position))
 
 
+def _port_with_latency(dynamixel_sdk, port: str, latency_ms: float):
+    """The SDK's PortHandler with its packet timeout from this adapter's latency timer [ms].
+
+    The SDK times a status packet out after ``tx time + 2 LATENCY_TIMER + 2`` ms with a
+    module-wide LATENCY_TIMER of 16 ms (the FTDI default: a dropped reply costs ~34 ms, 7
+    periods at 200 Hz). Set the adapter's timer to 1 ms
+    (``echo 1 > /sys/bus/usb-serial/devices/ttyUSB0/latency_timer``) and pass the same here.
+    """
+
+    class _Port(dynamixel_sdk.PortHandler):
+        def setPacketTimeout(self, packet_length):  # noqa: N802 - the SDK's name
+            self.packet_start_time = self.getCurrentTime()
+            self.packet_timeout = self.tx_time_per_byte * packet_length + 2.0 * latency_ms + 2.0
+
+    return _Port(port)
+
+
 class DynamixelCableDrive(Device):
     """Two XM430-W350 winding cables 1 and 2 (model labels), on one protocol-2.0 bus.
 
@@ -223,7 +261,16 @@ class DynamixelCableDrive(Device):
     - ``calibration``: one :class:`DriveCalibration` per cable.
     - ``u_max``: the tension the position limits allow [N]; ``slack_margin`` [m] of
       extra length beyond zero tension. Every goal position is clipped to these limits.
-    - ``current_limit``: motor current cap [A] (Current Limit and Goal Current).
+    - ``current_limit``: motor current cap [A] (Current Limit and Goal Current); default
+      (``None``) :func:`goal_current_for_tension` of ``u_max`` and the spool radius, the
+      hardware's own tension limit; a larger value is refused.
+    - ``latency_timer``: the USB-serial adapter's latency timer [ms], which sets the SDK's
+      status-packet timeout (see :func:`_port_with_latency`; FTDI default 16).
+    - ``return_delay_time``: write Return Delay Time [us] (EEPROM, even, 0..508) at
+      connect; ``None`` leaves the drive's (factory 500 us: 1 ms per Sync Read of two).
+    - ``zeroing``: ``"unwrap"`` (default): at connect, put each drive's power-up position
+      into its calibrated window through Homing Offset (:meth:`_home`), refusing to start
+      if no turn fits; ``"none"``: the drives were zeroed by hand (README).
     - ``watchdog``: bus watchdog [s] (multiple of 20 ms, <= 2.54 s): if no instruction
       reaches a drive for this long it stops; 0 disables.
     - ``sync``: one Sync Write / Sync Read per period for both drives (default, protocol
@@ -247,9 +294,12 @@ class DynamixelCableDrive(Device):
         calibration: Sequence[DriveCalibration] = (DriveCalibration(), DriveCalibration()),
         u_max: float = 20.0,
         slack_margin: float = 0.005,
-        current_limit: float = 1.0,
+        current_limit: float | None = None,
         watchdog: float = 0.1,
         sync: bool = True,
+        latency_timer: float = 16.0,
+        return_delay_time: int | None = None,
+        zeroing: str = "unwrap",
         port_handler=None,
         packet_handler=None,
         group_sync_write=None,
@@ -263,11 +313,30 @@ class DynamixelCableDrive(Device):
             raise ValueError(f"calibration: need one DriveCalibration per cable, got {len(calibration)}")
         if not (math.isfinite(u_max) and u_max > 0):
             raise ValueError(f"u_max: must be a finite tension > 0 N, got {u_max}")
-        units = int(round(current_limit / CURRENT_UNIT_A))
+        if len(calibration) == 2:
+            r_max = max(c.spool_radius for c in calibration)
+            cap = goal_current_for_tension(float(u_max), r_max)
+            if current_limit is None:
+                current_limit = cap
+            elif not (math.isfinite(current_limit) and current_limit <= cap * (1 + 1e-9)):
+                raise ValueError(
+                    f"current_limit: {current_limit} A would let the drive pull "
+                    f"{current_limit * XM430_W350_TORQUE_CONSTANT / r_max:.0f} N, more than {CURRENT_MARGIN} x u_max = "
+                    f"{CURRENT_MARGIN * u_max:g} N; allowed <= {cap:.4f} A (u_max x r / k_t x {CURRENT_MARGIN})"
+                )
+        units = int(round(current_limit / CURRENT_UNIT_A)) if current_limit is not None else 0
         if not 1 <= units <= CURRENT_LIMIT_MAX:
             raise ValueError(
                 f"current_limit: must be in [{CURRENT_UNIT_A}, {CURRENT_LIMIT_MAX * CURRENT_UNIT_A:.2f}] A, got {current_limit}"
             )
+        if not (math.isfinite(latency_timer) and 0 < latency_timer <= 255):
+            raise ValueError(f"latency_timer: must be the USB adapter's latency timer in (0, 255] ms, got {latency_timer}")
+        if return_delay_time is not None and not (isinstance(return_delay_time, int) and 0 <= return_delay_time <= 508
+                                                  and return_delay_time % 2 == 0):
+            raise ValueError(f"return_delay_time: must be an even number of us in 0..508 (or None = leave), "
+                             f"got {return_delay_time!r}")
+        if zeroing not in ("unwrap", "none"):
+            raise ValueError(f"zeroing: must be 'unwrap' or 'none', got {zeroing!r}")
         ticks = int(round(watchdog / WATCHDOG_UNIT_S))
         if not (0 <= ticks <= 127):
             raise ValueError(f"watchdog: must be in [0, 2.54] s (20 ms units), got {watchdog}")
@@ -277,6 +346,12 @@ class DynamixelCableDrive(Device):
         self.calibration = tuple(calibration)
         self.u_max = float(u_max)
         self.current_units = units
+        self.current_limit = units * CURRENT_UNIT_A
+        self.latency_timer = float(latency_timer)
+        self.return_delay_time = return_delay_time
+        self.zeroing = zeroing
+        self.homing_offsets = [0, 0]
+        self.cancel = None  # set by the loop: a callable, True = a stop was asked for
         self.watchdog_ticks = ticks
         self.clock = clock if clock is not None else MonotonicClock()
         self.sync = bool(sync)
@@ -352,7 +427,7 @@ class DynamixelCableDrive(Device):
                     "DynamixelCableDrive needs dynamixel-sdk: pip install 'tendon_jax[hardware]'"
                 ) from None
             if self._port is None:
-                self._port = dynamixel_sdk.PortHandler(self.port)
+                self._port = _port_with_latency(dynamixel_sdk, self.port, self.latency_timer)
             if self._packet is None:
                 self._packet = dynamixel_sdk.PacketHandler(2.0)
         gsw, gsr = self._group_classes
@@ -395,7 +470,12 @@ class DynamixelCableDrive(Device):
                 self._w(2, dxl_id, ADDR_CURRENT_LIMIT, self.current_units, "writing Current Limit")
                 # Min/Max Position Limit (48/52) act in position mode (3) only; in mode 5
                 # (multi-turn) the drive ignores them, so _write clips in software.
+                if self.return_delay_time is not None:
+                    self._w(1, dxl_id, ADDR_RETURN_DELAY_TIME, self.return_delay_time // 2, "writing Return Delay Time")
                 self._w(1, dxl_id, ADDR_BUS_WATCHDOG, 0, "clearing Bus Watchdog")
+                if self.zeroing == "unwrap":
+                    self._home(i, dxl_id)
+                self._check_cancel("connect")
                 if self.sync:
                     # Indirect Data 1-7 <- Hardware Error Status, Present Current, Present Position.
                     for k, src in enumerate(INDIRECT_SOURCES):
@@ -404,7 +484,57 @@ class DynamixelCableDrive(Device):
             self._port.closePort()
             raise
 
+    def _check_cancel(self, stage):
+        if self.cancel is not None and self.cancel():
+            raise Cancelled(f"stop asked for during {stage}")
+
+    def _home(self, i, dxl_id):
+        """Zeroing: put the power-up Present Position into the calibrated window.
+
+        At power-up an XM430 restarts its multi-turn position within one turn [0, 4095].
+        The working window (position limits, from u_max to slack + margin) spans less
+        than one turn, so exactly one position p + 4096 m lies in it (or none: the cable
+        is outside its range, refuse). Homing Offset (20) = 4096 m makes Present and Goal
+        Position read in the calibration's counts. A window of a turn or more cannot be
+        unwrapped: zero the drive by hand (see the README) and use ``zeroing="none"``.
+        """
+        self._w(4, dxl_id, ADDR_HOMING_OFFSET, 0, "clearing Homing Offset")
+        value, comm, error = self._packet.read4ByteTxRx(self._port, dxl_id, ADDR_PRESENT_POSITION)
+        self._check(dxl_id, "reading Present Position", comm, error)
+        p = _signed(value, 4)
+        lo, hi = self.position_limits[i]
+        if hi - lo >= PULSES_PER_REV:
+            raise ValueError(f"zeroing: the position window of id {dxl_id} ({hi - lo} pulses) is a turn or more; "
+                             "it cannot be unwrapped: zero by hand and use zeroing = 'none'")
+        m = math.ceil((lo - p) / PULSES_PER_REV)
+        if not lo <= p + PULSES_PER_REV * m <= hi:
+            raise PositionLimitError(
+                f"id {dxl_id}: position {p} (mod {PULSES_PER_REV}) is outside the calibrated window [{lo}, {hi}] "
+                "in every turn: the cable is slack beyond the margin or over-tensioned; refusing to start")
+        self.homing_offsets[i] = PULSES_PER_REV * m
+        if m:
+            self._w(4, dxl_id, ADDR_HOMING_OFFSET, PULSES_PER_REV * m, "writing Homing Offset")
+
     def _enable(self):
+        self._check_cancel("enable")
+        positions = self.read_state()[0]
+        for dxl_id, p, (lo, hi) in zip(self.ids, positions, self.position_limits):
+            if not lo <= p <= hi:
+                raise PositionLimitError(f"id {dxl_id}: present position {p} outside the limits [{lo}, {hi}]: "
+                                         "refusing to enable")
+        on = []
+        try:
+            self._enable_drives(on)
+        except BaseException:
+            # undo a partial enable: every drive that may have torque on goes off
+            for dxl_id in self.ids:
+                try:
+                    self._w(1, dxl_id, ADDR_TORQUE_ENABLE, 0, "torque off (undoing enable)", allow_alert=True)
+                except Exception:  # noqa: BLE001 - try every drive
+                    pass
+            raise
+
+    def _enable_drives(self, on):
         if self.sync:
             self._sync_write(self._gsw_current, [self.current_units] * 2, 2, "writing Goal Current")
             # Hold where the motors are: no jump when the torque comes on.
@@ -417,7 +547,9 @@ class DynamixelCableDrive(Device):
                 self._check(dxl_id, "reading Present Position", comm, error)
                 self._w(4, dxl_id, ADDR_GOAL_POSITION, _signed(value, 4), "writing Goal Position")
         for dxl_id in self.ids:
+            self._check_cancel("enable")
             self._w(1, dxl_id, ADDR_TORQUE_ENABLE, 1, "torque on")
+            on.append(dxl_id)
             if self.watchdog_ticks:
                 self._w(1, dxl_id, ADDR_BUS_WATCHDOG, self.watchdog_ticks, "writing Bus Watchdog")
 
@@ -462,12 +594,18 @@ class DynamixelCableDrive(Device):
             f"id {i}: hardware error 0x{b:02x} ({decode_hardware_error(b)})" for i, b in zip(self.ids, hw) if b
         )
         status = MotorStatus(ok=ok, hardware_error=tuple(hw), enabled=self.state == "active", message=msg)
+        self.last_currents = tuple(currents)
         return positions, currents, lengths, tensions, status
 
+    def current_tensions(self, currents) -> tuple[float, float]:
+        """Cable tensions [N] that the present currents [A] hold: direction k_t I / r (0 if pushing)."""
+        return tuple(max(c.direction * XM430_W350_TORQUE_CONSTANT * i / c.spool_radius, 0.0)
+                     for c, i in zip(self.calibration, currents))
+
     def _read(self):
-        _, _, lengths, tensions, status = self.read_state()
+        _, currents, lengths, tensions, status = self.read_state()
         return Reading(t=self.clock.now(), theta=math.nan, tensions=tuple(tensions), lengths=tuple(lengths),
-                       status=status, valid=False)
+                       status=status, valid=False, current_tensions=self.current_tensions(currents))
 
     def _disable(self):
         errors = []
@@ -503,6 +641,7 @@ class HardwareRig(Device):
                 part.clock = self.clock
 
     def _connect(self):
+        self.drive.cancel = self.cancel
         self.drive.connect()
         try:
             self.tracker.connect()
@@ -512,16 +651,33 @@ class HardwareRig(Device):
             self.drive.disconnect()
             raise
 
+    @property
+    def sample_rate(self):
+        """The tracker's frame rate [Hz] (the drives answer every period)."""
+        return getattr(self.tracker, "sample_rate", None)
+
     def _enable(self):
+        self.drive.cancel = self.cancel
         self.tracker.enable()
-        self.drive.enable()
+        try:
+            self.drive.enable()
+        except BaseException:
+            self.tracker.disable()
+            raise
 
     def _read(self):
         r = self.tracker.read()
-        _, _, lengths, tensions, status = self.drive.read_state()
+        _, currents, lengths, tensions, status = self.drive.read_state()
         if self.tension_sensor is not None:
             tensions = tuple(float(x) for x in self.tension_sensor.read())
-        return dataclasses.replace(r, tensions=tuple(tensions), lengths=tuple(lengths), status=status)
+        return dataclasses.replace(r, tensions=tuple(tensions), lengths=tuple(lengths), status=status,
+                                   current_tensions=self.drive.current_tensions(currents))
+
+    def read_drives(self) -> Reading:
+        """The drives only (the safe stop's hold: the tracker may be the fault)."""
+        _, currents, lengths, tensions, status = self.drive.read_state()
+        return Reading(t=self.clock.now(), theta=math.nan, tensions=tuple(tensions), lengths=tuple(lengths),
+                       status=status, valid=False, current_tensions=self.drive.current_tensions(currents))
 
     def _write(self, u):
         self.drive.write(u)

@@ -402,7 +402,9 @@ class FakeNDITracker:
     - ``pose``: ``k -> 4x4`` (mm) for frame k, or a fixed 4x4;
     - ``drop``: frame indices (calls to get_frame, from 0) whose pose is NaN (sensor lost);
     - ``bad_quality``: frame indices reported with quality ``bad_quality_value``;
-    - ``repeat``: each tracker frame is returned this many times (frame number unchanged);
+    - ``clock``, ``frame_rate``: frames at ``frame_rate`` [Hz] (default 40, the Aurora's) on
+      ``clock``: a read between two frames repeats the frame;
+    - ``repeat``: instead, each frame is returned this many times (frame number unchanged);
     - ``port_handle``: the tool's port handle.
     """
 
@@ -415,8 +417,10 @@ class FakeNDITracker:
         bad_quality=(),
         bad_quality_value: float = 5.0,
         quality: float = 0.1,
-        repeat: int = 1,
+        repeat: int | None = None,
         port_handle: int = 10,
+        clock=None,
+        frame_rate: float = 40.0,
     ):
         self.settings = settings or {"tracker type": "aurora"}
         self.pose = pose if pose is not None else np.eye(4)
@@ -424,7 +428,9 @@ class FakeNDITracker:
         self.bad_quality = set(bad_quality)
         self.bad_quality_value = bad_quality_value
         self.quality = quality
-        self.repeat = max(int(repeat), 1)
+        self.repeat = None if repeat is None else max(int(repeat), 1)
+        self.clock = clock
+        self.frame_rate = float(frame_rate)
         self.port_handle = port_handle
         self.calls = 0
         self.tracking = False
@@ -444,7 +450,10 @@ class FakeNDITracker:
             raise ValueError("get_frame: start_tracking() first")
         k = self.calls
         self.calls += 1
-        frame = k // self.repeat
+        if self.repeat is None and self.clock is not None:
+            frame = int(self.clock.now() * self.frame_rate + 1e-9)  # the tracker's own rate
+        else:
+            frame = k // (self.repeat or 1)
         pose = self.pose(frame) if callable(self.pose) else np.asarray(self.pose, float)
         if k in self.drop:
             pose = np.full((4, 4), np.nan)

@@ -28,6 +28,7 @@ format follows the file name: CSV, or HDF5 for ``.h5``/``.hdf5`` (needs ``h5py``
 
 from __future__ import annotations
 
+import collections
 import csv
 import dataclasses
 import math
@@ -39,8 +40,9 @@ from typing import Any
 
 import numpy as np
 
-from ._base import Device, DeviceError, Reading
+from ._base import Cancelled, Device, DeviceError, Reading
 from ._clock import MonotonicClock
+from ._signals import EXIT_CODES, SignalGuard
 
 #: What ends a run early; ``fault`` column values.
 FAULTS = (
@@ -57,14 +59,18 @@ FAULTS = (
     "exception",
     "keyboard_interrupt",
     "sigterm",
+    "position_limit",
+    "cancelled",
 )
 
 LOG_COLUMNS = (
     "period", "time_s", "theta_deg", "theta_dot_deg_s", "u1_N", "u2_N", "u1_law_N", "u2_law_N",
     "meas_u1_N", "meas_u2_N", "saturated", "limited", "jitter_ms", "latency_ms", "overrun",
-    "fault", "safe_stop",
+    "fault", "safe_stop", "cur_u1_N", "cur_u2_N", "stop_phase",
 )
-_INT_COLUMNS = ("period", "saturated", "limited", "overrun", "safe_stop")
+_INT_COLUMNS = ("period", "saturated", "limited", "overrun", "safe_stop", "stop_phase")
+#: ``stop_phase`` column: 0 the run, 1 the safe stop's hold at the pretension, 2 its ramp down.
+STOP_PHASES = ("run", "hold", "ramp")
 HDF5_SUFFIXES = (".h5", ".hdf5")
 
 
@@ -194,21 +200,28 @@ def read_log(path) -> dict[str, np.ndarray]:
     return out
 
 
+#: Default tension slew-rate limit [N/s]: the full 20 N range in 0.2 s, so that the first
+#: command after enable (and any law output jump) reaches the cables as a ramp.
+DEFAULT_SLEW_RATE = 100.0
+
+
 @dataclasses.dataclass(frozen=True)
 class SafetyLimits:
     """Limits the loop enforces on every command and reading (SI units).
 
     - ``u_min`` >= 0, ``u_max`` > u_min: tension range [N]; commands are clipped into it.
-    - ``slew_rate``: largest tension change [N/s] per cable (``inf`` = none).
+    - ``slew_rate``: largest tension change [N/s] per cable (default
+      :data:`DEFAULT_SLEW_RATE`; ``inf`` = none).
     - ``theta_min``, ``theta_max``: workspace [rad]; a reading outside it safe-stops.
+      :func:`tendon_jax.device.workspace_limit` gives the model's own bound.
     - ``pretension``: ``(u1, u2)`` [N] commanded by a safe stop, within [u_min, u_max].
     """
 
     u_min: float = 0.0
     u_max: float = 20.0
-    slew_rate: float = math.inf
-    theta_min: float = math.radians(-30.0)
-    theta_max: float = math.radians(30.0)
+    slew_rate: float = DEFAULT_SLEW_RATE
+    theta_min: float = math.radians(-22.0)
+    theta_max: float = math.radians(22.0)
     pretension: tuple[float, float] = (0.5, 0.5)
 
     def __post_init__(self):
@@ -228,9 +241,33 @@ class SafetyLimits:
         object.__setattr__(self, "pretension", pt)
 
 
+def workspace_limit(robot, margin: float = math.radians(2.0)) -> float:
+    """The largest |theta| [rad] the law may be asked to hold: the model's singularity less ``margin``.
+
+    The law divides by g0 + g1(theta) = g0 + g1_coef sin(theta) (the input matrix's
+    lumped column, Assumption 4): where it crosses zero the cables lose authority over
+    theta and the tensions blow up. For the paper's robot (g0 = 1.2143, g1_coef = -2.9015)
+    that is theta = asin(g0 / |g1_coef|) = 24.74 deg. ``inf`` when it never crosses.
+    """
+    g0 = float(robot.g0)
+    g1 = float(robot.g1_coef)
+    if abs(g1) <= abs(g0):
+        return math.inf
+    return math.asin(abs(g0 / g1)) - float(margin)
+
+
 @dataclasses.dataclass
 class LoopSummary:
-    """What a run did. Times in seconds unless the name says ms."""
+    """What a run did. Times in seconds unless the name says ms.
+
+    ``stage``: where the run ended (``connect``, ``enable``, ``run``, ``stop``);
+    ``pretension_written``: whether the safe stop's first pretension write succeeded;
+    ``hold_s``: how long the pretension was held; ``hold_tension``: the mean tensions [N]
+    the drives' currents showed over the hold's second half (NaN: not measured);
+    ``hold_verified``: those within ``tension_tolerance`` of the pretension (``None``: not
+    measured); ``disabled``: the device ended disabled; ``signal_latency_ms``: from the
+    signal to the safe stop's pretension write (or to the abort of connect/enable).
+    """
 
     periods: int
     overruns: int
@@ -246,26 +283,48 @@ class LoopSummary:
     theta_final_deg: float
     rate: float
     log: str | None
-    #: SCHED_FIFO priority obtained for the run's threads (``None``: normal scheduling).
+    #: SCHED_FIFO priority obtained for the loop's thread (``None``: normal scheduling).
     realtime_priority: int | None = None
+    stage: str = "run"
+    pretension_written: bool = False
+    hold_s: float = 0.0
+    hold_tension: tuple[float, float] = (math.nan, math.nan)
+    hold_verified: bool | None = None
+    disabled: bool = True
+    signal_latency_ms: float = math.nan
 
     @property
     def overrun_fraction(self) -> float:
         return self.overruns / max(self.periods, 1)
 
+    @property
+    def exit_code(self) -> int:
+        """0 completed, 130 SIGINT, 143 SIGTERM, 1 any other fault."""
+        if not self.faults:
+            return 0
+        return EXIT_CODES.get(self.stop_reason, 1)
+
     def __str__(self) -> str:
+        if self.pretension_written:
+            stop = (f"safe pretension written {self.safe_stop_latency_ms:.3f} ms after the period's deadline, held "
+                    f"{self.hold_s:.2f} s" + ("" if self.hold_verified is None else
+                                               f" (drive currents show {self.hold_tension[0]:.2f}, {self.hold_tension[1]:.2f} N: "
+                                               + ("verified" if self.hold_verified else "NOT at the pretension") + ")"))
+        else:
+            stop = "safe pretension NOT written" if self.stage in ("run", "stop") else "drives never enabled"
         lines = [
             f"periods {self.periods} at {self.rate:g} Hz, overruns {self.overruns} "
             f"({100 * self.overrun_fraction:.2f} %), missed deadlines {self.missed}",
             f"jitter p50 {self.jitter_p50_ms:.3f} ms, p99 {self.jitter_p99_ms:.3f} ms, max "
             f"{self.jitter_max_ms:.3f} ms; period work p50 {self.latency_p50_ms:.3f} ms, p99 {self.latency_p99_ms:.3f} ms",
-            f"stop: {self.stop_reason}"
-            + (f" (safe pretension written {self.safe_stop_latency_ms:.3f} ms after the period's deadline)"
-               if self.faults else ""),
+            f"stop: {self.stop_reason} (stage {self.stage}); {stop}; drives "
+            + ("disabled" if self.disabled else "NOT disabled"),
             f"theta(end) = {self.theta_final_deg:.4f} deg",
-            "scheduling: " + (f"SCHED_FIFO priority {self.realtime_priority}" if self.realtime_priority
+            "scheduling: " + (f"SCHED_FIFO priority {self.realtime_priority} (loop thread)" if self.realtime_priority
                               else "normal (no real-time priority)"),
         ]
+        if math.isfinite(self.signal_latency_ms):
+            lines.append(f"signal to stop: {self.signal_latency_ms:.3f} ms")
         for k, kind, msg in self.faults:
             lines.append(f"fault at period {k}: {kind}: {msg}")
         if self.log:
@@ -279,8 +338,33 @@ class _Fault(Exception):
         self.kind = kind
 
 
+@dataclasses.dataclass
+class _Stats:
+    """Running statistics of a run: bounded (percentiles from a fixed-size reservoir)."""
+
+    size: int = 4096
+    jitters: collections.deque = None
+    latencies: collections.deque = None
+    overruns: int = 0
+    missed: int = 0
+    streak: int = 0
+    rows: int = 0
+    jitter_max: float = 0.0
+
+    def __post_init__(self):
+        self.jitters = collections.deque(maxlen=self.size)
+        self.latencies = collections.deque(maxlen=self.size)
+
+    def add(self, jitter, latency, overrun):
+        self.jitters.append(jitter)
+        self.latencies.append(latency)
+        self.jitter_max = max(self.jitter_max, jitter)
+        self.overruns += int(overrun)
+        self.rows += 1
+
+
 class ControlLoop:
-    """A fixed-rate loop of ``controller`` on ``device``.
+    """A fixed-rate loop of ``controller`` on ``device``, with a safe stop that holds.
 
     **Arguments:**
 
@@ -293,15 +377,23 @@ class ControlLoop:
       the simulated robot must share it.
     - ``velocity_cutoff``: cut-off of the first-order filter on theta_dot [Hz]
       (``inf`` = raw finite difference).
-    - ``stale_after``: a reading older than this [s] safe-stops (default 3 periods).
+    - ``stale_after``: a sample older than this [s] safe-stops. Default: ``stale_frames``
+      sample intervals of the device's declared ``sample_rate`` (Aurora 40 Hz: 75 ms),
+      and at least 3 periods. Between samples the loop holds the last good estimate.
     - ``overrun_streak``: this many overruns in a row safe-stop (0 = never).
-    - ``log``: log path (``None`` = no file): CSV, or HDF5 if it ends in ``.h5``/``.hdf5``
-      (needs h5py; checked here, before the run).
-    - ``handle_signals``: catch SIGINT/SIGTERM (main thread only) to safe-stop.
-    - ``realtime_priority``: try SCHED_FIFO with this priority (1-99) during the run, for
-      every thread of the process (the XLA runtime's worker threads run the jitted plant
-      and controller: on a loaded machine they wait behind other processes otherwise);
-      falls back to normal scheduling without the privilege (``LoopSummary.realtime_priority``).
+    - ``hold_time`` [s]: the safe stop holds the pretension this long (reading the drives'
+      currents to verify the tension), then ``ramp_time`` [s] ramps it down to ``u_min``,
+      then disables. A second signal during the hold disables at once.
+    - ``tension_tolerance`` [N]: the hold is *verified* when the drives' current shows
+      each pretension within this.
+    - ``log``: log path (``None`` = no file): CSV, or HDF5 if it ends in ``.h5``/``.hdf5``.
+    - ``handle_signals``: catch SIGINT/SIGTERM (main thread only) to safe-stop;
+      ``signals``: a :class:`SignalGuard` already installed by the caller (the CLI, so
+      that a signal during its set-up is seen here too).
+    - ``realtime_priority``: try SCHED_FIFO with this priority (1-99) for the loop's
+      thread only (never the XLA pool or the serial threads, which a FIFO thread could
+      starve); falls back to normal scheduling without the privilege.
+    - ``history``: how many written commands :attr:`commands` keeps (the log has all).
     """
 
     def __init__(
@@ -314,10 +406,16 @@ class ControlLoop:
         clock=None,
         velocity_cutoff: float = 5.0,
         stale_after: float | None = None,
+        stale_frames: float = 3.0,
         overrun_streak: int = 5,
+        hold_time: float = 1.0,
+        ramp_time: float = 0.5,
+        tension_tolerance: float = 0.5,
         log: str | Path | None = None,
         handle_signals: bool = True,
+        signals: SignalGuard | None = None,
         realtime_priority: int | None = None,
+        history: int = 1000,
     ):
         if not (math.isfinite(rate) and rate > 0):
             raise ValueError(f"rate: must be a finite rate > 0 Hz, got {rate}")
@@ -328,6 +426,13 @@ class ControlLoop:
             raise ValueError(f"realtime_priority: must be an integer in 0..99 (0 or None = off), got {realtime_priority!r}")
         if not (isinstance(overrun_streak, int) and overrun_streak >= 0):
             raise ValueError(f"overrun_streak: must be an integer >= 0, got {overrun_streak!r}")
+        for name, v in (("hold_time", hold_time), ("ramp_time", ramp_time), ("tension_tolerance", tension_tolerance)):
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"{name}: must be a finite value >= 0, got {v}")
+        if not (math.isfinite(stale_frames) and stale_frames > 0):
+            raise ValueError(f"stale_frames: must be > 0 sample intervals, got {stale_frames}")
+        if not (isinstance(history, int) and history >= 0):
+            raise ValueError(f"history: must be an integer >= 0, got {history!r}")
         n_dev = getattr(device, "n", None)
         if n_dev is not None and n_dev != controller.n:
             raise ValueError(f"controller.n: the controller is for {controller.n} links, the device has {n_dev}")
@@ -341,10 +446,17 @@ class ControlLoop:
         if getattr(device, "clock", self.clock) is not self.clock:
             raise ValueError("clock: the loop and the device must share one clock")
         self.velocity_cutoff = float(velocity_cutoff)
-        self.stale_after = 3.0 * self.period if stale_after is None else float(stale_after)
+        sample_rate = getattr(device, "sample_rate", None)
+        if stale_after is None:
+            stale_after = 3.0 * self.period
+            if sample_rate:
+                stale_after = max(stale_after, float(stale_frames) / float(sample_rate))
+        self.stale_after = float(stale_after)
         if not self.stale_after > 0:
             raise ValueError(f"stale_after: must be > 0 s, got {stale_after}")
         self.overrun_streak = overrun_streak
+        self.hold_time, self.ramp_time = float(hold_time), float(ramp_time)
+        self.tension_tolerance = float(tension_tolerance)
         self.log_path = None if log is None else Path(log)
         if self.log_path is not None and self.log_path.suffix.lower() in HDF5_SUFFIXES:
             import importlib.util
@@ -355,73 +467,255 @@ class ControlLoop:
                     "(or log to a .csv file)"
                 )
         self.handle_signals = handle_signals
+        self.signals = signals
         self.realtime_priority = realtime_priority
-        self._signal = None
-        #: The commands written, ``(clock time, u, kind)``; kind "law" or "safe_stop".
-        self.commands: list[tuple[float, np.ndarray, str]] = []
+        #: The last ``history`` commands written, ``(clock time, u, kind)``; kind "law",
+        #: "safe_stop", "hold" or "ramp" (bounded: the log holds every period).
+        self.commands: collections.deque = collections.deque(maxlen=history)
 
     # --- helpers ----------------------------------------------------------------------
-    def _on_signal(self, signum, frame):
-        self._signal = "sigterm" if signum == signal.SIGTERM else "keyboard_interrupt"
-
-    def _install_signals(self):
-        if not self.handle_signals or threading.current_thread() is not threading.main_thread():
-            return None
-        old = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
-        for s in old:
-            signal.signal(s, self._on_signal)
-        return old
-
     def _set_priority(self):
-        """SCHED_FIFO for every thread of the process (the XLA runtime's worker threads
-        run the jitted plant and controller); returns the old policies to restore, or None."""
+        """SCHED_FIFO for the calling (loop) thread only; returns its old policy, or None."""
         if not self.realtime_priority or not hasattr(os, "sched_setscheduler"):
             return None
-        try:
-            tids = [int(t) for t in os.listdir("/proc/self/task")]
-        except OSError:
-            tids = [0]
-        old = []
-        param = os.sched_param(int(self.realtime_priority))
-        # SCHED_RESET_ON_FORK: processes forked meanwhile start at normal priority
+        tid = threading.get_native_id()
+        # SCHED_RESET_ON_FORK: threads and processes started from here run at normal priority
         policy = os.SCHED_FIFO | getattr(os, "SCHED_RESET_ON_FORK", 0)
-        for tid in tids:
-            try:
-                prev = (os.sched_getscheduler(tid), os.sched_getparam(tid))
-                os.sched_setscheduler(tid, policy, param)
-                old.append((tid, prev))
-            except (PermissionError, OSError, ProcessLookupError):
-                continue
-        return old or None
+        try:
+            prev = (os.sched_getscheduler(tid), os.sched_getparam(tid))
+            os.sched_setscheduler(tid, policy, os.sched_param(int(self.realtime_priority)))
+        except (PermissionError, OSError):
+            return None
+        return tid, prev
 
     @staticmethod
     def _restore_priority(old):
-        """Put every thread back: the ones seen at the start to their old policy, threads
-        created during the run (which inherited SCHED_FIFO) to normal scheduling."""
-        known = dict(old)
+        tid, (policy, param) = old
         try:
-            tids = [int(t) for t in os.listdir("/proc/self/task")]
-        except OSError:
-            tids = list(known)
-        for tid in sorted(set(tids) | set(known)):
-            policy, param = known.get(tid, (os.SCHED_OTHER, os.sched_param(0)))
-            try:
-                if tid not in known and os.sched_getscheduler(tid) & ~getattr(os, "SCHED_RESET_ON_FORK", 0) == os.SCHED_OTHER:
-                    continue
-                os.sched_setscheduler(tid, policy, param)
-            except (PermissionError, OSError, ProcessLookupError):
-                pass
+            os.sched_setscheduler(tid, policy, param)
+        except (PermissionError, OSError):
+            pass
 
     def _write(self, u, kind):
         self.device.write(u)
         self.commands.append((self.clock.now(), np.array(u, dtype=float), kind))
 
+    # --- one period, in parts -------------------------------------------------------------
+    def _sense(self, wake: float) -> Reading:
+        """Read the device and check the reading; raises :class:`_Fault`."""
+        r: Reading = self.device.read()
+        if not r.status.ok:
+            raise _Fault("motor_fault", r.status.message or f"hardware error {r.status.hardware_error}")
+        if not r.valid:
+            why = (r.extra or {}).get("why") or "lost frame or bad quality"
+            raise _Fault("invalid_reading", f"the sensor has no valid sample ({why})")
+        if not math.isfinite(r.theta):
+            raise _Fault("nan_reading", f"theta = {r.theta}")
+        age = wake - r.t
+        if age > self.stale_after:
+            raise _Fault("stale_reading", f"sample is {1e3 * age:.1f} ms old (limit {1e3 * self.stale_after:.1f} ms)")
+        lim = self.limits
+        if not (lim.theta_min <= r.theta <= lim.theta_max):
+            raise _Fault("workspace", f"theta = {math.degrees(r.theta):.3f} deg outside [{math.degrees(lim.theta_min):.3f}, "
+                                      f"{math.degrees(lim.theta_max):.3f}] deg")
+        return r
+
+    def _estimate(self, r: Reading, est: dict) -> None:
+        """theta from the reading; theta_dot filtered over *new* samples (held in between)."""
+        est["theta"] = float(r.theta)
+        if est["t"] is None or r.sample_id != est["id"] or r.t != est["t"]:
+            if est["t"] is not None and r.t > est["t"]:
+                raw = (est["theta"] - est["theta_s"]) / (r.t - est["t"])
+                est["theta_dot"] = est["a"] * est["theta_dot"] + (1.0 - est["a"]) * raw
+            est["t"], est["theta_s"], est["id"] = r.t, est["theta"], r.sample_id
+
+    def _command(self, est: dict, u_prev: np.ndarray):
+        """The law's output and the limited command; raises :class:`_Fault` on NaN."""
+        law = self.controller(np.full(self.n, est["theta"]), np.full(self.n, est["theta_dot"]))
+        if not np.all(np.isfinite(law.u)):
+            raise _Fault("nan_command", f"the controller returned u = {law.u}")
+        lim = self.limits
+        u_cmd = np.clip(law.u, lim.u_min, lim.u_max)
+        if math.isfinite(lim.slew_rate):
+            step = lim.slew_rate * self.period
+            u_cmd = np.clip(u_cmd, u_prev - step, u_prev + step)
+        return law, u_cmd
+
+    def _period(self, wake: float, est: dict, u_prev: np.ndarray, row: dict):
+        """One period's work; returns ``(law, u_cmd, fault)``; any error becomes a fault."""
+        law, u_cmd = None, u_prev
+        try:
+            if self._guard.pending():
+                raise _Fault(self._guard.kind, "signal received")
+            r = self._sense(wake)
+            row["meas"], row["cur"] = r.tensions, r.current_tensions
+            self._estimate(r, est)
+            law, u_cmd = self._command(est, u_prev)
+            self._write(u_cmd, "law")
+            return law, u_cmd, None
+        except _Fault as e:
+            return law, u_cmd, (e.kind, str(e))
+        except DeviceError as e:
+            return law, u_cmd, (e.kind, str(e))
+        except KeyboardInterrupt:
+            return law, u_cmd, ("keyboard_interrupt", "KeyboardInterrupt")
+        except Exception as e:  # noqa: BLE001 - any bug safe-stops
+            return law, u_cmd, ("exception", f"{type(e).__name__}: {e}")
+
+    def _row(self, row, est, law, u_cmd, jitter, latency, overrun, fault, phase=0):
+        theta = est["theta"]
+        cur = row.pop("cur", None) or (math.nan, math.nan)
+        meas = row.pop("meas", None) or (math.nan, math.nan)
+        row.update(
+            theta_deg=math.degrees(theta) if math.isfinite(theta) else math.nan,
+            theta_dot_deg_s=math.degrees(est["theta_dot"]),
+            u1_N=u_cmd[0], u2_N=u_cmd[1],
+            u1_law_N=law.u[0] if law is not None else math.nan,
+            u2_law_N=law.u[1] if law is not None else math.nan,
+            saturated=int(bool(law.saturated)) if law is not None else 0,
+            limited=int(law is not None and bool(np.any(u_cmd != law.u))),
+            jitter_ms=1e3 * jitter, latency_ms=1e3 * latency, overrun=int(overrun),
+            fault="" if fault is None else fault[0], safe_stop=int(fault is not None or phase > 0),
+            meas_u1_N=meas[0], meas_u2_N=meas[1], cur_u1_N=cur[0], cur_u2_N=cur[1], stop_phase=phase,
+        )
+        if self._log is not None:
+            self._log.write(row)
+
+    # --- the safe stop ----------------------------------------------------------------------
+    def _safe_stop(self, t_fault: float, k: int, est: dict, out: dict) -> None:
+        """Pretension now; hold it ``hold_time`` (verifying it from the drives' currents); ramp; (disable follows)."""
+        lim = self.limits
+        pt = np.asarray(lim.pretension, float)
+        try:
+            self._write(pt, "safe_stop")
+            out["pretension_written"] = True
+        except BaseException as e:  # noqa: BLE001 - the bus may be gone: still disable
+            out["write_error"] = f"writing the pretension failed ({type(e).__name__}: {e})"
+            return
+        finally:
+            out["safe_latency"] = self.clock.now() - t_fault
+            if self._guard.pending() and math.isnan(out.get("signal_latency", math.nan)):
+                out["signal_latency"] = self._signal_latency()
+        T = self.period
+        n_hold = int(round(self.hold_time / T))
+        n_ramp = int(round(self.ramp_time / T))
+        count0 = self._guard.count
+        samples = []
+        t0 = self.clock.now()
+        read = getattr(self.device, "read_drives", None) or self.device.read
+        for j in range(1, n_hold + n_ramp + 1):
+            deadline = t0 + j * T
+            self.clock.sleep_until(deadline)
+            if self._guard.count > count0:  # a second signal: disable at once
+                out["hold_note"] = "a second signal cut the hold short"
+                break
+            phase = 1 if j <= n_hold else 2
+            u = pt if phase == 1 else lim.u_min + (pt - lim.u_min) * max(0.0, 1.0 - (j - n_hold) / max(n_ramp, 1))
+            row = {"period": k + j, "time_s": deadline - self._t_start}
+            wake = self.clock.now()
+            try:
+                r = read()
+                row["meas"], row["cur"] = r.tensions, r.current_tensions
+                self._write(u, "hold" if phase == 1 else "ramp")
+            except BaseException as e:  # noqa: BLE001 - the device is failing: go to disable
+                out["hold_note"] = f"the hold ended: {type(e).__name__}: {e}"
+                break
+            if phase == 1:
+                out["hold_s"] = self.clock.now() - t0
+                if r.current_tensions is not None and j > n_hold // 2:
+                    samples.append(r.current_tensions)
+            end = self.clock.now()
+            self._row(row, est, None, u, wake - deadline, end - wake, end > deadline + T, None, phase)
+        if samples:
+            m = np.mean(np.asarray(samples, float), axis=0)
+            out["hold_tension"] = (float(m[0]), float(m[1]))
+            out["hold_verified"] = bool(np.all(np.abs(m - pt) <= self.tension_tolerance))
+
+    def _signal_latency(self) -> float:
+        g = self._guard
+        if g.time is None or not getattr(self.clock, "realtime", False):
+            return math.nan
+        import time as _time
+
+        return 1e3 * (_time.monotonic() - g.time)
+
     # --- the run ----------------------------------------------------------------------
+    def _start(self, out: dict) -> bool:
+        """Connect and enable, polling the signals between steps; returns whether the run may start."""
+        dev = self.device
+        dev.cancel = self._guard.pending
+        for stage, step in (("connect", dev.connect), ("enable", dev.enable)):
+            out["stage"] = stage
+            if self._guard.pending():
+                out["fault"] = (0, self._guard.kind, f"signal received before {stage}")
+                out["signal_latency"] = self._signal_latency()
+                return False
+            try:
+                step()
+            except Cancelled as e:
+                out["fault"] = (0, self._guard.kind or "cancelled", f"{stage}: {e}")
+                out["signal_latency"] = self._signal_latency()
+                return False
+            except DeviceError as e:
+                out["fault"] = (0, e.kind, f"{stage}: {e}")
+                return False
+        if self._guard.pending():
+            out["fault"] = (0, self._guard.kind, "signal received during enable")
+            out["signal_latency"] = self._signal_latency()
+            return False
+        out["stage"] = "run"
+        return True
+
+    def _periods(self, periods: int, est: dict, stats: _Stats, out: dict) -> None:
+        """The fixed-rate periods until the end or a fault (then the safe stop)."""
+        T = self.period
+        u_prev = np.asarray(self.limits.pretension, float)
+        self._t_start = t_start = self.clock.now() + T
+        k = 0
+        while k < periods:
+            deadline = t_start + k * T
+            try:
+                self.clock.sleep_until(deadline)
+            except KeyboardInterrupt:  # signals not handled (not the main thread, or off)
+                self._guard.kind = self._guard.kind or "keyboard_interrupt"
+            wake = self.clock.now()
+            row: dict[str, Any] = {"period": k, "time_s": deadline - t_start}
+            law, u_cmd, fault = self._period(wake, est, u_prev, row)
+            end = self.clock.now()
+            overrun = end > deadline + T
+            if fault is None and overrun:
+                stats.streak += 1
+                if self.overrun_streak and stats.streak >= self.overrun_streak:
+                    fault = ("overrun_streak", f"{stats.streak} overruns in a row")
+            elif not overrun:
+                stats.streak = 0
+            if fault is not None:
+                out["fault"] = (k, *fault)
+                out["stage"] = "stop"
+                self._row(row, est, law, np.asarray(self.limits.pretension, float), wake - deadline, end - wake,
+                          overrun, fault)
+                stats.add(wake - deadline, end - wake, overrun)
+                self._safe_stop(deadline, k, est, out)
+                return
+            self._row(row, est, law, u_cmd, wake - deadline, end - wake, overrun, None)
+            stats.add(wake - deadline, end - wake, overrun)
+            u_prev = u_cmd
+            behind = int(math.floor((self.clock.now() - t_start) / T))  # skip missed deadlines
+            if behind > k + 1:
+                stats.missed += behind - (k + 1)
+                k = behind
+            else:
+                k += 1
+        out["stage"] = "stop"
+        self._safe_stop(self.clock.now(), k, est, out)  # a completed run ends at the pretension too
+
     def run(self, duration: float | None = None, *, periods: int | None = None) -> LoopSummary:
         """Run for ``duration`` [s] (or ``periods`` periods), then stop safely; returns a summary.
 
-        The device is connected and enabled here if it is not yet, and always disabled
-        and disconnected at the end. The controller is compiled before the first period.
+        Always returns (a signal or a device error at any stage ends in the summary, see
+        :attr:`LoopSummary.exit_code`): connects and enables the device, runs the
+        periods, holds the pretension and ramps it down, and always disables and
+        disconnects. The controller is compiled before the device is touched.
         """
         if periods is None:
             if duration is None or not (math.isfinite(duration) and duration > 0):
@@ -429,183 +723,94 @@ class ControlLoop:
             periods = int(round(duration * self.rate))
         if not (isinstance(periods, int) and periods >= 1):
             raise ValueError(f"periods: must be an integer >= 1, got {periods!r}")
-        self.controller.warmup()
-        lim = self.limits
-        T = self.period
-        a_filter = 0.0 if math.isinf(self.velocity_cutoff) else math.exp(-2 * math.pi * self.velocity_cutoff * T)
-
-        jitters, latencies, faults = [], [], []
-        overruns = missed = streak = 0
-        stop_reason = "completed"
-        safe_latency = math.nan
-        theta = theta_dot = math.nan
-        n_rows = 0
-        log = None
-        if self.log_path is not None:
-            log = _open_log(self.log_path, {"rate_hz": self.rate, "columns": ",".join(LOG_COLUMNS),
-                                            "format": "tendon_jax.loop_log/1"})
-        old_signals = self._install_signals()
-        old_prio = self._set_priority()
-        self._signal = None
-        dev = self.device
-        safe_written = False
-        disable_error = ""
+        self._guard = self.signals if self.signals is not None else SignalGuard()
+        installed = self.handle_signals and self.signals is None and self._guard.install()
+        a = 0.0 if math.isinf(self.velocity_cutoff) else math.exp(-2 * math.pi * self.velocity_cutoff * self.period)
+        est = {"theta": math.nan, "theta_dot": 0.0, "t": None, "theta_s": math.nan, "id": None, "a": a}
+        stats = _Stats()
+        out: dict[str, Any] = {"stage": "connect", "pretension_written": False, "signal_latency": math.nan,
+                               "safe_latency": math.nan}
+        self._log = None
+        old_prio = None
+        self._t_start = self.clock.now()
         try:
-            dev.connect()
-            dev.enable()
-            u_prev = np.asarray(lim.pretension, float)
-            last_t = last_theta = None
-            last_id = None
-            theta_dot = 0.0
-            t_start = self.clock.now() + T
-            k = 0
-            while k < periods:
-                deadline = t_start + k * T
+            self.controller.warmup()
+            if self.log_path is not None:
+                self._log = _open_log(self.log_path, {"rate_hz": self.rate, "columns": ",".join(LOG_COLUMNS),
+                                                      "format": "tendon_jax.loop_log/2"})
+            old_prio = self._set_priority()
+            if self._start(out):
+                self._periods(periods, est, stats, out)
+        except BaseException as e:  # noqa: BLE001 - the log disk, a bug outside a period: report, never leave powered
+            if "fault" not in out:
+                kind = "keyboard_interrupt" if isinstance(e, KeyboardInterrupt) else "exception"
+                out["fault"] = (stats.rows, kind, f"{type(e).__name__}: {e}")
+            if self.device.state == "active" and not out["pretension_written"]:
                 try:
-                    self.clock.sleep_until(deadline)
-                except KeyboardInterrupt:  # signals not handled (not the main thread, or off)
-                    self._signal = "keyboard_interrupt"
-                wake = self.clock.now()
-                row: dict[str, Any] = {"period": k, "time_s": deadline - t_start}
-                fault = None
-                law = None
-                u_cmd = u_prev
-                try:
-                    if self._signal is not None:
-                        raise _Fault(self._signal, "signal received")
-                    r: Reading = dev.read()
-                    row["meas"] = r.tensions
-                    if not r.status.ok:
-                        raise _Fault("motor_fault", r.status.message or f"hardware error {r.status.hardware_error}")
-                    if not r.valid:
-                        raise _Fault("invalid_reading", "the sensor has no valid sample (lost frame or bad quality)")
-                    if not math.isfinite(r.theta):
-                        raise _Fault("nan_reading", f"theta = {r.theta}")
-                    age = wake - r.t
-                    if age > self.stale_after:
-                        raise _Fault("stale_reading", f"reading is {1e3 * age:.1f} ms old (limit {1e3 * self.stale_after:.1f} ms)")
-                    theta = float(r.theta)
-                    new = last_t is None or r.sample_id != last_id or r.t != last_t
-                    if new:
-                        if last_t is not None and r.t > last_t:
-                            raw = (theta - last_theta) / (r.t - last_t)
-                            theta_dot = a_filter * theta_dot + (1.0 - a_filter) * raw
-                        last_t, last_theta, last_id = r.t, theta, r.sample_id
-                    if not (lim.theta_min <= theta <= lim.theta_max):
-                        raise _Fault(
-                            "workspace",
-                            f"theta = {math.degrees(theta):.3f} deg outside [{math.degrees(lim.theta_min):.3f}, "
-                            f"{math.degrees(lim.theta_max):.3f}] deg",
-                        )
-                    law = self.controller(np.full(self.n, theta), np.full(self.n, theta_dot))
-                    if not np.all(np.isfinite(law.u)):
-                        raise _Fault("nan_command", f"the controller returned u = {law.u}")
-                    u_cmd = np.clip(law.u, lim.u_min, lim.u_max)
-                    if math.isfinite(lim.slew_rate):
-                        step = lim.slew_rate * T
-                        u_cmd = np.clip(u_cmd, u_prev - step, u_prev + step)
-                    self._write(u_cmd, "law")
-                except _Fault as e:
-                    fault = (e.kind, str(e))
-                except DeviceError as e:
-                    fault = (e.kind, str(e))
-                except KeyboardInterrupt:
-                    fault = ("keyboard_interrupt", "KeyboardInterrupt")
-                except Exception as e:  # noqa: BLE001 - any bug safe-stops, then re-raises nothing
-                    fault = ("exception", f"{type(e).__name__}: {e}")
-                end = self.clock.now()
-                overrun = end > deadline + T
-                if fault is None and overrun:
-                    streak += 1
-                    if self.overrun_streak and streak >= self.overrun_streak:
-                        fault = ("overrun_streak", f"{streak} overruns in a row")
-                elif not overrun:
-                    streak = 0
-                if fault is not None:
-                    u_cmd = np.asarray(lim.pretension, float)
-                    try:
-                        self._write(u_cmd, "safe_stop")
-                        safe_written = True
-                    except BaseException as e:  # noqa: BLE001 - the bus may be gone: still disable
-                        fault = (fault[0], f"{fault[1]}; writing the pretension failed too ({type(e).__name__}: {e})")
-                    safe_latency = self.clock.now() - deadline
-                    faults.append((k, fault[0], fault[1]))
-                    stop_reason = fault[0]
-                jitter = wake - deadline
-                jitters.append(jitter)
-                latencies.append(end - wake)
-                overruns += int(overrun)
-                row.update(
-                    theta_deg=math.degrees(theta) if math.isfinite(theta) else math.nan,
-                    theta_dot_deg_s=math.degrees(theta_dot),
-                    u1_N=u_cmd[0], u2_N=u_cmd[1],
-                    u1_law_N=law.u[0] if law is not None else math.nan,
-                    u2_law_N=law.u[1] if law is not None else math.nan,
-                    saturated=int(bool(law.saturated)) if law is not None else 0,
-                    limited=int(law is not None and bool(np.any(u_cmd != law.u))),
-                    jitter_ms=1e3 * jitter, latency_ms=1e3 * (end - wake), overrun=int(overrun),
-                    fault="" if fault is None else fault[0], safe_stop=int(fault is not None),
-                )
-                if log is not None:
-                    meas = row.pop("meas", None) or (math.nan, math.nan)
-                    row["meas_u1_N"], row["meas_u2_N"] = meas
-                    log.write(row)
-                n_rows += 1
-                u_prev = u_cmd
-                if fault is not None:
-                    break
-                # Skip deadlines already missed (never run periods back to back).
-                behind = int(math.floor((self.clock.now() - t_start) / T))
-                if behind > k + 1:
-                    missed += behind - (k + 1)
-                    k = behind
-                else:
-                    k += 1
-            if not faults:
-                # A completed run ends at the pretension too.
-                self._write(np.asarray(lim.pretension, float), "safe_stop")
-                safe_written = True
-        finally:
-            if not safe_written and dev.state == "active":
-                # Something outside a period's work failed (the log disk, ...).
-                try:
-                    self._write(np.asarray(lim.pretension, float), "safe_stop")
+                    self._write(np.asarray(self.limits.pretension, float), "safe_stop")
+                    out["pretension_written"] = True
                 except BaseException:  # noqa: BLE001 - disable regardless
                     pass
+        finally:
+            out["disable_error"] = self._shutdown()
+            if self._log is not None:
+                self._log.close()
+            if installed:
+                self._guard.restore()
+            if old_prio is not None:
+                self._restore_priority(old_prio)
+        return self._summary(out, est, stats, old_prio)
+
+    def _shutdown(self) -> str:
+        """Disable and disconnect, whatever happened; returns what failed ('' = nothing)."""
+        err = ""
+        dev = self.device
+        try:
+            dev.disable()
+        except DeviceError as e:  # the bus is gone: report it, the state is off anyway
+            err = f"disabling the device failed ({type(e).__name__}: {e})"
+        finally:
             try:
-                dev.disable()
-            except DeviceError as e:  # the bus is gone: report it, the state is off anyway
-                disable_error = f"disabling the device failed ({type(e).__name__}: {e})"
-            finally:
-                try:
-                    dev.disconnect()
-                except DeviceError as e:
-                    disable_error = (disable_error + "; " if disable_error else "") + f"disconnect failed ({e})"
-                if log is not None:
-                    log.close()
-                if old_signals:
-                    for s, h in old_signals.items():
-                        signal.signal(s, h)
-                if old_prio is not None:
-                    self._restore_priority(old_prio)
-        if disable_error:
+                dev.disconnect()
+            except DeviceError as e:
+                err = (err + "; " if err else "") + f"disconnect failed ({e})"
+        return err
+
+    def _summary(self, out, est, stats, old_prio) -> LoopSummary:
+        faults = []
+        stop_reason = "completed"
+        if "fault" in out:
+            k, kind, msg = out["fault"]
+            for note in ("write_error", "hold_note"):
+                if out.get(note):
+                    msg = f"{msg}; {out[note]}"
+            faults.append((k, kind, msg))
+            stop_reason = kind
+        elif out.get("write_error"):
+            faults.append((stats.rows, "device_error", out["write_error"]))
+            stop_reason = "device_error"
+        if out["disable_error"]:
             if faults:
                 k, kind, msg = faults[-1]
-                faults[-1] = (k, kind, f"{msg}; {disable_error}")
+                faults[-1] = (k, kind, f"{msg}; {out['disable_error']}")
             else:
-                faults.append((max(n_rows - 1, 0), "device_error", disable_error))
+                faults.append((max(stats.rows - 1, 0), "device_error", out["disable_error"]))
                 stop_reason = "device_error"
-        j = np.asarray(jitters) * 1e3 if jitters else np.zeros(1)
-        lat = np.asarray(latencies) * 1e3 if latencies else np.zeros(1)
+        j = np.asarray(stats.jitters) * 1e3 if stats.jitters else np.zeros(1)
+        lat = np.asarray(stats.latencies) * 1e3 if stats.latencies else np.zeros(1)
+        theta = est["theta"]
         return LoopSummary(
-            periods=n_rows, overruns=overruns, missed=missed,
+            periods=stats.rows, overruns=stats.overruns, missed=stats.missed,
             jitter_p50_ms=float(np.percentile(j, 50)), jitter_p99_ms=float(np.percentile(j, 99)),
-            jitter_max_ms=float(j.max()), latency_p50_ms=float(np.percentile(lat, 50)),
+            jitter_max_ms=1e3 * stats.jitter_max, latency_p50_ms=float(np.percentile(lat, 50)),
             latency_p99_ms=float(np.percentile(lat, 99)), faults=faults, stop_reason=stop_reason,
-            safe_stop_latency_ms=1e3 * safe_latency,
+            safe_stop_latency_ms=1e3 * out["safe_latency"],
             theta_final_deg=math.degrees(theta) if math.isfinite(theta) else math.nan,
             rate=self.rate, log=None if self.log_path is None else str(self.log_path),
             realtime_priority=int(self.realtime_priority) if old_prio else None,
+            stage=out["stage"], pretension_written=out["pretension_written"], hold_s=out.get("hold_s", 0.0),
+            hold_tension=out.get("hold_tension", (math.nan, math.nan)), hold_verified=out.get("hold_verified"),
+            disabled=self.device.state != "active", signal_latency_ms=out["signal_latency"],
         )
 
 

@@ -286,6 +286,10 @@ class SimulatedRobot(Device):
       Kvaerno5 + PID, rtol 1e-6, atol 1e-9).
     - ``max_step_time``: longest single integration [s]; a longer gap between reads (a
       stalled loop) is integrated in several solves.
+    - ``sample_rate``: the theta sensor's rate [Hz] (e.g. 40 for an Aurora): between its
+      samples a read repeats the last one (same ``t`` and ``sample_id``); ``None``
+      (default) = a fresh sample every read.
+    - ``history``: how many written commands ``writes`` keeps.
 
     Readings: ``theta`` = mean(q) + noise, ``pose`` = the true tip pose, ``tensions`` = the
     applied command, ``extra = {"q", "q_dot", "theta_true"}``; ``solver_steps`` counts
@@ -311,6 +315,8 @@ class SimulatedRobot(Device):
         precompile_fallback: bool | None = None,
         options=None,
         max_step_time: float = 0.1,
+        sample_rate: float | None = None,
+        history: int = 1000,
     ):
         super().__init__()
         if not noise_std >= 0:
@@ -350,8 +356,13 @@ class SimulatedRobot(Device):
         self._q0 = np.broadcast_to(np.asarray(q0, float), (self.n,)).copy()
         self._q_dot0 = np.broadcast_to(np.asarray(q_dot0, float), (self.n,)).copy()
         self._step = None
+        if sample_rate is not None and not (math.isfinite(sample_rate) and sample_rate > 0):
+            raise ValueError(f"sample_rate: must be a rate > 0 Hz or None (every read), got {sample_rate}")
+        #: theta sensor rate [Hz]: a new sample every 1/sample_rate s (``None``: every read).
+        self.sample_rate = sample_rate
         self.reads = 0
-        self.writes: list[np.ndarray] = []
+        #: The last ``history`` commands written (bounded).
+        self.writes: collections.deque = collections.deque(maxlen=history)
         self.solver_steps = 0
 
     # --- the jitted step ------------------------------------------------------------
@@ -454,6 +465,7 @@ class SimulatedRobot(Device):
 
         self._tip = tip_pose(self.plant, self._q)
         self._last_sample = None
+        self._last_frame = -1
 
     def _enable(self) -> None:
         self._t_last = self.clock.now()
@@ -489,12 +501,19 @@ class SimulatedRobot(Device):
             message="" if hw == (0, 0) else "drive 1: overload (injected)",
         )
         tip = np.asarray(self._tip)
+        applied = (float(self._u_applied[0]), float(self._u_applied[1]))
         reading = Reading(
             t=now, theta=theta, pose=(float(tip[0]), float(tip[1]), float(tip[2])),
-            tensions=(float(self._u_applied[0]), float(self._u_applied[1])), status=status,
+            tensions=applied, status=status, current_tensions=applied,
             valid=True, sample_id=k + 1,
             extra={"q": q, "q_dot": np.asarray(self._q_dot), "theta_true": theta_true},
         )
+        if (self.sample_rate is not None and self._last_sample is not None and "freeze" not in active
+                and int((now - self._t_start) * self.sample_rate) == self._last_frame):
+            # between the sensor's samples: the last one again (the drives' side is fresh)
+            return dataclasses.replace(self._last_sample, status=status, tensions=applied, current_tensions=applied)
+        if self.sample_rate is not None:
+            self._last_frame = int((now - self._t_start) * self.sample_rate)
         if "freeze" in active and self._last_sample is not None:
             reading = dataclasses.replace(self._last_sample, status=status)
         elif "drop" in active:

@@ -1,0 +1,271 @@
+"""The whole rig in software: two XM430-W350 on one Protocol 2.0 bus and an NDI Aurora, on
+pseudo-terminals, driven by the simulated robot's physics (``tendon-jax rig-sim``).
+
+:class:`RigSim` opens two pseudo-terminals (``os.openpty``): a client opens
+``dynamixel_path`` with the real ``dynamixel_sdk`` (its ``PortHandler`` opens the slave
+as a serial port) and ``tracker_path`` with :class:`tendon_jax.device.NDISerialTracker`.
+Behind them:
+
+- the bus (:class:`._xm430.Bus`) of two :class:`._xm430.XM430` servos: each winds a cable
+  on a spool of radius ``r``; the cable's tension is its calibration law of the *true*
+  shaft angle, ``u = max(a - k L, 0)``, ``L = L0 - direction (phi - phi0) r``, and loads the
+  shaft with ``-direction u r``;
+- the robot: a :class:`tendon_jax.device.SimulatedRobot` (the plant of eq. (1)) on its own
+  virtual clock, stepped every ``physics_dt`` with those tensions held (the cable path's
+  dependence on theta is neglected: the tension follows the spool only);
+- the tracker: a frame every 1/``tracker_rate`` s (40 Hz, the Aurora's rate) of the tip
+  pose, with its RMS error as the quality figure.
+
+One physics thread keeps the simulation on the monotonic clock; one thread per port
+answers the client. The servos start with their shafts ``turns`` whole turns past the
+single-turn reading (so the client must unwrap the power-up position, as on the rig).
+Fault injection (tests): ``bus.drop`` / ``bus.corrupt``, :meth:`set_hardware_error`,
+``tracker_missing``, ``tracker_quality``, ``tracker_freeze``, ``tracker_silent``.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import select
+import threading
+import time
+import tty
+
+import numpy as np
+
+from . import _ndi, _protocol2 as p2
+from ._xm430 import PULSES_PER_REV, Bus, XM430
+
+
+class PtyServer:
+    """A pseudo-terminal whose slave ``path`` a client opens; ``on_bytes(data) -> [replies]``
+    runs on the server thread for every chunk read from the master."""
+
+    def __init__(self, on_bytes, name: str):
+        self.master, self.slave = os.openpty()
+        tty.setraw(self.slave)
+        self.path = os.ttyname(self.slave)
+        self.on_bytes = on_bytes
+        self._stop = threading.Event()
+        self.thread = threading.Thread(target=self._serve, name=name, daemon=True)
+        self.thread.start()
+
+    def _serve(self):
+        while not self._stop.is_set():
+            try:
+                ready, _, _ = select.select([self.master], [], [], 0.05)
+                if not ready:
+                    continue
+                data = os.read(self.master, 4096)
+            except OSError:
+                return
+            for reply in self.on_bytes(data):
+                try:
+                    os.write(self.master, reply)
+                except OSError:
+                    return
+
+    def close(self):
+        """Stop the thread and close both ends."""
+        self._stop.set()
+        self.thread.join(timeout=1.0)
+        for fd in (self.master, self.slave):
+            try:
+                os.close(fd)
+            except OSError:
+                pass
+
+
+#: The simulated rig's cables (model cables 1, 2): the paper's taut law and a 10 mm spool;
+#: cable 2's drive is mounted mirrored (direction -1).
+RIG_CABLES = (
+    dict(taut_intercept=111.0, taut_slope=436.4, spool_radius=0.010, zero_length=0.250, direction=1),
+    dict(taut_intercept=111.0, taut_slope=436.4, spool_radius=0.010, zero_length=0.250, direction=-1),
+)
+
+
+class RigSim:
+    """The simulated rig (see the module docstring).
+
+    **Arguments:** ``plant`` (:class:`tendon_jax.Robot`, default the paper's, lumped input),
+    ``ids`` of the drives of cables 1 and 2, ``cables`` (tension law and spool per cable,
+    default :data:`RIG_CABLES`), ``zero_position`` [pulses]: the calibrated position
+    where the cable length is ``zero_length`` (``turns`` whole turns above the power-up
+    reading), ``tracker_rate`` [Hz], ``tracker_rms`` (quality figure reported),
+    ``physics_dt`` [s], ``servo_substeps``, ``tool_handle``.
+    """
+
+    def __init__(self, plant=None, *, ids=(1, 2), cables=RIG_CABLES, zero_position: int = 2048, turns: int = 3,
+                 tracker_rate: float = 40.0, tracker_rms: float = 0.12, physics_dt: float = 0.002,
+                 servo_substeps: int = 8, tool_handle: int = 10):
+        import tendon_jax as tj
+
+        from ._clock import VirtualClock
+        from ._simulated import SimulatedRobot
+
+        self.plant = plant if plant is not None else tj.Robot.paper(input_model="lumped")
+        self.ids = tuple(int(i) for i in ids)
+        self.cables = tuple(dict(c) for c in cables)
+        self.turns = int(turns)
+        self.zero_position = int(zero_position) + PULSES_PER_REV * self.turns
+        self.tracker_rate = float(tracker_rate)
+        self.tracker_rms = float(tracker_rms)
+        self.physics_dt = float(physics_dt)
+        self.substeps = int(servo_substeps)
+        self.tool_handle = int(tool_handle)
+        self.lock = threading.RLock()
+        # shafts at the calibrated zero: the cables at u(L0) (taut, ~1.9 N with the paper's law)
+        self.servos = {i: XM430(i, position=self.zero_position) for i in self.ids}
+        self.bus = Bus(self.servos)
+        self.clock = VirtualClock()
+        self.robot = SimulatedRobot(self.plant, clock=self.clock, ros2_chunk=self.physics_dt)
+        self.robot.connect()
+        self.robot.enable()
+        self.u = np.zeros(2)
+        self.theta = 0.0
+        self.frame = 0
+        self.frame_pose = None
+        self.tracker_missing = 0  # frames reported MISSING (-1 = until cleared)
+        self.tracker_quality = None  # overrides the RMS figure when set
+        self.tracker_freeze = False  # repeat the last frame (its number stays)
+        self.tracker_silent = False  # no replies at all
+        self._aurora = {"handles": [self.tool_handle], "initialised": set(), "enabled": set(), "tracking": False,
+                        "tx": self._tx}
+        self._reader = p2.PacketReader()
+        self._line = bytearray()
+        self._stop = threading.Event()
+        self.overruns = 0
+        self.dxl = PtyServer(self._on_bus_bytes, "rig-sim dynamixel")
+        self.tracker = PtyServer(self._on_tracker_bytes, "rig-sim aurora")
+        self.physics = threading.Thread(target=self._physics, name="rig-sim physics", daemon=True)
+        self.t0 = time.monotonic()
+        self.physics.start()
+
+    # --- paths and config -----------------------------------------------------------
+    @property
+    def dynamixel_path(self) -> str:
+        """The Dynamixel bus's serial port (the pseudo-terminal's slave)."""
+        return self.dxl.path
+
+    @property
+    def tracker_path(self) -> str:
+        """The Aurora's serial port (the pseudo-terminal's slave)."""
+        return self.tracker.path
+
+    def config_toml(self) -> str:
+        """A ``tendon-jax run --config`` TOML matching this rig (ids, geometry, calibration)."""
+        lines = [
+            "# tendon-jax rig-sim: the simulated rig's configuration",
+            f"ids = [{self.ids[0]}, {self.ids[1]}]",
+            "baudrate = 1000000",
+            "",
+            "[dynamixel]",
+            "latency_timer = 4  # ms; the pty answers at once (FTDI adapters: set theirs to 1)",
+            "",
+            "[aurora]",
+            'client = "serial"',
+            f"frame_rate = {self.tracker_rate:g}",
+            "",
+        ]
+        for c in self.cables:
+            lines += ["[[calibration]]"] + [f"{k} = {v!r}" for k, v in c.items()] + [
+                f"zero_position = {self.zero_position}", ""]
+        return "\n".join(lines)
+
+    # --- fault injection --------------------------------------------------------------
+    def set_hardware_error(self, dxl_id: int, bits: int) -> None:
+        """Set a drive's Hardware Error Status bits (0x20 = overload)."""
+        with self.lock:
+            self.servos[dxl_id].set_hardware_error(bits)
+
+    def cable_tension(self, k: int) -> float:
+        """Tension [N] of cable ``k`` (0, 1) from its drive's true shaft angle."""
+        c = self.cables[k]
+        s = self.servos[self.ids[k]]
+        phi0 = self.zero_position * 2 * math.pi / PULSES_PER_REV
+        length = c["zero_length"] - c["direction"] * (s.phi - phi0) * c["spool_radius"]
+        return max(c["taut_intercept"] - c["taut_slope"] * length, 0.0)
+
+    # --- threads ----------------------------------------------------------------------
+    def _step(self, dt: float) -> None:
+        u = np.array([self.cable_tension(0), self.cable_tension(1)])
+        self.robot.write(u)
+        self.clock.advance(dt)
+        r = self.robot.read()
+        self.theta = float(r.extra["theta_true"])
+        h = dt / self.substeps
+        for _ in range(self.substeps):
+            for k, dxl_id in enumerate(self.ids):
+                c = self.cables[k]
+                self.servos[dxl_id].step(h, -c["direction"] * self.cable_tension(k) * c["spool_radius"])
+        self.u = u
+        frame = int(self.clock.now() * self.tracker_rate)
+        if frame != self.frame or self.frame_pose is None:
+            if not self.tracker_freeze:
+                from ._fakes import pose_for_theta
+
+                self.frame = frame
+                self.frame_pose = pose_for_theta(np.asarray(self.plant.lengths), self.theta)
+                if self.tracker_missing > 0:
+                    self.tracker_missing -= 1
+
+    def _physics(self):
+        k = 0
+        while not self._stop.is_set():
+            k += 1
+            deadline = self.t0 + k * self.physics_dt
+            dt = deadline - time.monotonic()
+            if dt > 0:
+                time.sleep(dt)
+            elif dt < -0.05:  # far behind (a loaded machine): skip ahead, count it
+                self.overruns += 1
+                k = int((time.monotonic() - self.t0) / self.physics_dt)
+            with self.lock:
+                self._step(self.physics_dt)
+
+    def _on_bus_bytes(self, data: bytes):
+        out = []
+        for dxl_id, inst, params, ok in self._reader.feed(data):
+            with self.lock:
+                replies = self.bus.handle(dxl_id, inst, params, ok)
+                delay = max((self.servos[i].get("Return Delay Time") for i in self.servos), default=0) * 2e-6
+            if replies and delay > 0:
+                time.sleep(delay)
+            out += replies
+        return out
+
+    def _tx(self) -> str:
+        with self.lock:
+            missing = self.tracker_missing != 0
+            rms = self.tracker_rms if self.tracker_quality is None else self.tracker_quality
+            pose = None if missing else self.frame_pose
+            return _ndi.tx_reply([(self.tool_handle, pose, rms, self.frame)])
+
+    def _on_tracker_bytes(self, data: bytes):
+        self._line += data
+        out = []
+        while b"\r" in self._line:
+            i = self._line.index(b"\r")
+            cmd = bytes(self._line[:i]).decode("ascii", errors="replace")
+            del self._line[:i + 1]
+            if self.tracker_silent:
+                continue
+            reply = _ndi.handle_command(cmd, self._aurora)
+            if reply is not None:
+                out.append(_ndi.with_crc(reply))
+        return out
+
+    def close(self) -> None:
+        """Stop the threads and close the pseudo-terminals."""
+        self._stop.set()
+        self.physics.join(timeout=1.0)
+        self.dxl.close()
+        self.tracker.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+        return False
