@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import importlib.util
 import math
+import os
 import sys
 from pathlib import Path
 
@@ -77,50 +78,74 @@ def register(subparsers) -> None:
         help="run the (exported) controller in the fixed-rate loop on a device",
         description=(
             "Run the position-and-stiffness controller in a fixed-rate loop with safety limits "
-            "and a safe stop, on the simulated robot (default) or the hardware, logging every "
-            "period to a CSV file."
+            "and a safe stop (hold the pretension, ramp down, disable), on the simulated robot "
+            "(default) or the hardware, logging every period. Precedence: command line, then "
+            "--config, then the default. Exit status: 0 completed, 1 stopped by a fault, 2 bad "
+            "input, 130 SIGINT, 143 SIGTERM."
         ),
     )
-    p.add_argument("--device", choices=DEVICES, default="sim",
+    # Every option defaults to None here, so that "given on the command line" is known;
+    # RUN_DEFAULTS fills what neither the command line nor the config set.
+    p.add_argument("--device", choices=DEVICES, default=None,
                    help="sim/simulated (default) or dynamixel/hardware (needs the [hardware] extra)")
     p.add_argument("--controller", metavar="FILE.json",
                    help="an exported controller artefact (tendon-jax export / tendon_jax.export_controller)")
-    _add_gains(p, theta_required=False)
-    p.add_argument("--law", choices=LAWS, default="exported",
+    p.add_argument("--params", metavar="FILE.json", help="robot params file for the controller's model (default: the paper's robot)")
+    p.add_argument("--theta-ref", type=finite_float, default=None, metavar="DEG",
+                   help="target theta_star [deg] (required without --controller)")
+    p.add_argument("--gamma", type=positive_float, default=None, help="energy-shaping gain [N m/rad] (default 1)")
+    p.add_argument("--kd", type=nonneg_float, default=None, help="damping-injection gain [N m s/rad] (default 1)")
+    p.add_argument("--tau2", type=nonneg_float, default=None, metavar="N", help="stiffening input tau2_star [N] (default 0)")
+    p.add_argument("--law", choices=LAWS, default=None,
                    help="exported (jax.export, default), numpy (no jax at run time) or jit (library law)")
-    p.add_argument("--rate", type=positive_float, default=200.0, metavar="HZ", help="loop rate [Hz] (default 200)")
-    p.add_argument("--duration", type=positive_float, default=10.0, metavar="S", help="run length [s] (default 10)")
+    p.add_argument("--rate", type=positive_float, default=None, metavar="HZ", help="loop rate [Hz] (default 200)")
+    p.add_argument("--duration", type=positive_float, default=None, metavar="S", help="run length [s] (default 10)")
     p.add_argument("--log", metavar="FILE", help="per-period log, flushed every period: CSV, or HDF5 for "
                    ".h5/.hdf5 (needs h5py: pip install 'tendon_jax[hdf5]')")
-    p.add_argument("--fast", action="store_true", help="simulated robot only: as fast as possible on a virtual clock")
-    p.add_argument("--velocity-cutoff", type=positive_float, default=5.0, metavar="HZ",
+    p.add_argument("--fast", action="store_true", default=None,
+                   help="simulated robot only: as fast as possible on a virtual clock")
+    p.add_argument("--velocity-cutoff", type=positive_float, default=None, metavar="HZ",
                    help="low-pass cut-off of the theta_dot estimate [Hz] (default 5)")
     # safety
-    p.add_argument("--u-min", type=nonneg_float, default=0.0, metavar="N", help="lowest tension command [N] (default 0)")
-    p.add_argument("--u-max", type=positive_float, default=20.0, metavar="N", help="highest tension command [N] (default 20)")
-    p.add_argument("--slew", type=positive_float, default=None, metavar="N_PER_S", help="tension slew-rate limit [N/s] (default none)")
-    p.add_argument("--pretension", type=nonneg_float, nargs=2, default=(0.5, 0.5), metavar=("U1", "U2"),
+    p.add_argument("--u-min", type=nonneg_float, default=None, metavar="N", help="lowest tension command [N] (default 0)")
+    p.add_argument("--u-max", type=positive_float, default=None, metavar="N", help="highest tension command [N] (default 20)")
+    p.add_argument("--slew", type=positive_float, default=None, metavar="N_PER_S",
+                   help="tension slew-rate limit [N/s] (default 100)")
+    p.add_argument("--pretension", type=nonneg_float, nargs=2, default=None, metavar=("U1", "U2"),
                    help="safe-stop pretension [N] (default 0.5 0.5)")
-    p.add_argument("--theta-limit", type=positive_float, default=30.0, metavar="DEG", help="workspace |theta| limit [deg] (default 30)")
-    p.add_argument("--overrun-streak", type=_positive_int, default=5, metavar="K",
+    p.add_argument("--hold", type=nonneg_float, default=None, metavar="S",
+                   help="safe stop: hold the pretension this long before ramping down (default 1)")
+    p.add_argument("--ramp", type=nonneg_float, default=None, metavar="S",
+                   help="safe stop: ramp from the pretension to u_min over this time, then disable (default 0.5)")
+    p.add_argument("--tension-tolerance", type=nonneg_float, default=None, metavar="N",
+                   help="the hold is verified when the drives' current shows the pretension within this (default 0.5)")
+    p.add_argument("--theta-limit", type=positive_float, default=None, metavar="DEG",
+                   help="workspace |theta| limit [deg] (default: the model's, 2 deg inside g0 + g1(theta) = 0; "
+                        "22.74 for the paper's robot); theta_star must lie 1 deg inside it")
+    p.add_argument("--stale-frames", type=positive_float, default=None, metavar="K",
+                   help="safe-stop when the sensor's sample is older than K of its own intervals (Aurora: 40 Hz; "
+                        "default 3)")
+    p.add_argument("--overrun-streak", type=_positive_int, default=None, metavar="K",
                    help="safe-stop after K overruns in a row (0 = never; default 5)")
-    p.add_argument("--rt-priority", type=_rt_priority, default=50, metavar="P",
-                   help="real time: try SCHED_FIFO priority P (1-99) for the run's threads, as ros2_control's "
-                        "controller manager does; without the privilege the run goes on at normal priority "
-                        "(the summary says which); 0 = off (default 50); ignored with --fast (virtual clock)")
+    p.add_argument("--rt-priority", type=_rt_priority, default=None, metavar="P",
+                   help="real time: try SCHED_FIFO priority P (1-99) for the loop's thread only; without the "
+                        "privilege the run goes on at normal priority (the summary says which); 0 = off (default 50); "
+                        "ignored with --fast (virtual clock)")
     # simulated robot
     p.add_argument("--plant-params", metavar="FILE.json", help="params of the simulated plant (default: the controller's robot)")
-    p.add_argument("--noise", type=nonneg_float, default=0.0, metavar="DEG", help="simulated theta noise std [deg]")
-    p.add_argument("--delay", type=_positive_int, default=0, metavar="N", help="simulated actuation delay [periods]")
+    p.add_argument("--noise", type=nonneg_float, default=None, metavar="DEG", help="simulated theta noise std [deg]")
+    p.add_argument("--delay", type=_positive_int, default=None, metavar="N", help="simulated actuation delay [periods]")
     p.add_argument("--tip-force", type=finite_float, nargs=2, default=None, metavar=("FX", "FY"), help="simulated tip force [N]")
-    p.add_argument("--seed", type=int, default=0, help="noise seed")
-    p.add_argument("--integrator", choices=("ros2", "diffrax"), default="ros2",
+    p.add_argument("--seed", type=int, default=None, help="noise seed")
+    p.add_argument("--sensor-rate", type=positive_float, default=None, metavar="HZ",
+                   help="simulated theta sensor rate [Hz] (default: a new sample every period)")
+    p.add_argument("--integrator", choices=("ros2", "diffrax"), default=None,
                    help="simulated plant integrator: ros2 (fixed-step L-stable Rosenbrock, default) or diffrax")
     # hardware
-    p.add_argument("--port", default="/dev/ttyUSB0", help="Dynamixel serial port (default /dev/ttyUSB0)")
-    p.add_argument("--baudrate", type=int, default=1_000_000, help="Dynamixel baud rate (default 1000000)")
-    p.add_argument("--ids", type=int, nargs=2, default=(1, 2), metavar=("ID1", "ID2"), help="Dynamixel ids of cables 1 and 2")
-    p.add_argument("--tracker", choices=("aurora",), default="aurora", help="tip tracker (default aurora)")
+    p.add_argument("--port", default=None, help="Dynamixel serial port (default /dev/ttyUSB0)")
+    p.add_argument("--baudrate", type=int, default=None, help="Dynamixel baud rate (default 1000000)")
+    p.add_argument("--ids", type=int, nargs=2, default=None, metavar=("ID1", "ID2"), help="Dynamixel ids of cables 1 and 2")
+    p.add_argument("--tracker", choices=("aurora",), default=None, help="tip tracker (default aurora)")
     p.add_argument("--tracker-port", default=None, help="Aurora serial port (default: probe)")
     p.add_argument("--calibration", metavar="PATH",
                    help="hardware: the cable tension law u(L) = max(a - k L, b + m L) from the identification: a "
@@ -128,37 +153,178 @@ def register(subparsers) -> None:
                         "(tendon-jax identify), or a CableCalibration JSON; the motor geometry comes from two "
                         "[[cable]] tables in --config")
     p.add_argument("--config", metavar="FILE.toml",
-                   help="TOML file: top-level keys set options (e.g. rate = 200, calibration = \"dir\"), tables "
-                        "[dynamixel], [aurora], two [[cable]] (spool_radius, zero_position, zero_length, direction) "
-                        "or two [[calibration]] (the same plus taut_intercept, taut_slope, slack_intercept, "
-                        "slack_slope) configure the hardware")
+                   help="TOML file: top-level keys set options by their long names (rate = 200, calibration = "
+                        "\"dir\"; the command line wins), tables [dynamixel], [aurora], two [[cable]] (spool_radius, "
+                        "zero_position, zero_length, direction) or two [[calibration]] (the same plus taut_intercept, "
+                        "taut_slope, slack_intercept, slack_slope) configure the hardware; every key is checked")
     p.set_defaults(func=cmd_run, _run_parser=p)
+
+    r = subparsers.add_parser(
+        "rig-sim",
+        help="serve the simulated rig (two XM430 on one Protocol 2.0 bus + an NDI Aurora) on pseudo-terminals",
+        description=(
+            "The whole rig in software: two XM430-W350 on one Protocol 2.0 bus and an NDI Aurora speaking "
+            "its serial protocol, on pseudo-terminals, driven by the simulated robot's physics. The first "
+            "line of stdout is 'dynamixel=PATH tracker=PATH config=PATH'; then run e.g. "
+            "tendon-jax run --device dynamixel --config PATH --port PATH --tracker-port PATH --theta-ref 10. "
+            "Runs until SIGINT/SIGTERM or --duration."
+        ),
+    )
+    r.add_argument("--duration", type=positive_float, default=None, metavar="S", help="serve this long (default: until a signal)")
+    r.add_argument("--config-out", metavar="FILE.toml", default=None,
+                   help="where to write the run config (default: a file in the temporary directory)")
+    r.add_argument("--plant-params", metavar="FILE.json", help="params of the simulated robot (default: the paper's)")
+    r.add_argument("--tracker-rate", type=positive_float, default=40.0, metavar="HZ", help="tracker frame rate (default 40)")
+    r.add_argument("--rt-priority", type=_rt_priority, default=60, metavar="P",
+                   help="SCHED_FIFO priority of the simulated devices' threads, so that they answer at once as the "
+                        "hardware does (0 = off; default 60; needs the privilege)")
+    r.set_defaults(func=cmd_rig_sim)
+
+
+#: The ``run`` options' defaults (applied after the command line and the config).
+RUN_DEFAULTS = {
+    "device": "sim", "gamma": 1.0, "kd": 1.0, "tau2": 0.0, "law": "exported", "rate": 200.0, "duration": 10.0,
+    "fast": False, "velocity_cutoff": 5.0, "u_min": 0.0, "u_max": 20.0, "slew": 100.0, "pretension": (0.5, 0.5),
+    "hold": 1.0, "ramp": 0.5, "tension_tolerance": 0.5, "theta_limit": None, "stale_frames": 3.0,
+    "overrun_streak": 5, "rt_priority": 50, "noise": 0.0, "delay": 0, "seed": 0, "integrator": "ros2",
+    "port": "/dev/ttyUSB0", "baudrate": 1_000_000, "ids": (1, 2), "tracker": "aurora",
+}
+
+#: The keys of the config's tables: name -> (python types, check or None, what is allowed).
+_NUM = (int, float)
+_TABLE_KEYS = {
+    "dynamixel": {
+        "watchdog": (_NUM, lambda v: 0 <= v <= 2.54, "a time in [0, 2.54] s"),
+        "latency_timer": (_NUM, lambda v: 0 < v <= 255, "the adapter's latency timer in (0, 255] ms"),
+        "return_delay_time": (int, lambda v: 0 <= v <= 508 and v % 2 == 0, "an even number of us in 0..508"),
+        "zeroing": (str, lambda v: v in ("unwrap", "none"), "'unwrap' or 'none'"),
+        "current_limit": (_NUM, lambda v: v > 0, "a current > 0 A (at most the tension cap)"),
+        "slack_margin": (_NUM, lambda v: 0 <= v <= 0.05, "a length in [0, 0.05] m"),
+        "sync": (bool, None, "true or false"),
+    },
+    "aurora": {
+        "client": (str, lambda v: v in ("sksurgerynditracker", "serial"), "'sksurgerynditracker' or 'serial'"),
+        "frame_rate": (_NUM, lambda v: 0 < v <= 1000, "a rate in (0, 1000] Hz"),
+        "tool": (int, lambda v: v >= 0, "an integer >= 0"),
+        "method": (str, lambda v: v in ("angle", "position"), "'angle' or 'position'"),
+        "tip_axis": (int, lambda v: v in (0, 1, 2), "0, 1 or 2"),
+        "max_quality": (_NUM, lambda v: v > 0, "a number > 0"),
+        "max_off_plane": (_NUM, lambda v: v > 0, "a length > 0 m"),
+        "max_disagreement": (_NUM, lambda v: v > 0, "an angle > 0 rad"),
+        "base_transform": (list, lambda v: len(v) == 4 and all(isinstance(r, list) and len(r) == 4 and all(
+            isinstance(x, _NUM) and not isinstance(x, bool) for x in r) for r in v), "a 4x4 array of numbers"),
+    },
+}
+_CABLE_KEYS = {
+    "spool_radius": (_NUM, lambda v: 0 < v < 1, "a radius in (0, 1) m"),
+    "zero_position": (int, None, "an integer [pulses]"),
+    "zero_length": (_NUM, lambda v: v > 0, "a length > 0 m"),
+    "direction": (int, lambda v: v in (1, -1), "1 or -1"),
+}
+_LAW_KEYS = {
+    "taut_intercept": (_NUM, None, "a number [N]"),
+    "taut_slope": (_NUM, lambda v: v > 0, "a slope > 0 N/m"),
+    "slack_intercept": (_NUM, None, "a number [N]"),
+    "slack_slope": (_NUM, None, "a number [N/m]"),
+}
+
+
+def _check_value(where: str, key: str, value, spec) -> None:
+    types, ok, allowed = spec
+    bad_type = isinstance(value, bool) and bool not in (types if isinstance(types, tuple) else (types,))
+    if bad_type or not isinstance(value, types) or (isinstance(value, float) and not math.isfinite(value)):
+        raise CliError(f"{where}: key {key!r} = {value!r} ({type(value).__name__}): allowed {allowed}")
+    if ok is not None and not ok(value):
+        raise CliError(f"{where}: key {key!r} = {value!r}: allowed {allowed}")
+
+
+def _check_table(where: str, table, keys: dict, required=()) -> dict:
+    if not isinstance(table, dict):
+        raise CliError(f"{where}: expected a table, got {table!r}")
+    for k, v in table.items():
+        if k not in keys:
+            raise CliError(f"{where}: unknown key {k!r} (allowed: {', '.join(keys)})")
+        _check_value(where, k, v, keys[k])
+    missing = [k for k in required if k not in table]
+    if missing:
+        raise CliError(f"{where}: missing key {missing[0]!r} (required: {', '.join(required)})")
+    return dict(table)
+
+
+def _config_option(parser, path, key, value):
+    """A top-level TOML key as the ``run`` option of the same long name, checked by its own argparse type."""
+    dest = key.replace("-", "_")
+    actions = {a.dest: a for a in parser._actions}
+    a = actions.get(dest)
+    if a is None or dest in ("config", "help") or dest.startswith("_"):
+        raise CliError(f"--config: {path}: unknown key {key!r} (allowed: the run options' long names, "
+                       "and the tables [dynamixel], [aurora], [[cable]], [[calibration]])")
+    where = f"--config: {path}: key {key!r}"
+    if isinstance(a, argparse._StoreTrueAction):
+        if not isinstance(value, bool):
+            raise CliError(f"{where} = {value!r} ({type(value).__name__}): allowed true or false")
+        return value
+    items = value if a.nargs == 2 else [value]
+    if a.nargs == 2 and not (isinstance(value, list) and len(value) == 2):
+        raise CliError(f"{where} = {value!r}: allowed a list of 2 values")
+    out = []
+    for v in items:
+        numeric = a.type not in (None, str)
+        if isinstance(v, bool) or (numeric and not isinstance(v, (int, float))) or (not numeric and not isinstance(v, str)):
+            kind = "a number" if numeric else "a string"
+            raise CliError(f"{where} = {v!r} ({type(v).__name__}): allowed {kind}"
+                           + (f" ({a.help.split('(')[0].strip()})" if a.help else ""))
+        if a.type is int and not isinstance(v, int):
+            raise CliError(f"{where} = {v!r}: allowed an integer")
+        if a.type is not None:
+            try:
+                v = a.type(str(v))
+            except (argparse.ArgumentTypeError, ValueError) as e:
+                raise CliError(f"{where} = {v!r}: {e}") from None
+        if a.choices is not None and v not in a.choices:
+            raise CliError(f"{where} = {v!r}: allowed {', '.join(map(str, a.choices))}")
+        out.append(v)
+    return tuple(out) if a.nargs == 2 else out[0]
 
 
 def _apply_config(args) -> dict:
-    """Top-level TOML keys override options left at their defaults; returns the tables."""
-    if not args.config:
-        return {}
-    import tomllib
+    """Options: command line > --config > :data:`RUN_DEFAULTS`; returns the checked tables.
 
-    path = Path(args.config)
-    try:
-        doc = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise CliError(f"--config: no such file {path}") from None
-    except tomllib.TOMLDecodeError as e:
-        raise CliError(f"--config: {path}: {e}") from None
-    parser = args._run_parser
+    Every top-level key must be a ``run`` option's long name and is checked by that
+    option's own type and choices; every table key by :data:`_TABLE_KEYS` and the cable
+    keys. Errors are one line naming the key, its value and what is allowed.
+    """
     tables = {}
-    for key, value in doc.items():
-        if isinstance(value, (dict, list)) and key in ("dynamixel", "aurora", "calibration", "cable"):
-            tables[key] = value
-            continue
-        dest = key.replace("-", "_")
-        if dest.startswith("_") or not hasattr(args, dest) or dest == "config":
-            raise CliError(f"--config: {path}: unknown key {key!r}")
-        if getattr(args, dest) == parser.get_default(dest):
-            setattr(args, dest, value)
+    if args.config:
+        import tomllib
+
+        path = Path(args.config)
+        try:
+            doc = tomllib.loads(path.read_text())
+        except FileNotFoundError:
+            raise CliError(f"--config: no such file {path}") from None
+        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
+            raise CliError(f"--config: {path}: {e}") from None
+        parser = args._run_parser
+        for key, value in doc.items():
+            if key in ("dynamixel", "aurora"):
+                tables[key] = _check_table(f"--config: {path}: [{key}]", value, _TABLE_KEYS[key])
+            elif key == "cable" or (key == "calibration" and not isinstance(value, str)):  # a string: --calibration
+                if not isinstance(value, list) or len(value) != 2:
+                    raise CliError(f"--config: {path}: need two [[{key}]] tables (model cable 1, then cable 2), "
+                                   f"got {value!r}")
+                keys = dict(_CABLE_KEYS, **(_LAW_KEYS if key == "calibration" else {}))
+                required = tuple(_CABLE_KEYS) + (("taut_intercept", "taut_slope") if key == "calibration" else ())
+                tables[key] = [_check_table(f"--config: {path}: [[{key}]] #{i + 1}", t, keys, required)
+                               for i, t in enumerate(value)]
+            else:
+                dest = key.replace("-", "_")
+                v = _config_option(parser, path, key, value)
+                if getattr(args, dest, None) is None:  # the command line wins
+                    setattr(args, dest, v)
+    for dest, v in RUN_DEFAULTS.items():
+        if getattr(args, dest, None) is None:
+            setattr(args, dest, v)
     return tables
 
 
@@ -273,7 +439,8 @@ def drive_calibrations(args, tables) -> list:
 def _hardware_device(args, robot, tables, clock):
     backends = _hardware_backends()
     need = [("dynamixel_sdk", "dynamixel-sdk", ("port_handler", "packet_handler", "group_sync_write", "group_sync_read")),
-            ("sksurgerynditracker", "scikit-surgerynditracker", ("tracker",))]
+            (("serial", "pyserial") if tables.get("aurora", {}).get("client") == "serial"
+             else ("sksurgerynditracker", "scikit-surgerynditracker")) + (("tracker",),)]
     missing = [pkg for m, pkg, keys in need
                if not all(k in backends for k in keys) and importlib.util.find_spec(m) is None]
     if missing:
@@ -322,13 +489,43 @@ def cmd_export(args) -> int:
     return 0
 
 
+def _interrupted(guard, when: str) -> int:
+    print(f"tendon-jax: {guard.kind} {when}: stopped before the device was touched", file=sys.stderr)
+    return guard.exit_code
+
+
 def cmd_run(args) -> int:
-    """Run ``tendon-jax run``."""
-    tables = _apply_config(args)
-    setup_jax()
+    """Run ``tendon-jax run``; the exit status is the summary's (0, 1, 130, 143)."""
+    from .device._signals import SignalGuard
+
+    # SIGINT/SIGTERM from here on only set a flag (never an exception inside jax's import,
+    # a compile or a callback); each step below and every stage of the loop polls it
+    with SignalGuard() as guard:
+        tables = _apply_config(args)
+        setup_jax()
+        if guard.pending():
+            return _interrupted(guard, "during start-up")
+        loop, ctrl = _build_run(args, tables, guard)
+        if guard.pending():
+            return _interrupted(guard, "while building the controller and the device")
+        summary = loop.run(args.duration)
+    print(summary)
+    target = ctrl.params[0]
+    if math.isfinite(summary.theta_final_deg):
+        print(f"theta error at the end: {summary.theta_final_deg - math.degrees(target):+.4f} deg "
+              f"(target {math.degrees(target):g} deg); controller: {ctrl.backend}, "
+              f"clock: {'virtual' if args.fast else 'real time'}")
+    if summary.faults:
+        print(f"tendon-jax: run stopped safely: {summary.stop_reason} (stage {summary.stage}); "
+              f"drives {'disabled' if summary.disabled else 'NOT disabled'}", file=sys.stderr)
+    return summary.exit_code
+
+
+def _build_run(args, tables, guard):
+    """The loop of ``run``: the model, the device, the controller and the limits (CliError on bad input)."""
     import numpy as np
 
-    from .device import ControlLoop, MonotonicClock, SafetyLimits, SimulatedRobot, VirtualClock
+    from .device import ControlLoop, MonotonicClock, SafetyLimits, SimulatedRobot, VirtualClock, workspace_limit
 
     hardware = args.device in ("dynamixel", "hardware")
     if args.log and Path(args.log).suffix.lower() in (".h5", ".hdf5") and importlib.util.find_spec("h5py") is None:
@@ -339,6 +536,11 @@ def cmd_run(args) -> int:
     if args.rate * args.duration > 1e7:
         raise CliError(f"--rate: {args.rate} Hz for {args.duration} s is more than 1e7 periods")
     robot = load_robot(args.params)
+    bound = math.degrees(workspace_limit(robot))
+    theta_limit = args.theta_limit if args.theta_limit is not None else min(bound, 30.0)
+    if theta_limit > bound:
+        raise CliError(f"--theta-limit: {theta_limit:g} deg is beyond the model's own limit {bound:.2f} deg "
+                       "(2 deg inside g0 + g1(theta) = 0, where the law loses authority)")
     clock = VirtualClock() if args.fast else MonotonicClock()
     if hardware:
         device = _hardware_device(args, robot, tables, clock)
@@ -349,7 +551,7 @@ def cmd_run(args) -> int:
         device = SimulatedRobot(
             plant, clock=clock, noise_std=math.radians(args.noise), delay=args.delay,
             tip_force=None if args.tip_force is None else np.asarray(args.tip_force, float), seed=args.seed,
-            integrator=args.integrator,
+            integrator=args.integrator, sample_rate=args.sensor_rate,
             # real time: the integrator's default (diffrax: precompile its fallback, never compile
             # mid-run); on a virtual clock a late compile only costs time
             precompile_fallback=False if args.fast else None,
@@ -357,8 +559,8 @@ def cmd_run(args) -> int:
     ctrl = _build_controller(args, robot)
     try:
         limits = SafetyLimits(
-            u_min=args.u_min, u_max=args.u_max, slew_rate=math.inf if args.slew is None else args.slew,
-            theta_min=-math.radians(args.theta_limit), theta_max=math.radians(args.theta_limit),
+            u_min=args.u_min, u_max=args.u_max, slew_rate=args.slew,
+            theta_min=-math.radians(theta_limit), theta_max=math.radians(theta_limit),
             pretension=tuple(args.pretension),
         )
     except ValueError as e:
@@ -366,19 +568,45 @@ def cmd_run(args) -> int:
     try:
         loop = ControlLoop(device, ctrl, rate=args.rate, limits=limits, clock=clock,
                            velocity_cutoff=args.velocity_cutoff, overrun_streak=args.overrun_streak,
-                           log=args.log, realtime_priority=None if args.fast else args.rt_priority)
+                           stale_frames=args.stale_frames, hold_time=args.hold, ramp_time=args.ramp,
+                           tension_tolerance=args.tension_tolerance, log=args.log, signals=guard,
+                           realtime_priority=None if args.fast else args.rt_priority)
     except ImportError as e:  # an HDF5 log without h5py
         raise CliError(f"--log: {e}") from None
     except ValueError as e:
         raise CliError(str(e)) from None
-    summary = loop.run(args.duration)
-    print(summary)
-    target = ctrl.params[0]
-    if math.isfinite(summary.theta_final_deg):
-        print(f"theta error at the end: {summary.theta_final_deg - math.degrees(target):+.4f} deg "
-              f"(target {math.degrees(target):g} deg); controller: {ctrl.backend}, "
-              f"clock: {'virtual' if args.fast else 'real time'}")
-    if summary.faults:
-        print(f"tendon-jax: run stopped safely: {summary.stop_reason}", file=sys.stderr)
-        return 1
+    return loop, ctrl
+
+
+def cmd_rig_sim(args) -> int:
+    """Run ``tendon-jax rig-sim``: serve the simulated rig until a signal (or ``--duration``)."""
+    import tempfile
+    import time
+
+    from .device._signals import SignalGuard
+
+    # the plant's small solves on the physics thread itself: no XLA worker thread at normal
+    # priority for the (real-time) physics thread to wait on
+    os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1")
+    with SignalGuard() as guard:
+        setup_jax()
+        from .device._rigsim import RigSim
+
+        plant = load_robot(args.plant_params) if args.plant_params else None
+        rig = RigSim(plant, tracker_rate=args.tracker_rate, rt_priority=args.rt_priority)
+        try:
+            if args.config_out:
+                cfg = Path(args.config_out)
+            else:
+                fd, name = tempfile.mkstemp(prefix="rig-sim-", suffix=".toml")
+                os.close(fd)
+                cfg = Path(name)
+            cfg.write_text(rig.config_toml())
+            print(f"dynamixel={rig.dynamixel_path} tracker={rig.tracker_path} config={cfg}", flush=True)
+            t_end = math.inf if args.duration is None else time.monotonic() + args.duration
+            while not guard.pending() and time.monotonic() < t_end:
+                time.sleep(0.05)
+        finally:
+            rig.close()
+        print(f"rig-sim: stopped ({guard.kind or 'duration'}); physics steps late: {rig.overruns}", file=sys.stderr)
     return 0

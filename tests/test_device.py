@@ -476,9 +476,15 @@ def test_theta_from_pose_inverts_the_bend(theta_deg):
 def test_tracker_quality_checks():
     th = math.radians(5.0)
     fake = FakeNDITracker(pose=pose_for_theta(PLANT.lengths, th, _base()), drop={2}, bad_quality={3}, repeat=1)
-    tr = AuroraTracker(PLANT.lengths, base_transform=_base(), tracker=fake, clock=VirtualClock())
+    clock = VirtualClock()
+    tr = AuroraTracker(PLANT.lengths, base_transform=_base(), tracker=fake, clock=clock)
     with tr:
-        r = [tr.read() for _ in range(4)]
+        r = []
+        for _ in range(4):  # one query per tracker frame (40 Hz)
+            r.append(tr.read())
+            assert tr.read() is r[-1]  # between frames: the same reading, no query
+            clock.advance(1 / 40)
+        assert fake.calls == 4
     assert r[0].valid and r[0].theta == pytest.approx(th, abs=1e-12)
     assert not r[2].valid and math.isnan(r[2].theta)  # dropped frame (NaN pose)
     assert not r[3].valid and "quality" in r[3].extra["why"]
@@ -540,8 +546,9 @@ def test_rig_runs_and_stops_cleanly(tmp_path):
 def test_rig_dropped_frame_safe_stops(tmp_path):
     loop, ph, _, _, drive = _rig(tmp_path, drop={15})
     summary = loop.run(periods=100)
-    assert summary.stop_reason == "invalid_reading" and summary.faults[0][0] == 15
-    assert len(_rows(tmp_path / "rig.csv")) == 16
+    # the tracker is queried once per 40 Hz frame (every 5th period): its 16th frame is period 75
+    assert summary.stop_reason == "invalid_reading" and summary.faults[0][0] == 75
+    assert len(_rows(tmp_path / "rig.csv")) == 76
     _assert_rig_safe_stop(ph, drive)
 
 
@@ -570,8 +577,9 @@ def test_rig_at_the_aurora_rate_is_not_stale(tmp_path):
 def test_rig_hardware_error_safe_stops(tmp_path):
     loop, ph, _, _, drive = _rig(tmp_path, error_at=12)
     summary = loop.run(periods=100)
-    # frame 12 of the 40 Hz tracker comes at t = 0.3 s: period 59 (the loop starts one period in)
-    assert summary.stop_reason == "motor_fault" and summary.faults[0][0] == round((12 / 40 - T) / T)
+    # frame 12 of the 40 Hz tracker comes at t = 0.3 s (period 59, the loop starts one period
+    # in); the tracker is queried every 5th period, so the query of period 60 sees it
+    assert summary.stop_reason == "motor_fault" and summary.faults[0][0] == 60
     assert "overload" in summary.faults[0][2]
     _assert_rig_safe_stop(ph, drive)
 

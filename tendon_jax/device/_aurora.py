@@ -111,7 +111,8 @@ class AuroraTracker(Device):
       library's own client of the Aurora's serial protocol
       (:class:`tendon_jax.device.NDISerialTracker`, on ``port``; the one ``rig-sim`` serves).
     - ``frame_rate``: the tracker's update rate [Hz] (Aurora: ~40); the loop's staleness
-      limit is a few frames of it (``sample_rate``).
+      limit is a few frames of it (``sample_rate``). The tracker is queried at most at this
+      rate; a read in between returns the last frame's reading.
     """
 
     def __init__(
@@ -163,6 +164,8 @@ class AuroraTracker(Device):
         self._tracker = tracker
         self._last_frame = None
         self._last_t = None
+        self._cached = None
+        self._polled = -math.inf
 
     def _connect(self):
         if self._tracker is None and self.client == "serial":
@@ -190,8 +193,20 @@ class AuroraTracker(Device):
     def _enable(self):
         self._tracker.start_tracking()
         self._last_frame = None
+        self._cached = None
+        self._polled = -math.inf
 
     def _read(self) -> Reading:
+        # Ask the tracker at most at its own frame rate: between frames there is nothing new,
+        # and each query costs the loop a serial round trip (~1 ms of a 5 ms period).
+        now = self.clock.now()
+        if self._cached is not None and now - self._polled < 0.9 / self.sample_rate:
+            return self._cached
+        self._polled = now
+        self._cached = r = self._query()
+        return r
+
+    def _query(self) -> Reading:
         try:
             handles, stamps, frames, tracking, quality = self._tracker.get_frame()
         except Exception as e:

@@ -238,14 +238,25 @@ def _port_with_latency(dynamixel_sdk, port: str, latency_ms: float):
 
     The SDK times a status packet out after ``tx time + 2 LATENCY_TIMER + 2`` ms with a
     module-wide LATENCY_TIMER of 16 ms (the FTDI default: a dropped reply costs ~34 ms, 7
-    periods at 200 Hz). Set the adapter's timer to 1 ms
+    periods at 200 Hz). Reads wait in the kernel (``select``) instead of the SDK's busy
+    poll. Set the adapter's timer to 1 ms
     (``echo 1 > /sys/bus/usb-serial/devices/ttyUSB0/latency_timer``) and pass the same here.
     """
+
+    import select
 
     class _Port(dynamixel_sdk.PortHandler):
         def setPacketTimeout(self, packet_length):  # noqa: N802 - the SDK's name
             self.packet_start_time = self.getCurrentTime()
             self.packet_timeout = self.tx_time_per_byte * packet_length + 2.0 * latency_ms + 2.0
+
+        def readPort(self, length):  # noqa: N802
+            # The SDK polls with a zero timeout: a busy spin for the whole wait (at SCHED_FIFO it
+            # starves the core's other work, the USB-serial driver's included). Wait in the
+            # kernel instead, at most 0.2 ms a call, so the SDK's own timeout still applies.
+            if not self.ser.in_waiting:
+                select.select([self.ser.fileno()], [], [], 2e-4)
+            return self.ser.read(length)
 
     return _Port(port)
 

@@ -256,6 +256,35 @@ def workspace_limit(robot, margin: float = math.radians(2.0)) -> float:
     return math.asin(abs(g0 / g1)) - float(margin)
 
 
+#: How far inside the loop's |theta| limits the target theta* must lie [rad].
+TARGET_MARGIN = math.radians(1.0)
+
+
+def _check_target(controller, limits: SafetyLimits) -> None:
+    """Refuse a theta* the loop cannot hold: beyond its own limits or near g0 + g1 = 0.
+
+    Uses the controller's parameters (``controller.params``: theta_ref, ..., g0, g1_coef,
+    u_max, the exported law's order) when it has them.
+    """
+    p = getattr(controller, "params", None)
+    if p is None:
+        return
+    try:
+        p = [float(x) for x in np.asarray(p, float).reshape(-1)]
+        theta_ref, g0, g1 = p[0], p[6], p[7]
+    except (TypeError, ValueError, IndexError):
+        return
+    lo, hi = limits.theta_min + TARGET_MARGIN, limits.theta_max - TARGET_MARGIN
+    if not lo <= theta_ref <= hi:
+        raise ValueError(f"theta_ref: {math.degrees(theta_ref):g} deg is outside the loop's limits less "
+                         f"{math.degrees(TARGET_MARGIN):g} deg, [{math.degrees(lo):.2f}, {math.degrees(hi):.2f}] deg")
+    bound = workspace_limit(type("_M", (), {"g0": g0, "g1_coef": g1})())
+    if abs(theta_ref) > bound:
+        raise ValueError(f"theta_ref: {math.degrees(theta_ref):g} deg is too near the model's singularity "
+                         f"g0 + g1(theta) = 0 at {math.degrees(bound + math.radians(2.0)):.2f} deg; allowed |theta_ref| <= "
+                         f"{math.degrees(bound):.2f} deg")
+
+
 @dataclasses.dataclass
 class LoopSummary:
     """What a run did. Times in seconds unless the name says ms.
@@ -385,7 +414,8 @@ class ControlLoop:
       currents to verify the tension), then ``ramp_time`` [s] ramps it down to ``u_min``,
       then disables. A second signal during the hold disables at once.
     - ``tension_tolerance`` [N]: the hold is *verified* when the drives' current shows
-      each pretension within this.
+      each pretension within this, and at least half of it (XM430 current resolution:
+      2.69 mA, ~0.48 N of tension on a 10 mm spool).
     - ``log``: log path (``None`` = no file): CSV, or HDF5 if it ends in ``.h5``/``.hdf5``.
     - ``handle_signals``: catch SIGINT/SIGTERM (main thread only) to safe-stop;
       ``signals``: a :class:`SignalGuard` already installed by the caller (the CLI, so
@@ -436,6 +466,7 @@ class ControlLoop:
         n_dev = getattr(device, "n", None)
         if n_dev is not None and n_dev != controller.n:
             raise ValueError(f"controller.n: the controller is for {controller.n} links, the device has {n_dev}")
+        _check_target(controller, limits)
         self.device = device
         self.controller = controller
         self.n = int(controller.n)
@@ -629,7 +660,9 @@ class ControlLoop:
         if samples:
             m = np.mean(np.asarray(samples, float), axis=0)
             out["hold_tension"] = (float(m[0]), float(m[1]))
-            out["hold_verified"] = bool(np.all(np.abs(m - pt) <= self.tension_tolerance))
+            # within the tolerance, and taut: at least half the pretension (a drive without
+            # current, or a slack cable, is no hold)
+            out["hold_verified"] = bool(np.all(np.abs(m - pt) <= self.tension_tolerance) and np.all(m >= 0.5 * pt))
 
     def _signal_latency(self) -> float:
         g = self._guard

@@ -28,6 +28,7 @@ from __future__ import annotations
 import math
 import os
 import select
+import sys
 import threading
 import time
 import tty
@@ -38,20 +39,34 @@ from . import _ndi, _protocol2 as p2
 from ._xm430 import PULSES_PER_REV, Bus, XM430
 
 
+def _realtime(priority: int) -> bool:
+    """SCHED_FIFO for the calling thread (a simulated device answers at once, as the hardware
+    does, even on a loaded machine); False without the privilege."""
+    if not priority or not hasattr(os, "sched_setscheduler"):
+        return False
+    try:
+        os.sched_setscheduler(threading.get_native_id(), os.SCHED_FIFO, os.sched_param(int(priority)))
+        return True
+    except (PermissionError, OSError):
+        return False
+
+
 class PtyServer:
     """A pseudo-terminal whose slave ``path`` a client opens; ``on_bytes(data) -> [replies]``
     runs on the server thread for every chunk read from the master."""
 
-    def __init__(self, on_bytes, name: str):
+    def __init__(self, on_bytes, name: str, rt_priority: int = 0):
         self.master, self.slave = os.openpty()
         tty.setraw(self.slave)
         self.path = os.ttyname(self.slave)
         self.on_bytes = on_bytes
+        self.rt_priority = rt_priority
         self._stop = threading.Event()
         self.thread = threading.Thread(target=self._serve, name=name, daemon=True)
         self.thread.start()
 
     def _serve(self):
+        _realtime(self.rt_priority)
         while not self._stop.is_set():
             try:
                 ready, _, _ = select.select([self.master], [], [], 0.05)
@@ -60,7 +75,14 @@ class PtyServer:
                 data = os.read(self.master, 4096)
             except OSError:
                 return
-            for reply in self.on_bytes(data):
+            try:
+                replies = self.on_bytes(data)
+            except Exception:  # noqa: BLE001 - a simulator bug must not kill the port silently
+                import traceback
+
+                traceback.print_exc()
+                continue
+            for reply in replies:
                 try:
                     os.write(self.master, reply)
                 except OSError:
@@ -93,12 +115,13 @@ class RigSim:
     default :data:`RIG_CABLES`), ``zero_position`` [pulses]: the calibrated position
     where the cable length is ``zero_length`` (``turns`` whole turns above the power-up
     reading), ``tracker_rate`` [Hz], ``tracker_rms`` (quality figure reported),
-    ``physics_dt`` [s], ``servo_substeps``, ``tool_handle``.
+    ``physics_dt`` [s], ``servo_substeps``, ``tool_handle``, ``rt_priority``: SCHED_FIFO
+    priority of the port threads (the physics thread one less; 0 = normal scheduling).
     """
 
     def __init__(self, plant=None, *, ids=(1, 2), cables=RIG_CABLES, zero_position: int = 2048, turns: int = 3,
                  tracker_rate: float = 40.0, tracker_rms: float = 0.12, physics_dt: float = 0.002,
-                 servo_substeps: int = 8, tool_handle: int = 10):
+                 servo_substeps: int = 8, tool_handle: int = 10, rt_priority: int = 0):
         import tendon_jax as tj
 
         from ._clock import VirtualClock
@@ -136,9 +159,15 @@ class RigSim:
         self._line = bytearray()
         self._stop = threading.Event()
         self.overruns = 0
-        self.dxl = PtyServer(self._on_bus_bytes, "rig-sim dynamixel")
-        self.tracker = PtyServer(self._on_tracker_bytes, "rig-sim aurora")
+        self.rt_priority = int(rt_priority)
+        # The port threads must get the interpreter at once when a packet arrives, not after
+        # the physics thread's 5 ms switch interval (a 200 Hz client times out otherwise).
+        self._switch = sys.getswitchinterval()
+        sys.setswitchinterval(min(self._switch, 1e-4))
+        self.dxl = PtyServer(self._on_bus_bytes, "rig-sim dynamixel", self.rt_priority)
+        self.tracker = PtyServer(self._on_tracker_bytes, "rig-sim aurora", self.rt_priority)
         self.physics = threading.Thread(target=self._physics, name="rig-sim physics", daemon=True)
+        self._step(self.physics_dt)  # one step before the threads: nothing compiles while a client waits
         self.t0 = time.monotonic()
         self.physics.start()
 
@@ -161,7 +190,8 @@ class RigSim:
             "baudrate = 1000000",
             "",
             "[dynamixel]",
-            "latency_timer = 4  # ms; the pty answers at once (FTDI adapters: set theirs to 1)",
+            "latency_timer = 8  # ms: a status packet times out after 18 ms (FTDI adapters: set theirs to 1, and this)",
+            "return_delay_time = 0  # us (factory 500)",
             "",
             "[aurora]",
             'client = "serial"',
@@ -189,28 +219,38 @@ class RigSim:
 
     # --- threads ----------------------------------------------------------------------
     def _step(self, dt: float) -> None:
-        u = np.array([self.cable_tension(0), self.cable_tension(1)])
+        """One physics step: the robot under the cables' present tensions, then the servos.
+
+        The robot's (jitted) integration runs outside the lock, so that a port thread never
+        waits for it; the servos' state changes only under the lock.
+        """
+        with self.lock:
+            u = np.array([self.cable_tension(0), self.cable_tension(1)])
         self.robot.write(u)
         self.clock.advance(dt)
         r = self.robot.read()
-        self.theta = float(r.extra["theta_true"])
         h = dt / self.substeps
-        for _ in range(self.substeps):
-            for k, dxl_id in enumerate(self.ids):
-                c = self.cables[k]
-                self.servos[dxl_id].step(h, -c["direction"] * self.cable_tension(k) * c["spool_radius"])
-        self.u = u
-        frame = int(self.clock.now() * self.tracker_rate)
-        if frame != self.frame or self.frame_pose is None:
-            if not self.tracker_freeze:
-                from ._fakes import pose_for_theta
-
+        with self.lock:
+            self.theta = float(r.extra["theta_true"])
+            for _ in range(self.substeps):
+                for k, dxl_id in enumerate(self.ids):
+                    c = self.cables[k]
+                    self.servos[dxl_id].step(h, -c["direction"] * self.cable_tension(k) * c["spool_radius"])
+            self.u = u
+            frame = int(self.clock.now() * self.tracker_rate)
+            if (frame != self.frame or self.frame_pose is None) and not self.tracker_freeze:
                 self.frame = frame
-                self.frame_pose = pose_for_theta(np.asarray(self.plant.lengths), self.theta)
+                self.frame_pose = self._pose(self.theta)
                 if self.tracker_missing > 0:
                     self.tracker_missing -= 1
 
+    def _pose(self, theta: float) -> np.ndarray:
+        from ._fakes import pose_for_theta
+
+        return pose_for_theta(np.asarray(self.plant.lengths), theta)
+
     def _physics(self):
+        _realtime(max(self.rt_priority - 1, 0))
         k = 0
         while not self._stop.is_set():
             k += 1
@@ -218,11 +258,12 @@ class RigSim:
             dt = deadline - time.monotonic()
             if dt > 0:
                 time.sleep(dt)
-            elif dt < -0.05:  # far behind (a loaded machine): skip ahead, count it
+            else:
+                time.sleep(0)  # behind: still let the port threads answer first
+            if dt < -0.05:  # far behind (a loaded machine): skip ahead, count it
                 self.overruns += 1
                 k = int((time.monotonic() - self.t0) / self.physics_dt)
-            with self.lock:
-                self._step(self.physics_dt)
+            self._step(self.physics_dt)
 
     def _on_bus_bytes(self, data: bytes):
         out = []
@@ -260,6 +301,7 @@ class RigSim:
         """Stop the threads and close the pseudo-terminals."""
         self._stop.set()
         self.physics.join(timeout=1.0)
+        sys.setswitchinterval(self._switch)
         self.dxl.close()
         self.tracker.close()
 

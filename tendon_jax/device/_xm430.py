@@ -124,13 +124,15 @@ class XM430:
     ``position`` [pulses] is the shaft's true multi-turn position at power-up; the
     reported Present Position starts within one turn of it (``position mod 4096``).
     ``J``, ``b``: output inertia [kg m^2] and viscous friction [N m s/rad]; ``kp`` [A/rad],
-    ``kd`` [A s/rad]: the PD position loop (defaults: ~15 Hz, damping ~0.7 with ``J``).
+    ``kd`` [A s/rad]: the PD position loop (defaults: ~25 Hz, damping ~0.7 with ``J``);
+    ``tau_c`` [N m]: Coulomb friction of the gearbox (0.4 N of cable tension on a 10 mm spool).
     """
 
-    def __init__(self, dxl_id: int = 1, *, position: float = 2048.0, J: float = 0.012, b: float = 0.05,
-                 kp: float = 60.0, kd: float = 0.9, kt: float = XM430_W350_KT):
+    def __init__(self, dxl_id: int = 1, *, position: float = 2048.0, J: float = 0.002, b: float = 0.02,
+                 kp: float = 28.0, kd: float = 0.25, kt: float = XM430_W350_KT, tau_c: float = 0.004):
         self.mem = bytearray(TABLE_SIZE)
         self.J, self.b, self.kp, self.kd, self.kt = float(J), float(b), float(kp), float(kd), float(kt)
+        self.tau_c = float(tau_c)
         self.phi = float(position) * 2 * math.pi / PULSES_PER_REV  # true shaft angle [rad], multi-turn
         self.omega = 0.0
         self.current = 0.0
@@ -217,6 +219,8 @@ class XM430:
             self._store(ITEMS["Goal Position"].addr, 4, int(round(self.present_position())))
             self.watchdog_idle = 0.0
         self._store(it.addr, it.size, v)
+        if it.name == "Homing Offset":
+            self._update_present()
 
     def set_hardware_error(self, bits: int) -> None:
         """Set Hardware Error Status bits (fault injection); the Shutdown bits turn the torque off."""
@@ -254,9 +258,13 @@ class XM430:
             self.current = min(max(self.kp * err - self.kd * self.omega, -i_max), i_max)
         else:
             self.current = 0.0
-        # semi-implicit Euler on the shaft
-        acc = (self.kt * self.current + load_torque - self.b * self.omega) / self.J
-        self.omega += dt * acc
+        # semi-implicit Euler on the shaft, with Coulomb friction tau_c (sticks at rest)
+        tau = self.kt * self.current + load_torque - self.b * self.omega
+        if self.omega == 0.0 and abs(tau) <= self.tau_c:
+            self._update_present()
+            return
+        w = self.omega + dt * (tau - math.copysign(self.tau_c, self.omega if self.omega else tau)) / self.J
+        self.omega = 0.0 if self.omega and w * self.omega < 0 else w
         self.phi += dt * self.omega
         self._update_present()
 
