@@ -590,6 +590,11 @@ def cmd_rig_sim(args) -> int:
     os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1")
     with SignalGuard() as guard:
         setup_jax()
+        import jax
+
+        # run each small solve on the calling (real-time physics) thread: with asynchronous
+        # dispatch it would wait on XLA's worker threads at normal priority (a priority inversion)
+        jax.config.update("jax_cpu_enable_async_dispatch", False)
         from .device._rigsim import RigSim
 
         plant = load_robot(args.plant_params) if args.plant_params else None

@@ -306,8 +306,8 @@ def test_drive_configures_the_bus_in_the_right_order():
             assert m.get(dx.ADDR_CURRENT_LIMIT, 2) == units
             assert m.get(dx.ADDR_GOAL_CURRENT, 2) == units
             assert m.torque and m.get(dx.ADDR_BUS_WATCHDOG, 1) == 5  # 100 ms in 20 ms units
-            # Indirect Address 1..7 map Hardware Error, Present Current, Present Position
-            assert [m.get(dx.ADDR_INDIRECT_ADDRESS_1 + 2 * k, 2) for k in range(7)] == [70, 126, 127, 132, 133, 134, 135]
+            # Indirect Address 1..8 map Hardware Error, Present Current, Present Position, Bus Watchdog
+            assert [m.get(dx.ADDR_INDIRECT_ADDRESS_1 + 2 * k, 2) for k in range(8)] == [70, 126, 127, 132, 133, 134, 135, 98]
             ops = [(op, a, v) for op, dxl, a, v in ph.packets if dxl == i and op.startswith("write")]
             assert ops[0] == ("write1", dx.ADDR_TORQUE_ENABLE, 0)
             assert ops[1][:2] == ("write1", dx.ADDR_OPERATING_MODE) and ops[2][:2] == ("write2", dx.ADDR_CURRENT_LIMIT)
@@ -317,9 +317,9 @@ def test_drive_configures_the_bus_in_the_right_order():
         # currents, one Sync Read of the present state, one Sync Write of the present
         # positions as goals (no jump), then torque on per drive
         syncs = [(op, ids, a, v) for op, ids, a, v in ph.packets if op.startswith("sync")]
-        assert syncs == [("sync_read", (1, 2), dx.ADDR_INDIRECT_DATA_1, 7),
+        assert syncs == [("sync_read", (1, 2), dx.ADDR_INDIRECT_DATA_1, 8),
                          ("sync_write", (1, 2), dx.ADDR_GOAL_CURRENT, (units, units)),
-                         ("sync_read", (1, 2), dx.ADDR_INDIRECT_DATA_1, 7),
+                         ("sync_read", (1, 2), dx.ADDR_INDIRECT_DATA_1, 8),
                          ("sync_write", (1, 2), dx.ADDR_GOAL_POSITION, (2048, 1000))]
         first_on = next(k for k, pk in enumerate(ph.packets) if pk[0] == "write1" and pk[2:] == (dx.ADDR_TORQUE_ENABLE, 1))
         assert ph.packets.index(("sync_write", (1, 2), dx.ADDR_GOAL_POSITION, (2048, 1000))) < first_on
@@ -330,7 +330,7 @@ def test_drive_configures_the_bus_in_the_right_order():
         assert drive.transactions - t0 == 2 and ph.transactions - tx0 == 2
         pos = [drive.calibration[i].position_of_tension(u) for i, u in enumerate((3.0, 1.0))]
         assert ph.packets[n0:] == [("sync_write", (1, 2), dx.ADDR_GOAL_POSITION, tuple(pos)),
-                                   ("sync_read", (1, 2), dx.ADDR_INDIRECT_DATA_1, 7)]
+                                   ("sync_read", (1, 2), dx.ADDR_INDIRECT_DATA_1, 8)]
         assert status.ok
         # tension -> length -> position -> length -> tension, to one encoder pulse (~7 mN)
         np.testing.assert_allclose(tensions, [3.0, 1.0], atol=436.4 * drive.calibration[0].metres_per_pulse)

@@ -58,10 +58,11 @@ PRESENT_BLOCK = (ADDR_PRESENT_CURRENT, 10)
 ADDR_INDIRECT_ADDRESS_1 = 168
 ADDR_INDIRECT_DATA_1 = 224
 #: The addresses mapped into Indirect Data 1.. (the sync-read block), in order:
-#: Hardware Error Status (1 B), Present Current (2 B), Present Position (4 B).
+#: Hardware Error Status (1 B), Present Current (2 B), Present Position (4 B), Bus Watchdog
+#: (1 B: 0xFF once it expired, when the drive holds and ignores goals, unseen by a Sync Write).
 INDIRECT_SOURCES = (ADDR_HARDWARE_ERROR_STATUS, ADDR_PRESENT_CURRENT, ADDR_PRESENT_CURRENT + 1,
                     ADDR_PRESENT_POSITION, ADDR_PRESENT_POSITION + 1, ADDR_PRESENT_POSITION + 2,
-                    ADDR_PRESENT_POSITION + 3)
+                    ADDR_PRESENT_POSITION + 3, ADDR_BUS_WATCHDOG)
 #: The sync-read block: (start address, length) of the Indirect Data it reads.
 SYNC_READ_BLOCK = (ADDR_INDIRECT_DATA_1, len(INDIRECT_SOURCES))
 
@@ -413,6 +414,14 @@ class DynamixelCableDrive(Device):
 
     def _write(self, u):  # noqa: D401 - Device hook
         goals = self._goal_positions(u)
+        if any(getattr(self, "watchdog_expired", ())):
+            # an expired watchdog locks the goals: clear it (0) and arm it again, so that the
+            # safe stop's pretension goes out
+            for dxl_id, w in zip(self.ids, self.watchdog_expired):
+                if w:
+                    self._w(1, dxl_id, ADDR_BUS_WATCHDOG, 0, "clearing the expired Bus Watchdog", allow_alert=True)
+                    self._w(1, dxl_id, ADDR_BUS_WATCHDOG, self.watchdog_ticks, "writing Bus Watchdog", allow_alert=True)
+            self.watchdog_expired = (False, False)
         self.transactions += 1 if self.sync else 2
         if self.sync:
             # One instruction, no status packet: a drive in alert still executes it, read()
@@ -571,13 +580,15 @@ class DynamixelCableDrive(Device):
         if comm != COMM_SUCCESS:
             raise BusError(f"ids {self.ids}: sync read of Hardware Error/Present Current/Position: "
                            f"{self._packet.getTxRxResult(comm)}")
-        positions, currents, hw = [], [], []
+        positions, currents, hw, wd = [], [], [], []
         for dxl_id in self.ids:
             if not self._gsr.isAvailable(dxl_id, start, length):
                 raise BusError(f"id {dxl_id}: sync read: no data in the status packet")
             hw.append(int(self._gsr.getData(dxl_id, start, 1)))
             currents.append(_signed(int(self._gsr.getData(dxl_id, start + 1, 2)), 2) * CURRENT_UNIT_A)
             positions.append(_signed(int(self._gsr.getData(dxl_id, start + 3, 4)), 4))
+            wd.append(int(self._gsr.getData(dxl_id, start + 7, 1)) == 0xFF)
+        self.watchdog_expired = tuple(wd)
         return positions, currents, hw
 
     def _read_each(self):
@@ -600,9 +611,12 @@ class DynamixelCableDrive(Device):
         positions, currents, hw = self._read_sync() if self.sync else self._read_each()
         lengths = [c.length_of_position(p) for c, p in zip(self.calibration, positions)]
         tensions = [c.tension_of_length(L) for c, L in zip(self.calibration, lengths)]
-        ok = not any(hw)
+        wd = getattr(self, "watchdog_expired", (False, False))
+        ok = not any(hw) and not any(wd)
         msg = "; ".join(
-            f"id {i}: hardware error 0x{b:02x} ({decode_hardware_error(b)})" for i, b in zip(self.ids, hw) if b
+            [f"id {i}: hardware error 0x{b:02x} ({decode_hardware_error(b)})" for i, b in zip(self.ids, hw) if b]
+            + [f"id {i}: bus watchdog expired (no instruction for {WATCHDOG_UNIT_S * self.watchdog_ticks * 1e3:.0f} ms): "
+               "the drive holds and ignores goal writes" for i, w in zip(self.ids, wd) if w]
         )
         status = MotorStatus(ok=ok, hardware_error=tuple(hw), enabled=self.state == "active", message=msg)
         self.last_currents = tuple(currents)

@@ -321,6 +321,8 @@ class LoopSummary:
     hold_verified: bool | None = None
     disabled: bool = True
     signal_latency_ms: float = math.nan
+    #: Why the hold ended early, or '' (also for a completed run).
+    stop_note: str = ""
 
     @property
     def overrun_fraction(self) -> float:
@@ -352,6 +354,8 @@ class LoopSummary:
             "scheduling: " + (f"SCHED_FIFO priority {self.realtime_priority} (loop thread)" if self.realtime_priority
                               else "normal (no real-time priority)"),
         ]
+        if self.stop_note:
+            lines.append(f"safe stop: {self.stop_note}")
         if math.isfinite(self.signal_latency_ms):
             lines.append(f"signal to stop: {self.signal_latency_ms:.3f} ms")
         for k, kind, msg in self.faults:
@@ -772,6 +776,10 @@ class ControlLoop:
                 self._log = _open_log(self.log_path, {"rate_hz": self.rate, "columns": ",".join(LOG_COLUMNS),
                                                       "format": "tendon_jax.loop_log/2"})
             old_prio = self._set_priority()
+            import gc
+
+            gc.collect()
+            gc.freeze()  # what exists now (jax, the model) is never scanned again: short GC pauses
             if self._start(out):
                 self._periods(periods, est, stats, out)
         except BaseException as e:  # noqa: BLE001 - the log disk, a bug outside a period: report, never leave powered
@@ -844,6 +852,7 @@ class ControlLoop:
             stage=out["stage"], pretension_written=out["pretension_written"], hold_s=out.get("hold_s", 0.0),
             hold_tension=out.get("hold_tension", (math.nan, math.nan)), hold_verified=out.get("hold_verified"),
             disabled=self.device.state != "active", signal_latency_ms=out["signal_latency"],
+            stop_note=out.get("hold_note", ""),
         )
 
 

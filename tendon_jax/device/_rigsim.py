@@ -168,8 +168,24 @@ class RigSim:
         self.tracker = PtyServer(self._on_tracker_bytes, "rig-sim aurora", self.rt_priority)
         self.physics = threading.Thread(target=self._physics, name="rig-sim physics", daemon=True)
         self._step(self.physics_dt)  # one step before the threads: nothing compiles while a client waits
+        self.frame_pose = self._pose(self.theta)
+        import gc
+
+        gc.collect()
+        gc.freeze()  # the set-up's objects out of the collector's way: no long pauses later
         self.t0 = time.monotonic()
         self.physics.start()
+        if self.rt_priority:
+            # XLA's worker threads run part of each solve: the real-time physics thread would
+            # wait on them at normal priority (a priority inversion). The simulator stands in for
+            # hardware that answers in microseconds, so all its threads go real time; a control
+            # loop's process must never do this (ControlLoop raises its own thread only).
+            for tid in os.listdir("/proc/self/task") if os.path.isdir("/proc/self/task") else ():
+                try:
+                    if os.sched_getscheduler(int(tid)) == os.SCHED_OTHER:
+                        os.sched_setscheduler(int(tid), os.SCHED_FIFO, os.sched_param(max(self.rt_priority - 2, 1)))
+                except (PermissionError, OSError):
+                    pass
 
     # --- paths and config -----------------------------------------------------------
     @property
@@ -237,12 +253,6 @@ class RigSim:
                     c = self.cables[k]
                     self.servos[dxl_id].step(h, -c["direction"] * self.cable_tension(k) * c["spool_radius"])
             self.u = u
-            frame = int(self.clock.now() * self.tracker_rate)
-            if (frame != self.frame or self.frame_pose is None) and not self.tracker_freeze:
-                self.frame = frame
-                self.frame_pose = self._pose(self.theta)
-                if self.tracker_missing > 0:
-                    self.tracker_missing -= 1
 
     def _pose(self, theta: float) -> np.ndarray:
         from ._fakes import pose_for_theta
@@ -278,6 +288,14 @@ class RigSim:
 
     def _tx(self) -> str:
         with self.lock:
+            # the tracker's frames follow its own clock (as the Aurora's: never the robot's),
+            # each the pose of the robot's present state
+            frame = int((time.monotonic() - self.t0) * self.tracker_rate)
+            if (frame != self.frame or self.frame_pose is None) and not self.tracker_freeze:
+                self.frame = frame
+                self.frame_pose = self._pose(self.theta)
+                if self.tracker_missing > 0:
+                    self.tracker_missing -= 1
             missing = self.tracker_missing != 0
             rms = self.tracker_rms if self.tracker_quality is None else self.tracker_quality
             pose = None if missing else self.frame_pose

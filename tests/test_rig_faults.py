@@ -1,0 +1,242 @@
+"""The fault-injection matrix on the whole rig in software, through the real dynamixel-sdk.
+
+Each row runs the loop (200 Hz, real time) on :class:`RigSim` (two simulated XM430 on a
+Protocol 2.0 pty bus and an Aurora on a pty, driven by the simulated robot), injects one
+fault at the wire or in the law, and checks: a safe stop in the period the fault is seen
+(no law command after it), the pretension held (short hold here) then ramped down, both
+drives' torque off at the end, and a log with every period up to the fault, the last one
+naming it. Signals are sent at each stage (connect, enable, run, stop). NaN, an exception
+and an overrun streak in the law run on the virtual clock too (deterministic).
+"""
+
+import math
+import os
+import signal
+import threading
+import time
+
+import numpy as np
+import pytest
+
+pytest.importorskip("dynamixel_sdk")
+pytest.importorskip("serial")
+
+import tendon_jax as tj  # noqa: E402
+from tendon_jax._export import NumpyController, controller_params, numpy_control_law  # noqa: E402
+from tendon_jax.device import (  # noqa: E402
+    AuroraTracker,
+    ControlLoop,
+    DriveCalibration,
+    DynamixelCableDrive,
+    HardwareRig,
+    MonotonicClock,
+    SafetyLimits,
+    SignalGuard,
+    read_log,
+)
+from tendon_jax.device._rigsim import RIG_CABLES, RigSim  # noqa: E402
+
+T = 1 / 200.0
+HOLD, RAMP = 0.1, 0.05
+PLANT = tj.Robot.paper(input_model="lumped")
+
+
+@pytest.fixture(scope="module")
+def rig():
+    r = RigSim(rt_priority=60)
+    yield r
+    r.close()
+
+
+class _Law:
+    """The paper's law, with a hook before each call (to inject a fault at period k)."""
+
+    n = PLANT.n
+
+    def __init__(self, hook=None):
+        c = tj.Controller.for_robot(PLANT, theta_ref=math.radians(5.0), gamma=1.0, K_d=1.0)
+        self.params = controller_params(c)
+        self.hook = hook
+        self.calls = 0
+
+    def warmup(self):
+        pass
+
+    def __call__(self, q, q_dot):
+        self.calls += 1
+        if self.hook is not None:
+            self.hook(self.calls)
+        return numpy_control_law(self.params, q, q_dot)
+
+
+def _loop(rig, tmp_path, law=None, **kw):
+    clock = MonotonicClock()
+    cal = [DriveCalibration(zero_position=rig.zero_position, **c) for c in RIG_CABLES]
+    drive = DynamixelCableDrive(rig.dynamixel_path, calibration=cal, latency_timer=8, return_delay_time=0, clock=clock)
+    tracker = AuroraTracker(PLANT.lengths, port=rig.tracker_path, client="serial", clock=clock)
+    hw = HardwareRig(drive, tracker, clock=clock)
+    kw.setdefault("overrun_streak", 0)  # a loaded CI machine: no spurious overrun stops (but the row that tests it)
+    loop = ControlLoop(hw, law or _Law(), rate=200.0, limits=SafetyLimits(pretension=(0.5, 0.5)), clock=clock,
+                       hold_time=HOLD, ramp_time=RAMP, log=tmp_path / "log.csv", **kw)
+    return loop, drive
+
+
+def _reset(rig):
+    with rig.lock:
+        rig.bus.drop.clear()
+        rig.bus.corrupt.clear()
+        for s in rig.servos.values():
+            s.set_hardware_error(0)
+        rig.tracker_missing, rig.tracker_quality, rig.tracker_freeze, rig.tracker_silent = 0, None, False, False
+
+
+def _check_safe_stop(rig, loop, summary, tmp_path, kind, *, held=True):
+    assert summary.stop_reason == kind, str(summary)
+    assert summary.disabled and all(rig.servos[i].get("Torque Enable") == 0 for i in rig.ids)
+    kinds = [c[2] for c in loop.commands]
+    rows = read_log(tmp_path / "log.csv")
+    run = rows["stop_phase"] == 0
+    k_fault = summary.faults[0][0]
+    # every period up to the fault is logged (missed deadlines aside), the last naming the fault
+    assert rows["period"][run][-1] == k_fault and rows["fault"][run][-1] == kind
+    assert all(f == "" for f in rows["fault"][run][:-1])
+    # the pretension went out in the fault's own period: no law command after it
+    i = kinds.index("safe_stop")
+    assert "law" not in kinds[i:] and kinds.count("law") <= k_fault
+    assert summary.pretension_written
+    np.testing.assert_array_equal(loop.commands[i][1], (0.5, 0.5))
+    if held:
+        assert kinds[i + 1:] == ["hold"] * round(HOLD / T) + ["ramp"] * round(RAMP / T)
+        assert abs(summary.hold_s - HOLD) < 3 * T
+    return rows
+
+
+def _at_period(k, action):
+    return lambda calls: action() if calls == k else None
+
+
+def test_rig_runs_cleanly_through_the_real_sdk(rig, tmp_path):
+    _reset(rig)
+    loop, drive = _loop(rig, tmp_path)
+    summary = loop.run(periods=120)
+    assert summary.stop_reason == "completed", str(summary)
+    assert summary.pretension_written and summary.hold_verified, str(summary)
+    assert drive.homing_offsets == [3 * 4096, 3 * 4096]
+    assert all(rig.servos[i].get("Torque Enable") == 0 for i in rig.ids)
+
+
+@pytest.mark.parametrize("row", [
+    "bus_timeout", "dropped_reply", "hardware_error", "tracker_dropout", "missing_tool", "stale_frame",
+    "law_exception", "nan_command",
+])
+def test_fault_matrix(rig, tmp_path, row):
+    _reset(rig)
+
+    def inject():
+        with rig.lock:
+            if row == "bus_timeout":
+                rig.bus.drop.update({1: 10 ** 6, 2: 10 ** 6})  # the bus goes silent
+            elif row == "dropped_reply":
+                rig.bus.drop[2] = 1  # one status packet lost
+            elif row == "hardware_error":
+                rig.servos[2].set_hardware_error(0x20)  # overload
+            elif row == "tracker_dropout":
+                rig.tracker_silent = True
+            elif row == "missing_tool":
+                rig.tracker_missing = -1
+            elif row == "stale_frame":
+                rig.tracker_freeze = True
+
+    def law_hook(calls):
+        if calls == 40:
+            if row == "law_exception":
+                raise ZeroDivisionError("injected bug in the law")
+            if row == "nan_command":
+                raise FloatingPointError("injected")  # NaN on the virtual clock below; here an error
+            inject()
+
+    loop, drive = _loop(rig, tmp_path, law=_Law(law_hook))
+    summary = loop.run(periods=400)
+    kind = {"bus_timeout": "bus_error", "dropped_reply": "bus_error", "hardware_error": "motor_fault",
+            "tracker_dropout": "sensor_error", "missing_tool": "invalid_reading", "stale_frame": "stale_reading",
+            "law_exception": "exception", "nan_command": "exception"}[row]
+    # a silent bus cannot hold the pretension (its reads fail): the hold ends, truthfully
+    held = row not in ("bus_timeout",)
+    _check_safe_stop(rig, loop, summary, tmp_path, kind, held=held)
+    if row == "bus_timeout":
+        assert "the hold ended" in summary.faults[0][2] and "disabling the device failed" in summary.faults[0][2]
+    _reset(rig)
+
+
+def _signal_after(delay, sig):
+    t = threading.Timer(delay, os.kill, (os.getpid(), sig))
+    t.start()
+    return t
+
+
+@pytest.mark.parametrize("stage, sig", [("connect", signal.SIGINT), ("enable", signal.SIGTERM),
+                                        ("run", signal.SIGINT), ("stop", signal.SIGTERM)])
+def test_signal_at_each_stage_stops_within_one_period(rig, tmp_path, stage, sig):
+    _reset(rig)
+    guard = SignalGuard()
+    loop, drive = _loop(rig, tmp_path, signals=guard)
+    kind = "keyboard_interrupt" if sig == signal.SIGINT else "sigterm"
+    if stage == "connect":  # during the drive's connect sequence (after its first transactions)
+        real = drive._home
+        drive._home = lambda i, dxl: (os.kill(os.getpid(), sig), real(i, dxl))[1]
+    elif stage == "enable":  # between the drives' torque-on writes
+        real_w = drive._w
+        drive._w = lambda n, dxl, addr, v, what, **kw: (
+            os.kill(os.getpid(), sig) if (addr, v, dxl) == (64, 1, 1) else None, real_w(n, dxl, addr, v, what, **kw))[1]
+    with guard:
+        if stage == "run":
+            loop.controller.hook = _at_period(50, lambda: os.kill(os.getpid(), sig))
+            summary = loop.run(periods=400)
+        elif stage == "stop":
+            # the run completes, then a signal during the hold: it is cut short and the drives go off
+            loop.hold_time = 1.0
+            loop.controller.hook = _at_period(60, lambda: _signal_after(0.2, sig))
+            summary = loop.run(periods=60)
+        else:
+            summary = loop.run(periods=400)
+    assert all(rig.servos[i].get("Torque Enable") == 0 for i in rig.ids) and summary.disabled
+    if stage in ("connect", "enable"):
+        assert summary.stage == stage and summary.stop_reason == kind and summary.exit_code == 128 + sig
+        assert summary.periods == 0 and not loop.commands  # no command ever went out
+        assert summary.signal_latency_ms < 1e3 * T, str(summary)
+    elif stage == "run":
+        rows = _check_safe_stop(rig, loop, summary, tmp_path, kind)
+        assert summary.exit_code == 128 + sig
+        assert summary.signal_latency_ms < 1e3 * T, str(summary)  # signal -> pretension
+        assert rows["period"][rows["stop_phase"] == 0][-1] in (49, 50)
+    else:
+        assert summary.stop_reason == "completed" and summary.exit_code == 0
+        assert summary.hold_s < 0.5 and "second signal" not in str(summary)
+        assert guard.kind == kind
+
+
+def test_overrun_streak_nan_and_exception_on_the_virtual_clock(tmp_path):
+    from tendon_jax.device import SimulatedRobot, VirtualClock
+
+    class Slow(_Law):
+        def __call__(self, q, q_dot):
+            out = super().__call__(q, q_dot)
+            if self.calls >= 30:
+                self.clock.advance(1.5 * T)  # the law takes 7.5 ms: every period overruns
+            if self.calls == 20 and self.nan:
+                return type(out)(*(np.full_like(out[0], np.nan),) + tuple(out[1:]))
+            return out
+
+    for nan, kind in ((False, "overrun_streak"), (True, "nan_command")):
+        clock = VirtualClock()
+        sim = SimulatedRobot(PLANT, clock=clock, precompile_fallback=False, sample_rate=40.0)
+        law = Slow()
+        law.clock, law.nan = clock, nan
+        loop = ControlLoop(sim, law, rate=200.0, clock=clock, hold_time=HOLD, ramp_time=RAMP,
+                           log=tmp_path / f"{kind}.csv", handle_signals=False)
+        summary = loop.run(periods=200)
+        assert summary.stop_reason == kind
+        kinds = [c[2] for c in loop.commands]
+        assert kinds[kinds.index("safe_stop") + 1:] == ["hold"] * 20 + ["ramp"] * 10
+        assert summary.hold_verified and sim.state == "finalized" and np.all(sim._u_applied == 0)
+        assert 0 <= summary.safe_stop_latency_ms < 1e3 * T * (2.5 if nan is False else 1)
