@@ -37,7 +37,8 @@ from tendon_jax.device import (  # noqa: E402
 from tendon_jax.device._rigsim import RIG_CABLES, RigSim  # noqa: E402
 
 T = 1 / 200.0
-HOLD, RAMP = 0.1, 0.05
+HOLD, RAMP = 0.3, 0.05
+PRETENSION = (2.0, 2.0)
 PLANT = tj.Robot.paper(input_model="lumped")
 
 
@@ -76,8 +77,10 @@ def _loop(rig, tmp_path, law=None, **kw):
     tracker = AuroraTracker(PLANT.lengths, port=rig.tracker_path, client="serial", clock=clock)
     hw = HardwareRig(drive, tracker, clock=clock)
     kw.setdefault("overrun_streak", 0)  # a loaded CI machine: no spurious overrun stops (but the row that tests it)
-    loop = ControlLoop(hw, law or _Law(), rate=200.0, limits=SafetyLimits(pretension=(0.5, 0.5)), clock=clock,
-                       hold_time=HOLD, ramp_time=RAMP, log=tmp_path / "log.csv", **kw)
+    # a pretension the drives' current can show: 1 unit of Present Current is ~0.48 N on a 10 mm
+    # spool, and the gear friction ~0.4 N more
+    loop = ControlLoop(hw, law or _Law(), rate=200.0, limits=SafetyLimits(pretension=PRETENSION), clock=clock,
+                       hold_time=HOLD, ramp_time=RAMP, tension_tolerance=1.5, log=tmp_path / "log.csv", **kw)
     return loop, drive
 
 
@@ -104,7 +107,7 @@ def _check_safe_stop(rig, loop, summary, tmp_path, kind, *, held=True):
     i = kinds.index("safe_stop")
     assert "law" not in kinds[i:] and kinds.count("law") <= k_fault
     assert summary.pretension_written
-    np.testing.assert_array_equal(loop.commands[i][1], (0.5, 0.5))
+    np.testing.assert_array_equal(loop.commands[i][1], PRETENSION)
     if held:
         assert kinds[i + 1:] == ["hold"] * round(HOLD / T) + ["ramp"] * round(RAMP / T)
         assert abs(summary.hold_s - HOLD) < 3 * T
@@ -210,9 +213,10 @@ def test_signal_at_each_stage_stops_within_one_period(rig, tmp_path, stage, sig)
         assert summary.signal_latency_ms < 1e3 * T, str(summary)  # signal -> pretension
         assert rows["period"][rows["stop_phase"] == 0][-1] in (49, 50)
     else:
-        assert summary.stop_reason == "completed" and summary.exit_code == 0
-        assert summary.hold_s < 0.5 and "second signal" not in str(summary)
-        assert guard.kind == kind
+        # the run completed; the signal in the hold disabled the drives at once
+        assert summary.stop_reason == kind and summary.stage == "stop" and summary.exit_code == 128 + sig
+        assert 0.15 < summary.hold_s < 0.3 and "cut the hold short" in str(summary)
+        assert summary.signal_latency_ms < 1e3 * T, str(summary)  # signal -> the hold's end, then disable
 
 
 def test_overrun_streak_nan_and_exception_on_the_virtual_clock(tmp_path):
@@ -237,6 +241,6 @@ def test_overrun_streak_nan_and_exception_on_the_virtual_clock(tmp_path):
         summary = loop.run(periods=200)
         assert summary.stop_reason == kind
         kinds = [c[2] for c in loop.commands]
-        assert kinds[kinds.index("safe_stop") + 1:] == ["hold"] * 20 + ["ramp"] * 10
+        assert kinds[kinds.index("safe_stop") + 1:] == ["hold"] * round(HOLD / T) + ["ramp"] * round(RAMP / T)
         assert summary.hold_verified and sim.state == "finalized" and np.all(sim._u_applied == 0)
         assert 0 <= summary.safe_stop_latency_ms < 1e3 * T * (2.5 if nan is False else 1)

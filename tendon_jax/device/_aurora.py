@@ -242,7 +242,13 @@ class AuroraTracker(Device):
         raise LifecycleError("AuroraTracker is a sensor: it takes no commands")
 
     def _disable(self):
-        self._tracker.stop_tracking()
+        try:
+            self._tracker.stop_tracking()
+        except Exception as e:  # noqa: BLE001 - the tracker's own errors are sensor errors
+            raise SensorError(f"Aurora stop_tracking failed ({type(e).__name__}: {e})") from None
 
     def _disconnect(self):
-        self._tracker.close()
+        try:
+            self._tracker.close()
+        except Exception as e:  # noqa: BLE001
+            raise SensorError(f"Aurora close failed ({type(e).__name__}: {e})") from None

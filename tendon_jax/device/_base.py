@@ -54,9 +54,16 @@ class PositionLimitError(DeviceError):
 
 
 class Cancelled(DeviceError):
-    """A stop (SIGINT/SIGTERM) was asked for during connect or enable."""
+    """A stop (SIGINT/SIGTERM) was asked for during connect or enable; ``t``: when it was seen
+    (``time.monotonic``), before the partial connect or enable is undone."""
 
     kind = "cancelled"
+
+    def __init__(self, *args):
+        super().__init__(*args)
+        import time
+
+        self.t = time.monotonic()
 
 
 class LifecycleError(DeviceError):

@@ -416,7 +416,7 @@ class ControlLoop:
     - ``overrun_streak``: this many overruns in a row safe-stop (0 = never).
     - ``hold_time`` [s]: the safe stop holds the pretension this long (reading the drives'
       currents to verify the tension), then ``ramp_time`` [s] ramps it down to ``u_min``,
-      then disables. A second signal during the hold disables at once.
+      then disables. A signal during the hold (a second one, after a signal) disables at once.
     - ``tension_tolerance`` [N]: the hold is *verified* when the drives' current shows
       each pretension within this, and at least half of it (XM430 current resolution:
       2.69 mA, ~0.48 N of tension on a 10 mm spool).
@@ -641,8 +641,11 @@ class ControlLoop:
         for j in range(1, n_hold + n_ramp + 1):
             deadline = t0 + j * T
             self.clock.sleep_until(deadline)
-            if self._guard.count > count0:  # a second signal: disable at once
-                out["hold_note"] = "a second signal cut the hold short"
+            if self._guard.count > count0:  # a (further) signal: disable at once
+                out["hold_note"] = f"a signal ({self._guard.kind}) cut the hold short: disabled at once"
+                out["signal_in_stop"] = True
+                if math.isnan(out.get("signal_latency", math.nan)):
+                    out["signal_latency"] = self._signal_latency()
                 break
             phase = 1 if j <= n_hold else 2
             u = pt if phase == 1 else lim.u_min + (pt - lim.u_min) * max(0.0, 1.0 - (j - n_hold) / max(n_ramp, 1))
@@ -690,8 +693,10 @@ class ControlLoop:
             try:
                 step()
             except Cancelled as e:
-                out["fault"] = (0, self._guard.kind or "cancelled", f"{stage}: {e}")
-                out["signal_latency"] = self._signal_latency()
+                out["fault"] = (0, self._guard.kind or "cancelled", f"{stage}: {e}; undone (drives off)")
+                g = self._guard
+                if g.time is not None and getattr(self.clock, "realtime", False):
+                    out["signal_latency"] = 1e3 * (e.t - g.time)  # signal -> seen, then undone
                 return False
             except DeviceError as e:
                 out["fault"] = (0, e.kind, f"{stage}: {e}")
@@ -808,13 +813,13 @@ class ControlLoop:
         dev = self.device
         try:
             dev.disable()
-        except DeviceError as e:  # the bus is gone: report it, the state is off anyway
+        except Exception as e:  # noqa: BLE001 - the bus is gone: report it, never raise from here
             err = f"disabling the device failed ({type(e).__name__}: {e})"
         finally:
             try:
                 dev.disconnect()
-            except DeviceError as e:
-                err = (err + "; " if err else "") + f"disconnect failed ({e})"
+            except Exception as e:  # noqa: BLE001
+                err = (err + "; " if err else "") + f"disconnect failed ({type(e).__name__}: {e})"
         return err
 
     def _summary(self, out, est, stats, old_prio) -> LoopSummary:
@@ -830,6 +835,9 @@ class ControlLoop:
         elif out.get("write_error"):
             faults.append((stats.rows, "device_error", out["write_error"]))
             stop_reason = "device_error"
+        elif out.get("signal_in_stop"):  # the run completed, then a signal during its safe stop
+            faults.append((stats.rows, self._guard.kind, out["hold_note"]))
+            stop_reason = self._guard.kind
         if out["disable_error"]:
             if faults:
                 k, kind, msg = faults[-1]

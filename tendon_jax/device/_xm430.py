@@ -9,7 +9,8 @@ The servo model (:class:`XM430`) is a motor and gearbox with inertia ``J`` [kg m
 viscous friction ``b`` [N m s/rad] at the output shaft, torque ``kt I`` (``kt`` =
 :data:`XM430_W350_KT`), driven in *current-based position* mode (5) by a PD position loop
 whose current command is clipped to min(Goal Current, Current Limit): the position follows
-the goal with the dynamics of the loop and the load, not at once. Present Current is that
+the goal with the dynamics of the loop and the load, not at once, and never faster than the
+no-load speed (46 rpm at 12 V: the back-EMF leaves no current there). Present Current is that
 current, so a steady load torque ``tau_load`` reads as ``tau_load / kt``.
 
 Also modelled: EEPROM (address < 64) is writable only with the torque off (Access Error);
@@ -31,6 +32,10 @@ from . import _protocol2 as p2
 #: stall current 2.3 A (12.0 V), e-manual "Specifications" (performance data). The no-load
 #: current (0.12 A at 12 V) is friction, not load, so tension from current is an upper bound.
 XM430_W350_KT = 4.1 / 2.3
+#: Stall current [A] and no-load speed [rad/s] at 12.0 V (e-manual: 2.3 A, 46 rpm): the
+#: current the supply can push falls linearly to 0 at the no-load speed.
+STALL_CURRENT = 2.3
+NO_LOAD_SPEED = 46 * 2 * math.pi / 60
 PULSES_PER_REV = 4096
 CURRENT_UNIT = 2.69e-3  # A
 VELOCITY_UNIT = 0.229 * 2 * math.pi / 60  # rad/s
@@ -255,7 +260,10 @@ class XM430:
             i_max = min(abs(self.get("Goal Current")), self.get("Current Limit")) * CURRENT_UNIT
             goal = self.get("Goal Position")
             err = (goal - self.present_position()) * 2 * math.pi / PULSES_PER_REV
-            self.current = min(max(self.kp * err - self.kd * self.omega, -i_max), i_max)
+            i = min(max(self.kp * err - self.kd * self.omega, -i_max), i_max)
+            if i * self.omega > 0:  # the 12 V supply: the back-EMF caps the current at speed
+                i = math.copysign(min(abs(i), STALL_CURRENT * max(0.0, 1.0 - abs(self.omega) / NO_LOAD_SPEED)), i)
+            self.current = i
         else:
             self.current = 0.0
         # semi-implicit Euler on the shaft, with Coulomb friction tau_c (sticks at rest)
