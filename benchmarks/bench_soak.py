@@ -24,6 +24,10 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
+#: jax's CPU dispatch: asynchronous (jax's default, as in ``run``) unless --sync-dispatch.
+SYNC_DISPATCH = False
+
+
 def _rss_mb() -> float:
     try:
         with open("/proc/self/statm") as fh:
@@ -34,11 +38,13 @@ def _rss_mb() -> float:
         return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
-def soak(periods: int, *, realtime: bool, rt_priority: int | None, every: int, warmup: int, log_dir: str):
+def soak(periods: int, *, realtime: bool, rt_priority: int | None, every: int, warmup: int, log_dir: str,
+         scope: str = "process"):
     """One soak run; returns (summary, [(period, rss MB)])."""
     import jax
 
     jax.config.update("jax_enable_x64", True)
+    jax.config.update("jax_cpu_enable_async_dispatch", not SYNC_DISPATCH)
     import tendon_jax as tj
     from tendon_jax._export import controller_from_artefact, export_controller
     from tendon_jax.device import ControlLoop, MonotonicClock, SimulatedRobot, VirtualClock
@@ -58,21 +64,23 @@ def soak(periods: int, *, realtime: bool, rt_priority: int | None, every: int, w
 
     sim = Probe(plant, clock=clock, precompile_fallback=not realtime, noise_std=math.radians(0.01),
                 sample_rate=40.0)
-    loop = ControlLoop(sim, ctrl, rate=200.0, clock=clock, realtime_priority=rt_priority, overrun_streak=0,
+    loop = ControlLoop(sim, ctrl, rate=200.0, clock=clock, realtime_priority=rt_priority, realtime_scope=scope,
+                       overrun_streak=0,
                        log=Path(log_dir) / f"soak_{rt_priority or 0}.csv", handle_signals=True)
     summary = loop.run(periods=periods)
-    samples.append((sim.reads, _rss_mb()))
+    print(f"RSS after the run (hold, ramp, summary, log closed): {_rss_mb():.2f} MB")
     return summary, samples
 
 
 def report(name, summary, samples, warmup):
-    after = [m for k, m in samples if k >= warmup]
+    print(f"[{name}] stop: {summary.stop_reason}" + (f" ({summary.faults[0][2]})" if summary.faults else ""))
+    after = [m for k, m in samples if k >= warmup] or [m for _, m in samples[-1:]]
     growth = (after[-1] - after[0]) if len(after) >= 2 else math.nan
     print(f"[{name}] periods {summary.periods}, overruns {summary.overruns} ({100 * summary.overrun_fraction:.3f} %), "
           f"missed {summary.missed}; jitter p99 {summary.jitter_p99_ms:.3f} ms, max {summary.jitter_max_ms:.3f} ms; "
           f"work p99 {summary.latency_p99_ms:.3f} ms; scheduling "
           + (f"SCHED_FIFO {summary.realtime_priority}" if summary.realtime_priority else "normal"))
-    print(f"[{name}] RSS after warm-up (period {warmup}): {after[0]:.2f} MB -> {after[-1]:.2f} MB: "
+    print(f"[{name}] RSS during the run after warm-up (period {warmup}): {after[0]:.2f} MB -> {after[-1]:.2f} MB: "
           f"growth {growth:+.3f} MB over {summary.periods - warmup} periods "
           f"({1e3 * growth / max(summary.periods - warmup, 1):+.4f} KB/period); stop: {summary.stop_reason}")
     print(f"[{name}] RSS samples (period: MB): " + ", ".join(f"{k}: {m:.2f}" for k, m in samples[:: max(1, len(samples) // 12)]))
@@ -87,15 +95,23 @@ def main(argv=None) -> int:
     ap.add_argument("--warmup", type=int, default=2000, help="periods before the memory baseline")
     ap.add_argument("--rt-priority", type=int, default=0,
                     help="also run at SCHED_FIFO P (loop thread only) and compare; 0 = only normal scheduling")
+    ap.add_argument("--rt-only", action="store_true", help="with --rt-priority: only the SCHED_FIFO run")
+    ap.add_argument("--scope", choices=("loop", "process"), default="process",
+                    help="SCHED_FIFO for the loop thread only, or every thread (the simulated robot's default in run)")
+    ap.add_argument("--sync-dispatch", action="store_true",
+                    help="turn jax's asynchronous CPU dispatch off (jax_cpu_enable_async_dispatch=False)")
     args = ap.parse_args(argv)
+    global SYNC_DISPATCH
+    SYNC_DISPATCH = args.sync_dispatch
     if args.smoke:
         args.periods, args.every, args.warmup = 600, 100, 200
     with tempfile.TemporaryDirectory() as d:
-        runs = [("normal", None)] + ([("fifo", args.rt_priority)] if args.rt_priority else [])
+        runs = ([] if args.rt_only and args.rt_priority else [("normal", None)]) + (
+            [("fifo", args.rt_priority)] if args.rt_priority else [])
         for name, prio in runs:
             t0 = time.perf_counter()
             summary, samples = soak(args.periods, realtime=not args.smoke, rt_priority=prio, every=args.every,
-                                    warmup=args.warmup, log_dir=d)
+                                    warmup=args.warmup, log_dir=d, scope=args.scope)
             growth = report(name, summary, samples, args.warmup)
             print(f"[{name}] wall {time.perf_counter() - t0:.1f} s")
             if summary.stop_reason != "completed":

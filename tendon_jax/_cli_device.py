@@ -128,7 +128,8 @@ def register(subparsers) -> None:
     p.add_argument("--overrun-streak", type=_positive_int, default=None, metavar="K",
                    help="safe-stop after K overruns in a row (0 = never; default 5)")
     p.add_argument("--rt-priority", type=_rt_priority, default=None, metavar="P",
-                   help="real time: try SCHED_FIFO priority P (1-99) for the loop's thread only; without the "
+                   help="real time: try SCHED_FIFO priority P (1-99): the loop's thread only on the hardware, every "
+                        "thread for the simulated robot (its jitted plant runs on XLA's threads); without the "
                         "privilege the run goes on at normal priority (the summary says which); 0 = off (default 50); "
                         "ignored with --fast (virtual clock)")
     # simulated robot
@@ -570,7 +571,10 @@ def _build_run(args, tables, guard):
                            velocity_cutoff=args.velocity_cutoff, overrun_streak=args.overrun_streak,
                            stale_frames=args.stale_frames, hold_time=args.hold, ramp_time=args.ramp,
                            tension_tolerance=args.tension_tolerance, log=args.log, signals=guard,
-                           realtime_priority=None if args.fast else args.rt_priority)
+                           realtime_priority=None if args.fast else args.rt_priority,
+                           # the rig: the loop thread only (a FIFO XLA pool could starve the USB-serial
+                           # link); the simulated robot: every thread (its plant runs on XLA's pool)
+                           realtime_scope="loop" if hardware else "process")
     except ImportError as e:  # an HDF5 log without h5py
         raise CliError(f"--log: {e}") from None
     except ValueError as e:

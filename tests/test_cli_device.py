@@ -372,3 +372,133 @@ def test_realtime_priority_is_restored_after_the_run(monkeypatch):
     assert sched == {me: (os.SCHED_FIFO | reset, 10), 102: (os.SCHED_BATCH, 0)}
     loop._restore_priority(old)
     assert sched == {me: (os.SCHED_OTHER, 0), 102: (os.SCHED_BATCH, 0)}
+
+
+# ---------------------------------------------------------------------------------
+# issue 12: checked config, precedence, workspace, exit codes, rig-sim
+# ---------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("toml, msg", [
+    ('rate = "fast"', "key 'rate' = 'fast' (str): allowed a number"),
+    ("rate = -5.0", "key 'rate' = -5.0: must be > 0"),
+    ("pretension = 1.0", "key 'pretension' = 1.0: allowed a list of 2 values"),
+    ("fast = 1", "key 'fast' = 1 (int): allowed true or false"),
+    ("law = \"magic\"", "allowed exported, numpy, jit"),
+    ("ratee = 200", "unknown key 'ratee'"),
+    ("[dynamixel]\nwatchdog = \"x\"", "[dynamixel]: key 'watchdog' = 'x' (str): allowed a time in [0, 2.54] s"),
+    ("[dynamixel]\nbaud = 1", "[dynamixel]: unknown key 'baud'"),
+    ("[aurora]\nclient = \"usb\"", "key 'client' = 'usb': allowed 'sksurgerynditracker' or 'serial'"),
+    ("[[cable]]\nspool_radius = 0.01\n[[cable]]\nspool_radius = 0.01", "missing key 'zero_position'"),
+    ("rate = 200\nrate = 100", "--config"),  # TOML itself: a duplicate key
+])
+def test_config_keys_are_checked_in_one_line(tmp_path, capsys, toml, msg):
+    from tendon_jax.cli import main
+
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(toml + "\n")
+    assert main(["run", "--theta-ref", "5", "--fast", "--duration", "0.01", "--config", str(cfg)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and msg in err and "Traceback" not in err, err
+
+
+def test_command_line_wins_over_config_even_at_the_default(tmp_path, monkeypatch):
+    import tendon_jax._cli_device as cd
+
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("rate = 100.0\nduration = 0.05\nhold = 0.0\n")
+    seen = {}
+    monkeypatch.setattr(cd, "_build_run", lambda args, tables, guard: (_ for _ in ()).throw(
+        cd.CliError(str(seen.update(rate=args.rate, duration=args.duration, hold=args.hold, ramp=args.ramp)))))
+    from tendon_jax.cli import main
+
+    main(["run", "--theta-ref", "5", "--fast", "--rate", "200", "--config", str(cfg)])  # 200 = the default
+    assert seen == {"rate": 200.0, "duration": 0.05, "hold": 0.0, "ramp": 0.5}  # cli > config > default
+
+
+@pytest.mark.parametrize("argv, msg", [
+    (["--theta-ref", "40"], "outside the loop's limits"),
+    (["--theta-ref", "90"], "outside the loop's limits"),
+    (["--theta-ref", "23", "--theta-limit", "22.74"], "outside the loop's limits"),
+    (["--theta-ref", "10", "--theta-limit", "30"], "beyond the model's own limit 22.74 deg"),
+])
+def test_run_refuses_targets_beyond_the_workspace(capsys, argv, msg):
+    from tendon_jax.cli import main
+
+    assert main(["run", "--fast", "--duration", "0.01", *argv]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and msg in err, err
+
+
+def test_workspace_limit_is_the_models_singularity():
+    from tendon_jax.device import workspace_limit
+
+    # g0 + g1_coef sin(theta) = 0 at asin(1.2143 / 2.9015) = 24.74 deg for the paper's robot
+    assert math.degrees(workspace_limit(tj.Robot.paper(), margin=0.0)) == pytest.approx(24.7404, abs=1e-4)
+    ctrl = tj.Controller.for_robot(PLANT, theta_ref=math.radians(24.0), gamma=1.0, K_d=1.0)
+    lim = SafetyLimits(theta_min=-math.radians(30), theta_max=math.radians(30))
+    with pytest.raises(ValueError, match="too near the model's singularity"):
+        ControlLoop(SimulatedRobot(PLANT, clock=VirtualClock()), NumpyController(controller_params(ctrl), PLANT.n),
+                    limits=lim, clock=None)
+
+
+def test_sigterm_during_start_up_exits_143_before_the_device_is_touched(capsys, monkeypatch):
+    import os
+    import signal
+
+    import tendon_jax._cli_device as cd
+    from tendon_jax.cli import main
+
+    real = cd.setup_jax
+    monkeypatch.setattr(cd, "setup_jax", lambda: (real(), os.kill(os.getpid(), signal.SIGTERM)))
+    assert main(["run", "--theta-ref", "5", "--fast", "--duration", "0.05"]) == 143
+    assert "stopped before the device was touched" in capsys.readouterr().err
+
+
+def test_sigint_during_the_run_exits_130_after_a_safe_stop(tmp_path, capsys, monkeypatch):
+    import os
+    import signal
+
+    from tendon_jax.cli import main
+
+    real = ControlLoop._period
+
+    def period(self, wake, est, u_prev, row):
+        if row["period"] == 100:
+            os.kill(os.getpid(), signal.SIGINT)  # Ctrl-C in the middle of the run
+        return real(self, wake, est, u_prev, row)
+
+    monkeypatch.setattr(ControlLoop, "_period", period)
+    rc = main(["run", "--theta-ref", "5", "--fast", "--duration", "30", "--law", "numpy", "--hold", "0.2",
+               "--ramp", "0.1", "--log", str(tmp_path / "l.csv")])
+    out = capsys.readouterr()
+    assert rc == 130 and "stop: keyboard_interrupt" in out.out and "drives disabled" in out.out
+    rows = read_log(tmp_path / "l.csv")
+    run = rows["stop_phase"] == 0
+    # seen at period 100 itself: the signal handler runs before that period's work
+    assert rows["period"][run][-1] == 100 and rows["fault"][run][-1] == "keyboard_interrupt"
+    assert np.sum(rows["stop_phase"] == 1) == 40 and np.sum(rows["stop_phase"] == 2) == 20
+
+
+def test_rig_sim_first_line_and_config(tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    cfg = tmp_path / "rig.toml"
+    p = subprocess.Popen([sys.executable, "-m", "tendon_jax.cli", "rig-sim", "--config-out", str(cfg), "--duration", "60"],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         env=dict(os.environ, JAX_PLATFORMS="cpu"))
+    try:
+        line = p.stdout.readline().strip()
+        fields = dict(kv.split("=", 1) for kv in line.split())
+        assert list(fields) == ["dynamixel", "tracker", "config"] and fields["config"] == str(cfg)
+        assert os.path.exists(fields["dynamixel"]) and os.path.exists(fields["tracker"])
+        import tomllib
+
+        doc = tomllib.loads(cfg.read_text())
+        assert doc["ids"] == [1, 2] and doc["aurora"]["client"] == "serial" and len(doc["calibration"]) == 2
+    finally:
+        p.send_signal(signal.SIGTERM)
+        assert p.wait(timeout=20) == 0

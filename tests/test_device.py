@@ -190,6 +190,7 @@ def test_every_fault_safe_stops_within_one_period(tmp_path, fault, expected, ext
     np.testing.assert_array_equal(loop.commands[i][1], LIMITS.pretension)
     assert summary.pretension_written
     if fault.kind in ("bus_error", "exception", "keyboard_interrupt"):  # the device keeps failing: no hold
+        # (a KeyboardInterrupt ends it at once; other errors after 3 failed periods in a row)
         assert kinds[i + 1:] == [] and "the hold ended" in summary.faults[0][2]
     else:
         assert kinds[i + 1:] == ["hold"] * 200 + ["ramp"] * 100
@@ -208,6 +209,8 @@ def test_write_error_still_disables(tmp_path):
     assert summary.stop_reason == "bus_error" and summary.faults[0][0] == 10
     assert "writing the pretension failed" in summary.faults[0][2]  # the bus was still down
     assert not summary.pretension_written and "NOT written" in str(summary)
+    last = _rows(tmp_path / "log.csv")[-1]  # the log does not claim the pretension went out
+    assert last["fault"] == "bus_error" and math.isnan(float(last["u1_N"])) and math.isnan(float(last["u2_N"]))
     assert sim.state == "finalized"
     assert len(_rows(tmp_path / "log.csv")) == 11
 

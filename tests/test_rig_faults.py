@@ -166,6 +166,9 @@ def test_fault_matrix(rig, tmp_path, row):
     # a silent bus cannot hold the pretension (its reads fail): the hold ends, truthfully
     held = row not in ("bus_timeout",)
     _check_safe_stop(rig, loop, summary, tmp_path, kind, held=held)
+    print(f"\nfault matrix: {row:15s} -> {summary.stop_reason} at period {summary.faults[0][0]}, pretension "
+          f"{summary.safe_stop_latency_ms:.2f} ms after the deadline, held {summary.hold_s:.2f} s"
+          f"{' (verified)' if summary.hold_verified else ''}, drives off; {summary.faults[0][2][:90]}")
     if row == "bus_timeout":
         assert "the hold ended" in summary.faults[0][2] and "disabling the device failed" in summary.faults[0][2]
     _reset(rig)
@@ -203,6 +206,8 @@ def test_signal_at_each_stage_stops_within_one_period(rig, tmp_path, stage, sig)
         else:
             summary = loop.run(periods=400)
     assert all(rig.servos[i].get("Torque Enable") == 0 for i in rig.ids) and summary.disabled
+    print(f"\nsignal matrix: {stage:8s} {kind:18s} -> stop {summary.stop_reason}, exit {summary.exit_code}, "
+          f"signal-to-stop {summary.signal_latency_ms:.3f} ms, drives off")
     if stage in ("connect", "enable"):
         assert summary.stage == stage and summary.stop_reason == kind and summary.exit_code == 128 + sig
         assert summary.periods == 0 and not loop.commands  # no command ever went out
@@ -211,7 +216,8 @@ def test_signal_at_each_stage_stops_within_one_period(rig, tmp_path, stage, sig)
         rows = _check_safe_stop(rig, loop, summary, tmp_path, kind)
         assert summary.exit_code == 128 + sig
         assert summary.signal_latency_ms < 1e3 * T, str(summary)  # signal -> pretension
-        assert rows["period"][rows["stop_phase"] == 0][-1] in (49, 50)
+        # the signal came in the 50th law call: that period's command went out, the next period stopped
+        assert [c[2] for c in loop.commands].count("law") == 50
     else:
         # the run completed; the signal in the hold disabled the drives at once
         assert summary.stop_reason == kind and summary.stage == "stop" and summary.exit_code == 128 + sig

@@ -4,8 +4,11 @@ A device life cycle (:class:`Device`: connect -> enable -> read/write -> disable
 disconnect, a context manager) with typed :class:`Reading` s; the simulated robot (the
 default device); the Dynamixel cable drives and the NDI Aurora tracker (the
 ``[hardware]`` extra, imported lazily: importing this package never needs them); and
-the fixed-rate :class:`ControlLoop` with its safe stop; and :class:`ReplayDevice`, a
-recorded run fed back through the same loop.
+the fixed-rate :class:`ControlLoop` with its safe stop (hold, ramp, disable); and
+:class:`ReplayDevice`, a recorded run fed back through the same loop. ``_rigsim.RigSim``
+(``tendon-jax rig-sim``) serves the whole rig on pseudo-terminals for the real SDKs, with
+the simulated servo (``_xm430``, ``_protocol2``) and tracker (``_ndi``) written from the
+vendors' manuals.
 """
 
 from ._aurora import AuroraTracker as AuroraTracker, theta_from_pose as theta_from_pose

@@ -124,7 +124,12 @@ class Device:
     """Base class of a robot device: the life cycle, as a context manager.
 
     Subclasses implement ``_connect``, ``_enable``, ``_read``, ``_write``, ``_disable``,
-    ``_disconnect``; the public methods check the life-cycle state. ``n`` is the number
+    ``_disconnect``; the public methods check the life-cycle state, and undo a partial
+    ``connect`` (``_disconnect``) or ``enable`` (``_disable``) before re-raising its error.
+    ``sample_rate`` [Hz]: how often the sensor has a new sample (``None``: every read);
+    ``cancel``: set by the loop, a callable that is True once a stop was asked for (a
+    device polls it between the steps of a long connect or enable and raises
+    :class:`Cancelled`). ``n`` is the number
     of links of the robot the device reports theta for (``None`` if unknown).
     """
 

@@ -13,9 +13,9 @@ the motor current: a mechanical tension limit independent of the software.
 **One bus transaction each way per period** (protocol 2.0, ``sync=True``, the default):
 ``write`` sends one Sync Write instruction with both Goal Positions (``GroupSyncWrite``,
 no status packet), ``read`` one Sync Read (``GroupSyncRead``: one instruction, one status
-packet per drive) of a 7-byte Indirect Data block that :meth:`DynamixelCableDrive.connect`
-maps onto Hardware Error Status (70), Present Current (126-127) and Present Position
-(132-135) through Indirect Addresses 1-7 (168-180). The SDK's ``GroupSyncRead`` drops the
+packet per drive) of an 8-byte Indirect Data block that :meth:`DynamixelCableDrive.connect`
+maps onto Hardware Error Status (70), Present Current (126-127), Present Position
+(132-135) and Bus Watchdog (98: 0xFF once it expired) through Indirect Addresses 1-8. The SDK's ``GroupSyncRead`` drops the
 status packets' error byte, so the hardware error is read as data, in the same packet.
 A missing status packet fails the whole read (a :class:`BusError`). ``sync=False``
 falls back to one read and one write per drive.

@@ -7,10 +7,18 @@ writes the command. A period *overruns* when its work ends after t_{k+1}; deadli
 already missed are skipped (counted in ``missed``), never run back to back.
 
 **Safe stop** (:data:`FAULTS`): on a stale, missing or invalid reading, a bus error, a
-motor fault, NaN, a workspace violation, an overrun streak, any exception, Ctrl-C or
-SIGTERM, the loop writes the safe pretension in the same period (Ctrl-C/SIGTERM: at the
-next wake-up, within one period), logs the period, then disables the drives. The same
-pretension-then-disable ends a completed run.
+motor fault (a hardware error bit, an expired bus watchdog), NaN, a workspace violation, an
+overrun streak, any exception, Ctrl-C or SIGTERM, the loop writes the safe pretension in
+the same period (a signal is seen at the next wake-up: within one period), logs the
+period, holds the pretension ``hold_time`` (writing it every period, reading the drives:
+the tension their current shows verifies the hold), ramps it down over ``ramp_time``, then
+disables. A completed run ends the same way. A fault at connect or enable (a signal
+included) is undone where it happens; :meth:`ControlLoop.run` always returns a
+:class:`LoopSummary` and leaves the device disabled and disconnected.
+
+Freshness: a sample older than ``stale_frames`` of the device's declared sample
+intervals (``Device.sample_rate``; Aurora 40 Hz: 75 ms) safe-stops; between samples the
+loop holds the last good estimate.
 
 Velocity: theta_dot is the finite difference of theta between *new* samples (a tracker
 slower than the loop repeats frames), low-pass filtered at ``velocity_cutoff`` Hz. The
@@ -256,6 +264,9 @@ def workspace_limit(robot, margin: float = math.radians(2.0)) -> float:
     return math.asin(abs(g0 / g1)) - float(margin)
 
 
+#: The safe stop's hold ends (and the drives are disabled) after this many failed periods in a row.
+HOLD_FAILURES = 3
+
 #: How far inside the loop's |theta| limits the target theta* must lie [rad].
 TARGET_MARGIN = math.radians(1.0)
 
@@ -323,6 +334,8 @@ class LoopSummary:
     signal_latency_ms: float = math.nan
     #: Why the hold ended early, or '' (also for a completed run).
     stop_note: str = ""
+    #: ``"loop"`` (the loop's thread) or ``"process"`` (every thread) got ``realtime_priority``.
+    realtime_scope: str = "loop"
 
     @property
     def overrun_fraction(self) -> float:
@@ -351,8 +364,8 @@ class LoopSummary:
             f"stop: {self.stop_reason} (stage {self.stage}); {stop}; drives "
             + ("disabled" if self.disabled else "NOT disabled"),
             f"theta(end) = {self.theta_final_deg:.4f} deg",
-            "scheduling: " + (f"SCHED_FIFO priority {self.realtime_priority} (loop thread)" if self.realtime_priority
-                              else "normal (no real-time priority)"),
+            "scheduling: " + (f"SCHED_FIFO priority {self.realtime_priority} ({self.realtime_scope})"
+                              if self.realtime_priority else "normal (no real-time priority)"),
         ]
         if self.stop_note:
             lines.append(f"safe stop: {self.stop_note}")
@@ -424,9 +437,12 @@ class ControlLoop:
     - ``handle_signals``: catch SIGINT/SIGTERM (main thread only) to safe-stop;
       ``signals``: a :class:`SignalGuard` already installed by the caller (the CLI, so
       that a signal during its set-up is seen here too).
-    - ``realtime_priority``: try SCHED_FIFO with this priority (1-99) for the loop's
-      thread only (never the XLA pool or the serial threads, which a FIFO thread could
-      starve); falls back to normal scheduling without the privilege.
+    - ``realtime_priority``: try SCHED_FIFO with this priority (1-99); falls back to normal
+      scheduling without the privilege. ``realtime_scope``: ``"loop"`` (default) the loop's
+      thread only: on the rig, FIFO threads of XLA's pool could starve the USB-serial link;
+      ``"process"``: every thread of the process, for the simulated robot, whose jitted
+      plant runs partly on XLA's threads (at normal priority they make the FIFO loop wait on
+      a loaded machine: a priority inversion; no serial link to starve there).
     - ``history``: how many written commands :attr:`commands` keeps (the log has all).
     """
 
@@ -449,6 +465,7 @@ class ControlLoop:
         handle_signals: bool = True,
         signals: SignalGuard | None = None,
         realtime_priority: int | None = None,
+        realtime_scope: str = "loop",
         history: int = 1000,
     ):
         if not (math.isfinite(rate) and rate > 0):
@@ -504,32 +521,44 @@ class ControlLoop:
         self.handle_signals = handle_signals
         self.signals = signals
         self.realtime_priority = realtime_priority
+        if realtime_scope not in ("loop", "process"):
+            raise ValueError(f"realtime_scope: must be 'loop' or 'process', got {realtime_scope!r}")
+        self.realtime_scope = realtime_scope
         #: The last ``history`` commands written, ``(clock time, u, kind)``; kind "law",
         #: "safe_stop", "hold" or "ramp" (bounded: the log holds every period).
         self.commands: collections.deque = collections.deque(maxlen=history)
 
     # --- helpers ----------------------------------------------------------------------
     def _set_priority(self):
-        """SCHED_FIFO for the calling (loop) thread only; returns its old policy, or None."""
+        """SCHED_FIFO for the loop's thread (scope "loop") or every thread ("process"); returns
+        the old policies to restore, or None."""
         if not self.realtime_priority or not hasattr(os, "sched_setscheduler"):
             return None
-        tid = threading.get_native_id()
+        tids = [threading.get_native_id()]
+        if self.realtime_scope == "process":
+            try:
+                tids = sorted(set(tids) | {int(t) for t in os.listdir("/proc/self/task")})
+            except OSError:
+                pass
         # SCHED_RESET_ON_FORK: threads and processes started from here run at normal priority
         policy = os.SCHED_FIFO | getattr(os, "SCHED_RESET_ON_FORK", 0)
-        try:
-            prev = (os.sched_getscheduler(tid), os.sched_getparam(tid))
-            os.sched_setscheduler(tid, policy, os.sched_param(int(self.realtime_priority)))
-        except (PermissionError, OSError):
-            return None
-        return tid, prev
+        old = []
+        for tid in tids:
+            try:
+                prev = (os.sched_getscheduler(tid), os.sched_getparam(tid))
+                os.sched_setscheduler(tid, policy, os.sched_param(int(self.realtime_priority)))
+                old.append((tid, prev))
+            except (PermissionError, OSError, ProcessLookupError):
+                continue
+        return old or None
 
     @staticmethod
     def _restore_priority(old):
-        tid, (policy, param) = old
-        try:
-            os.sched_setscheduler(tid, policy, param)
-        except (PermissionError, OSError):
-            pass
+        for tid, (policy, param) in old:
+            try:
+                os.sched_setscheduler(tid, policy, param)
+            except (PermissionError, OSError, ProcessLookupError):
+                pass
 
     def _write(self, u, kind):
         self.device.write(u)
@@ -617,25 +646,30 @@ class ControlLoop:
             self._log.write(row)
 
     # --- the safe stop ----------------------------------------------------------------------
-    def _safe_stop(self, t_fault: float, k: int, est: dict, out: dict) -> None:
-        """Pretension now; hold it ``hold_time`` (verifying it from the drives' currents); ramp; (disable follows)."""
-        lim = self.limits
-        pt = np.asarray(lim.pretension, float)
+    def _pretension(self, t_fault: float, out: dict) -> bool:
+        """The safe stop's first act: write the pretension now; returns whether it went out."""
+        pt = np.asarray(self.limits.pretension, float)
         try:
             self._write(pt, "safe_stop")
             out["pretension_written"] = True
         except BaseException as e:  # noqa: BLE001 - the bus may be gone: still disable
             out["write_error"] = f"writing the pretension failed ({type(e).__name__}: {e})"
-            return
         finally:
             out["safe_latency"] = self.clock.now() - t_fault
             if self._guard.pending() and math.isnan(out.get("signal_latency", math.nan)):
                 out["signal_latency"] = self._signal_latency()
+        return out["pretension_written"]
+
+    def _hold(self, k: int, est: dict, out: dict) -> None:
+        """Hold the pretension ``hold_time`` (verifying it from the drives' currents), then ramp; (disable follows)."""
+        lim = self.limits
+        pt = np.asarray(lim.pretension, float)
         T = self.period
         n_hold = int(round(self.hold_time / T))
         n_ramp = int(round(self.ramp_time / T))
         count0 = self._guard.count
         samples = []
+        failures = errors = 0
         t0 = self.clock.now()
         read = getattr(self.device, "read_drives", None) or self.device.read
         for j in range(1, n_hold + n_ramp + 1):
@@ -655,9 +689,15 @@ class ControlLoop:
                 r = read()
                 row["meas"], row["cur"] = r.tensions, r.current_tensions
                 self._write(u, "hold" if phase == 1 else "ramp")
-            except BaseException as e:  # noqa: BLE001 - the device is failing: go to disable
-                out["hold_note"] = f"the hold ended: {type(e).__name__}: {e}"
-                break
+                failures = 0
+            except BaseException as e:  # noqa: BLE001 - a lost packet: hold on; a dead device: disable
+                failures += 1
+                errors += 1
+                if isinstance(e, KeyboardInterrupt) or failures >= HOLD_FAILURES:
+                    out["hold_note"] = f"the hold ended: {type(e).__name__}: {e}"
+                    break
+                out["hold_note"] = f"{errors} failed read/write(s) during the hold (last: {type(e).__name__}: {e})"
+                continue
             if phase == 1:
                 out["hold_s"] = self.clock.now() - t0
                 if r.current_tensions is not None and j > n_hold // 2:
@@ -734,10 +774,13 @@ class ControlLoop:
             if fault is not None:
                 out["fault"] = (k, *fault)
                 out["stage"] = "stop"
-                self._row(row, est, law, np.asarray(self.limits.pretension, float), wake - deadline, end - wake,
-                          overrun, fault)
+                written = self._pretension(deadline, out)
+                # the log says what went out: the pretension, or NaN when its write failed too
+                u_row = np.asarray(self.limits.pretension, float) if written else np.full(2, math.nan)
+                self._row(row, est, law, u_row, wake - deadline, end - wake, overrun, fault)
                 stats.add(wake - deadline, end - wake, overrun)
-                self._safe_stop(deadline, k, est, out)
+                if written:
+                    self._hold(k, est, out)
                 return
             self._row(row, est, law, u_cmd, wake - deadline, end - wake, overrun, None)
             stats.add(wake - deadline, end - wake, overrun)
@@ -749,7 +792,8 @@ class ControlLoop:
             else:
                 k += 1
         out["stage"] = "stop"
-        self._safe_stop(self.clock.now(), k, est, out)  # a completed run ends at the pretension too
+        if self._pretension(self.clock.now(), out):  # a completed run ends at the pretension too
+            self._hold(k, est, out)
 
     def run(self, duration: float | None = None, *, periods: int | None = None) -> LoopSummary:
         """Run for ``duration`` [s] (or ``periods`` periods), then stop safely; returns a summary.
@@ -860,7 +904,7 @@ class ControlLoop:
             stage=out["stage"], pretension_written=out["pretension_written"], hold_s=out.get("hold_s", 0.0),
             hold_tension=out.get("hold_tension", (math.nan, math.nan)), hold_verified=out.get("hold_verified"),
             disabled=self.device.state != "active", signal_latency_ms=out["signal_latency"],
-            stop_note=out.get("hold_note", ""),
+            stop_note=out.get("hold_note", ""), realtime_scope=self.realtime_scope,
         )
 
 

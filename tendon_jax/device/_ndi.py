@@ -145,20 +145,24 @@ class NDISerialTracker:
     """The Aurora over its serial protocol (pyserial), with the ``NDITracker`` methods.
 
     ``port``: the serial device; ``baudrate`` 9600 at reset (the Aurora's default; a
-    pseudo-terminal ignores it); ``timeout``: reply timeout [s]. Connecting sends a break
-    (expects ``RESET``), ``INIT:``, then initialises and enables every port handle that
-    ``PHSR:02`` reports. ``get_frame()`` sends ``TX:0001`` and returns, like
+    pseudo-terminal ignores it); ``timeout``: reply timeout [s] (30 ms: a TX reply takes ~9 ms
+    at 115200 baud). Connecting sends a break (expects ``RESET``), ``INIT:``, ``COMM:50000``
+    (115200 baud), then initialises and enables every port handle that ``PHSR:02`` reports. ``get_frame()`` sends ``TX:0001`` and returns, like
     scikit-surgerynditracker, ``(port_handles, time_stamps, frame_numbers, tracking,
     quality)`` with a NaN 4x4 for a missing tool.
     """
 
-    def __init__(self, port: str, *, baudrate: int = 9600, timeout: float = 0.1):
+    def __init__(self, port: str, *, baudrate: int = 9600, timeout: float = 0.03):
         import serial
 
         self.ser = serial.Serial(port, baudrate=baudrate, timeout=timeout)
         self.timeout = float(timeout)
         self._cmd_reset()
         self.command("INIT:")
+        # 115200 baud, 8N1, no handshake (COMM:50000): a TX reply at the reset rate of 9600
+        # baud would take ~0.1 s
+        self.command("COMM:50000")
+        self.ser.baudrate = 115200
         self.handles = self._phsr("02")
         for h in self.handles:
             self.command(f"PINIT:{h:02X}")
