@@ -244,7 +244,8 @@ def handle_command(cmd: str, state: dict) -> str | None:
     if name in ("INIT", "COMM", "BEEP"):
         return "OKAY"
     if name == "VER":
-        return "Aurora tendon_jax simulated system\nFirmware 010.000.000\n"
+        # the firmware tag tells scikit-surgerynditracker to ask for TX (text) frames
+        return "AURORA tendon_jax simulated system\nFreeze Tag: AURORA Rev 008\n"
     if name == "PHSR":
         hs = state["handles"] if args in ("", "00", "02", "01", "03", "04") else []
         if args == "02":
