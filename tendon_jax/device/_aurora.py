@@ -107,6 +107,12 @@ class AuroraTracker(Device):
     - ``max_quality``: largest acceptable NDI quality figure (lower is better).
     - ``max_off_plane`` [m], ``max_disagreement`` [rad]: consistency checks (``inf`` = off).
     - ``tracker``: inject an object with the NDITracker API (tests).
+    - ``client``: ``"sksurgerynditracker"`` (default, ndicapi) or ``"serial"``: this
+      library's own client of the Aurora's serial protocol
+      (:class:`tendon_jax.device.NDISerialTracker`, on ``port``; the one ``rig-sim`` serves).
+    - ``frame_rate``: the tracker's update rate [Hz] (Aurora: ~40); the loop's staleness
+      limit is a few frames of it (``sample_rate``). The tracker is queried at most at this
+      rate; a read in between returns the last frame's reading.
     """
 
     def __init__(
@@ -123,6 +129,8 @@ class AuroraTracker(Device):
         max_off_plane: float = 0.005,
         max_disagreement: float = math.radians(1.0),
         tracker=None,
+        client: str = "sksurgerynditracker",
+        frame_rate: float = 40.0,
         clock=None,
     ):
         super().__init__()
@@ -133,6 +141,12 @@ class AuroraTracker(Device):
             raise ValueError(f"method: must be 'angle' or 'position', got {method!r}")
         if tip_axis not in (0, 1, 2):
             raise ValueError(f"tip_axis: must be 0, 1 or 2, got {tip_axis!r}")
+        if client not in ("sksurgerynditracker", "serial"):
+            raise ValueError(f"client: must be 'sksurgerynditracker' or 'serial', got {client!r}")
+        if not (math.isfinite(frame_rate) and frame_rate > 0):
+            raise ValueError(f"frame_rate: must be the tracker's update rate > 0 Hz, got {frame_rate}")
+        self.client = client
+        self.sample_rate = float(frame_rate)
         self.n = int(self.lengths.shape[0])
         self.settings = dict(settings) if settings is not None else {"tracker type": "aurora"}
         if port is not None:
@@ -150,8 +164,20 @@ class AuroraTracker(Device):
         self._tracker = tracker
         self._last_frame = None
         self._last_t = None
+        self._cached = None
+        self._polled = -math.inf
 
     def _connect(self):
+        if self._tracker is None and self.client == "serial":
+            from ._ndi import NDISerialTracker
+
+            port = self.settings.get("serial port")
+            if port is None:
+                raise SensorError("client 'serial': give the Aurora's serial port (tracker port)")
+            try:
+                self._tracker = NDISerialTracker(port)
+            except Exception as e:  # noqa: BLE001 - pyserial raises SerialException/OSError
+                raise SensorError(f"cannot connect to the Aurora on {port} ({type(e).__name__}: {e})") from None
         if self._tracker is None:
             try:
                 from sksurgerynditracker.nditracker import NDITracker
@@ -167,8 +193,20 @@ class AuroraTracker(Device):
     def _enable(self):
         self._tracker.start_tracking()
         self._last_frame = None
+        self._cached = None
+        self._polled = -math.inf
 
     def _read(self) -> Reading:
+        # Ask the tracker at most at its own frame rate: between frames there is nothing new,
+        # and each query costs the loop a serial round trip (~1 ms of a 5 ms period).
+        now = self.clock.now()
+        if self._cached is not None and now - self._polled < 0.9 / self.sample_rate:
+            return self._cached
+        self._polled = now
+        self._cached = r = self._query()
+        return r
+
+    def _query(self) -> Reading:
         try:
             handles, stamps, frames, tracking, quality = self._tracker.get_frame()
         except Exception as e:
@@ -204,7 +242,13 @@ class AuroraTracker(Device):
         raise LifecycleError("AuroraTracker is a sensor: it takes no commands")
 
     def _disable(self):
-        self._tracker.stop_tracking()
+        try:
+            self._tracker.stop_tracking()
+        except Exception as e:  # noqa: BLE001 - the tracker's own errors are sensor errors
+            raise SensorError(f"Aurora stop_tracking failed ({type(e).__name__}: {e})") from None
 
     def _disconnect(self):
-        self._tracker.close()
+        try:
+            self._tracker.close()
+        except Exception as e:  # noqa: BLE001
+            raise SensorError(f"Aurora close failed ({type(e).__name__}: {e})") from None
