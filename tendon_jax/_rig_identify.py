@@ -175,29 +175,9 @@ def read_stiffness_closed_loop(path: str | Path):
 
 
 def _read_csv(path, cols):
-    path = Path(path)
-    try:
-        lines = [ln for ln in path.read_text().splitlines() if ln.strip()]
-    except FileNotFoundError:
-        raise ValueError(f"{path}: no such file") from None
-    if not lines:
-        raise ValueError(f"{path}: empty file")
-    header = [h.strip() for h in lines[0].split(",")]
-    missing = [c for c in cols if c not in header]
-    if missing:
-        raise ValueError(f"{path}: missing column(s) {', '.join(missing)} (has {', '.join(header)})")
-    idx = [header.index(c) for c in cols]
-    rows = []
-    for k, ln in enumerate(lines[1:], start=2):
-        parts = ln.split(",")
-        try:
-            rows.append([float(parts[i]) for i in idx])
-        except (ValueError, IndexError):
-            raise ValueError(f"{path}: line {k}: expected numbers in columns {', '.join(cols)}") from None
-    arr = np.asarray(rows, float)
-    if arr.size == 0 or not np.all(np.isfinite(arr)):
-        raise ValueError(f"{path}: expected at least one row of finite numbers")
-    return arr
+    from .io._calibration import read_columns
+
+    return read_columns(path, cols, kind="stiffness file")
 
 
 _GAINS = re.compile(r"(?P<th>[0-9p.]+)deg_Kd(?P<kd>[0-9p.]+)_gamma(?P<g>[0-9p.]+)")

@@ -163,8 +163,17 @@ def paper_difference_tensions(lengths: Float[ArrayLike, "... 2"]) -> Float[Array
 
 
 def _read_two_columns(path: Path, cols: tuple[str, str]) -> np.ndarray:
+    return read_columns(path, cols, min_rows=4, kind="calibration file")
+
+
+def read_columns(path, cols: tuple[str, ...], *, min_rows: int = 1, kind: str = "file") -> np.ndarray:
+    """The named numeric columns of a CSV file (``#`` lines skipped), shape ``(rows, len(cols))``.
+
+    Raises ``ValueError`` naming the file and the missing column, the bad row, or too few rows.
+    """
+    path = Path(path)
     if not path.is_file():
-        raise ValueError(f"{path}: no such calibration file")
+        raise ValueError(f"{path}: no such {kind}")
     with path.open(newline="") as fh:
         rows = [r for r in csv.reader(fh) if r and not r[0].lstrip().startswith("#")]
     if not rows:
@@ -183,8 +192,8 @@ def _read_two_columns(path: Path, cols: tuple[str, str]) -> np.ndarray:
         if not all(np.isfinite(vals)):
             raise ValueError(f"{path}: data row {r} has a non-finite value")
         out.append(vals)
-    if len(out) < 4:
-        raise ValueError(f"{path}: {len(out)} data rows, need at least 4")
+    if len(out) < min_rows:
+        raise ValueError(f"{path}: {len(out)} data rows, need at least {min_rows}")
     return np.asarray(out)
 
 
