@@ -134,6 +134,8 @@ def main(argv: list[str] | None = None) -> int:
     _, rig_tune_out = run_cli(["tune", "--target-stiffness", str(args.target_stiffness), "--theta-ref", "8",
                                "--params", rig_params, "--json"], log)
     rig_tuned = last_json(rig_tune_out)
+    _, rig_k_out = run_cli(["stiffness", "--theta-ref", "8", "--gamma", repr(gamma), "--params", rig_params, "--json"], log)
+    rig_tuned["K_T_at_tension_gamma_N_per_mm"] = last_json(rig_k_out)["K_T_N_per_mm"]
     run_cli(["replay", replay_run, "--params", rig_params, "--out", str(out / "rig_replay.csv"),
              "--plot", str(out / "rig_replay.png")], log)
 
@@ -189,8 +191,8 @@ def write_report(out: Path, log: list, tuned: dict, k_meas: float, target: float
         lines.insert(-2, f"- on the **rig plant** (identified from every experiment; the model that predicts the "
                          f"real robot's stiffness): gamma = {rig_tuned['gamma']:.5g} N m/rad for K_T = {target} N/mm "
                          f"(reachable [{rig_tuned['reachable_N_per_mm'][0]:.3g}, {rig_tuned['reachable_N_per_mm'][1]:.3g}] "
-                         f"N/mm); the tension-input model's gamma above gives the real robot about "
-                         f"{'twice' if tuned['gamma'] > rig_tuned['gamma'] else 'a different'} stiffness")
+                         f"N/mm); the tension-input model's gamma above gives K_T = "
+                         f"{rig_tuned['K_T_at_tension_gamma_N_per_mm']:.3g} N/mm on the rig plant")
     pics = ["replay.png", "rig_replay.png", "tuned_20Hz.png"] + (["sweep.png"] if sweep_ok else [])
     for p in pics:
         if (out / p).exists():
