@@ -170,15 +170,7 @@ def _pct(x):
 def _write_md(path, rep, rows, data):
     groups = data.groups()
 
-    def cell(s, g):
-        if not s or g not in s or s[g] is None:
-            return "n/a"
-        v = s[g]
-        if g == "calibration":
-            return f"{v['rms_N']:.3f} N"
-        if g.startswith("regulation"):
-            return f"{v['max_abs_deg']:.3f} deg"
-        return _pct(v["mean_rel"])
+    from tendon_jax._rig_identify import score_cell as cell
 
     lines = ["# The rig model against every measurement", "",
              f"Kept: **{rep['kept']}** (the fewest parameters within 5 % of the lowest held-out cost). Drives' lag {rep['motor_lag_s'] * 1e3:.1f} ms "

@@ -375,14 +375,9 @@ def eqx_replace_lag(rig, lag: float):
 
 
 def _cell(s: dict | None, group: str) -> str:
-    if s is None or group not in s or s[group] is None:
-        return "      n/a"
-    v = s[group]
-    if group == "calibration":
-        return f"{v['rms_N']:7.3f} N"
-    if group.startswith("regulation"):
-        return f"{v['max_abs_deg']:6.3f} deg"
-    return f"{100 * v['mean_rel']:7.1f} %"
+    from ._rig_identify import score_cell
+
+    return score_cell(s, group, 7)
 
 
 def _print_comparison(rows, baseline, anchors, groups, best_label):

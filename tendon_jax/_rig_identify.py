@@ -673,6 +673,18 @@ CANDIDATES = (
 )
 
 
+def score_cell(s: dict | None, group: str, width: int = 0) -> str:
+    """One experiment's score as text: rms tension (N), max |theta error| (deg) or mean relative error (%)."""
+    if not s or group not in s or s[group] is None:
+        return f"{'n/a':>{width}s}"
+    v = s[group]
+    if group == "calibration":
+        return f"{v['rms_N']:{width}.3f} N"
+    if group.startswith("regulation") or group == "paper_statics":
+        return f"{v['max_abs_deg']:{width}.3f} deg"
+    return f"{100 * v['mean_rel']:{width}.1f} %"
+
+
 #: The structures ``identify`` compares by default: without friction, one shared setup, and the default.
 STANDARD = (Structure(friction=False), Structure(friction=True, setups="shared"), Structure())
 
