@@ -186,7 +186,7 @@ from ._rig_identify import (
     RigFit as RigFit,
     Structure as Structure,
     cross_validate as cross_validate,
-    fit_length_command as fit_length_command,
+    fit_rig_controller as fit_rig_controller,
     fit_rig as fit_rig,
     load_rig_data as load_rig_data,
     paper_controller as paper_controller,

@@ -67,7 +67,7 @@ class LengthCommand(eqx.Module):
 
     **Fields**: ``k_taut`` [N/m], ``L_taut0`` [m] (the taut cable's length at zero commanded
     tension), ``k_diff`` [N/m], ``b_diff`` [N]. :meth:`paper` gives the paper's law, whose
-    ``L_taut0`` is read back from the bundled runs (:func:`tendon_jax.fit_length_command`).
+    ``L_taut0`` is read back from the bundled runs (:func:`tendon_jax.fit_rig_controller`).
     """
 
     k_taut: Float[Array, ""] = eqx.field(converter=_as_float_array)

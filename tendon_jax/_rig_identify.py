@@ -117,24 +117,6 @@ class RigData:
         g += [s[3] for s in self.cl_sets]
         return g
 
-    def without(self, group: str) -> "RigData":
-        """A copy with one experiment removed."""
-        d = dataclasses.replace(self)
-        if group == "calibration":
-            d.cal_lengths, d.cal_tensions = self.cal_lengths[:0], self.cal_tensions[:0]
-        elif group == "paper_statics":
-            d.ps_theta = self.ps_theta[:0]
-        elif group.startswith("regulation_"):
-            keep = np.asarray([f"regulation_{x:g}deg" != group for x in self.ss_setpoint])
-            d.ss_lengths, d.ss_theta = self.ss_lengths[keep], self.ss_theta[keep]
-            d.ss_names = [nm for nm, k in zip(self.ss_names, keep) if k]
-            d.ss_setpoint = self.ss_setpoint[keep]
-        elif group == "openloop":
-            d.ol_mu, d.ol_K, d.ol_rel_sd = self.ol_mu[:0], self.ol_K[:0], self.ol_rel_sd[:0]
-        else:
-            d.cl_sets = [s for s in self.cl_sets if s[3] != group]
-        return d
-
 
 def read_calibration_pairs(directory: str | Path) -> tuple[np.ndarray, np.ndarray]:
     """``(lengths, tensions)`` in model labels [m, N] from the two paired calibration CSVs.
@@ -190,34 +172,6 @@ def gains_from_name(name: str):
         return None
     f = lambda s: float(s.replace("p", "."))  # noqa: E731
     return f(m["th"]), f(m["kd"]), f(m["g"])
-
-
-def fit_length_command(runs: Sequence, gains: Sequence, n: int = 6) -> tuple[LengthCommand, float]:
-    """The paper's tension -> length law, its taut-cable zero ``L_taut0`` read back from recorded runs.
-
-    ``gains``: per run ``(theta_ref [rad], gamma, K_d)``. For each sample the law's tensions
-    are computed from the recorded theta one period earlier (finite-difference velocity, as the
-    rig ran), and L_taut0 = mean(L1 + u1 / k_taut) over the runs' samples after 0.5 s.
-    Returns ``(command, rms [m])`` where rms is the residual of the taut cable's length.
-    """
-    base = LengthCommand.paper()
-    res, uu, ll = [], [], []
-    for run, (thr, g, kd) in zip(runs, gains):
-        t, th = np.asarray(run.t), np.asarray(run.theta)
-        thd = np.gradient(th, t)
-        ctrl = paper_controller(thr, g, kd, n=n)
-        u = np.asarray(jax.vmap(lambda a, b: control_law(ctrl, a * jnp.ones(n), b * jnp.ones(n)).u)(
-            jnp.asarray(th[:-1]), jnp.asarray(thd[:-1])))
-        l_taut = np.asarray(run.lengths)[1:, 1]  # data cable 2 = model cable 1
-        keep = t[1:] > 0.5
-        uu.append(u[keep, 0])
-        ll.append(l_taut[keep])
-    u1, l1 = np.concatenate(uu), np.concatenate(ll)
-    A = np.stack([np.ones_like(u1), -u1], 1)
-    (l0, inv_k), *_ = np.linalg.lstsq(A, l1, rcond=None)
-    r = l1 - A @ np.array([l0, inv_k])
-    cmd = LengthCommand(k_taut=1.0 / inv_k, L_taut0=l0, k_diff=base.k_diff, b_diff=base.b_diff)
-    return cmd, float(np.sqrt(np.mean(r**2)))
 
 
 def load_rig_data(runs: Sequence, *, calibration_dir=None, open_loop=None, closed_loop=(), window=(4.0, 8.0),
