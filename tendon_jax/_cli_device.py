@@ -204,7 +204,8 @@ _TABLE_KEYS = {
         "sync": (bool, None, "true or false"),
     },
     "aurora": {
-        "client": (str, lambda v: v in ("sksurgerynditracker", "serial"), "'sksurgerynditracker' or 'serial'"),
+        "client": (str, lambda v: v in ("auto", "sksurgerynditracker", "serial"),
+                   "'auto', 'sksurgerynditracker' or 'serial'"),
         "frame_rate": (_NUM, lambda v: 0 < v <= 1000, "a rate in (0, 1000] Hz"),
         "tool": (int, lambda v: v >= 0, "an integer >= 0"),
         "method": (str, lambda v: v in ("angle", "position"), "'angle' or 'position'"),
@@ -440,8 +441,10 @@ def drive_calibrations(args, tables) -> list:
 def _hardware_device(args, robot, tables, clock):
     backends = _hardware_backends()
     need = [("dynamixel_sdk", "dynamixel-sdk", ("port_handler", "packet_handler", "group_sync_write", "group_sync_read")),
-            (("serial", "pyserial") if tables.get("aurora", {}).get("client") == "serial"
-             else ("sksurgerynditracker", "scikit-surgerynditracker")) + (("tracker",),)]
+            {"serial": ("serial", "pyserial"), "sksurgerynditracker": ("sksurgerynditracker", "scikit-surgerynditracker"),
+             # auto: scikit-surgerynditracker if present, else this library's client on pyserial
+             "auto": ("serial", "pyserial or scikit-surgerynditracker")}[tables.get("aurora", {}).get("client", "auto")]
+            + (("tracker",),)]
     missing = [pkg for m, pkg, keys in need
                if not all(k in backends for k in keys) and importlib.util.find_spec(m) is None]
     if missing:

@@ -22,6 +22,7 @@ from tendon_jax.device import (
     read_log,
 )
 from tendon_jax.device import _dynamixel as dx
+from tendon_jax.device._aurora import pose_for_theta
 from tendon_jax.device._fakes import (
     FakeGroupSyncRead,
     FakeGroupSyncWrite,
@@ -29,7 +30,6 @@ from tendon_jax.device._fakes import (
     FakePacketHandler,
     FakePortHandler,
     FakeXM430,
-    pose_for_theta,
 )
 from tendon_jax.device._simulated import TRACE_COUNT
 
@@ -388,7 +388,7 @@ def test_realtime_priority_is_restored_after_the_run(monkeypatch):
     ("ratee = 200", "unknown key 'ratee'"),
     ("[dynamixel]\nwatchdog = \"x\"", "[dynamixel]: key 'watchdog' = 'x' (str): allowed a time in [0, 2.54] s"),
     ("[dynamixel]\nbaud = 1", "[dynamixel]: unknown key 'baud'"),
-    ("[aurora]\nclient = \"usb\"", "key 'client' = 'usb': allowed 'sksurgerynditracker' or 'serial'"),
+    ("[aurora]\nclient = \"usb\"", "key 'client' = 'usb': allowed 'auto', 'sksurgerynditracker' or 'serial'"),
     ("[[cable]]\nspool_radius = 0.01\n[[cable]]\nspool_radius = 0.01", "missing key 'zero_position'"),
     ("rate = 200\nrate = 100", "--config"),  # TOML itself: a duplicate key
 ])
@@ -498,7 +498,7 @@ def test_rig_sim_first_line_and_config(tmp_path):
         import tomllib
 
         doc = tomllib.loads(cfg.read_text())
-        assert doc["ids"] == [1, 2] and doc["aurora"]["client"] == "serial" and len(doc["calibration"]) == 2
+        assert doc["ids"] == [1, 2] and doc["aurora"]["client"] == "auto" and len(doc["calibration"]) == 2
     finally:
         p.send_signal(signal.SIGTERM)
         assert p.wait(timeout=20) == 0

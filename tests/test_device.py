@@ -28,6 +28,7 @@ from tendon_jax.device import (
     theta_from_pose,
 )
 from tendon_jax.device import _dynamixel as dx
+from tendon_jax.device._aurora import pose_for_theta
 from tendon_jax.device._fakes import (
     COMM_RX_TIMEOUT,
     FakeGroupSyncRead,
@@ -36,7 +37,6 @@ from tendon_jax.device._fakes import (
     FakePacketHandler,
     FakePortHandler,
     FakeXM430,
-    pose_for_theta,
 )
 from tendon_jax.device._simulated import TRACE_COUNT
 

@@ -16,19 +16,51 @@ figure exceeds ``max_quality``, the tip leaves the bending plane by more than
 A repeated frame number keeps the old time stamp, so the loop sees the sample age (the
 Aurora updates at ~40 Hz, slower than a 200 Hz loop).
 
-``sksurgerynditracker`` is imported lazily (the ``[hardware]`` extra); tests inject a
-fake with the same API (``tracker=``).
+The tracker is scikit-surgerynditracker's ``NDITracker`` (ndicapi) when that package is
+importable (``client="auto"``, the default; the ``[hardware]`` extra), else this library's own
+client of the Aurora's serial protocol (:class:`tendon_jax.device.NDISerialTracker`); tests
+inject a fake with the same API (``tracker=``). ndicapi's serial reads wait up to 5 s for a
+reply (``VTIME`` = 50, ``ndicapi_serial_unix.cxx``): :class:`AuroraTracker` cuts that to
+0.1 s (the finest ``VTIME``) on the port it opened, so that a silent Aurora is a
+``SensorError`` (ndicapi's timeout, raised by ``ndicapy``) after 0.1 s, not 5 s. ndicapi holds
+the GIL for a whole command, so a simulated Aurora must run in another process than an
+ndicapi client (``tendon-jax rig-sim`` does).
 """
 
 from __future__ import annotations
 
+import importlib.util
 import math
+import os
 from typing import Sequence
 
 import numpy as np
 
 from ._base import Device, LifecycleError, Reading, SensorError
 from ._clock import MonotonicClock
+
+
+#: The ``client`` values of :class:`AuroraTracker`.
+CLIENTS = ("auto", "sksurgerynditracker", "serial")
+
+
+def _shorten_read_timeout(port: str, tenths: int = 1) -> None:
+    """Set the serial port's read timeout (termios ``VTIME``) to ``tenths`` of a second.
+
+    ndicapi opens the port with ``VTIME`` = 50 (5 s) and never changes it after its probe: a
+    silent Aurora would stall ``get_frame`` (and, since ndicapi holds the GIL, the process)
+    for 5 s. The settings belong to the device, not to a file descriptor, so a second
+    descriptor can change them; ndicapi's later ``COMM`` keeps ``VTIME``.
+    """
+    import termios
+
+    fd = os.open(port, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
+    try:
+        attrs = termios.tcgetattr(fd)
+        attrs[6][termios.VMIN], attrs[6][termios.VTIME] = 0, int(tenths)
+        termios.tcsetattr(fd, termios.TCSANOW, attrs)
+    finally:
+        os.close(fd)
 
 
 def _tip_xy(lengths: np.ndarray, theta: float) -> np.ndarray:
@@ -53,6 +85,26 @@ def theta_from_position(lengths: Sequence[float], xy, theta0: float = 0.0, iters
         if abs(step) < 1e-14:
             break
     return th, float(np.linalg.norm(_tip_xy(lengths, th) - xy))
+
+
+def pose_for_theta(lengths, theta: float, base_transform=None) -> np.ndarray:
+    """The 4x4 tip pose (tracker frame, mm) of an equal-angle bend theta [rad].
+
+    The sensor's z axis is the tip tangent (as for an Aurora 5-DOF coil).
+    """
+    lengths = np.asarray(lengths, float)
+    k = np.arange(1, lengths.shape[0] + 1)
+    x = float(np.sum(lengths * np.cos(k * theta)))
+    y = float(np.sum(lengths * np.sin(k * theta)))
+    a = lengths.shape[0] * theta
+    t = np.eye(4)
+    # columns: sensor x, y, z axes in the base frame; z = tangent (cos a, sin a, 0)
+    t[:3, 2] = [math.cos(a), math.sin(a), 0.0]
+    t[:3, 0] = [-math.sin(a), math.cos(a), 0.0]
+    t[:3, 1] = np.cross(t[:3, 2], t[:3, 0])
+    t[:3, 3] = [1e3 * x, 1e3 * y, 0.0]
+    base = np.eye(4) if base_transform is None else np.asarray(base_transform, float)
+    return base @ t
 
 
 def _rigid_inverse(t: np.ndarray) -> np.ndarray:
@@ -107,9 +159,10 @@ class AuroraTracker(Device):
     - ``max_quality``: largest acceptable NDI quality figure (lower is better).
     - ``max_off_plane`` [m], ``max_disagreement`` [rad]: consistency checks (``inf`` = off).
     - ``tracker``: inject an object with the NDITracker API (tests).
-    - ``client``: ``"sksurgerynditracker"`` (default, ndicapi) or ``"serial"``: this
+    - ``client``: ``"auto"`` (default: ``"sksurgerynditracker"`` when it is importable, else
+      ``"serial"``), ``"sksurgerynditracker"`` (the vendor SDK, ndicapi) or ``"serial"``: this
       library's own client of the Aurora's serial protocol
-      (:class:`tendon_jax.device.NDISerialTracker`, on ``port``; the one ``rig-sim`` serves).
+      (:class:`tendon_jax.device.NDISerialTracker`, on ``port``).
     - ``frame_rate``: the tracker's update rate [Hz] (Aurora: ~40); the loop's staleness
       limit is a few frames of it (``sample_rate``). The tracker is queried at most at this
       rate; a read in between returns the last frame's reading.
@@ -129,7 +182,7 @@ class AuroraTracker(Device):
         max_off_plane: float = 0.005,
         max_disagreement: float = math.radians(1.0),
         tracker=None,
-        client: str = "sksurgerynditracker",
+        client: str = "auto",
         frame_rate: float = 40.0,
         clock=None,
     ):
@@ -141,8 +194,8 @@ class AuroraTracker(Device):
             raise ValueError(f"method: must be 'angle' or 'position', got {method!r}")
         if tip_axis not in (0, 1, 2):
             raise ValueError(f"tip_axis: must be 0, 1 or 2, got {tip_axis!r}")
-        if client not in ("sksurgerynditracker", "serial"):
-            raise ValueError(f"client: must be 'sksurgerynditracker' or 'serial', got {client!r}")
+        if client not in CLIENTS:
+            raise ValueError(f"client: must be one of {', '.join(map(repr, CLIENTS))}, got {client!r}")
         if not (math.isfinite(frame_rate) and frame_rate > 0):
             raise ValueError(f"frame_rate: must be the tracker's update rate > 0 Hz, got {frame_rate}")
         self.client = client
@@ -168,7 +221,12 @@ class AuroraTracker(Device):
         self._polled = -math.inf
 
     def _connect(self):
-        if self._tracker is None and self.client == "serial":
+        if self._tracker is not None:
+            return
+        client = self.client
+        if client == "auto":
+            client = "sksurgerynditracker" if importlib.util.find_spec("sksurgerynditracker") else "serial"
+        if client == "serial":
             from ._ndi import NDISerialTracker
 
             port = self.settings.get("serial port")
@@ -178,17 +236,20 @@ class AuroraTracker(Device):
                 self._tracker = NDISerialTracker(port)
             except Exception as e:  # noqa: BLE001 - pyserial raises SerialException/OSError
                 raise SensorError(f"cannot connect to the Aurora on {port} ({type(e).__name__}: {e})") from None
-        if self._tracker is None:
-            try:
-                from sksurgerynditracker.nditracker import NDITracker
-            except ImportError:
-                raise ImportError(
-                    "AuroraTracker needs scikit-surgerynditracker: pip install 'tendon_jax[hardware]'"
-                ) from None
-            try:
-                self._tracker = NDITracker(self.settings)
-            except Exception as e:  # the library raises IOError/ValueError on a missing device
-                raise SensorError(f"cannot connect to the Aurora ({type(e).__name__}: {e})") from None
+            return
+        try:
+            from sksurgerynditracker.nditracker import NDITracker
+        except ImportError:
+            raise ImportError(
+                "AuroraTracker needs scikit-surgerynditracker: pip install 'tendon_jax[hardware]'"
+            ) from None
+        try:
+            self._tracker = NDITracker(self.settings)
+        except Exception as e:  # the library raises IOError/ValueError on a missing device
+            raise SensorError(f"cannot connect to the Aurora ({type(e).__name__}: {e})") from None
+        port = self.settings.get("serial port")
+        if isinstance(port, str):
+            _shorten_read_timeout(port)
 
     def _enable(self):
         self._tracker.start_tracking()

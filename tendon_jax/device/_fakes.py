@@ -376,26 +376,6 @@ class FakeGroupSyncRead:
         return int.from_bytes(bytes(self.data_dict[dxl_id][i:i + data_length]), "little")
 
 
-def pose_for_theta(lengths, theta: float, base_transform=None) -> np.ndarray:
-    """The 4x4 tip pose (tracker frame, mm) of an equal-angle bend theta [rad].
-
-    The sensor's z axis is the tip tangent (as for an Aurora 5-DOF coil).
-    """
-    lengths = np.asarray(lengths, float)
-    k = np.arange(1, lengths.shape[0] + 1)
-    x = float(np.sum(lengths * np.cos(k * theta)))
-    y = float(np.sum(lengths * np.sin(k * theta)))
-    a = lengths.shape[0] * theta
-    t = np.eye(4)
-    # columns: sensor x, y, z axes in the base frame; z = tangent (cos a, sin a, 0)
-    t[:3, 2] = [math.cos(a), math.sin(a), 0.0]
-    t[:3, 0] = [-math.sin(a), math.cos(a), 0.0]
-    t[:3, 1] = np.cross(t[:3, 2], t[:3, 0])
-    t[:3, 3] = [1e3 * x, 1e3 * y, 0.0]
-    base = np.eye(4) if base_transform is None else np.asarray(base_transform, float)
-    return base @ t
-
-
 class FakeNDITracker:
     """``sksurgerynditracker.nditracker.NDITracker`` returning frames of a tip pose.
 

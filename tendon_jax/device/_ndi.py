@@ -1,31 +1,46 @@
-"""The NDI Aurora serial protocol (the subset a tracking session uses), both ends.
+"""The NDI Aurora serial protocol (what a tracking session uses), both ends.
 
-Source: NDI "Aurora Application Program Interface Guide" (and the ndicapi sources that
-scikit-surgerynditracker wraps). Commands are ASCII ``NAME:args`` ended by CR; a reply is
-ASCII ended by ``CRC16`` (4 upper-case hex digits) and CR. ``OKAY`` acknowledges,
-``ERRORxx`` reports an error code. The CRC is CRC-16/ARC: polynomial 0x8005 reflected
-(0xA001), initial value 0 (the guide's ``CalcCrc16`` with its odd-parity table), over the
-reply text before it. A serial break resets the system, which answers ``RESET``.
+Source: NDI "Aurora Application Program Interface Guide", as the ndicapi library implements it
+(``ndicapi.cxx``: ``ndiCommandVA``, ``ndiSerialProbe``, ``ndiTXHelper``, ``ndiGetTXTransform``),
+which scikit-surgerynditracker wraps. Framing:
 
-The subset: ``INIT:``, ``COMM:``, ``VER:``, ``PHSR:xx`` (port handles: count, then each
-handle and its 3-hex status), ``PINIT:hh``, ``PENA:hhD``, ``TSTART:``, ``TSTOP:``,
-``BEEP:``, and ``TX:0001`` (transforms as text): the number of handles, then per handle
-``hh`` and either ``MISSING`` + port status (8 hex) + frame number (8 hex), or
-``Q0 Qx Qy Qz`` (each a sign and 5 digits, 4 implied decimals), ``Tx Ty Tz`` [mm] (a
-sign and 6 digits, 2 implied decimals), the RMS error (a sign and 5 digits, 4 implied
-decimals: the quality figure, lower is better), port status and frame number; each
-handle ends in LF; the reply ends in the 4-hex system status.
+- A command is ASCII ``NAME:args`` + CRC16 (4 upper-case hex digits, over ``NAME:args``) + CR;
+  the space form ``NAME args`` + CR carries no CRC. A wrong CRC is answered ``ERROR04``.
+- A reply is ASCII + CRC16 (over the reply text) + CR. ``OKAY`` acknowledges, ``ERRORxx``
+  (2 hex) reports an error. The CRC is CRC-16/ARC: polynomial 0x8005 reflected (0xA001),
+  initial value 0 (the guide's ``CalcCrc16``); ``OKAYA896``, ``INIT:E3A5``, ``RESETBE6F``.
+- A serial break resets the system to 9600 baud 8N1, which answers ``RESET``.
+
+Commands (as scikit-surgerynditracker sends them for an Aurora): ``INIT:``, ``COMM:50000``
+(115200 baud, 8N1, no handshake: the host changes its own rate 100 ms after ``OKAY``),
+``PHSR:02`` (handles to initialise), ``PINIT:hh``, ``PHSR:03`` (to enable), ``PENA:hhD``,
+``VER:0`` (its ``Freeze Tag:`` line picks text ``TX`` replies for ``AURORA Rev 007/008``),
+``TSTART:``, ``TX:0801``, ``TSTOP:``; ``ndiProbe`` first sends ``INIT:``, ``GETINFO:...``
+and, when that is an error, ``VER:0``. Port handles may come in lower-case hex (``PINIT:0a``).
+
+``PHSR`` reply: the number of handles (2 hex), then per handle its number (2 hex) and status
+(3 hex: 0x01 occupied, 0x10 initialised, 0x20 enabled). ``TX`` reply (mode 0x0001, plus
+0x0800 = also report transforms outside the characterised volume): the number of handles
+(2 hex), then per handle ``hh`` and either ``Q0 Qx Qy Qz`` (each a sign and 5 digits, 4 implied
+decimals), ``Tx Ty Tz`` [mm] (a sign and 6 digits, 2 implied decimals) and the RMS error (a
+sign and 5 digits, 4 implied decimals: the quality figure, lower is better), or ``MISSING``;
+then the port status (8 hex: 0x01 occupied, 0x10 initialised, 0x20 enabled, 0x40 out of
+volume, 0x80 partially out of volume) and the frame number (8 hex); or ``DISABLED`` alone.
+Each handle ends in LF; the reply ends in the 4-hex system status.
 
 :class:`NDISerialTracker` is the host side on pyserial with the ``NDITracker`` methods
 that :class:`tendon_jax.device.AuroraTracker` calls (``start_tracking``, ``get_frame``,
-``stop_tracking``, ``close``). :func:`tx_reply` / :func:`handle_command` are the
-simulated tracker's side (``tendon-jax rig-sim``).
+``stop_tracking``, ``close``). :class:`SimulatedAurora` is the device side
+(``tendon-jax rig-sim``).
 """
 
 from __future__ import annotations
 
+import collections
+import dataclasses
 import math
 import time
+from typing import Callable
 
 import numpy as np
 
@@ -88,23 +103,92 @@ def matrix_of_quaternion(q0, qx, qy, qz) -> np.ndarray:
     ])
 
 
-def tx_reply(handles: list[tuple[int, np.ndarray | None, float, int]], system_status: int = 0) -> str:
-    """The text of a ``TX:0001`` reply: ``handles`` = [(handle, 4x4 pose [mm] or None = missing, rms, frame)]."""
+#: Port status bits (PHSR: the low 3 hex digits; TX: 8 hex digits).
+OCCUPIED, INITIALISED, ENABLED, OUT_OF_VOLUME, PARTIALLY_OUT = 0x01, 0x10, 0x20, 0x40, 0x80
+#: TX reply-option bits: transforms and status; transforms outside the characterised volume.
+TX_TRANSFORMS, TX_ALL_TRANSFORMS = 0x0001, 0x0800
+#: ``COMM`` baud-rate codes (the guide's table; 'A' = 230400).
+BAUD_CODES = {"0": 9600, "1": 14400, "2": 19200, "3": 38400, "4": 57600, "5": 115200, "6": 921600,
+              "7": 1228739, "A": 230400}
+#: Error codes (ndicapi.h).
+ERR_INVALID, ERR_BAD_CRC, ERR_PARAMETERS, ERR_INVALID_PORT, ERR_INVALID_MODE = 0x01, 0x04, 0x07, 0x08, 0x09
+ERR_BAD_MODE, ERR_PORT_NOT_INIT, ERR_NOT_INITIALISED, ERR_PARAMETER_RANGE = 0x0C, 0x0E, 0x10, 0x23
+
+
+def command_bytes(cmd: str) -> bytes:
+    """A command as ndicapi sends it: ``NAME:args`` + its CRC16 + CR (no CRC without a colon)."""
+    name = cmd.split(":", 1)[0] if ":" in cmd else None
+    if name is not None and name.isalnum():
+        cmd = cmd + f"{crc16_arc(cmd.encode('ascii')):04X}"
+    return (cmd + "\r").encode("ascii")
+
+
+def parse_command(line: str) -> tuple[str, str]:
+    """``(NAME, args)`` of one received command line (no CR); raises ``ValueError(code)``.
+
+    ``NAME:args`` must end in the CRC16 of ``NAME:args`` (else code 0x04); ``NAME args`` and a
+    bare ``NAME`` carry none.
+    """
+    i = 0
+    while i < len(line) and line[i].isalnum():
+        i += 1
+    name, sep = line[:i].upper(), line[i:i + 1]
+    if not name:
+        raise ValueError(ERR_INVALID)
+    if sep == ":":
+        body, crc = line[:-4], line[-4:]
+        if len(body) <= i:
+            raise ValueError(ERR_BAD_CRC)
+        try:
+            ok = int(crc, 16) == crc16_arc(body.encode("ascii", errors="replace"))
+        except ValueError:
+            ok = False
+        if not ok:
+            raise ValueError(ERR_BAD_CRC)
+        return name, body[i + 1:]
+    if sep in ("", " "):
+        return name, line[i + 1:]
+    raise ValueError(ERR_INVALID)
+
+
+@dataclasses.dataclass
+class ToolFrame:
+    """One tool's measurement in a frame: ``pose`` 4x4 [mm] (None = MISSING), ``rms`` [mm],
+    ``frame`` number, and whether the tool is outside the characterised volume."""
+
+    pose: np.ndarray | None
+    rms: float
+    frame: int
+    out_of_volume: bool = False
+
+
+def tx_reply(handles: list[tuple[int, ToolFrame | None]], mode: int = TX_TRANSFORMS, system_status: int = 0) -> str:
+    """The text of a ``TX`` reply: ``handles`` = [(port handle, its frame, or None = not enabled)].
+
+    An out-of-volume tool reports its transform only with ``mode`` & 0x0800, else ``MISSING``;
+    both set status bit 0x40.
+    """
     out = [f"{len(handles):02X}"]
-    for h, pose, rms, frame in handles:
-        if pose is None:
-            out.append(f"{h:02X}MISSING{0x00000001:08X}{frame & 0xFFFFFFFF:08X}\n")
+    for h, f in handles:
+        if f is None:
+            out.append(f"{h:02X}DISABLED\n")
             continue
-        q = quaternion_of_matrix(pose[:3, :3])
-        t = pose[:3, 3]
+        status = OCCUPIED | INITIALISED | ENABLED | (OUT_OF_VOLUME if f.out_of_volume else 0)
+        tail = f"{status:08X}{f.frame & 0xFFFFFFFF:08X}\n"
+        if f.pose is None or (f.out_of_volume and not mode & TX_ALL_TRANSFORMS):
+            out.append(f"{h:02X}MISSING{tail}")
+            continue
+        q = quaternion_of_matrix(f.pose[:3, :3])
+        t = f.pose[:3, 3]
         body = "".join(_signed_digits(c, 5, 4) for c in q) + "".join(_signed_digits(c, 6, 2) for c in t)
-        out.append(f"{h:02X}{body}{_signed_digits(rms, 5, 4)}{0x00000031:08X}{frame & 0xFFFFFFFF:08X}\n")
+        out.append(f"{h:02X}{body}{_signed_digits(f.rms, 5, 4)}{tail}")
     out.append(f"{system_status:04X}")
     return "".join(out)
 
 
-def parse_tx(text: str) -> list[tuple[int, np.ndarray | None, float, int]]:
-    """The handles of a ``TX:0001`` reply text (see :func:`tx_reply`); raises ValueError."""
+def parse_tx(text: str) -> list[tuple[int, np.ndarray | None, float, int, int]]:
+    """The handles of a ``TX`` reply text (see :func:`tx_reply`): (handle, 4x4 pose [mm] or None,
+    rms, frame number, port status); a DISABLED handle has frame -1 and status 0. Raises ValueError."""
     try:
         n = int(text[:2], 16)
         pos = 2
@@ -112,27 +196,27 @@ def parse_tx(text: str) -> list[tuple[int, np.ndarray | None, float, int]]:
         for _ in range(n):
             h = int(text[pos:pos + 2], 16)
             pos += 2
-            if text.startswith("MISSING", pos):
-                pos += 7 + 8
-                frame = int(text[pos:pos + 8], 16)
+            if text.startswith("DISABLED", pos):
                 pos += 8
-                out.append((h, None, math.nan, frame))
-            elif text.startswith("DISABLED", pos):
-                pos += 8
-                out.append((h, None, math.nan, -1))
+                out.append((h, None, math.nan, -1, 0))
             else:
-                q = [int(text[pos + 6 * j:pos + 6 * j + 6]) / 1e4 for j in range(4)]
-                pos += 24
-                t = [int(text[pos + 7 * j:pos + 7 * j + 7]) / 1e2 for j in range(3)]
-                pos += 21
-                rms = int(text[pos:pos + 6]) / 1e4
-                pos += 6 + 8
-                frame = int(text[pos:pos + 8], 16)
-                pos += 8
-                pose = np.eye(4)
-                pose[:3, :3] = matrix_of_quaternion(*q)
-                pose[:3, 3] = t
-                out.append((h, pose, rms, frame))
+                if text.startswith("MISSING", pos):
+                    pos += 7
+                    pose, rms = None, math.nan
+                else:
+                    q = [int(text[pos + 6 * j:pos + 6 * j + 6]) / 1e4 for j in range(4)]
+                    pos += 24
+                    t = [int(text[pos + 7 * j:pos + 7 * j + 7]) / 1e2 for j in range(3)]
+                    pos += 21
+                    rms = int(text[pos:pos + 6]) / 1e4
+                    pos += 6
+                    pose = np.eye(4)
+                    pose[:3, :3] = matrix_of_quaternion(*q)
+                    pose[:3, 3] = t
+                status = int(text[pos:pos + 8], 16)
+                frame = int(text[pos + 8:pos + 16], 16)
+                pos += 16
+                out.append((h, pose, rms, frame, status))
             if text[pos:pos + 1] != "\n":
                 raise ValueError("missing LF after a handle")
             pos += 1
@@ -144,12 +228,13 @@ def parse_tx(text: str) -> list[tuple[int, np.ndarray | None, float, int]]:
 class NDISerialTracker:
     """The Aurora over its serial protocol (pyserial), with the ``NDITracker`` methods.
 
-    ``port``: the serial device; ``baudrate`` 9600 at reset (the Aurora's default; a
-    pseudo-terminal ignores it); ``timeout``: reply timeout [s] (30 ms: a TX reply takes ~9 ms
-    at 115200 baud). Connecting sends a break (expects ``RESET``), ``INIT:``, ``COMM:50000``
-    (115200 baud), then initialises and enables every port handle that ``PHSR:02`` reports. ``get_frame()`` sends ``TX:0001`` and returns, like
-    scikit-surgerynditracker, ``(port_handles, time_stamps, frame_numbers, tracking,
-    quality)`` with a NaN 4x4 for a missing tool.
+    ``port``: the serial device; ``baudrate`` 9600 at reset (the Aurora's default);
+    ``timeout``: reply timeout [s] (30 ms: a TX reply takes ~9 ms at 115200 baud). Connecting
+    sends a break (expects ``RESET``), ``INIT:``, ``COMM:50000`` (115200 baud), then initialises
+    and enables every port handle that ``PHSR:02`` reports. Every command carries its CRC, as
+    ndicapi's. ``get_frame()`` sends ``TX:0001`` (an out-of-volume tool is MISSING) and returns,
+    like scikit-surgerynditracker, ``(port_handles, time_stamps, frame_numbers, tracking,
+    quality)`` with a NaN 4x4 and NaN quality for a missing tool.
     """
 
     def __init__(self, port: str, *, baudrate: int = 9600, timeout: float = 0.03):
@@ -160,12 +245,13 @@ class NDISerialTracker:
         self._cmd_reset()
         self.command("INIT:")
         # 115200 baud, 8N1, no handshake (COMM:50000): a TX reply at the reset rate of 9600
-        # baud would take ~0.1 s
+        # baud would take ~0.1 s. The Aurora answers at the old rate, then switches.
         self.command("COMM:50000")
         self.ser.baudrate = 115200
         self.handles = self._phsr("02")
         for h in self.handles:
             self.command(f"PINIT:{h:02X}")
+        for h in self._phsr("03"):
             self.command(f"PENA:{h:02X}D")
 
     def _readline(self) -> bytes:
@@ -191,9 +277,10 @@ class NDISerialTracker:
             raise OSError(f"Aurora: expected RESET after the break, got {text!r}")
 
     def command(self, cmd: str) -> str:
-        """Send one command, return its reply text (CRC checked); raises OSError on ERRORxx or timeout."""
+        """Send one command (with its CRC), return its reply text (CRC checked); raises OSError
+        on ``ERRORxx`` or timeout."""
         self.ser.reset_input_buffer()
-        self.ser.write(cmd.encode("ascii") + b"\r")
+        self.ser.write(command_bytes(cmd))
         try:
             text = check_reply(self._readline())
         except ValueError as e:
@@ -220,7 +307,7 @@ class NDISerialTracker:
         now = time.time()
         items = parse_tx(self.command("TX:0001"))
         handles, stamps, frames, tracking, quality = [], [], [], [], []
-        for h, pose, rms, frame in items:
+        for h, pose, rms, frame, _ in items:
             handles.append(h)
             stamps.append(now)
             frames.append(frame)
@@ -233,48 +320,137 @@ class NDISerialTracker:
         self.ser.close()
 
 
-def handle_command(cmd: str, state: dict) -> str | None:
-    """The simulated Aurora's reply text to one command (``state``: its mutable state).
+_KNOWN = ("INIT", "COMM", "VER", "BEEP", "GETINFO", "PHSR", "PINIT", "PENA", "PDIS", "TSTART", "TSTOP", "TX", "BX")
 
-    ``state`` keys: ``handles`` (list of port handles), ``enabled`` (set), ``tracking``
-    (bool), ``tx`` (callable returning the :func:`tx_reply` text). ``None`` = no reply.
+
+class SimulatedAurora:
+    """The Aurora's side of the serial protocol, for a simulated system.
+
+    ``tools``: ``{port handle: callable -> ToolFrame}`` (called for each ``TX`` while the handle
+    is enabled). :meth:`answer` takes one command line and the host's line rate [baud] (None =
+    unknown) and returns the reply bytes (with CRC and CR), or None for no reply.
+
+    State, as the guide's: the line rate (9600 after a reset; ``COMM`` changes it *after* its
+    ``OKAY``), whether ``INIT`` was done, each handle's initialised / enabled state, tracking
+    on or off. A command at a rate other than the system's is garbage to it: no reply. A
+    pseudo-terminal carries no break, so a host line set back to 9600 baud stands for the break
+    that a real host sends after an unanswered ``INIT``: the system resets (``RESET`` is not
+    sent: the host expects it in answer to the break it cannot send here).
+    ``ERROR`` codes: 0x01 unknown command (also ``GETINFO``, which Aurora firmware Rev 008
+    lacks; ``BX``: binary replies are not simulated and this firmware's host asks for ``TX``),
+    0x04 bad CRC, 0x07 bad parameters, 0x08 unknown handle, 0x09 bad ``PENA`` mode,
+    0x0C invalid while (not) tracking, 0x0E handle not initialised, 0x10 ``INIT`` not done,
+    0x23 a ``TX`` reply option not simulated.
     """
-    name, _, args = cmd.partition(":")
-    name = name.strip().upper()
-    if name in ("INIT", "COMM", "BEEP"):
-        return "OKAY"
-    if name == "VER":
-        # the firmware tag tells scikit-surgerynditracker to ask for TX (text) frames
-        return "AURORA tendon_jax simulated system\nFreeze Tag: AURORA Rev 008\n"
-    if name == "PHSR":
-        hs = state["handles"] if args in ("", "00", "02", "01", "03", "04") else []
-        if args == "02":
-            hs = [h for h in hs if h not in state["initialised"]]
-        elif args == "03":
-            hs = [h for h in hs if h in state["initialised"] and h not in state["enabled"]]
-        return f"{len(hs):02X}" + "".join(f"{h:02X}001" for h in hs)
-    if name == "PINIT":
-        h = int(args[:2], 16)
-        if h not in state["handles"]:
-            return "ERROR01"
-        state["initialised"].add(h)
-        return "OKAY"
-    if name == "PENA":
-        h = int(args[:2], 16)
-        if h not in state["initialised"]:
-            return "ERROR01"
-        state["enabled"].add(h)
-        return "OKAY"
-    if name == "TSTART":
-        state["tracking"] = True
-        return "OKAY"
-    if name == "TSTOP":
-        state["tracking"] = False
-        return "OKAY"
-    if name in ("TX", "BX"):
-        if name == "BX":
-            return "ERROR01"  # binary replies are not simulated: the client asks for TX
-        if not state["tracking"]:
-            return "ERROR0C"
-        return state["tx"]()
-    return "ERROR01"
+
+    VERSION = "AURORA tendon_jax simulated system\nFreeze Tag: AURORA Rev 008\n"
+
+    def __init__(self, tools: dict[int, Callable[[], ToolFrame]]):
+        self.tools = dict(tools)
+        self.commands: collections.deque[str] = collections.deque(maxlen=64)  # the last lines received
+        #: commands answered, by name (``TX`` also as ``TX:mode``), and ``errors``: ERROR replies
+        self.counts: collections.Counter[str] = collections.Counter()
+        self.reset()
+
+    def reset(self) -> None:
+        """The state after a break or at power-up."""
+        self.baud = 9600
+        self.initialised_system = False
+        self.initialised: set[int] = set()
+        self.enabled: set[int] = set()
+        self.tracking = False
+
+    def answer(self, line: str, line_baud: int | None = None) -> bytes | None:
+        """The reply to one command line (without its CR), or None."""
+        if line_baud is not None and line_baud != self.baud:
+            if line_baud != 9600:
+                return None  # garbage at the system's rate
+            self.reset()
+        self.commands.append(line)
+        try:
+            name, args = parse_command(line)
+            self.counts[name if name in _KNOWN else "other"] += 1
+            if name == "TX":
+                self.counts[f"TX:{args.strip().upper()}"[:7]] += 1
+            text, then = self._execute(name, args.strip())
+        except ValueError as e:
+            code = e.args[0] if e.args and isinstance(e.args[0], int) else ERR_PARAMETERS
+            text, then = f"ERROR{code:02X}", None
+            self.counts["errors"] += 1
+        reply = with_crc(text)
+        if then is not None:
+            then()
+        return reply
+
+    def _handle(self, args: str, n: int = 2) -> int:
+        try:
+            h = int(args[:n], 16)
+        except ValueError:
+            raise ValueError(ERR_PARAMETERS) from None
+        if h not in self.tools:
+            raise ValueError(ERR_INVALID_PORT)
+        return h
+
+    def _status(self, h: int) -> int:
+        return OCCUPIED | (INITIALISED if h in self.initialised else 0) | (ENABLED if h in self.enabled else 0)
+
+    def _execute(self, name: str, args: str):
+        if name == "INIT":
+            self.initialised_system, self.tracking = True, False
+            self.initialised.clear()
+            self.enabled.clear()
+            return "OKAY", None
+        if name == "COMM":
+            if len(args) != 5 or args[0].upper() not in BAUD_CODES or any(c not in "012" for c in args[1:]):
+                raise ValueError(ERR_PARAMETERS)
+            baud = BAUD_CODES[args[0].upper()]
+            return "OKAY", lambda: setattr(self, "baud", baud)
+        if name == "VER":
+            return self.VERSION, None
+        if name == "BEEP":
+            return "1", None
+        if not self.initialised_system:
+            raise ValueError(ERR_NOT_INITIALISED) if name in ("PHSR", "PINIT", "PENA", "PDIS", "TSTART", "TSTOP", "TX") \
+                else ValueError(ERR_INVALID)
+        if name == "PHSR":
+            which = int(args or "00", 16) if all(c in "0123456789abcdefABCDEF" for c in args) else -1
+            sel = {0: lambda h: True, 1: lambda h: False, 2: lambda h: h not in self.initialised,
+                   3: lambda h: h in self.initialised and h not in self.enabled, 4: lambda h: h in self.enabled}
+            if which not in sel:
+                raise ValueError(ERR_PARAMETERS)
+            hs = [h for h in sorted(self.tools) if sel[which](h)]
+            return f"{len(hs):02X}" + "".join(f"{h:02X}{self._status(h):03X}" for h in hs), None
+        if name in ("PINIT", "PENA", "PDIS"):
+            if self.tracking:
+                raise ValueError(ERR_BAD_MODE)
+            h = self._handle(args)
+            if name == "PINIT":
+                self.initialised.add(h)
+            elif name == "PENA":
+                if len(args) != 3:
+                    raise ValueError(ERR_PARAMETERS)
+                if args[2].upper() not in "SDB":
+                    raise ValueError(ERR_INVALID_MODE)
+                if h not in self.initialised:
+                    raise ValueError(ERR_PORT_NOT_INIT)
+                self.enabled.add(h)
+            else:
+                self.enabled.discard(h)
+            return "OKAY", None
+        if name in ("TSTART", "TSTOP"):
+            if self.tracking == (name == "TSTART"):
+                raise ValueError(ERR_BAD_MODE)
+            self.tracking = name == "TSTART"
+            return "OKAY", None
+        if name == "TX":
+            try:
+                mode = int(args, 16) if args else TX_TRANSFORMS
+            except ValueError:
+                raise ValueError(ERR_PARAMETERS) from None
+            if mode & ~(TX_TRANSFORMS | TX_ALL_TRANSFORMS) or not mode & TX_TRANSFORMS:
+                raise ValueError(ERR_PARAMETER_RANGE)
+            if not self.tracking:
+                raise ValueError(ERR_BAD_MODE)
+            hs = [(h, self.tools[h]() if h in self.enabled else None) for h in sorted(self.initialised)]
+            return tx_reply(hs, mode), None
+        raise ValueError(ERR_INVALID)

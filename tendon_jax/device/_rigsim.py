@@ -3,7 +3,8 @@ pseudo-terminals, driven by the simulated robot's physics (``tendon-jax rig-sim`
 
 :class:`RigSim` opens two pseudo-terminals (``os.openpty``): a client opens
 ``dynamixel_path`` with the real ``dynamixel_sdk`` (its ``PortHandler`` opens the slave
-as a serial port) and ``tracker_path`` with :class:`tendon_jax.device.NDISerialTracker`.
+as a serial port) and ``tracker_path`` with scikit-surgerynditracker's ``NDITracker`` (ndicapi) or
+:class:`tendon_jax.device.NDISerialTracker`.
 Behind them:
 
 - the bus (:class:`._xm430.Bus`) of two :class:`._xm430.XM430` servos: each winds a cable
@@ -13,14 +14,17 @@ Behind them:
 - the robot: a :class:`tendon_jax.device.SimulatedRobot` (the plant of eq. (1)) on its own
   virtual clock, stepped every ``physics_dt`` with those tensions held (the cable path's
   dependence on theta is neglected: the tension follows the spool only);
-- the tracker: a frame every 1/``tracker_rate`` s (40 Hz, the Aurora's rate) of the tip
-  pose, with its RMS error as the quality figure.
+- the tracker: a :class:`._ndi.SimulatedAurora` with one tool on port handle ``tool_handle``,
+  a frame every 1/``tracker_rate`` s (40 Hz, the Aurora's rate) of the tip pose, with its RMS
+  error as the quality figure. The host's line rate is read from the pseudo-terminal's
+  settings, so a host that does not follow ``COMM`` to 115200 baud gets no replies.
 
 One physics thread keeps the simulation on the monotonic clock; one thread per port
 answers the client. The servos start with their shafts ``turns`` whole turns past the
 single-turn reading (so the client must unwrap the power-up position, as on the rig).
 Fault injection (tests): ``bus.drop`` / ``bus.corrupt``, :meth:`set_hardware_error`,
-``tracker_missing``, ``tracker_quality``, ``tracker_freeze``, ``tracker_silent``.
+``tracker_missing``, ``tracker_out_of_volume``, ``tracker_quality``, ``tracker_freeze``,
+``tracker_silent``.
 """
 
 from __future__ import annotations
@@ -29,6 +33,7 @@ import math
 import os
 import select
 import sys
+import termios
 import threading
 import time
 import tty
@@ -36,7 +41,12 @@ import tty
 import numpy as np
 
 from . import _ndi, _protocol2 as p2
+from ._aurora import pose_for_theta
 from ._xm430 import PULSES_PER_REV, Bus, XM430
+
+#: termios speed constants -> baud
+_BAUD = {getattr(termios, f"B{b}"): b for b in (9600, 19200, 38400, 57600, 115200, 230400, 921600)
+         if hasattr(termios, f"B{b}")}
 
 
 def _realtime(priority: int) -> bool:
@@ -150,11 +160,11 @@ class RigSim:
         self.frame = 0
         self.frame_pose = None
         self.tracker_missing = 0  # frames reported MISSING (-1 = until cleared)
+        self.tracker_out_of_volume = False  # the tool outside the characterised volume
         self.tracker_quality = None  # overrides the RMS figure when set
         self.tracker_freeze = False  # repeat the last frame (its number stays)
         self.tracker_silent = False  # no replies at all
-        self._aurora = {"handles": [self.tool_handle], "initialised": set(), "enabled": set(), "tracking": False,
-                        "tx": self._tx}
+        self.aurora = _ndi.SimulatedAurora({self.tool_handle: self._tool_frame})
         self._reader = p2.PacketReader()
         self._line = bytearray()
         self._stop = threading.Event()
@@ -215,7 +225,8 @@ class RigSim:
             "return_delay_time = 0  # us (factory 500)",
             "",
             "[aurora]",
-            'client = "serial"',
+            "# scikit-surgerynditracker (the vendor SDK, ndicapi) when installed, else this library's client",
+            'client = "auto"',
             f"frame_rate = {self.tracker_rate:g}",
             "",
         ]
@@ -260,8 +271,6 @@ class RigSim:
             self.u = u
 
     def _pose(self, theta: float) -> np.ndarray:
-        from ._fakes import pose_for_theta
-
         return pose_for_theta(np.asarray(self.plant.lengths), theta)
 
     def _physics(self):
@@ -291,7 +300,7 @@ class RigSim:
             out += replies
         return out
 
-    def _tx(self) -> str:
+    def _tool_frame(self) -> _ndi.ToolFrame:
         with self.lock:
             # the tracker's frames follow its own clock (as the Aurora's: never the robot's),
             # each the pose of the robot's present state
@@ -303,8 +312,16 @@ class RigSim:
                     self.tracker_missing -= 1
             missing = self.tracker_missing != 0
             rms = self.tracker_rms if self.tracker_quality is None else self.tracker_quality
-            pose = None if missing else self.frame_pose
-            return _ndi.tx_reply([(self.tool_handle, pose, rms, self.frame)])
+            return _ndi.ToolFrame(None if missing else self.frame_pose, math.nan if missing else rms, self.frame,
+                                  self.tracker_out_of_volume)
+
+    def _line_baud(self) -> int | None:
+        """The host's line rate [baud], from the pseudo-terminal's settings (None if unknown)."""
+        try:
+            # the rate in c_cflag (CBAUD), as ndicapi sets it; the separate speed fields may lag
+            return _BAUD.get(termios.tcgetattr(self.tracker.slave)[2] & termios.CBAUD)
+        except (termios.error, OSError):
+            return None
 
     def _on_tracker_bytes(self, data: bytes):
         self._line += data
@@ -315,9 +332,9 @@ class RigSim:
             del self._line[:i + 1]
             if self.tracker_silent:
                 continue
-            reply = _ndi.handle_command(cmd, self._aurora)
+            reply = self.aurora.answer(cmd, self._line_baud())
             if reply is not None:
-                out.append(_ndi.with_crc(reply))
+                out.append(reply)
         return out
 
     def close(self) -> None:
