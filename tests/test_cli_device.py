@@ -21,9 +21,9 @@ from tendon_jax.device import (
     VirtualClock,
     read_log,
 )
-from tendon_jax.device import _dynamixel as dx
 from tendon_jax.device._aurora import pose_for_theta
 from tendon_jax.device._fakes import (
+    ADDR,
     FakeGroupSyncRead,
     FakeGroupSyncWrite,
     FakeNDITracker,
@@ -184,7 +184,7 @@ def test_cli_dynamixel_takes_the_identifications_calibration(tmp_path, capsys, f
     cal = [DriveCalibration.from_cable_calibration(fit_calibration(DATA)[0], zero_position=z, direction=s)
            for z, s in ((2048, 1), (1000, -1))]
     # every period: one Sync Write of both goals from the identified law, one Sync Read
-    writes = [pk for pk in ph.packets if pk[0] == "sync_write" and pk[2] == dx.ADDR_GOAL_POSITION]
+    writes = [pk for pk in ph.packets if pk[0] == "sync_write" and pk[2] == ADDR["Goal Position"]]
     rows = read_log(log)
     n_stop = int(np.sum(rows["stop_phase"] > 0))  # the safe stop's hold and ramp, one write each
     assert n_stop == 300  # 1 s hold + 0.5 s ramp at 200 Hz

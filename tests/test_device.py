@@ -27,10 +27,12 @@ from tendon_jax.device import (
     VirtualClock,
     theta_from_pose,
 )
-from tendon_jax.device import _dynamixel as dx
+from tendon_jax.device import _xm430 as xm430
 from tendon_jax.device._aurora import pose_for_theta
 from tendon_jax.device._fakes import (
+    ADDR,
     COMM_RX_TIMEOUT,
+    COMM_SUCCESS,
     FakeGroupSyncRead,
     FakeGroupSyncWrite,
     FakeNDITracker,
@@ -287,7 +289,7 @@ def _goal_positions(ph):
     """The last Goal Position sent to each id, from per-id writes and Sync Writes alike."""
     goals = {}
     for op, dxl, a, v in ph.packets:
-        if a != dx.ADDR_GOAL_POSITION:
+        if a != ADDR["Goal Position"]:
             continue
         if op == "write4":
             goals[dxl] = v
@@ -300,46 +302,46 @@ def test_drive_configures_the_bus_in_the_right_order():
     drive, ph, port = _drive(watchdog=0.1)
     # the current cap is the tension limit: 1.5 u_max r / k_t = 0.168 A (not 1 A = ~178 N)
     units = drive.current_units
-    assert units == round(1.5 * 20.0 * 0.010 / dx.XM430_W350_TORQUE_CONSTANT / dx.CURRENT_UNIT_A) == 63
+    assert units == round(1.5 * 20.0 * 0.010 / xm430.XM430_W350_KT / xm430.CURRENT_UNIT) == 63
     with drive:
         assert port.is_open and port.baudrate == 1_000_000
         for i in (1, 2):
             m = ph.motors[i]
-            assert m.get(dx.ADDR_OPERATING_MODE, 1) == dx.MODE_CURRENT_BASED_POSITION
-            assert m.get(dx.ADDR_CURRENT_LIMIT, 2) == units
-            assert m.get(dx.ADDR_GOAL_CURRENT, 2) == units
-            assert m.torque and m.get(dx.ADDR_BUS_WATCHDOG, 1) == 5  # 100 ms in 20 ms units
+            assert m.get("Operating Mode") == 5  # e-manual: current-based position
+            assert m.get("Current Limit") == units
+            assert m.get("Goal Current") == units
+            assert m.torque and m.get("Bus Watchdog") == 5  # 100 ms in 20 ms units
             # Indirect Address 1..8 map Hardware Error, Present Current, Present Position, Bus Watchdog
-            assert [m.get(dx.ADDR_INDIRECT_ADDRESS_1 + 2 * k, 2) for k in range(8)] == [70, 126, 127, 132, 133, 134, 135, 98]
+            assert [m.get(f"Indirect Address {k + 1}") for k in range(8)] == [70, 126, 127, 132, 133, 134, 135, 98]
             ops = [(op, a, v) for op, dxl, a, v in ph.packets if dxl == i and op.startswith("write")]
-            assert ops[0] == ("write1", dx.ADDR_TORQUE_ENABLE, 0)
-            assert ops[1][:2] == ("write1", dx.ADDR_OPERATING_MODE) and ops[2][:2] == ("write2", dx.ADDR_CURRENT_LIMIT)
-            on = ops.index(("write1", dx.ADDR_TORQUE_ENABLE, 1))
-            assert ops[on + 1] == ("write1", dx.ADDR_BUS_WATCHDOG, 5)
+            assert ops[0] == ("write1", ADDR["Torque Enable"], 0)
+            assert ops[1][:2] == ("write1", ADDR["Operating Mode"]) and ops[2][:2] == ("write2", ADDR["Current Limit"])
+            on = ops.index(("write1", ADDR["Torque Enable"], 1))
+            assert ops[on + 1] == ("write1", ADDR["Bus Watchdog"], 5)
         # enable: one Sync Read to check the position limits, one Sync Write of both goal
         # currents, one Sync Read of the present state, one Sync Write of the present
         # positions as goals (no jump), then torque on per drive
         syncs = [(op, ids, a, v) for op, ids, a, v in ph.packets if op.startswith("sync")]
-        assert syncs == [("sync_read", (1, 2), dx.ADDR_INDIRECT_DATA_1, 8),
-                         ("sync_write", (1, 2), dx.ADDR_GOAL_CURRENT, (units, units)),
-                         ("sync_read", (1, 2), dx.ADDR_INDIRECT_DATA_1, 8),
-                         ("sync_write", (1, 2), dx.ADDR_GOAL_POSITION, (2048, 1000))]
-        first_on = next(k for k, pk in enumerate(ph.packets) if pk[0] == "write1" and pk[2:] == (dx.ADDR_TORQUE_ENABLE, 1))
-        assert ph.packets.index(("sync_write", (1, 2), dx.ADDR_GOAL_POSITION, (2048, 1000))) < first_on
+        assert syncs == [("sync_read", (1, 2), ADDR["Indirect Data 1"], 8),
+                         ("sync_write", (1, 2), ADDR["Goal Current"], (units, units)),
+                         ("sync_read", (1, 2), ADDR["Indirect Data 1"], 8),
+                         ("sync_write", (1, 2), ADDR["Goal Position"], (2048, 1000))]
+        first_on = next(k for k, pk in enumerate(ph.packets) if pk[0] == "write1" and pk[2:] == (ADDR["Torque Enable"], 1))
+        assert ph.packets.index(("sync_write", (1, 2), ADDR["Goal Position"], (2048, 1000))) < first_on
         # one period = one Sync Write and one Sync Read, nothing else on the bus
         n0, t0, tx0 = len(ph.packets), drive.transactions, ph.transactions
         drive.write([3.0, 1.0])
         _, _, lengths, tensions, status = drive.read_state()
         assert drive.transactions - t0 == 2 and ph.transactions - tx0 == 2
         pos = [drive.calibration[i].position_of_tension(u) for i, u in enumerate((3.0, 1.0))]
-        assert ph.packets[n0:] == [("sync_write", (1, 2), dx.ADDR_GOAL_POSITION, tuple(pos)),
-                                   ("sync_read", (1, 2), dx.ADDR_INDIRECT_DATA_1, 8)]
+        assert ph.packets[n0:] == [("sync_write", (1, 2), ADDR["Goal Position"], tuple(pos)),
+                                   ("sync_read", (1, 2), ADDR["Indirect Data 1"], 8)]
         assert status.ok
         # tension -> length -> position -> length -> tension, to one encoder pulse (~7 mN)
         np.testing.assert_allclose(tensions, [3.0, 1.0], atol=436.4 * drive.calibration[0].metres_per_pulse)
         np.testing.assert_allclose(lengths, [(111 - 3.0) / 436.4, (111 - 1.0) / 436.4], atol=2e-5)
     assert not ph.motors[1].torque and not ph.motors[2].torque and not port.is_open
-    assert ph.packets[-1][0:3] == ("write1", 2, dx.ADDR_TORQUE_ENABLE) and ph.packets[-1][3] == 0
+    assert ph.packets[-1][0:3] == ("write1", 2, ADDR["Torque Enable"]) and ph.packets[-1][3] == 0
 
 
 def test_drive_without_sync_configures_and_talks_per_drive():
@@ -349,18 +351,18 @@ def test_drive_without_sync_configures_and_talks_per_drive():
         assert port.is_open and port.baudrate == 1_000_000
         for i in (1, 2):
             m = ph.motors[i]
-            assert m.get(dx.ADDR_OPERATING_MODE, 1) == dx.MODE_CURRENT_BASED_POSITION
-            assert m.get(dx.ADDR_CURRENT_LIMIT, 2) == units
-            assert m.get(dx.ADDR_GOAL_CURRENT, 2) == units
-            assert m.torque and m.get(dx.ADDR_BUS_WATCHDOG, 1) == 5  # 100 ms in 20 ms units
+            assert m.get("Operating Mode") == 5  # e-manual: current-based position
+            assert m.get("Current Limit") == units
+            assert m.get("Goal Current") == units
+            assert m.torque and m.get("Bus Watchdog") == 5  # 100 ms in 20 ms units
             ops = [(op, a, v) for op, dxl, a, v in ph.packets if dxl == i and op.startswith("write")]
             # torque off, then EEPROM (mode, current limit), ..., torque on, then the watchdog
-            assert ops[0] == ("write1", dx.ADDR_TORQUE_ENABLE, 0)
-            assert ops[1][:2] == ("write1", dx.ADDR_OPERATING_MODE) and ops[2][:2] == ("write2", dx.ADDR_CURRENT_LIMIT)
-            on = ops.index(("write1", dx.ADDR_TORQUE_ENABLE, 1))
-            assert ops[on + 1] == ("write1", dx.ADDR_BUS_WATCHDOG, 5)
+            assert ops[0] == ("write1", ADDR["Torque Enable"], 0)
+            assert ops[1][:2] == ("write1", ADDR["Operating Mode"]) and ops[2][:2] == ("write2", ADDR["Current Limit"])
+            on = ops.index(("write1", ADDR["Torque Enable"], 1))
+            assert ops[on + 1] == ("write1", ADDR["Bus Watchdog"], 5)
             # the goal position before torque on is the present one: no jump
-            assert ops[on - 1] == ("write4", dx.ADDR_GOAL_POSITION, 2048 if i == 1 else 1000)
+            assert ops[on - 1] == ("write4", ADDR["Goal Position"], 2048 if i == 1 else 1000)
         drive.write([3.0, 1.0])
         _, _, lengths, tensions, status = drive.read_state()
         assert status.ok
@@ -368,7 +370,7 @@ def test_drive_without_sync_configures_and_talks_per_drive():
         np.testing.assert_allclose(tensions, [3.0, 1.0], atol=436.4 * drive.calibration[0].metres_per_pulse)
         np.testing.assert_allclose(lengths, [(111 - 3.0) / 436.4, (111 - 1.0) / 436.4], atol=2e-5)
     assert not ph.motors[1].torque and not ph.motors[2].torque and not port.is_open
-    assert ph.packets[-1][0:3] == ("write1", 2, dx.ADDR_TORQUE_ENABLE) and ph.packets[-1][3] == 0
+    assert ph.packets[-1][0:3] == ("write1", 2, ADDR["Torque Enable"]) and ph.packets[-1][3] == 0
 
 
 def test_drive_position_limits_clip_commands():
@@ -376,7 +378,7 @@ def test_drive_position_limits_clip_commands():
     with drive:
         drive.write([50.0, 0.0])
         lo, hi = drive.position_limits[0]
-        assert ph.motors[1].get(dx.ADDR_GOAL_POSITION, 4) in (lo, hi)
+        assert ph.motors[1].get("Goal Position") in (lo, hi)
         assert drive.read_state()[3][0] == pytest.approx(5.0, abs=0.01)
 
 
@@ -434,13 +436,29 @@ def test_sync_needs_protocol_2():
         drive.connect()
 
 
+def test_fake_constants_are_the_sdks_and_its_table_the_manuals():
+    from tendon_jax.device import _fakes
+
+    m = FakeXM430()
+    # the e-manual's ranges and access: Current Limit <= 1193, Present Position read-only
+    assert m.write(ADDR["Current Limit"], 2, 2000) == 4 and m.write(ADDR["Present Position"], 4, 0) == 7
+    assert m.write(ADDR["Current Limit"], 2, 63) == 0 and m.get("Current Limit") == 63
+    sdk = pytest.importorskip("dynamixel_sdk")
+    from dynamixel_sdk import protocol2_packet_handler as p2h
+
+    assert [getattr(_fakes, k) for k in ("COMM_SUCCESS", "COMM_TX_FAIL", "COMM_RX_TIMEOUT", "COMM_RX_CORRUPT",
+                                         "COMM_NOT_AVAILABLE")] == [
+        sdk.COMM_SUCCESS, sdk.COMM_TX_FAIL, sdk.COMM_RX_TIMEOUT, sdk.COMM_RX_CORRUPT, sdk.COMM_NOT_AVAILABLE]
+    assert (_fakes.ERRBIT_ALERT, _fakes.ERRNUM_ACCESS) == (p2h.ERRBIT_ALERT, p2h.ERRNUM_ACCESS)
+
+
 def test_fake_refuses_eeprom_writes_with_torque_on():
     drive, ph, _ = _drive()
     with drive:
-        comm, err = ph.write1ByteTxRx(drive._port, 1, dx.ADDR_OPERATING_MODE, 3)
-        assert comm == dx.COMM_SUCCESS and err == 7
+        comm, err = ph.write1ByteTxRx(drive._port, 1, ADDR["Operating Mode"], 3)
+        assert comm == COMM_SUCCESS and err == 7
         with pytest.raises(BusError, match="not available"):
-            drive._w(1, 1, dx.ADDR_OPERATING_MODE, 3, "mode")
+            drive._w(1, 1, ADDR["Operating Mode"], 3, "mode")
 
 
 def test_missing_sdk_gives_a_clear_error():
@@ -530,7 +548,7 @@ def _assert_rig_safe_stop(ph, drive, *, bus_ok=True):
         for i, dxl in enumerate(drive.ids):
             lo, hi = drive.position_limits[i]
             assert goals[dxl] == min(max(drive.calibration[i].position_of_tension(0.0), lo), hi) & 0xFFFFFFFF
-    offs = [dxl for op, dxl, a, v in ph.packets if op == "write1" and a == dx.ADDR_TORQUE_ENABLE and v == 0]
+    offs = [dxl for op, dxl, a, v in ph.packets if op == "write1" and a == ADDR["Torque Enable"] and v == 0]
     assert set(offs[-2:]) == set(drive.ids)
     assert drive.state == "finalized"
 

@@ -12,7 +12,8 @@
   (``syncWriteTxOnly``, ``syncReadTx``, ``readRx``), as by the SDK's.
 - :class:`FakeGroupSyncWrite` / :class:`FakeGroupSyncRead`: the SDK's ``GroupSyncWrite`` /
   ``GroupSyncRead`` API on any packet handler (for machines without dynamixel-sdk).
-- The fake drives resolve Indirect Data (224..) through Indirect Address (168..).
+- :class:`FakeXM430`: the e-manual's control table (:mod:`._xm430`, not the addresses of
+  the code under test), with the position following the goal at once.
 - :class:`FakeNDITracker`: the sksurgerynditracker ``NDITracker`` API, returning frames
   of a tip pose (mm), which can be dropped (NaN pose), reported with bad quality, or
   repeated (a tracker slower than the loop).
@@ -25,24 +26,21 @@ from typing import Callable
 
 import numpy as np
 
-from ._dynamixel import (
-    ADDR_GOAL_POSITION,
-    ADDR_HARDWARE_ERROR_STATUS,
-    ADDR_INDIRECT_ADDRESS_1,
-    ADDR_INDIRECT_DATA_1,
-    ADDR_PRESENT_POSITION,
-    ADDR_TORQUE_ENABLE,
-    COMM_SUCCESS,
-    ERRBIT_ALERT,
-)
+from . import _protocol2 as p2
+from ._xm430 import ITEMS, PULSES_PER_REV, XM430
 
-N_INDIRECT = 28
-COMM_NOT_AVAILABLE = -9000
-
+# The SDK's result codes and status-error bits (dynamixel_sdk/robotis_def.py and
+# protocol2_packet_handler.py; tests check them against the SDK where it is installed), and
+# the e-manual's control table (through ._xm430): never the constants of the code under test.
+COMM_SUCCESS = 0
 COMM_TX_FAIL = -1001
 COMM_RX_TIMEOUT = -3001
 COMM_RX_CORRUPT = -3002
-ERRNUM_ACCESS = 7
+COMM_NOT_AVAILABLE = -9000
+ERRBIT_ALERT = p2.ERR_ALERT
+ERRNUM_ACCESS = p2.ERR_ACCESS
+#: e-manual addresses by item name (``ADDR["Goal Position"]`` = 116)
+ADDR = {name: it.addr for name, it in ITEMS.items()}
 
 _COMM_TEXT = {
     COMM_SUCCESS: "[TxRxResult] Communication success!",
@@ -82,66 +80,57 @@ class FakePortHandler:
         self.is_open = False
 
 
-class FakeXM430:
-    """The control table of one XM430-W350 (the addresses the drive class uses).
+class FakeXM430(XM430):
+    """One XM430-W350 with the e-manual's control table (:class:`._xm430.XM430`: EEPROM locked
+    while the torque is on, read-only items, ranges, Indirect Data aliases, Homing Offset, the
+    Shutdown bits), at the SDK-call level and without dynamics: while the torque is on the
+    shaft follows its goal position at once (the protocol-level servo of rig-sim has the
+    current-based position dynamics).
 
-    The present position follows the goal position at once while the torque is on.
-    ``hardware_error`` sets the Hardware Error Status (70); like the real drive, a
-    hardware error turns the torque off.
+    ``position`` [pulses]: the shaft at power-up (within one turn: the reported position).
+    ``get(name)`` reads an item by its e-manual name; ``get(addr, nbytes)`` raw bytes.
+    ``hardware_error = bits`` sets Hardware Error Status (a Shutdown bit turns the torque off).
     """
 
-    EEPROM_END = 64
-
     def __init__(self, position: int = 2048):
-        self.table = bytearray(ADDR_INDIRECT_DATA_1 + N_INDIRECT)
-        self.table[11] = 3  # position mode by default
-        for k in range(N_INDIRECT):  # factory default: Indirect Address k -> Indirect Data k
-            self._set(ADDR_INDIRECT_ADDRESS_1 + 2 * k, 2, ADDR_INDIRECT_DATA_1 + k)
-        self._set(ADDR_PRESENT_POSITION, 4, position)
-        self._set(ADDR_GOAL_POSITION, 4, position)
+        super().__init__(1, position=position)
 
-    def _resolve(self, addr: int) -> int:
-        # Indirect Data k is an alias of the address in Indirect Address k.
-        k = addr - ADDR_INDIRECT_DATA_1
-        if 0 <= k < N_INDIRECT:
-            a = ADDR_INDIRECT_ADDRESS_1 + 2 * k
-            return int.from_bytes(self.table[a:a + 2], "little")
-        return addr
+    def get(self, name_or_addr, nbytes: int | None = None) -> int:
+        """An item by name (signed as the manual says), or ``nbytes`` unsigned bytes at an address."""
+        if isinstance(name_or_addr, str):
+            return super().get(name_or_addr)
+        return int.from_bytes(self.read_bytes(name_or_addr, nbytes), "little")
 
-    def _set(self, addr, nbytes, value):
-        for j, b in enumerate(int(value & ((1 << (8 * nbytes)) - 1)).to_bytes(nbytes, "little")):
-            self.table[self._resolve(addr + j)] = b
-
-    def get(self, addr, nbytes) -> int:
-        return int.from_bytes(self.read_bytes(addr, nbytes), "little")
-
-    def read_bytes(self, addr, nbytes) -> bytes:
-        return bytes(self.table[self._resolve(addr + j)] for j in range(nbytes))
+    def read_bytes(self, addr: int, nbytes: int) -> bytes:
+        """``nbytes`` at ``addr`` (Indirect Data resolved)."""
+        return self.read(addr, nbytes)[0]
 
     @property
     def torque(self) -> bool:
-        return bool(self.table[ADDR_TORQUE_ENABLE])
+        """Torque Enable."""
+        return bool(super().get("Torque Enable"))
 
     @property
     def hardware_error(self) -> int:
-        return self.table[ADDR_HARDWARE_ERROR_STATUS]
+        """Hardware Error Status."""
+        return super().get("Hardware Error Status")
 
     @hardware_error.setter
     def hardware_error(self, bits: int) -> None:
-        self.table[ADDR_HARDWARE_ERROR_STATUS] = bits & 0xFF
-        if bits:
-            self.table[ADDR_TORQUE_ENABLE] = 0
+        self.set_hardware_error(bits)
 
-    def write(self, addr, nbytes, value) -> int:
-        """Returns the packet error number (0 = ok)."""
-        if addr < self.EEPROM_END and self.torque:
-            return ERRNUM_ACCESS
-        if addr == ADDR_TORQUE_ENABLE and value and self.hardware_error:
-            return 0  # accepted but the drive stays off while in error
-        self._set(addr, nbytes, value)
-        if self._resolve(addr) == ADDR_GOAL_POSITION and self.torque:
-            self._set(ADDR_PRESENT_POSITION, 4, self.get(ADDR_GOAL_POSITION, 4))
-        return 0
+    def write(self, addr, nbytes, value=None) -> int:
+        """Write ``value`` (``nbytes``, little-endian) at ``addr``; returns the packet error number."""
+        if value is None:  # the XM430 signature: write(addr, data)
+            return super().write(addr, nbytes)
+        err = super().write(addr, (int(value) & ((1 << (8 * nbytes)) - 1)).to_bytes(nbytes, "little"))
+        goal = ITEMS["Goal Position"].addr
+        if not err and self.torque and any(self._resolve(a) == goal for a in range(addr, addr + nbytes)):
+            # the shaft at the goal at once: Present Position = goal (see present_position())
+            pulses = super().get("Goal Position") - super().get("Homing Offset") + self.turn_offset
+            self.phi = pulses * 2 * math.pi / PULSES_PER_REV
+            self._update_present()
+        return err
 
 
 class FakePacketHandler:
