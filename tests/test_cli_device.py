@@ -21,15 +21,15 @@ from tendon_jax.device import (
     VirtualClock,
     read_log,
 )
-from tendon_jax.device import _dynamixel as dx
+from tendon_jax.device._aurora import pose_for_theta
 from tendon_jax.device._fakes import (
+    ADDR,
     FakeGroupSyncRead,
     FakeGroupSyncWrite,
     FakeNDITracker,
     FakePacketHandler,
     FakePortHandler,
     FakeXM430,
-    pose_for_theta,
 )
 from tendon_jax.device._simulated import TRACE_COUNT
 
@@ -184,7 +184,7 @@ def test_cli_dynamixel_takes_the_identifications_calibration(tmp_path, capsys, f
     cal = [DriveCalibration.from_cable_calibration(fit_calibration(DATA)[0], zero_position=z, direction=s)
            for z, s in ((2048, 1), (1000, -1))]
     # every period: one Sync Write of both goals from the identified law, one Sync Read
-    writes = [pk for pk in ph.packets if pk[0] == "sync_write" and pk[2] == dx.ADDR_GOAL_POSITION]
+    writes = [pk for pk in ph.packets if pk[0] == "sync_write" and pk[2] == ADDR["Goal Position"]]
     rows = read_log(log)
     n_stop = int(np.sum(rows["stop_phase"] > 0))  # the safe stop's hold and ramp, one write each
     assert n_stop == 300  # 1 s hold + 0.5 s ramp at 200 Hz
@@ -388,7 +388,7 @@ def test_realtime_priority_is_restored_after_the_run(monkeypatch):
     ("ratee = 200", "unknown key 'ratee'"),
     ("[dynamixel]\nwatchdog = \"x\"", "[dynamixel]: key 'watchdog' = 'x' (str): allowed a time in [0, 2.54] s"),
     ("[dynamixel]\nbaud = 1", "[dynamixel]: unknown key 'baud'"),
-    ("[aurora]\nclient = \"usb\"", "key 'client' = 'usb': allowed 'sksurgerynditracker' or 'serial'"),
+    ("[aurora]\nclient = \"usb\"", "key 'client' = 'usb': allowed 'auto', 'sksurgerynditracker' or 'serial'"),
     ("[[cable]]\nspool_radius = 0.01\n[[cable]]\nspool_radius = 0.01", "missing key 'zero_position'"),
     ("rate = 200\nrate = 100", "--config"),  # TOML itself: a duplicate key
 ])
@@ -498,7 +498,7 @@ def test_rig_sim_first_line_and_config(tmp_path):
         import tomllib
 
         doc = tomllib.loads(cfg.read_text())
-        assert doc["ids"] == [1, 2] and doc["aurora"]["client"] == "serial" and len(doc["calibration"]) == 2
+        assert doc["ids"] == [1, 2] and doc["aurora"]["client"] == "auto" and len(doc["calibration"]) == 2
     finally:
         p.send_signal(signal.SIGTERM)
         assert p.wait(timeout=20) == 0
