@@ -5,13 +5,15 @@ damping-injection controller and its simulation (Yi, Fan, Liu, Romero, "Simultan
 Position-and-Stiffness Control of Underactuated Antagonistic Tendon-Driven Continuum
 Robots"), with the paper's errata fixed. SI units throughout (m, kg, N, rad, s).
 
-The public names load on first use (PEP 562 ``__getattr__``): ``import tendon_jax``
-imports no submodule, and a command that never touches, say, diffrax never imports it.
-``tendon_jax.X`` and ``from tendon_jax import X`` work as before; ``__all__`` lists them all.
+The public names load on first use (PEP 562 ``__getattr__``, :mod:`tendon_jax._lazy`):
+``import tendon_jax`` imports no submodule, and a command that never touches, say, diffrax
+never imports it. ``tj.X`` and ``from tendon_jax import X`` work as before; ``__all__`` lists
+every name.
 """
 
 from __future__ import annotations
-import importlib
+
+from ._lazy import lazy_exports
 
 __version__ = "0.1.0"
 
@@ -33,9 +35,10 @@ _EXPORTS: dict[str, tuple[str, ...]] = {
         "tau_to_tensions", "tensions_to_tau", "tip_jacobian", "tip_pose", "velocity",
     ),
     "_simulate": (
-        "SolverOptions", "Trajectory", "initial_state", "interpolate_tensions",
+        "SolverOptions", "initial_state", "interpolate_tensions",
         "simulate_closed_loop", "simulate_open_loop", "tip_force_history",
     ),
+    "_trajectory": ("Trajectory",),
     # --- analysis (issue 3) ---
     "_stiffness": (
         "Assignability", "Equilibrium", "TipStiffness", "VirtualStiffness", "assignability",
@@ -87,26 +90,4 @@ _EXPORTS: dict[str, tuple[str, ...]] = {
     ),
 }
 
-#: public name -> (module, its name there)
-_WHERE: dict[str, tuple[str, str]] = {
-    pub: (mod, priv or pub) for mod, names in _EXPORTS.items() for pub, _, priv in (n.partition("=") for n in names)
-}
-_SUBMODULES = ("io",)
-
-__all__ = [*_WHERE, *_SUBMODULES]
-
-
-def __getattr__(name: str):
-    if name in _SUBMODULES:
-        return importlib.import_module(f".{name}", __name__)
-    try:
-        mod, attr = _WHERE[name]
-    except KeyError:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}") from None
-    value = getattr(importlib.import_module(f".{mod}", __name__), attr)
-    globals()[name] = value  # later look-ups skip this function
-    return value
-
-
-def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(__all__))
+__getattr__, __dir__, __all__ = lazy_exports(__name__, _EXPORTS, ("io",))

@@ -25,7 +25,7 @@ from jaxtyping import Array, ArrayLike, Float, PRNGKeyArray
 from ._control import Controller
 from ._fast import FastOptions, _fast_jit, step_times
 from ._robot import Robot, tip_pose, velocity
-from ._simulate import Trajectory
+from ._trajectory import Trajectory
 
 __all__ = ["FAST_THETA_TOL", "single_run_options", "simulate_fast"]
 

@@ -19,12 +19,13 @@ import jax
 import jax.numpy as jnp
 import jax.tree_util as jtu
 import optimistix as optx
-from jaxtyping import Array, ArrayLike, Bool, Float, Int, PRNGKeyArray
+from jaxtyping import Array, ArrayLike, Float, PRNGKeyArray
 
 from ._checks import check_choice, check_positive
 from ._control import Controller, control_law
 from ._dynamics import AbstractTipForce, tip_force_at, vector_field
 from ._robot import Robot, mass_matrix, momentum, tip_pose, velocity
+from ._trajectory import Trajectory as Trajectory
 
 #: How many times each jitted simulation core was traced (a diagnostic for retracing).
 TRACE_COUNT = {"continuous": 0, "sampled": 0, "open_loop": 0}
@@ -32,43 +33,6 @@ TRACE_COUNT = {"continuous": 0, "sampled": 0, "open_loop": 0}
 Forcing = Float[ArrayLike, " k"] | Callable[[Any], Float[Array, " k"]] | None
 #: A tip force: constant ``(2,)``, ``t -> (2,)``, or state-dependent (:class:`AbstractTipForce`).
 TipForce = Forcing | AbstractTipForce
-
-
-class Trajectory(eqx.Module):
-    """A simulated run, sampled at the requested times.
-
-    - ``ts``: ``(T,)`` times [s];
-    - ``q``, ``p``: ``(T, n)`` joint angles [rad] and momenta [kg m^2/s];
-    - ``q_dot``: ``(T, n)`` joint velocities [rad/s];
-    - ``u``: ``(T, 2)`` applied cable tensions [N] (u >= 0 in closed loop);
-    - ``tip``: ``(T, 3)`` tip pose (x [m], y [m], angle [rad]);
-    - ``saturated``: ``(T,)`` True where the law's tension was clipped;
-    - ``n_saturated``: number of control evaluations that clipped (sampled-data: of
-      periods; continuous: of saved samples);
-    - ``num_steps``: accepted solver steps in total;
-    - ``result``: diffrax result code (0 = success).
-    """
-
-    ts: Float[Array, " T"]
-    q: Float[Array, "T n"]
-    p: Float[Array, "T n"]
-    q_dot: Float[Array, "T n"]
-    u: Float[Array, "T 2"]
-    tip: Float[Array, "T 3"]
-    saturated: Bool[Array, " T"]
-    n_saturated: Int[Array, ""]
-    num_steps: Int[Array, ""]
-    result: Int[Array, ""]
-
-    @property
-    def theta(self) -> Float[Array, " T"]:
-        """Common link angle theta = q_sum / n [rad], what the robot's tracker estimates."""
-        return jnp.mean(self.q, axis=-1)
-
-    @property
-    def ok(self) -> Bool[Array, ""]:
-        """Whether the solve succeeded."""
-        return self.result == 0
 
 
 class _CarryDt(diffrax.AbstractAdaptiveStepSizeController):

@@ -29,12 +29,12 @@ here.)
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optimistix as optx
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from ._checks import check_positive
@@ -46,7 +46,9 @@ from ._robot import (
     tip_jacobian,
     tip_pose,
 )
-from ._simulate import SolverOptions, simulate_closed_loop
+
+if TYPE_CHECKING:
+    from ._simulate import SolverOptions
 
 __all__ = [
     "Equilibrium",
@@ -152,6 +154,10 @@ class Equilibrium(eqx.Module):
 
 
 def _root(fn, q0, args, rtol, atol, max_steps, throw):
+    # optimistix (and diffrax below) are imported where traced: a warm command line loads the compiled
+    # program and never needs them (~0.3 s of imports)
+    import optimistix as optx
+
     dtype = q0.dtype
     d_rtol, d_atol = _default_tols(dtype)
     solver = optx.Newton(rtol=d_rtol if rtol is None else rtol, atol=d_atol if atol is None else atol)
@@ -230,6 +236,8 @@ def _closed_loop_equilibrium(plant, ctrl, f, q0, rtol, atol, max_steps, throw):
 
 def _equilibrium(sol, fn, args, robot, u) -> Equilibrium:
     """Package a root-find solution of ``fn(q, args) = 0`` as an :class:`Equilibrium`."""
+    import optimistix as optx
+
     q = sol.value
     return Equilibrium(
         q=q,
@@ -572,7 +580,7 @@ def virtual_stiffness_experiment(
     t_rest: float = 3.0,
     t_load: float = 3.0,
     n_save: int = 3,
-    options: SolverOptions = SolverOptions(),
+    options: SolverOptions | None = None,
 ) -> VirtualStiffness:
     """Measure K_T as the paper's robot does: settle, push the tip sideways, measure.
 
@@ -581,8 +589,12 @@ def virtual_stiffness_experiment(
     n_perp = (-sin q_sum, cos q_sum) of the rest state for ``t_load`` s, and returns
     |f| / (n_perp . (tip_loaded - tip_rest)). Both runs have the same structure (one
     compilation). Choose gains that settle within the durations (the slow common
-    mode decays at about gamma / K_d per second); check ``speed_*``.
+    mode decays at about gamma / K_d per second); check ``speed_*``. ``options``: the diffrax
+    core's :class:`~tendon_jax.SolverOptions` (default ``SolverOptions()``).
     """
+    from ._simulate import SolverOptions, simulate_closed_loop
+
+    options = SolverOptions() if options is None else options
     check_positive("force", force)
     check_positive("t_rest", t_rest)
     check_positive("t_load", t_load)

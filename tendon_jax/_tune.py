@@ -24,19 +24,21 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from typing import TYPE_CHECKING
 
-import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 from jaxtyping import Array, Float
 
 from ._checks import check_choice, check_positive
 from ._control import Controller, control_law, equilibrium_tensions, is_feasible, min_feasible_tau2
 from ._robot import Robot
-from ._simulate import SolverOptions, Trajectory, simulate_closed_loop
+from ._trajectory import Trajectory
+
+if TYPE_CHECKING:
+    from ._simulate import SolverOptions
 from ._stiffness import (
     closed_loop_equilibrium, closed_loop_joint_stiffness, closed_loop_static_force, tip_stiffness, transverse_stiffness,
 )
@@ -374,12 +376,26 @@ def smooth_step_metrics(traj: Trajectory, theta_ref, band: float = 0.02, sharpne
 # K_d for a transient spec (sampled-data loop, noise)
 # ---------------------------------------------------------------------------------
 
-#: Default integrator for transient tuning: 3rd-order ESDIRK, looser tolerances and
-#: forward-mode derivatives (one scalar gain: one tangent), much cheaper to compile
-#: than the Kvaerno5 default while far more accurate than the 2 % band needs.
-TRANSIENT_OPTIONS = SolverOptions(
-    solver=diffrax.Kvaerno3(), rtol=1e-5, atol=1e-8, adjoint=diffrax.ForwardMode()
-)
+def transient_options() -> SolverOptions:
+    """Default integrator for transient tuning (also ``TRANSIENT_OPTIONS``): 3rd-order ESDIRK,
+    looser tolerances and forward-mode derivatives (one scalar gain: one tangent), much cheaper
+    to compile than the Kvaerno5 default while far more accurate than the 2 % band needs.
+
+    A function, not a module constant: building it imports diffrax, which the fast paths and
+    a warm command line never need (~0.3 s of imports).
+    """
+    import diffrax
+
+    from ._simulate import SolverOptions
+
+    return SolverOptions(solver=diffrax.Kvaerno3(), rtol=1e-5, atol=1e-8, adjoint=diffrax.ForwardMode())
+
+
+def __getattr__(name: str):  # TRANSIENT_OPTIONS, built on first use (PEP 562)
+    if name == "TRANSIENT_OPTIONS":
+        globals()[name] = value = transient_options()
+        return value
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def _ratios(over, settle, spec_over, spec_settle, xp):
@@ -416,6 +432,8 @@ class KdTuning:
 
 def _transient_eval(plant, ctrl, log_kd, ts, rate, noise_std, key, options, band, spec, sharpness):
     """Surrogate cost, its derivative in log K_d (forward mode through diffrax) and the true metrics."""
+    from ._simulate import simulate_closed_loop
+
     spec_over, spec_settle = spec
 
     def f(lkd):
@@ -513,7 +531,7 @@ def tune_kd(
     dt_save: float = 0.02,
     band: float = 0.02,
     sharpness: float = 1000.0,
-    options: SolverOptions = TRANSIENT_OPTIONS,
+    options: SolverOptions | None = None,
     solver: str = "diffrax",
     n_batch: int = 32,
     runner=None,
@@ -539,7 +557,8 @@ def tune_kd(
     computing, not compiling (``n_grid``, ``n_iter``, ``learning_rate``, ``sharpness`` and
     ``options`` are unused; the candidates' surrogate cost is the true worst ratio and its
     derivative nan). Settling times are resolved to the grid step (<= ``dt_save``). ``runner`` as
-    in :func:`tune_gamma` (fast path only).
+    in :func:`tune_gamma` (fast path only). ``options``: the diffrax path's solver (default
+    :func:`transient_options`).
     """
     check_positive("horizon", horizon)
     check_positive("dt_save", dt_save)
@@ -559,6 +578,9 @@ def tune_kd(
         cands, _ = _tune_kd_fast(plant, ctrl, spec, lo, hi, float(rate), float(noise_std), key, float(horizon),
                                  float(dt_save), band, n_batch, runner)
         return _kd_result(cands, spec, lo, hi, rate, noise_std, 0)
+    import optax
+
+    options = transient_options() if options is None else options
     ts = np.linspace(0.0, horizon, int(round(horizon / dt_save)) + 1)
     dtype = ctrl.gamma.dtype
     spec_arr = (jnp.asarray(spec[0], dtype), jnp.asarray(spec[1], dtype))
@@ -657,6 +679,8 @@ def _hinge(x):
 
 def _joint_loss(z, plant, template, theta_ref, spec, ts, rate, noise_std, key, options, band, sharpness):
     gamma, K_d, tau2 = jnp.exp(z[0]), jnp.exp(z[1]), jax.nn.softplus(z[2])
+    from ._simulate import simulate_closed_loop
+
     c = _with(template, theta_ref=theta_ref, gamma=gamma, K_d=K_d, tau2=tau2)
     kt = transverse_stiffness(plant, c)
     tr = simulate_closed_loop(plant, c, ts, rate=rate, noise_std=noise_std, key=key, options=options, throw=False)
@@ -689,7 +713,7 @@ def tune_joint(
     dt_save: float = 0.02,
     band: float = 0.02,
     sharpness: float = 1000.0,
-    options: SolverOptions = SolverOptions(solver=diffrax.Kvaerno3(), rtol=1e-5, atol=1e-8),
+    options: SolverOptions | None = None,
 ) -> JointTuning:
     """Tune (gamma, K_d, tau2) for each theta_ref target with optax Adam (one gain set per target).
 
@@ -699,8 +723,16 @@ def tune_joint(
     log gamma, log K_d and softplus^-1 tau2; gradients are reverse mode through diffrax and
     the implicit equilibrium solve, vmapped over the ``(B,)`` targets ``theta_refs`` [rad].
     ``init`` = (gamma, K_d, tau2) start for all targets. The result carries the *true*
-    metrics at the final gains and whether they meet the spec.
+    metrics at the final gains and whether they meet the spec. ``options``: the diffrax solver
+    (default ``SolverOptions(solver=diffrax.Kvaerno3(), rtol=1e-5, atol=1e-8)``).
     """
+    import diffrax
+    import optax
+
+    from ._simulate import SolverOptions
+
+    if options is None:
+        options = SolverOptions(solver=diffrax.Kvaerno3(), rtol=1e-5, atol=1e-8)
     if key is None:
         key = jax.random.PRNGKey(0)
     theta_refs = jnp.atleast_1d(jnp.asarray(theta_refs, float))

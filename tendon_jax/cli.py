@@ -260,11 +260,9 @@ def cmd_simulate(args) -> int:
     """Run ``tendon-jax simulate``."""
     setup_jax()
     import jax
-    import jax.numpy as jnp
     import numpy as np
 
-    from . import Controller, SolverOptions, simulate_closed_loop
-    from ._fast_run import simulate_fast
+    from ._control import Controller
 
     robot = load_robot(args.params)
     n = robot.n
@@ -296,20 +294,26 @@ def cmd_simulate(args) -> int:
     n_save = int(round(args.duration / args.dt_save)) + 1
     if n_save > 1_000_000:
         raise CliError(f"--dt-save: {args.duration:g} s / {args.dt_save:g} s is more than 1e6 saved samples")
-    ts = jnp.linspace(0.0, args.duration, n_save)
-    tip_force = None if args.tip_force is None else jnp.asarray(args.tip_force)
+    ts = np.linspace(0.0, args.duration, n_save)
+    tip_force = None if args.tip_force is None else np.asarray(args.tip_force, float)
     kw = dict(rate=args.rate, tip_force=tip_force, noise_std=math.radians(args.noise),
-              key=jax.random.PRNGKey(args.seed), delay=args.delay)
+              key=jax.random.PRNGKey(args.seed) if args.noise > 0 else None, delay=args.delay)
     if args.solver == "fast":
         from ._cli_cache import cached_program
+        from ._fast_run import simulate_fast  # no diffrax
 
         traj = simulate_fast(robot, ctrl, ts, runner=cached_program, **kw)
     else:
+        from ._simulate import SolverOptions, simulate_closed_loop
+
         budget = DIFFRAX_MAX_STEPS[0] if args.rate == 0 else DIFFRAX_MAX_STEPS[1]
         traj = simulate_closed_loop(robot, ctrl, ts, options=SolverOptions(max_steps=budget), throw=False, **kw)
+    # On the host from here: each jnp operation on the result would compile (and look up) a program.
+    traj = jax.tree_util.tree_map(np.asarray, traj)
+    ok = int(traj.result) == 0
     # A link folded beyond +-180 deg is outside any use of the model: the run diverged.
-    diverged = bool(traj.ok) and not bool(jnp.all(jnp.abs(traj.q) <= math.pi))
-    if not bool(traj.ok) or diverged:
+    diverged = ok and not bool(np.all(np.abs(traj.q) <= math.pi))
+    if not ok or diverged:
         check_loop_stability(robot, ctrl, args.rate, delay=args.delay)  # names the cause when it is the gains
         what = ("the run diverged (a joint angle beyond 180 deg)" if diverged else
                 "the fast scheme produced non-finite values" if args.solver == "fast" else
@@ -318,17 +322,17 @@ def cmd_simulate(args) -> int:
         raise CliError(f"{what}: the closed loop is unstable or too stiff for these gains "
                        "(lower --gamma/--kd, or try the other --solver)")
     data = {
-        "time_s": np.asarray(traj.ts),
-        "theta_deg": np.degrees(np.asarray(traj.theta)),
-        "u1_N": np.asarray(traj.u[:, 0]),
-        "u2_N": np.asarray(traj.u[:, 1]),
-        "tip_x_mm": 1e3 * np.asarray(traj.tip[:, 0]),
-        "tip_y_mm": 1e3 * np.asarray(traj.tip[:, 1]),
-        "tip_angle_deg": np.degrees(np.asarray(traj.tip[:, 2])),
-        "saturated": np.asarray(traj.saturated).astype(int),
+        "time_s": traj.ts,
+        "theta_deg": np.degrees(np.mean(traj.q, axis=-1)),  # Trajectory.theta
+        "u1_N": traj.u[:, 0],
+        "u2_N": traj.u[:, 1],
+        "tip_x_mm": 1e3 * traj.tip[:, 0],
+        "tip_y_mm": 1e3 * traj.tip[:, 1],
+        "tip_angle_deg": np.degrees(traj.tip[:, 2]),
+        "saturated": traj.saturated.astype(int),
     }
     for i in range(n):
-        data[f"q{i + 1}_rad"] = np.asarray(traj.q[:, i])
+        data[f"q{i + 1}_rad"] = traj.q[:, i]
     write_csv(args.out, cols, zip(*(data[c] for c in cols)))
     if args.plot:
         _plot_simulation(args.plot, data, args)
