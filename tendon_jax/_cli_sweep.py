@@ -118,9 +118,11 @@ def cmd_sweep(args) -> int:
         raise CliError(f"{n_runs:.3g} runs x {steps} steps is estimated at {est:.3g} s ({est / 3600:.3g} h) on the CPU, "
                        f"above the budget ({MAX_RUNS:.0e} runs or {MAX_EST_S:g} s): narrow the ranges, or pass --yes")
     print(f"estimate: {n_runs} runs x {steps} steps ~ {est:.3g} s plus compilation", flush=True)
+    from ._cli_cache import cached_program
+
     res = sweep(robot, ctrl, axes, duration=args.duration, rate=args.rate, noise_std=math.radians(args.noise),
                 seed=args.seed, chunk=args.chunk, options=options, stiffness=args.stiffness,
-                progress=not args.no_progress, dtype=dtype)
+                progress=not args.no_progress, dtype=dtype, runner=cached_program)
     res.to_csv(args.out)
     if args.npz:
         res.to_npz(args.npz)

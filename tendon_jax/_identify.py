@@ -37,15 +37,14 @@ import math
 from collections.abc import Sequence
 from typing import Any
 
-import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
-import optimistix as optx
 from jaxtyping import Array, ArrayLike, Float
 
+# diffrax, optax and optimistix are imported in the functions that trace them: the static fit,
+# and a warm command line that loads its compiled programs, never need them (~0.3 s of imports).
 from ._robot import PAPER_ALPHA1, PAPER_ALPHA2, PAPER_C1, PAPER_C2, Robot
 from ._dynamics import vector_field
 
@@ -95,16 +94,18 @@ def steady_states(runs: Sequence, calibration, window: tuple[float, float] = (4.
     """
     if len(runs) == 0:
         raise ValueError("runs: need at least one run")
-    th, sd, uu, ll, ns = [], [], [], [], []
+    th, sd, ll, ns, windows = [], [], [], [], []
     for r in runs:
         mean, std, k = r.steady_state(*window)
         m = r.window(*window)
-        u = np.asarray(calibration.tensions(jnp.asarray(r.lengths[m])))
         th.append(mean)
         sd.append(std)
-        uu.append(u.mean(0))
+        windows.append(r.lengths[m])
         ll.append(r.lengths[m].mean(0))
         ns.append(k)
+    # one call on all windows at once: one shape, so the calibration's operations compile once, not per run
+    u_all = np.asarray(calibration.tensions(jnp.asarray(np.concatenate(windows))))
+    uu = [u.mean(0) for u in np.split(u_all, np.cumsum([len(w) for w in windows])[:-1])]
     return SteadyStates(
         np.asarray(th), np.asarray(sd), np.asarray(uu), np.asarray(ll), np.asarray(ns),
         tuple(r.name for r in runs), tuple(window),
@@ -125,10 +126,13 @@ def static_features(
     model-labelled tensions [N]. r is row i of grad U(q) - G(q) u at q = theta 1 (the
     ``per_link`` and ``lumped`` input models agree there).
     """
-    theta = jnp.asarray(theta)
-    u = jnp.asarray(u)
-    return jnp.stack(
-        [jnp.sin(n * theta), theta, -(u[..., 0] - u[..., 1]), -jnp.sin(theta) * (u[..., 0] + u[..., 1])],
+    return _static_features(jnp.asarray(theta), jnp.asarray(u), n, jnp)
+
+
+def _static_features(theta, u, n, xp):
+    # xp = numpy on the host (fit_static: no compiled operation per data shape), jax.numpy otherwise
+    return xp.stack(
+        [xp.sin(n * theta), theta, -(u[..., 0] - u[..., 1]), -xp.sin(theta) * (u[..., 0] + u[..., 1])],
         axis=-1,
     )
 
@@ -314,7 +318,7 @@ def fit_static(
     """
     fix = _check_fix({"c1": PAPER_C1} if fix is None else dict(fix))
     signs = dict(PAPER_SIGNS if signs is None else signs)
-    x = np.asarray(static_features(data.theta, data.u, n), float)
+    x = _static_features(np.asarray(data.theta, float), np.asarray(data.u, float), n, np)
     k = x.shape[0]
     fixed_idx = [STATIC_NAMES.index(f) for f in fix]
     free_idx = [i for i in range(4) if i not in fixed_idx]
@@ -505,6 +509,8 @@ def simulate_replay(
     ``adjoint``: a diffrax adjoint (``diffrax.ForwardMode()`` for forward-mode
     derivatives; default recursive checkpointing for reverse mode).
     """
+    import diffrax
+
     ts = jnp.asarray(ts)
     lengths = jnp.asarray(lengths)
     dtype = ts.dtype
@@ -670,6 +676,8 @@ def fisher_covariance(
     ``ci`` (8, 2) (log-normal: exp(z +- 1.96 se_z), so always of the right sign), ``corr``
     (k, k) in z, ``sigma_deg``, ``eigvals`` of J^T J and ``jac`` (N, k).
     """
+    import diffrax
+
     z = jnp.asarray(z)
     f = lambda zz: _residuals(zz, spec, base, calibration, batch, 1.0, diffrax.ForwardMode(), rtol, atol, solver).ravel()
     r, jac = eqx.filter_jit(lambda zz: (f(zz), jax.jacfwd(f)(zz)))(z)
@@ -741,6 +749,8 @@ def fit_trajectory_adam(
     the best start by training loss is kept. ``validation`` runs are scored, not fitted.
     Returns a :class:`TrajectoryFit` with the loss curve of the best start.
     """
+    import optax
+
     base = Robot.paper() if base is None else base
     spec = make_spec(init, free)
     batch = batch_runs(runs, t_max=t_max, stride=stride)
@@ -805,6 +815,9 @@ def fit_trajectory_lm(
     Same model, cost, reparametrisation, starts and validation as :func:`fit_trajectory_adam`;
     ``loss_curve`` holds the final loss of each start.
     """
+    import diffrax
+    import optimistix as optx
+
     base = Robot.paper() if base is None else base
     spec = make_spec(init, free)
     batch = batch_runs(runs, t_max=t_max, stride=stride)

@@ -359,6 +359,7 @@ def sweep(
     progress: bool = True,
     devices: Sequence | None = None,
     dtype=None,
+    runner=None,
 ) -> SweepResult:
     """Run a grid (``axes``: name -> values, Cartesian product in C order) or a list
     (``runs``: name -> equal-length values, zipped) of closed-loop step responses.
@@ -374,7 +375,9 @@ def sweep(
     stiffness at the closed-loop equilibrium, :mod:`tendon_jax._stiffness`);
     ``devices`` (default all local devices) the batch is sharded over. Under
     ``jax.distributed`` the chunks are split over the processes and every process returns
-    the full result. Returns a :class:`SweepResult` (metrics :data:`METRICS`).
+    the full result. Returns a :class:`SweepResult` (metrics :data:`METRICS`). ``runner(name,
+    fn, args, static=...)`` runs the compiled chunk on one device in one process (the CLI passes
+    :func:`tendon_jax._cli_cache.cached_program`, which keeps the traced program on disk).
     """
     if (axes is None) == (runs is None):
         raise ValueError("axes/runs: give exactly one of axes (a grid) or runs (a list)")
@@ -444,7 +447,10 @@ def sweep(
         c = mine[j] if j < len(mine) else mine[-1] if mine else 0
         args = chunk_inputs(c)
         t0 = time.perf_counter()
-        res = fn(*args)
+        if runner is not None and n_dev == 1 and n_proc == 1:
+            res = runner("sweep", lambda a: fn(*a), args, static=repr(sorted(static.items())))
+        else:
+            res = fn(*args)
         res = {k: np.asarray(v) for k, v in res.items()}
         if j == 0:
             compile_s = time.perf_counter() - t0
