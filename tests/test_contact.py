@@ -72,12 +72,7 @@ def test_contact_energy_is_conserved_without_damping_and_dissipated_with_it():
     assert e_d[-1] < 0.9 * e[0]
 
 
-@pytest.mark.parametrize("rate", [
-    pytest.param(0.0, marks=pytest.mark.skipif(
-        not __import__("os").environ.get("TENDON_JAX_SLOW_TESTS"),
-        reason="continuous loop with contact: ~1 min on 2 cores; TENDON_JAX_SLOW_TESTS=1")),
-    20.0,
-])
+@pytest.mark.parametrize("rate", [0.0, 20.0])  # the continuous loop: ~15 s on 2 cores
 def test_closed_loop_rest_in_contact_matches_static_balance(rate):
     """Target beyond a foam wall: the simulated rest penetration equals an independent root find."""
     from scipy.optimize import brentq
