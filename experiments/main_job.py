@@ -48,8 +48,11 @@ class _Tee(io.TextIOBase):
             st.flush()
 
 
-def run_cli(argv: list[str], log: list) -> tuple[int, str]:
-    """Run ``tendon-jax argv`` in-process, echoing its output; record it for the report."""
+def run_cli(argv: list[str], log: list, refusal_ok: bool = False) -> tuple[int, str]:
+    """Run ``tendon-jax argv`` in-process, echoing its output; record it for the report.
+
+    ``refusal_ok``: exit 2 (a refused request, e.g. an unreachable stiffness target) is an
+    answer to report, not a failed step."""
     from tendon_jax.cli import main
 
     buf = io.StringIO()
@@ -59,7 +62,7 @@ def run_cli(argv: list[str], log: list) -> tuple[int, str]:
         rc = main(argv)
     dt = time.perf_counter() - t0
     log.append({"argv": argv, "rc": rc, "output": buf.getvalue(), "seconds": dt})
-    if rc != 0:
+    if rc != 0 and not (refusal_ok and rc == 2):
         raise RuntimeError(f"step failed (exit {rc}): tendon-jax {shlex.join(argv)}")
     return rc, buf.getvalue()
 
@@ -131,9 +134,9 @@ def main(argv: list[str] | None = None) -> int:
     run_cli(["identify", *runs, "--stiffness-closed-loop", f"{DATA / 'closedloop_stiffness_vs_gamma_8deg.csv'}:8",
              "--stiffness-open-loop", str(DATA / "openloop_stiffness_vs_mu.csv"), "--calibration-dir", str(DATA),
              "--compare", "none" if args.quick else "standard", "--out", rig_params], log)
-    _, rig_tune_out = run_cli(["tune", "--target-stiffness", str(args.target_stiffness), "--theta-ref", "8",
-                               "--params", rig_params, "--json"], log)
-    rig_tuned = last_json(rig_tune_out)
+    rc, rig_tune_out = run_cli(["tune", "--target-stiffness", str(args.target_stiffness), "--theta-ref", "8",
+                                "--params", rig_params, "--json"], log, refusal_ok=True)
+    rig_tuned = last_json(rig_tune_out) if rc == 0 else {"refused": rig_tune_out.strip().splitlines()[-1]}
     _, rig_k_out = run_cli(["stiffness", "--theta-ref", "8", "--gamma", repr(gamma), "--params", rig_params, "--json"], log)
     rig_tuned["K_T_at_tension_gamma_N_per_mm"] = last_json(rig_k_out)["K_T_N_per_mm"]
     run_cli(["replay", replay_run, "--params", rig_params, "--out", str(out / "rig_replay.csv"),
@@ -187,7 +190,11 @@ def write_report(out: Path, log: list, tuned: dict, k_meas: float, target: float
               f"- tip stiffness measured in simulation (5 mN transverse push): **{k_meas:.5g} N/mm** "
               f"({100 * (k_meas / target - 1):+.2f} % from the spec)",
               f"- total time {total:.0f} s", ""]
-    if rig_tuned is not None:
+    if rig_tuned is not None and "refused" in rig_tuned:
+        lines.insert(-2, f"- on the **rig plant** (identified from every experiment): the target is refused: "
+                         f"{rig_tuned['refused']}; the tension-input model's gamma above gives K_T = "
+                         f"{rig_tuned['K_T_at_tension_gamma_N_per_mm']:.3g} N/mm on the rig plant")
+    elif rig_tuned is not None:
         lines.insert(-2, f"- on the **rig plant** (identified from every experiment; the model that predicts the "
                          f"real robot's stiffness): gamma = {rig_tuned['gamma']:.5g} N m/rad for K_T = {target} N/mm "
                          f"(reachable [{rig_tuned['reachable_N_per_mm'][0]:.3g}, {rig_tuned['reachable_N_per_mm'][1]:.3g}] "

@@ -40,7 +40,7 @@ def main(argv: list[str] | None = None) -> int:
     import tendon_jax as tj
     from experiments._common import DATA, load_runs
     from tendon_jax._rig_identify import (
-        CANDIDATES, Structure, anchor_scores, compare_structures, fit_motor_lag, load_rig_data,
+        CANDIDATES, DEFAULT_STRUCTURE, Structure, anchor_scores, compare_structures, fit_motor_lag, load_rig_data,
         paper_controller, predict, select, sensor_setup, tension_model_scores,
     )
     from tendon_jax._rig_tune import rig_stiffness_vs_gamma, tune_gamma_rig
@@ -52,13 +52,18 @@ def main(argv: list[str] | None = None) -> int:
     runs = load_runs()
     data = load_rig_data(runs, calibration_dir=DATA, open_loop=DATA / "openloop_stiffness_vs_mu.csv",
                          closed_loop=[(DATA / "closedloop_stiffness_vs_gamma_8deg.csv", 8.0)])
-    structures = (Structure(),) if args.quick else CANDIDATES
+    structures = (DEFAULT_STRUCTURE,) if args.quick else CANDIDATES
     if args.quick:
         fit = tj.fit_rig(data, structures[0])
         rows = [{"label": structures[0].label, "fit": fit.scores, "cv": {}, "held_out_cost": math.nan, "_fit": fit}]
     else:
         rows = compare_structures(data, structures, progress=print)
     best = select(rows) if not args.quick else rows[0]
+    if not args.quick:  # every structure against the paper's text (reported; not used to select)
+        for r in rows:
+            ev = external_validation(r["_fit"].rig, data.command, gam_meas=data.cl_sets[0][1])
+            r["external"] = {"table1_10deg_max_abs_err_deg": ev["table1"]["10deg"]["max_abs_err_deg"],
+                             "caption_10deg_mean_rel": ev["stiffness_caption"]["10deg"]["mean_rel"]}
     fit = best["_fit"]
     lag, lag_rmse = fit_motor_lag(fit.rig, runs, iters=4 if args.quick else 14)
     rig = tj.RigPlant(robot=fit.rig.robot, k_cable=fit.rig.k_cable, taut_length=fit.rig.taut_length,
@@ -89,6 +94,8 @@ def main(argv: list[str] | None = None) -> int:
     affine = np.polyfit(g_meas, k_meas, 1)
     resid_sd = float(np.std(k_meas - np.polyval(affine, g_meas), ddof=2))
     at_tuned = float(np.polyval(affine, tuned.gamma)) if tuned.feasible else math.nan
+    # --- external validation: measurements the paper reports only in its text (never fitted)
+    external = external_validation(rig, data.command, gam_meas=data.cl_sets[0][1])
     # --- closed-loop steady states at the runs' set-points and beyond (static, controller as run)
     ss_pred = {}
     for deg in (5.0, 10.0, 15.0) if not args.quick else (5.0,):
@@ -146,7 +153,7 @@ def main(argv: list[str] | None = None) -> int:
                              "reachable_N_per_mm": [x * 1e-3 for x in tuned.reachable],
                              "measured_affine_at_gamma": at_tuned, "measured_scatter_sd": resid_sd,
                              "measured_near": [[float(a), float(b)] for a, b in zip(g_meas[near], k_meas[near])]},
-        "closed_loop_steady_state_deg": ss_pred, "regulation": reg_rows, "oscillation_5deg_Kd1": osc,
+        "external_validation": external, "closed_loop_steady_state_deg": ss_pred, "regulation": reg_rows, "oscillation_5deg_Kd1": osc,
         "time_s": time.perf_counter() - t0,
     }
     (out / "rig_model.json").write_text(json.dumps(report, indent=1, default=float) + "\n")
@@ -163,6 +170,46 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
+def external_validation(rig, command, gam_meas) -> dict:
+    """The rig model against what the paper reports only in its text (``data/paper_text/``): never fitted.
+
+    - Table 1's steady states (theta* 5, 10, 15 deg x gamma x K_d): where the rig rests under the
+      law's commands at the measured theta (the runs' commands at their steady states are those:
+      checked on the bundled runs), minus the measured theta;
+    - the captions' affine K_T(gamma) at 8 and 10 deg, at the 8-deg file's gammas: mean relative error.
+    """
+    import numpy as np
+
+    from tendon_jax._rig import commanded_lengths, static_theta
+    from tendon_jax._rig_identify import paper_controller
+    from tendon_jax._rig_tune import rig_stiffness_vs_gamma
+
+    from experiments._common import DATA
+
+    tab = np.genfromtxt(DATA / "paper_text" / "table1_steady_states.csv", delimiter=",", names=True)
+    out = {"table1": {}, "stiffness_caption": {}}
+    for deg in sorted(set(tab["theta_ref_deg"])):
+        rows = tab[tab["theta_ref_deg"] == deg]
+        err = []
+        for r in rows:
+            th = math.radians(r["rms_deg"])
+            L = commanded_lengths(paper_controller(math.radians(deg), r["gamma"], r["K_d"]), command, th)
+            err.append(math.degrees(float(static_theta(rig, L, th))) - r["rms_deg"])
+        out["table1"][f"{deg:g}deg"] = {"mean_err_deg": float(np.mean(err)), "max_abs_err_deg": float(np.max(np.abs(err))),
+                                       "errors_deg": [float(e) for e in err]}
+    cap = np.genfromtxt(DATA / "paper_text" / "stiffness_10deg_caption.csv", delimiter=",", names=True)
+    g = np.asarray(gam_meas, float)
+    for r in np.atleast_1d(cap):
+        deg = float(r["theta_ref_deg"])
+        K, _ = rig_stiffness_vs_gamma(rig, paper_controller(math.radians(deg)), command, g)
+        K = np.asarray(K) * 1e-3
+        ref = r["kappa1_N_per_mm"] * g + r["kappa2_N_per_mm"]
+        out["stiffness_caption"][f"{deg:g}deg"] = {
+            "gamma": g.tolist(), "caption_N_per_mm": ref.tolist(), "rig_N_per_mm": K.tolist(),
+            "mean_rel": float(np.mean(np.abs(K / ref - 1))), "rig_affine": np.polyfit(g, K, 1).tolist()}
+    return out
+
+
 def _pct(x):
     return "n/a" if x is None or not math.isfinite(x) else f"{100 * x:.1f} %"
 
@@ -173,19 +220,22 @@ def _write_md(path, rep, rows, data):
     from tendon_jax._rig_identify import score_cell as cell
 
     lines = ["# The rig model against every measurement", "",
-             f"Kept: **{rep['kept']}** (the fewest parameters within 5 % of the lowest held-out cost). Drives' lag {rep['motor_lag_s'] * 1e3:.1f} ms "
+             f"Kept: **{rep['kept']}** (among the admissible structures, in-sample closed-loop K_T within 20 %: the fewest parameters within 5 % of the lowest held-out cost). Drives' lag {rep['motor_lag_s'] * 1e3:.1f} ms "
              f"(replay RMSE {rep['replay_rmse_deg']:.3f} deg).", "",
              "## Model comparison (in-sample / held out: leave one experiment out)", "",
-             "| model | " + " | ".join(groups) + " | held-out cost |", "|---" * (len(groups) + 2) + "|"]
+             "| model | " + " | ".join(groups) + " | held-out cost | 10 deg: Table 1 ss / caption K_T (not used to select) |",
+             "|---" * (len(groups) + 3) + "|"]
     for r in rows:
+        ex = r.get("external")
+        ex_s = f"{ex['table1_10deg_max_abs_err_deg']:.3f} deg / {_pct(ex['caption_10deg_mean_rel'])}" if ex else ""
         lines.append(f"| {r['label']} | " + " | ".join(f"{cell(r['fit'], g)} / {cell(r['cv'], g)}" for g in groups)
-                     + f" | {r['held_out_cost']:.3g} |")
-    lines.append("| tension-input plant (static fit) | " + " | ".join(cell(rep["tension_input"], g) for g in groups) + " | |")
+                     + f" | {r['held_out_cost']:.3g} | {ex_s} |")
+    lines.append("| tension-input plant (static fit) | " + " | ".join(cell(rep["tension_input"], g) for g in groups) + " | | |")
     for name, a in rep["anchors"].items():
         lines.append(f"| paper's affine fit 0.0288 gamma + 0.2332 (in-sample) | " +
-                     " | ".join(_pct(a["paper_affine_mean_rel"]) if g == name else "" for g in groups) + " | |")
+                     " | ".join(_pct(a["paper_affine_mean_rel"]) if g == name else "" for g in groups) + " | | |")
         lines.append("| constant (in-sample mean) | " +
-                     " | ".join(_pct(a["constant_mean_rel"]) if g == name else "" for g in groups) + " | |")
+                     " | ".join(_pct(a["constant_mean_rel"]) if g == name else "" for g in groups) + " | | |")
     lines += ["", "Cells: calibration = rms tension error; regulation = max |steady-state theta error|; stiffness = "
               "mean relative error. Held-out cost = geometric mean over experiments of the held-out error in measurement "
               "sigmas (0.15 N, 0.05 deg, 12 %).", "", "## Parameters", "", "| parameter | value | se |", "|---|---|---|"]
@@ -197,7 +247,18 @@ def _write_md(path, rep, rows, data):
               f"[{t['reachable_N_per_mm'][0]:.4g}, {t['reachable_N_per_mm'][1]:.4g}] N/mm). The measured series' "
               f"affine fit gives {t['measured_affine_at_gamma']:.4g} N/mm there (scatter sd {t['measured_scatter_sd']:.3g}); "
               f"measured points within 1 of that gamma: {t['measured_near']}.", "",
-              "## Closed-loop steady states (controller as run, static)", ""]
+              "## External validation (the paper's text; never fitted)", "",
+              "| check | rig model | criterion |", "|---|---|---|"]
+    ev = rep["external_validation"]
+    for d, v in ev["table1"].items():
+        lines.append(f"| Table 1 steady states at {d} (12 runs): statics at the law's commands minus measured | "
+                     f"mean {v['mean_err_deg']:+.3f} deg, max abs {v['max_abs_err_deg']:.3f} deg | within 0.1 deg |")
+    for d, v in ev["stiffness_caption"].items():
+        a = v["rig_affine"]
+        lines.append(f"| K_T(gamma) at {d} vs the caption's affine fit | mean relative error {100 * v['mean_rel']:.1f} % "
+                     f"(rig's own affine fit {a[0]:.4f} gamma + {a[1]:.4f}) | "
+                     f"{'<= 20 % (the bundled points)' if d == '8deg' else '<= 35 % (never seen)'} |")
+    lines += ["", "## Closed-loop steady states (controller as run, static)", ""]
     for d, th in rep["closed_loop_steady_state_deg"].items():
         lines.append(f"- theta* = {d:g} deg: the rig settles at {th:.4f} deg")
     lines += ["", "## Regulation runs", "", "| run | measured ss | replay RMSE | replay ss err | closed-loop ss | "
@@ -230,7 +291,10 @@ def _plots(out, rep, curves, traces, data, pred, rig, rig_cal):
         ax[0].plot(g, K, "-" if d == 8.0 else "--", label=f"rig model {d:g} deg" + ("" if d == 8.0 else " (prediction)"))
     ax[0].plot(c["gamma"], c["tension_N_per_mm"], "x:", color="0.5", label="tension-input model")
     gg = np.asarray(c["gamma"])
-    ax[0].plot(gg, 0.0288 * gg + 0.2332, color="0.7", label="paper's affine fit")
+    ax[0].plot(gg, 0.0288 * gg + 0.2332, color="0.7", label="paper's affine fit (8 deg)")
+    cap10 = rep["external_validation"]["stiffness_caption"].get("10deg")
+    if cap10:
+        ax[0].plot(cap10["gamma"], cap10["caption_N_per_mm"], color="0.7", ls="--", label="paper's caption fit (10 deg, not fitted)")
     ax[0].set_xscale("log")
     ax[0].set_xlabel("gamma [N m/rad]")
     ax[0].set_ylabel("K_T [N/mm]")

@@ -292,7 +292,7 @@ def _identify_rig(args, runs, cal, cal_dir) -> int:
     import numpy as np
 
     from ._rig_identify import (
-        CANDIDATES, PAPER_CONTROLLER_MODEL, STANDARD, Structure, select, anchor_scores, compare_structures, fit_motor_lag,
+        CANDIDATES, DEFAULT_STRUCTURE, PAPER_CONTROLLER_MODEL, STANDARD, Structure, select, anchor_scores, compare_structures, fit_motor_lag,
         load_rig_data, tension_model_scores,
     )
     from .io import save_params
@@ -324,9 +324,10 @@ def _identify_rig(args, runs, cal, cal_dir) -> int:
     else:
         from ._rig_identify import fit_rig
 
-        f = fit_rig(data, Structure())
-        rows = [{"label": Structure().label, "structure": dataclasses.asdict(Structure()), "fit": f.scores, "cv": None,
-                 "held_out_cost": float("nan"), "n_params": len(Structure().names()), "_fit": f}]
+        st = DEFAULT_STRUCTURE
+        f = fit_rig(data, st)
+        rows = [{"label": st.label, "structure": dataclasses.asdict(st), "fit": f.scores, "cv": None,
+                 "held_out_cost": float("nan"), "n_params": len(st.names()), "_fit": f}]
     best = select(rows)
     fit = best["_fit"]
     lag, lag_rmse = fit_motor_lag(fit.rig, runs)

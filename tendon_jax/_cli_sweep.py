@@ -57,7 +57,10 @@ def register(subparsers) -> None:
                    help="largest fixed step [s] (default 0.05 for ros2; smaller = more accurate)")
     p.add_argument("--stiffness", action="store_true", help="add K_T at the closed-loop equilibrium [N/mm]")
     p.add_argument("--float32", action="store_true", help="compute in float32 (faster, less accurate)")
-    p.add_argument("--params", metavar="FILE.json", help="robot params file (default: the paper's robot)")
+    p.add_argument("--params", metavar="FILE.json", help="robot params file (default: the paper's robot); a rig "
+                   "params file runs the rig plant (needs --rate > 0; metrics: final/ss error/std/overshoot/rise)")
+    p.add_argument("--controller-params", metavar="FILE.json",
+                   help="rig plant only: the controller's model from this params file (default: the rig file's)")
     p.add_argument("--out", required=True, metavar="FILE.csv", help="output CSV (one row per run)")
     p.add_argument("--npz", metavar="FILE.npz", help="also write every column as arrays")
     p.add_argument("--plot", metavar="FILE.png", help="heat map of --metric over the first two swept axes")
@@ -86,7 +89,10 @@ def cmd_sweep(args) -> int:
         raise CliError("--noise needs a sampled-data loop: set --rate > 0")
     if args.metric not in METRICS:
         raise CliError(f"--metric: unknown {args.metric!r}; allowed: {', '.join(METRICS)}")
-    robot = load_robot(args.params)
+    from ._cli_rig_sim import rig_spec, rig_sweep
+
+    rig = rig_spec(args.params, args.controller_params, 5.0, 0.0)
+    robot = load_robot(args.params) if rig is None else None
     axes = {}
     try:
         axes["gamma"] = parse_range(args.gamma, log=args.log)
@@ -100,6 +106,12 @@ def cmd_sweep(args) -> int:
             axes[name.strip()] = parse_range(text, log=args.log)
     except ValueError as e:
         raise CliError(str(e)) from None
+    if rig is not None:
+        n_runs = int(np.prod([float(len(v)) for v in axes.values()]))
+        if n_runs > MAX_RUNS and not args.yes:
+            raise CliError(f"{n_runs:.3g} rig runs: above the budget of {MAX_RUNS:.0e} runs; narrow the ranges, or pass --yes")
+        print(f"rig plant: {n_runs} runs of {args.duration:g} s at {args.rate:g} Hz", flush=True)
+        return rig_sweep(args, *rig, axes)
     scheme = args.scheme or ("ros2" if args.rate == 0 else "exp")
     if scheme == "ros2":
         base = FastOptions() if args.rate == 0 else SAMPLED_OPTIONS

@@ -539,16 +539,65 @@ def rig_replay(rig: RigPlant, t: Float[ArrayLike, " T"], commands: Float[ArrayLi
     return RigTrajectory(t=t, theta=th, lengths=L, command=cmds, u=u)
 
 
+def _rig_period_diffrax(rig: RigPlant, state, L_app, t0, period, options):
+    # The rig over one held command with the diffrax core: the drives' lag in closed form,
+    # L(t) = L_app + (L_start - L_app) exp(-(t - t0) / lag), inside the adaptive solve of the
+    # port-Hamiltonian mechanics (cable tensions u(q, L(t)) as the input).
+    from ._robot import momentum
+    from ._simulate import _solve
+
+    n = rig.n
+    L_start, y = state
+
+    def L_of(t):
+        return L_app + (L_start - L_app) * jnp.exp(-(t - t0) / rig.motor_lag)
+
+    def u_of(t, q, p):
+        return cable_tensions(rig, q, L_of(t))
+
+    q0, v0 = y[:n], y[n:]
+    ts = jnp.stack([t0, t0 + period])
+    sol, (q, p) = _solve(rig.robot, u_of, None, None, ts, (q0, momentum(rig.robot, q0, v0)), options, False)
+    from ._robot import velocity
+
+    y1 = jnp.concatenate([q[-1], velocity(rig.robot, q[-1], p[-1])])
+    import diffrax
+
+    ok = sol.result == diffrax.RESULTS.successful
+    return (L_of(t0 + period), y1), ok
+
+
+def rig_solver_options(max_steps: int = 4000, rtol: float = 1e-6, atol: float = 1e-9):
+    """The diffrax core's settings for the rig: Kvaerno5 with a full Newton root finder.
+
+    diffrax's default chord iteration (Jacobian frozen per step) diverges at the cables'
+    slack/taut knee (their stiffness jumps from 0 to k over 0.2 mm) and exhausts any step
+    budget there; a Newton iteration with a fresh Jacobian per iterate does not.
+    ``max_steps`` is per control period.
+    """
+    import diffrax
+    import optimistix as optx
+
+    from ._simulate import SolverOptions
+
+    return SolverOptions(solver=diffrax.Kvaerno5(root_finder=optx.Newton(rtol=1e-8, atol=1e-10)), rtol=rtol,
+                         atol=atol, max_steps=max_steps)
+
+
 def rig_closed_loop(rig: RigPlant, ctrl: Controller, command: LengthCommand, duration: float, rate: float = 18.0,
                     substeps: int = 8, noise_std: float = 0.0, key=None, lengths0=None,
-                    dynamic: bool = True, estimator: Estimator = Estimator()) -> RigTrajectory:
+                    dynamic: bool = True, estimator: Estimator = Estimator(), solver=None) -> RigTrajectory:
     """The rig under ``ctrl`` as it ran: tracker angle, finite-difference velocity, one period of delay,
     tensions -> lengths through ``command``, the drives' lag, the robot's mechanics.
 
     Each period runs :func:`control_period` (with ``estimator``) on the tracker angle (tip angle / n, plus white
-    noise of ``noise_std`` [rad]), then ``substeps`` ROS2 steps of the plant under the held
-    command. ``duration`` [s], ``rate`` [Hz]. Starts at rest with the drives at ``lengths0``
-    [m] (default: the command for zero tension). Sampled once per period (``t = k / rate``).
+    noise of ``noise_std`` [rad]), then the plant under the held command: ``substeps`` ROS2
+    steps (the fast fixed-grid scheme, default), or, with ``solver`` a
+    :class:`~tendon_jax.SolverOptions` (use :func:`rig_solver_options`: the default chord
+    iteration stalls at the slack knee), the adaptive diffrax core over the period (the drives'
+    lag in closed form inside the solve; a failed solve gives NaN from there on). ``duration``
+    [s], ``rate`` [Hz]. Starts at rest with the drives at ``lengths0`` [m] (default: the
+    command for zero tension). Sampled once per period (``t = k / rate``).
     """
     from ._fast import geometry
 
@@ -560,15 +609,44 @@ def rig_closed_loop(rig: RigPlant, ctrl: Controller, command: LengthCommand, dur
     y0 = _rest_state(rig, L0)
     key = jax.random.PRNGKey(0) if key is None else key
     noise = noise_std * jax.random.normal(key, (steps,))
+    ks = jnp.arange(steps)
 
-    def step(carry, e):
+    def step(carry, x):
+        e, k = x
         L_act, y, st = carry
         th = jnp.mean(y[:n])
         L_app, st, _ = control_period(ctrl, command, st, th + e, period, estimator)
         out = (th, L_act, L_app, cable_tensions(rig, y[:n], L_act))
-        L_act, y = _rig_substeps(rig, geo, (L_act, y), L_app, period / substeps, substeps, dynamic)
+        if solver is None:
+            L_act, y = _rig_substeps(rig, geo, (L_act, y), L_app, period / substeps, substeps, dynamic)
+        else:
+            (L_act, y), ok = _rig_period_diffrax(rig, (L_act, y), L_app, k * period, period, solver)
+            y = jnp.where(ok, y, jnp.nan)
         return (L_act, y, st), out
 
     st0 = initial_period_state(jnp.mean(y0[:n]), L0, estimator)
-    _, (th, L, Lc, u) = jax.lax.scan(step, (L0, y0, st0), noise)
+    _, (th, L, Lc, u) = jax.lax.scan(step, (L0, y0, st0), (noise, ks))
     return RigTrajectory(t=jnp.arange(steps) * period, theta=th, lengths=L, command=Lc, u=u)
+
+
+def rig_run_metrics(traj: RigTrajectory, theta_ref, window: float = 2.0) -> dict:
+    """Step-response metrics of a rig run (traceable, so vmap-able over a sweep).
+
+    Keys: ``final_theta_deg`` (mean over the last ``window`` s), ``ss_error_deg`` (that minus
+    theta_ref), ``std_last_deg`` (its spread: chatter or oscillation), ``overshoot_pct``
+    (over the final value), ``rise_time_s`` (first time at 90 % of the final value),
+    ``max_tension_N``, ``ok`` (finite).
+    """
+    t, th = traj.t, traj.theta
+    last = t >= t[-1] - window
+    w = last.astype(th.dtype)
+    fin = jnp.sum(th * w) / jnp.sum(w)
+    std = jnp.sqrt(jnp.sum(((th - fin) ** 2) * w) / jnp.sum(w))
+    sgn = jnp.sign(fin)
+    over = jnp.maximum(jnp.max(sgn * th) - jnp.abs(fin), 0.0) / jnp.maximum(jnp.abs(fin), 1e-12)
+    hit = sgn * th >= 0.9 * jnp.abs(fin)
+    rise = jnp.where(jnp.any(hit), t[jnp.argmax(hit)], jnp.nan)
+    deg = 180.0 / jnp.pi
+    return {"final_theta_deg": fin * deg, "ss_error_deg": (fin - theta_ref) * deg, "std_last_deg": std * deg,
+            "overshoot_pct": 100.0 * over, "rise_time_s": rise, "max_tension_N": jnp.max(traj.u),
+            "ok": jnp.all(jnp.isfinite(th))}

@@ -32,7 +32,9 @@ from ._control import Controller, control_law
 from ._rig import (
     LengthCommand,
     RigPlant,
+    cable_tensions,
     closed_loop_theta,
+    commanded_lengths,
     rig_closed_loop_stiffness,
     rig_open_loop_stiffness,
     static_tensions,
@@ -49,6 +51,8 @@ SIGMA_THETA = math.radians(0.05)
 SIGMA_LOG_K = 0.12
 #: the paper's identified statics read as closed-loop steady states (see :func:`load_rig_data`)
 SIGMA_PAPER_STATICS = math.radians(0.2)
+#: sd of log(rig tension / law tension) where the law holds the rig (factor 2)
+SIGMA_LOG_TENSION_SCALE = math.log(2.0)
 #: the paper's identification experiment: 15 equilibria (Sec. 6.3), here 1 .. 15 deg
 PAPER_STATICS_DEG = tuple(float(d) for d in range(1, 16))
 
@@ -175,7 +179,7 @@ def gains_from_name(name: str):
 
 
 def load_rig_data(runs: Sequence, *, calibration_dir=None, open_loop=None, closed_loop=(), window=(4.0, 8.0),
-                  n: int = 6, paper_statics: bool = False) -> RigData:
+                  n: int = 6, paper_statics: bool = True) -> RigData:
     """Gather every experiment into a :class:`RigData` (host side).
 
     ``runs``: :class:`tendon_jax.io.Run` objects (steady states from ``window`` [s]); runs whose
@@ -183,13 +187,16 @@ def load_rig_data(runs: Sequence, *, calibration_dir=None, open_loop=None, close
     ``calibration_dir``: folder with the two calibration CSVs; ``open_loop``: path of the
     open-loop stiffness CSV; ``closed_loop``: ``[(path, theta_ref_deg), ...]``.
 
-    ``paper_statics``: also use the paper's own identification experiment (15 equilibria,
-    Sec. 6.3) through its published fit: the controller that ran is that fit, turned into
-    lengths by the law read back here, so each equilibrium theta in 1 .. 15 deg is a
-    closed-loop steady state at theta* = theta (sigma 0.2 deg: the two measured set-points land
-    0.07 and 0.24 deg short). It is the only information between the runs' two set-points.
-    Off by default: no candidate structure fits it together with the measurements (max error
-    ~3.6 deg after the fit; see the README's rig section).
+    ``paper_statics`` (default on when the runs fix the law): also use the paper's own
+    identification experiment (15 equilibria, 1 .. 15 deg, Sec. 6.3) through its published fit.
+    That fit is the controller's model, and the runs show the law's commands (the fit's
+    tensions turned into lengths by the law read back here) holding the robot at the measured
+    theta (within 0.07-0.24 deg at 5 and 15 deg). So, for each theta in 1 .. 15 deg: the rig
+    driven by the law's commands at theta rests at theta (sigma 0.2 deg). This is the residual
+    of the statics at given lengths, not of the loop's fixed point (near-neutral, so a tiny
+    model error moves that fixed point by degrees). It is the only information between the
+    runs' two set-points; without it the bundled data leave the plant between 5 and 15 deg
+    undetermined (see the README's rig section for the held-out numbers with and without it).
     """
     ss_l, ss_t, names, gl_runs, gl, setp = [], [], [], [], [], []
     for r in runs:
@@ -291,10 +298,11 @@ class Structure:
 
 #: Weak physical priors (mean, sd) on the unconstrained parameters: they keep a fit with an
 #: experiment held out from wandering into unphysical values, and barely move a full fit.
-#: Lever ~ the robot's 25 mm radius (factor 2), cable + spine series stiffness 0.5-50 N/mm,
+#: Lever ~ the robot's 25 mm radius (factor 2), its change with the bend |g1| <~ 10 cm (the
+#: routing's curvature term), cable + spine series stiffness 0.5-50 N/mm,
 #: joint stiffness 0.1-10 N m/rad, "gravity" |alpha1| ~ 1 N m, taut lengths near 252 mm.
 PRIORS = dict(alpha1=(0.0, 1.0), log_alpha2=(0.0, math.log(10.0)), log_g0=(math.log(0.025), math.log(2.0)),
-              g1_coef=(0.0, 0.02), log_k1=(math.log(5000.0), math.log(10.0)), log_k2=(math.log(5000.0), math.log(10.0)),
+              g1_coef=(0.0, 0.1), log_k1=(math.log(5000.0), math.log(10.0)), log_k2=(math.log(5000.0), math.log(10.0)),
               Lambda1=(0.252, 0.02), Lambda2=(0.252, 0.02), log_u_floor=(math.log(1.5), math.log(3.0)),
               log_sigma=(math.log(0.1), math.log(10.0)), k_spring=(0.0, 1000.0), log_knee=(math.log(1e-3), math.log(10.0)),
               Lambda_cal1=(0.252, 0.02), Lambda_cal2=(0.252, 0.02), log_k_cal=(math.log(1000.0), math.log(10.0)))
@@ -405,7 +413,14 @@ def _predict(rig: RigPlant, a: _Arrays, rig_cal: RigPlant | None = None) -> list
     if a.cal_tensions.shape[0]:
         out.append(jax.vmap(lambda L: static_tensions(rig_cal, L)[1])(a.cal_lengths))
     if a.ps_theta.shape[0]:
-        out.append(jax.vmap(lambda th: closed_loop_theta(rig, paper_controller(th, 1.0, 1.0, n=rig.n), a.command))(a.ps_theta))
+        # where the law's commands at theta hold the rig (not the loop's fixed point: see
+        # load_rig_data), and cable 1's tension there (for the tension-scale prior)
+        def ps(th):
+            ctrl = paper_controller(th, 1.0, 1.0, n=rig.n)
+            L = commanded_lengths(ctrl, a.command, th)
+            t = static_theta(rig, L, th)
+            return t, cable_tensions(rig, t * jnp.ones((rig.n,), t.dtype), L)[0]
+        out.append(jax.vmap(ps)(a.ps_theta))
     if a.ss_theta.shape[0]:
         out.append(jax.vmap(lambda L, th: static_theta(rig, L, th))(a.ss_lengths, a.ss_theta))
     if a.ol_mu.shape[0]:
@@ -424,7 +439,14 @@ def _weighted_residuals(rig: RigPlant, a: _Arrays, w, rig_cal=None) -> jax.Array
     if a.cal_tensions.shape[0]:
         r.append(((p[i] - a.cal_tensions) / SIGMA_U).ravel() * w[gi]); i += 1; gi += 1
     if a.ps_theta.shape[0]:
-        r.append((p[i] - a.ps_theta) / SIGMA_PAPER_STATICS * w[gi]); i += 1; gi += 1
+        th, u1 = p[i]
+        u_law = jax.vmap(lambda t: control_law(paper_controller(t, 1.0, 1.0, n=rig.n), t * jnp.ones((rig.n,), t.dtype),
+                                               jnp.zeros((rig.n,), t.dtype)).u[0])(a.ps_theta)
+        r.append((th - a.ps_theta) / SIGMA_PAPER_STATICS * w[gi])
+        # tension scale: the law's tensions became lengths through a load-cell calibration, so the
+        # rig's cable tension where the law holds it is the law's within a factor ~2 (no load
+        # cells in the runs: without this the scale of the closed-loop tensions is free)
+        r.append(jnp.log((u1 + 1.0) / (u_law + 1.0)) / SIGMA_LOG_TENSION_SCALE * w[gi]); i += 1; gi += 1
     if a.ss_theta.shape[0]:
         r.append((p[i] - a.ss_theta) / SIGMA_THETA * w[gi + a.ss_group]); i += 1
         gi += a.n_reg
@@ -459,7 +481,7 @@ def scores(rig: RigPlant, data: RigData, rig_cal: RigPlant | None = None) -> dic
     if "calibration" in p:
         s["calibration"] = {"rms_N": float(np.sqrt(np.mean((p["calibration"] - data.cal_tensions) ** 2)))}
     if "paper_statics" in p:
-        e = np.degrees(p["paper_statics"] - data.ps_theta)
+        e = np.degrees(p["paper_statics"][0] - data.ps_theta)
         s["paper_statics"] = {"max_abs_deg": float(np.max(np.abs(e))), "errors_deg": [float(x) for x in e]}
     if "regulation" in p:
         e = np.degrees(p["regulation"] - data.ss_theta)
@@ -556,22 +578,56 @@ def _lm(y0, weights, E, c, mask, prior_mu, prior_sd, arrays: _Arrays, base: Robo
     return levenberg_marquardt(fn, y0, weights, max_steps, free=mask)
 
 
-def fit_rig(data: RigData, structure: Structure = Structure(), base: Robot | None = None,
+#: One more start: the optimum the full comparison reaches on the bundled data
+#: (``experiments/rig_model.py``, the kept structure; a warm start found by fitting one
+#: structure after another). Only a start: the fit converges on whatever data it is given.
+BUNDLED_OPTIMUM = dict(alpha1=-0.362, log_alpha2=math.log(1.845), log_g0=math.log(0.01823), g1_coef=-0.0522,
+                       log_k1=math.log(1516.0), log_k2=math.log(2.1e5), Lambda1=0.24895, Lambda2=0.24898,
+                       log_u_floor=math.log(1.693), log_sigma=math.log(1.051), log_knee=math.log(3.95e-4),
+                       Lambda_cal1=0.26279, Lambda_cal2=0.23524, log_k_cal=math.log(522.4))
+
+
+def _starts(structure: Structure) -> list[np.ndarray]:
+    # The cost has several basins (the bundled runs sit at two set-points only): a near-constant
+    # lever or one that changes with the bend (g1 of either sign, a few cm), soft or stiff
+    # cables. Every fit starts from each and keeps the lowest cost: which basin wins is decided
+    # by the data, not by the start.
+    z = initial_vector(structure)
+    nm = structure.names()
+    out = [np.array([BUNDLED_OPTIMUM.get(k, v) for k, v in zip(nm, z)])]
+    for g0, g1 in ((None, None), (0.016, 0.09), (0.02, -0.05)):
+        if g1 is not None and not structure.geometric:
+            continue
+        for k in (None, 3000.0):
+            z2 = z.copy()
+            if g0 is not None:
+                z2[nm.index("log_g0")] = math.log(g0)
+                z2[nm.index("g1_coef")] = g1
+            if k is not None:
+                for name in ("log_k1", "log_k2"):
+                    if name in nm:
+                        z2[nm.index(name)] = math.log(k)
+            out.append(z2)
+    return out
+
+
+def fit_rig(data: RigData, structure: Structure | None = None, base: Robot | None = None,
             z0=None, max_steps: int = 300, weights=None) -> RigFit:
     """Fit the rig's static parameters to every experiment in ``data`` (Levenberg-Marquardt).
 
     Gradient-based through the equilibrium and stiffness solves. One compiled program serves
     every structure and every ``weights`` (per experiment, 0 = held out) for data of one shape.
-    ``z0``: start (free parameters in ``structure.names()`` order). Returns a :class:`RigFit`
-    with the Gauss-Newton covariance s^2 (J^T J)^-1 (s^2 = cost / dof) of the free parameters.
+    ``z0``: start (free parameters in ``structure.names()`` order); default: the lowest cost of
+    seven starts, across the basins (lever constant or varying with the bend; soft or stiff
+    cables; the bundled data's optimum, :data:`BUNDLED_OPTIMUM`).
+    Returns a :class:`RigFit` with the Gauss-Newton covariance s^2 (J^T J)^-1 (s^2 = cost / dof)
+    of the free parameters.
     """
     base = Robot.paper() if base is None else base
+    structure = DEFAULT_STRUCTURE if structure is None else structure
     names = structure.names()
     m, k = len(GENERAL), len(names)
-    z0_given = z0
-    z0 = np.asarray(initial_vector(structure) if z0 is None else z0, float)
     dt = jnp.result_type(float)
-    y0 = jnp.zeros(m, dt).at[:k].set(jnp.asarray(z0, dt))
     mask = jnp.zeros(m, dt).at[:k].set(1.0)
     mu = jnp.zeros(m, dt).at[:k].set(jnp.asarray([PRIORS[n][0] for n in names], dt))
     sd = jnp.ones(m, dt).at[:k].set(jnp.asarray([PRIORS[n][1] for n in names], dt))
@@ -579,15 +635,16 @@ def fit_rig(data: RigData, structure: Structure = Structure(), base: Robot | Non
     groups = data.groups()
     w = jnp.ones(len(groups), dt) if weights is None else jnp.asarray(weights, dt)
     arrays = _arrays(data)
-    if "paper_statics" in groups and z0_given is None:
-        # the closed-loop roots are only smooth in the parameters near a good model: start
-        # from the fit without them (same compiled program: the weights are data)
-        w0 = w.at[groups.index("paper_statics")].set(0.0)
-        y0, _, _, _ = _lm(y0, w0, E, c, mask, mu, sd, arrays, base, max_steps)
-    y, r, J, steps = _lm(y0, w, E, c, mask, mu, sd, arrays, base, max_steps)
+    best = None
+    for z_start in ([np.asarray(z0, float)] if z0 is not None else _starts(structure)):
+        y0 = jnp.zeros(m, dt).at[:k].set(jnp.asarray(z_start, dt))
+        y, r, J, steps = _lm(y0, w, E, c, mask, mu, sd, arrays, base, max_steps)
+        cost = float(jnp.sum(r**2))
+        if best is None or (np.isfinite(cost) and not cost >= best[0]):
+            best = (cost, y, r, J, steps)
+    cost, y, r, J, steps = best
     z = np.asarray(y)[:k]
     Jf = np.asarray(J)[:, :k]
-    cost = float(jnp.sum(r**2))
     used = int(np.sum(np.asarray(r) != 0)) - k
     dof = max(used - k, 1)
     cov = np.linalg.pinv(Jf.T @ Jf) * cost / dof
@@ -595,13 +652,14 @@ def fit_rig(data: RigData, structure: Structure = Structure(), base: Robot | Non
     return RigFit(structure, z, cov, rig, cost, used, scores(rig, data, sensor_setup(rig, z, structure)), int(steps))
 
 
-def cross_validate(data: RigData, structure: Structure = Structure(), base: Robot | None = None,
+def cross_validate(data: RigData, structure: Structure | None = None, base: Robot | None = None,
                    full: RigFit | None = None) -> dict:
     """Leave-one-experiment-out: for each experiment, fit on the others (warm start) and score it.
 
     Returns ``{experiment: held-out score}`` (the keys of :func:`scores`).
     """
     groups = data.groups()
+    structure = DEFAULT_STRUCTURE if structure is None else structure
     full = fit_rig(data, structure, base) if full is None else full
     out = {}
     for i, g in enumerate(groups):
@@ -624,7 +682,16 @@ CANDIDATES = (
     Structure(friction=True),
     Structure(friction=True, knee=True),
     Structure(friction=True, potential="nonlinear"),
+    Structure(friction=True, two_cables=True),
+    Structure(friction=True, two_cables=True, knee=True),
 )
+
+
+#: The structure the full comparison keeps on the bundled data (admissible, lowest held-out cost:
+#: ``experiments/rig_model.py``): pre-sliding friction, a stiffness per cable, a fitted slack knee,
+#: the load-cell setup's own taut lengths and stiffness. ``fit_rig`` and ``identify --compare
+#: none`` use it.
+DEFAULT_STRUCTURE = Structure(friction=True, two_cables=True, knee=True)
 
 
 def score_cell(s: dict | None, group: str, width: int = 0) -> str:
@@ -639,8 +706,10 @@ def score_cell(s: dict | None, group: str, width: int = 0) -> str:
     return f"{100 * v['mean_rel']:{width}.1f} %"
 
 
-#: The structures ``identify`` compares by default: without friction, one shared setup, and the default.
-STANDARD = (Structure(friction=False), Structure(friction=True, setups="shared"), Structure())
+#: The structures ``identify`` compares by default: without friction, and the three lowest held-out
+#: costs of the full comparison on the bundled data (``experiments/rig_model.py``).
+STANDARD = (Structure(friction=False), Structure(), Structure(friction=True, setups="offsets"),
+            Structure(friction=True, two_cables=True, knee=True))
 
 
 def held_out_cost(cv: dict) -> float:
@@ -717,11 +786,26 @@ def anchor_scores(data: RigData) -> dict:
     return out
 
 
+#: In-sample mean relative error of the closed-loop K_T that a kept structure must reach: the
+#: issue's bar (<= 20 %; the measured curve's own scatter about its affine fit is 10-17 %).
+ADMISSIBLE_STIFFNESS_REL = 0.20
+
+
+def admissible(row: dict, bar: float = ADMISSIBLE_STIFFNESS_REL) -> bool:
+    """Whether a structure reproduces, in sample, what it is for: every closed-loop K_T curve
+    within ``bar`` mean relative error (a model that cannot fit its tuning target is under-fitted,
+    whatever its held-out score)."""
+    cl = [v for k, v in (row.get("fit") or {}).items() if k.startswith("closedloop")]
+    return all(v["mean_rel"] <= bar for v in cl)
+
+
 def select(rows: list[dict], tolerance: float = 0.05) -> dict:
-    """The row to keep: the fewest parameters among those within ``tolerance`` of the lowest held-out cost."""
+    """The row to keep: among the admissible structures (:func:`admissible`; all, if none is), the
+    fewest parameters among those within ``tolerance`` of the lowest held-out cost."""
     finite = [r for r in rows if r.get("cv") is not None and np.isfinite(r["held_out_cost"])]
     if not finite:
         return rows[0]
+    finite = [r for r in finite if admissible(r)] or finite
     best = min(r["held_out_cost"] for r in finite)
     near = [r for r in finite if r["held_out_cost"] <= best * (1 + tolerance)]
     return min(near, key=lambda r: (r["n_params"], r["held_out_cost"]))

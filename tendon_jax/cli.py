@@ -240,7 +240,12 @@ def _add_simulate(sub) -> None:
     p.add_argument("--rate", type=nonneg_float, default=20.0, metavar="HZ",
                    help="control rate [Hz], 0 = continuous (default 20, as on the robot)")
     p.add_argument("--dt-save", type=positive_float, default=0.01, metavar="S", help="save interval [s] (default 0.01)")
-    p.add_argument("--params", metavar="FILE.json", help="robot params file (default: the paper's robot)")
+    p.add_argument("--params", metavar="FILE.json", help="robot params file (default: the paper's robot); a rig "
+                   "params file (plant: rig, from identify with stiffness data) runs the rig plant: lengths "
+                   "commanded at --rate, elastic one-sided cables, the drives' lag (columns: see README)")
+    p.add_argument("--controller-params", metavar="FILE.json",
+                   help="rig plant only: the controller's model from this params file (default: the rig file's "
+                   "controller_model, the paper's)")
     p.add_argument("--tip-force", type=finite_float, nargs=2, metavar=("FX", "FY"), default=None,
                    help="constant tip force in the world frame [N]")
     p.add_argument("--noise", type=nonneg_float, default=0.0, metavar="DEG",
@@ -264,6 +269,11 @@ def cmd_simulate(args) -> int:
 
     from ._control import Controller
 
+    from ._cli_rig_sim import rig_simulate, rig_spec
+
+    rig = rig_spec(args.params, args.controller_params, args.theta_ref, args.tau2)
+    if rig is not None:
+        return rig_simulate(args, *rig)
     robot = load_robot(args.params)
     n = robot.n
     all_cols = simulate_columns(n)

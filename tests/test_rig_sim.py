@@ -1,0 +1,86 @@
+"""The rig plant in closed loop: the fast scheme against the diffrax core, the run metrics, and
+``simulate``/``sweep`` on a rig params file from the command line."""
+
+import csv
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import tendon_jax as tj
+from tendon_jax._rig import RigTrajectory, rig_closed_loop, rig_run_metrics, rig_solver_options
+from tendon_jax.cli import main
+from tendon_jax._rig_identify import PAPER_CONTROLLER_MODEL
+from tendon_jax.io import save_params
+from test_rig import make_rig
+
+COMMAND = tj.LengthCommand.paper(L_taut0=0.2495)
+EST = tj.Estimator(velocity_filter=0.5, damping_scale=-0.67, delay=2)
+
+
+def test_fast_scheme_matches_the_diffrax_core():
+    # The same rig, controller, estimator and held commands: only the integrator differs (8 ROS2
+    # steps per period vs adaptive Kvaerno5 with Newton, lag in closed form inside the solve).
+    rig = make_rig(lag=0.06)
+    ctrl = tj.paper_controller(math.radians(5), gamma=1.0, K_d=1.0)
+    fast = jax.jit(lambda c: rig_closed_loop(rig, c, COMMAND, 1.5, 18.0, estimator=EST))(ctrl)
+    ref = jax.jit(lambda c: rig_closed_loop(rig, c, COMMAND, 1.5, 18.0, estimator=EST,
+                                            solver=rig_solver_options()))(ctrl)
+    d = np.degrees(np.abs(np.asarray(fast.theta) - np.asarray(ref.theta)))
+    assert np.all(np.isfinite(d))
+    assert np.degrees(np.ptp(np.asarray(ref.theta))) > 1.0  # it moved: the comparison means something
+    assert d.max() < 0.02  # deg
+    assert np.allclose(np.asarray(fast.command), np.asarray(ref.command), atol=1e-4)
+
+
+def test_run_metrics_of_a_known_response():
+    t = jnp.arange(0, 5.0, 0.05)
+    th = jnp.radians(5.0) * (1 - jnp.exp(-t / 0.2))  # first order: no overshoot, settled in the last 2 s
+    tr = RigTrajectory(t=t, theta=th, lengths=jnp.zeros((t.size, 2)), command=jnp.zeros((t.size, 2)),
+                       u=jnp.ones((t.size, 2)) * jnp.array([3.0, 1.0]))
+    m = {k: float(v) for k, v in rig_run_metrics(tr, math.radians(5.0)).items()}
+    assert m["final_theta_deg"] == pytest.approx(5.0, abs=1e-3)
+    assert m["rise_time_s"] == pytest.approx(0.2 * math.log(10), abs=0.05)  # 90 % of a first-order step
+    assert m["overshoot_pct"] == pytest.approx(0.0, abs=1e-4)
+    assert m["max_tension_N"] == 3.0 and m["ok"] == 1.0
+    bad = RigTrajectory(t=t, theta=th.at[10].set(jnp.nan), lengths=tr.lengths, command=tr.command, u=tr.u)
+    assert float(rig_run_metrics(bad, 0.0)["ok"]) == 0.0
+
+
+@pytest.fixture(scope="module")
+def rig_file(tmp_path_factory):
+    d = tmp_path_factory.mktemp("rigsim")
+    p = d / "rig.json"
+    rig = make_rig(lag=0.06)
+    save_params(p, rig.robot, rig=rig, length_command=COMMAND, controller_model=PAPER_CONTROLLER_MODEL, estimator=EST)
+    return p
+
+
+def test_simulate_on_a_rig_params_file(rig_file, tmp_path, capsys):
+    out = tmp_path / "r.csv"
+    assert main(["simulate", "--params", str(rig_file), "--theta-ref", "5", "--duration", "4", "--rate", "18",
+                 "--out", str(out)]) == 0
+    rows = list(csv.DictReader(out.open()))
+    assert len(rows) == int(round(4 * 18)) + 1
+    assert set(rows[0]) == {"time_s", "theta_deg", "L1_mm", "L2_mm", "L1_cmd_mm", "L2_cmd_mm", "u1_N", "u2_N"}
+    th = np.array([float(r["theta_deg"]) for r in rows])
+    assert abs(th[-1] - 5.0) < 1.0  # the controller brings the rig near its set-point
+    assert "rig plant" in capsys.readouterr().out
+    assert main(["simulate", "--params", str(rig_file), "--theta-ref", "5", "--rate", "0",
+                 "--out", str(tmp_path / "x.csv")]) != 0
+    assert "--rate" in capsys.readouterr().err
+    assert not (tmp_path / "x.csv").exists()
+
+
+def test_sweep_on_a_rig_params_file(rig_file, tmp_path):
+    out = tmp_path / "s.csv"
+    assert main(["sweep", "--params", str(rig_file), "--gamma", "0.5,5", "--kd", "0.1,1", "--rate", "18",
+                 "--duration", "3", "--chunk", "3", "--no-progress", "--out", str(out)]) == 0
+    rows = list(csv.DictReader(out.open()))
+    assert len(rows) == 4
+    assert {"final_theta_deg", "ss_error_deg", "std_last_deg", "rise_time_s", "ok"} <= set(rows[0])
+    # each row is its own run: a larger gamma brings the rig closer to theta*
+    err = {(float(r["gamma"]), float(r["K_d"])): abs(float(r["ss_error_deg"])) for r in rows}
+    assert err[(5.0, 1.0)] < err[(0.5, 1.0)]
