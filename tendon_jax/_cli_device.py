@@ -133,7 +133,9 @@ def register(subparsers) -> None:
                         "privilege the run goes on at normal priority (the summary says which); 0 = off (default 50); "
                         "ignored with --fast (virtual clock)")
     # simulated robot
-    p.add_argument("--plant-params", metavar="FILE.json", help="params of the simulated plant (default: the controller's robot)")
+    p.add_argument("--plant-params", metavar="FILE.json", help="params of the simulated plant (default: the controller's "
+                   "robot); a rig params file (plant: rig) simulates the rig: the written tensions become drive "
+                   "lengths through its calibration, elastic one-sided cables bend the robot")
     p.add_argument("--noise", type=nonneg_float, default=None, metavar="DEG", help="simulated theta noise std [deg]")
     p.add_argument("--delay", type=_positive_int, default=None, metavar="N", help="simulated actuation delay [periods]")
     p.add_argument("--tip-force", type=finite_float, nargs=2, default=None, metavar=("FX", "FY"), help="simulated tip force [N]")
@@ -498,6 +500,19 @@ def _interrupted(guard, when: str) -> int:
     return guard.exit_code
 
 
+def _rig_plant_spec(path):
+    """The :class:`tendon_jax.io.PlantSpec` of ``path`` if it is a rig params file (``plant: rig``), else ``None``."""
+    if not path:
+        return None
+    from .io import load_plant
+
+    try:
+        spec = load_plant(path)
+    except ValueError as e:
+        raise CliError(str(e)) from None
+    return spec if spec.rig is not None else None
+
+
 def cmd_run(args) -> int:
     """Run ``tendon-jax run``; the exit status is the summary's (0, 1, 130, 143)."""
     from .device._signals import SignalGuard
@@ -549,17 +564,27 @@ def _build_run(args, tables, guard):
     if hardware:
         device = _hardware_device(args, robot, tables, clock)
     else:
-        plant = load_robot(args.plant_params) if args.plant_params else robot
+        rig_spec = _rig_plant_spec(args.plant_params)
+        plant = rig_spec.rig.robot if rig_spec is not None else (load_robot(args.plant_params) if args.plant_params else robot)
         if plant.n != robot.n:
             raise CliError(f"--plant-params: the plant has {plant.n} links, the controller's model {robot.n}")
-        device = SimulatedRobot(
-            plant, clock=clock, noise_std=math.radians(args.noise), delay=args.delay,
-            tip_force=None if args.tip_force is None else np.asarray(args.tip_force, float), seed=args.seed,
-            integrator=args.integrator, sample_rate=args.sensor_rate,
-            # real time: the integrator's default (diffrax: precompile its fallback, never compile
-            # mid-run); on a virtual clock a late compile only costs time
-            precompile_fallback=False if args.fast else None,
-        )
+        if rig_spec is not None:
+            if args.tip_force is not None or args.delay or args.integrator != "ros2":
+                raise CliError("--plant-params: the simulated rig (a rig params file) takes no --tip-force, --delay or "
+                               "--integrator diffrax (its drives' lag and cables are the rig's own)")
+            from .device._simulated_rig import SimulatedRig
+
+            device = SimulatedRig(rig_spec.rig, rig_spec.length_command, clock=clock,
+                                  noise_std=math.radians(args.noise), sample_rate=args.sensor_rate, seed=args.seed)
+        else:
+            device = SimulatedRobot(
+                plant, clock=clock, noise_std=math.radians(args.noise), delay=args.delay,
+                tip_force=None if args.tip_force is None else np.asarray(args.tip_force, float), seed=args.seed,
+                integrator=args.integrator, sample_rate=args.sensor_rate,
+                # real time: the integrator's default (diffrax: precompile its fallback, never compile
+                # mid-run); on a virtual clock a late compile only costs time
+                precompile_fallback=False if args.fast else None,
+            )
     ctrl = _build_controller(args, robot)
     try:
         limits = SafetyLimits(

@@ -84,3 +84,39 @@ def test_sweep_on_a_rig_params_file(rig_file, tmp_path):
     # each row is its own run: a larger gamma brings the rig closer to theta*
     err = {(float(r["gamma"]), float(r["K_d"])): abs(float(r["ss_error_deg"])) for r in rows}
     assert err[(5.0, 1.0)] < err[(0.5, 1.0)]
+
+
+def test_simulated_rig_device_settles_at_the_statics_of_its_commanded_lengths():
+    # A held tension command becomes drive lengths through the calibration; after the lag and the
+    # transient the device rests where the rig's statics put it for those lengths, and its
+    # current-sensed tensions are the cables' (not the commanded ones).
+    from tendon_jax.device import VirtualClock
+    from tendon_jax.device._simulated_rig import SimulatedRig
+
+    rig = make_rig(lag=0.05)
+    clock = VirtualClock()
+    dev = SimulatedRig(rig, COMMAND, clock=clock)
+    u = np.array([9.0, 1.0])
+    with dev:
+        for _ in range(600):  # 3 s at 200 Hz
+            clock.advance(0.005)
+            r = dev.read()
+            dev.write(u)
+    L = COMMAND.lengths(jnp.asarray(u))
+    th, cables = tj.static_tensions(rig, L)
+    assert r.theta == pytest.approx(float(th), abs=1e-4)
+    assert np.allclose(r.current_tensions, np.asarray(cables), rtol=1e-3)
+    assert r.tensions == (9.0, 1.0)
+    assert dev.state == "finalized"
+
+
+def test_run_on_the_simulated_rig(rig_file, tmp_path, capsys):
+    log = tmp_path / "run.csv"
+    assert main(["run", "--device", "sim", "--plant-params", str(rig_file), "--theta-ref", "5", "--duration", "2",
+                 "--fast", "--log", str(log)]) == 0
+    out = capsys.readouterr().out
+    th_end = float(out.split("theta(end) = ")[1].split()[0])
+    assert abs(th_end - 5.0) < 1.5
+    assert len(list(csv.DictReader(log.open()))) >= 400
+    assert main(["run", "--device", "sim", "--plant-params", str(rig_file), "--theta-ref", "5", "--duration", "1",
+                 "--fast", "--integrator", "diffrax"]) == 2

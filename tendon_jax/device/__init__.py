@@ -47,3 +47,4 @@ from ._ndi import NDISerialTracker as NDISerialTracker
 from ._signals import EXIT_CODES as EXIT_CODES, SignalGuard as SignalGuard
 from ._replay import ReplayDevice as ReplayDevice
 from ._simulated import FAULT_KINDS as FAULT_KINDS, SimFault as SimFault, SimulatedRobot as SimulatedRobot
+from ._simulated_rig import SimulatedRig as SimulatedRig
