@@ -113,8 +113,12 @@ def register(sub) -> None:
                    "stiffness_minus_1sd_N_per_mm, stiffness_plus_1sd_N_per_mm)")
     p.add_argument("--compare", choices=("standard", "all", "none"), default="standard",
                    help="rig: fit and cross-validate (leave one experiment out) the candidate structures and keep "
-                   "the one with the lowest held-out error: standard (3 structures, default), all (6), or none "
-                   "(the default structure, no cross-validation)")
+                   "the admissible one with the lowest held-out error: standard (4 structures, default), all (8), "
+                   "or none (the default structure, no cross-validation)")
+    p.add_argument("--paper-statics", choices=("on", "off"), default="on",
+                   help="rig: also fit the paper's own identification experiment (15 equilibria, 1-15 deg) as 'the "
+                   "law's commands at theta hold the rig at theta' (default on; it describes the paper's "
+                   "OctRobot-I under the paper's controller model: turn it off for another robot)")
     p.set_defaults(func=cmd_identify)
 
     r = sub.add_parser(
@@ -305,7 +309,8 @@ def _identify_rig(args, runs, cal, cal_dir) -> int:
         raise CliError(f"--stiffness-open-loop {args.stiffness_open_loop}: no such file")
     try:
         data = load_rig_data(runs, calibration_dir=cal_dir, open_loop=args.stiffness_open_loop,
-                             closed_loop=args.stiffness_closed_loop, window=tuple(args.window), n=args.n)
+                             closed_loop=args.stiffness_closed_loop, window=tuple(args.window), n=args.n,
+                             paper_statics=args.paper_statics == "on")
     except ValueError as e:
         raise CliError(str(e)) from None
     print(f"rig identification from {len(runs)} run(s), calibration {cal_dir}, "
