@@ -70,7 +70,9 @@ def test_bad_input_one_line_exit_2_no_file_touched(tmp_path, capsys, argv, phras
     assert phrase in err[0], err[0]
     assert "inf" not in err[0].split("--tau2")[-1] or "--tau2 >=" not in err[0]
     assert _digest(tmp_path) == before  # no input damaged, no output (not even a partial one) written
-    assert elapsed < 15.0
+    # (how long each case takes is measured by benchmarks/bench_cli.py, not asserted: the house
+    # rule is no absolute-time asserts on these noisy machines)
+    print(f"{' '.join(argv[:2])}: {elapsed:.2f} s")
 
 
 def test_stiffness_minus_8_still_advises_a_finite_tau2(capsys):
