@@ -82,11 +82,12 @@ _EXPORTS: dict[str, tuple[str, ...]] = {
         "cable_path_change", "cable_stretch", "cable_tensions", "closed_loop_theta",
         "commanded_lengths", "control_period", "initial_period_state", "rig_closed_loop",
         "rig_closed_loop_stiffness", "rig_joint_stiffness", "rig_open_loop_stiffness", "rig_replay",
+        "rig_run_metrics", "rig_solver_options",
         "rig_static_residual=static_residual", "static_tensions", "static_theta",
     ),
     "_rig_identify": (
-        "RigData", "RigFit", "Structure", "cross_validate", "fit_rig_controller", "fit_rig",
-        "load_rig_data", "paper_controller",
+        "DEFAULT_STRUCTURE", "RigData", "RigFit", "Structure", "compare_structures", "cross_validate",
+        "fit_rig_controller", "fit_rig", "load_rig_data", "paper_controller",
     ),
 }
 
