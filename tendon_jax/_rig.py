@@ -368,27 +368,19 @@ RIG_UNITS = {"k_cable": "N/m", "taut_length": "m", "u_floor": "N", "sigma": "N m
 
 def rig_from_dict(robot: Robot, d: dict, *, where: str = "rig") -> RigPlant:
     """Build a :class:`RigPlant` from ``robot`` and a dict with exactly :data:`RIG_FIELDS`."""
+    from .io._params import exact_fields, finite_number
+
     if not isinstance(d, dict):
         raise ValueError(f"{where}: expected an object with the rig's fields, got {type(d).__name__}")
-    missing = [f for f in RIG_FIELDS if f not in d]
-    extra = [f for f in d if f not in RIG_FIELDS]
-    if missing:
-        raise ValueError(f"{where}: missing field(s) {', '.join(missing)}")
-    if extra:
-        raise ValueError(f"{where}: unknown field(s) {', '.join(extra)} (allowed: {', '.join(RIG_FIELDS)})")
+    exact_fields(d, RIG_FIELDS, where)
     for f in ("k_cable", "taut_length"):
         v = d[f]
         if not (isinstance(v, list) and len(v) == 2 and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v)):
             raise ValueError(f"{where}.{f}: expected a list of 2 numbers, got {v!r}")
-    for f in ("u_floor", "sigma", "motor_lag", "knee"):
-        v = d[f]
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v):
-            raise ValueError(f"{where}.{f}: expected a finite number, got {v!r}")
+    scalars = {f: finite_number(d[f], f"{where}.{f}") for f in ("u_floor", "sigma", "motor_lag", "knee")}
     try:
         return RigPlant(robot=robot, k_cable=np.asarray(d["k_cable"], float),
-                        taut_length=np.asarray(d["taut_length"], float), u_floor=float(d["u_floor"]),
-                        sigma=float(d["sigma"]), motor_lag=float(d["motor_lag"]),
-                        knee=float(d["knee"]))
+                        taut_length=np.asarray(d["taut_length"], float), **scalars)
     except ValueError as e:
         raise ValueError(f"{where}.{e}") from None
 

@@ -71,14 +71,7 @@ def robot_from_dict(d: dict[str, Any], *, where: str = "robot") -> Robot:
     """
     if not isinstance(d, dict):
         raise ValueError(f"{where}: expected an object with the robot's fields, got {type(d).__name__}")
-    missing = [f for f in ROBOT_FIELDS if f not in d]
-    extra = [f for f in d if f not in ROBOT_FIELDS]
-    if missing:
-        raise ValueError(f"{where}: missing field(s) {', '.join(missing)}")
-    if extra:
-        raise ValueError(
-            f"{where}: unknown field(s) {', '.join(extra)} (allowed: {', '.join(ROBOT_FIELDS)})"
-        )
+    exact_fields(d, ROBOT_FIELDS, where)
     kwargs: dict[str, Any] = {}
     for f in _ARRAY_FIELDS:
         v = d[f]
@@ -86,10 +79,7 @@ def robot_from_dict(d: dict[str, Any], *, where: str = "robot") -> Robot:
             raise ValueError(f"{where}.{f}: expected a list of numbers, got {v!r}")
         kwargs[f] = np.asarray(v, dtype=float)
     for f in _SCALAR_FIELDS:
-        v = d[f]
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-            raise ValueError(f"{where}.{f}: expected a finite number, got {v!r}")
-        kwargs[f] = float(v)
+        kwargs[f] = finite_number(d[f], f"{where}.{f}")
     for f in _STATIC_FIELDS:
         kwargs[f] = d[f]
     try:
@@ -174,19 +164,28 @@ class PlantSpec:
         return "rig" if self.rig is not None else "tension"
 
 
+def exact_fields(d: dict, fields, where: str) -> None:
+    """Raise ``ValueError`` naming ``where`` unless ``d`` has exactly ``fields`` (missing ones first)."""
+    missing = [f for f in fields if f not in d]
+    extra = [f for f in d if f not in fields]
+    if missing:
+        raise ValueError(f"{where}: missing field(s) {', '.join(missing)}")
+    if extra:
+        raise ValueError(f"{where}: unknown field(s) {', '.join(extra)} (allowed: {', '.join(fields)})")
+
+
+def finite_number(v, where: str) -> float:
+    """``v`` as a float if it is a finite JSON number (not a bool), else ``ValueError`` naming ``where``."""
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+        raise ValueError(f"{where}: expected a finite number, got {v!r}")
+    return float(v)
+
+
 def _numbers(obj, fields, where):
     if not isinstance(obj, dict):
         raise ValueError(f"{where}: expected an object with {', '.join(fields)}")
-    missing = [f for f in fields if f not in obj]
-    extra = [f for f in obj if f not in fields]
-    if missing or extra:
-        raise ValueError(f"{where}: " + (f"missing field(s) {', '.join(missing)}" if missing else
-                                         f"unknown field(s) {', '.join(extra)} (allowed: {', '.join(fields)})"))
-    for f in fields:
-        v = obj[f]
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-            raise ValueError(f"{where}.{f}: expected a finite number, got {v!r}")
-    return {f: float(obj[f]) for f in fields}
+    exact_fields(obj, fields, where)
+    return {f: finite_number(obj[f], f"{where}.{f}") for f in fields}
 
 
 def load_plant(path: str | Path) -> PlantSpec:
