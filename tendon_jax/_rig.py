@@ -43,9 +43,9 @@ from jaxtyping import Array, ArrayLike, Float
 
 from ._checks import check_finite, check_positive
 from ._control import Controller, control_law
-from ._robot import Robot, _as_float_array, input_matrix, potential_gradient, tip_jacobian
+from ._robot import Robot, _as_float_array, tip_jacobian
 from ._fast import ros2_step_fast
-from ._stiffness import transverse_direction
+from ._stiffness import open_loop_static_force, transverse_direction
 
 #: The paper's controller turned its tensions into lengths with its own Hooke fits (Sec. 6.1,
 #: fig. lvsf): tau1 = -0.2238 dL + 0.5622 (dL = L1 - L2 in the data's labels) and the taut
@@ -194,12 +194,13 @@ def static_residual(
     lengths: Float[ArrayLike, " 2"],
     tip_force: Float[ArrayLike, " 2"] | None = None,
 ) -> Float[Array, " n"]:
-    """-grad U(q) + G(q) u(q, L) + J_tip^T f [N m]: zero at a static equilibrium of the rig."""
+    """-grad U(q) + G(q) u(q, L) + J_tip^T f [N m]: zero at a static equilibrium of the rig.
+
+    The tension-input plant's static force (:func:`tendon_jax.open_loop_static_force`, negated)
+    at the cables' tensions u(q, L).
+    """
     q = jnp.asarray(q)
-    r = -potential_gradient(rig.robot, q) + input_matrix(rig.robot, q) @ cable_tensions(rig, q, lengths)
-    if tip_force is not None:
-        r = r + tip_jacobian(rig.robot, q).T @ jnp.asarray(tip_force)
-    return r
+    return -open_loop_static_force(rig.robot, q, cable_tensions(rig, q, lengths), tip_force)
 
 
 def _newton_theta(residual, theta0, iters: int = 20, max_step: float = 0.1):
@@ -535,7 +536,8 @@ def _rig_period_diffrax(rig: RigPlant, state, L_app, t0, period, options):
     # The rig over one held command with the diffrax core: the drives' lag in closed form,
     # L(t) = L_app + (L_start - L_app) exp(-(t - t0) / lag), inside the adaptive solve of the
     # port-Hamiltonian mechanics (cable tensions u(q, L(t)) as the input).
-    from ._robot import momentum
+    import diffrax
+
     from ._simulate import _solve
 
     n = rig.n
@@ -547,14 +549,10 @@ def _rig_period_diffrax(rig: RigPlant, state, L_app, t0, period, options):
     def u_of(t, q, p):
         return cable_tensions(rig, q, L_of(t))
 
-    q0, v0 = y[:n], y[n:]
+    # y = (q, p), as in the fast path's ROS2 steps
     ts = jnp.stack([t0, t0 + period])
-    sol, (q, p) = _solve(rig.robot, u_of, None, None, ts, (q0, momentum(rig.robot, q0, v0)), options, False)
-    from ._robot import velocity
-
-    y1 = jnp.concatenate([q[-1], velocity(rig.robot, q[-1], p[-1])])
-    import diffrax
-
+    sol, (q, p) = _solve(rig.robot, u_of, None, None, ts, (y[:n], y[n:]), options, False)
+    y1 = jnp.concatenate([q[-1], p[-1]])
     ok = sol.result == diffrax.RESULTS.successful
     return (L_of(t0 + period), y1), ok
 
