@@ -117,32 +117,36 @@ def _fmt(x: float) -> float | None:
     return float(x) if math.isfinite(float(x)) else None
 
 
-def _rig_setup(args):
-    """``(spec, template controller, command)`` for a rig params file, or ``None`` for a tension-input one."""
+def rig_setup(params: str | None, controller_params: str | None, theta_ref_deg: float, tau2: float):
+    """``(spec, template controller, command)`` for a rig params file, or ``None`` for a tension-input one.
+
+    The template is the controller at ``theta_ref_deg`` [deg] and ``tau2`` [N] (gamma = K_d = 1)
+    whose model comes from ``controller_params`` (default: the rig file's ``controller_model``).
+    """
     from . import Controller
     from .io import load_plant
 
-    if args.params is None:
+    if params is None:
         return None
     try:
-        spec = load_plant(args.params)
+        spec = load_plant(params)
     except ValueError as e:
         raise CliError(str(e)) from None
     if spec.rig is None:
-        if args.controller_params is not None:
+        if controller_params is not None:
             raise CliError("--controller-params: only meaningful with a rig params file (--params from identify with "
                            "stiffness data); a tension-input plant's controller uses its own model")
         return None
     model = spec.controller_model
-    if args.controller_params is not None:
+    if controller_params is not None:
         try:
-            cspec = load_plant(args.controller_params)
+            cspec = load_plant(controller_params)
         except ValueError as e:
             raise CliError(str(e)) from None
         model = cspec.controller_model or {f: float(getattr(cspec.robot, f)) for f in ("alpha1", "alpha2", "g0", "g1_coef")}
     if model is None:
         model = {f: float(getattr(spec.robot, f)) for f in ("alpha1", "alpha2", "g0", "g1_coef")}
-    template = Controller(theta_ref=math.radians(args.theta_ref), gamma=1.0, K_d=1.0, tau2=args.tau2,
+    template = Controller(theta_ref=math.radians(theta_ref_deg), gamma=1.0, K_d=1.0, tau2=tau2,
                           n=spec.robot.n, **model)
     from ._diagnose import check_workspace
 
@@ -187,7 +191,7 @@ def _rig_stiffness(args, spec, template, command) -> int:
 def cmd_stiffness(args) -> int:
     """Run ``tendon-jax stiffness``."""
     setup_jax()
-    rig = _rig_setup(args)
+    rig = rig_setup(args.params, args.controller_params, args.theta_ref, args.tau2)
     if rig is not None:
         return _rig_stiffness(args, *rig)
     import jax.numpy as jnp
@@ -274,7 +278,7 @@ def cmd_tune(args) -> int:
 
     if args.gamma_min >= args.gamma_max:
         raise CliError(f"--gamma-min {args.gamma_min:g} must be < --gamma-max {args.gamma_max:g}")
-    rig = _rig_setup(args)
+    rig = rig_setup(args.params, args.controller_params, args.theta_ref, args.tau2)
     if rig is not None:
         return _rig_tune(args, *rig)
     robot = load_robot(args.params)

@@ -17,18 +17,6 @@ from .cli import CliError, write_csv
 RIG_COLUMNS = ("time_s", "theta_deg", "L1_mm", "L2_mm", "L1_cmd_mm", "L2_cmd_mm", "u1_N", "u2_N")
 
 
-def rig_spec(params: str | None, controller_params: str | None, theta_ref_deg: float, tau2: float):
-    """``(spec, template controller, command)`` for a rig params file, or ``None`` for any other plant."""
-    from ._cli_analysis import _rig_setup
-
-    class _A:  # the attributes _rig_setup reads
-        pass
-
-    a = _A()
-    a.params, a.controller_params, a.theta_ref, a.tau2 = params, controller_params, theta_ref_deg, tau2
-    return _rig_setup(a)
-
-
 def _check_rig_args(args) -> None:
     if args.rate <= 0:
         raise CliError("--rate: the rig runs a sampled-data loop (its drives take one command per period); "

@@ -89,9 +89,10 @@ def cmd_sweep(args) -> int:
         raise CliError("--noise needs a sampled-data loop: set --rate > 0")
     if args.metric not in METRICS:
         raise CliError(f"--metric: unknown {args.metric!r}; allowed: {', '.join(METRICS)}")
-    from ._cli_rig_sim import rig_spec, rig_sweep
+    from ._cli_analysis import rig_setup
+    from ._cli_rig_sim import rig_sweep
 
-    rig = rig_spec(args.params, args.controller_params, 5.0, 0.0)
+    rig = rig_setup(args.params, args.controller_params, 5.0, 0.0)
     robot = load_robot(args.params) if rig is None else None
     axes = {}
     try:

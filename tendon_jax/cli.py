@@ -269,9 +269,10 @@ def cmd_simulate(args) -> int:
 
     from ._control import Controller
 
-    from ._cli_rig_sim import rig_simulate, rig_spec
+    from ._cli_analysis import rig_setup
+    from ._cli_rig_sim import rig_simulate
 
-    rig = rig_spec(args.params, args.controller_params, args.theta_ref, args.tau2)
+    rig = rig_setup(args.params, args.controller_params, args.theta_ref, args.tau2)
     if rig is not None:
         return rig_simulate(args, *rig)
     robot = load_robot(args.params)
