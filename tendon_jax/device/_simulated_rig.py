@@ -15,6 +15,7 @@ Between reads the plant runs ROS2 steps of the rig's mechanics (the same step as
 from __future__ import annotations
 
 import collections
+import dataclasses
 import math
 
 import numpy as np
@@ -62,7 +63,6 @@ class SimulatedRig(Device):
 
     def _build(self):
         import jax
-        import jax.numpy as jnp
 
         from .._fast import geometry
         from .._rig import _rig_substeps, cable_tensions
@@ -76,15 +76,15 @@ class SimulatedRig(Device):
             return L_act, y, u
 
         self._advance = advance
-        self._jnp = jnp
+        command = self.command
+        self._lengths = jax.jit(lambda u: command.lengths(u))  # tensions -> drive lengths, once per write
 
     def _connect(self) -> None:
         from .._rig import _rest_state, cable_tensions
 
         if self._advance is None:
             self._build()
-        jnp = self._jnp
-        self._L_cmd = jnp.asarray(self.command.lengths(jnp.zeros(2)))
+        self._L_cmd = self._lengths(np.zeros(2))
         self._L_act = self._L_cmd
         self._y = _rest_state(self.rig, self._L_cmd)
         self._u_cable = cable_tensions(self.rig, self._y[: self.n], self._L_act)
@@ -106,8 +106,6 @@ class SimulatedRig(Device):
         k = max(1, math.ceil(gap / self.chunk))
         for _ in range(k):
             self._L_act, self._y, self._u_cable = self._advance(self._L_act, self._y, self._L_cmd, gap / k)
-        if not np.all(np.isfinite(np.asarray(self._y))):
-            raise DeviceError("simulated rig: the plant's state is not finite (the loop drove it unstable)")
 
     def _read(self) -> Reading:
         now = self.clock.now()
@@ -115,7 +113,10 @@ class SimulatedRig(Device):
         self._t_last = now
         k = self.reads
         self.reads += 1
-        q = np.asarray(self._y[: self.n])
+        y = np.asarray(self._y)  # one transfer of the state per read
+        if not np.all(np.isfinite(y)):
+            raise DeviceError("simulated rig: the plant's state is not finite (the loop drove it unstable)")
+        q = y[: self.n]
         theta_true = float(np.mean(q))
         theta = theta_true + (self._rng.normal(0.0, self.noise_std) if self.noise_std > 0 else 0.0)
         u_cable = np.asarray(self._u_cable)
@@ -128,8 +129,6 @@ class SimulatedRig(Device):
         if self.sample_rate is not None:
             frame = int((now - self._t_start) * self.sample_rate)
             if self._last_sample is not None and frame == self._last_frame:
-                import dataclasses
-
                 return dataclasses.replace(self._last_sample, tensions=written, lengths=reading.lengths,
                                            current_tensions=reading.current_tensions)
             self._last_frame = frame
@@ -141,7 +140,7 @@ class SimulatedRig(Device):
             raise DeviceError(f"simulated rig: tensions must be finite and >= 0 N, got {u}")
         self.writes.append(u.copy())
         self._u_written = u.copy()
-        self._L_cmd = self._jnp.asarray(self.command.lengths(self._jnp.asarray(u)))
+        self._L_cmd = self._lengths(u)
 
     def _disable(self) -> None:
         # Drives off: they stop holding, the spools pay out and the cables go slack.
