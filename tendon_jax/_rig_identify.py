@@ -414,12 +414,13 @@ def _predict(rig: RigPlant, a: _Arrays, rig_cal: RigPlant | None = None) -> list
         out.append(jax.vmap(lambda L: static_tensions(rig_cal, L)[1])(a.cal_lengths))
     if a.ps_theta.shape[0]:
         # where the law's commands at theta hold the rig (not the loop's fixed point: see
-        # load_rig_data), and cable 1's tension there (for the tension-scale prior)
+        # load_rig_data), cable 1's tension there and the law's (for the tension-scale prior)
         def ps(th):
             ctrl = paper_controller(th, 1.0, 1.0, n=rig.n)
+            ones = jnp.ones((rig.n,), th.dtype)
             L = commanded_lengths(ctrl, a.command, th)
             t = static_theta(rig, L, th)
-            return t, cable_tensions(rig, t * jnp.ones((rig.n,), t.dtype), L)[0]
+            return t, cable_tensions(rig, t * ones, L)[0], control_law(ctrl, th * ones, 0.0 * ones).u[0]
         out.append(jax.vmap(ps)(a.ps_theta))
     if a.ss_theta.shape[0]:
         out.append(jax.vmap(lambda L, th: static_theta(rig, L, th))(a.ss_lengths, a.ss_theta))
@@ -439,9 +440,7 @@ def _weighted_residuals(rig: RigPlant, a: _Arrays, w, rig_cal=None) -> jax.Array
     if a.cal_tensions.shape[0]:
         r.append(((p[i] - a.cal_tensions) / SIGMA_U).ravel() * w[gi]); i += 1; gi += 1
     if a.ps_theta.shape[0]:
-        th, u1 = p[i]
-        u_law = jax.vmap(lambda t: control_law(paper_controller(t, 1.0, 1.0, n=rig.n), t * jnp.ones((rig.n,), t.dtype),
-                                               jnp.zeros((rig.n,), t.dtype)).u[0])(a.ps_theta)
+        th, u1, u_law = p[i]
         r.append((th - a.ps_theta) / SIGMA_PAPER_STATICS * w[gi])
         # tension scale: the law's tensions became lengths through a load-cell calibration, so the
         # rig's cable tension where the law holds it is the law's within a factor ~2 (no load
