@@ -136,11 +136,8 @@ def rig_sweep(args, spec, template, command, axes: dict) -> int:
     keys = jax.random.split(jax.random.PRNGKey(args.seed), n)
     parts, t0, t_first = [], time.perf_counter(), None
     for i in range(0, n, chunk):
-        xs = grid[i:i + chunk]
-        pad = chunk - len(xs)
-        xj = jnp.asarray(np.concatenate([xs, np.repeat(xs[-1:], pad, 0)]) if pad else xs)
-        kj = keys[i:i + chunk] if not pad else jnp.concatenate([keys[i:], jnp.repeat(keys[-1:], pad, 0)])
-        m = {k: np.asarray(v)[: len(xs)] for k, v in batch(xj, kj).items()}
+        idx = np.minimum(np.arange(i, i + chunk), n - 1)  # pad the last chunk by repeating its last run (as _sweep)
+        m = {k: np.asarray(v)[: min(chunk, n - i)] for k, v in batch(jnp.asarray(grid[idx]), keys[idx]).items()}
         parts.append(m)
         if t_first is None:
             t_first = time.perf_counter() - t0
