@@ -40,7 +40,7 @@ def main(argv: list[str] | None = None) -> int:
     import tendon_jax as tj
     from experiments._common import DATA, load_runs
     from tendon_jax._rig_identify import (
-        CANDIDATES, DEFAULT_STRUCTURE, Structure, anchor_scores, compare_structures, fit_motor_lag, load_rig_data,
+        CANDIDATES, DEFAULT_STRUCTURE, Structure, anchor_scores, compare_structures, fit_rig_dynamics, load_rig_data,
         paper_controller, predict, select, sensor_setup, tension_model_scores,
     )
     from tendon_jax._rig_tune import rig_stiffness_vs_gamma, tune_gamma_rig
@@ -61,13 +61,12 @@ def main(argv: list[str] | None = None) -> int:
     best = select(rows) if not args.quick else rows[0]
     if not args.quick:  # every structure against the paper's text (reported; not used to select)
         for r in rows:
-            ev = external_validation(r["_fit"].rig, data.command, gam_meas=data.cl_sets[0][1])
+            ev = external_validation(r["_fit"].rig, data.command, gam_meas=data.cl_sets[0][1], estimator=data.estimator)
             r["external"] = {"table1_10deg_max_abs_err_deg": ev["table1"]["10deg"]["max_abs_err_deg"],
                              "caption_10deg_mean_rel": ev["stiffness_caption"]["10deg"]["mean_rel"]}
     fit = best["_fit"]
-    lag, lag_rmse = fit_motor_lag(fit.rig, runs, iters=4 if args.quick else 14)
-    rig = tj.RigPlant(robot=fit.rig.robot, k_cable=fit.rig.k_cable, taut_length=fit.rig.taut_length,
-                      u_floor=fit.rig.u_floor, sigma=fit.rig.sigma, motor_lag=lag, knee=fit.rig.knee)
+    rig, dyn = fit_rig_dynamics(fit.rig, runs, refine=15 if args.quick else 40)
+    lag, lag_rmse = dyn["motor_lag_s"], dyn["replay_rmse_deg"]
     rig_cal = sensor_setup(rig, fit.z, fit.structure)
     cal, _ = fit_calibration(DATA)
     baseline = tension_model_scores(runs, data, cal)
@@ -78,7 +77,7 @@ def main(argv: list[str] | None = None) -> int:
     gam = np.geomspace(0.05, 20.0, 9 if args.quick else 41)
     curves = {}
     for deg in ((8.0,) if args.quick else (5.0, 8.0, 10.0, 12.0, 15.0)):
-        K, th = rig_stiffness_vs_gamma(rig, paper_controller(math.radians(deg)), data.command, gam)
+        K, th = rig_stiffness_vs_gamma(rig, paper_controller(math.radians(deg)), data.command, gam, data.estimator)
         curves[deg] = (np.asarray(K) * 1e-3, np.degrees(np.asarray(th)))
     tension_plant = tj.fit_static(tj.steady_states(runs, cal), constrained=True).robot(tj.Robot.paper(6))
     kt_tension = []
@@ -88,25 +87,28 @@ def main(argv: list[str] | None = None) -> int:
         except Exception:  # noqa: BLE001
             kt_tension.append(math.nan)
     # --- tuning: gamma for 0.3 N/mm at 8 deg on the rig, against the measured series
-    tuned = tune_gamma_rig(rig, paper_controller(math.radians(8)), data.command, 300.0, gamma_range=(1e-3, 1e2))
+    tuned = tune_gamma_rig(rig, paper_controller(math.radians(8)), data.command, 300.0, gamma_range=(1e-3, 1e2),
+                           estimator=data.estimator)
     g_meas, k_meas = data.cl_sets[0][1], data.cl_sets[0][2] * 1e-3
     near = np.abs(g_meas - tuned.gamma) <= 1.0 if tuned.feasible else np.zeros_like(g_meas, bool)
     affine = np.polyfit(g_meas, k_meas, 1)
     resid_sd = float(np.std(k_meas - np.polyval(affine, g_meas), ddof=2))
     at_tuned = float(np.polyval(affine, tuned.gamma)) if tuned.feasible else math.nan
     # --- external validation: measurements the paper reports only in its text (never fitted)
-    external = external_validation(rig, data.command, gam_meas=data.cl_sets[0][1])
+    external = external_validation(rig, data.command, gam_meas=data.cl_sets[0][1], estimator=data.estimator)
     # --- closed-loop steady states at the runs' set-points and beyond (static, controller as run)
     ss_pred = {}
     for deg in (5.0, 10.0, 15.0) if not args.quick else (5.0,):
-        th = float(tj.closed_loop_theta(rig, paper_controller(math.radians(deg)), data.command))
+        th = float(tj.closed_loop_theta(rig, paper_controller(math.radians(deg)), data.command, estimator=data.estimator))
         ss_pred[deg] = math.degrees(th)
     # --- regulation: replay (commanded lengths in) and closed loop (controller as run)
     gains = []
     for r in runs:
         th_, kd_, g_ = tj._rig_identify.gains_from_name(r.name)
         gains.append((th_, 1.0 if th_ == 15 else g_, kd_))
-    sim = jax.jit(lambda c: tj.rig_closed_loop(rig, c, data.command, 11.0, 18.0, noise_std=math.radians(0.02),
+    # the loop's rate as the runs ran it (their median sample interval: ~19.3 Hz; the paper says ~18)
+    rate = float(1.0 / np.median(np.concatenate([np.diff(np.asarray(r.t)) for r in runs])))
+    sim = jax.jit(lambda c: tj.rig_closed_loop(rig, c, data.command, 11.0, rate, noise_std=math.radians(0.02),
                                                estimator=data.estimator))
     reg_rows = []
     traces = []
@@ -133,16 +135,18 @@ def main(argv: list[str] | None = None) -> int:
     osc = {}
     for g_ in (1.0, 5.0, 10.0) if not args.quick else (10.0,):
         cl = sim(paper_controller(math.radians(5), g_, 1.0))
-        x = np.degrees(np.asarray(cl.theta))[-54:]
+        x = np.degrees(np.asarray(cl.theta))[-int(round(3 * rate)):]
         osc[g_] = {"std_last_3s_deg": float(np.std(x)), "ptp_last_3s_deg": float(np.ptp(x))}
 
     report = {
         "kept": best["label"], "parameters": fit.params(), "motor_lag_s": lag, "replay_rmse_deg": lag_rmse,
+        "dynamics": dyn,
         "comparison": [{k: v for k, v in r.items() if k != "_fit"} for r in rows],
         "tension_input": baseline, "anchors": anchors,
         "controller": data.controller_report, "estimator": {"velocity_filter_s": float(data.estimator.velocity_filter),
                                                           "damping_scale": float(data.estimator.damping_scale),
-                                                          "delay": data.estimator.delay},
+                                                          "delay": data.estimator.delay,
+                                                          "position_gain": float(data.estimator.position_gain)},
         "closedloop_8deg": {"gamma": g_meas.tolist(), "measured_N_per_mm": k_meas.tolist(),
                             "rig_N_per_mm": (pred["closedloop_8deg"] * 1e-3).tolist(), "tension_N_per_mm": kt_tension},
         "openloop": {"mu_N": data.ol_mu.tolist(), "measured_N_per_mm": (data.ol_K * 1e-3).tolist(),
@@ -170,7 +174,7 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def external_validation(rig, command, gam_meas) -> dict:
+def external_validation(rig, command, gam_meas, estimator=None) -> dict:
     """The rig model against what the paper reports only in its text (``data/paper_text/``): never fitted.
 
     - Table 1's steady states (theta* 5, 10, 15 deg x gamma x K_d): where the rig rests under the
@@ -193,7 +197,7 @@ def external_validation(rig, command, gam_meas) -> dict:
         err = []
         for r in rows:
             th = math.radians(r["rms_deg"])
-            L = commanded_lengths(paper_controller(math.radians(deg), r["gamma"], r["K_d"]), command, th)
+            L = commanded_lengths(paper_controller(math.radians(deg), r["gamma"], r["K_d"]), command, th, estimator=estimator)
             err.append(math.degrees(float(static_theta(rig, L, th))) - r["rms_deg"])
         out["table1"][f"{deg:g}deg"] = {"mean_err_deg": float(np.mean(err)), "max_abs_err_deg": float(np.max(np.abs(err))),
                                        "errors_deg": [float(e) for e in err]}
@@ -201,7 +205,7 @@ def external_validation(rig, command, gam_meas) -> dict:
     g = np.asarray(gam_meas, float)
     for r in np.atleast_1d(cap):
         deg = float(r["theta_ref_deg"])
-        K, _ = rig_stiffness_vs_gamma(rig, paper_controller(math.radians(deg)), command, g)
+        K, _ = rig_stiffness_vs_gamma(rig, paper_controller(math.radians(deg)), command, g, estimator)
         K = np.asarray(K) * 1e-3
         ref = r["kappa1_N_per_mm"] * g + r["kappa2_N_per_mm"]
         out["stiffness_caption"][f"{deg:g}deg"] = {
@@ -220,8 +224,12 @@ def _write_md(path, rep, rows, data):
     from tendon_jax._rig_identify import score_cell as cell
 
     lines = ["# The rig model against every measurement", "",
-             f"Kept: **{rep['kept']}** (among the admissible structures, in-sample closed-loop K_T within 20 %: the fewest parameters within 5 % of the lowest held-out cost). Drives' lag {rep['motor_lag_s'] * 1e3:.1f} ms "
-             f"(replay RMSE {rep['replay_rmse_deg']:.3f} deg).", "",
+             f"Kept: **{rep['kept']}** (among the admissible structures, in-sample closed-loop K_T within 20 %: the fewest parameters within 5 % of the lowest held-out cost). From the runs' trajectories: drives' lag {rep['motor_lag_s'] * 1e3:.1f} ms"
+             f"{' (at its search bound)' if 'motor_lag' in rep['dynamics']['at_bound'] else ''}, link damping "
+             f"{rep['dynamics']['damping']:.3g} N m s/rad (replay RMSE {rep['replay_rmse_deg']:.3f} deg). The experiments' "
+             f"controller, read back from its recorded commands: damping term {rep['estimator']['damping_scale']:+.3g} K_d on "
+             f"a {rep['estimator']['velocity_filter_s']:.3g} s filtered velocity, position gain "
+             f"{rep['estimator']['position_gain']:.3g} N m/rad, {rep['estimator']['delay']} period(s) of delay.", "",
              "## Model comparison (in-sample / held out: leave one experiment out)", "",
              "| model | " + " | ".join(groups) + " | held-out cost | 10 deg: Table 1 ss / caption K_T (not used to select) |",
              "|---" * (len(groups) + 3) + "|"]

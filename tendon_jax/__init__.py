@@ -79,7 +79,7 @@ _EXPORTS: dict[str, tuple[str, ...]] = {
     # --- the rig plant: length-driven elastic cables (issue 11) ---
     "_rig": (
         "LengthCommand", "Estimator", "PeriodState", "RigPlant", "RigTrajectory",
-        "cable_path_change", "cable_stretch", "cable_tensions", "closed_loop_theta",
+        "as_run_law", "cable_path_change", "cable_stretch", "cable_tensions", "closed_loop_theta",
         "commanded_lengths", "control_period", "initial_period_state", "rig_closed_loop",
         "rig_closed_loop_stiffness", "rig_joint_stiffness", "rig_open_loop_stiffness", "rig_replay",
         "rig_run_metrics", "rig_solver_options",
@@ -87,7 +87,7 @@ _EXPORTS: dict[str, tuple[str, ...]] = {
     ),
     "_rig_identify": (
         "DEFAULT_STRUCTURE", "RigData", "RigFit", "Structure", "compare_structures", "cross_validate",
-        "fit_rig_controller", "fit_rig", "load_rig_data", "paper_controller",
+        "fit_rig_controller", "fit_rig", "fit_rig_dynamics", "load_rig_data", "paper_controller",
     ),
 }
 

@@ -165,14 +165,15 @@ def _rig_stiffness(args, spec, template, command) -> int:
     from ._rig import cable_tensions, closed_loop_theta, commanded_lengths, rig_closed_loop_stiffness, taut_offset_at
 
     ctrl = eqx.tree_at(lambda c: c.gamma, template, jnp.asarray(args.gamma, dtype=template.gamma.dtype))
-    K_T, th = rig_closed_loop_stiffness(spec.rig, ctrl, command)
+    est = spec.estimator  # the controller as the rig ran it (its position gain stiffens the loop)
+    K_T, th = rig_closed_loop_stiffness(spec.rig, ctrl, command, estimator=est)
     K_T, th = float(K_T), float(th)
-    th_model = float(closed_loop_theta(spec.rig, ctrl, command))
-    b = float(taut_offset_at(spec.rig, ctrl, command, th))
+    th_model = float(closed_loop_theta(spec.rig, ctrl, command, estimator=est))
+    b = float(taut_offset_at(spec.rig, ctrl, command, th, estimator=est))
     if not (math.isfinite(K_T) and K_T > 0 and math.isfinite(th)):
         raise CliError(f"the rig has no stable closed-loop equilibrium near theta_ref = {args.theta_ref:g} deg "
                        f"at gamma = {args.gamma:g} (K_T = {K_T:.3g} N/m)")
-    L = np.asarray(commanded_lengths(ctrl, command, th)) + np.array([b, 0.0])
+    L = np.asarray(commanded_lengths(ctrl, command, th, estimator=est)) + np.array([b, 0.0])
     u = np.asarray(cable_tensions(spec.rig, th * jnp.ones(spec.rig.n), L))
     out = {"plant": "rig", "theta_ref_deg": args.theta_ref, "gamma": args.gamma, "tau2_N": args.tau2,
            "K_T_N_per_mm": K_T * 1e-3, "theta_ss_deg": math.degrees(th_model), "drive_offset_mm": b * 1e3,
@@ -249,7 +250,7 @@ def _rig_tune(args, spec, template, command) -> int:
                        "alone (the rig's static stiffness) or use a tension-input params file")
     t0 = time.perf_counter()
     res = tune_gamma_rig(spec.rig, template, command, args.target_stiffness * 1e3,
-                         gamma_range=(args.gamma_min, args.gamma_max))
+                         gamma_range=(args.gamma_min, args.gamma_max), estimator=spec.estimator)
     if not res.feasible:
         raise CliError(res.message)
     kd = 1.0 if args.kd is None else args.kd

@@ -296,7 +296,7 @@ def _identify_rig(args, runs, cal, cal_dir) -> int:
     import numpy as np
 
     from ._rig_identify import (
-        CANDIDATES, DEFAULT_STRUCTURE, PAPER_CONTROLLER_MODEL, STANDARD, Structure, select, anchor_scores, compare_structures, fit_motor_lag,
+        CANDIDATES, DEFAULT_STRUCTURE, PAPER_CONTROLLER_MODEL, STANDARD, Structure, select, anchor_scores, compare_structures, fit_rig_dynamics,
         load_rig_data, tension_model_scores,
     )
     from .io import save_params
@@ -319,8 +319,9 @@ def _identify_rig(args, runs, cal, cal_dir) -> int:
     print(f"controller as run (read back from the runs' recorded commands): the paper's model and gains, "
           f"taut cable L = {float(data.command.L_taut0) * 1e3:.3f} mm - u / {float(data.command.k_taut) * 1e-3:.4f} N/mm, "
           f"the paper's difference law; velocity filter {float(est.velocity_filter):.2g} s, damping applied as "
-          f"{float(est.damping_scale):+.3g} K_d, {est.delay} period(s) of delay"
-          + (f" (recorded L1 - L2 to {rep['chosen']['rms_mm']:.3g} mm rms; the paper's estimator "
+          f"{float(est.damping_scale):+.3g} K_d, a position gain of {float(est.position_gain):.3g} N m/rad, "
+          f"{est.delay} period(s) of delay"
+          + (f" (recorded L1 - L2 to {rep['chosen']['geomean_run_rms_mm']:.3g} mm rms, geometric mean over the runs; the paper's estimator "
              f"{rep['paper_estimator_rms_mm']:.3g} mm)" if rep else ""))
     if args.compare in ("standard", "all"):
         print("model comparison (leave one experiment out; held-out cost = geometric mean of the held-out errors "
@@ -335,14 +336,16 @@ def _identify_rig(args, runs, cal, cal_dir) -> int:
                  "held_out_cost": float("nan"), "n_params": len(st.names()), "_fit": f}]
     best = select(rows)
     fit = best["_fit"]
-    lag, lag_rmse = fit_motor_lag(fit.rig, runs)
-    rig = eqx_replace_lag(fit.rig, lag)
+    rig, dyn = fit_rig_dynamics(fit.rig, runs)
+    lag, lag_rmse = dyn["motor_lag_s"], dyn["replay_rmse_deg"]
     baseline = tension_model_scores(runs, data, cal)
     anchors = anchor_scores(data)
     _print_comparison(rows, baseline, anchors, data.groups(), best["label"])
     print(f"kept: {best['label']}" + (" (lowest held-out cost)" if best["cv"] is not None else " (--compare none)")
-          + "; drives' lag {lag * 1e3:.1f} ms from the runs' "
-          f"trajectories (replay RMSE {lag_rmse:.3f} deg)")
+          + f"; from the runs' trajectories: drives' lag {lag * 1e3:.1f} ms, link damping {dyn['damping']:.3g} N m s/rad "
+          f"(replay RMSE {lag_rmse:.3f} deg" + (f"; at the search bound: {', '.join(dyn['at_bound'])}" if dyn["at_bound"] else "")
+          + ")")
+
     for name, v in fit.params().items():
         print(f"  {name:12s} {v['value']:12.5g} +- {v['se']:.3g}")
     meta = {
@@ -359,6 +362,7 @@ def _identify_rig(args, runs, cal, cal_dir) -> int:
         + [{"label": "tension-input (static fit, paper's signs, c1 fixed)", "fit": baseline},
            {"label": "anchors", "fit": anchors}],
         "motor_lag": {"value_s": lag, "replay_rmse_deg": lag_rmse},
+        "dynamics": dyn,
         "controller_of_the_experiments": "the paper's: alpha1 8.6114, alpha2 0.001, c1 1.2143, c2 -2.9015, ~18 Hz",
         "time_s": time.perf_counter() - t0,
         "calibration": cal.to_dict(),

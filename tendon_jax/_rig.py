@@ -42,7 +42,7 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
 from ._checks import check_finite, check_positive
-from ._control import Controller, control_law
+from ._control import ControlOutput, Controller, control_law
 from ._robot import Robot, _as_float_array, tip_jacobian
 from ._fast import ros2_step_fast
 from ._stiffness import open_loop_static_force, transverse_direction
@@ -244,20 +244,46 @@ def static_tensions(rig: RigPlant, lengths: Float[ArrayLike, " 2"], theta0: floa
 # ---------------------------------------------------------------------------------
 
 
-def commanded_lengths(ctrl: Controller, command: LengthCommand, theta_hat, theta_dot_hat=0.0) -> Float[Array, " 2"]:
-    """Lengths [m] the controller commands for an estimated theta [rad] and theta_dot [rad/s].
+def as_run_law(ctrl: Controller, theta_hat, theta_dot_hat=0.0, estimator=None) -> ControlOutput:
+    """The law's output for an estimated theta [rad] and theta_dot [rad/s], as the rig ran it.
 
-    The law sees q_hat = theta_hat 1 (the tip angle / n: what the tracker gives).
+    The law sees q_hat = theta_hat 1 (the tip angle / n: what the tracker gives). With an
+    ``estimator`` (:class:`Estimator`) the damping term is scaled by its ``damping_scale`` and
+    tau1 gets its proportional term -position_gain (theta_hat - theta_star) / g(theta_hat);
+    ``None`` is the paper's law as written.
     """
     n = ctrl.n
     th = jnp.asarray(theta_hat)
     q_hat = th * jnp.ones((n,), th.dtype)
-    out = control_law(ctrl, q_hat, jnp.asarray(theta_dot_hat) * jnp.ones((n,), th.dtype))
-    return command.lengths(out.u)
+    qd = jnp.asarray(theta_dot_hat) * jnp.ones((n,), th.dtype)
+    if estimator is None:
+        return control_law(ctrl, q_hat, qd)
+    # tree_at bypasses Controller's K_d >= 0 check on purpose: a reversed damping term
+    # (damping_scale < 0) is what the bundled runs ran
+    c = eqx.tree_at(lambda x: x.K_d, ctrl, ctrl.K_d * estimator.damping_scale)
+    out = control_law(c, q_hat, qd)
+    g = ctrl.g0 + ctrl.g1_coef * jnp.sin(th)
+    extra = -estimator.position_gain * (th - ctrl.theta_ref) / g
+    u_raw = out.u_raw + jnp.stack([extra, jnp.zeros_like(extra)])
+    u = jnp.clip(u_raw, 0.0, ctrl.u_max)
+    tau = out.tau + jnp.stack([extra, jnp.zeros_like(extra)])
+    return ControlOutput(u=u, u_raw=u_raw, tau=tau, saturated=jnp.any(u != u_raw))
 
 
-def closed_loop_theta(rig: RigPlant, ctrl: Controller, command: LengthCommand, theta0=None) -> Float[Array, ""]:
-    """The rig's closed-loop steady state theta [rad] under ``ctrl`` (lengths from ``command``).
+def commanded_lengths(ctrl: Controller, command: LengthCommand, theta_hat, theta_dot_hat=0.0,
+                      estimator=None) -> Float[Array, " 2"]:
+    """Lengths [m] the controller commands for an estimated theta [rad] and theta_dot [rad/s].
+
+    The law sees q_hat = theta_hat 1 (the tip angle / n: what the tracker gives); ``estimator``:
+    the rig's implementation of it (see :func:`as_run_law`; ``None``: the paper's law).
+    """
+    return command.lengths(as_run_law(ctrl, theta_hat, theta_dot_hat, estimator).u)
+
+
+def closed_loop_theta(rig: RigPlant, ctrl: Controller, command: LengthCommand, theta0=None,
+                      estimator=None) -> Float[Array, ""]:
+    """The rig's closed-loop steady state theta [rad] under ``ctrl`` (lengths from ``command``;
+    ``estimator``: the implementation, see :func:`as_run_law`).
 
     theta solves the statics with L = L_cmd(theta): where the real robot settles, which is
     not theta_star when the controller's model is not the rig.
@@ -266,7 +292,7 @@ def closed_loop_theta(rig: RigPlant, ctrl: Controller, command: LengthCommand, t
 
     def res(th):
         q = th * jnp.ones((n,), jnp.result_type(th))
-        return static_residual(rig, q, commanded_lengths(ctrl, command, th))[0]
+        return static_residual(rig, q, commanded_lengths(ctrl, command, th, estimator=estimator))[0]
 
     return _newton_theta(res, ctrl.theta_ref if theta0 is None else theta0)
 
@@ -290,7 +316,7 @@ def _transverse(robot, q, K):
     return 1.0 / (d @ jnp.linalg.solve(K, d))
 
 
-def taut_offset_at(rig: RigPlant, ctrl: Controller, command: LengthCommand, theta) -> Float[Array, ""]:
+def taut_offset_at(rig: RigPlant, ctrl: Controller, command: LengthCommand, theta, estimator=None) -> Float[Array, ""]:
     """The length offset b [m] on cable 1's command that makes q = theta 1 a steady state of the rig.
 
     A small bias of the drives' zero or of the calibration, which is how the real loop sits at
@@ -299,7 +325,7 @@ def taut_offset_at(rig: RigPlant, ctrl: Controller, command: LengthCommand, thet
     n = rig.n
     th = jnp.asarray(theta)
     q = th * jnp.ones((n,), th.dtype)
-    L = commanded_lengths(ctrl, command, th)
+    L = commanded_lengths(ctrl, command, th, estimator=estimator)
 
     def res(b):
         return static_residual(rig, q, L + jnp.stack([b, jnp.zeros_like(b)]))[0]
@@ -308,7 +334,7 @@ def taut_offset_at(rig: RigPlant, ctrl: Controller, command: LengthCommand, thet
 
 
 def rig_closed_loop_stiffness(rig: RigPlant, ctrl: Controller, command: LengthCommand, theta0=None,
-                              at: str = "set_point"):
+                              at: str = "set_point", estimator=None):
     """``(K_T [N/m], theta [rad])``: transverse tip stiffness of the rig under ``ctrl``.
 
     The paper's protocol (Sec. 6.3): a linear actuator displaces the tip by a small delta_x
@@ -320,18 +346,20 @@ def rig_closed_loop_stiffness(rig: RigPlant, ctrl: Controller, command: LengthCo
     small drive offset :func:`taut_offset_at` that puts it there, as the robot was) or
     ``"steady_state"`` (where the model's closed loop settles, :func:`closed_loop_theta`; between
     the runs' set-points the model's loop gain is near 1 and that prediction is fragile).
+    ``estimator``: the controller's implementation (:func:`as_run_law`; its position gain
+    stiffens the loop; ``None``: the paper's law).
     """
     if at == "steady_state":
-        th = closed_loop_theta(rig, ctrl, command, theta0)
+        th = closed_loop_theta(rig, ctrl, command, theta0, estimator)
         b = jnp.zeros_like(th)
     elif at == "set_point":
         th = jnp.asarray(ctrl.theta_ref)
-        b = taut_offset_at(rig, ctrl, command, th)
+        b = taut_offset_at(rig, ctrl, command, th, estimator)
     else:
         raise ValueError(f"at: expected 'set_point' or 'steady_state', got {at!r}")
     q = th * jnp.ones((rig.n,), th.dtype)
     off = jnp.stack([b, jnp.zeros_like(b)])
-    K = rig_joint_stiffness(rig, q, lambda qq: commanded_lengths(ctrl, command, jnp.mean(qq)) + off)
+    K = rig_joint_stiffness(rig, q, lambda qq: commanded_lengths(ctrl, command, jnp.mean(qq), estimator=estimator) + off)
     return _transverse(rig.robot, q, K), th
 
 
@@ -398,16 +426,23 @@ class Estimator(eqx.Module):
       velocity [s] (0 = the raw difference);
     - ``damping_scale``: the damping term is applied as ``damping_scale * K_d`` (1 = the paper's
       law; the bundled runs' recorded commands show -1, see ``experiments/rig_model.py``);
-    - ``delay``: periods between the measurement and the command reaching the drives (static, >= 1).
+    - ``delay``: periods between the measurement and the command reaching the drives (static, >= 1);
+    - ``position_gain``: k_p [N m/rad] of a proportional term -k_p (theta_hat - theta_star) / g(theta_hat)
+      added to tau1 (0 = the paper's law). The bundled runs' recorded commands carry one (read
+      back by :func:`tendon_jax.fit_rig_controller`), and Table 1 needs one: at gamma = 0.01 the
+      paper's law knows theta_star only through gamma sin(n (theta - theta_star)) (0.005 mm of
+      command per degree of error), yet the robot settled within 0.15 deg of 5, 10 and 15 deg.
     """
 
     velocity_filter: Float[Array, ""] = eqx.field(converter=_as_float_array, default=0.0)
     damping_scale: Float[Array, ""] = eqx.field(converter=_as_float_array, default=1.0)
     delay: int = eqx.field(static=True, default=1)
+    position_gain: Float[Array, ""] = eqx.field(converter=_as_float_array, default=0.0)
 
     def __check_init__(self):
         check_positive("velocity_filter", self.velocity_filter, allow_zero=True)
         check_finite("damping_scale", self.damping_scale)
+        check_finite("position_gain", self.position_gain)
         if not (isinstance(self.delay, int) and self.delay >= 1):
             raise ValueError(f"delay: periods of command delay, an integer >= 1, got {self.delay!r}")
 
@@ -447,11 +482,7 @@ def control_period(ctrl: Controller, command: LengthCommand, state: PeriodState,
     v_raw = (theta_meas - state.theta_prev) / period
     a = jnp.where(estimator.velocity_filter > 0, jnp.exp(-period / jnp.maximum(estimator.velocity_filter, 1e-12)), 0.0)
     v = a * state.v_filt + (1.0 - a) * v_raw
-    n = ctrl.n
-    # tree_at bypasses Controller's K_d >= 0 check on purpose: a reversed damping term
-    # (damping_scale < 0) is what some of the bundled runs ran
-    c = eqx.tree_at(lambda x: x.K_d, ctrl, ctrl.K_d * estimator.damping_scale)
-    out = control_law(c, theta_meas * jnp.ones((n,), theta_meas.dtype), v * jnp.ones((n,), theta_meas.dtype))
+    out = as_run_law(ctrl, theta_meas, v, estimator)
     new = command.lengths(out.u)
     apply = state.pending[0]
     pending = jnp.concatenate([state.pending[1:], new[None, :]], axis=0)

@@ -395,6 +395,7 @@ class _Arrays(eqx.Module):
     ol_rel_sd: jax.Array
     cl: tuple
     command: LengthCommand
+    estimator: object = None
     n_reg: int = eqx.field(static=True, default=0)
 
 
@@ -402,7 +403,7 @@ def _arrays(data: RigData) -> _Arrays:
     f = lambda x: jnp.asarray(x, dtype=jnp.result_type(float))  # noqa: E731
     return _Arrays(f(data.cal_lengths), f(data.cal_tensions), f(data.ps_theta), f(data.ss_lengths), f(data.ss_theta),
                    jnp.asarray(data.ss_group_index(), dtype=jnp.int32), f(data.ol_mu), f(data.ol_K), f(data.ol_rel_sd),
-                   tuple((f(th), f(g), f(K)) for th, g, K, _ in data.cl_sets), data.command,
+                   tuple((f(th), f(g), f(K)) for th, g, K, _ in data.cl_sets), data.command, data.estimator,
                    len(data.regulation_groups()) if len(data.ss_theta) else 0)
 
 
@@ -428,7 +429,8 @@ def _predict(rig: RigPlant, a: _Arrays, rig_cal: RigPlant | None = None) -> list
         out.append(jax.vmap(lambda m: rig_open_loop_stiffness(rig_cal, m))(a.ol_mu))
     for thr, gammas, _ in a.cl:
         def one(g, thr=thr):
-            return rig_closed_loop_stiffness(rig, paper_controller(thr, g, 1.0, n=rig.n), a.command)[0]
+            return rig_closed_loop_stiffness(rig, paper_controller(thr, g, 1.0, n=rig.n), a.command,
+                                             estimator=a.estimator)[0]
         out.append(jax.vmap(one)(gammas))
     return out
 
@@ -690,7 +692,7 @@ CANDIDATES = (
 #: ``experiments/rig_model.py``): pre-sliding friction, a stiffness per cable, a fitted slack knee,
 #: the load-cell setup's own taut lengths and stiffness. ``fit_rig`` and ``identify --compare
 #: none`` use it.
-DEFAULT_STRUCTURE = Structure(friction=True, two_cables=True, knee=True)
+DEFAULT_STRUCTURE = Structure(friction=True, two_cables=True)
 
 
 def score_cell(s: dict | None, group: str, width: int = 0) -> str:
@@ -707,8 +709,8 @@ def score_cell(s: dict | None, group: str, width: int = 0) -> str:
 
 #: The structures ``identify`` compares by default: without friction, and the three lowest held-out
 #: costs of the full comparison on the bundled data (``experiments/rig_model.py``).
-STANDARD = (Structure(friction=False), Structure(), Structure(friction=True, setups="offsets"),
-            Structure(friction=True, two_cables=True, knee=True))
+STANDARD = (Structure(friction=False), Structure(friction=True, knee=True), Structure(friction=True, setups="offsets"),
+            Structure(friction=True, two_cables=True))
 
 
 def held_out_cost(cv: dict) -> float:
@@ -842,59 +844,88 @@ def compare_structures(data: RigData, structures=CANDIDATES, base: Robot | None 
 
 
 @eqx.filter_jit
-def _replay_sse(rig: RigPlant, lag, t, cmds, theta):
+@eqx.filter_jit
+def _replay_sse_batch(rig: RigPlant, lags, dampings, t, cmds, theta, mask):
+    # Summed squared theta error of every padded run (vmapped) for each (lag, D) pair (vmapped).
     from ._rig import rig_replay
 
-    r = eqx.tree_at(lambda x: x.motor_lag, rig, lag)
-    pred = rig_replay(r, t, cmds).theta
-    return jnp.sum((pred - theta) ** 2), pred.shape[0]
+    def one(lag, D):
+        r = eqx.tree_at(lambda x: (x.motor_lag, x.robot.damping), rig, (lag, D * jnp.ones_like(rig.robot.damping)))
+        pred = jax.vmap(lambda tt, cc: rig_replay(r, tt, cc).theta)(t, cmds)
+        return jnp.sum(mask * (pred - theta) ** 2)
+
+    return jax.vmap(one)(lags, dampings)
 
 
-def fit_motor_lag(rig: RigPlant, runs, bounds=(0.005, 0.5), iters: int = 14) -> tuple[float, float]:
-    """The drives' first-order lag [s] that best replays the runs' recorded commanded lengths.
+def fit_rig_dynamics(rig: RigPlant, runs, lag_bounds=(0.005, 0.5), damping_bounds=(0.003, 3.0), grid=(4, 8),
+                     refine: int = 40) -> tuple[RigPlant, dict]:
+    """The rig's dynamic parameters from the runs' trajectories: the drives' lag [s] and the links'
+    viscous damping D [N m s/rad] (one value for every link) that best replay the recorded
+    commanded lengths (:func:`~tendon_jax.rig_replay`; the static experiments see neither).
 
-    Golden-section search on log(lag) of the summed squared theta error of
-    :func:`~tendon_jax.rig_replay` (the trajectories' own information: the static
-    experiments do not see the lag). Returns ``(lag [s], rms error [deg])``.
+    A log-spaced ``grid`` (lag x D) of the summed squared theta error over all runs, evaluated
+    in one vmapped program (the runs padded to one length), then at most ``refine`` Nelder-Mead
+    iterations in (log lag, log D) from the best grid point. Returns ``(rig with both set,
+    report)``; report keys ``motor_lag_s``, ``damping``, ``replay_rmse_deg``, ``at_bound``
+    (parameters that ended at a search bound: the data do not fix them there).
     """
-    data = [(jnp.asarray(r.t), jnp.asarray(np.asarray(r.lengths)[:, ::-1]), jnp.asarray(r.theta)) for r in runs]
-    if not data:
-        return float(rig.motor_lag), math.nan
+    lag0, D0 = float(rig.motor_lag), float(jnp.mean(rig.robot.damping))
+    if not runs:
+        return rig, {"motor_lag_s": lag0, "damping": D0, "replay_rmse_deg": math.nan, "at_bound": []}
+    T = max(len(r.t) for r in runs)
+    dt = rig.motor_lag.dtype
 
-    def cost(loglag):
-        lag = jnp.asarray(math.exp(loglag), dtype=rig.motor_lag.dtype)
-        tot, cnt = 0.0, 0
-        for t, c, th in data:
-            sse, k = _replay_sse(rig, lag, t, c, th)
-            tot += float(sse)
-            cnt += int(k)
-        return tot / cnt
+    def pad(x, T):
+        x = np.asarray(x, float)
+        return np.concatenate([x, np.repeat(x[-1:], T - len(x), axis=0)], axis=0)
 
-    a, b = math.log(bounds[0]), math.log(bounds[1])
-    gr = (math.sqrt(5) - 1) / 2
-    c, d = b - gr * (b - a), a + gr * (b - a)
-    fc, fd = cost(c), cost(d)
-    for _ in range(iters):
-        if fc < fd:
-            b, d, fd = d, c, fc
-            c = b - gr * (b - a)
-            fc = cost(c)
-        else:
-            a, c, fc = c, d, fd
-            d = a + gr * (b - a)
-            fd = cost(d)
-    x = c if fc < fd else d
-    return float(math.exp(x)), float(math.degrees(math.sqrt(min(fc, fd))))
+    t = jnp.asarray(np.stack([pad(r.t, T) for r in runs]), dt)
+    cmds = jnp.asarray(np.stack([pad(np.asarray(r.lengths)[:, ::-1], T) for r in runs]), dt)
+    theta = jnp.asarray(np.stack([pad(r.theta, T) for r in runs]), dt)
+    mask = jnp.asarray(np.stack([np.arange(T) < len(r.t) for r in runs]), dt)
+    count = float(mask.sum())
+
+    def cost(lags, Ds):
+        return np.asarray(_replay_sse_batch(rig, jnp.asarray(lags, dt), jnp.asarray(Ds, dt), t, cmds, theta, mask)) / count
+
+    L = np.geomspace(*lag_bounds, grid[0])
+    D = np.geomspace(*damping_bounds, grid[1])
+    LL, DD = np.meshgrid(L, D, indexing="ij")
+    c = cost(LL.ravel(), DD.ravel())
+    i = int(np.argmin(c))
+    # then Nelder-Mead in (log lag, log D) from the best grid point: lag and damping trade off
+    # along a curved valley (a slower drive or a more damped robot), which coordinate searches miss
+    from scipy.optimize import minimize
+
+    lo = np.log([lag_bounds[0], damping_bounds[0]])
+    hi = np.log([lag_bounds[1], damping_bounds[1]])
+    x0 = np.log([LL.ravel()[i], DD.ravel()[i]])
+    res = minimize(lambda x: cost([math.exp(np.clip(x[0], lo[0], hi[0]))], [math.exp(np.clip(x[1], lo[1], hi[1]))])[0],
+                   x0, method="Nelder-Mead", options={"maxiter": refine, "xatol": 1e-2, "fatol": 1e-4 * float(c[i]),
+                                                      "initial_simplex": [x0, x0 + [0.5, 0.0], x0 + [0.0, 0.5]]})
+    x = np.clip(res.x, lo, hi)
+    lag, Dv = float(math.exp(x[0])), float(math.exp(x[1]))
+    mse = float(cost([lag], [Dv])[0])
+    at_bound = [name for name, v, (lo, hi) in (("motor_lag", lag, lag_bounds), ("damping", Dv, damping_bounds))
+                if v < lo * 1.05 or v > hi / 1.05]
+    out = eqx.tree_at(lambda x: (x.motor_lag, x.robot.damping), rig,
+                      (jnp.asarray(lag, dt), jnp.asarray(Dv, dt) * jnp.ones_like(rig.robot.damping)))
+    return out, {"motor_lag_s": lag, "damping": Dv, "replay_rmse_deg": math.degrees(math.sqrt(mse)),
+                 "at_bound": at_bound}
 
 
-def fit_rig_controller(runs, gains, n: int = 6, delays=(1, 2), filters=(0.0, 0.1, 0.2, 0.5, 1.0)):
+def fit_rig_controller(runs, gains, n: int = 6, delays=(1, 2), filters=(0.0, 0.1, 0.2, 0.5, 1.0),
+                       position_gain: bool = True):
     """Identify the controller that ran from its own recorded commands: the tension -> length law,
-    the command delay, the velocity filter and the damping term's effective scale.
+    the command delay, the velocity filter, the damping term's effective scale and the
+    proportional term the implementation added (:class:`~tendon_jax.Estimator`).
 
     For each (delay, filter) on the grid, the law's tensions are recomputed from the recorded
     theta (the paper's model and the run's gains, damping on the filtered finite-difference
     velocity) and the difference law's prediction of L1 - L2 is compared with the recording;
-    the damping term's scale is the pooled least-squares factor. The best (delay, filter) is
+    the damping term's scale and the position gain (``position_gain=False``: held at 0) are the
+    pooled least-squares factors, each run weighted by its own residual variance (iterated), and
+    the (delay, filter) with the lowest geometric mean of the runs' rms residuals is
     kept, then (L_taut0, k_taut) is the taut cable's least-squares line. Returns
     ``(command, estimator, report)``; ``report`` has the rms residuals [mm] per candidate.
     """
@@ -927,29 +958,43 @@ def fit_rig_controller(runs, gains, n: int = 6, delays=(1, 2), filters=(0.0, 0.1
     table = []
     for delay in delays:
         for tau in filters:
-            xs, rs = [], []
-            for t, th, dl, _, thr, g, kd in per_run:
+            xs, rs, who = [], [], []
+            for i, (t, th, dl, _, thr, g, kd) in enumerate(per_run):
                 v = filt(np.r_[0.0, np.diff(th) / np.diff(t)], t, tau)
                 N = len(th) - delay
                 s, gg = static_tau(th[:N], thr, g)
                 r = dl[delay:] - (s + float(base.b_diff)) / kd_
-                x = -kd * n * v[:N] / gg / kd_
+                x = np.stack([-kd * n * v[:N] / gg / kd_, -(th[:N] - thr) / gg / kd_], 1)
                 keep = t[delay:] > 0.2
                 xs.append(x[keep])
                 rs.append(r[keep])
-            x, r = np.concatenate(xs), np.concatenate(rs)
-            scale = float(np.sum(x * r) / np.sum(x * x)) if np.sum(x * x) > 0 else 0.0
-            rms = float(np.sqrt(np.mean((r - scale * x) ** 2)))
-            table.append({"delay": delay, "velocity_filter_s": tau, "damping_scale": scale, "rms_mm": rms * 1e3})
-    best = min(table, key=lambda row: row["rms_mm"])
-    est = Estimator(velocity_filter=best["velocity_filter_s"], damping_scale=best["damping_scale"], delay=best["delay"])
+                who.append(np.full(int(keep.sum()), i))
+            x, r, who = np.concatenate(xs), np.concatenate(rs), np.concatenate(who)
+            cols = slice(None) if position_gain else slice(0, 1)
+            # pooled least squares, each run weighted by its own residual variance (iterated):
+            # one run the law fits badly (K_d = 10: 1.5 mm rms) must not set the gains for all
+            w = np.ones_like(r)
+            for _ in range(5):
+                coef = np.zeros(2)
+                sw = np.sqrt(w)
+                coef[cols], *_ = np.linalg.lstsq(x[:, cols] * sw[:, None], r * sw, rcond=None)
+                e = r - x @ coef
+                run_ms = np.array([np.mean(e[who == i] ** 2) for i in range(len(per_run))])
+                w = 1.0 / np.maximum(run_ms[who], 1e-16)
+            rms = float(np.sqrt(np.mean(e ** 2)))
+            geo = float(np.exp(np.mean(0.5 * np.log(np.maximum(run_ms, 1e-16)))))
+            table.append({"delay": delay, "velocity_filter_s": tau, "damping_scale": float(coef[0]),
+                          "position_gain": float(coef[1]), "rms_mm": rms * 1e3, "geomean_run_rms_mm": geo * 1e3})
+    best = min(table, key=lambda row: row["geomean_run_rms_mm"])
+    est = Estimator(velocity_filter=best["velocity_filter_s"], damping_scale=best["damping_scale"], delay=best["delay"],
+                    position_gain=best["position_gain"])
     # the taut cable's law with that estimator
     uu, ll = [], []
     for t, th, dl, l2, thr, g, kd in per_run:
         v = filt(np.r_[0.0, np.diff(th) / np.diff(t)], t, est.velocity_filter.item())
         N = len(th) - est.delay
         s, gg = static_tau(th[:N], thr, g)
-        u1 = s - float(est.damping_scale) * kd * n * v[:N] / gg
+        u1 = s - float(est.damping_scale) * kd * n * v[:N] / gg - float(est.position_gain) * (th[:N] - thr) / gg
         keep = t[est.delay:] > 0.5
         uu.append(np.maximum(u1, 0.0)[keep])
         ll.append(l2[est.delay:][keep])
@@ -959,6 +1004,6 @@ def fit_rig_controller(runs, gains, n: int = 6, delays=(1, 2), filters=(0.0, 0.1
     taut_rms = float(np.sqrt(np.mean((l1 - A @ np.array([l0, inv_k])) ** 2)))
     cmd = LengthCommand(k_taut=1.0 / inv_k, L_taut0=l0, k_diff=base.k_diff, b_diff=base.b_diff)
     nominal = next(r for r in table if r["delay"] == 1 and r["velocity_filter_s"] == 0.0)
-    report = {"candidates": table, "chosen": best, "paper_estimator_rms_mm": nominal["rms_mm"],
+    report = {"candidates": table, "chosen": best, "paper_estimator_rms_mm": nominal["geomean_run_rms_mm"],
               "taut_law": {"L_taut0_mm": l0 * 1e3, "k_taut_N_per_mm": 1e-3 / inv_k, "rms_mm": taut_rms * 1e3}}
     return cmd, est, report

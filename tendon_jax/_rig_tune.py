@@ -51,16 +51,19 @@ def _with_gamma(template: Controller, gamma):
 
 
 @eqx.filter_jit
-def rig_stiffness_vs_gamma(rig: RigPlant, template: Controller, command: LengthCommand, gammas):
-    """``(K_T [N/m], theta_ss [rad])`` of the rig under ``template`` with each gamma in ``gammas`` (vmapped)."""
-    return jax.vmap(lambda g: rig_closed_loop_stiffness(rig, _with_gamma(template, g), command))(jnp.asarray(gammas))
+def rig_stiffness_vs_gamma(rig: RigPlant, template: Controller, command: LengthCommand, gammas, estimator=None):
+    """``(K_T [N/m], theta_ss [rad])`` of the rig under ``template`` with each gamma in ``gammas`` (vmapped);
+    ``estimator``: the controller's implementation (:func:`tendon_jax.as_run_law`; ``None``: the paper's law)."""
+    return jax.vmap(lambda g: rig_closed_loop_stiffness(rig, _with_gamma(template, g), command,
+                                                        estimator=estimator))(jnp.asarray(gammas))
 
 
 def tune_gamma_rig(rig: RigPlant, template: Controller, command: LengthCommand, target: float,
-                   gamma_range=(1e-3, 1e3), grid: int = 33, iters: int = 40) -> RigGammaTuning:
+                   gamma_range=(1e-3, 1e3), grid: int = 33, iters: int = 40, estimator=None) -> RigGammaTuning:
     """gamma such that the rig's closed-loop K_T equals ``target`` [N/m] at ``template.theta_ref``.
 
-    ``template`` gives the controller's model, set-point, tau2 (its gamma is replaced).
+    ``template`` gives the controller's model, set-point, tau2 (its gamma is replaced);
+    ``estimator`` the controller's implementation (the params file's; ``None``: the paper's law).
     Infeasible targets (outside the K_T reached over ``gamma_range``) return
     ``feasible=False`` with the reachable range in ``message``.
     """
@@ -70,7 +73,7 @@ def tune_gamma_rig(rig: RigPlant, template: Controller, command: LengthCommand, 
     if not (0 < lo < hi and math.isfinite(hi)):
         raise ValueError(f"gamma_range: expected 0 < lo < hi, got {gamma_range!r}")
     gs = np.geomspace(lo, hi, grid)
-    K, th = (np.asarray(x) for x in rig_stiffness_vs_gamma(rig, template, command, gs))
+    K, th = (np.asarray(x) for x in rig_stiffness_vs_gamma(rig, template, command, gs, estimator))
     ok = np.isfinite(K) & (K > 0)
     if not ok.any():
         return RigGammaTuning(math.nan, math.nan, target, False, (math.nan, math.nan), math.nan,
@@ -92,7 +95,7 @@ def tune_gamma_rig(rig: RigPlant, template: Controller, command: LengthCommand, 
         a, b = math.log(gs[idx[0]]), math.log(gs[idx[0] + 1])
     for _ in range(iters if a != b else 0):
         m = 0.5 * (a + b)
-        km = float(np.asarray(rig_stiffness_vs_gamma(rig, template, command, np.array([math.exp(m)]))[0])[0])
+        km = float(np.asarray(rig_stiffness_vs_gamma(rig, template, command, np.array([math.exp(m)]), estimator)[0])[0])
         if km < target:
             a = m
         else:
@@ -100,6 +103,6 @@ def tune_gamma_rig(rig: RigPlant, template: Controller, command: LengthCommand, 
         if b - a < 1e-9:
             break
     g = math.exp(0.5 * (a + b))
-    Kg, thg = (float(np.asarray(x)[0]) for x in rig_stiffness_vs_gamma(rig, template, command, np.array([g])))
+    Kg, thg = (float(np.asarray(x)[0]) for x in rig_stiffness_vs_gamma(rig, template, command, np.array([g]), estimator))
     msg = f"gamma = {g:.6g} gives K_T = {Kg * 1e-3:.6g} N/mm on the rig at {math.degrees(thg):.4g} deg"
     return RigGammaTuning(g, Kg, target, True, reach, thg, msg, monotone, (gs, K))

@@ -84,8 +84,9 @@ def test_rig_model_quick_predicts_the_8deg_stiffness(tmp_path):
     """The rig model identified from every bundled experiment: in-sample K_T error at 8 deg <= 20 %,
     and gamma tuned for 0.3 N/mm there confirmed by the measured curve's affine fit within its
     scatter; at 10 deg, which no bundled file holds (the paper's text), K_T(gamma) within 35 % of
-    the caption's fit (the issue's bar) and Table 1's steady states within 0.2 deg (the issue asks
-    0.1 deg: the model is at ~0.16, the model before the paper-statics prior at ~0.6)."""
+    the caption's fit and Table 1's steady states within 0.1 deg (the issue's bars; ~0.08 deg since
+    the experiments' controller carries its read-back position gain, ~0.16 before, ~0.6 before the
+    paper-statics prior). The read-back controller has that gain (the runs' commands need one)."""
     import json
 
     from experiments import rig_model
@@ -100,4 +101,5 @@ def test_rig_model_quick_predicts_the_8deg_stiffness(tmp_path):
     assert abs(t["measured_affine_at_gamma"] - 0.3) <= t["measured_scatter_sd"]
     ev = rep["external_validation"]
     assert ev["stiffness_caption"]["10deg"]["mean_rel"] <= 0.35
-    assert ev["table1"]["10deg"]["max_abs_err_deg"] <= 0.2
+    assert ev["table1"]["10deg"]["max_abs_err_deg"] <= 0.1
+    assert rep["estimator"]["position_gain"] > 1.0

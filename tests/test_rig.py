@@ -152,6 +152,34 @@ def test_control_period_delay_and_velocity():
     np.testing.assert_allclose(np.asarray(out2), np.asarray(command.lengths(expect)), rtol=1e-12)
 
 
+def test_as_run_law_adds_the_position_gain_and_scales_the_damping():
+    # The rig's implementation of the law: tau1 gets -k_p (theta - theta*) / g(theta), the damping
+    # term is scaled; with no estimator it is the paper's law itself.
+    ctrl = tj.paper_controller(math.radians(5), gamma=1.0, K_d=0.5)
+    th, v = math.radians(3.0), 0.2
+    ones = jnp.ones(6)
+    paper = tj.control_law(ctrl, th * ones, v * ones)
+    np.testing.assert_allclose(np.asarray(tj.as_run_law(ctrl, th, v).u), np.asarray(paper.u), rtol=1e-14)
+    est = tj.Estimator(damping_scale=-0.8, position_gain=4.0)
+    got = tj.as_run_law(ctrl, th, v, est)
+    g = float(ctrl.g0) + float(ctrl.g1_coef) * math.sin(th)
+    reversed_ = tj.control_law(eqx.tree_at(lambda c: c.K_d, ctrl, -0.8 * ctrl.K_d), th * ones, v * ones)
+    np.testing.assert_allclose(float(got.u_raw[0]), float(reversed_.u_raw[0]) - 4.0 * (th - math.radians(5)) / g,
+                               rtol=1e-12)
+    assert float(got.u_raw[1]) == pytest.approx(float(reversed_.u_raw[1]))
+    # at the set-point and at rest the position gain is silent
+    at = tj.as_run_law(ctrl, math.radians(5), 0.0, est)
+    np.testing.assert_allclose(np.asarray(at.u), np.asarray(tj.control_law(ctrl, math.radians(5) * ones, 0 * ones).u),
+                               rtol=1e-14)
+    # and the static helpers see it: a positive gain makes the closed loop stiffer
+    rig = make_rig()
+    command = tj.LengthCommand.paper(L_taut0=0.2485)
+    ctrl8 = tj.paper_controller(math.radians(8), gamma=1.0)
+    k0, _ = tj.rig_closed_loop_stiffness(rig, ctrl8, command)
+    k1, _ = tj.rig_closed_loop_stiffness(rig, ctrl8, command, estimator=tj.Estimator(position_gain=4.0))
+    assert float(k1) > float(k0) * 1.05
+
+
 def test_replay_settles_at_static_equilibrium_with_the_drives_lag():
     rig = make_rig(lag=0.1)
     t = jnp.arange(0, 3.0, 0.05)

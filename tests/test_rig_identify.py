@@ -59,9 +59,10 @@ def test_initial_vector_names_and_priors_cover_every_structure():
         assert all(k in PRIORS for k in st.names())
 
 
-def test_controller_read_back_recovers_a_synthetic_estimator():
+@pytest.mark.parametrize("kp", [0.0, 3.0])
+def test_controller_read_back_recovers_a_synthetic_estimator(kp):
     # Commands produced by a known controller (filtered velocity, reversed damping, 2 periods
-    # of delay) are read back to the same estimator and taut-cable law.
+    # of delay, a position gain) are read back to the same estimator and taut-cable law.
     from tendon_jax.io import Run
 
     n = 6
@@ -69,7 +70,7 @@ def test_controller_read_back_recovers_a_synthetic_estimator():
     theta = math.radians(5) * (1 - np.exp(-t / 0.4)) + 0.002 * np.sin(7 * t)
     ctrl = tj.paper_controller(math.radians(5), gamma=1.0, K_d=5.0)
     command = tj.LengthCommand(k_taut=420.0, L_taut0=0.2494, k_diff=223.8, b_diff=0.5622)
-    est = tj.Estimator(velocity_filter=0.2, damping_scale=-0.7, delay=2)
+    est = tj.Estimator(velocity_filter=0.2, damping_scale=-0.7, delay=2, position_gain=kp)
     st = tj.initial_period_state(theta[0], command.lengths(jnp.zeros(2)), est)
     L = []
     for th in theta:
@@ -82,5 +83,43 @@ def test_controller_read_back_recovers_a_synthetic_estimator():
     cmd, got, rep = fit_rig_controller([run], [(math.radians(5), 1.0, 5.0)], n, filters=(0.0, 0.1, 0.2, 0.5))
     assert got.delay == 2 and float(got.velocity_filter) == pytest.approx(0.2)
     assert float(got.damping_scale) == pytest.approx(-0.7, rel=0.05)
+    assert float(got.position_gain) == pytest.approx(kp, abs=0.05)
     assert rep["chosen"]["rms_mm"] < 0.05
     assert float(cmd.k_taut) == pytest.approx(420.0, rel=0.02)
+
+
+def test_fit_rig_dynamics_recovers_the_damping_and_lag_of_synthetic_replays():
+    # Runs replayed through a rig of known link damping and drives' lag: the fit from the
+    # trajectories alone gets both back (and says nothing is at a search bound).
+    from tendon_jax._rig_identify import fit_rig_dynamics
+    from tendon_jax.io import Run
+
+    robot = tj.Robot.paper(alpha1=-0.3, alpha2=3.4, g0=0.029, g1_coef=-0.008)
+    robot = eqx_set_damping(robot, 0.2)
+    truth = tj.RigPlant(robot=robot, k_cable=[20000.0, 15000.0], taut_length=[0.2535, 0.2456], u_floor=1.6,
+                        motor_lag=0.03)
+    t = np.arange(0, 4.0, 0.05)
+    runs = []
+    for k, (a, b) in enumerate([((0.2490, 0.2540), (0.2390, 0.2610)), ((0.2490, 0.2540), (0.2300, 0.2700))]):
+        cmds = np.where((t >= 0.5)[:, None], np.array(b), np.array(a))
+        th = np.asarray(tj.rig_replay(truth, jnp.asarray(t), jnp.asarray(cmds)).theta)
+        runs.append(Run(t=t, theta=th, lengths=cmds[:, ::-1], name=f"step{k}"))
+    start = eqx_set_damping_rig(truth, 1.0, 0.1)
+    got, rep = fit_rig_dynamics(start, runs)
+    assert rep["damping"] == pytest.approx(0.2, rel=0.03)
+    assert rep["motor_lag_s"] == pytest.approx(0.03, rel=0.05)
+    assert rep["at_bound"] == [] and rep["replay_rmse_deg"] < 1e-3
+    assert float(got.robot.damping[0]) == pytest.approx(rep["damping"])
+
+
+def eqx_set_damping(robot, d):
+    import equinox as eqx
+
+    return eqx.tree_at(lambda r: r.damping, robot, d * jnp.ones_like(robot.damping))
+
+
+def eqx_set_damping_rig(rig, d, lag):
+    import equinox as eqx
+
+    return eqx.tree_at(lambda r: (r.robot.damping, r.motor_lag), rig,
+                       (d * jnp.ones_like(rig.robot.damping), jnp.asarray(lag, rig.motor_lag.dtype)))

@@ -120,3 +120,26 @@ def test_run_on_the_simulated_rig(rig_file, tmp_path, capsys):
     assert len(list(csv.DictReader(log.open()))) >= 400
     assert main(["run", "--device", "sim", "--plant-params", str(rig_file), "--theta-ref", "5", "--duration", "1",
                  "--fast", "--integrator", "diffrax"]) == 2
+
+
+def test_params_file_keeps_the_estimator_position_gain(tmp_path):
+    # The position gain read back from the runs travels with the params file; a file written
+    # before it existed (no position_gain) loads as the paper's law (0); a bad value is refused.
+    import json
+
+    from tendon_jax.io import load_plant
+
+    rig = make_rig()
+    est = tj.Estimator(velocity_filter=0.5, damping_scale=-0.85, delay=2, position_gain=5.1)
+    p = tmp_path / "rig.json"
+    save_params(p, rig.robot, rig=rig, length_command=COMMAND, controller_model=PAPER_CONTROLLER_MODEL, estimator=est)
+    spec = load_plant(p)
+    assert float(spec.estimator.position_gain) == pytest.approx(5.1)
+    doc = json.loads(p.read_text())
+    del doc["estimator"]["position_gain"]
+    p.write_text(json.dumps(doc))
+    assert float(load_plant(p).estimator.position_gain) == 0.0
+    doc["estimator"]["position_gain"] = "fast"
+    p.write_text(json.dumps(doc))
+    with pytest.raises(ValueError, match="position_gain"):
+        load_plant(p)

@@ -113,7 +113,8 @@ def save_params(path: str | Path, robot: Robot, meta: dict[str, Any] | None = No
         doc["controller_model"] = {f: float(controller_model[f]) for f in _CONTROLLER_FIELDS}
     if estimator is not None:
         doc["estimator"] = {"velocity_filter": float(estimator.velocity_filter),
-                            "damping_scale": float(estimator.damping_scale), "delay": int(estimator.delay)}
+                            "damping_scale": float(estimator.damping_scale), "delay": int(estimator.delay),
+                            "position_gain": float(estimator.position_gain)}
     if meta is not None:
         doc["meta"] = meta
     write_text_atomic(path, json.dumps(doc, indent=2) + "\n")  # a failure leaves the old file whole
@@ -219,12 +220,14 @@ def load_plant(path: str | Path) -> PlantSpec:
         from .._rig import Estimator
 
         e = doc["estimator"]
-        if not isinstance(e, dict) or sorted(e) != ["damping_scale", "delay", "velocity_filter"]:
-            raise ValueError(f"{path}: estimator: expected exactly velocity_filter, damping_scale, delay")
+        # position_gain is optional (files written before it existed: 0, the paper's law)
+        if not isinstance(e, dict) or sorted(set(e) - {"position_gain"}) != ["damping_scale", "delay", "velocity_filter"]:
+            raise ValueError(f"{path}: estimator: expected exactly velocity_filter, damping_scale, delay "
+                             "(and optionally position_gain)")
         if isinstance(e["delay"], bool) or not isinstance(e["delay"], int):
             raise ValueError(f"{path}: estimator.delay: expected an integer >= 1, got {e['delay']!r}")
-        v = _numbers({k: e[k] for k in ("velocity_filter", "damping_scale")}, ("velocity_filter", "damping_scale"),
-                     f"{path}: estimator")
+        fields = tuple(k for k in ("velocity_filter", "damping_scale", "position_gain") if k in e)
+        v = _numbers({k: e[k] for k in fields}, fields, f"{path}: estimator")
         try:
             est = Estimator(delay=e["delay"], **v)
         except ValueError as err:
