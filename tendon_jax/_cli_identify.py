@@ -100,6 +100,10 @@ def register(sub) -> None:
     p.add_argument("--t-max", type=positive_float, default=8.0, metavar="S",
                    help="fit each trajectory up to this time [s] (default 8)")
     p.add_argument("--stride", type=int, default=2, help="use every k-th sample in the trajectory fit (default 2)")
+    p.add_argument("--solver", choices=("fast", "diffrax"), default="fast",
+                   help="trajectory fit's replay: fast = 8 ROS2 steps per sample interval (fixed grid, exact "
+                   "Jacobian; within ~0.015 deg of the adaptive core on the bundled runs, a tenth of their "
+                   "0.14 deg residual), diffrax = the adaptive Kvaerno5 core (rtol 1e-5; compiles for minutes)")
     p.add_argument("--plant", choices=("auto", "tension", "rig"), default="auto",
                    help="which plant to identify: the paper's tension-input model, or the rig (length-driven "
                    "elastic cables, identified from every experiment at once); auto = rig when stiffness "
@@ -250,7 +254,8 @@ def cmd_identify(args) -> int:
             print(f"note: the trajectory fit keeps c1 fixed at the static fit's value {init['c1']:.5g}")
         validation = [read_run(f) for f in args.validate]
         kw = dict(base=Robot.paper(args.n), init=init, n_starts=args.starts, validation=validation,
-                  t_max=args.t_max, stride=args.stride, rtol=1e-5, atol=1e-7)
+                  t_max=args.t_max, stride=args.stride, rtol=1e-5, atol=1e-7,
+                  solver="fast" if args.solver == "fast" else None)
         if args.optimizer == "lm":
             tfit = fit_trajectory_lm(runs, cal, max_steps=args.steps, **kw)
         else:

@@ -539,6 +539,57 @@ def simulate_replay(
     return jnp.where(sol.result == diffrax.RESULTS.successful, theta, jnp.nan)
 
 
+def simulate_replay_fast(
+    robot: Robot,
+    calibration,
+    lag: Float[ArrayLike, ""],
+    delay: Float[ArrayLike, ""],
+    ts: Float[ArrayLike, " T"],
+    lengths: Float[ArrayLike, "T 2"],
+    *,
+    substeps: int = 8,
+) -> Float[Array, " T"]:
+    """:func:`simulate_replay` on the fast fixed-grid path: theta(ts) [rad], shape ``(T,)``.
+
+    Same model (delayed, interpolated commands, first-order actuator lag, calibration, eq. (1)
+    from rest at q = 0), integrated with ``substeps`` ROS2 steps per sample interval
+    (:func:`tendon_jax._fast.ros2_step_fast`, exact Jacobian, L-stable); over each substep the
+    actuator state follows the lag exactly for the command held at the substep's midpoint, and
+    the tensions at the substep's end drive the step (first order in the input's coupling). One ``lax.scan``: cheap to compile and to
+    differentiate in forward mode (the trajectory fit's Jacobian). Accuracy against the adaptive
+    core: tested in ``tests/test_identify.py`` (~1e-3 deg at 8 substeps on the bundled runs).
+    """
+    from ._fast import geometry, ros2_step_fast
+
+    ts = jnp.asarray(ts)
+    lengths = jnp.asarray(lengths)
+    dtype = ts.dtype
+    n = robot.n
+    geo = geometry(robot)
+    hs = jnp.diff(ts, append=ts[-1:]) / substeps
+
+    def interval(carry, x):
+        t0, h = x
+        out = jnp.mean(carry[1][:n])
+
+        def sub(c, j):
+            lf, y = c
+            lc = _interp_lengths(t0 + (j + 0.5) * h - delay, ts, lengths)
+            lf = lc + (lf - lc) * jnp.exp(-h / lag)
+            # the tensions at the substep's end drive it: on this stiff plant the L-stable step
+            # lands near the equilibrium of the input it holds (the substep's mean: 3x worse here)
+            u = calibration.tensions(lf)
+            y, _ = ros2_step_fast(robot, geo, lambda q, v: (u, None), None, y, h)
+            return (lf, y), None
+
+        carry = jax.lax.scan(sub, carry, jnp.arange(substeps, dtype=dtype))[0]
+        return carry, out
+
+    y0 = jnp.zeros((2 * n,), dtype)
+    _, theta = jax.lax.scan(interval, (lengths[0], y0), (ts, hs))
+    return theta
+
+
 class TrajectorySpec(eqx.Module):
     """Which trajectory parameters are free, and the values of the fixed ones.
 
@@ -587,8 +638,16 @@ def make_spec(init: dict[str, float] | None = None, free: Sequence[str] = DEFAUL
 
 
 def _residuals(z, spec, base, calibration, batch, sigma_deg, adjoint, rtol, atol, solver=None):
+    # ``solver``: "fast" (fixed-grid ROS2, :func:`simulate_replay_fast`), or a diffrax solver
+    # (None: Kvaerno5) for the adaptive core
     p = spec.unpack(z)
     robot = model_robot(base, p)
+    if isinstance(solver, str):
+        if solver != "fast":
+            raise ValueError(f"solver: 'fast' or a diffrax solver, got {solver!r}")
+        sim = jax.vmap(lambda ts, ll: simulate_replay_fast(robot, calibration, p[6], p[7], ts, ll))(
+            batch.ts, batch.lengths)
+        return jnp.degrees(sim - batch.theta) * batch.mask / sigma_deg
     sim = jax.vmap(
         lambda ts, ll: simulate_replay(robot, calibration, p[6], p[7], ts, ll, adjoint=adjoint, rtol=rtol, atol=atol,
                                        solver=solver)
@@ -663,35 +722,65 @@ class TrajectoryFit:
         return d
 
 
+def gauss_newton_covariance(jac, r) -> tuple[np.ndarray, float, int]:
+    """``(cov, sigma^2, dof)``: sigma^2 (J^T J)^-1 with sigma^2 = |r|^2 / (N - k), for a Jacobian
+    ``jac`` ``(N, k)`` and residuals ``r`` ``(N,)``.
+
+    Computed from the SVD of the column-scaled J, not from an eigendecomposition of J^T J:
+    that squares the condition number, and a near-null direction (a parameter at a bound with
+    a 1e-6 column) then comes out negative or with round-off in every component, which a floor
+    turns into variances of 1e288 for *every* parameter. Nothing is truncated: an unidentifiable
+    direction keeps its huge variance (exactly-zero singular values are floored at 1e-150).
+    """
+    jac = np.asarray(jac, float)
+    r = np.asarray(r, float)
+    n_obs, k = jac.shape
+    dof = max(n_obs - k, 1)
+    s2 = float(r @ r) / dof
+    return s2 * normal_matrix_inverse(jac), s2, dof
+
+
+def normal_matrix_inverse(jac) -> np.ndarray:
+    """(J^T J)^-1 from the SVD of the column-scaled J (see :func:`gauss_newton_covariance`)."""
+    jac = np.asarray(jac, float)
+    scale = np.linalg.norm(jac, axis=0)
+    scale = np.where(scale > 0, scale, 1.0)
+    _, sv, vt = np.linalg.svd(jac / scale, full_matrices=False)
+    w = vt.T / np.maximum(sv, 1e-150)
+    return (w @ w.T) / np.outer(scale, scale)
+
+
 def fisher_covariance(
     z, spec: TrajectorySpec, base: Robot, calibration, batch: RunBatch, *, rtol: float = 1e-6, atol: float = 1e-8,
-    level: float = 0.95, solver=None,
+    level: float = 0.95, solver=None, residuals_and_jacobian=None,
 ) -> dict[str, np.ndarray]:
     """Gauss-Newton (Fisher) covariance of the free parameters at ``z``.
 
     J = d residual / d z by forward mode through the solve (``diffrax.ForwardMode``),
-    sigma^2 = RSS / (N - k), cov_z = sigma^2 (J^T J)^-1 (by eigendecomposition; a
-    near-null direction shows as a huge variance, never truncated away), and by
+    sigma^2 = RSS / (N - k), cov_z = sigma^2 (J^T J)^-1 (through the SVD of the column-scaled J;
+    a near-null direction shows as a huge variance of the parameters it involves, never
+    truncated away), and by
     the delta method se(value) = |value| se(z) (value = sign exp z). Returns ``se`` (8,),
     ``ci`` (8, 2) (log-normal: exp(z +- 1.96 se_z), so always of the right sign), ``corr``
     (k, k) in z, ``sigma_deg``, ``eigvals`` of J^T J and ``jac`` (N, k).
+    ``residuals_and_jacobian``: ``(r (B, T), J (B, T, k))`` at ``z`` already computed (the
+    Levenberg-Marquardt fit returns them), instead of a second forward-mode pass.
     """
-    import diffrax
-
     z = jnp.asarray(z)
-    f = lambda zz: _residuals(zz, spec, base, calibration, batch, 1.0, diffrax.ForwardMode(), rtol, atol, solver).ravel()
-    r, jac = eqx.filter_jit(lambda zz: (f(zz), jax.jacfwd(f)(zz)))(z)
-    r, jac = np.asarray(r), np.asarray(jac)
+    if residuals_and_jacobian is None:
+        import diffrax
+
+        f = lambda zz: _residuals(zz, spec, base, calibration, batch, 1.0, diffrax.ForwardMode(), rtol, atol,  # noqa: E731
+                                  solver).ravel()
+        r, jac = eqx.filter_jit(lambda zz: (f(zz), jax.jacfwd(f)(zz)))(z)
+    else:
+        r, jac = residuals_and_jacobian
+    r = np.asarray(r).reshape(-1)
+    jac = np.asarray(jac).reshape(r.shape[0], -1)
     keep = np.asarray(batch.mask).ravel() > 0
     r, jac = r[keep], jac[keep]
-    n_obs, k = jac.shape
-    dof = max(n_obs - k, 1)
-    s2 = float(r @ r) / dof
+    cov, s2, dof = gauss_newton_covariance(jac, r)
     jtj = jac.T @ jac
-    # no pseudo-inverse: truncating small eigenvalues would report an unidentifiable
-    # direction as perfectly known. Eigenvalues are floored at 1e-300 (-> huge variances).
-    lam, vec = np.linalg.eigh(jtj)
-    cov = s2 * (vec / np.maximum(lam, 1e-300)) @ vec.T
     se_z = np.sqrt(np.abs(np.diag(cov)))
     with np.errstate(invalid="ignore", divide="ignore"):
         corr = cov / np.outer(se_z, se_z)
@@ -810,51 +899,60 @@ def fit_trajectory_lm(
     uncertainty: bool = True,
     solver=None,
 ) -> TrajectoryFit:
-    """Fit trajectory parameters by Levenberg-Marquardt (optimistix), forward mode through the solve.
+    """Fit trajectory parameters by Levenberg-Marquardt, forward mode through the solve.
 
     Same model, cost, reparametrisation, starts and validation as :func:`fit_trajectory_adam`;
-    ``loss_curve`` holds the final loss of each start.
+    ``loss_curve`` holds the final loss of each start. ``max_steps``: trial steps per start
+    (accepted or not; :func:`tendon_jax._lm.levenberg_marquardt`, one compiled program for all
+    starts). ``solver``: ``"fast"`` (the fixed-grid replay, :func:`simulate_replay_fast`) or a
+    diffrax solver (``None``: Kvaerno5, derivatives by ``diffrax.ForwardMode``).
     """
-    import diffrax
-    import optimistix as optx
+    from ._lm import levenberg_marquardt
 
     base = Robot.paper() if base is None else base
     spec = make_spec(init, free)
     batch = batch_runs(runs, t_max=t_max, stride=stride)
-    lm = optx.LevenbergMarquardt(rtol=1e-6, atol=1e-8)
+    adjoint = None
+    if not isinstance(solver, str):
+        import diffrax
+
+        adjoint = diffrax.ForwardMode()
 
     def fn(z, args):
-        return _residuals(z, spec, base, calibration, batch, 1.0, diffrax.ForwardMode(), rtol, atol, solver)
+        return _residuals(z, spec, base, calibration, batch, 1.0, adjoint, rtol, atol, solver).ravel()
 
     @eqx.filter_jit
     def solve(z0):
-        sol = optx.least_squares(fn, lm, z0, max_steps=max_steps, throw=False)
-        r = fn(sol.value, None)
-        return sol.value, jnp.sum(r**2) / jnp.sum(batch.mask)
+        # one compiled program for every start; it returns the residuals and the Jacobian at
+        # its solution, so the covariance needs no second forward-mode pass
+        z, r, J, _ = levenberg_marquardt(fn, z0, None, max_steps=max_steps, lam0=1e-3, tol=1e-10)
+        return z, r, J, jnp.sum(r**2) / jnp.sum(batch.mask)
 
     best = None
     losses = []
     for z0 in _starts(spec, n_starts, seed, spread):
-        z, loss = solve(z0)
+        z, r, J, loss = solve(z0)
         loss = float(loss)
         losses.append(loss if np.isfinite(loss) else np.inf)
         if np.isfinite(loss) and (best is None or loss < best[0]):
-            best = (loss, z, None)
+            best = (loss, z, (r, J))
     if best is None:
         raise ValueError("fit_trajectory_lm: every start failed (non-finite loss); try other starting values")
+    rj = best[2]
     best = (best[0], best[1], np.asarray(losses))
     return _finish(best, spec, base, calibration, batch, validation, t_max, stride, rtol, atol, uncertainty,
-                   "levenberg-marquardt", np.asarray(losses), solver)
+                   "levenberg-marquardt", np.asarray(losses), solver, rj)
 
 
 def _finish(best, spec, base, calibration, batch, validation, t_max, stride, rtol, atol, uncertainty, method, starts,
-            solver=None):
+            solver=None, residuals_and_jacobian=None):
     loss, z, curve = best
     if not np.isfinite(loss):
         raise ValueError(f"{method}: no start reached a finite loss; try other starting values")
     values = np.asarray(spec.unpack(z))
     if uncertainty:
-        unc = fisher_covariance(z, spec, base, calibration, batch, rtol=rtol, atol=atol, solver=solver)
+        unc = fisher_covariance(z, spec, base, calibration, batch, rtol=rtol, atol=atol, solver=solver,
+                                residuals_and_jacobian=residuals_and_jacobian)
         se, ci, corr, sig = unc["se"], unc["ci"], unc["corr"], unc["sigma_deg"]
     else:
         se, ci = np.zeros(8), np.stack([values, values], 1)

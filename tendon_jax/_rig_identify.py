@@ -528,47 +528,6 @@ class RigFit:
         return out
 
 
-def levenberg_marquardt(fn, z0, args, max_steps: int = 300, lam0: float = 1e-2, tol: float = 1e-12, free=None):
-    """Levenberg-Marquardt on ``fn(z, args) -> residuals`` with a forward-mode Jacobian (traceable).
-
-    Each accepted step solves (J^T J + lam diag(J^T J)) dz = -J^T r; lam shrinks by 3 on
-    success and grows by 4 on failure. Forward mode only (``jax.jacfwd``): the residuals run
-    through fixed-iteration Newton solves, whose transposes would cost far more to compile than
-    to run. ``free`` (0/1 per entry, default all 1) freezes the entries marked 0. Returns
-    ``(z, residuals, J, accepted steps)``.
-    """
-    z0 = jnp.asarray(z0)
-    free = jnp.ones_like(z0) if free is None else jnp.asarray(free, z0.dtype)
-    jac = jax.jacfwd(fn)
-    r0 = fn(z0, args)
-    J0 = jac(z0, args)
-
-    def cond(c):
-        z, r, J, lam, k, acc, done = c
-        return (k < max_steps) & ~done
-
-    def body(c):
-        z, r, J, lam, k, acc, done = c
-        Jm = J * free[None, :]
-        A = Jm.T @ Jm
-        g = Jm.T @ r
-        d = jnp.diag(A)
-        dz = -jnp.linalg.solve(A + lam * jnp.diag(jnp.maximum(d, 1e-12)) + jnp.diag(1.0 - free), g) * free
-        z_new = z + dz
-        r_new = fn(z_new, args)
-        c_old, c_new = jnp.sum(r**2), jnp.sum(r_new**2)
-        ok = jnp.isfinite(c_new) & (c_new < c_old)
-        J_new = jax.lax.cond(ok, lambda: jac(z_new, args), lambda: J)
-        small = ok & ((c_old - c_new) <= tol * c_old)
-        stuck = lam > 1e12
-        return (jnp.where(ok, z_new, z), jnp.where(ok, r_new, r), J_new, jnp.where(ok, lam / 3.0, lam * 4.0),
-                k + 1, acc + ok.astype(jnp.int32), small | stuck)
-
-    init = (z0, r0, J0, jnp.asarray(lam0, z0.dtype), jnp.asarray(0), jnp.asarray(0), jnp.asarray(False))
-    z, r, J, _, _, acc, _ = jax.lax.while_loop(cond, body, init)
-    return z, r, J, acc
-
-
 @eqx.filter_jit
 def _lm(y0, weights, E, c, mask, prior_mu, prior_sd, arrays: _Arrays, base: Robot, max_steps: int):
     # One compiled program for every structure (E, c, mask are data): y holds the free values.
@@ -576,7 +535,9 @@ def _lm(y0, weights, E, c, mask, prior_mu, prior_sd, arrays: _Arrays, base: Robo
         rig, cal = _rig_general(c + E @ y, base)
         return jnp.concatenate([_weighted_residuals(rig, arrays, w, cal), mask * (y - prior_mu) / prior_sd])
 
-    return levenberg_marquardt(fn, y0, weights, max_steps, free=mask)
+    from ._lm import levenberg_marquardt
+
+    return levenberg_marquardt(fn, y0, weights, max_steps, free=mask, max_step=jnp.inf)
 
 
 #: One more start: the optimum the full comparison reaches on the bundled data
@@ -648,7 +609,11 @@ def fit_rig(data: RigData, structure: Structure | None = None, base: Robot | Non
     Jf = np.asarray(J)[:, :k]
     used = int(np.sum(np.asarray(r) != 0)) - k
     dof = max(used - k, 1)
-    cov = np.linalg.pinv(Jf.T @ Jf) * cost / dof
+    # sigma^2 (J^T J)^-1 through the SVD of the column-scaled J (a pseudo-inverse would report an
+    # unidentifiable direction as perfectly known); dof as counted here
+    from ._identify import normal_matrix_inverse
+
+    cov = normal_matrix_inverse(Jf) * cost / dof
     rig = make_rig(z, structure, base)
     return RigFit(structure, z, cov, rig, cost, used, scores(rig, data, sensor_setup(rig, z, structure)), int(steps))
 

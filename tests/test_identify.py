@@ -217,3 +217,69 @@ def test_cli_identify_static_writes_params(tmp_path, capsys):
     assert main(["replay", files[0], "--params", str(tmp_path / "missing.json"), "--out", str(tmp_path / "x.csv")]) == 2
     err = capsys.readouterr().err
     assert err.count("tendon-jax") >= 3 and "Traceback" not in err
+
+
+def test_gauss_newton_covariance_survives_a_near_null_direction():
+    # A Jacobian with a known SVD whose smallest singular value is 1e-10 of the largest, along a
+    # direction that mixes all three parameters (a parameter at its bound, correlated with the
+    # rest). The exact covariance is s2 V S^-2 V^T. An eigendecomposition of J^T J (condition
+    # 1e20) gives a negative eigenvalue there and, floored, se of 1e148 for every parameter: the
+    # trajectory fit's uncertainties were that (identify --method trajectory: alpha1 +- 2e144).
+    from tendon_jax._identify import gauss_newton_covariance
+
+    rng = np.random.default_rng(0)
+    U, _ = np.linalg.qr(rng.normal(size=(200, 3)))
+    V, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    S = np.array([40.0, 3.0, 4e-9])
+    jac = (U * S) @ V.T
+    r = rng.normal(0.0, 0.1, 200)
+    cov, s2, dof = gauss_newton_covariance(jac, r)
+    assert dof == 197 and s2 == pytest.approx(float(r @ r) / 197)
+    exact = s2 * (V / S**2) @ V.T
+    np.testing.assert_allclose(cov, exact, rtol=1e-6)
+    # and a full-rank, well-conditioned case equals the textbook inverse
+    j2 = rng.normal(size=(50, 4))
+    c2, s22, _ = gauss_newton_covariance(j2, rng.normal(size=50))
+    np.testing.assert_allclose(c2, s22 * np.linalg.inv(j2.T @ j2), rtol=1e-10)
+
+
+def test_fast_replay_matches_the_adaptive_core():
+    # The fixed-grid ROS2 replay (the trajectory fit's default on the command line) against the
+    # adaptive core at tight tolerances, on the synthetic runs and with the two-branch calibration.
+    runs = _synthetic_runs()
+    p = [TRUE_TRAJ[k] for k in tj._identify.TRAJ_NAMES]
+    robot = tj.model_robot(BASE, p)
+    for r in runs:
+        ref = np.asarray(tj.simulate_replay(robot, CAL, TRUE_TRAJ["lag"], TRUE_TRAJ["delay"], r.t, r.lengths,
+                                            solver=SOLVER, rtol=1e-10, atol=1e-12))
+        fast = np.asarray(jax.jit(lambda: tj._identify.simulate_replay_fast(
+            robot, CAL, TRUE_TRAJ["lag"], TRUE_TRAJ["delay"], r.t, r.lengths))())
+        coarse = np.asarray(jax.jit(lambda: tj._identify.simulate_replay_fast(
+            robot, CAL, TRUE_TRAJ["lag"], TRUE_TRAJ["delay"], r.t, r.lengths, substeps=2))())
+        err, err2 = np.max(np.abs(fast - ref)), np.max(np.abs(coarse - ref))
+        assert err < 1e-2 * np.max(np.abs(ref))  # first order in the input coupling: 0.54 % at 8 substeps
+        assert err < 0.5 * err2  # and it converges with the substeps (1.6 % at 2)
+
+
+def test_trajectory_lm_on_the_fast_replay_recovers_known_parameters():
+    # Data from the fast replay itself plus noise, fitted on the fast path from a wrong start:
+    # the optimiser, its forward-mode Jacobian through the scan and the covariance returned
+    # with it recover the truth within their intervals (the scheme's own error against the
+    # adaptive core is the test above).
+    p = [TRUE_TRAJ[k] for k in tj._identify.TRAJ_NAMES]
+    robot = tj.model_robot(BASE, p)
+    runs = []
+    for r in _synthetic_runs():
+        th = np.asarray(tj._identify.simulate_replay_fast(robot, CAL, TRUE_TRAJ["lag"], TRUE_TRAJ["delay"], r.t,
+                                                          r.lengths))
+        th = th + np.radians(0.02) * np.random.default_rng(len(runs)).standard_normal(th.shape)
+        runs.append(tj.io.Run(r.t, th, r.lengths, name=r.name))
+    free = ("alpha1", "c2", "lag")
+    start = {**TRUE_TRAJ, "alpha1": 2.6, "c2": -0.7, "lag": 0.08}
+    fit = tj.fit_trajectory_lm(runs, CAL, base=BASE, init=start, free=free, max_steps=30, solver="fast")
+    for k in free:
+        i = tj._identify.TRAJ_NAMES.index(k)
+        assert fit.values[i] == pytest.approx(TRUE_TRAJ[k], rel=0.02)
+        assert fit.ci[i, 0] <= TRUE_TRAJ[k] <= fit.ci[i, 1], (k, fit.values[i], fit.ci[i])
+    assert np.sqrt(fit.loss) < 0.03  # ~ the 0.02 deg noise
+    assert fit.sigma_deg == pytest.approx(0.02, rel=0.5)
