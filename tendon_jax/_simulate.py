@@ -338,6 +338,9 @@ def simulate_closed_loop(
     Returns a :class:`Trajectory`. Tensions are clipped to [0, u_max] and every clip is
     flagged in ``saturated`` / counted in ``n_saturated``: never a silent negative tension.
     """
+    # the save times as given (a host array stays concrete even when this runs under jit,
+    # where jnp.asarray of it is traced): the number of control periods is read from it
+    ts_host = None if isinstance(ts, jax.core.Tracer) else ts
     ts = _check_ts(ts)
     check_positive("rate", rate, allow_zero=True)
     check_positive("noise_std", noise_std, allow_zero=True)
@@ -350,12 +353,15 @@ def simulate_closed_loop(
         return _continuous(plant, controller, ts, y0, tip_force, joint_torque, options, throw)
     if noise_std > 0 and key is None:
         raise ValueError("key: a PRNG key is required when noise_std > 0")
-    if isinstance(ts, jax.core.Tracer):
+    if ts_host is None:
         raise ValueError(
             "ts: sampled-data simulation needs concrete save times (the number of control "
             "periods is structural); close over ts instead of passing it as a traced argument"
         )
-    n_periods = max(1, int(math.ceil(float(ts[-1] - ts[0]) * rate - 1e-9)))
+    import numpy as np
+
+    t_host = np.asarray(ts_host, dtype=float)
+    n_periods = max(1, int(math.ceil(float(t_host[-1] - t_host[0]) * rate - 1e-9)))
     return _sampled(
         plant, controller, ts, y0, tip_force, joint_torque, noise_std, key, options,
         rate=float(rate), n_periods=n_periods, delay=bool(delay),

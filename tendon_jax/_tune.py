@@ -430,10 +430,16 @@ class KdTuning:
     message: str
 
 
-def _transient_eval(plant, ctrl, log_kd, ts, rate, noise_std, key, options, band, spec, sharpness):
-    """Surrogate cost, its derivative in log K_d (forward mode through diffrax) and the true metrics."""
+@eqx.filter_jit
+def _transient_eval(plant, ctrl, log_kd, n_save, horizon, rate, noise_std, key, options, band, spec, sharpness):
+    """Surrogate cost, its derivative in log K_d (forward mode through diffrax) and the true metrics.
+
+    One compiled program per setting (the save grid ``linspace(0, horizon, n_save)``, rate and
+    noise are static), reused for every K_d of the grid and of the gradient steps.
+    """
     from ._simulate import simulate_closed_loop
 
+    ts = np.linspace(0.0, horizon, n_save)  # concrete: the number of control periods is structural
     spec_over, spec_settle = spec
 
     def f(lkd):
@@ -587,8 +593,8 @@ def tune_kd(
 
     def evaluate(lkd):
         cost, dcost, true, ok = _transient_eval(
-            plant, ctrl, jnp.asarray(lkd, dtype), ts, float(rate), float(noise_std), key, options,
-            band, spec_arr, sharpness,
+            plant, ctrl, jnp.asarray(lkd, dtype), int(ts.shape[0]), float(ts[-1]), float(rate), float(noise_std), key,
+            options, band, spec_arr, sharpness,
         )
         over, settle = float(true.overshoot_pct), float(true.settling_time)
         if not bool(ok):
@@ -720,11 +726,15 @@ def tune_joint(
     The loss per target is sum_k w_k term_k with (K_T/K_T* - 1)^2 and squared soft hinges
     of the smooth overshoot, settling and peak-tension ratios to the spec, on the
     sampled-data loop (``rate`` Hz, noise ``noise_std`` rad, fixed ``key``). Parameters are
-    log gamma, log K_d and softplus^-1 tau2; gradients are reverse mode through diffrax and
-    the implicit equilibrium solve, vmapped over the ``(B,)`` targets ``theta_refs`` [rad].
+    log gamma, log K_d and softplus^-1 tau2; gradients go through diffrax and the implicit
+    equilibrium solve, in forward mode (three tangents) when ``options.adjoint`` is
+    ``diffrax.ForwardMode()`` (the default), else in reverse mode; vmapped over the ``(B,)``
+    targets ``theta_refs`` [rad], one compiled program for every iteration.
     ``init`` = (gamma, K_d, tau2) start for all targets. The result carries the *true*
     metrics at the final gains and whether they meet the spec. ``options``: the diffrax solver
-    (default ``SolverOptions(solver=diffrax.Kvaerno3(), rtol=1e-5, atol=1e-8)``).
+    (default ``SolverOptions(solver=diffrax.Kvaerno3(), rtol=1e-5, atol=1e-8,
+    adjoint=diffrax.ForwardMode())``; forward mode compiles in about 60 % of the time of reverse
+    mode here and runs faster).
     """
     import diffrax
     import optax
@@ -732,7 +742,7 @@ def tune_joint(
     from ._simulate import SolverOptions
 
     if options is None:
-        options = SolverOptions(solver=diffrax.Kvaerno3(), rtol=1e-5, atol=1e-8)
+        options = SolverOptions(solver=diffrax.Kvaerno3(), rtol=1e-5, atol=1e-8, adjoint=diffrax.ForwardMode())
     if key is None:
         key = jax.random.PRNGKey(0)
     theta_refs = jnp.atleast_1d(jnp.asarray(theta_refs, float))
@@ -749,7 +759,17 @@ def tune_joint(
     def loss(z, th):
         return _joint_loss(z, plant, template, th, spec, ts, float(rate), float(noise_std), key, options, band, sharpness)
 
-    vg = jax.vmap(jax.value_and_grad(loss, has_aux=True))
+    if isinstance(options.adjoint, diffrax.ForwardMode):
+        # three parameters: three tangents through the solve, with the primal computed once
+        def value_and_grad(z, th):
+            g, (lv, aux) = jax.jacfwd(lambda zz: (lambda o: (o[0], o))(loss(zz, th)), has_aux=True)(z)
+            return (lv, aux), g
+    else:
+        value_and_grad = jax.value_and_grad(loss, has_aux=True)
+    # One compiled program for the B gradients of every iteration and one for the final check
+    # (called eagerly, each iteration would re-dispatch the whole traced loss op by op).
+    vg = jax.jit(jax.vmap(value_and_grad))
+    vloss = jax.jit(jax.vmap(loss))
     state = opt.init(z0)
     z = z0
     hist = []
@@ -765,11 +785,11 @@ def tune_joint(
         g = jnp.where(jnp.isfinite(g), g, 0.0)
         upd, state = opt.update(g, state)
         z = optax.apply_updates(z, upd)
-    lv, (kt, true, ok) = jax.vmap(loss)(z, theta_refs)
+    lv, (kt, true, ok) = vloss(z, theta_refs)
     hist.append(np.asarray(lv))
     better = jnp.isfinite(lv) & (lv < best_l)
     z = jnp.where(better[:, None], z, best_z)
-    lv, (kt, true, ok) = jax.vmap(loss)(z, theta_refs)
+    lv, (kt, true, ok) = vloss(z, theta_refs)
     gamma, K_d, tau2 = np.exp(np.asarray(z[:, 0])), np.exp(np.asarray(z[:, 1])), np.asarray(jax.nn.softplus(z[:, 2]))
     over, settle, peak = np.asarray(true.overshoot_pct), np.asarray(true.settling_time), np.asarray(true.peak_tension)
     kt = np.asarray(kt)

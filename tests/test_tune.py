@@ -3,7 +3,6 @@
 import csv
 import json
 import math
-import os
 
 import jax
 import jax.numpy as jnp
@@ -128,14 +127,10 @@ def test_cli_tune_infeasible_exits_nonzero(capsys):
 
 
 # The transient tuners differentiate through the sampled-data loop (a diffrax solve per
-# 50 ms period, forward or reverse mode); compiling that takes 30-60 s on a 2-core machine,
-# more than this file's budget. Run them with TENDON_JAX_SLOW_TESTS=1.
-slow = pytest.mark.skipif(
-    os.environ.get("TENDON_JAX_SLOW_TESTS") != "1", reason="compiles AD through the sampled-data loop (~1 min)"
-)
+# 50 ms period, forward mode): each is one compiled program reused for every evaluation
+# (formerly opt-in behind TENDON_JAX_SLOW_TESTS=1, ~45 s and ~93 s; issue 13).
 
 
-@slow
 def test_tune_kd_meets_spec_on_true_metric_or_reports_none():
     c = tj.Controller.for_robot(ROBOT, theta_ref=math.radians(8.0), gamma=7.9, K_d=1.0)
     kw = dict(n_grid=4, n_iter=2, horizon=1.5)
@@ -156,7 +151,6 @@ def test_tune_kd_meets_spec_on_true_metric_or_reports_none():
     assert not bad.feasible and math.isnan(bad.K_d) and "no K_d" in bad.message
 
 
-@slow
 def test_tune_joint_moves_each_target_towards_its_spec():
     # stiffness + tension limit + a loose settling bound, two targets in one vmapped run
     spec = T.JointSpec(K_T=200.0, overshoot_pct=jnp.inf, settling_time=0.9, u_max=40.0)
