@@ -86,7 +86,8 @@ def test_exp_step_is_second_order_and_exact_in_the_linear_limit(robot):
     opts = tj.SolverOptions(solver=diffrax.Kvaerno5(), rtol=1e-11, atol=1e-16, max_steps=400_000)
 
     def errors(u, horizon, hs):
-        ref = tj.simulate_open_loop(robot, lambda t: u, jnp.array([0.0, horizon]), options=opts)
+        # u as a held (2,) array, not a closure: both calls share one compiled reference solve
+        ref = tj.simulate_open_loop(robot, u, jnp.array([0.0, horizon]), options=opts)
         step = jax.jit(lambda y, h: F.exp_step_fast(robot, geo, lambda q, v: (u, None), None, y, h)[0])
         out = []
         for m in hs:

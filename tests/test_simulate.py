@@ -127,8 +127,12 @@ def test_check_grads_through_fixed_step_solve():
         return jnp.sum(tr.theta**2) * 1e3
 
     x = (jnp.array(1.0), jnp.array(8.6114))
-    check_grads(lambda *p: loss(p, diffrax.RecursiveCheckpointAdjoint()), x, order=1, modes=["rev"], atol=1e-4, rtol=1e-4)
-    check_grads(lambda *p: loss(p, diffrax.ForwardMode()), x, order=1, modes=["fwd"], atol=1e-4, rtol=1e-4)
+    # jitted once each: check_grads evaluates the loss, its jvp/vjp and finite differences many
+    # times; eagerly each call re-dispatches the model's set-up op by op
+    rev = jax.jit(lambda *p: loss(p, diffrax.RecursiveCheckpointAdjoint()))
+    fwd = jax.jit(lambda *p: loss(p, diffrax.ForwardMode()))
+    check_grads(rev, x, order=1, modes=["rev"], atol=1e-4, rtol=1e-4)
+    check_grads(fwd, x, order=1, modes=["fwd"], atol=1e-4, rtol=1e-4)
 
 
 def test_gradient_from_rest_at_zero_forward_equals_reverse(robot):
@@ -201,10 +205,12 @@ class TestSampledData:
         and harmless at 20 Hz, where the velocity has died out by the next sample."""
         c = tj.Controller.for_robot(robot, theta_ref=5 * DEG, gamma=1.0, K_d=1.0)
         ts = jnp.linspace(0.0, 2.0, 21)
-        s200 = tj.simulate_closed_loop(robot, c, ts, rate=200.0)
+        # 1 s at 200 Hz (200 periods) already swings 9-23 deg about theta* from t = 0.1 s on; each
+        # unstable second costs ~4e4 adaptive steps (2 s took ~60 s on 2 cores)
+        s200 = tj.simulate_closed_loop(robot, c, ts[:11], rate=200.0)
         s20 = tj.simulate_closed_loop(robot, c, ts, rate=20.0)
         assert abs(float(s20.theta[-1]) / DEG - 5.0) < 0.1
-        assert float(jnp.max(jnp.abs(s200.theta[-5:] / DEG - 5.0))) > 1.0
+        assert float(jnp.max(jnp.abs(s200.theta[-5:] / DEG - 5.0))) > 1.0  # t = 0.6 .. 1 s
         assert int(s200.n_saturated) > 0
 
     def test_noise_delay_and_step_carry(self, robot):
