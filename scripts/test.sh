@@ -6,27 +6,84 @@
 # life of a process, and a single process over the whole suite (hundreds of programs, the rig
 # identification's among them) once died in the compiler (segfault) where each file alone passes.
 # Extra arguments go to every pytest run (e.g. -x, -k EXPR).
+#
+# Speed (issue 13): the files run TENDON_JAX_TEST_JOBS at a time (default: the number of CPU
+# cores, at most 2; 1 runs them one after the other), the slowest first, each file's output
+# printed whole when it ends. XLA compiles on one thread, and most of the suite's time is
+# compiling, so two processes on two cores take about half the wall time (each file peaks
+# below 2 GB). Every process of one run shares one persistent compilation cache (a fresh
+# temporary folder, removed at the end; TENDON_JAX_TEST_CACHE=DIR keeps one, =off disables
+# it), see tests/conftest.py.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup_venv.sh
 export JAX_PLATFORMS=${JAX_PLATFORMS:-cpu}
-failed=0
-ran=0
+ncpu=$(getconf _NPROCESSORS_ONLN 2>/dev/null || echo 1)
+jobs=${TENDON_JAX_TEST_JOBS:-$((ncpu < 2 ? ncpu : 2))}
+[ "$jobs" -ge 1 ] || jobs=1
+logs=$(mktemp -d)
+if [ -z "${TENDON_JAX_TEST_CACHE:-}" ]; then
+  export TENDON_JAX_TEST_CACHE="$logs/jax-cache"
+fi
+trap 'rm -rf "$logs"' EXIT
+
+# The slowest files first (measured, 2 cores), so that no long file starts last; the rest in
+# name order. A file missing from the list still runs; a listed file that is gone is skipped.
+slow_first=(test_simulate test_experiments test_fast_exp test_fast_run test_cli_rig test_identify
+            test_tune test_sweep test_fast test_rig_identify test_contact test_cli_device test_stiffness
+            test_rig_sim)
+files=()
+for n in "${slow_first[@]}"; do
+  [ -e "tests/$n.py" ] && files+=("tests/$n.py")
+done
 for f in tests/test_*.py; do
   [ -e "$f" ] || continue
+  case " ${files[*]} " in *" $f "*) ;; *) files+=("$f") ;; esac
+done
+
+run_one() {  # file index -> writes $logs/<i>.out and $logs/<i>.rc
+  local i=$1 f=${files[$1]}
   set +e
-  .venv/bin/python -m pytest "$f" "$@"
-  rc=$?
+  .venv/bin/python -m pytest "$f" "${@:2}" >"$logs/$i.out" 2>&1
+  echo $? >"$logs/$i.rc"
   set -e
+}
+
+failed=0
+ran=0
+report() {  # print a finished file's output, count it
+  local i=$1 f=${files[$1]} rc
+  rc=$(cat "$logs/$i.rc")
+  echo "=== $f"
+  cat "$logs/$i.out"
   if [ "$rc" -eq 5 ]; then
-    continue  # this file's tests were all deselected by the arguments
+    return  # this file's tests were all deselected by the arguments
   fi
   ran=$((ran + 1))
   if [ "$rc" -ne 0 ]; then
     echo "FAILED: $f (pytest exit $rc)" >&2
     failed=1
   fi
+}
+
+declare -A pid_of=()
+next=0
+while [ "$next" -lt "${#files[@]}" ] || [ "${#pid_of[@]}" -gt 0 ]; do
+  while [ "${#pid_of[@]}" -lt "$jobs" ] && [ "$next" -lt "${#files[@]}" ]; do
+    run_one "$next" "$@" &
+    pid_of[$next]=$!
+    next=$((next + 1))
+  done
+  wait -n || true
+  for i in "${!pid_of[@]}"; do
+    if [ -e "$logs/$i.rc" ]; then
+      wait "${pid_of[$i]}" 2>/dev/null || true
+      unset "pid_of[$i]"
+      report "$i"
+    fi
+  done
 done
+
 if [ "$ran" -eq 0 ]; then
   echo "pytest collected no tests: failing" >&2
   exit 1

@@ -73,14 +73,36 @@ def _atomic_cache_class():
     return AtomicFileCache
 
 
+def use_persistent_cache(path: Path, *, min_compile_time_secs: float = 0.0) -> None:
+    """Point JAX's persistent compilation cache at ``path`` (atomic entries, safe to share).
+
+    Programs that took under ``min_compile_time_secs`` to compile are not written (0: every
+    program). Unlike :func:`enable_compilation_cache` this leaves equinox's error mode alone,
+    so programs with runtime checks (host callbacks) are compiled as usual and not cached;
+    the test suite shares one folder per run this way (``tests/conftest.py``).
+    """
+    import jax
+
+    jax.config.update("jax_compilation_cache_dir", str(path))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", float(min_compile_time_secs))
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
+    try:  # atomic entries; JAX's in-place file cache stays the fallback on other jax versions
+        from jax._src import compilation_cache as cc
+
+        with cc._cache_initialized_mutex:
+            if not cc._cache_initialized:
+                cc._cache = _atomic_cache_class()(path)
+                cc._cache_initialized = True
+    except (ImportError, AttributeError, TypeError):
+        pass
+
+
 def enable_compilation_cache(environ=None) -> Path | None:
     """Turn on JAX's persistent compilation cache for this process (the CLI calls it once).
 
     Returns the folder, or None when disabled (``TENDON_JAX_CACHE=off``) or when the folder
     cannot be created (then the command runs uncached rather than failing).
     """
-    import jax
-
     path = cache_dir(environ)
     if path is None:
         return None
@@ -95,18 +117,7 @@ def enable_compilation_cache(environ=None) -> Path | None:
             eqx_errors.EQX_ON_ERROR = "nan"  # no host callback: the program can be cached
         except (ImportError, AttributeError):
             pass
-    jax.config.update("jax_compilation_cache_dir", str(path))
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-    jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
-    try:  # atomic entries; JAX's in-place file cache stays the fallback on other jax versions
-        from jax._src import compilation_cache as cc
-
-        with cc._cache_initialized_mutex:
-            if not cc._cache_initialized:
-                cc._cache = _atomic_cache_class()(path)
-                cc._cache_initialized = True
-    except (ImportError, AttributeError, TypeError):
-        pass
+    use_persistent_cache(path)
     return path
 
 
