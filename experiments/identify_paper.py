@@ -195,7 +195,7 @@ def main(argv=None) -> int:
     t_adam = time.time() - t0
 
     md_t = ["## Trajectory identification", "",
-            f"Levenberg-Marquardt (optimistix, forward mode through the diffrax solve), {len(train)} runs batched "
+            f"Levenberg-Marquardt (tendon_jax._lm, forward mode through the diffrax solve), {len(train)} runs batched "
             f"(vmap) to {t_max:g} s, stride {stride}, held out: {hold}; {t_lm:.0f} s. "
             f"Training RMSE {math.sqrt(lm.loss):.4f} deg, held-out RMSE {math.sqrt(lm.validation_loss):.4f} deg, "
             f"start losses {', '.join(f'{x:.4g}' for x in lm.starts)} deg^2.", "",

@@ -238,7 +238,7 @@ def _write_md(path, rep, rows, data):
         ex_s = f"{ex['table1_10deg_max_abs_err_deg']:.3f} deg / {_pct(ex['caption_10deg_mean_rel'])}" if ex else ""
         lines.append(f"| {r['label']} | " + " | ".join(f"{cell(r['fit'], g)} / {cell(r['cv'], g)}" for g in groups)
                      + f" | {r['held_out_cost']:.3g} | {ex_s} |")
-    lines.append("| tension-input plant (static fit) | " + " | ".join(cell(rep["tension_input"], g) for g in groups) + " | | |")
+    lines.append("| tension-input plant (static fit; the paper's law, no position gain) | " + " | ".join(cell(rep["tension_input"], g) for g in groups) + " | | |")
     for name, a in rep["anchors"].items():
         lines.append(f"| paper's affine fit 0.0288 gamma + 0.2332 (in-sample) | " +
                      " | ".join(_pct(a["paper_affine_mean_rel"]) if g == name else "" for g in groups) + " | | |")

@@ -75,6 +75,7 @@ def register(subparsers) -> None:
     p.add_argument("--controller-params", metavar="C.json", default=None,
                    help="params file whose model (alpha1, alpha2, g0, g1_coef) the controller uses "
                    "(default: the --params file's controller model, i.e. the controller that ran its experiments)")
+    p.add_argument("--law", choices=("as-run", "paper"), default=None, help=LAW_HELP)
     p.add_argument("--json", action="store_true", help="print one JSON object as the last line")
     p.set_defaults(func=cmd_stiffness)
     # (stiffness has no --solver: it is a static root find, exact to the Newton tolerance, no time stepping)
@@ -104,6 +105,7 @@ def register(subparsers) -> None:
                    "params file gamma is tuned on the rig plant")
     t.add_argument("--controller-params", metavar="C.json", default=None,
                    help="params file whose model the controller uses (default: the --params file's controller model)")
+    t.add_argument("--law", choices=("as-run", "paper"), default=None, help=LAW_HELP)
     t.add_argument("--solver", choices=("fast", "diffrax"), default="fast",
                    help="transient check: fast (default): 2 x 32 K_d as vmapped batches on the exact-Jacobian "
                         "exponential scheme (steps of 1/60 s, settling resolved to one step; overshoot within ~0.01 "
@@ -117,22 +119,43 @@ def _fmt(x: float) -> float | None:
     return float(x) if math.isfinite(float(x)) else None
 
 
-def rig_setup(params: str | None, controller_params: str | None, theta_ref_deg: float, tau2: float):
+LAW_HELP = ("rig params file only: which implementation of the law drives the rig: as-run (default) = the "
+            "controller as the paper's rig ran it (the file's estimator: its position gain and reversed, filtered "
+            "damping, read back from the runs' commands; what the measured stiffness saw), paper = the law as "
+            "written, which is what `export` and `run` execute")
+
+
+def _rig_law(args, spec):
+    """The estimator for ``--law`` (``None``: the paper's law as written) and a one-line description."""
+    est = spec.estimator
+    if args.law == "paper" or est is None:
+        return None, "the paper's law as written (what export/run execute)"
+    return est, (f"the law as the paper's rig ran it: position gain {float(est.position_gain):.3g} N m/rad, damping "
+                 f"{float(est.damping_scale):+.3g} K_d (--law paper: the law as written, what export/run execute)")
+
+
+def rig_setup(params: str | None, controller_params: str | None, theta_ref_deg: float, tau2: float, law=None):
     """``(spec, template controller, command)`` for a rig params file, or ``None`` for a tension-input one.
 
     The template is the controller at ``theta_ref_deg`` [deg] and ``tau2`` [N] (gamma = K_d = 1)
     whose model comes from ``controller_params`` (default: the rig file's ``controller_model``).
+    ``law`` (``--law``, rig files only) is checked here; :func:`_rig_law` applies it.
     """
     from . import Controller
     from .io import load_plant
 
     if params is None:
+        if law is not None:
+            raise CliError("--law: only meaningful with a rig params file (--params from identify with stiffness data)")
         return None
     try:
         spec = load_plant(params)
     except ValueError as e:
         raise CliError(str(e)) from None
     if spec.rig is None:
+        if law is not None:
+            raise CliError("--law: only meaningful with a rig params file (the tension-input plant's controller is "
+                           "the law as written)")
         if controller_params is not None:
             raise CliError("--controller-params: only meaningful with a rig params file (--params from identify with "
                            "stiffness data); a tension-input plant's controller uses its own model")
@@ -165,7 +188,7 @@ def _rig_stiffness(args, spec, template, command) -> int:
     from ._rig import cable_tensions, closed_loop_theta, commanded_lengths, rig_closed_loop_stiffness, taut_offset_at
 
     ctrl = eqx.tree_at(lambda c: c.gamma, template, jnp.asarray(args.gamma, dtype=template.gamma.dtype))
-    est = spec.estimator  # the controller as the rig ran it (its position gain stiffens the loop)
+    est, law = _rig_law(args, spec)  # as run (its position gain stiffens the loop) or as written
     K_T, th = rig_closed_loop_stiffness(spec.rig, ctrl, command, estimator=est)
     K_T, th = float(K_T), float(th)
     th_model = float(closed_loop_theta(spec.rig, ctrl, command, estimator=est))
@@ -184,6 +207,8 @@ def _rig_stiffness(args, spec, template, command) -> int:
           f"would settle at {math.degrees(th_model):.4f} deg)")
     print(f"cable tensions {u[0]:.4g}, {u[1]:.4g} N at commanded lengths {L[0] * 1e3:.3f}, {L[1] * 1e3:.3f} mm "
           "(model labels: cable 1 bends towards +theta)")
+    print(f"controller: {law}")
+    out["law"] = "as-run" if est is not None else "paper"
     if args.json:
         print(json.dumps(out))
     return 0
@@ -192,7 +217,7 @@ def _rig_stiffness(args, spec, template, command) -> int:
 def cmd_stiffness(args) -> int:
     """Run ``tendon-jax stiffness``."""
     setup_jax()
-    rig = rig_setup(args.params, args.controller_params, args.theta_ref, args.tau2)
+    rig = rig_setup(args.params, args.controller_params, args.theta_ref, args.tau2, args.law)
     if rig is not None:
         return _rig_stiffness(args, *rig)
     import jax.numpy as jnp
@@ -249,8 +274,9 @@ def _rig_tune(args, spec, template, command) -> int:
         raise CliError("--overshoot/--settling: transient tuning on the rig plant is not available yet; tune gamma "
                        "alone (the rig's static stiffness) or use a tension-input params file")
     t0 = time.perf_counter()
+    est, law = _rig_law(args, spec)
     res = tune_gamma_rig(spec.rig, template, command, args.target_stiffness * 1e3,
-                         gamma_range=(args.gamma_min, args.gamma_max), estimator=spec.estimator)
+                         gamma_range=(args.gamma_min, args.gamma_max), estimator=est)
     if not res.feasible:
         raise CliError(res.message)
     kd = 1.0 if args.kd is None else args.kd
@@ -258,10 +284,11 @@ def _rig_tune(args, spec, template, command) -> int:
            "K_T_N_per_mm": res.K_T_N_per_mm, "target_N_per_mm": args.target_stiffness, "feasible": True,
            "reachable_N_per_mm": [res.reachable[0] * 1e-3, res.reachable[1] * 1e-3],
            "theta_ss_deg": math.degrees(res.theta_ss), "monotone": res.monotone,
-           "tune_time_s": time.perf_counter() - t0}
+           "law": "as-run" if est is not None else "paper", "tune_time_s": time.perf_counter() - t0}
     print(f"gamma = {res.gamma:.6g} N m/rad gives K_T = {res.K_T_N_per_mm:.6g} N/mm on the rig (target "
           f"{args.target_stiffness:g}; reachable [{res.reachable[0] * 1e-3:.4g}, {res.reachable[1] * 1e-3:.4g}] N/mm "
           f"for gamma in [{args.gamma_min:g}, {args.gamma_max:g}]), pushed at {math.degrees(res.theta_ss):.4g} deg")
+    print(f"controller: {law}")
     if not res.monotone:
         print("warning: K_T(gamma) is not monotone on the search grid; the smallest gamma reaching the target was taken")
     if args.json:
@@ -279,7 +306,7 @@ def cmd_tune(args) -> int:
 
     if args.gamma_min >= args.gamma_max:
         raise CliError(f"--gamma-min {args.gamma_min:g} must be < --gamma-max {args.gamma_max:g}")
-    rig = rig_setup(args.params, args.controller_params, args.theta_ref, args.tau2)
+    rig = rig_setup(args.params, args.controller_params, args.theta_ref, args.tau2, args.law)
     if rig is not None:
         return _rig_tune(args, *rig)
     robot = load_robot(args.params)

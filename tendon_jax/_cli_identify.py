@@ -102,8 +102,8 @@ def register(sub) -> None:
     p.add_argument("--stride", type=int, default=2, help="use every k-th sample in the trajectory fit (default 2)")
     p.add_argument("--solver", choices=("fast", "diffrax"), default="fast",
                    help="trajectory fit's replay: fast = 8 ROS2 steps per sample interval (fixed grid, exact "
-                   "Jacobian; within ~0.015 deg of the adaptive core on the bundled runs, a tenth of their "
-                   "0.14 deg residual), diffrax = the adaptive Kvaerno5 core (rtol 1e-5; compiles for minutes)")
+                   "Jacobian; within 0.02 deg of the adaptive core on the bundled runs, a seventh of their "
+                   "0.134 deg residual), diffrax = the adaptive Kvaerno5 core (rtol 1e-5; compiles for minutes)")
     p.add_argument("--plant", choices=("auto", "tension", "rig"), default="auto",
                    help="which plant to identify: the paper's tension-input model, or the rig (length-driven "
                    "elastic cables, identified from every experiment at once); auto = rig when stiffness "
@@ -326,8 +326,9 @@ def _identify_rig(args, runs, cal, cal_dir) -> int:
           f"the paper's difference law; velocity filter {float(est.velocity_filter):.2g} s, damping applied as "
           f"{float(est.damping_scale):+.3g} K_d, a position gain of {float(est.position_gain):.3g} N m/rad, "
           f"{est.delay} period(s) of delay"
-          + (f" (recorded L1 - L2 to {rep['chosen']['geomean_run_rms_mm']:.3g} mm rms, geometric mean over the runs; the paper's estimator "
-             f"{rep['paper_estimator_rms_mm']:.3g} mm)" if rep else ""))
+          + (f" (recorded L1 - L2 to {rep['chosen']['geomean_run_rms_mm']:.3g} mm rms, geometric mean over the runs; with one period of delay and the raw "
+             f"velocity "
+             f"{rep['nominal_estimator_rms_mm']:.3g} mm)" if rep else ""))
     if args.compare in ("standard", "all"):
         print("model comparison (leave one experiment out; held-out cost = geometric mean of the held-out errors "
               "in measurement sigmas):")
@@ -364,7 +365,7 @@ def _identify_rig(args, runs, cal, cal_dir) -> int:
         "scores_in_sample": fit.scores,
         "scores_held_out": best["cv"],
         "model_comparison": [{k: v for k, v in r.items() if k != "_fit"} for r in rows]
-        + [{"label": "tension-input (static fit, paper's signs, c1 fixed)", "fit": baseline},
+        + [{"label": "tension-input (static fit, paper's signs, c1 fixed; the paper's law, no position gain)", "fit": baseline},
            {"label": "anchors", "fit": anchors}],
         "motor_lag": {"value_s": lag, "replay_rmse_deg": lag_rmse},
         "dynamics": dyn,
@@ -404,7 +405,7 @@ def _print_comparison(rows, baseline, anchors, groups, best_label):
         cells = "".join(f"{_cell(r['fit'], g)}/{_cell(r['cv'], g).strip():>11s}" for g in groups)
         print(f" {mark}{r['label']:36s}{cells}   " + ("not run" if r["cv"] is None else f"{r['held_out_cost']:.4g}"))
     cells = "".join(f"{_cell(baseline, g)}/{'':>11s}" for g in groups)
-    print(f"  {'tension-input (paper plant)':36s}{cells}")
+    print(f"  {'tension-input (law as written)':36s}{cells}")
     for name, a in anchors.items():
         print(f"  anchors on {name}: paper's affine fit 0.0288 gamma + 0.2332 (in-sample) "
               f"{100 * a['paper_affine_mean_rel']:.1f} %, constant (in-sample) {100 * a['constant_mean_rel']:.1f} %")

@@ -21,7 +21,8 @@ run's recorded cable lengths, through a first-order actuator lag and an input de
 (the motors track commanded lengths with a position loop), then through the calibration
 to tensions. :func:`fit_trajectory_adam` (optax Adam, cosine-decayed learning rate,
 gradients by reverse mode through the diffrax solve) and :func:`fit_trajectory_lm`
-(optimistix Levenberg-Marquardt, forward mode through the solve) fit the static and
+(Levenberg-Marquardt, :mod:`tendon_jax._lm`, forward mode through the fixed-grid replay
+:func:`simulate_replay_fast` or the diffrax core) fit the static and
 dynamic parameters to whole trajectories of many runs at once (vmap), with positivity by
 reparametrisation (every parameter is sign * exp(z)), several starts, and a Gauss-Newton
 (Fisher) covariance from :func:`fisher_covariance`. The same homogeneity holds for
@@ -557,7 +558,9 @@ def simulate_replay_fast(
     actuator state follows the lag exactly for the command held at the substep's midpoint, and
     the tensions at the substep's end drive the step (first order in the input's coupling). One ``lax.scan``: cheap to compile and to
     differentiate in forward mode (the trajectory fit's Jacobian). Accuracy against the adaptive
-    core: tested in ``tests/test_identify.py`` (~1e-3 deg at 8 substeps on the bundled runs).
+    core (rtol 1e-8): max |d theta| 0.007-0.020 deg over the nine bundled runs at 8 substeps
+    (measured at the trajectory fit's parameters); first order in the input coupling, tested on
+    synthetic runs in ``tests/test_identify.py`` (0.54 % of the motion at 8 substeps).
     """
     from ._fast import geometry, ros2_step_fast
 

@@ -30,6 +30,11 @@ def levenberg_marquardt(fn, z0, args, max_steps: int = 300, lam0: float = 1e-2, 
     """
     z0 = jnp.asarray(z0)
     free = jnp.ones_like(z0) if free is None else jnp.asarray(free, z0.dtype)
+    # in float32 an accepted step lowers the cost by at least one ulp, so a tolerance below a few
+    # ulps could never stop the loop; and lam / 3 must not underflow to 0 (0 * 4 stays 0)
+    eps = float(jnp.finfo(z0.dtype).eps)
+    tol = max(float(tol), 10.0 * eps)
+    lam_min = 1e-15 if z0.dtype == jnp.float64 else 1e-10
 
     def value_and_jac(z):
         # one trace gives both: the primal output of the forward-mode sweep is the residual
@@ -67,7 +72,8 @@ def levenberg_marquardt(fn, z0, args, max_steps: int = 300, lam0: float = 1e-2, 
         ok = jnp.isfinite(c_new) & (c_new < c_old) & jnp.all(jnp.isfinite(z_new))
         small = ok & ((c_old - c_new) <= tol * c_old)
         stuck = lam > 1e12
-        return (jnp.where(ok, z_new, z), jnp.where(ok, r_new, r), J, ~ok, jnp.where(ok, lam / 3.0, lam * 4.0),
+        return (jnp.where(ok, z_new, z), jnp.where(ok, r_new, r), J, ~ok,
+                jnp.where(ok, jnp.maximum(lam / 3.0, lam_min), lam * 4.0),
                 k + jnp.int32(1), acc + ok.astype(jnp.int32), small | stuck)
 
     def body(c):

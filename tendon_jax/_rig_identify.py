@@ -10,8 +10,8 @@ Experiments (each simulated with the controller that ran it, never with the mode
 - ``closedloop``: transverse tip stiffness vs gamma at a set-point, under the controller
   that ran (the paper's model and gains, its tension -> length law), the paper's protocol.
 
-One weighted least-squares problem (Levenberg-Marquardt through the solves, jit-compiled,
-:mod:`optimistix`), Gauss-Newton covariance, leave-one-experiment-out cross-validation and
+One weighted least-squares problem (Levenberg-Marquardt through the solves, forward mode,
+jit-compiled: :func:`tendon_jax._lm.levenberg_marquardt`), Gauss-Newton covariance, leave-one-experiment-out cross-validation and
 a comparison of model structures (:func:`compare_structures`).
 """
 
@@ -654,8 +654,9 @@ CANDIDATES = (
 
 
 #: The structure the full comparison keeps on the bundled data (admissible, lowest held-out cost:
-#: ``experiments/rig_model.py``): pre-sliding friction, a stiffness per cable, a fitted slack knee,
-#: the load-cell setup's own taut lengths and stiffness. ``fit_rig`` and ``identify --compare
+#: ``experiments/rig_model.py``): pre-sliding friction, a stiffness per cable, the load-cell
+#: setup's own taut lengths and stiffness (no fitted slack knee: with the experiments' position
+#: gain in the fit it holds out worse, 5.6 against 3.2). ``fit_rig`` and ``identify --compare
 #: none`` use it.
 DEFAULT_STRUCTURE = Structure(friction=True, two_cables=True)
 
@@ -700,9 +701,10 @@ def held_out_cost(cv: dict) -> float:
 
 def tension_model_scores(runs, data: RigData, calibration) -> dict:
     """The tension-input plant (static fit of the runs' steady states, paper's signs, c1 fixed,
-    the per-cable calibration) scored on the same experiments, driven by the paper's controller.
-
-    The calibration experiment has no counterpart (the tension-input model has no lengths).
+    the per-cable calibration) scored on the same experiments, driven by the paper's controller
+    as written: its stiffness API has no estimator, so the experiments' position gain (which the
+    rig's closed-loop K_T includes) is not in this baseline; linearised it would add about
+    k_p / n to gamma. The calibration experiment has no counterpart (no lengths in this model).
     """
     from ._identify import fit_static, steady_states
     from ._stiffness import closed_loop_tip_stiffness, open_loop_stiffening
@@ -808,7 +810,6 @@ def compare_structures(data: RigData, structures=CANDIDATES, base: Robot | None 
     return rows
 
 
-@eqx.filter_jit
 @eqx.filter_jit
 def _replay_sse_batch(rig: RigPlant, lags, dampings, t, cmds, theta, mask):
     # Summed squared theta error of every padded run (vmapped) for each (lag, D) pair (vmapped).
@@ -969,6 +970,8 @@ def fit_rig_controller(runs, gains, n: int = 6, delays=(1, 2), filters=(0.0, 0.1
     taut_rms = float(np.sqrt(np.mean((l1 - A @ np.array([l0, inv_k])) ** 2)))
     cmd = LengthCommand(k_taut=1.0 / inv_k, L_taut0=l0, k_diff=base.k_diff, b_diff=base.b_diff)
     nominal = next(r for r in table if r["delay"] == 1 and r["velocity_filter_s"] == 0.0)
-    report = {"candidates": table, "chosen": best, "paper_estimator_rms_mm": nominal["geomean_run_rms_mm"],
+    # the nominal candidate (delay 1, raw velocity: the paper's description of its loop), with its
+    # own fitted damping scale and position gain
+    report = {"candidates": table, "chosen": best, "nominal_estimator_rms_mm": nominal["geomean_run_rms_mm"],
               "taut_law": {"L_taut0_mm": l0 * 1e3, "k_taut_N_per_mm": 1e-3 / inv_k, "rms_mm": taut_rms * 1e3}}
     return cmd, est, report

@@ -95,6 +95,19 @@ def test_tune_on_the_rig_and_an_unreachable_target(rig_params, capsys):
     assert res["plant"] == "rig" and res["K_T_N_per_mm"] == pytest.approx(0.3, rel=1e-3)
     assert res["reachable_N_per_mm"][0] > 0.05  # the rig is stiff whatever gamma is
     assert 0.3 < res["gamma"] < 20
+    assert res["law"] == "as-run"
+    # the law as written (what export/run execute) has no position gain: it needs a larger gamma
+    # for the same stiffness, and K_T at a given gamma is lower
+    assert main(["tune", "--target-stiffness", "0.3", "--theta-ref", "8", "--params", str(out), "--law", "paper",
+                 "--json"]) == 0
+    paper = _json_last(capsys)
+    assert paper["law"] == "paper" and paper["K_T_N_per_mm"] == pytest.approx(0.3, rel=1e-3)
+    assert paper["gamma"] > res["gamma"] * 1.05
+    assert main(["stiffness", "--theta-ref", "8", "--gamma", f"{res['gamma']:.6g}", "--params", str(out), "--law",
+                 "paper", "--json"]) == 0
+    assert _json_last(capsys)["K_T_N_per_mm"] < 0.3 * 0.97
+    assert main(["tune", "--target-stiffness", "0.3", "--theta-ref", "8", "--law", "paper"]) == 2  # no rig file
+    assert "--law" in capsys.readouterr().err
     capsys.readouterr()
     assert main(["tune", "--target-stiffness", "50", "--theta-ref", "8", "--params", str(out)]) == 2
     err = capsys.readouterr().err

@@ -1,0 +1,56 @@
+"""The forward-mode Levenberg-Marquardt of the identification (tendon_jax._lm)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from tendon_jax._lm import levenberg_marquardt
+
+
+def rosenbrock(z, a=None):
+    return jnp.stack([10.0 * (z[1] - z[0] ** 2), 1.0 - z[0]])
+
+
+def _run(fn, z0, **kw):
+    return jax.jit(lambda z: levenberg_marquardt(fn, z, None, **kw))(jnp.asarray(z0))
+
+
+def test_converges_and_returns_the_jacobian_at_the_returned_point():
+    z, r, J, acc = _run(rosenbrock, [-1.2, 1.0], max_steps=300)
+    np.testing.assert_allclose(np.asarray(z), [1.0, 1.0], atol=1e-8)
+    assert int(acc) > 5
+    for steps in (0, 1, 2, 5, 300):
+        z, r, J, _ = _run(rosenbrock, [-1.2, 1.0], max_steps=steps)
+        np.testing.assert_allclose(np.asarray(r), np.asarray(rosenbrock(z)), rtol=1e-14, atol=1e-14)
+        np.testing.assert_allclose(np.asarray(J), np.asarray(jax.jacfwd(rosenbrock)(z)), rtol=1e-14, atol=1e-14)
+    z0, _, _, acc0 = _run(rosenbrock, [-1.2, 1.0], max_steps=0)
+    assert int(acc0) == 0 and np.allclose(np.asarray(z0), [-1.2, 1.0])
+
+
+def test_free_mask_freezes_entries_and_a_nan_start_takes_no_step():
+    z, _, _, _ = jax.jit(lambda z0: levenberg_marquardt(rosenbrock, z0, None, max_steps=100,
+                                                         free=jnp.array([1.0, 0.0])))(jnp.array([0.5, 1.0]))
+    assert float(z[1]) == 1.0 and abs(float(z[0]) - 1.0) < 1e-6  # z1 held at 1: z0 = 1 is the optimum
+    bad = lambda z, a: jnp.stack([jnp.sqrt(z[0] - 5.0), z[1]])  # noqa: E731  (NaN at the start)
+    z, r, _, acc = _run(bad, [0.0, 2.0], max_steps=50)
+    assert int(acc) == 0 and np.allclose(np.asarray(z), [0.0, 2.0])
+
+
+def test_a_direction_the_data_hardly_see_does_not_run_away():
+    # z1's column is 1e-9 of z0's and the cost is not quadratic in it: an undamped
+    # Gauss-Newton step along it is huge (the trajectory fit once jumped to 1e-183 of a
+    # parameter and stalled there). Damped (floored diagonal) and clipped, it stays put.
+    fn = lambda z, a: jnp.stack([10.0 * (z[0] - 1.0), 1e-9 * jnp.sin(3.0 * z[1]) + 1e-3])  # noqa: E731
+    z, r, J, acc = _run(fn, [0.0, 0.2], max_steps=50)
+    assert abs(float(z[0]) - 1.0) < 1e-8
+    assert np.all(np.isfinite(np.asarray(z))) and abs(float(z[1]) - 0.2) < 2.0 + 1e-12
+
+
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
+def test_stops_before_the_step_budget_in_either_precision(dtype):
+    if dtype == jnp.float64 and not jax.config.jax_enable_x64:
+        pytest.skip("x64 off")
+    z, r, J, acc = _run(rosenbrock, jnp.array([-1.2, 1.0], dtype), max_steps=10_000, tol=1e-14)
+    assert int(acc) < 500  # the tolerance floor (a few ulps) or lam's growth ends it, not the budget
+    np.testing.assert_allclose(np.asarray(z), [1.0, 1.0], atol=1e-3 if dtype == jnp.float32 else 1e-8)
