@@ -134,10 +134,13 @@ def main(argv: list[str] | None = None) -> int:
     run_cli(["identify", *runs, "--stiffness-closed-loop", f"{DATA / 'closedloop_stiffness_vs_gamma_8deg.csv'}:8",
              "--stiffness-open-loop", str(DATA / "openloop_stiffness_vs_mu.csv"), "--calibration-dir", str(DATA),
              "--compare", "none" if args.quick else "standard", "--out", rig_params], log)
+    # --law paper: the law as written, which is what this job exports and runs (the rig's own
+    # experiments ran it with a position gain: --law as-run, the default, predicts those)
     rc, rig_tune_out = run_cli(["tune", "--target-stiffness", str(args.target_stiffness), "--theta-ref", "8",
-                                "--params", rig_params, "--json"], log, refusal_ok=True)
+                                "--params", rig_params, "--law", "paper", "--json"], log, refusal_ok=True)
     rig_tuned = last_json(rig_tune_out) if rc == 0 else {"refused": rig_tune_out.strip().splitlines()[-1]}
-    _, rig_k_out = run_cli(["stiffness", "--theta-ref", "8", "--gamma", repr(gamma), "--params", rig_params, "--json"], log)
+    _, rig_k_out = run_cli(["stiffness", "--theta-ref", "8", "--gamma", repr(gamma), "--params", rig_params,
+                            "--law", "paper", "--json"], log)
     rig_tuned["K_T_at_tension_gamma_N_per_mm"] = last_json(rig_k_out)["K_T_N_per_mm"]
     run_cli(["replay", replay_run, "--params", rig_params, "--out", str(out / "rig_replay.csv"),
              "--plot", str(out / "rig_replay.png")], log)
@@ -191,12 +194,13 @@ def write_report(out: Path, log: list, tuned: dict, k_meas: float, target: float
               f"({100 * (k_meas / target - 1):+.2f} % from the spec)",
               f"- total time {total:.0f} s", ""]
     if rig_tuned is not None and "refused" in rig_tuned:
-        lines.insert(-2, f"- on the **rig plant** (identified from every experiment): the target is refused: "
+        lines.insert(-2, f"- on the **rig plant** (identified from every experiment; the law as written, which this "
+                         f"job exports): the target is refused: "
                          f"{rig_tuned['refused']}; the tension-input model's gamma above gives K_T = "
                          f"{rig_tuned['K_T_at_tension_gamma_N_per_mm']:.3g} N/mm on the rig plant")
     elif rig_tuned is not None:
         lines.insert(-2, f"- on the **rig plant** (identified from every experiment; the model that predicts the "
-                         f"real robot's stiffness): gamma = {rig_tuned['gamma']:.5g} N m/rad for K_T = {target} N/mm "
+                         f"real robot's stiffness; the law as written, which this job exports): gamma = {rig_tuned['gamma']:.5g} N m/rad for K_T = {target} N/mm "
                          f"(reachable [{rig_tuned['reachable_N_per_mm'][0]:.3g}, {rig_tuned['reachable_N_per_mm'][1]:.3g}] "
                          f"N/mm); the tension-input model's gamma above gives K_T = "
                          f"{rig_tuned['K_T_at_tension_gamma_N_per_mm']:.3g} N/mm on the rig plant")
