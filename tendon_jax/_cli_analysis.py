@@ -126,11 +126,12 @@ LAW_HELP = ("rig params file only: which implementation of the law drives the ri
 
 
 def _rig_law(args, spec):
-    """The estimator for ``--law`` (``None``: the paper's law as written) and a one-line description."""
+    """``(estimator, name, description)`` for ``--law``: the estimator is ``None`` for the paper's law
+    as written (name ``"paper"``), else the file's (``"as-run"``)."""
     est = spec.estimator
     if args.law == "paper" or est is None:
-        return None, "the paper's law as written (what export/run execute)"
-    return est, (f"the law as the paper's rig ran it: position gain {float(est.position_gain):.3g} N m/rad, damping "
+        return None, "paper", "the paper's law as written (what export/run execute)"
+    return est, "as-run", (f"the law as the paper's rig ran it: position gain {float(est.position_gain):.3g} N m/rad, damping "
                  f"{float(est.damping_scale):+.3g} K_d (--law paper: the law as written, what export/run execute)")
 
 
@@ -188,7 +189,7 @@ def _rig_stiffness(args, spec, template, command) -> int:
     from ._rig import cable_tensions, closed_loop_theta, commanded_lengths, rig_closed_loop_stiffness, taut_offset_at
 
     ctrl = eqx.tree_at(lambda c: c.gamma, template, jnp.asarray(args.gamma, dtype=template.gamma.dtype))
-    est, law = _rig_law(args, spec)  # as run (its position gain stiffens the loop) or as written
+    est, law_name, law = _rig_law(args, spec)  # as run (its position gain stiffens the loop) or as written
     K_T, th = rig_closed_loop_stiffness(spec.rig, ctrl, command, estimator=est)
     K_T, th = float(K_T), float(th)
     th_model = float(closed_loop_theta(spec.rig, ctrl, command, estimator=est))
@@ -208,7 +209,7 @@ def _rig_stiffness(args, spec, template, command) -> int:
     print(f"cable tensions {u[0]:.4g}, {u[1]:.4g} N at commanded lengths {L[0] * 1e3:.3f}, {L[1] * 1e3:.3f} mm "
           "(model labels: cable 1 bends towards +theta)")
     print(f"controller: {law}")
-    out["law"] = "as-run" if est is not None else "paper"
+    out["law"] = law_name
     if args.json:
         print(json.dumps(out))
     return 0
@@ -274,7 +275,7 @@ def _rig_tune(args, spec, template, command) -> int:
         raise CliError("--overshoot/--settling: transient tuning on the rig plant is not available yet; tune gamma "
                        "alone (the rig's static stiffness) or use a tension-input params file")
     t0 = time.perf_counter()
-    est, law = _rig_law(args, spec)
+    est, law_name, law = _rig_law(args, spec)
     res = tune_gamma_rig(spec.rig, template, command, args.target_stiffness * 1e3,
                          gamma_range=(args.gamma_min, args.gamma_max), estimator=est)
     if not res.feasible:
@@ -284,7 +285,7 @@ def _rig_tune(args, spec, template, command) -> int:
            "K_T_N_per_mm": res.K_T_N_per_mm, "target_N_per_mm": args.target_stiffness, "feasible": True,
            "reachable_N_per_mm": [res.reachable[0] * 1e-3, res.reachable[1] * 1e-3],
            "theta_ss_deg": math.degrees(res.theta_ss), "monotone": res.monotone,
-           "law": "as-run" if est is not None else "paper", "tune_time_s": time.perf_counter() - t0}
+           "law": law_name, "tune_time_s": time.perf_counter() - t0}
     print(f"gamma = {res.gamma:.6g} N m/rad gives K_T = {res.K_T_N_per_mm:.6g} N/mm on the rig (target "
           f"{args.target_stiffness:g}; reachable [{res.reachable[0] * 1e-3:.4g}, {res.reachable[1] * 1e-3:.4g}] N/mm "
           f"for gamma in [{args.gamma_min:g}, {args.gamma_max:g}]), pushed at {math.degrees(res.theta_ss):.4g} deg")

@@ -648,13 +648,11 @@ def _residuals(z, spec, base, calibration, batch, sigma_deg, adjoint, rtol, atol
     if isinstance(solver, str):
         if solver != "fast":
             raise ValueError(f"solver: 'fast' or a diffrax solver, got {solver!r}")
-        sim = jax.vmap(lambda ts, ll: simulate_replay_fast(robot, calibration, p[6], p[7], ts, ll))(
-            batch.ts, batch.lengths)
-        return jnp.degrees(sim - batch.theta) * batch.mask / sigma_deg
-    sim = jax.vmap(
-        lambda ts, ll: simulate_replay(robot, calibration, p[6], p[7], ts, ll, adjoint=adjoint, rtol=rtol, atol=atol,
-                                       solver=solver)
-    )(batch.ts, batch.lengths)
+        one = lambda ts, ll: simulate_replay_fast(robot, calibration, p[6], p[7], ts, ll)  # noqa: E731
+    else:
+        one = lambda ts, ll: simulate_replay(robot, calibration, p[6], p[7], ts, ll, adjoint=adjoint,  # noqa: E731
+                                             rtol=rtol, atol=atol, solver=solver)
+    sim = jax.vmap(one)(batch.ts, batch.lengths)
     return jnp.degrees(sim - batch.theta) * batch.mask / sigma_deg
 
 

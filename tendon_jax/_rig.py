@@ -42,7 +42,7 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
 from ._checks import check_finite, check_positive
-from ._control import ControlOutput, Controller, control_law
+from ._control import ControlOutput, Controller, _g1, control_law
 from ._robot import Robot, _as_float_array, tip_jacobian
 from ._fast import ros2_step_fast
 from ._stiffness import open_loop_static_force, transverse_direction
@@ -262,7 +262,7 @@ def as_run_law(ctrl: Controller, theta_hat, theta_dot_hat=0.0, estimator=None) -
     # (damping_scale < 0) is what the bundled runs ran
     c = eqx.tree_at(lambda x: x.K_d, ctrl, ctrl.K_d * estimator.damping_scale)
     out = control_law(c, q_hat, qd)
-    g = ctrl.g0 + ctrl.g1_coef * jnp.sin(th)
+    g = ctrl.g0 + _g1(ctrl, q_hat)  # the law's own g(theta_hat)
     extra = -estimator.position_gain * (th - ctrl.theta_ref) / g
     u_raw = out.u_raw + jnp.stack([extra, jnp.zeros_like(extra)])
     u = jnp.clip(u_raw, 0.0, ctrl.u_max)

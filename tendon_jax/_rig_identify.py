@@ -838,17 +838,12 @@ def fit_rig_dynamics(rig: RigPlant, runs, lag_bounds=(0.005, 0.5), damping_bound
     lag0, D0 = float(rig.motor_lag), float(jnp.mean(rig.robot.damping))
     if not runs:
         return rig, {"motor_lag_s": lag0, "damping": D0, "replay_rmse_deg": math.nan, "at_bound": []}
-    T = max(len(r.t) for r in runs)
+    from ._identify import batch_runs
+
     dt = rig.motor_lag.dtype
-
-    def pad(x, T):
-        x = np.asarray(x, float)
-        return np.concatenate([x, np.repeat(x[-1:], T - len(x), axis=0)], axis=0)
-
-    t = jnp.asarray(np.stack([pad(r.t, T) for r in runs]), dt)
-    cmds = jnp.asarray(np.stack([pad(np.asarray(r.lengths)[:, ::-1], T) for r in runs]), dt)
-    theta = jnp.asarray(np.stack([pad(r.theta, T) for r in runs]), dt)
-    mask = jnp.asarray(np.stack([np.arange(T) < len(r.t) for r in runs]), dt)
+    b = batch_runs(runs)  # padded to one length (last sample repeated), with a mask
+    t, theta, mask = (jnp.asarray(x, dt) for x in (b.ts, b.theta, b.mask))
+    cmds = jnp.asarray(b.lengths[..., ::-1], dt)  # data labels -> model labels
     count = float(mask.sum())
 
     def cost(lags, Ds):
