@@ -100,8 +100,13 @@ class FastOptions:
       ``scan``: reverse-mode differentiable; 40 covers ||h J|| up to 5e11), NaN if too few;
     - ``differentiate_jacobian``: under ``jax.grad``/``jvp``, also differentiate the
       Jacobian inside W: the exact derivative of the discrete map (default). ``False``
-      holds W fixed: a second-order accurate sensitivity (ROS2 is a W-method), ~1.35x
-      cheaper in reverse mode, 0.3 % off the exact gradient on a 10 s run.
+      holds W fixed (ROS2 only): the W-method's sensitivity equations, second-order accurate
+      (ROS2 is a W-method) and written so that the first stage's tangent reuses the step's
+      Jacobian blocks and LU factors: forward mode over 2 gains costs ~2.1-2.4x the forward
+      solve (exact: ~6x), reverse mode ~1.35x less than exact. Both converge to the true
+      gradient as h^2: on a 10 s, 5 deg step, against central differences of the adaptive core
+      at rtol 1e-10, the default grid (h_max 50 ms) is 4e-4 (exact) / 2.7e-3 (W fixed) off,
+      h_max = 5 ms 2.3e-5 / 5.3e-5 (``benchmarks/bench_simulate.py``, ``tests/test_fast.py``).
     """
 
     h0: float = 1e-6
@@ -464,13 +469,29 @@ def ros2_step_fast(plant: Robot, geo: Geometry, u_of, tip_force, y, h, different
     """
     n = y.shape[0] // 2
     q, p = y[:n], y[n:]
-    m = _mass(geo, q)
-    v = _solve(m, p)
-    m, g, g_q, g_v, nn, aux = force_jacobian(plant, geo, q, v, u_of, tip_force)
-    if not differentiate_jacobian:
-        m_w, g_q, g_v, nn = (jax.lax.stop_gradient(x) for x in (m, g_q, g_v, nn))
+    if differentiate_jacobian:
+        m = _mass(geo, q)
+        v = _solve(m, p)
+        m_w, g, g_q, g_v, nn, aux = force_jacobian(plant, geo, q, v, u_of, tip_force)
     else:
-        m_w = m
+        # The sensitivity equations of the W-method (W held fixed): the first stage's tangent
+        # needs no derivative of its own, it is linear in the Jacobian blocks the step has
+        # already computed, dv = M^-1 (dp - N dq) and dg = G_q dq + G_v dv + (dg/dparams) dparams.
+        # Written so that autodiff sees exactly that (the Jacobian is evaluated at values with
+        # no (q, p) tangent, the tangent re-enters through the blocks): the same derivative as
+        # differentiating the step with W frozen, at about half the cost of a forward-mode
+        # tangent (the second stage's tangent is the one jvp left). Forward values unchanged.
+        sg = jax.lax.stop_gradient
+        q0, p0 = sg(q), sg(p)
+        m_lu = lu_nopivot(_mass(geo, q0))
+        v0 = lu_solve_nopivot(m_lu, p0)
+        m_w, g, g_q, g_v, nn, _ = force_jacobian(plant, geo, q0, v0, u_of, tip_force)
+        m_w, g_q, g_v, nn = (sg(x) for x in (m_w, g_q, g_v, nn))
+        dq, dp = q - q0, p - p0
+        dv = lu_solve_nopivot(sg(m_lu), dp - nn @ dq)
+        v = v0 + dv
+        g = g + g_q @ dq + g_v @ dv  # g keeps its parameter tangent (the law's gains)
+        aux = u_of(q, v)[1]  # what the step records, with its full tangent
 
     def g_only(qq, vv):
         return _kinetic_force(geo, qq, vv) + _local_force(plant, qq, vv, u_of, tip_force)[0]

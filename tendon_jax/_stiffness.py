@@ -589,12 +589,16 @@ def virtual_stiffness_experiment(
     n_perp = (-sin q_sum, cos q_sum) of the rest state for ``t_load`` s, and returns
     |f| / (n_perp . (tip_loaded - tip_rest)). Both runs have the same structure (one
     compilation). Choose gains that settle within the durations (the slow common
-    mode decays at about gamma / K_d per second); check ``speed_*``. ``options``: the diffrax
-    core's :class:`~tendon_jax.SolverOptions` (default ``SolverOptions()``).
+    mode decays at about gamma / K_d per second); check ``speed_*``. ``options``, the
+    solver: ``None`` (default) runs both on the fixed-grid L-stable ROS2 scheme of
+    :func:`tendon_jax._fast.fast_closed_loop` (a step count fixed in advance: it cannot stall;
+    within ~1e-5 rad of the core, ``tests/test_fast.py``), a :class:`~tendon_jax.SolverOptions`
+    on the adaptive diffrax core. Why not the core by default: at rest the law's second tension
+    often sits exactly at its clip u2 = 0, a kink in the vector field at the equilibrium, and
+    there Kvaerno5's chord iteration can accept a diverged step (measured with diffrax 0.7.2 on
+    a 2-core AMD EPYC, theta* = 5 deg, gamma = 1, K_d = 0.05, 5 mN: the loaded run's theta went
+    to inf after 2 s and 99 917 steps; ``ok`` is then False).
     """
-    from ._simulate import SolverOptions, simulate_closed_loop
-
-    options = SolverOptions() if options is None else options
     check_positive("force", force)
     check_positive("t_rest", t_rest)
     check_positive("t_load", t_load)
@@ -604,24 +608,45 @@ def virtual_stiffness_experiment(
     n = plant.n
     y0 = (jnp.zeros((n,), dtype), jnp.zeros((n,), dtype))
     zero_f = jnp.zeros((2,), dtype)
-    ts1 = jnp.linspace(0.0, t_rest, int(n_save), dtype=dtype)
-    tr1 = simulate_closed_loop(plant, ctrl, ts1, y0, rate=0.0, tip_force=zero_f, options=options, throw=False)
-    q_rest = tr1.q[-1]
-    direction = transverse_direction(q_rest)
-    f = force * direction
-    ts2 = jnp.linspace(0.0, t_load, int(n_save), dtype=dtype)
-    tr2 = simulate_closed_loop(
-        plant, ctrl, ts2, (q_rest, tr1.p[-1]), rate=0.0, tip_force=f.astype(dtype), options=options, throw=False
-    )
-    d = direction @ (tr2.tip[-1, :2] - tr1.tip[-1, :2])
+    if options is None:
+        from ._fast import _mass, _solve, fast_closed_loop, geometry
+
+        geo = geometry(plant)
+
+        def run(y_start, f_tip, duration):
+            tr = fast_closed_loop(plant, ctrl, duration, y_start, tip_force=f_tip)
+            q_end, p_end = tr.q[-1], tr.p[-1]
+            speed = jnp.max(jnp.abs(_solve(_mass(geo, q_end), p_end)))
+            ok = jnp.all(jnp.isfinite(tr.q)) & jnp.all(jnp.isfinite(tr.p))
+            return q_end, p_end, tip_pose(plant, q_end), speed, ok
+
+        q1, p1, tip1, speed1, ok1 = run(y0, zero_f, float(t_rest))
+        direction = transverse_direction(q1)
+        f = force * direction
+        _, _, tip2, speed2, ok2 = run((q1, p1), f.astype(dtype), float(t_load))
+    else:
+        from ._simulate import simulate_closed_loop
+
+        ts1 = jnp.linspace(0.0, t_rest, int(n_save), dtype=dtype)
+        tr1 = simulate_closed_loop(plant, ctrl, ts1, y0, rate=0.0, tip_force=zero_f, options=options, throw=False)
+        direction = transverse_direction(tr1.q[-1])
+        f = force * direction
+        ts2 = jnp.linspace(0.0, t_load, int(n_save), dtype=dtype)
+        tr2 = simulate_closed_loop(
+            plant, ctrl, ts2, (tr1.q[-1], tr1.p[-1]), rate=0.0, tip_force=f.astype(dtype), options=options, throw=False
+        )
+        tip1, tip2 = tr1.tip[-1], tr2.tip[-1]
+        speed1, speed2 = jnp.max(jnp.abs(tr1.q_dot[-1])), jnp.max(jnp.abs(tr2.q_dot[-1]))
+        ok1, ok2 = tr1.ok, tr2.ok
+    d = direction @ (tip2[:2] - tip1[:2])
     return VirtualStiffness(
         K_T=force / d,
         deflection=d,
         force=f,
         direction=direction,
-        tip_rest=tr1.tip[-1],
-        tip_loaded=tr2.tip[-1],
-        speed_rest=jnp.max(jnp.abs(tr1.q_dot[-1])),
-        speed_loaded=jnp.max(jnp.abs(tr2.q_dot[-1])),
-        ok=tr1.ok & tr2.ok,
+        tip_rest=tip1,
+        tip_loaded=tip2,
+        speed_rest=speed1,
+        speed_loaded=speed2,
+        ok=ok1 & ok2,
     )

@@ -1,5 +1,7 @@
 """The fixed-step ROS2 integrator of tendon_jax._fast: same physics as the core, measured accuracy."""
 
+import dataclasses
+
 import diffrax
 import jax
 import jax.numpy as jnp
@@ -156,3 +158,71 @@ def test_bad_inputs(robot):
         F.fast_closed_loop(robot, ctrl, -1.0)
     steps = F.graded_steps(1.0)
     assert abs(steps.sum() - 1.0) < 1e-12 and steps[0] == F.FastOptions().h0 and steps.max() <= F.FastOptions().h_max
+
+
+def test_frozen_jacobian_step_tangent_is_the_generic_w_method_sensitivity():
+    # differentiate_jacobian=False writes the first stage's tangent through the Jacobian blocks the
+    # step has already computed; it must be the derivative of the generic block step with W
+    # frozen (ros2_step_mechanical, which differentiates everything but W), in the state and in a gain.
+    robot = tj.Robot.paper(3)
+    geo = F.geometry(robot)
+    q, p = _random_state(robot.n, 4)
+    y = jnp.concatenate([0.1 * q, p])
+    h = 2e-3
+
+    def fast(z, gamma):
+        ctrl = tj.Controller.for_robot(robot, theta_ref=5 * DEG, gamma=gamma, K_d=1.0)
+        law = lambda qq, vv: (tj.control_law(ctrl, qq, vv).u, None)  # noqa: E731
+        return F.ros2_step_fast(robot, geo, law, None, z, h, differentiate_jacobian=False)[0]
+
+    def generic(z, gamma):
+        ctrl = tj.Controller.for_robot(robot, theta_ref=5 * DEG, gamma=gamma, K_d=1.0)
+
+        def force(qq, vv):
+            return F._drift_qv(robot, geo, qq, vv, None) + tj.input_matrix(robot, qq) @ tj.control_law(ctrl, qq, vv).u, None
+
+        return F.ros2_step_mechanical(lambda qq: F._mass(geo, qq), force, z, h, differentiate_jacobian=False)[0]
+
+    rng = np.random.default_rng(5)
+    dy = jnp.asarray(rng.normal(size=y.shape)) * jnp.concatenate([jnp.full(3, 0.1), jnp.full(3, 1e-3)])
+    jvp_fast = jax.jit(lambda z, g, dz, dgg: jax.jvp(fast, (z, g), (dz, dgg)))
+    jvp_generic = jax.jit(lambda z, g, dz, dgg: jax.jvp(generic, (z, g), (dz, dgg)))
+    for dg in (0.0, 1.0):
+        a, b = jvp_fast(y, 1.0, dy, dg), jvp_generic(y, 1.0, dy, dg)
+        np.testing.assert_allclose(a[0], b[0], rtol=1e-9, atol=1e-14)
+        np.testing.assert_allclose(a[1], b[1], rtol=1e-7, atol=1e-10 * float(jnp.max(jnp.abs(b[1]))))
+    # and it differs from the exact derivative of the step (W differentiated too): not the same code path
+    exact = jax.jit(lambda z: jax.jvp(lambda zz: F.ros2_step_fast(
+        robot, geo, lambda qq, vv: (tj.control_law(tj.Controller.for_robot(robot, theta_ref=5 * DEG), qq, vv).u, None),
+        None, zz, h)[0], (z,), (dy,))[1])(y)
+    assert float(jnp.max(jnp.abs(exact - a[1]))) > 0
+
+
+def test_trajectory_gradient_against_converged_reference(robot):
+    # The gradient of a trajectory loss in (gamma, K_d), issue 13: within 1e-4 of central differences of
+    # the adaptive core at rtol 1e-10, for the exact derivative of the scheme and for the W-method
+    # sensitivities (differentiate_jacobian=False), on a grid fine enough for that (h_max = 5 ms).
+    duration = 1.0
+    ctrl0 = tj.Controller.for_robot(robot, theta_ref=5 * DEG, gamma=1.0, K_d=1.0)
+    grid = F.FastOptions(h_max=5e-3)
+    ts = jnp.asarray(F.step_times(duration, 0.0, grid))
+
+    def loss(x, options):
+        c = tj.Controller.for_robot(robot, theta_ref=5 * DEG, gamma=x[0], K_d=x[1])
+        recs, _ = F.integrate(robot, c, jnp.zeros(12), duration, options=options, record=lambda y, u, s: jnp.mean(y[:6]))
+        return jnp.mean((recs - ctrl0.theta_ref) ** 2)
+
+    def ref_loss(x):
+        c = tj.Controller.for_robot(robot, theta_ref=5 * DEG, gamma=x[0], K_d=x[1])
+        run = tj.simulate_closed_loop(robot, c, ts, options=tj.SolverOptions(rtol=1e-10, atol=1e-12, max_steps=200_000))
+        return jnp.mean((jnp.mean(run.q, axis=-1) - ctrl0.theta_ref) ** 2)
+
+    x = jnp.array([1.0, 1.0])
+    eps = 1e-4
+    ref = jax.jit(ref_loss)
+    fd = np.array([(ref(x + eps * e) - ref(x - eps * e)) / (2 * eps) for e in jnp.eye(2)])
+    exact = np.asarray(jax.jit(jax.jacfwd(lambda x: loss(x, grid)))(x))
+    frozen = np.asarray(jax.jit(jax.jacfwd(lambda x: loss(x, dataclasses.replace(grid, differentiate_jacobian=False))))(x))
+    np.testing.assert_allclose(exact, fd, rtol=1e-4)
+    np.testing.assert_allclose(frozen, fd, rtol=1e-4)
+    assert np.all(np.abs(fd) > 1e-6)  # a real gradient, not two zeros
