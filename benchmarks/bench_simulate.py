@@ -288,68 +288,12 @@ def main(argv=None):
         log("  " + line)
     log(f"  headline ({head} float64) {big[-1]['traj_per_s'] * core_s:.0f}x the core's single-run rate")
 
-    # ---------------- gradient cost (fast integrator), single run, both schemes
-    # The gradient of a trajectory loss in (gamma, K_d) against the forward solve on the same grid,
-    # and (full size) against central differences of the adaptive core at rtol 1e-10 on that grid's
-    # times (issue 13: <= 3x the forward solve, <= 1e-4 relative). "sensitivity" is forward mode with
-    # W held fixed (differentiate_jacobian=False): the W-method's sensitivity equations, whose first
-    # stage reuses the step's Jacobian blocks and LU factors.
-    def loss(params, options):
-        c = eqx.tree_at(lambda c: (c.gamma, c.K_d), ctrl, (params[0], params[1]))
-        recs, _ = F.integrate(robot, c, jnp.zeros(12), T, options=options, record=lambda y, u, s: jnp.mean(y[:6]))
-        return jnp.mean((recs - ctrl.theta_ref) ** 2)
+    # ---------------- gradient cost (fast integrator), single run: benchmarks/bench_gradient.py
+    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+    from bench_gradient import gradient_rows
 
-    def reference_gradient(options, x, eps=1e-5):
-        ts_ref = jnp.asarray(F.step_times(T, 0.0, options))
-
-        def ref_loss(p):
-            c = eqx.tree_at(lambda c: (c.gamma, c.K_d), ctrl, (p[0], p[1]))
-            tr = tj.simulate_closed_loop(robot, c, ts_ref, options=tj.SolverOptions(rtol=1e-10, atol=1e-12, max_steps=1_000_000))
-            return jnp.mean((jnp.mean(tr.q, axis=-1) - ctrl.theta_ref) ** 2)
-
-        rl = jax.jit(ref_loss)
-        return np.array([(rl(x + eps * e) - rl(x - eps * e)) / (2 * eps) for e in jnp.eye(2)])
-
-    x = jnp.array([1.0, 1.0])
-    grad_rows = {}
-    grad_schemes = dict(schemes)
-    grad_schemes["ros2_hmax5ms"] = dataclasses.replace(opts, h_max=5e-3)
-    for scheme, o in grad_schemes.items():
-        fwd = jax.jit(lambda p, o=o: loss(p, o))
-        jf = jax.jit(jax.jacfwd(lambda p, o=o: loss(p, o)))
-        o_rev = o if o.scheme != "exp" else dataclasses.replace(o, max_squarings=40)  # grad needs a fixed loop
-        jr = jax.jit(jax.grad(lambda p, o=o_rev: loss(p, o)))
-        frozen = dataclasses.replace(o_rev, differentiate_jacobian=False)
-        jr0 = jax.jit(jax.grad(lambda p: loss(p, frozen)))
-        jf0 = jax.jit(jax.jacfwd(lambda p: loss(p, dataclasses.replace(o, differentiate_jacobian=False))))
-        for f in (fwd, jf, jr, jr0, jf0):
-            jax.block_until_ready(f(x))
-        t_f = timeit(lambda: fwd(x).block_until_ready())
-        t_jf = timeit(lambda: jf(x).block_until_ready())
-        t_jr = timeit(lambda: jr(x).block_until_ready())
-        t_jr0 = timeit(lambda: jr0(x).block_until_ready())
-        t_jf0 = timeit(lambda: jf0(x).block_until_ready())
-        eps = 1e-6
-        fd = np.array([(fwd(x + eps * e) - fwd(x - eps * e)) / (2 * eps) for e in jnp.eye(2)])
-        row = {"steps": len(F.graded_steps(T, o)), "forward_s": t_f, "jacfwd_2_params_s": t_jf, "grad_reverse_s": t_jr,
-               "jacfwd_over_forward": t_jf / t_f, "reverse_over_forward": t_jr / t_f,
-               "reverse_frozen_jacobian_over_forward": t_jr0 / t_f,
-               "sensitivity_jacfwd_over_forward": t_jf0 / t_f,
-               "rel_err_vs_fd_exact": float(np.max(np.abs(np.asarray(jr(x)) - fd) / np.abs(fd))),
-               "rel_err_vs_fd_frozen_jacobian": float(np.max(np.abs(np.asarray(jr0(x)) - fd) / np.abs(fd)))}
-        ref_txt = ""
-        if not smoke and (o.scheme == "ros2" or scheme == "exp"):
-            ref = reference_gradient(o, x)
-            row["rel_err_vs_reference_exact"] = float(np.max(np.abs(np.asarray(jf(x)) - ref) / np.abs(ref)))
-            row["rel_err_vs_reference_sensitivity"] = float(np.max(np.abs(np.asarray(jf0(x)) - ref) / np.abs(ref)))
-            ref_txt = (f"; vs the converged core (rtol 1e-10): exact {row['rel_err_vs_reference_exact']:.1e}, "
-                       f"sensitivity {row['rel_err_vs_reference_sensitivity']:.1e}")
-        grad_rows[scheme] = row
-        log(f"gradient of a trajectory loss (2 params), {scheme} ({row['steps']} steps): forward-mode {t_jf / t_f:.2f}x, "
-            f"sensitivity (W fixed, forward) {t_jf0 / t_f:.2f}x, reverse-mode "
-            f"{t_jr / t_f:.2f}x (frozen Jacobian {t_jr0 / t_f:.2f}x) the forward solve ({t_f * 1e3:.1f} ms); "
-            f"rel. error vs central differences of the scheme {row['rel_err_vs_fd_exact']:.1e} "
-            f"(frozen {row['rel_err_vs_fd_frozen_jacobian']:.1e}){ref_txt}")
+    grad_rows = gradient_rows(robot, ctrl, T, {**schemes, "ros2_hmax5ms": dataclasses.replace(opts, h_max=5e-3)},
+                              reference=not smoke, log=log, timeit=timeit)
     out["gradient"] = grad_rows
 
     # ---------------- sampled-data 20 Hz

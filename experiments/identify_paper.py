@@ -181,7 +181,7 @@ def main(argv=None) -> int:
             "c2": con.param("c2")}
     t0 = time.time()
     lm = tj.fit_trajectory_lm(train, cal, init=init, max_steps=2 if quick else 15, validation=val, t_max=t_max,
-                              stride=stride, rtol=1e-5, atol=1e-7, n_starts=1 if quick else 2)
+                              stride=stride, rtol=1e-5, atol=1e-7, n_starts=1 if quick else 2, solver="fast")
     t_lm = time.time() - t0
     (out / "trajectory_lm.json").write_text(json.dumps(lm.to_dict(), indent=2))
     t0 = time.time()
@@ -195,7 +195,8 @@ def main(argv=None) -> int:
     t_adam = time.time() - t0
 
     md_t = ["## Trajectory identification", "",
-            f"Levenberg-Marquardt (tendon_jax._lm, forward mode through the diffrax solve), {len(train)} runs batched "
+            f"Levenberg-Marquardt (tendon_jax._lm, forward mode through the fixed-grid replay "
+            f"`simulate_replay_fast`, as `identify --method trajectory`), {len(train)} runs batched "
             f"(vmap) to {t_max:g} s, stride {stride}, held out: {hold}; {t_lm:.0f} s. "
             f"Training RMSE {math.sqrt(lm.loss):.4f} deg, held-out RMSE {math.sqrt(lm.validation_loss):.4f} deg, "
             f"start losses {', '.join(f'{x:.4g}' for x in lm.starts)} deg^2.", "",

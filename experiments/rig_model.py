@@ -110,6 +110,10 @@ def main(argv: list[str] | None = None) -> int:
     rate = float(1.0 / np.median(np.concatenate([np.diff(np.asarray(r.t)) for r in runs])))
     sim = jax.jit(lambda c: tj.rig_closed_loop(rig, c, data.command, 11.0, rate, noise_std=math.radians(0.02),
                                                estimator=data.estimator))
+    # the same loop with the robot following its statics at every instant (RigPlant mechanics
+    # dropped): which closed-loop dynamics the data support (reported beside; not used to fit)
+    sim_qs = jax.jit(lambda c: tj.rig_closed_loop(rig, c, data.command, 11.0, rate, noise_std=math.radians(0.02),
+                                                  estimator=data.estimator, dynamic=False))
     reg_rows = []
     traces = []
     for r, (th_, g_, kd_) in zip(runs if not args.quick else runs[:2], gains):
@@ -130,6 +134,13 @@ def main(argv: list[str] | None = None) -> int:
             "rise_measured_s": rise(r.t, r.theta_deg, meas_ss),
             "rise_closed_loop_s": rise(cl_t, cl_deg, float(np.mean(cl_deg[wc]))) if np.all(np.isfinite(cl_deg)) else math.nan,
         })
+        if not args.quick:
+            qs = sim_qs(paper_controller(math.radians(th_), g_, kd_))
+            qs_t, qs_deg = np.asarray(qs.t), np.degrees(np.asarray(qs.theta))
+            fin = bool(np.all(np.isfinite(qs_deg)))
+            qs_ss = float(np.mean(qs_deg[wc])) if fin else math.nan
+            reg_rows[-1].update({"quasi_static_ss_deg": qs_ss, "quasi_static_std_deg": float(np.std(qs_deg[wc])) if fin else math.nan,
+                                 "rise_quasi_static_s": rise(qs_t, qs_deg, qs_ss) if fin else math.nan})
         traces.append((r, rep_deg, cl_t, cl_deg))
     # gamma at 5 deg, K_d = 1: settles or oscillates?
     osc = {}
@@ -137,6 +148,9 @@ def main(argv: list[str] | None = None) -> int:
         cl = sim(paper_controller(math.radians(5), g_, 1.0))
         x = np.degrees(np.asarray(cl.theta))[-int(round(3 * rate)):]
         osc[g_] = {"std_last_3s_deg": float(np.std(x)), "ptp_last_3s_deg": float(np.ptp(x))}
+        if not args.quick:
+            xq = np.degrees(np.asarray(sim_qs(paper_controller(math.radians(5), g_, 1.0)).theta))[-int(round(3 * rate)):]
+            osc[g_]["quasi_static_std_last_3s_deg"] = float(np.std(xq))
 
     report = {
         "kept": best["label"], "parameters": fit.params(), "motor_lag_s": lag, "replay_rmse_deg": lag_rmse,
@@ -275,8 +289,19 @@ def _write_md(path, rep, rows, data):
         lines.append(f"| {r['run']} | {r['measured_ss_deg']:.3f} | {r['replay_rmse_deg']:.3f} | {r['replay_ss_err_deg']:+.3f} | "
                      f"{r['closed_loop_ss_deg']:.3f} | {r['closed_loop_std_deg']:.3g} | {r['rise_measured_s']:.2f} | "
                      f"{r['rise_closed_loop_s']:.2f} |")
+    if rep["regulation"] and "quasi_static_ss_deg" in rep["regulation"][0]:
+        lines += ["", "The same closed loops with the robot at its statics at every instant (`rig_closed_loop(dynamic=False)`: "
+                  "the link mechanics dropped; not used to fit, a check of which closed-loop dynamics the runs support):", "",
+                  "| run | gamma | K_d | measured ss | quasi-static ss | quasi-static std | rise measured | rise quasi-static | "
+                  "rise with mechanics |", "|---|---|---|---|---|---|---|---|---|"]
+        for r in rep["regulation"]:
+            lines.append(f"| {r['run']} | {r['gamma']:g} | {r['K_d']:g} | {r['measured_ss_deg']:.3f} | {r['quasi_static_ss_deg']:.3f} | "
+                         f"{r['quasi_static_std_deg']:.3g} | {r['rise_measured_s']:.2f} | {r['rise_quasi_static_s']:.2f} | "
+                         f"{r['rise_closed_loop_s']:.2f} |")
     lines += ["", "theta* = 5 deg, K_d = 1, last 3 s of the simulated closed loop: " +
-              ", ".join(f"gamma {g:g}: std {v['std_last_3s_deg']:.3g} deg" for g, v in rep["oscillation_5deg_Kd1"].items()),
+              ", ".join(f"gamma {g:g}: std {v['std_last_3s_deg']:.3g} deg"
+                        + (f" (quasi-static {v['quasi_static_std_last_3s_deg']:.3g})" if "quasi_static_std_last_3s_deg" in v else "")
+                        for g, v in rep["oscillation_5deg_Kd1"].items()),
               "", f"({rep['time_s']:.1f} s)"]
     path.write_text("\n".join(lines) + "\n")
 

@@ -7,7 +7,6 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 import pytest
-from jax.test_util import check_grads
 from scipy.integrate import solve_ivp
 
 import tendon_jax as tj
@@ -126,13 +125,18 @@ def test_check_grads_through_fixed_step_solve():
         tr = tj.simulate_closed_loop(plant, c, ts, options=opts)
         return jnp.sum(tr.theta**2) * 1e3
 
-    x = (jnp.array(1.0), jnp.array(8.6114))
-    # jitted once each: check_grads evaluates the loss, its jvp/vjp and finite differences many
-    # times; eagerly each call re-dispatches the model's set-up op by op
-    rev = jax.jit(lambda *p: loss(p, diffrax.RecursiveCheckpointAdjoint()))
-    fwd = jax.jit(lambda *p: loss(p, diffrax.ForwardMode()))
-    check_grads(rev, x, order=1, modes=["rev"], atol=1e-4, rtol=1e-4)
-    check_grads(fwd, x, order=1, modes=["fwd"], atol=1e-4, rtol=1e-4)
+    x = jnp.array([1.0, 8.6114])
+    # One compiled program per derivative (jax.test_util.check_grads traces and compiles the
+    # jvp, the vjp and its transposition check separately: ~4x the compile time), both against
+    # central differences of the jitted loss, at check_grads' tolerances.
+    f = jax.jit(lambda p: loss(p, diffrax.RecursiveCheckpointAdjoint()))
+    rev = jax.jit(jax.grad(lambda p: loss(p, diffrax.RecursiveCheckpointAdjoint())))(x)
+    fwd = jax.jit(jax.jacfwd(lambda p: loss(p, diffrax.ForwardMode())))(x)
+    eps = 1e-4
+    fd = np.array([(f(x + eps * e) - f(x - eps * e)) / (2 * eps) for e in jnp.eye(2)])
+    assert np.all(np.abs(fd) > 1e-3)  # both parameters move the loss
+    np.testing.assert_allclose(rev, fd, atol=1e-4, rtol=1e-4)
+    np.testing.assert_allclose(fwd, fd, atol=1e-4, rtol=1e-4)
 
 
 def test_gradient_from_rest_at_zero_forward_equals_reverse(robot):
@@ -147,8 +151,8 @@ def test_gradient_from_rest_at_zero_forward_equals_reverse(robot):
         c = tj.Controller.for_robot(robot, theta_ref=5 * DEG, gamma=gamma, tau2=1.0)
         return jnp.sum(tj.simulate_closed_loop(robot, c, ts, options=tj.SolverOptions(adjoint=adjoint)).theta)
 
-    g = jax.grad(lambda x: loss(x, diffrax.RecursiveCheckpointAdjoint()))(jnp.array(1.0))
-    _, t = jax.jvp(lambda x: loss(x, diffrax.ForwardMode()), (jnp.array(1.0),), (jnp.array(1.0),))
+    g = jax.jit(jax.grad(lambda x: loss(x, diffrax.RecursiveCheckpointAdjoint())))(jnp.array(1.0))
+    _, t = jax.jit(lambda x: jax.jvp(lambda y: loss(y, diffrax.ForwardMode()), (x,), (jnp.array(1.0),)))(jnp.array(1.0))
     assert np.isfinite(float(g)) and abs(float(g)) > 1e-4
     np.testing.assert_allclose(float(g), float(t), rtol=1e-6)
 
