@@ -132,6 +132,8 @@ def main(argv=None):
     robot = tj.Robot.paper()
     ctrl = tj.Controller.for_robot(robot, theta_ref=5 * DEG, gamma=1.0, K_d=1.0)
     schemes = {"ros2": F.FastOptions(), "ros2_hmax5ms": F.FastOptions(h_max=5e-3), "exp": F.EXP_OPTIONS}
+    if args.smoke:  # the code path of the sensitivities, not the numbers (bench_simulate's full run has exp)
+        schemes = {"ros2": schemes["ros2"]}
     rows = gradient_rows(robot, ctrl, T, schemes, reference=not args.smoke, log=log)
     if args.json:
         print(json.dumps({"horizon_s": T, "smoke": args.smoke, "gradient": rows}, indent=2))

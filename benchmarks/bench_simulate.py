@@ -292,8 +292,10 @@ def main(argv=None):
     sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
     from bench_gradient import gradient_rows
 
-    grad_rows = gradient_rows(robot, ctrl, T, {**schemes, "ros2_hmax5ms": dataclasses.replace(opts, h_max=5e-3)},
-                              reference=not smoke, log=log, timeit=timeit)
+    # (in --smoke, bench_gradient.py's own smoke run covers this code: skipped here)
+    grad_rows = {} if smoke else gradient_rows(
+        robot, ctrl, T, {**schemes, "ros2_hmax5ms": dataclasses.replace(opts, h_max=5e-3)}, reference=True, log=log,
+        timeit=timeit)
     out["gradient"] = grad_rows
 
     # ---------------- sampled-data 20 Hz

@@ -435,6 +435,9 @@ def _predict(rig: RigPlant, a: _Arrays, rig_cal: RigPlant | None = None) -> list
     return out
 
 
+_predict_jit = eqx.filter_jit(_predict)
+
+
 def _weighted_residuals(rig: RigPlant, a: _Arrays, w, rig_cal=None) -> jax.Array:
     # Residuals of every experiment, each scaled by its group's weight w[group] (0 = held out).
     p = _predict(rig, a, rig_cal)
@@ -464,7 +467,8 @@ def predict(rig: RigPlant, data: RigData, rig_cal: RigPlant | None = None) -> di
     keys = (["calibration"] if len(data.cal_tensions) else []) + (["paper_statics"] if len(data.ps_theta) else []) \
         + (["regulation"] if len(data.ss_theta) else []) \
         + (["openloop"] if len(data.ol_mu) else []) + [c[3] for c in data.cl_sets]
-    return dict(zip(keys, _predict(rig, _arrays(data), rig_cal)))
+    # one compiled program (eagerly, each vmapped Newton solve compiled and dispatched on its own: ~12 s)
+    return dict(zip(keys, _predict_jit(rig, _arrays(data), rig_cal)))
 
 
 def residuals(rig: RigPlant, data: RigData, weights=None):
