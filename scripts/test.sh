@@ -66,6 +66,7 @@ report() {  # print a finished file's output, count it
   fi
 }
 
+pytest_start=$SECONDS
 declare -A pid_of=()
 next=0
 while [ "$next" -lt "${#files[@]}" ] || [ "${#pid_of[@]}" -gt 0 ]; do
@@ -84,6 +85,7 @@ while [ "$next" -lt "${#files[@]}" ] || [ "${#pid_of[@]}" -gt 0 ]; do
   done
 done
 
+echo "pytest: ${#files[@]} files in $((SECONDS - pytest_start)) s wall ($jobs at a time)"
 if [ "$ran" -eq 0 ]; then
   echo "pytest collected no tests: failing" >&2
   exit 1
