@@ -25,26 +25,14 @@ import math
 import os
 import platform
 import sys
-import time
 
 import numpy as np
 
 DEG = math.pi / 180
 
 
-def _timeit(fn, repeat=3, min_time=0.2):
-    best = math.inf
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        k = 0
-        while True:
-            fn()
-            k += 1
-            el = time.perf_counter() - t0
-            if el >= min_time or k >= 50:
-                break
-        best = min(best, el / k)
-    return best
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from bench_simulate import timeit as _timeit  # noqa: E402  (one timer for both benchmarks)
 
 
 def gradient_rows(robot, ctrl, T, schemes, *, reference=True, log=print, timeit=_timeit):
