@@ -108,39 +108,45 @@ def main(argv: list[str] | None = None) -> int:
         gains.append((th_, 1.0 if th_ == 15 else g_, kd_))
     # the loop's rate as the runs ran it (their median sample interval: ~19.3 Hz; the paper says ~18)
     rate = float(1.0 / np.median(np.concatenate([np.diff(np.asarray(r.t)) for r in runs])))
-    sim = jax.jit(lambda c: tj.rig_closed_loop(rig, c, data.command, 11.0, rate, noise_std=math.radians(0.02),
-                                               estimator=data.estimator))
+
+    def loop(dynamic):
+        return jax.jit(lambda c: tj.rig_closed_loop(rig, c, data.command, 11.0, rate, noise_std=math.radians(0.02),
+                                                    estimator=data.estimator, dynamic=dynamic))
+
+    sim = loop(True)
     # the same loop with the robot following its statics at every instant (RigPlant mechanics
     # dropped): which closed-loop dynamics the data support (reported beside; not used to fit)
-    sim_qs = jax.jit(lambda c: tj.rig_closed_loop(rig, c, data.command, 11.0, rate, noise_std=math.radians(0.02),
-                                                  estimator=data.estimator, dynamic=False))
+    sim_qs = loop(False)
+    rise = lambda tt, x, ss: float(tt[np.argmax(x >= 0.9 * ss)]) if np.any(x >= 0.9 * ss) else math.nan  # noqa: E731
+
+    def loop_stats(cl):
+        # (t, theta [deg], steady state and spread over 4..8 s, rise to 90 % of it); nan if it diverged
+        t, deg = np.asarray(cl.t), np.degrees(np.asarray(cl.theta))
+        if not np.all(np.isfinite(deg)):
+            return t, deg, math.nan, math.nan, math.nan
+        win = (t >= 4) & (t <= 8)
+        ss = float(np.mean(deg[win]))
+        return t, deg, ss, float(np.std(deg[win])), rise(t, deg, ss)
+
     reg_rows = []
     traces = []
     for r, (th_, g_, kd_) in zip(runs if not args.quick else runs[:2], gains):
         rp = tj.rig_replay(rig, r.t, np.asarray(r.lengths)[:, ::-1])
         rep_deg = np.degrees(np.asarray(rp.theta))
-        cl = sim(paper_controller(math.radians(th_), g_, kd_))
-        cl_t, cl_deg = np.asarray(cl.t), np.degrees(np.asarray(cl.theta))
+        cl_t, cl_deg, cl_ss, cl_std, cl_rise = loop_stats(sim(paper_controller(math.radians(th_), g_, kd_)))
         w = (r.t >= 4) & (r.t <= 8)
-        wc = (cl_t >= 4) & (cl_t <= 8)
         meas_ss = float(r.theta_deg[w].mean())
-        rise = lambda tt, x, ss: float(tt[np.argmax(x >= 0.9 * ss)]) if np.any(x >= 0.9 * ss) else math.nan  # noqa: E731
         reg_rows.append({
             "run": r.name, "theta_ref_deg": th_, "gamma": g_, "K_d": kd_, "measured_ss_deg": meas_ss,
             "replay_rmse_deg": float(np.sqrt(np.mean((rep_deg - r.theta_deg) ** 2))),
             "replay_ss_err_deg": float(rep_deg[w].mean() - meas_ss),
-            "closed_loop_ss_deg": float(np.mean(cl_deg[wc])) if np.all(np.isfinite(cl_deg)) else math.nan,
-            "closed_loop_std_deg": float(np.std(cl_deg[wc])) if np.all(np.isfinite(cl_deg)) else math.nan,
-            "rise_measured_s": rise(r.t, r.theta_deg, meas_ss),
-            "rise_closed_loop_s": rise(cl_t, cl_deg, float(np.mean(cl_deg[wc]))) if np.all(np.isfinite(cl_deg)) else math.nan,
+            "closed_loop_ss_deg": cl_ss, "closed_loop_std_deg": cl_std,
+            "rise_measured_s": rise(r.t, r.theta_deg, meas_ss), "rise_closed_loop_s": cl_rise,
         })
         if not args.quick:
-            qs = sim_qs(paper_controller(math.radians(th_), g_, kd_))
-            qs_t, qs_deg = np.asarray(qs.t), np.degrees(np.asarray(qs.theta))
-            fin = bool(np.all(np.isfinite(qs_deg)))
-            qs_ss = float(np.mean(qs_deg[wc])) if fin else math.nan
-            reg_rows[-1].update({"quasi_static_ss_deg": qs_ss, "quasi_static_std_deg": float(np.std(qs_deg[wc])) if fin else math.nan,
-                                 "rise_quasi_static_s": rise(qs_t, qs_deg, qs_ss) if fin else math.nan})
+            _, _, qs_ss, qs_std, qs_rise = loop_stats(sim_qs(paper_controller(math.radians(th_), g_, kd_)))
+            reg_rows[-1].update({"quasi_static_ss_deg": qs_ss, "quasi_static_std_deg": qs_std,
+                                 "rise_quasi_static_s": qs_rise})
         traces.append((r, rep_deg, cl_t, cl_deg))
     # gamma at 5 deg, K_d = 1: settles or oscillates?
     osc = {}

@@ -102,11 +102,11 @@ class FastOptions:
       Jacobian inside W: the exact derivative of the discrete map (default). ``False``
       holds W fixed (ROS2 only): the W-method's sensitivity equations, second-order accurate
       (ROS2 is a W-method) and written so that the first stage's tangent reuses the step's
-      Jacobian blocks and LU factors: forward mode over 2 gains costs ~2.1-2.4x the forward
-      solve (exact: ~6x), reverse mode ~1.35x less than exact. Both converge to the true
+      Jacobian blocks and LU factors: forward mode over 2 gains costs ~2.2x the forward solve
+      (exact: 3.8-4.7x), reverse mode 2.8-4.1x (exact: 5.8-8.9x). Both converge to the true
       gradient as h^2: on a 10 s, 5 deg step, against central differences of the adaptive core
       at rtol 1e-10, the default grid (h_max 50 ms) is 4e-4 (exact) / 2.7e-3 (W fixed) off,
-      h_max = 5 ms 2.3e-5 / 5.3e-5 (``benchmarks/bench_simulate.py``, ``tests/test_fast.py``).
+      h_max = 5 ms 2.3e-5 / 5.3e-5 (``benchmarks/bench_gradient.py``, ``tests/test_fast.py``).
     """
 
     h0: float = 1e-6

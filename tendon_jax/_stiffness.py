@@ -588,12 +588,12 @@ def virtual_stiffness_experiment(
     that final state, applies the constant transverse force ``force`` [N] along
     n_perp = (-sin q_sum, cos q_sum) of the rest state for ``t_load`` s, and returns
     |f| / (n_perp . (tip_loaded - tip_rest)). Both runs have the same structure (one
-    compilation). Choose gains that settle within the durations (the slow common
+    compilation when ``t_rest == t_load``). Choose gains that settle within the durations (the slow common
     mode decays at about gamma / K_d per second); check ``speed_*``. ``options``, the
     solver: ``None`` (default) runs both on the fixed-grid L-stable ROS2 scheme of
     :func:`tendon_jax._fast.fast_closed_loop` (a step count fixed in advance: it cannot stall;
     within ~1e-5 rad of the core, ``tests/test_fast.py``), a :class:`~tendon_jax.SolverOptions`
-    on the adaptive diffrax core. Why not the core by default: at rest the law's second tension
+    on the adaptive diffrax core (``n_save`` save times per run: only this path uses them). Why not the core by default: at rest the law's second tension
     often sits exactly at its clip u2 = 0, a kink in the vector field at the equilibrium, and
     there Kvaerno5's chord iteration can accept a diverged step (measured with diffrax 0.7.2 on
     a 2-core AMD EPYC, theta* = 5 deg, gamma = 1, K_d = 0.05, 5 mN: the loaded run's theta went
