@@ -110,7 +110,7 @@ def register(subparsers) -> None:
                    help="transient check: fast (default): 2 x 32 K_d as vmapped batches on the exact-Jacobian "
                         "exponential scheme (steps of 1/60 s, settling resolved to one step; overshoot within ~0.01 "
                         "percentage points of the diffrax core); diffrax: grid + forward-mode Adam through the "
-                        "Kvaerno3 core (rtol 1e-5; slower to compile)")
+                        "Kvaerno5 core (rtol 1e-5; slower to compile)")
     t.add_argument("--json", action="store_true", help="print one JSON object as the last line")
     t.set_defaults(func=cmd_tune)
 

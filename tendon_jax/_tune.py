@@ -377,9 +377,11 @@ def smooth_step_metrics(traj: Trajectory, theta_ref, band: float = 0.02, sharpne
 # ---------------------------------------------------------------------------------
 
 def transient_options() -> SolverOptions:
-    """Default integrator for transient tuning (also ``TRANSIENT_OPTIONS``): 3rd-order ESDIRK,
-    looser tolerances and forward-mode derivatives (one scalar gain: one tangent), much cheaper
-    to compile than the Kvaerno5 default while far more accurate than the 2 % band needs.
+    """Default integrator for transient tuning (also ``TRANSIENT_OPTIONS``): Kvaerno5 at looser
+    tolerances (rtol 1e-5) than the simulation default, with forward-mode derivatives (one scalar
+    gain: one tangent); far more accurate than the 2 % band needs. It compiles in the time
+    Kvaerno3 does and takes ~6x fewer steps on the sampled loop (measured, 1.5 s step at 20 Hz:
+    898 steps, 0.28 s, against Kvaerno3's 5083 steps, 1.0 s; the true metrics agree to 1e-6).
 
     A function, not a module constant: building it imports diffrax, which the fast paths and
     a warm command line never need (~0.3 s of imports).
@@ -388,7 +390,7 @@ def transient_options() -> SolverOptions:
 
     from ._simulate import SolverOptions
 
-    return SolverOptions(solver=diffrax.Kvaerno3(), rtol=1e-5, atol=1e-8, adjoint=diffrax.ForwardMode())
+    return SolverOptions(solver=diffrax.Kvaerno5(), rtol=1e-5, atol=1e-8, adjoint=diffrax.ForwardMode())
 
 
 def __getattr__(name: str):  # TRANSIENT_OPTIONS, built on first use (PEP 562)
@@ -732,17 +734,14 @@ def tune_joint(
     targets ``theta_refs`` [rad], one compiled program for every iteration.
     ``init`` = (gamma, K_d, tau2) start for all targets. The result carries the *true*
     metrics at the final gains and whether they meet the spec. ``options``: the diffrax solver
-    (default ``SolverOptions(solver=diffrax.Kvaerno3(), rtol=1e-5, atol=1e-8,
-    adjoint=diffrax.ForwardMode())``; forward mode compiles in about 60 % of the time of reverse
-    mode here and runs faster).
+    (default :func:`transient_options`: Kvaerno5, rtol 1e-5, forward mode; forward mode compiles
+    in about 60 % of the time of reverse mode here and runs faster).
     """
     import diffrax
     import optax
 
-    from ._simulate import SolverOptions
-
     if options is None:
-        options = SolverOptions(solver=diffrax.Kvaerno3(), rtol=1e-5, atol=1e-8, adjoint=diffrax.ForwardMode())
+        options = transient_options()
     if key is None:
         key = jax.random.PRNGKey(0)
     theta_refs = jnp.atleast_1d(jnp.asarray(theta_refs, float))
@@ -766,10 +765,13 @@ def tune_joint(
             return (lv, aux), g
     else:
         value_and_grad = jax.value_and_grad(loss, has_aux=True)
-    # One compiled program for the B gradients of every iteration and one for the final check
-    # (called eagerly, each iteration would re-dispatch the whole traced loss op by op).
+    # One compiled program for the B gradients of every iteration, reused for the final check
+    # (called eagerly, each iteration would re-dispatch the whole traced loss op by op; a
+    # separate loss-only program would cost a second compilation, ~10 s, for two calls).
     vg = jax.jit(jax.vmap(value_and_grad))
-    vloss = jax.jit(jax.vmap(loss))
+
+    def vloss(z, th):
+        return vg(z, th)[0]
     state = opt.init(z0)
     z = z0
     hist = []

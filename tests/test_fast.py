@@ -136,7 +136,7 @@ def test_sampled_data_with_noise_matches_core(robot):
     # must be resolved: the sampled-data grid needs small steps (F.SAMPLED_OPTIONS).
     fast = F.fast_closed_loop(robot, ctrl, 0.2, rate=20.0, noise_std=0.1 * DEG, key=key, options=F.SAMPLED_OPTIONS)
     ref = tj.simulate_closed_loop(robot, ctrl, fast.ts, rate=20.0, noise_std=0.1 * DEG, key=key,
-                                  options=tj.SolverOptions(solver=diffrax.Kvaerno3(), rtol=1e-8, atol=1e-10))
+                                  options=tj.SolverOptions(solver=diffrax.Kvaerno5(), rtol=1e-8, atol=1e-10))
     # measured ~3e-4 rad (1 % of the ~1.5 deg moved): ROS2 is second order, see the module notes
     assert float(jnp.max(jnp.abs(fast.q - ref.q))) < 6e-4
     # the held tensions are the same law evaluations (same noise draws)

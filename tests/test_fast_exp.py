@@ -125,7 +125,7 @@ def test_exp_sampled_data_with_noise_matches_core(robot):
     fast = F.fast_closed_loop(robot, ctrl, 1.0, rate=20.0, noise_std=0.1 * DEG, key=key)  # default: EXP_SAMPLED_OPTIONS
     assert fast.ts.size - 1 == 20  # one step per period
     ref = tj.simulate_closed_loop(robot, ctrl, fast.ts, rate=20.0, noise_std=0.1 * DEG, key=key,
-                                  options=tj.SolverOptions(solver=diffrax.Kvaerno3(), rtol=1e-9, atol=1e-11))
+                                  options=tj.SolverOptions(solver=diffrax.Kvaerno5(), rtol=1e-9, atol=1e-11))
     err = float(jnp.max(jnp.abs(fast.q - ref.q)))
     assert err < 4e-4, err  # documented: ~2.6e-4 rad worst over a 10 s, 5 deg step (2 steps/period: 4e-5)
     fine = F.fast_closed_loop(robot, ctrl, 1.0, rate=20.0, noise_std=0.1 * DEG, key=key, options=F.EXP_SAMPLED_FINE)
