@@ -123,6 +123,10 @@ def register(sub) -> None:
                    help="rig: also fit the paper's own identification experiment (15 equilibria, 1-15 deg) as 'the "
                    "law's commands at theta hold the rig at theta' (default on; it describes the paper's "
                    "OctRobot-I under the paper's controller model: turn it off for another robot)")
+    p.add_argument("--transients", choices=("on", "off"), default="off",
+                   help="rig: also fit every run's slow samples between its rise and its steady state (t 1-4 s, "
+                   "|dtheta/dt| < 1 deg/s) as statics at the commanded lengths (default off; see the README's rig "
+                   "section for what it changes)")
     p.set_defaults(func=cmd_identify)
 
     r = sub.add_parser(
@@ -315,7 +319,7 @@ def _identify_rig(args, runs, cal, cal_dir) -> int:
     try:
         data = load_rig_data(runs, calibration_dir=cal_dir, open_loop=args.stiffness_open_loop,
                              closed_loop=args.stiffness_closed_loop, window=tuple(args.window), n=args.n,
-                             paper_statics=args.paper_statics == "on")
+                             paper_statics=args.paper_statics == "on", transients=args.transients == "on")
     except ValueError as e:
         raise CliError(str(e)) from None
     print(f"rig identification from {len(runs)} run(s), calibration {cal_dir}, "

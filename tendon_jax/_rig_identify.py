@@ -51,6 +51,10 @@ SIGMA_THETA = math.radians(0.05)
 SIGMA_LOG_K = 0.12
 #: the paper's identified statics read as closed-loop steady states (see :func:`load_rig_data`)
 SIGMA_PAPER_STATICS = math.radians(0.2)
+#: the runs' slow samples between the rise and the steady state, read as statics at the commanded
+#: lengths (see :func:`transient_samples`): the model error of that reading, measured on the
+#: low-gain runs with the session-6 model (0.02-0.2 deg from t = 1 s on)
+SIGMA_TRANSIENT = math.radians(0.2)
 #: sd of log(rig tension / law tension) where the law holds the rig (factor 2)
 SIGMA_LOG_TENSION_SCALE = math.log(2.0)
 #: the paper's identification experiment: 15 equilibria (Sec. 6.3), here 1 .. 15 deg
@@ -92,10 +96,15 @@ class RigData:
     estimator: object = None
     controller_report: dict = None
     ps_theta: np.ndarray = None
+    tr_lengths: np.ndarray = None
+    tr_theta: np.ndarray = None
+    tr_names: list = None
 
     def __post_init__(self):
         if self.ps_theta is None:
             self.ps_theta = np.zeros(0)
+        if self.tr_theta is None:
+            self.tr_lengths, self.tr_theta, self.tr_names = np.zeros((0, 2)), np.zeros(0), []
         if self.ss_setpoint is None:
             self.ss_setpoint = np.round(np.degrees(np.asarray(self.ss_theta, float)))
 
@@ -116,6 +125,8 @@ class RigData:
         if len(self.ps_theta):
             g.append("paper_statics")
         g += self.regulation_groups()
+        if len(self.tr_theta):
+            g.append("transients")
         if len(self.ol_mu):
             g.append("openloop")
         g += [s[3] for s in self.cl_sets]
@@ -178,8 +189,26 @@ def gains_from_name(name: str):
     return f(m["th"]), f(m["kd"]), f(m["g"])
 
 
+def transient_samples(run, t_range=(1.0, 4.0), max_rate_deg_s: float = 1.0, every: int = 2):
+    """A run's slow samples between its rise and its steady state: ``(lengths (k, 2) [m], model
+    labels, theta (k,) [rad], times (k,) [s])``.
+
+    Samples with ``t_range[0] <= t < t_range[1]`` whose measured rate (central difference) is
+    below ``max_rate_deg_s``, every ``every``-th. At these the robot moves slowly against its own
+    millisecond modes, so theta should be the statics at the commanded lengths: that is the
+    residual (``transients``, sigma :data:`SIGMA_TRANSIENT`). The high-K_d runs command the
+    lengthened cable 6-14 mm past its steady-state length here while theta follows the low-gain
+    runs: only these samples tell the fit what that cable does when released.
+    """
+    t, th = np.asarray(run.t, float), np.asarray(run.theta, float)
+    L = np.asarray(run.lengths, float)
+    rate = np.degrees(np.gradient(th, t))
+    keep = np.flatnonzero((t >= t_range[0]) & (t < t_range[1]) & (np.abs(rate) < max_rate_deg_s))[::max(int(every), 1)]
+    return L[keep][:, ::-1], th[keep], t[keep]
+
+
 def load_rig_data(runs: Sequence, *, calibration_dir=None, open_loop=None, closed_loop=(), window=(4.0, 8.0),
-                  n: int = 6, paper_statics: bool = True) -> RigData:
+                  n: int = 6, paper_statics: bool = True, transients: bool = False) -> RigData:
     """Gather every experiment into a :class:`RigData` (host side).
 
     ``runs``: :class:`tendon_jax.io.Run` objects (steady states from ``window`` [s]); runs whose
@@ -197,6 +226,9 @@ def load_rig_data(runs: Sequence, *, calibration_dir=None, open_loop=None, close
     model error moves that fixed point by degrees). It is the only information between the
     runs' two set-points; without it the bundled data leave the plant between 5 and 15 deg
     undetermined (see the README's rig section for the held-out numbers with and without it).
+
+    ``transients``: also use every run's slow samples between its rise and its steady state as
+    statics at the commanded lengths (:func:`transient_samples`; experiment ``transients``).
     """
     ss_l, ss_t, names, gl_runs, gl, setp = [], [], [], [], [], []
     for r in runs:
@@ -227,13 +259,21 @@ def load_rig_data(runs: Sequence, *, calibration_dir=None, open_loop=None, close
         mu, K, rel = read_stiffness_open_loop(open_loop)
     else:
         mu, K, rel = np.zeros(0), np.zeros(0), np.zeros(0)
+    tr_l, tr_t, tr_n = [np.zeros((0, 2))], [np.zeros(0)], []
+    if transients:
+        for r in runs:
+            L, th, tt = transient_samples(r)
+            tr_l.append(L)
+            tr_t.append(th)
+            tr_n += [f"{r.name}@{x:.2f}s" for x in tt]
     cl = []
     for path, deg in closed_loop:
         g, K_T = read_stiffness_closed_loop(path)
         cl.append((math.radians(deg), g, K_T, f"closedloop_{deg:g}deg"))
     return RigData(np.asarray(cal_l, float), np.asarray(cal_u, float), np.asarray(ss_l, float).reshape(-1, 2),
                    np.asarray(ss_t, float), names, mu, K, rel, cl, command, np.asarray(setp, float), estimator,
-                   ctrl_report, np.radians(PAPER_STATICS_DEG) if (paper_statics and gl_runs) else np.zeros(0))
+                   ctrl_report, np.radians(PAPER_STATICS_DEG) if (paper_statics and gl_runs) else np.zeros(0),
+                   np.concatenate(tr_l), np.concatenate(tr_t), tr_n)
 
 
 # ---------------------------------------------------------------------------------
@@ -390,6 +430,8 @@ class _Arrays(eqx.Module):
     ss_lengths: jax.Array
     ss_theta: jax.Array
     ss_group: jax.Array
+    tr_lengths: jax.Array
+    tr_theta: jax.Array
     ol_mu: jax.Array
     ol_K: jax.Array
     ol_rel_sd: jax.Array
@@ -402,7 +444,7 @@ class _Arrays(eqx.Module):
 def _arrays(data: RigData) -> _Arrays:
     f = lambda x: jnp.asarray(x, dtype=jnp.result_type(float))  # noqa: E731
     return _Arrays(f(data.cal_lengths), f(data.cal_tensions), f(data.ps_theta), f(data.ss_lengths), f(data.ss_theta),
-                   jnp.asarray(data.ss_group_index(), dtype=jnp.int32), f(data.ol_mu), f(data.ol_K), f(data.ol_rel_sd),
+                   jnp.asarray(data.ss_group_index(), dtype=jnp.int32), f(data.tr_lengths), f(data.tr_theta), f(data.ol_mu), f(data.ol_K), f(data.ol_rel_sd),
                    tuple((f(th), f(g), f(K)) for th, g, K, _ in data.cl_sets), data.command, data.estimator,
                    len(data.regulation_groups()) if len(data.ss_theta) else 0)
 
@@ -425,6 +467,8 @@ def _predict(rig: RigPlant, a: _Arrays, rig_cal: RigPlant | None = None) -> list
         out.append(jax.vmap(ps)(a.ps_theta))
     if a.ss_theta.shape[0]:
         out.append(jax.vmap(lambda L, th: static_theta(rig, L, th))(a.ss_lengths, a.ss_theta))
+    if a.tr_theta.shape[0]:
+        out.append(jax.vmap(lambda L, th: static_theta(rig, L, th))(a.tr_lengths, a.tr_theta))
     if a.ol_mu.shape[0]:
         out.append(jax.vmap(lambda m: rig_open_loop_stiffness(rig_cal, m))(a.ol_mu))
     for thr, gammas, _ in a.cl:
@@ -454,6 +498,8 @@ def _weighted_residuals(rig: RigPlant, a: _Arrays, w, rig_cal=None) -> jax.Array
     if a.ss_theta.shape[0]:
         r.append((p[i] - a.ss_theta) / SIGMA_THETA * w[gi + a.ss_group]); i += 1
         gi += a.n_reg
+    if a.tr_theta.shape[0]:
+        r.append((p[i] - a.tr_theta) / SIGMA_TRANSIENT * w[gi]); i += 1; gi += 1
     if a.ol_mu.shape[0]:
         r.append(jnp.log(jnp.maximum(p[i], 1e-6) / a.ol_K) / a.ol_rel_sd * w[gi]); i += 1; gi += 1
     for _, _, K in a.cl:
@@ -465,7 +511,7 @@ def predict(rig: RigPlant, data: RigData, rig_cal: RigPlant | None = None) -> di
     """The model's prediction of every experiment in ``data`` (SI): keys ``calibration``,
     ``regulation`` (all steady states, in ``data.ss_names`` order), ``openloop``, ``closedloop_*``."""
     keys = (["calibration"] if len(data.cal_tensions) else []) + (["paper_statics"] if len(data.ps_theta) else []) \
-        + (["regulation"] if len(data.ss_theta) else []) \
+        + (["regulation"] if len(data.ss_theta) else []) + (["transients"] if len(data.tr_theta) else []) \
         + (["openloop"] if len(data.ol_mu) else []) + [c[3] for c in data.cl_sets]
     # one compiled program (eagerly, each vmapped Newton solve compiled and dispatched on its own: ~12 s)
     return dict(zip(keys, _predict_jit(rig, _arrays(data), rig_cal)))
@@ -495,6 +541,10 @@ def scores(rig: RigPlant, data: RigData, rig_cal: RigPlant | None = None) -> dic
             m = gi == j
             s[g] = {"max_abs_deg": float(np.max(np.abs(e[m]))), "errors_deg": [float(x) for x in e[m]],
                     "runs": [nm for nm, k in zip(data.ss_names, m) if k]}
+    if "transients" in p:
+        e = np.degrees(p["transients"] - data.tr_theta)
+        s["transients"] = {"max_abs_deg": float(np.max(np.abs(e))), "rms_deg": float(np.sqrt(np.mean(e ** 2))),
+                           "errors_deg": [float(x) for x in e], "samples": list(data.tr_names)}
     if "openloop" in p:
         s["openloop"] = {"mean_rel": float(np.mean(np.abs(p["openloop"] / data.ol_K - 1)))}
     for _, _, K, name in data.cl_sets:
@@ -672,7 +722,7 @@ def score_cell(s: dict | None, group: str, width: int = 0) -> str:
     v = s[group]
     if group == "calibration":
         return f"{v['rms_N']:{width}.3f} N"
-    if group.startswith("regulation") or group == "paper_statics":
+    if group.startswith("regulation") or group in ("paper_statics", "transients"):
         return f"{v['max_abs_deg']:{width}.3f} deg"
     return f"{100 * v['mean_rel']:{width}.1f} %"
 
@@ -695,6 +745,8 @@ def held_out_cost(cv: dict) -> float:
             vals.append(s["rms_N"] / SIGMA_U)
         elif g == "paper_statics":
             vals.append(s["max_abs_deg"] / math.degrees(SIGMA_PAPER_STATICS))
+        elif g == "transients":
+            vals.append(s["rms_deg"] / math.degrees(SIGMA_TRANSIENT))
         elif g.startswith("regulation"):
             vals.append(s["max_abs_deg"] / math.degrees(SIGMA_THETA))
         else:

@@ -123,3 +123,44 @@ def eqx_set_damping_rig(rig, d, lag):
 
     return eqx.tree_at(lambda r: (r.robot.damping, r.motor_lag), rig,
                        (d * jnp.ones_like(rig.robot.damping), jnp.asarray(lag, rig.motor_lag.dtype)))
+
+
+def test_transient_samples_are_the_slow_samples_and_score_the_statics_at_their_commands():
+    """``transients``: a run's slow samples between rise and steady state, read as statics at the
+    commanded lengths. On runs whose theta *is* a rig's statics at its commands, that rig scores
+    ~0 there, and a rig whose released cable still pulls (the session-6 failure: the high-K_d
+    runs' lengthened cable 6-14 mm long, theta unmoved) does not."""
+    from tendon_jax._rig_identify import SIGMA_TRANSIENT, residuals, scores, transient_samples
+    from tendon_jax.io import Run
+
+    st = Structure(friction=True, setups="shared")
+    truth = dict(alpha1=-0.2, log_alpha2=math.log(2.5), log_g0=math.log(0.027), g1_coef=-0.006,
+                 log_k1=math.log(12000.0), Lambda1=0.2535, Lambda2=0.2465, log_u_floor=math.log(1.7),
+                 log_sigma=math.log(0.3))
+    z = np.array([truth[k] for k in st.names()])
+    rig = make_rig(jnp.asarray(z), st, tj.Robot.paper())
+    t = np.arange(0.0, 6.0, 0.05)
+    pull = 0.2535 - 0.012 * (1 - np.exp(-t / 0.5))            # model cable 1, shortened
+    antag = 0.2535 + 0.010 * (1 - np.exp(-t / 0.5)) + 0.012 * np.exp(-((t - 1.5) / 0.4) ** 2)  # released, then back
+    cmds = np.stack([pull, antag], 1)
+    th = np.asarray([float(tj.static_theta(rig, jnp.asarray(c), 0.05)) for c in cmds])
+    run = Run(t, th, cmds[:, ::-1], name="regulation_5deg_Kd10_gamma1")  # data labels
+    L, th_s, ts = transient_samples(run)
+    rate = np.degrees(np.gradient(th, t))
+    assert len(ts) > 5 and np.all((ts >= 1.0) & (ts < 4.0))
+    assert np.all(np.abs(np.interp(ts, t, rate)) < 1.0)
+    np.testing.assert_allclose(L, cmds[np.searchsorted(t, ts)])  # model labels
+    base = _synthetic(st, z)
+    data = RigData(base.cal_lengths, base.cal_tensions, base.ss_lengths, base.ss_theta, base.ss_names, base.ol_mu,
+                   base.ol_K, base.ol_rel_sd, base.cl_sets, base.command, base.ss_setpoint, tr_lengths=L, tr_theta=th_s,
+                   tr_names=[f"s{i}" for i in range(len(ts))])
+    assert "transients" in data.groups()
+    good = scores(rig, data)["transients"]
+    assert good["max_abs_deg"] < 1e-6 and len(good["errors_deg"]) == len(ts)
+    w = np.zeros(len(data.groups()))
+    w[data.groups().index("transients")] = 1.0
+    assert float(jnp.max(jnp.abs(residuals(rig, data, w)))) < 1e-6
+    # the antagonist taut 12 mm further out (taut where the truth is slack): the statics move, and the residual sees it
+    other = make_rig(jnp.asarray(np.where(np.array(st.names()) == "Lambda2", z + 12e-3, z)), st, tj.Robot.paper())
+    bad = scores(other, data)["transients"]
+    assert bad["rms_deg"] > 2 * math.degrees(SIGMA_TRANSIENT)
