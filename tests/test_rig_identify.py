@@ -127,10 +127,13 @@ def eqx_set_damping_rig(rig, d, lag):
 
 def test_transient_samples_are_the_slow_samples_and_score_the_statics_at_their_commands():
     """``transients``: a run's slow samples between rise and steady state, read as statics at the
-    commanded lengths. On runs whose theta *is* a rig's statics at its commands, that rig scores
+    commanded lengths. On a run whose theta *is* a rig's statics at its commands, that rig scores
     ~0 there, and a rig whose released cable still pulls (the session-6 failure: the high-K_d
     runs' lengthened cable 6-14 mm long, theta unmoved) does not."""
-    from tendon_jax._rig_identify import SIGMA_TRANSIENT, residuals, scores, transient_samples
+    import equinox as eqx
+    import jax
+
+    from tendon_jax._rig_identify import SIGMA_TRANSIENT, _arrays, _weighted_residuals, scores, transient_samples
     from tendon_jax.io import Run
 
     st = Structure(friction=True, setups="shared")
@@ -143,24 +146,22 @@ def test_transient_samples_are_the_slow_samples_and_score_the_statics_at_their_c
     pull = 0.2535 - 0.012 * (1 - np.exp(-t / 0.5))            # model cable 1, shortened
     antag = 0.2535 + 0.010 * (1 - np.exp(-t / 0.5)) + 0.012 * np.exp(-((t - 1.5) / 0.4) ** 2)  # released, then back
     cmds = np.stack([pull, antag], 1)
-    th = np.asarray([float(tj.static_theta(rig, jnp.asarray(c), 0.05)) for c in cmds])
+    th = np.asarray(jax.jit(jax.vmap(lambda c: tj.static_theta(rig, c, 0.05)))(jnp.asarray(cmds)))
     run = Run(t, th, cmds[:, ::-1], name="regulation_5deg_Kd10_gamma1")  # data labels
     L, th_s, ts = transient_samples(run)
     rate = np.degrees(np.gradient(th, t))
     assert len(ts) > 5 and np.all((ts >= 1.0) & (ts < 4.0))
     assert np.all(np.abs(np.interp(ts, t, rate)) < 1.0)
     np.testing.assert_allclose(L, cmds[np.searchsorted(t, ts)])  # model labels
-    base = _synthetic(st, z)
-    data = RigData(base.cal_lengths, base.cal_tensions, base.ss_lengths, base.ss_theta, base.ss_names, base.ol_mu,
-                   base.ol_K, base.ol_rel_sd, base.cl_sets, base.command, base.ss_setpoint, tr_lengths=L, tr_theta=th_s,
+    e2, e0 = np.zeros((0, 2)), np.zeros(0)
+    data = RigData(e2, e2, e2, e0, [], e0, e0, e0, [], tj.LengthCommand.paper(), tr_lengths=L, tr_theta=th_s,
                    tr_names=[f"s{i}" for i in range(len(ts))])
-    assert "transients" in data.groups()
+    assert data.groups() == ["transients"]
     good = scores(rig, data)["transients"]
     assert good["max_abs_deg"] < 1e-6 and len(good["errors_deg"]) == len(ts)
-    w = np.zeros(len(data.groups()))
-    w[data.groups().index("transients")] = 1.0
-    assert float(jnp.max(jnp.abs(residuals(rig, data, w)))) < 1e-6
     # the antagonist taut 12 mm further out (taut where the truth is slack): the statics move, and the residual sees it
     other = make_rig(jnp.asarray(np.where(np.array(st.names()) == "Lambda2", z + 12e-3, z)), st, tj.Robot.paper())
     bad = scores(other, data)["transients"]
     assert bad["rms_deg"] > 2 * math.degrees(SIGMA_TRANSIENT)
+    r = eqx.filter_jit(_weighted_residuals)(other, _arrays(data), jnp.ones(1))  # in sigmas, group weight 1
+    np.testing.assert_allclose(np.asarray(r), np.radians(bad["errors_deg"]) / SIGMA_TRANSIENT, rtol=1e-9)
