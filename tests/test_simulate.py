@@ -226,10 +226,12 @@ class TestSampledData:
         np.testing.assert_array_equal(np.asarray(noisy.q), np.asarray(again.q))  # reproducible
         assert abs(float(noisy.theta[-1]) / DEG - 5.0) < 0.2
         assert float(jnp.min(noisy.u)) >= 0.0
-        carried = tj.simulate_closed_loop(robot, c, ts, rate=20.0)
-        restart = tj.simulate_closed_loop(robot, c, ts, rate=20.0, options=tj.SolverOptions(carry_step_size=False))
-        np.testing.assert_allclose(np.asarray(carried.theta), np.asarray(restart.theta), atol=1e-6)
-        assert int(carried.num_steps) < int(restart.num_steps)
+        # the step size carried across periods (the default) against a restart every period: same
+        # trajectory, fewer steps (the same noisy, delayed loop: one program less to compile)
+        restart = tj.simulate_closed_loop(robot, c, ts, rate=20.0, noise_std=0.02 * DEG, key=key, delay=True,
+                                          options=tj.SolverOptions(carry_step_size=False))
+        np.testing.assert_allclose(np.asarray(noisy.theta), np.asarray(restart.theta), atol=1e-6)
+        assert int(noisy.num_steps) < int(restart.num_steps)
 
     def test_noise_needs_key(self, robot):
         c = tj.Controller.for_robot(robot, theta_ref=0.1)
