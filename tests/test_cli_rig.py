@@ -118,3 +118,31 @@ def test_bad_stiffness_argument_is_one_line(tmp_path, capsys):
     assert main(["identify", str(DATA / "closed_loop" / "regulation_5deg_Kd1_gamma1.csv"), "--stiffness-closed-loop",
                  "nofile.csv", "--out", str(tmp_path / "p.json")]) == 2
     assert "FILE.csv:THETA_DEG" in capsys.readouterr().err
+
+
+def test_identify_passes_transients_to_the_rig_data(tmp_path, monkeypatch, capsys):
+    """``--transients on|off`` reaches load_rig_data (stopped there: the fit itself is tested above);
+    any other value is a one-line usage error."""
+    import tendon_jax._rig_identify as RI
+
+    seen = {}
+
+    class Stop(Exception):
+        pass
+
+    def fake(runs, **kw):
+        seen.update(kw)
+        raise Stop
+
+    monkeypatch.setattr(RI, "load_rig_data", fake)
+    args = ["identify", str(DATA / "closed_loop" / "regulation_5deg_Kd1_gamma1.csv"), "--stiffness-closed-loop",
+            f"{DATA / 'closedloop_stiffness_vs_gamma_8deg.csv'}:8", "--calibration-dir", str(DATA),
+            "--out", str(tmp_path / "p.json")]
+    for flag, want in ((["--transients", "on"], True), ([], False)):
+        seen.clear()
+        with pytest.raises(Stop):
+            main(args + flag)
+        assert seen["transients"] is want
+    assert main(args + ["--transients", "maybe"]) == 2
+    assert "--transients" in capsys.readouterr().err
+    assert not (tmp_path / "p.json").exists()
