@@ -30,6 +30,9 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="one structure, no cross-validation (smoke run)")
     ap.add_argument("--out", default=str(HERE / "out" / "rig_model"), help="output folder")
+    ap.add_argument("--two-knees", action="store_true",
+                    help="also compare the two structures with one knee width per cable "
+                    "(tendon_jax._rig_identify.TWO_KNEE_CANDIDATES; not among the default candidates)")
     ap.add_argument("--transients", choices=("on", "off"), default="off",
                     help="also fit the runs' slow samples between rise and steady state as statics at the commanded "
                     "lengths (tendon_jax._rig_identify.transient_samples; default off)")
@@ -56,7 +59,9 @@ def main(argv: list[str] | None = None) -> int:
     data = load_rig_data(runs, calibration_dir=DATA, open_loop=DATA / "openloop_stiffness_vs_mu.csv",
                          closed_loop=[(DATA / "closedloop_stiffness_vs_gamma_8deg.csv", 8.0)],
                          transients=args.transients == "on")
-    structures = (DEFAULT_STRUCTURE,) if args.quick else CANDIDATES
+    from tendon_jax._rig_identify import TWO_KNEE_CANDIDATES
+
+    structures = (DEFAULT_STRUCTURE,) if args.quick else CANDIDATES + (TWO_KNEE_CANDIDATES if args.two_knees else ())
     if args.quick:
         fit = tj.fit_rig(data, structures[0])
         rows = [{"label": structures[0].label, "fit": fit.scores, "cv": {}, "held_out_cost": math.nan, "_fit": fit}]

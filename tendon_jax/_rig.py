@@ -108,7 +108,8 @@ class RigPlant(eqx.Module):
     - ``sigma``: pre-sliding joint-friction stiffness per newton of total cable load [N m/rad/N];
     - ``motor_lag``: first-order time constant of the drives' position loop [s];
     - ``knee``: width w of the slack/taut transition [m] (a softplus knee: 0.2 mm is a sharp
-      one-sided spring; a wider knee is a progressive cable, soft at low tension).
+      one-sided spring; a wider knee is a progressive cable, soft at low tension); one value for
+      both cables, or ``(2,)``, one per cable.
     """
 
     robot: Robot
@@ -131,6 +132,8 @@ class RigPlant(eqx.Module):
         check_positive("sigma", self.sigma, allow_zero=True)
         check_positive("motor_lag", self.motor_lag)
         check_positive("knee", self.knee)
+        if jnp.ndim(self.knee) not in (0, 1) or jnp.size(self.knee) not in (1, 2):
+            raise ValueError(f"knee: expected one width or one per cable (shape () or (2,)), got shape {jnp.shape(self.knee)}")
 
     @property
     def n(self) -> int:
@@ -386,8 +389,14 @@ def rig_to_dict(rig: RigPlant) -> dict:
         "u_floor": float(rig.u_floor),
         "sigma": float(rig.sigma),
         "motor_lag": float(rig.motor_lag),
-        "knee": float(rig.knee),
+        "knee": _knee_value(rig.knee),
     }
+
+
+def _knee_value(knee):
+    # one number when both cables share it (every file before per-cable knees), else a list of 2
+    k = np.atleast_1d(np.asarray(knee, float))
+    return float(k[0]) if np.all(k == k[0]) else [float(x) for x in k]
 
 
 RIG_FIELDS = ("k_cable", "taut_length", "u_floor", "sigma", "motor_lag", "knee")
@@ -406,7 +415,14 @@ def rig_from_dict(robot: Robot, d: dict, *, where: str = "rig") -> RigPlant:
         v = d[f]
         if not (isinstance(v, list) and len(v) == 2 and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v)):
             raise ValueError(f"{where}.{f}: expected a list of 2 numbers, got {v!r}")
-    scalars = {f: finite_number(d[f], f"{where}.{f}") for f in ("u_floor", "sigma", "motor_lag", "knee")}
+    scalars = {f: finite_number(d[f], f"{where}.{f}") for f in ("u_floor", "sigma", "motor_lag")}
+    kv = d["knee"]
+    if isinstance(kv, list):
+        if not (len(kv) == 2 and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in kv)):
+            raise ValueError(f"{where}.knee: expected a number or a list of 2 numbers, got {kv!r}")
+        scalars["knee"] = np.asarray([finite_number(x, f"{where}.knee") for x in kv], float)
+    else:
+        scalars["knee"] = finite_number(kv, f"{where}.knee")
     try:
         return RigPlant(robot=robot, k_cable=np.asarray(d["k_cable"], float),
                         taut_length=np.asarray(d["taut_length"], float), **scalars)

@@ -290,7 +290,8 @@ class Structure:
     - ``potential``: ``"quadratic"`` or ``"nonlinear"`` U_E (its k_spring is fitted);
     - ``two_cables``: a stiffness per cable (else one shared k);
     - ``knee``: fit the width w of the cables' slack/taut transition (a progressive cable
-      law: soft at low tension, k once taut), else w = 0.2 mm;
+      law: soft at low tension, k once taut), else w = 0.2 mm; ``knee2``: one width per cable
+      (needs ``knee``);
     - ``setups``: the calibration and the open-loop stiffness were measured with load cells in
       the cables, the closed-loop runs without (Sec. 6.1): ``"shared"`` = one cable model for
       both, ``"offsets"`` = the load-cell setup has its own taut lengths Lambda (the sensors'
@@ -303,6 +304,11 @@ class Structure:
     two_cables: bool = False
     knee: bool = False
     setups: str = "offsets+k"
+    knee2: bool = False
+
+    def __post_init__(self):
+        if self.knee2 and not self.knee:
+            raise ValueError("Structure: knee2 (one knee width per cable) needs knee=True")
 
     @property
     def label(self) -> str:
@@ -312,7 +318,7 @@ class Structure:
         bits.append("" if self.geometric else " g1=0")
         bits.append(" +nonlinear U_E" if self.potential == "nonlinear" else "")
         bits.append(" +2k" if self.two_cables else "")
-        bits.append(" +knee" if self.knee else "")
+        bits.append(" +2 knees" if self.knee2 else " +knee" if self.knee else "")
         bits.append({"shared": " shared-setup", "offsets": " sensor-offsets", "offsets+k": ""}[self.setups])
         return "".join(bits)
 
@@ -329,6 +335,8 @@ class Structure:
             nm.append("k_spring")
         if self.knee:
             nm.append("log_knee")
+        if self.knee2:
+            nm.append("log_knee2")
         if self.setups in ("offsets", "offsets+k"):
             nm += ["Lambda_cal1", "Lambda_cal2"]
         if self.setups == "offsets+k":
@@ -345,6 +353,7 @@ PRIORS = dict(alpha1=(0.0, 1.0), log_alpha2=(0.0, math.log(10.0)), log_g0=(math.
               g1_coef=(0.0, 0.1), log_k1=(math.log(5000.0), math.log(10.0)), log_k2=(math.log(5000.0), math.log(10.0)),
               Lambda1=(0.252, 0.02), Lambda2=(0.252, 0.02), log_u_floor=(math.log(1.5), math.log(3.0)),
               log_sigma=(math.log(0.1), math.log(10.0)), k_spring=(0.0, 1000.0), log_knee=(math.log(1e-3), math.log(10.0)),
+              log_knee2=(math.log(1e-3), math.log(10.0)),
               Lambda_cal1=(0.252, 0.02), Lambda_cal2=(0.252, 0.02), log_k_cal=(math.log(1000.0), math.log(10.0)))
 
 
@@ -353,7 +362,7 @@ def initial_vector(structure: Structure) -> np.ndarray:
     init = dict(alpha1=0.05, log_alpha2=math.log(0.5), log_g0=math.log(0.02), g1_coef=-0.008,
                 log_k1=math.log(1000.0), log_k2=math.log(1000.0), Lambda1=0.255, Lambda2=0.255,
                 log_u_floor=math.log(1.5), log_sigma=math.log(0.01), k_spring=0.0,
-                log_knee=math.log(1e-3), Lambda_cal1=0.255, Lambda_cal2=0.255, log_k_cal=math.log(1000.0))
+                log_knee=math.log(1e-3), log_knee2=math.log(1e-3), Lambda_cal1=0.255, Lambda_cal2=0.255, log_k_cal=math.log(1000.0))
     return np.array([init[k] for k in structure.names()])
 
 
@@ -361,11 +370,11 @@ def initial_vector(structure: Structure) -> np.ndarray:
 #: fixes some and ties others (one shared k, one setup), so that every structure is the same
 #: compiled program: z_general = c + E z_free.
 GENERAL = ("alpha1", "log_alpha2", "log_g0", "g1_coef", "log_k1", "log_k2", "Lambda1", "Lambda2", "log_u_floor",
-           "log_sigma", "k_spring", "log_knee", "Lambda_cal1", "Lambda_cal2", "log_k_cal")
+           "log_sigma", "k_spring", "log_knee", "Lambda_cal1", "Lambda_cal2", "log_k_cal", "log_knee2")
 #: values of the parameters a structure leaves out
-_FIXED = dict(g1_coef=0.0, log_sigma=math.log(1e-12), k_spring=0.0, log_knee=math.log(2e-4))
+_FIXED = dict(g1_coef=0.0, log_sigma=math.log(1e-12), k_spring=0.0, log_knee=math.log(2e-4), log_knee2=math.log(2e-4))
 #: a left-out parameter that equals another one (one shared cable stiffness, one setup)
-_TIED = dict(log_k2="log_k1", Lambda_cal1="Lambda1", Lambda_cal2="Lambda2", log_k_cal="log_k1")
+_TIED = dict(log_k2="log_k1", Lambda_cal1="Lambda1", Lambda_cal2="Lambda2", log_k_cal="log_k1", log_knee2="log_knee")
 
 
 def expansion(structure: Structure) -> tuple[np.ndarray, np.ndarray]:
@@ -400,7 +409,8 @@ def _rig_general(zg, base: Robot, motor_lag: float = 0.05) -> tuple[RigPlant, Ri
         robot = dataclasses.replace(robot, potential="nonlinear")  # k_spring = 0 is the quadratic U_E
     rig = RigPlant(robot=robot, k_cable=jnp.stack([jnp.exp(d["log_k1"]), jnp.exp(d["log_k2"])]),
                    taut_length=jnp.stack([d["Lambda1"], d["Lambda2"]]), u_floor=jnp.exp(d["log_u_floor"]),
-                   sigma=jnp.exp(d["log_sigma"]), motor_lag=motor_lag, knee=jnp.exp(d["log_knee"]))
+                   sigma=jnp.exp(d["log_sigma"]), motor_lag=motor_lag,
+                   knee=jnp.exp(jnp.stack([d["log_knee"], d["log_knee2"]])))
     k_cal = jnp.exp(d["log_k_cal"])
     cal = eqx.tree_at(lambda x: (x.taut_length, x.k_cable), rig,
                       (jnp.stack([d["Lambda_cal1"], d["Lambda_cal2"]]), jnp.stack([k_cal, k_cal * jnp.exp(d["log_k2"] - d["log_k1"])])))
@@ -704,6 +714,16 @@ CANDIDATES = (
     Structure(friction=True, potential="nonlinear"),
     Structure(friction=True, two_cables=True),
     Structure(friction=True, two_cables=True, knee=True),
+)
+
+#: One knee width per cable, compared after :data:`CANDIDATES` by ``experiments/rig_model.py
+#: --two-knees`` (docs/rig_model/two_knees/). Not among the candidates: "+2 knees" holds out
+#: better (cost 2.17 against 3.18) but its K_T(gamma) at 8 deg has a third of the measured slope,
+#: so gamma tuned on it for 0.3 N/mm gives 0.235 N/mm on the measured curve (outside its 0.048
+#: scatter), and it misses the 10-deg caption by 30.6 % (the kept model: 10.9 %); see the README.
+TWO_KNEE_CANDIDATES = (
+    Structure(friction=True, knee=True, knee2=True),
+    Structure(friction=True, two_cables=True, knee=True, knee2=True),
 )
 
 

@@ -44,6 +44,29 @@ def test_cable_is_one_sided_spring_and_inverse():
     np.testing.assert_allclose(np.asarray(tension_of_stretch(rig, jnp.asarray(back))), [5.0, 40.0], rtol=1e-10)
 
 
+def test_one_knee_per_cable_and_its_params_file_round_trip():
+    """A (2,) knee: each cable its own softplus width (numpy reference), one number in the file
+    when both are equal (every file before per-cable knees), a list of 2 otherwise."""
+    from tendon_jax._rig import rig_from_dict, rig_to_dict
+    from tendon_jax._rig_identify import Structure
+
+    rig = make_rig(knee=[2e-4, 2e-3])
+    s = np.array([1e-4, 1e-4])
+    w = np.array([2e-4, 2e-3])
+    want = 1.6 + np.array([20000.0, 15000.0]) * w * np.log1p(np.exp(s / w))
+    np.testing.assert_allclose(np.asarray(tension_of_stretch(rig, jnp.asarray(s))), want, rtol=1e-12)
+    d = rig_to_dict(rig)
+    assert d["knee"] == [2e-4, 2e-3]
+    np.testing.assert_array_equal(np.asarray(rig_from_dict(rig.robot, d).knee), w)
+    assert rig_to_dict(make_rig(knee=[3e-4, 3e-4]))["knee"] == 3e-4
+    with pytest.raises(ValueError, match="knee"):
+        rig_from_dict(rig.robot, {**d, "knee": [1e-4]})
+    with pytest.raises(ValueError, match="knee"):
+        make_rig(knee=[1e-4, 2e-4, 3e-4])
+    with pytest.raises(ValueError, match="knee2"):
+        Structure(knee2=True)
+
+
 def _uniform_residual_numpy(theta, L, p):
     # independent re-implementation of the uniform statics: row i of -grad U + G u at q = theta 1
     n, g0, g1, a1, a2 = 6, 0.029, -0.008, -0.3, 3.4
