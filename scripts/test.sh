@@ -7,7 +7,7 @@
 # identification's among them) once died in the compiler (segfault) where each file alone passes.
 # Extra arguments go to every pytest run (e.g. -x, -k EXPR).
 #
-# Speed (issue 13): the files run TENDON_JAX_TEST_JOBS at a time (default: the number of CPU
+# Speed (issue 13): the files (but the few run alone at the end, see `alone` below) run TENDON_JAX_TEST_JOBS at a time (default: the number of CPU
 # cores, at most 2; 1 runs them one after the other), the slowest first, each file's output
 # printed whole when it ends. XLA compiles on one thread, and most of the suite's time is
 # compiling, so two processes on two cores take about half the wall time (each file peaks
@@ -32,13 +32,25 @@ trap 'rm -rf "$logs"' EXIT
 slow_first=(test_simulate test_experiments test_fast_exp test_fast_run test_cli_rig test_identify
             test_tune test_sweep test_fast test_rig_identify test_contact test_cli_device test_stiffness
             test_rig_sim)
+# Files whose simulated devices must answer inside the vendors' SDK timeouts (the Dynamixel
+# SDK waits ~20 ms for a status packet at latency timer 8): they run alone, after the others.
+# The simulator stands in for hardware that answers in microseconds on its own MCU; sharing the
+# two cores with another pytest process once delayed a reply past the SDK's timeout ("There is
+# no status packet!" in test_protocol_dynamixel.py, 1 suite run in ~6, at real-time priority).
+alone=(test_protocol_dynamixel test_protocol_ndi test_rig_faults)
 files=()
 for n in "${slow_first[@]}"; do
   [ -e "tests/$n.py" ] && files+=("tests/$n.py")
 done
 for f in tests/test_*.py; do
   [ -e "$f" ] || continue
+  b=$(basename "$f" .py)
+  case " ${alone[*]} " in *" $b "*) continue ;; esac
   case " ${files[*]} " in *" $f "*) ;; *) files+=("$f") ;; esac
+done
+n_parallel=${#files[@]}
+for n in "${alone[@]}"; do
+  [ -e "tests/$n.py" ] && files+=("tests/$n.py")
 done
 
 run_one() {  # file index -> writes $logs/<i>.out and $logs/<i>.rc
@@ -70,7 +82,13 @@ pytest_start=$SECONDS
 declare -A pid_of=()
 next=0
 while [ "$next" -lt "${#files[@]}" ] || [ "${#pid_of[@]}" -gt 0 ]; do
-  while [ "${#pid_of[@]}" -lt "$jobs" ] && [ "$next" -lt "${#files[@]}" ]; do
+  # the parallel files $jobs at a time; past them, one at a time, once all others have finished
+  while [ "$next" -lt "${#files[@]}" ]; do
+    if [ "$next" -lt "$n_parallel" ]; then
+      [ "${#pid_of[@]}" -lt "$jobs" ] || break
+    else
+      [ "${#pid_of[@]}" -eq 0 ] || break
+    fi
     run_one "$next" "$@" &
     pid_of[$next]=$!
     next=$((next + 1))
@@ -85,7 +103,7 @@ while [ "$next" -lt "${#files[@]}" ] || [ "${#pid_of[@]}" -gt 0 ]; do
   done
 done
 
-echo "pytest: ${#files[@]} files in $((SECONDS - pytest_start)) s wall ($jobs at a time)"
+echo "pytest: ${#files[@]} files in $((SECONDS - pytest_start)) s wall ($jobs at a time; the last ${#alone[@]} alone)"
 if [ "$ran" -eq 0 ]; then
   echo "pytest collected no tests: failing" >&2
   exit 1
