@@ -53,7 +53,7 @@ SIGMA_LOG_K = 0.12
 SIGMA_PAPER_STATICS = math.radians(0.2)
 #: the runs' slow samples between the rise and the steady state, read as statics at the commanded
 #: lengths (see :func:`transient_samples`): the model error of that reading, measured on the
-#: low-gain runs with the session-6 model (0.02-0.2 deg from t = 1 s on)
+#: low-gain runs with the session-6 model (rms 0.05 and 0.14 deg over the K_d = 0.1 and 0.01 runs)
 SIGMA_TRANSIENT = math.radians(0.2)
 #: sd of log(rig tension / law tension) where the law holds the rig (factor 2)
 SIGMA_LOG_TENSION_SCALE = math.log(2.0)
