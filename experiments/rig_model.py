@@ -46,7 +46,7 @@ def main(argv: list[str] | None = None) -> int:
     import tendon_jax as tj
     from experiments._common import DATA, load_runs
     from tendon_jax._rig_identify import (
-        CANDIDATES, DEFAULT_STRUCTURE, Structure, anchor_scores, compare_structures, fit_rig_dynamics, load_rig_data,
+        CANDIDATES, DEFAULT_STRUCTURE, TWO_KNEE_CANDIDATES, Structure, anchor_scores, compare_structures, fit_rig_dynamics, load_rig_data,
         paper_controller, predict, select, sensor_setup, tension_model_scores,
     )
     from tendon_jax._rig_tune import rig_stiffness_vs_gamma, tune_gamma_rig
@@ -59,8 +59,6 @@ def main(argv: list[str] | None = None) -> int:
     data = load_rig_data(runs, calibration_dir=DATA, open_loop=DATA / "openloop_stiffness_vs_mu.csv",
                          closed_loop=[(DATA / "closedloop_stiffness_vs_gamma_8deg.csv", 8.0)],
                          transients=args.transients == "on")
-    from tendon_jax._rig_identify import TWO_KNEE_CANDIDATES
-
     structures = (DEFAULT_STRUCTURE,) if args.quick else CANDIDATES + (TWO_KNEE_CANDIDATES if args.two_knees else ())
     if args.quick:
         fit = tj.fit_rig(data, structures[0])

@@ -7,8 +7,9 @@
 # identification's among them) once died in the compiler (segfault) where each file alone passes.
 # Extra arguments go to every pytest run (e.g. -x, -k EXPR).
 #
-# Speed (issue 13): the files (but the few run alone at the end, see `alone` below) run TENDON_JAX_TEST_JOBS at a time (default: the number of CPU
-# cores, at most 2; 1 runs them one after the other), the slowest first, each file's output
+# Speed (issue 13): the files (but the few run alone at the end, see `alone` below) run
+# TENDON_JAX_TEST_JOBS at a time (default: the number of CPU cores, at most 2; 1 runs them
+# one after the other), the slowest first, each file's output
 # printed whole when it ends. XLA compiles on one thread, and most of the suite's time is
 # compiling, so two processes on two cores take about half the wall time (each file peaks
 # below 2 GB). Every process of one run shares one persistent compilation cache (a fresh

@@ -411,14 +411,17 @@ def rig_from_dict(robot: Robot, d: dict, *, where: str = "rig") -> RigPlant:
     if not isinstance(d, dict):
         raise ValueError(f"{where}: expected an object with the rig's fields, got {type(d).__name__}")
     exact_fields(d, RIG_FIELDS, where)
+
+    def two_numbers(v):
+        return isinstance(v, list) and len(v) == 2 and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v)
+
     for f in ("k_cable", "taut_length"):
-        v = d[f]
-        if not (isinstance(v, list) and len(v) == 2 and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v)):
-            raise ValueError(f"{where}.{f}: expected a list of 2 numbers, got {v!r}")
+        if not two_numbers(d[f]):
+            raise ValueError(f"{where}.{f}: expected a list of 2 numbers, got {d[f]!r}")
     scalars = {f: finite_number(d[f], f"{where}.{f}") for f in ("u_floor", "sigma", "motor_lag")}
     kv = d["knee"]
     if isinstance(kv, list):
-        if not (len(kv) == 2 and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in kv)):
+        if not two_numbers(kv):
             raise ValueError(f"{where}.knee: expected a number or a list of 2 numbers, got {kv!r}")
         scalars["knee"] = np.asarray([finite_number(x, f"{where}.knee") for x in kv], float)
     else:

@@ -231,7 +231,13 @@ def load_rig_data(runs: Sequence, *, calibration_dir=None, open_loop=None, close
     statics at the commanded lengths (:func:`transient_samples`; experiment ``transients``).
     """
     ss_l, ss_t, names, gl_runs, gl, setp = [], [], [], [], [], []
+    tr_l, tr_t, tr_n = [np.zeros((0, 2))], [np.zeros(0)], []
     for r in runs:
+        if transients:
+            L, th, tt = transient_samples(r)
+            tr_l.append(L)
+            tr_t.append(th)
+            tr_n += [f"{r.name}@{x:.2f}s" for x in tt]
         th, _, _ = r.steady_state(*window)
         m = (r.t >= window[0]) & (r.t <= window[1])
         L = np.asarray(r.lengths)[m].mean(0)
@@ -259,13 +265,6 @@ def load_rig_data(runs: Sequence, *, calibration_dir=None, open_loop=None, close
         mu, K, rel = read_stiffness_open_loop(open_loop)
     else:
         mu, K, rel = np.zeros(0), np.zeros(0), np.zeros(0)
-    tr_l, tr_t, tr_n = [np.zeros((0, 2))], [np.zeros(0)], []
-    if transients:
-        for r in runs:
-            L, th, tt = transient_samples(r)
-            tr_l.append(L)
-            tr_t.append(th)
-            tr_n += [f"{r.name}@{x:.2f}s" for x in tt]
     cl = []
     for path, deg in closed_loop:
         g, K_T = read_stiffness_closed_loop(path)
@@ -475,10 +474,11 @@ def _predict(rig: RigPlant, a: _Arrays, rig_cal: RigPlant | None = None) -> list
             t = static_theta(rig, L, th)
             return t, cable_tensions(rig, t * ones, L)[0], control_law(ctrl, th * ones, 0.0 * ones).u[0]
         out.append(jax.vmap(ps)(a.ps_theta))
+    statics = jax.vmap(lambda L, th: static_theta(rig, L, th))  # theta at given lengths, from the measured one
     if a.ss_theta.shape[0]:
-        out.append(jax.vmap(lambda L, th: static_theta(rig, L, th))(a.ss_lengths, a.ss_theta))
+        out.append(statics(a.ss_lengths, a.ss_theta))
     if a.tr_theta.shape[0]:
-        out.append(jax.vmap(lambda L, th: static_theta(rig, L, th))(a.tr_lengths, a.tr_theta))
+        out.append(statics(a.tr_lengths, a.tr_theta))
     if a.ol_mu.shape[0]:
         out.append(jax.vmap(lambda m: rig_open_loop_stiffness(rig_cal, m))(a.ol_mu))
     for thr, gammas, _ in a.cl:
