@@ -19,8 +19,9 @@ from jaxtyping import Array, ArrayLike, Float
 
 from ._robot import (
     Robot,
+    inertia_weights,
     input_matrix,
-    mass_matrix,
+    kinetic_force_from_weights,
     potential_energy,
     potential_gradient,
     tip_jacobian,
@@ -42,10 +43,10 @@ def kinetic_gradient_q(
 ) -> Float[Array, " n"]:
     """grad_q of 1/2 p^T M(q)^-1 p at fixed p, written with v = M^-1 p: -1/2 v^T (dM/dq) v.
 
-    Cheaper and better conditioned than differentiating through the solve.
+    In closed form (:func:`~tendon_jax._robot.kinetic_force_from_weights`; a test checks it
+    against autodiff of 1/2 v^T M(q) v): no solve to differentiate, and a small program.
     """
-    v = jnp.asarray(v)
-    return -jax.grad(lambda qq: 0.5 * v @ mass_matrix(robot, qq) @ v)(jnp.asarray(q))
+    return -kinetic_force_from_weights(inertia_weights(robot), q, v)
 
 
 def generalised_force(

@@ -73,7 +73,15 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float, PRNGKeyArray
 
 from ._control import Controller, control_law
-from ._robot import Robot, input_matrix, potential_gradient
+from ._robot import (
+    Robot,
+    inertia_weights,
+    input_matrix,
+    kinetic_force_from_weights,
+    mass_matrix_from_weights,
+    potential_gradient,
+    suffix_sums,
+)
 
 #: The integration schemes of :class:`FastOptions`.
 SCHEMES = ("ros2", "exp")
@@ -190,19 +198,8 @@ class Geometry(eqx.Module):
 
 
 def geometry(robot: Robot) -> Geometry:
-    """S_kl = l_k l_l sum_i m_i w_ik w_il (w_ik = 1 if k < i, 1/2 if k = i, else 0)."""
-    n = robot.n
-    dtype = robot.lengths.dtype
-    i = jnp.arange(n)[:, None]
-    k = jnp.arange(n)[None, :]
-    w = jnp.where(k < i, 1.0, jnp.where(k == i, 0.5, 0.0)).astype(dtype)
-    s = jnp.einsum("i,ik,il->kl", robot.masses, w, w)
-    return Geometry(S=robot.lengths[:, None] * robot.lengths[None, :] * s, inertias=robot.inertias)
-
-
-def _rcumsum(x, axis):
-    # (A^T x) along ``axis``: suffix sums, A the lower-triangular ones.
-    return jnp.flip(jnp.cumsum(jnp.flip(x, axis), axis), axis)
+    """S = :func:`~tendon_jax._robot.inertia_weights` and the link inertias."""
+    return Geometry(S=inertia_weights(robot), inertias=robot.inertias)
 
 
 def mass_matrix_fast(robot: Robot, q: Float[ArrayLike, " n"], geo: Geometry | None = None) -> Float[Array, "n n"]:
@@ -249,21 +246,12 @@ def _solve(m, b):
 
 
 def _mass(geo, q):
-    phi = jnp.cumsum(q)
-    c, s = jnp.cos(phi), jnp.sin(phi)
-    m_phi = geo.S * (c[:, None] * c[None, :] + s[:, None] * s[None, :]) + jnp.diag(geo.inertias)
-    m = _rcumsum(_rcumsum(m_phi, 0), 1)
-    return 0.5 * (m + m.T)
+    return mass_matrix_from_weights(geo.S, geo.inertias, q)
 
 
 def _kinetic_force(geo, q, v):
-    # The velocity term of p_dot: grad_q H at fixed p = -grad_q T at fixed v (as
-    # _dynamics.kinetic_gradient_q), grad_q T = A^T dT/dphi, and
-    # dT/dphi_k = -omega_k sum_l S_kl sin(phi_k - phi_l) omega_l, T = 1/2 v^T M(q) v.
-    phi = jnp.cumsum(q)
-    c, s = jnp.cos(phi), jnp.sin(phi)
-    omega = jnp.cumsum(v)
-    return -_rcumsum(omega * (s * (geo.S @ (c * omega)) - c * (geo.S @ (s * omega))), 0)
+    # The velocity term of p_dot: -grad_q H at fixed p = grad_q T at fixed v (T = 1/2 v^T M v).
+    return kinetic_force_from_weights(geo.S, q, v)
 
 
 def _passive_local_force(robot, q, v, tip_force):
@@ -273,7 +261,7 @@ def _passive_local_force(robot, q, v, tip_force):
         f = jnp.asarray(tip_force)
         phi = jnp.cumsum(q)
         # J_tip^T f: d tip / d phi_k = l_k (-sin phi_k, cos phi_k), then A^T.
-        g = g + _rcumsum(robot.lengths * (-jnp.sin(phi) * f[0] + jnp.cos(phi) * f[1]), 0)
+        g = g + suffix_sums(robot.lengths * (-jnp.sin(phi) * f[0] + jnp.cos(phi) * f[1]), 0)
     return g
 
 

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 import re
 from pathlib import Path
 from typing import Sequence
@@ -905,9 +906,10 @@ def fit_rig_dynamics(rig: RigPlant, runs, lag_bounds=(0.005, 0.5), damping_bound
     viscous damping D [N m s/rad] (one value for every link) that best replay the recorded
     commanded lengths (:func:`~tendon_jax.rig_replay`; the static experiments see neither).
 
-    A log-spaced ``grid`` (lag x D) of the summed squared theta error over all runs, evaluated
-    in one vmapped program (the runs padded to one length), then at most ``refine`` Nelder-Mead
-    iterations in (log lag, log D) from the best grid point. Returns ``(rig with both set,
+    A log-spaced ``grid`` (lag x D) of the summed squared theta error over all runs (the runs
+    padded to one length and vmapped; the grid points spread over the CPU cores), then at most
+    ``refine`` Nelder-Mead iterations in (log lag, log D) from the best grid point, all through one
+    compiled program. Returns ``(rig with both set,
     report)``; report keys ``motor_lag_s``, ``damping``, ``replay_rmse_deg``, ``at_bound``
     (parameters that ended at a search bound: the data do not fix them there).
     """
@@ -923,12 +925,21 @@ def fit_rig_dynamics(rig: RigPlant, runs, lag_bounds=(0.005, 0.5), damping_bound
     count = float(mask.sum())
 
     def cost(lags, Ds):
-        return np.asarray(_replay_sse_batch(rig, jnp.asarray(lags, dt), jnp.asarray(Ds, dt), t, cmds, theta, mask)) / count
+        # one (lag, D) pair per call: one compiled program for the grid and the refinement (a
+        # batch of 32 pairs cost as much per pair as 32 calls, plus a compilation of its own)
+        return np.asarray([float(_replay_sse_batch(rig, jnp.asarray([a], dt), jnp.asarray([d], dt), t, cmds, theta,
+                                                   mask)[0]) for a, d in zip(lags, Ds)]) / count
 
     L = np.geomspace(*lag_bounds, grid[0])
     D = np.geomspace(*damping_bounds, grid[1])
     LL, DD = np.meshgrid(L, D, indexing="ij")
-    c = cost(LL.ravel(), DD.ravel())
+    cost(LL.ravel()[:1], DD.ravel()[:1])  # compile once, before the threads share the program
+    # the grid's replays on every core: each is one sequential scan, and XLA releases the GIL
+    from concurrent.futures import ThreadPoolExecutor
+
+    workers = max(1, min(4, os.cpu_count() or 1))
+    with ThreadPoolExecutor(workers) as pool:
+        c = np.concatenate(list(pool.map(cost, np.array_split(LL.ravel(), workers), np.array_split(DD.ravel(), workers))))
     i = int(np.argmin(c))
     # then Nelder-Mead in (log lag, log D) from the best grid point: lag and damping trade off
     # along a curved valley (a slower drive or a more damped robot), which coordinate searches miss

@@ -218,19 +218,61 @@ def mass_jacobians(robot: Robot, q: Float[ArrayLike, " n"]) -> Float[Array, "n 2
     return jax.jacfwd(lambda qq: mass_positions(robot, qq))(jnp.asarray(q))
 
 
+def inertia_weights(robot: Robot) -> Float[Array, "n n"]:
+    """The configuration-independent weights of M(q) [kg m^2], shape ``(n, n)``.
+
+    S_kl = l_k l_l sum_i m_i w_ik w_il with w_ik = 1 if k < i, 1/2 if k = i, else 0: mass i
+    (at the middle of link i) moves with link k's rotation through the lever l_k w_ik.
+    """
+    n = robot.n
+    dtype = robot.lengths.dtype
+    i = jnp.arange(n)[:, None]
+    k = jnp.arange(n)[None, :]
+    w = jnp.where(k < i, 1.0, jnp.where(k == i, 0.5, 0.0)).astype(dtype)
+    s = jnp.einsum("i,ik,il->kl", robot.masses, w, w)
+    return robot.lengths[:, None] * robot.lengths[None, :] * s
+
+
+def suffix_sums(x, axis: int = 0):
+    """A^T x along ``axis``, A the lower-triangular ones (phi = A q): suffix sums."""
+    return jnp.flip(jnp.cumsum(jnp.flip(x, axis), axis), axis)
+
+
+def mass_matrix_from_weights(
+    weights: Float[ArrayLike, "n n"], inertias: Float[ArrayLike, " n"], q: Float[ArrayLike, " n"]
+) -> Float[Array, "n n"]:
+    """M(q) = A^T (S o cos(phi_k - phi_l) + diag(I)) A [kg m^2] from :func:`inertia_weights` S."""
+    phi = jnp.cumsum(jnp.asarray(q))
+    c, s = jnp.cos(phi), jnp.sin(phi)
+    m_phi = weights * (c[:, None] * c[None, :] + s[:, None] * s[None, :]) + jnp.diag(inertias)
+    m = suffix_sums(suffix_sums(m_phi, 0), 1)
+    return 0.5 * (m + m.T)
+
+
+def kinetic_force_from_weights(
+    weights: Float[ArrayLike, "n n"], q: Float[ArrayLike, " n"], v: Float[ArrayLike, " n"]
+) -> Float[Array, " n"]:
+    """grad_q T at fixed v, T = 1/2 v^T M(q) v [N m], from :func:`inertia_weights` S.
+
+    With omega = A v: dT/dphi_k = -omega_k sum_l S_kl sin(phi_k - phi_l) omega_l and
+    grad_q T = A^T dT/dphi. It is the velocity term of p_dot: -grad_q H at fixed p.
+    """
+    phi = jnp.cumsum(jnp.asarray(q))
+    c, s = jnp.cos(phi), jnp.sin(phi)
+    omega = jnp.cumsum(jnp.asarray(v))
+    return -suffix_sums(omega * (s * (weights @ (c * omega)) - c * (weights @ (s * omega))), 0)
+
+
 def mass_matrix(robot: Robot, q: Float[ArrayLike, " n"]) -> Float[Array, "n n"]:
     """Inertia matrix M(q) = sum_i m_i J_i^T J_i + I_i a_i a_i^T, shape ``(n, n)`` [kg m^2].
 
-    ``a_i`` is the angular-velocity Jacobian of link i (ones up to i). Symmetric
+    ``J_i`` is the position Jacobian of mass i (:func:`mass_jacobians`), ``a_i`` the
+    angular-velocity Jacobian of link i (ones up to i). Computed in closed form
+    (:func:`mass_matrix_from_weights`; a test checks it against this definition and an
+    independent numpy model): a small program to compile and differentiate. Symmetric
     positive definite; solve with it (:func:`velocity`), never invert it.
     """
-    jac = mass_jacobians(robot, q)
-    n = robot.n
-    a = jnp.tril(jnp.ones((n, n), jac.dtype))  # a[i, k] = 1 if k <= i
-    trans = jnp.einsum("i,iak,ial->kl", robot.masses, jac, jac)
-    rot = jnp.einsum("i,ik,il->kl", robot.inertias, a, a)
-    m = trans + rot
-    return 0.5 * (m + m.T)
+    return mass_matrix_from_weights(inertia_weights(robot), robot.inertias, q)
 
 
 def velocity(

@@ -63,6 +63,37 @@ def test_mass_matrix_spd_and_conditioning(robot):
     assert ev.min() > 10 * ev0.min()
 
 
+def test_closed_form_mass_matrix_and_velocity_force_equal_their_definitions():
+    """M(q) and the velocity term of p_dot are computed in closed form; against their
+    definitions by autodiff of the kinematics: M = sum m_i J_i^T J_i + I_i a_i a_i^T, and
+    grad_q of 1/2 p^T M^-1 p at fixed p = -grad_q (1/2 v^T M(q) v) at fixed v."""
+    from tendon_jax._dynamics import kinetic_gradient_q
+
+    rng = np.random.default_rng(3)
+    for robot in (tj.Robot.paper(), tj.Robot.paper(3, link_mass=0.02, disk_radius=0.0), tj.Robot.paper(1)):
+        n = robot.n
+        a = jnp.tril(jnp.ones((n, n)))
+
+        def m_def(q):
+            jac = tj.mass_jacobians(robot, q)
+            return (jnp.einsum("i,iak,ial->kl", robot.masses, jac, jac)
+                    + jnp.einsum("i,ik,il->kl", robot.inertias, a, a))
+
+        for _ in range(3):
+            q = jnp.asarray(rng.uniform(-1.0, 1.0, n))
+            v = jnp.asarray(rng.normal(size=n))
+            m = m_def(q)
+            np.testing.assert_allclose(np.asarray(tj.mass_matrix(robot, q)), np.asarray(m), rtol=1e-12,
+                                       atol=1e-14 * float(jnp.max(m)))
+            want = -jax.grad(lambda qq: 0.5 * v @ m_def(qq) @ v)(q)
+            p = m @ v
+            via_h = jax.grad(lambda qq: 0.5 * p @ jnp.linalg.solve(m_def(qq), p))(q)
+            got = kinetic_gradient_q(robot, q, v)
+            scale = float(jnp.max(jnp.abs(m))) * float(v @ v)  # one link: M is constant, the force 0
+            np.testing.assert_allclose(np.asarray(got), np.asarray(want), atol=1e-12 * scale)
+            np.testing.assert_allclose(np.asarray(got), np.asarray(via_h), atol=1e-9 * scale)
+
+
 def test_kinetic_energy_is_half_mv2(robot):
     """T = sum 1/2 m |c_dot|^2 + 1/2 I phi_dot^2 computed from the positions directly."""
     q = jnp.array([0.1, -0.2, 0.3, 0.05, -0.1, 0.2])
