@@ -662,13 +662,22 @@ def fit_rig(data: RigData, structure: Structure | None = None, base: Robot | Non
     groups = data.groups()
     w = jnp.ones(len(groups), dt) if weights is None else jnp.asarray(weights, dt)
     arrays = _arrays(data)
-    best = None
-    for z_start in ([np.asarray(z0, float)] if z0 is not None else _starts(structure)):
+    def run(z_start):
         y0 = jnp.zeros(m, dt).at[:k].set(jnp.asarray(z_start, dt))
         y, r, J, steps = _lm(y0, w, E, c, mask, mu, sd, arrays, base, max_steps)
-        cost = float(jnp.sum(r**2))
-        if best is None or (np.isfinite(cost) and not cost >= best[0]):
-            best = (cost, y, r, J, steps)
+        return float(jnp.sum(r**2)), y, r, J, steps
+
+    starts = [np.asarray(z0, float)] if z0 is not None else _starts(structure)
+    results = [run(starts[0])]  # compiles the program (once per data shape)
+    if len(starts) > 1:  # the other starts on every core: each is one sequential LM, XLA releases the GIL
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(max(1, min(len(starts) - 1, os.cpu_count() or 1))) as pool:
+            results += list(pool.map(run, starts[1:]))
+    best = None
+    for res in results:  # in the starts' order: the same choice as one after another
+        if best is None or (np.isfinite(res[0]) and not res[0] >= best[0]):
+            best = res
     cost, y, r, J, steps = best
     z = np.asarray(y)[:k]
     Jf = np.asarray(J)[:, :k]
@@ -692,13 +701,16 @@ def cross_validate(data: RigData, structure: Structure | None = None, base: Robo
     groups = data.groups()
     structure = DEFAULT_STRUCTURE if structure is None else structure
     full = fit_rig(data, structure, base) if full is None else full
-    out = {}
-    for i, g in enumerate(groups):
+    def held_out(i):
         w = np.ones(len(groups))
         w[i] = 0.0
-        f = fit_rig(data, structure, base, z0=full.z, weights=w)
-        out[g] = f.scores[g]
-    return out
+        return fit_rig(data, structure, base, z0=full.z, weights=w).scores[groups[i]]
+
+    # the folds on every core (one compiled program; XLA releases the GIL while it runs)
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(max(1, min(len(groups), os.cpu_count() or 1))) as pool:
+        return dict(zip(groups, pool.map(held_out, range(len(groups)))))
 
 
 # ---------------------------------------------------------------------------------

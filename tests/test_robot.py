@@ -65,33 +65,41 @@ def test_mass_matrix_spd_and_conditioning(robot):
 
 def test_closed_form_mass_matrix_and_velocity_force_equal_their_definitions():
     """M(q) and the velocity term of p_dot are computed in closed form; against their
-    definitions by autodiff of the kinematics: M = sum m_i J_i^T J_i + I_i a_i a_i^T, and
-    grad_q of 1/2 p^T M^-1 p at fixed p = -grad_q (1/2 v^T M(q) v) at fixed v."""
+    definitions, M = sum m_i J_i^T J_i + I_i a_i a_i^T and grad_q of 1/2 p^T M^-1 p at fixed p
+    = -1/2 v^T (dM/dq) v: by autodiff of the kinematics (the paper's robot) and by the numpy
+    reference's analytic dM/dq (three robots, one link included)."""
     from tendon_jax._dynamics import kinetic_gradient_q
 
+    from reference_model import mass_matrix_dq as ref_mass_matrix_dq
+
     rng = np.random.default_rng(3)
-    for robot in (tj.Robot.paper(), tj.Robot.paper(3, link_mass=0.02, disk_radius=0.0), tj.Robot.paper(1)):
-        n = robot.n
-        a = jnp.tril(jnp.ones((n, n)))
+    paper = tj.Robot.paper()
+    a = jnp.tril(jnp.ones((6, 6)))
 
-        def m_def(q):
-            jac = tj.mass_jacobians(robot, q)
-            return (jnp.einsum("i,iak,ial->kl", robot.masses, jac, jac)
-                    + jnp.einsum("i,ik,il->kl", robot.inertias, a, a))
+    def m_def(q):
+        jac = tj.mass_jacobians(paper, q)
+        return jnp.einsum("i,iak,ial->kl", paper.masses, jac, jac) + jnp.einsum("i,ik,il->kl", paper.inertias, a, a)
 
+    def force_def(q, v):
+        return -jax.grad(lambda qq: 0.5 * v @ m_def(qq) @ v)(q)
+
+    m_def_j, force_def_j = jax.jit(m_def), jax.jit(force_def)
+    force = jax.jit(kinetic_gradient_q)
+    for robot in (paper, tj.Robot.paper(3, link_mass=0.02, disk_radius=0.0), tj.Robot.paper(1)):
+        ref = ref_of(robot)
         for _ in range(3):
-            q = jnp.asarray(rng.uniform(-1.0, 1.0, n))
-            v = jnp.asarray(rng.normal(size=n))
-            m = m_def(q)
-            np.testing.assert_allclose(np.asarray(tj.mass_matrix(robot, q)), np.asarray(m), rtol=1e-12,
-                                       atol=1e-14 * float(jnp.max(m)))
-            want = -jax.grad(lambda qq: 0.5 * v @ m_def(qq) @ v)(q)
-            p = m @ v
-            via_h = jax.grad(lambda qq: 0.5 * p @ jnp.linalg.solve(m_def(qq), p))(q)
-            got = kinetic_gradient_q(robot, q, v)
-            scale = float(jnp.max(jnp.abs(m))) * float(v @ v)  # one link: M is constant, the force 0
-            np.testing.assert_allclose(np.asarray(got), np.asarray(want), atol=1e-12 * scale)
-            np.testing.assert_allclose(np.asarray(got), np.asarray(via_h), atol=1e-9 * scale)
+            q = rng.uniform(-1.0, 1.0, robot.n)
+            v = rng.normal(size=robot.n)
+            m = ref_mass_matrix(ref, q)
+            scale = np.max(np.abs(m)) * (v @ v)  # one link: M is constant, the force 0
+            want = np.array([-0.5 * v @ ref_mass_matrix_dq(ref, q, ell) @ v for ell in range(robot.n)])
+            got = np.asarray(force(robot, jnp.asarray(q), jnp.asarray(v)))
+            np.testing.assert_allclose(np.asarray(tj.mass_matrix(robot, q)), m, rtol=1e-12, atol=1e-14 * np.max(m))
+            np.testing.assert_allclose(got, want, atol=1e-12 * scale)
+            if robot is paper:
+                np.testing.assert_allclose(np.asarray(tj.mass_matrix(robot, q)), np.asarray(m_def_j(jnp.asarray(q))),
+                                           rtol=1e-12, atol=1e-14 * np.max(m))
+                np.testing.assert_allclose(got, np.asarray(force_def_j(jnp.asarray(q), jnp.asarray(v))), atol=1e-12 * scale)
 
 
 def test_kinetic_energy_is_half_mv2(robot):
