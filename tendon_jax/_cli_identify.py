@@ -462,7 +462,6 @@ def cmd_replay(args) -> int:
     setup_jax()
     import numpy as np
 
-    from .io import load_params
     from .io._calibration import CableCalibration, fit_calibration
     from .io._runs import read_run
 
@@ -472,7 +471,7 @@ def cmd_replay(args) -> int:
     spec = load_plant(args.params)
     if spec.rig is not None:
         return _replay_rig(args, run, spec)
-    robot, meta = load_params(args.params)
+    robot, meta = spec.robot, spec.meta  # the file read once
     if args.calibration_dir is not None:
         cal, _ = fit_calibration(_find_calibration_dir([args.run], args.calibration_dir))
     elif "calibration" in meta:
