@@ -333,23 +333,32 @@ def _identify_rig(args, runs, cal, cal_dir) -> int:
           + (f" (recorded L1 - L2 to {rep['chosen']['geomean_run_rms_mm']:.3g} mm rms, geometric mean over the runs; with one period of delay and the raw "
              f"velocity "
              f"{rep['nominal_estimator_rms_mm']:.3g} mm)" if rep else ""))
-    if args.compare in ("standard", "all"):
-        print("model comparison (leave one experiment out; held-out cost = geometric mean of the held-out errors "
-              "in measurement sigmas):")
-        rows = compare_structures(data, CANDIDATES if args.compare == "all" else STANDARD, progress=print)
-    else:
-        from ._rig_identify import fit_rig
+    # the tension-input baseline and the anchors do not depend on the fit: computed meanwhile, on the
+    # other core (a thread; XLA releases the GIL while it compiles and runs)
+    from concurrent.futures import ThreadPoolExecutor
 
-        st = DEFAULT_STRUCTURE
-        f = fit_rig(data, st)
-        rows = [{"label": st.label, "structure": dataclasses.asdict(st), "fit": f.scores, "cv": None,
-                 "held_out_cost": float("nan"), "n_params": len(st.names()), "_fit": f}]
-    best = select(rows)
-    fit = best["_fit"]
-    rig, dyn = fit_rig_dynamics(fit.rig, runs)
-    lag, lag_rmse = dyn["motor_lag_s"], dyn["replay_rmse_deg"]
-    baseline = tension_model_scores(runs, data, cal)
-    anchors = anchor_scores(data)
+    side = ThreadPoolExecutor(1)
+    baseline_f = side.submit(tension_model_scores, runs, data, cal)
+    anchors_f = side.submit(anchor_scores, data)
+    try:
+        if args.compare in ("standard", "all"):
+            print("model comparison (leave one experiment out; held-out cost = geometric mean of the held-out errors "
+                  "in measurement sigmas):")
+            rows = compare_structures(data, CANDIDATES if args.compare == "all" else STANDARD, progress=print)
+        else:
+            from ._rig_identify import fit_rig
+
+            st = DEFAULT_STRUCTURE
+            f = fit_rig(data, st)
+            rows = [{"label": st.label, "structure": dataclasses.asdict(st), "fit": f.scores, "cv": None,
+                     "held_out_cost": float("nan"), "n_params": len(st.names()), "_fit": f}]
+        best = select(rows)
+        fit = best["_fit"]
+        rig, dyn = fit_rig_dynamics(fit.rig, runs)
+        lag, lag_rmse = dyn["motor_lag_s"], dyn["replay_rmse_deg"]
+        baseline, anchors = baseline_f.result(), anchors_f.result()
+    finally:  # a failed fit does not wait for them
+        side.shutdown(wait=False, cancel_futures=True)
     _print_comparison(rows, baseline, anchors, data.groups(), best["label"])
     print(f"kept: {best['label']}" + (" (lowest held-out cost)" if best["cv"] is not None else " (--compare none)")
           + f"; from the runs' trajectories: drives' lag {lag * 1e3:.1f} ms, link damping {dyn['damping']:.3g} N m s/rad "
