@@ -593,6 +593,21 @@ class RigFit:
         return out
 
 
+def _map_on_cores(fn, items) -> list:
+    """``[fn(x) for x in items]`` in threads on every CPU core, in ``items``' order.
+
+    For calls into one already compiled program: each runs sequentially inside XLA, which releases
+    the GIL, so two cores run two calls. Compile the program first (one plain call), so that the
+    threads share it.
+    """
+    from concurrent.futures import ThreadPoolExecutor
+
+    items = list(items)
+    workers = max(1, min(len(items), os.cpu_count() or 1))
+    with ThreadPoolExecutor(workers) as pool:
+        return list(pool.map(fn, items))
+
+
 @eqx.filter_jit
 def _lm(y0, weights, E, c, mask, prior_mu, prior_sd, arrays: _Arrays, base: Robot, max_steps: int):
     # One compiled program for every structure (E, c, mask are data): y holds the free values.
@@ -668,12 +683,8 @@ def fit_rig(data: RigData, structure: Structure | None = None, base: Robot | Non
         return float(jnp.sum(r**2)), y, r, J, steps
 
     starts = [np.asarray(z0, float)] if z0 is not None else _starts(structure)
-    results = [run(starts[0])]  # compiles the program (once per data shape)
-    if len(starts) > 1:  # the other starts on every core: each is one sequential LM, XLA releases the GIL
-        from concurrent.futures import ThreadPoolExecutor
-
-        with ThreadPoolExecutor(max(1, min(len(starts) - 1, os.cpu_count() or 1))) as pool:
-            results += list(pool.map(run, starts[1:]))
+    # the first start compiles the program (once per data shape), the others share it on every core
+    results = [run(starts[0])] + _map_on_cores(run, starts[1:])
     best = None
     for res in results:  # in the starts' order: the same choice as one after another
         if best is None or (np.isfinite(res[0]) and not res[0] >= best[0]):
@@ -706,11 +717,8 @@ def cross_validate(data: RigData, structure: Structure | None = None, base: Robo
         w[i] = 0.0
         return fit_rig(data, structure, base, z0=full.z, weights=w).scores[groups[i]]
 
-    # the folds on every core (one compiled program; XLA releases the GIL while it runs)
-    from concurrent.futures import ThreadPoolExecutor
-
-    with ThreadPoolExecutor(max(1, min(len(groups), os.cpu_count() or 1))) as pool:
-        return dict(zip(groups, pool.map(held_out, range(len(groups)))))
+    # the folds on every core: the full fit compiled their program
+    return dict(zip(groups, _map_on_cores(held_out, range(len(groups)))))
 
 
 # ---------------------------------------------------------------------------------
@@ -946,12 +954,8 @@ def fit_rig_dynamics(rig: RigPlant, runs, lag_bounds=(0.005, 0.5), damping_bound
     D = np.geomspace(*damping_bounds, grid[1])
     LL, DD = np.meshgrid(L, D, indexing="ij")
     cost(LL.ravel()[:1], DD.ravel()[:1])  # compile once, before the threads share the program
-    # the grid's replays on every core: each is one sequential scan, and XLA releases the GIL
-    from concurrent.futures import ThreadPoolExecutor
-
-    workers = max(1, min(4, os.cpu_count() or 1))
-    with ThreadPoolExecutor(workers) as pool:
-        c = np.concatenate(list(pool.map(cost, np.array_split(LL.ravel(), workers), np.array_split(DD.ravel(), workers))))
+    # the grid's replays on every core (one sequential scan each)
+    c = np.concatenate(_map_on_cores(lambda ab: cost([ab[0]], [ab[1]]), zip(LL.ravel(), DD.ravel())))
     i = int(np.argmin(c))
     # then Nelder-Mead in (log lag, log D) from the best grid point: lag and damping trade off
     # along a curved valley (a slower drive or a more damped robot), which coordinate searches miss
