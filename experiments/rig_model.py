@@ -36,6 +36,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--transients", choices=("on", "off"), default="off",
                     help="also fit the runs' slow samples between rise and steady state as statics at the commanded "
                     "lengths (tendon_jax._rig_identify.transient_samples; default off)")
+    ap.add_argument("--taut-line", choices=("pooled", "per_run"), default="per_run",
+                    help="the controller's taut-cable law read back from the runs: one line through every sample "
+                    "(pooled) or one slope within the runs and the mean of their intercepts (per_run)")
     args = ap.parse_args(argv)
 
     import jax
@@ -58,7 +61,7 @@ def main(argv: list[str] | None = None) -> int:
     runs = load_runs()
     data = load_rig_data(runs, calibration_dir=DATA, open_loop=DATA / "openloop_stiffness_vs_mu.csv",
                          closed_loop=[(DATA / "closedloop_stiffness_vs_gamma_8deg.csv", 8.0)],
-                         transients=args.transients == "on")
+                         transients=args.transients == "on", taut_line=args.taut_line)
     structures = (DEFAULT_STRUCTURE,) if args.quick else CANDIDATES + (TWO_KNEE_CANDIDATES if args.two_knees else ())
     if args.quick:
         fit = tj.fit_rig(data, structures[0])
@@ -173,7 +176,8 @@ def main(argv: list[str] | None = None) -> int:
         "controller": data.controller_report, "estimator": {"velocity_filter_s": float(data.estimator.velocity_filter),
                                                           "damping_scale": float(data.estimator.damping_scale),
                                                           "delay": data.estimator.delay,
-                                                          "position_gain": float(data.estimator.position_gain)},
+                                                          "position_gain": float(data.estimator.position_gain),
+                                                          "taut_damping": bool(data.estimator.taut_damping)},
         "closedloop_8deg": {"gamma": g_meas.tolist(), "measured_N_per_mm": k_meas.tolist(),
                             "rig_N_per_mm": (pred["closedloop_8deg"] * 1e-3).tolist(), "tension_N_per_mm": kt_tension},
         "openloop": {"mu_N": data.ol_mu.tolist(), "measured_N_per_mm": (data.ol_K * 1e-3).tolist(),
@@ -256,7 +260,13 @@ def _write_md(path, rep, rows, data):
              f"{rep['dynamics']['damping']:.3g} N m s/rad (replay RMSE {rep['replay_rmse_deg']:.3f} deg). The experiments' "
              f"controller, read back from its recorded commands: damping term {rep['estimator']['damping_scale']:+.3g} K_d on "
              f"a {rep['estimator']['velocity_filter_s']:.3g} s filtered velocity, position gain "
-             f"{rep['estimator']['position_gain']:.3g} N m/rad, {rep['estimator']['delay']} period(s) of delay.", "",
+             f"{rep['estimator']['position_gain']:.3g} N m/rad, {rep['estimator']['delay']} period(s) of delay; the taut "
+             f"cable's command L = {rep['controller']['taut_law']['L_taut0_mm']:.3f} mm - u / "
+             f"{rep['controller']['taut_law']['k_taut_N_per_mm']:.4f} N/mm (one slope within the runs; the paper's "
+             f"calibration of that cable: 0.4364 N/mm) from the law's tension "
+             f"{'with' if rep['estimator']['taut_damping'] else 'without'} the damping term (rms "
+             f"{rep['controller']['taut_law']['rms_mm_without_damping']:.2f} mm without, "
+             f"{rep['controller']['taut_law']['rms_mm_with_damping']:.2f} mm with); the length difference carries it.", "",
              "## Model comparison (in-sample / held out: leave one experiment out)", "",
              "| model | " + " | ".join(groups) + " | held-out cost | 10 deg: Table 1 ss / caption K_T (not used to select) |",
              "|---" * (len(groups) + 3) + "|"]

@@ -55,10 +55,21 @@ for n in "${alone[@]}"; do
 done
 
 run_one() {  # file index -> writes $logs/<i>.out and $logs/<i>.rc
-  local i=$1 f=${files[$1]}
+  local i=$1 f=${files[$1]} rc
   set +e
   .venv/bin/python -m pytest "$f" "${@:2}" >"$logs/$i.out" 2>&1
-  echo $? >"$logs/$i.rc"
+  rc=$?
+  if [ "$rc" -ne 0 ] && [ "$rc" -ne 5 ] && [ "$i" -ge "$n_parallel" ]; then
+    # A real-time file (simulated devices at the real devices' rates, the vendors' SDK timeouts)
+    # that failed gets one more run, both printed: on a shared 2-core machine a scheduling stall
+    # now and then delays a reply past an SDK timeout (session 9: 1 run in 2-3 of
+    # test_rig_faults.py had one such failure, a different test each time, and passed alone).
+    # A real fault fails twice.
+    { echo "--- $f failed (pytest exit $rc); running it once more (real-time file, see scripts/test.sh)"; } >>"$logs/$i.out"
+    .venv/bin/python -m pytest "$f" "${@:2}" >>"$logs/$i.out" 2>&1
+    rc=$?
+  fi
+  echo $rc >"$logs/$i.rc"
   set -e
 }
 

@@ -181,6 +181,10 @@ def register(subparsers) -> None:
     r.add_argument("--rt-priority", type=_rt_priority, default=60, metavar="P",
                    help="SCHED_FIFO priority of the simulated devices' threads, so that they answer at once as the "
                         "hardware does (0 = off; default 60; needs the privilege)")
+    r.add_argument("--control", action="store_true",
+                   help="take fault-injection requests on stdin, one JSON object a line, and answer each on stdout "
+                        "({\"op\": \"inject\", \"drop\": {\"2\": 1}} loses drive 2's next status packet; ops: info, "
+                        "inject, reset, register, theta); EOF on stdin stops the simulator")
     r.set_defaults(func=cmd_rig_sim)
 
 
@@ -612,6 +616,8 @@ def _build_run(args, tables, guard):
 
 def cmd_rig_sim(args) -> int:
     """Run ``tendon-jax rig-sim``: serve the simulated rig until a signal (or ``--duration``)."""
+    import json
+    import select
     import tempfile
     import time
 
@@ -642,7 +648,23 @@ def cmd_rig_sim(args) -> int:
             print(f"dynamixel={rig.dynamixel_path} tracker={rig.tracker_path} config={cfg}", flush=True)
             t_end = math.inf if args.duration is None else time.monotonic() + args.duration
             while not guard.pending() and time.monotonic() < t_end:
-                time.sleep(0.05)
+                if not args.control:
+                    time.sleep(0.05)
+                    continue
+                # --control: one JSON request a line on stdin, one reply a line on stdout; EOF stops
+                ready, _, _ = select.select([sys.stdin], [], [], 0.05)
+                if not ready:
+                    continue
+                line = sys.stdin.readline()
+                if not line:
+                    break
+                try:
+                    request = json.loads(line)
+                    reply = rig.control(request) if isinstance(request, dict) else dict(
+                        ok=False, error="a request is a JSON object")
+                except json.JSONDecodeError as e:
+                    reply = dict(ok=False, error=f"not JSON: {e}")
+                print(json.dumps(reply), flush=True)
         finally:
             rig.close()
         print(f"rig-sim: stopped ({guard.kind or 'duration'}); physics steps late: {rig.overruns}", file=sys.stderr)

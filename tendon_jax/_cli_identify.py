@@ -326,7 +326,9 @@ def _identify_rig(args, runs, cal, cal_dir) -> int:
           f"{len(data.cl_sets)} closed-loop and {1 if len(data.ol_mu) else 0} open-loop stiffness file(s)")
     est, rep = data.estimator, data.controller_report or {}
     print(f"controller as run (read back from the runs' recorded commands): the paper's model and gains, "
-          f"taut cable L = {float(data.command.L_taut0) * 1e3:.3f} mm - u / {float(data.command.k_taut) * 1e-3:.4f} N/mm, "
+          f"taut cable L = {float(data.command.L_taut0) * 1e3:.3f} mm - u / {float(data.command.k_taut) * 1e-3:.4f} N/mm "
+          f"(u {'with' if est.taut_damping else 'without'} the damping term"
+          + (f": {rep['taut_law']['rms_mm']:.2g} mm rms" if rep else "") + "), "
           f"the paper's difference law; velocity filter {float(est.velocity_filter):.2g} s, damping applied as "
           f"{float(est.damping_scale):+.3g} K_d, a position gain of {float(est.position_gain):.3g} N m/rad, "
           f"{est.delay} period(s) of delay"

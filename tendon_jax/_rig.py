@@ -86,10 +86,16 @@ class LengthCommand(eqx.Module):
         """The paper's tension -> length law (its two Hooke fits); ``L_taut0`` [m]."""
         return cls(k_taut=PAPER_TAUT_SLOPE, L_taut0=L_taut0, k_diff=PAPER_DIFF_SLOPE, b_diff=PAPER_DIFF_OFFSET)
 
-    def lengths(self, u: Float[ArrayLike, "... 2"]) -> Float[Array, "... 2"]:
-        """Commanded lengths (L1, L2) [m] for tensions ``u`` [N] (model labels)."""
+    def lengths(self, u: Float[ArrayLike, "... 2"], u_taut=None) -> Float[Array, "... 2"]:
+        """Commanded lengths (L1, L2) [m] for tensions ``u`` [N] (model labels).
+
+        ``u_taut`` [N]: the tension that sets the taut cable's length L1 (default ``u[..., 0]``);
+        the difference L2 - L1 always follows ``u``. The bundled runs' controller fed its taut
+        cable the law's tension without the damping term (see :class:`Estimator`).
+        """
         u = jnp.asarray(u)
-        l1 = self.L_taut0 - u[..., 0] / self.k_taut
+        ut = u[..., 0] if u_taut is None else jnp.asarray(u_taut)
+        l1 = self.L_taut0 - ut / self.k_taut
         l2 = l1 + (u[..., 0] - u[..., 1] + self.b_diff) / self.k_diff
         return jnp.stack([l1, l2], axis=-1)
 
@@ -451,14 +457,24 @@ class Estimator(eqx.Module):
       back by :func:`tendon_jax.fit_rig_controller`), and Table 1 needs one: at gamma = 0.01 the
       paper's law knows theta_star only through gamma sin(n (theta - theta_star)) (0.005 mm of
       command per degree of error), yet the robot settled within 0.15 deg of 5, 10 and 15 deg.
+    - ``taut_damping``: whether the damping term reaches the taut cable's command (``True``: the
+      paper's law, u1 = tau1 + tau2 with the damping in tau1, sets L1). ``False``: the taut
+      cable's length follows the law's tension at zero velocity and only the length difference
+      (the slack cable) carries the damping term. The bundled runs show ``False``: regressed on
+      the damping term, their taut cable's command has a coefficient of -0.34 to 0.17 (per unit of
+      K_d n v / g; K_d >= 1) against 2.0 to 6.5 for the length difference
+      (:func:`tendon_jax.fit_rig_controller` decides it from the residuals). Static.
     """
 
     velocity_filter: Float[Array, ""] = eqx.field(converter=_as_float_array, default=0.0)
     damping_scale: Float[Array, ""] = eqx.field(converter=_as_float_array, default=1.0)
     delay: int = eqx.field(static=True, default=1)
     position_gain: Float[Array, ""] = eqx.field(converter=_as_float_array, default=0.0)
+    taut_damping: bool = eqx.field(static=True, default=True)
 
     def __check_init__(self):
+        if not isinstance(self.taut_damping, bool):
+            raise ValueError(f"taut_damping: expected True or False, got {self.taut_damping!r}")
         check_positive("velocity_filter", self.velocity_filter, allow_zero=True)
         check_finite("damping_scale", self.damping_scale)
         check_finite("position_gain", self.position_gain)
@@ -502,7 +518,10 @@ def control_period(ctrl: Controller, command: LengthCommand, state: PeriodState,
     a = jnp.where(estimator.velocity_filter > 0, jnp.exp(-period / jnp.maximum(estimator.velocity_filter, 1e-12)), 0.0)
     v = a * state.v_filt + (1.0 - a) * v_raw
     out = as_run_law(ctrl, theta_meas, v, estimator)
-    new = command.lengths(out.u)
+    if estimator.taut_damping:
+        new = command.lengths(out.u)
+    else:  # the taut cable from the law at zero velocity, the difference from the whole law
+        new = command.lengths(out.u, u_taut=as_run_law(ctrl, theta_meas, 0.0, estimator).u[..., 0])
     apply = state.pending[0]
     pending = jnp.concatenate([state.pending[1:], new[None, :]], axis=0)
     return apply, PeriodState(theta_meas, v, pending), out.u

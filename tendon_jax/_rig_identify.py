@@ -209,7 +209,8 @@ def transient_samples(run, t_range=(1.0, 4.0), max_rate_deg_s: float = 1.0, ever
 
 
 def load_rig_data(runs: Sequence, *, calibration_dir=None, open_loop=None, closed_loop=(), window=(4.0, 8.0),
-                  n: int = 6, paper_statics: bool = True, transients: bool = False) -> RigData:
+                  n: int = 6, paper_statics: bool = True, transients: bool = False,
+                  taut_line: str = "per_run") -> RigData:
     """Gather every experiment into a :class:`RigData` (host side).
 
     ``runs``: :class:`tendon_jax.io.Run` objects (steady states from ``window`` [s]); runs whose
@@ -230,6 +231,7 @@ def load_rig_data(runs: Sequence, *, calibration_dir=None, open_loop=None, close
 
     ``transients``: also use every run's slow samples between its rise and its steady state as
     statics at the commanded lengths (:func:`transient_samples`; experiment ``transients``).
+    ``taut_line``: how the controller's taut-cable law is read back (:func:`fit_rig_controller`).
     """
     ss_l, ss_t, names, gl_runs, gl, setp = [], [], [], [], [], []
     tr_l, tr_t, tr_n = [np.zeros((0, 2))], [np.zeros(0)], []
@@ -253,7 +255,7 @@ def load_rig_data(runs: Sequence, *, calibration_dir=None, open_loop=None, close
             g = 1.0 if (abs(gg[0] - 15) < 1e-9 and abs(gg[2] - 0.1) < 1e-9) else gg[2]
             gl.append((math.radians(gg[0]), g, gg[1]))
     if gl_runs:
-        command, estimator, ctrl_report = fit_rig_controller(gl_runs, gl, n)
+        command, estimator, ctrl_report = fit_rig_controller(gl_runs, gl, n, taut_line=taut_line)
     else:
         from ._rig import Estimator
 
@@ -623,10 +625,10 @@ def _lm(y0, weights, E, c, mask, prior_mu, prior_sd, arrays: _Arrays, base: Robo
 #: One more start: the optimum the full comparison reaches on the bundled data
 #: (``experiments/rig_model.py``, the kept structure; a warm start found by fitting one
 #: structure after another). Only a start: the fit converges on whatever data it is given.
-BUNDLED_OPTIMUM = dict(alpha1=-0.362, log_alpha2=math.log(1.845), log_g0=math.log(0.01823), g1_coef=-0.0522,
-                       log_k1=math.log(1516.0), log_k2=math.log(2.1e5), Lambda1=0.24895, Lambda2=0.24898,
-                       log_u_floor=math.log(1.693), log_sigma=math.log(1.051), log_knee=math.log(3.95e-4),
-                       Lambda_cal1=0.26279, Lambda_cal2=0.23524, log_k_cal=math.log(522.4))
+BUNDLED_OPTIMUM = dict(alpha1=-1.748, log_alpha2=math.log(9.826), log_g0=math.log(0.021652), g1_coef=-0.03512,
+                       log_k1=math.log(4107.0), log_k2=math.log(4107.0), Lambda1=0.249767, Lambda2=0.249606,
+                       log_u_floor=math.log(1.6722), log_sigma=math.log(1.767), log_knee=math.log(2.326e-4),
+                       Lambda_cal1=0.263287, Lambda_cal2=0.240305, log_k_cal=math.log(573.7))
 
 
 def _starts(structure: Structure) -> list[np.ndarray]:
@@ -738,10 +740,10 @@ CANDIDATES = (
 )
 
 #: One knee width per cable, compared after :data:`CANDIDATES` by ``experiments/rig_model.py
-#: --two-knees`` (docs/rig_model/two_knees/). Not among the candidates: "+2 knees" holds out
-#: better (cost 2.17 against 3.18) but its K_T(gamma) at 8 deg has a third of the measured slope,
-#: so gamma tuned on it for 0.3 N/mm gives 0.235 N/mm on the measured curve (outside its 0.048
-#: scatter), and it misses the 10-deg caption by 30.6 % (the kept model: 10.9 %); see the README.
+#: --two-knees`` (docs/rig_model/two_knees/). Not among the candidates (a choice made in session 7,
+#: not revised after seeing later results): "+2 knees" holds out better (cost 2.43 against 4.23 in
+#: session 9) with the kept model's stiffness, but replays the runs 2.7x worse (0.515 against
+#: 0.189 deg) and misses Table 1 at 10 deg (0.154 deg); see the README.
 TWO_KNEE_CANDIDATES = (
     Structure(friction=True, knee=True, knee2=True),
     Structure(friction=True, two_cables=True, knee=True, knee2=True),
@@ -749,11 +751,12 @@ TWO_KNEE_CANDIDATES = (
 
 
 #: The structure the full comparison keeps on the bundled data (admissible, lowest held-out cost:
-#: ``experiments/rig_model.py``): pre-sliding friction, a stiffness per cable, the load-cell
-#: setup's own taut lengths and stiffness (no fitted slack knee: with the experiments' position
-#: gain in the fit it holds out worse, 5.6 against 3.2). ``fit_rig`` and ``identify --compare
-#: none`` use it.
-DEFAULT_STRUCTURE = Structure(friction=True, two_cables=True)
+#: ``experiments/rig_model.py``): pre-sliding friction, one cable stiffness, a fitted slack knee
+#: (held-out cost 4.23; next: +nonlinear U_E and rig+friction 5.59, +2k 6.56). Until the
+#: controller's taut-cable law was read back without the damping term and with one slope within
+#: the runs (session 9), "+2k" was kept (3.18); see the README's rig section. ``fit_rig`` and
+#: ``identify --compare none`` use it.
+DEFAULT_STRUCTURE = Structure(friction=True, knee=True)
 
 
 def score_cell(s: dict | None, group: str, width: int = 0) -> str:
@@ -979,7 +982,7 @@ def fit_rig_dynamics(rig: RigPlant, runs, lag_bounds=(0.005, 0.5), damping_bound
 
 
 def fit_rig_controller(runs, gains, n: int = 6, delays=(1, 2), filters=(0.0, 0.1, 0.2, 0.5, 1.0),
-                       position_gain: bool = True):
+                       position_gain: bool = True, taut_line: str = "per_run"):
     """Identify the controller that ran from its own recorded commands: the tension -> length law,
     the command delay, the velocity filter, the damping term's effective scale and the
     proportional term the implementation added (:class:`~tendon_jax.Estimator`).
@@ -990,11 +993,22 @@ def fit_rig_controller(runs, gains, n: int = 6, delays=(1, 2), filters=(0.0, 0.1
     the damping term's scale and the position gain (``position_gain=False``: held at 0) are the
     pooled least-squares factors, each run weighted by its own residual variance (iterated), and
     the (delay, filter) with the lowest geometric mean of the runs' rms residuals is
-    kept, then (L_taut0, k_taut) is the taut cable's least-squares line. Returns
-    ``(command, estimator, report)``; ``report`` has the rms residuals [mm] per candidate.
+    kept. Then (L_taut0, k_taut), the taut cable's law, is fitted twice: on the law's tension with
+    the damping term and without it; the lower rms residual decides
+    :attr:`~tendon_jax.Estimator.taut_damping` (bundled runs: 0.24 mm without, 0.77 mm with).
+    ``taut_line="per_run"`` (default) fits one slope within the runs, each run its own intercept,
+    and takes the intercepts' mean as L_taut0: on the bundled runs the slope is 0.4391 N/mm, the
+    paper's own calibration of that cable (0.4364 N/mm; the 15-deg run alone gives 0.4376), the
+    eight 5-deg runs' intercepts lie within 0.5 mm and the 15-deg run's 1.6 mm below them (sd
+    0.61 mm), while one line through every sample (``"pooled"``) gives a biased 0.4151 N/mm
+    (that one run spans most of the tension range and sits lower). Returns
+    ``(command, estimator, report)``; ``report`` has the rms residuals [mm] per candidate and
+    the taut law (both residuals, the runs' intercepts).
     """
     from ._rig import Estimator
 
+    if taut_line not in ("pooled", "per_run"):
+        raise ValueError(f"taut_line: expected 'pooled' or 'per_run', got {taut_line!r}")
     base = LengthCommand.paper()
     kd_ = float(base.k_diff)
     per_run = []
@@ -1052,24 +1066,48 @@ def fit_rig_controller(runs, gains, n: int = 6, delays=(1, 2), filters=(0.0, 0.1
     best = min(table, key=lambda row: row["geomean_run_rms_mm"])
     est = Estimator(velocity_filter=best["velocity_filter_s"], damping_scale=best["damping_scale"], delay=best["delay"],
                     position_gain=best["position_gain"])
-    # the taut cable's law with that estimator
-    uu, ll = [], []
+    # the taut cable's law with that estimator, its tension with and without the damping term:
+    # the implementation decides whether the damping reaches the taut cable (Estimator.taut_damping)
+    uu, ud, ll = [], [], []
     for t, th, dl, l2, thr, g, kd in per_run:
         v = filt(np.r_[0.0, np.diff(th) / np.diff(t)], t, est.velocity_filter.item())
         N = len(th) - est.delay
         s, gg = static_tau(th[:N], thr, g)
-        u1 = s - float(est.damping_scale) * kd * n * v[:N] / gg - float(est.position_gain) * (th[:N] - thr) / gg
+        u_static = s - float(est.position_gain) * (th[:N] - thr) / gg
+        u_damped = u_static - float(est.damping_scale) * kd * n * v[:N] / gg
         keep = t[est.delay:] > 0.5
-        uu.append(np.maximum(u1, 0.0)[keep])
+        uu.append(np.maximum(u_static, 0.0)[keep])
+        ud.append(np.maximum(u_damped, 0.0)[keep])
         ll.append(l2[est.delay:][keep])
-    u1, l1 = np.concatenate(uu), np.concatenate(ll)
-    A = np.stack([np.ones_like(u1), -u1], 1)
-    (l0, inv_k), *_ = np.linalg.lstsq(A, l1, rcond=None)
-    taut_rms = float(np.sqrt(np.mean((l1 - A @ np.array([l0, inv_k])) ** 2)))
+    l1 = np.concatenate(ll)
+    taut = {}
+    for damped, us in ((False, uu), (True, ud)):
+        u1 = np.concatenate(us)
+        if taut_line == "pooled":  # one least-squares line through every sample
+            A = np.stack([np.ones_like(u1), -u1], 1)
+            (l0, inv_k), *_ = np.linalg.lstsq(A, l1, rcond=None)
+            pred = A @ np.array([l0, inv_k])
+            offsets = []
+        else:  # one slope within the runs, each run its own intercept; the law's is their mean
+            du = np.concatenate([u - u.mean() for u in us])
+            dl_ = np.concatenate([l - l.mean() for l in ll])
+            inv_k = -float(du @ dl_ / (du @ du))
+            offsets = [float(l.mean() + inv_k * u.mean()) for u, l in zip(us, ll)]
+            l0 = float(np.mean(offsets))
+            pred = np.concatenate([o - inv_k * u for o, u in zip(offsets, us)])  # the runs' own lines
+        taut[damped] = (float(l0), float(inv_k), float(np.sqrt(np.mean((l1 - pred) ** 2))), offsets)
+    taut_damping = bool(taut[True][2] < taut[False][2])
+    l0, inv_k, taut_rms, offsets = taut[taut_damping]
+    est = Estimator(velocity_filter=est.velocity_filter, damping_scale=est.damping_scale, delay=est.delay,
+                    position_gain=est.position_gain, taut_damping=taut_damping)
     cmd = LengthCommand(k_taut=1.0 / inv_k, L_taut0=l0, k_diff=base.k_diff, b_diff=base.b_diff)
-    nominal = next(r for r in table if r["delay"] == 1 and r["velocity_filter_s"] == 0.0)
+    nominal = next((r for r in table if r["delay"] == 1 and r["velocity_filter_s"] == 0.0), None)
     # the nominal candidate (delay 1, raw velocity: the paper's description of its loop), with its
     # own fitted damping scale and position gain
-    report = {"candidates": table, "chosen": best, "nominal_estimator_rms_mm": nominal["geomean_run_rms_mm"],
-              "taut_law": {"L_taut0_mm": l0 * 1e3, "k_taut_N_per_mm": 1e-3 / inv_k, "rms_mm": taut_rms * 1e3}}
+    report = {"candidates": table, "chosen": best, "nominal_estimator_rms_mm": None if nominal is None else nominal["geomean_run_rms_mm"],
+              "taut_law": {"L_taut0_mm": l0 * 1e3, "k_taut_N_per_mm": 1e-3 / inv_k, "rms_mm": taut_rms * 1e3,
+                           "damping_term": taut_damping, "rms_mm_with_damping": taut[True][2] * 1e3,
+                           "rms_mm_without_damping": taut[False][2] * 1e3, "line": taut_line,
+                           "run_intercepts_mm": [o * 1e3 for o in offsets],
+                           "run_intercept_sd_mm": float(np.std(offsets, ddof=1) * 1e3) if len(offsets) > 1 else None}}
     return cmd, est, report

@@ -203,6 +203,31 @@ def test_as_run_law_adds_the_position_gain_and_scales_the_damping():
     assert float(k1) > float(k0) * 1.05
 
 
+def test_taut_damping_off_keeps_the_damping_out_of_the_taut_cable_only():
+    # Estimator(taut_damping=False): the taut cable's command is the law's at zero velocity, the
+    # length difference still carries the whole law (damping included); True is the paper's law.
+    ctrl = tj.paper_controller(math.radians(5), gamma=1.0, K_d=5.0)
+    command = tj.LengthCommand.paper(L_taut0=0.2485)
+    period, th0, th1 = 0.05, math.radians(2.0), math.radians(2.5)  # moving: v = 0.175 rad/s
+    out = {}
+    for td in (True, False):
+        est = tj.Estimator(damping_scale=-0.85, position_gain=5.0, taut_damping=td)
+        st = tj.initial_period_state(th0, command.lengths(jnp.zeros(2)), est)
+        _, st, u = tj.control_period(ctrl, command, st, th1, period, est)
+        out[td] = (np.asarray(st.pending[-1]), np.asarray(u))
+    v = (th1 - th0) / period
+    u_static = np.asarray(tj.as_run_law(ctrl, th1, 0.0, tj.Estimator(damping_scale=-0.85, position_gain=5.0)).u)
+    L_on, u_on = out[True]
+    L_off, u_off = out[False]
+    np.testing.assert_allclose(u_on, u_off, rtol=1e-14)  # the law itself is the same
+    np.testing.assert_allclose(L_on, np.asarray(command.lengths(u_on)), rtol=1e-14)
+    assert L_off[0] == pytest.approx(float(command.L_taut0) - u_static[0] / float(command.k_taut), abs=1e-12)
+    assert L_off[1] - L_off[0] == pytest.approx(L_on[1] - L_on[0], abs=1e-12)
+    assert abs(L_on[0] - L_off[0]) > 1e-4 and v > 0  # the damping term moved the taut cable by > 0.1 mm
+    with pytest.raises(ValueError, match="taut_damping"):
+        tj.Estimator(taut_damping=1)
+
+
 def test_replay_settles_at_static_equilibrium_with_the_drives_lag():
     rig = make_rig(lag=0.1)
     t = jnp.arange(0, 3.0, 0.05)

@@ -1,7 +1,7 @@
 """The fault-injection matrix on the whole rig in software, through the real dynamixel-sdk.
 
-Each row runs the loop (200 Hz, real time) on :class:`RigSim` (two simulated XM430 on a
-Protocol 2.0 pty bus and an Aurora on a pty, driven by the simulated robot), injects one
+Each row runs the loop (200 Hz, real time) on :class:`RigSimProcess` (two simulated XM430 on a
+Protocol 2.0 pty bus and an Aurora on a pty, driven by the simulated robot, in their own process), injects one
 fault at the wire or in the law, and checks: a safe stop in the period the fault is seen
 (no law command after it), the pretension held (short hold here) then ramped down, both
 drives' torque off at the end, and a log with every period up to the fault, the last one
@@ -11,6 +11,7 @@ and an overrun streak in the law run on the virtual clock too (deterministic).
 
 import math
 import os
+import re
 import signal
 import threading
 import time
@@ -34,7 +35,7 @@ from tendon_jax.device import (  # noqa: E402
     SignalGuard,
     read_log,
 )
-from tendon_jax.device._rigsim import RIG_CABLES, RigSim  # noqa: E402
+from tendon_jax.device._rigsim import RIG_CABLES, RigSimProcess  # noqa: E402
 
 T = 1 / 200.0
 HOLD, RAMP = 0.3, 0.05
@@ -44,7 +45,10 @@ PLANT = tj.Robot.paper(input_model="lumped")
 
 @pytest.fixture(scope="module")
 def rig():
-    r = RigSim(rt_priority=60)
+    # in its own process, as the rig's devices are: a reply never waits on this process's
+    # interpreter lock (in-process, a 2-core machine starved the simulated bus past the SDK's
+    # timeout now and then)
+    r = RigSimProcess(rt_priority=60)
     yield r
     r.close()
 
@@ -85,17 +89,16 @@ def _loop(rig, tmp_path, law=None, **kw):
 
 
 def _reset(rig):
-    with rig.lock:
-        rig.bus.drop.clear()
-        rig.bus.corrupt.clear()
-        for s in rig.servos.values():
-            s.set_hardware_error(0)
-        rig.tracker_missing, rig.tracker_quality, rig.tracker_freeze, rig.tracker_silent = 0, None, False, False
+    rig.reset_faults()
+
+
+def _torque_off(rig):
+    return all(rig.register(i, "Torque Enable") == 0 for i in rig.ids)
 
 
 def _check_safe_stop(rig, loop, summary, tmp_path, kind, *, held=True):
     assert summary.stop_reason == kind, str(summary)
-    assert summary.disabled and all(rig.servos[i].get("Torque Enable") == 0 for i in rig.ids)
+    assert summary.disabled and _torque_off(rig)
     kinds = [c[2] for c in loop.commands]
     rows = read_log(tmp_path / "log.csv")
     run = rows["stop_phase"] == 0
@@ -109,7 +112,17 @@ def _check_safe_stop(rig, loop, summary, tmp_path, kind, *, held=True):
     assert summary.pretension_written
     np.testing.assert_array_equal(loop.commands[i][1], PRETENSION)
     if held:
-        assert kinds[i + 1:] == ["hold"] * round(HOLD / T) + ["ramp"] * round(RAMP / T)
+        # every hold/ramp period writes, but one whose read or write failed (the loop holds on
+        # through up to HOLD_FAILURES - 1 in a row and says how many in stop_note: a loaded machine
+        # now and then delays a reply past the SDK's timeout)
+        m = re.match(r"(\d+) failed read/write", summary.stop_note)
+        lost = int(m.group(1)) if m else 0
+        assert lost <= 2, str(summary)
+        after = kinds[i + 1:]
+        n_hold, n_ramp = round(HOLD / T), round(RAMP / T)
+        assert after == ["hold"] * after.count("hold") + ["ramp"] * after.count("ramp")
+        assert after.count("hold") + after.count("ramp") == n_hold + n_ramp - lost
+        assert after.count("hold") >= n_hold - lost and after.count("ramp") >= n_ramp - lost
         assert abs(summary.hold_s - HOLD) < 3 * T
     return rows
 
@@ -125,7 +138,11 @@ def test_rig_runs_cleanly_through_the_real_sdk(rig, tmp_path):
     assert summary.stop_reason == "completed", str(summary)
     assert summary.pretension_written and summary.hold_verified, str(summary)
     assert drive.homing_offsets == [3 * 4096, 3 * 4096]
-    assert all(rig.servos[i].get("Torque Enable") == 0 for i in rig.ids)
+    assert _torque_off(rig)
+    # the control pipe names a bad request and keeps serving
+    with pytest.raises(RuntimeError, match="unknown fault 'tracker_exploded'"):
+        rig.inject(tracker_exploded=True)
+    assert abs(rig.theta) < math.radians(30.0)
 
 
 @pytest.mark.parametrize("row", [
@@ -136,19 +153,18 @@ def test_fault_matrix(rig, tmp_path, row):
     _reset(rig)
 
     def inject():
-        with rig.lock:
-            if row == "bus_timeout":
-                rig.bus.drop.update({1: 10 ** 6, 2: 10 ** 6})  # the bus goes silent
-            elif row == "dropped_reply":
-                rig.bus.drop[2] = 1  # one status packet lost
-            elif row == "hardware_error":
-                rig.servos[2].set_hardware_error(0x20)  # overload
-            elif row == "tracker_dropout":
-                rig.tracker_silent = True
-            elif row == "missing_tool":
-                rig.tracker_missing = -1
-            elif row == "stale_frame":
-                rig.tracker_freeze = True
+        if row == "bus_timeout":
+            rig.inject(drop={1: 10 ** 6, 2: 10 ** 6})  # the bus goes silent
+        elif row == "dropped_reply":
+            rig.inject(drop={2: 1})  # one status packet lost
+        elif row == "hardware_error":
+            rig.inject(hardware_error={2: 0x20})  # overload
+        elif row == "tracker_dropout":
+            rig.inject(tracker_silent=True)
+        elif row == "missing_tool":
+            rig.inject(tracker_missing=-1)
+        elif row == "stale_frame":
+            rig.inject(tracker_freeze=True)
 
     def law_hook(calls):
         if calls == 40:
@@ -206,12 +222,15 @@ def test_signal_at_each_stage_stops_within_one_period(rig, tmp_path, stage, sig)
             summary = loop.run(periods=400)
         elif stage == "stop":
             # the run completes, then a signal during the hold: it is cut short and the drives go off
+            # (the timer starts with the hold: started at the last law call instead, a slow machine
+            # spent the 0.2 s before the hold began, and the signal ended the run, not the hold)
             loop.hold_time = 1.0
-            loop.controller.hook = _at_period(60, lambda: _signal_after(0.2, sig))
+            real_hold = loop._hold
+            loop._hold = lambda k, est, out: (_signal_after(0.2, sig), real_hold(k, est, out))[1]
             summary = loop.run(periods=60)
         else:
             summary = loop.run(periods=400)
-    assert all(rig.servos[i].get("Torque Enable") == 0 for i in rig.ids) and summary.disabled
+    assert _torque_off(rig) and summary.disabled
     print(f"\nsignal matrix: {stage:8s} {kind:18s} -> stop {summary.stop_reason}, exit {summary.exit_code}, "
           f"signal-to-stop {summary.signal_latency_ms:.3f} ms, drives off")
     if stage in ("connect", "enable"):

@@ -1,6 +1,7 @@
 """Rig identification: recovery of known parameters from synthetic experiments, and the controller read-back."""
 
 import math
+from pathlib import Path
 
 import jax.numpy as jnp
 import numpy as np
@@ -59,10 +60,11 @@ def test_initial_vector_names_and_priors_cover_every_structure():
         assert all(k in PRIORS for k in st.names())
 
 
-@pytest.mark.parametrize("kp", [0.0, 3.0])
-def test_controller_read_back_recovers_a_synthetic_estimator(kp):
+@pytest.mark.parametrize("kp, taut_damping", [(0.0, True), (3.0, True), (3.0, False)])
+def test_controller_read_back_recovers_a_synthetic_estimator(kp, taut_damping):
     # Commands produced by a known controller (filtered velocity, reversed damping, 2 periods
-    # of delay, a position gain) are read back to the same estimator and taut-cable law.
+    # of delay, a position gain, the damping term in the taut cable's command or only in the
+    # difference) are read back to the same estimator and taut-cable law.
     from tendon_jax.io import Run
 
     n = 6
@@ -70,22 +72,80 @@ def test_controller_read_back_recovers_a_synthetic_estimator(kp):
     theta = math.radians(5) * (1 - np.exp(-t / 0.4)) + 0.002 * np.sin(7 * t)
     ctrl = tj.paper_controller(math.radians(5), gamma=1.0, K_d=5.0)
     command = tj.LengthCommand(k_taut=420.0, L_taut0=0.2494, k_diff=223.8, b_diff=0.5622)
-    est = tj.Estimator(velocity_filter=0.2, damping_scale=-0.7, delay=2, position_gain=kp)
+    est = tj.Estimator(velocity_filter=0.2, damping_scale=-0.7, delay=2, position_gain=kp, taut_damping=taut_damping)
     st = tj.initial_period_state(theta[0], command.lengths(jnp.zeros(2)), est)
     L = []
     for th in theta:
-        _, st, u = tj.control_period(ctrl, command, st, th, 0.05, est)
-        L.append(np.asarray(command.lengths(u)))
+        _, st, _ = tj.control_period(ctrl, command, st, th, 0.05, est)
+        L.append(np.asarray(st.pending[-1]))  # the command this period computed
     L = np.asarray(L)
     # the recorded commands leave the controller `delay` periods late (data labels: L1 = model cable 2)
     rec = np.concatenate([np.repeat(L[:1], 2, 0), L[:-2]], 0)[:, ::-1]
     run = Run(t=t, theta=theta, lengths=rec, name="synthetic_5deg_Kd5_gamma1")
-    cmd, got, rep = fit_rig_controller([run], [(math.radians(5), 1.0, 5.0)], n, filters=(0.0, 0.1, 0.2, 0.5))
-    assert got.delay == 2 and float(got.velocity_filter) == pytest.approx(0.2)
-    assert float(got.damping_scale) == pytest.approx(-0.7, rel=0.05)
-    assert float(got.position_gain) == pytest.approx(kp, abs=0.05)
-    assert rep["chosen"]["rms_mm"] < 0.05
-    assert float(cmd.k_taut) == pytest.approx(420.0, rel=0.02)
+    for line in ("per_run", "pooled"):
+        cmd, got, rep = fit_rig_controller([run], [(math.radians(5), 1.0, 5.0)], n, filters=(0.0, 0.1, 0.2, 0.5),
+                                           taut_line=line)
+        assert got.delay == 2 and float(got.velocity_filter) == pytest.approx(0.2)
+        assert float(got.damping_scale) == pytest.approx(-0.7, rel=0.05)
+        assert float(got.position_gain) == pytest.approx(kp, abs=0.05)
+        assert got.taut_damping is taut_damping
+        assert rep["chosen"]["rms_mm"] < 0.05 and rep["taut_law"]["rms_mm"] < 0.01
+        assert float(cmd.k_taut) == pytest.approx(420.0, rel=0.02)
+        assert float(cmd.L_taut0) == pytest.approx(0.2494, abs=2e-5)
+
+
+def test_taut_line_per_run_removes_run_offsets_that_bias_one_pooled_line():
+    # Two runs of one controller whose drives were zeroed 1.5 mm apart: the slope within the
+    # runs is the controller's, the law's intercept their mean; one line through both is biased
+    # because the runs span different tensions.
+    from tendon_jax.io import Run
+
+    n = 6
+    command = tj.LengthCommand(k_taut=436.4, L_taut0=0.2487, k_diff=223.8, b_diff=0.5622)
+    est = tj.Estimator(velocity_filter=0.5, damping_scale=-0.85, delay=2, position_gain=5.0, taut_damping=False)
+    runs, gains = [], []
+    for deg, shift in ((5.0, 0.0), (15.0, -1.5e-3)):
+        t = np.arange(0, 8.0, 0.05)
+        theta = math.radians(deg) * (1 - np.exp(-t / 0.4)) + 0.003 * np.sin(5 * t)
+        ctrl = tj.paper_controller(math.radians(deg), gamma=1.0, K_d=1.0)
+        st = tj.initial_period_state(theta[0], command.lengths(jnp.zeros(2)), est)
+        L = []
+        for th in theta:
+            _, st, _ = tj.control_period(ctrl, command, st, th, 0.05, est)
+            L.append(np.asarray(st.pending[-1]) + shift)
+        L = np.asarray(L)
+        rec = np.concatenate([np.repeat(L[:1], 2, 0), L[:-2]], 0)[:, ::-1]
+        runs.append(Run(t=t, theta=theta, lengths=rec, name=f"synthetic_{deg:g}deg_Kd1_gamma1"))
+        gains.append((math.radians(deg), 1.0, 1.0))
+    cmd, got, rep = fit_rig_controller(runs, gains, n, delays=(2,), filters=(0.5,), taut_line="per_run")
+    assert got.taut_damping is False
+    assert float(cmd.k_taut) == pytest.approx(436.4, rel=0.005)
+    assert float(cmd.L_taut0) == pytest.approx(0.2487 - 0.75e-3, abs=2e-5)
+    assert rep["taut_law"]["run_intercepts_mm"] == pytest.approx([248.7, 247.2], abs=0.02)
+    cmd_p, _, _ = fit_rig_controller(runs, gains, n, delays=(2,), filters=(0.5,), taut_line="pooled")
+    assert abs(float(cmd_p.k_taut) / 436.4 - 1) > 0.02  # the pooled line's slope is off
+    with pytest.raises(ValueError, match="taut_line"):
+        fit_rig_controller(runs, gains, n, taut_line="mean")
+
+
+def test_bundled_runs_taut_cable_has_no_damping_term_and_the_papers_calibration_slope():
+    # Read back from the nine bundled runs: the taut cable's command follows the law at zero
+    # velocity (the damping term is only in the length difference), with the slope of the
+    # paper's own calibration of that cable (0.4364 N/mm).
+    from tendon_jax._rig_identify import gains_from_name
+    from tendon_jax.io import read_run
+
+    paths = sorted((Path(__file__).parents[1] / "experiments" / "data" / "closed_loop").glob("*.csv"))
+    runs = [read_run(p) for p in paths]
+    gains = []
+    for r in runs:
+        th, kd, g = gains_from_name(r.name)
+        gains.append((math.radians(th), 1.0 if th == 15 else g, kd))
+    cmd, est, rep = fit_rig_controller(runs, gains, 6)
+    taut = rep["taut_law"]
+    assert est.taut_damping is False
+    assert taut["rms_mm_without_damping"] < 0.5 * taut["rms_mm_with_damping"]
+    assert float(cmd.k_taut) * 1e-3 == pytest.approx(0.4364, rel=0.02)
 
 
 def test_fit_rig_dynamics_recovers_the_damping_and_lag_of_synthetic_replays():

@@ -122,7 +122,7 @@ def test_run_on_the_simulated_rig(rig_file, tmp_path, capsys):
                  "--fast", "--integrator", "diffrax"]) == 2
 
 
-def test_params_file_keeps_the_estimator_position_gain(tmp_path):
+def test_params_file_keeps_the_estimator_position_gain_and_taut_damping(tmp_path):
     # The position gain read back from the runs travels with the params file; a file written
     # before it existed (no position_gain) loads as the paper's law (0); a bad value is refused.
     import json
@@ -142,4 +142,16 @@ def test_params_file_keeps_the_estimator_position_gain(tmp_path):
     doc["estimator"]["position_gain"] = "fast"
     p.write_text(json.dumps(doc))
     with pytest.raises(ValueError, match="position_gain"):
+        load_plant(p)
+    # taut_damping travels too; a file without it is the paper's law (True); a non-bool is refused
+    est = tj.Estimator(velocity_filter=0.5, damping_scale=-0.85, delay=2, position_gain=5.1, taut_damping=False)
+    save_params(p, rig.robot, rig=rig, length_command=COMMAND, controller_model=PAPER_CONTROLLER_MODEL, estimator=est)
+    assert load_plant(p).estimator.taut_damping is False
+    doc = json.loads(p.read_text())
+    del doc["estimator"]["taut_damping"]
+    p.write_text(json.dumps(doc))
+    assert load_plant(p).estimator.taut_damping is True
+    doc["estimator"]["taut_damping"] = 0
+    p.write_text(json.dumps(doc))
+    with pytest.raises(ValueError, match="taut_damping"):
         load_plant(p)

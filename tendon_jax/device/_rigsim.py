@@ -241,6 +241,67 @@ class RigSim:
         with self.lock:
             self.servos[dxl_id].set_hardware_error(bits)
 
+    #: the tracker's fault switches :meth:`inject` sets (see the module docstring)
+    TRACKER_FAULTS = ("tracker_missing", "tracker_out_of_volume", "tracker_quality", "tracker_freeze",
+                      "tracker_silent")
+
+    def inject(self, *, drop: dict | None = None, corrupt: dict | None = None,
+               hardware_error: dict | None = None, **tracker) -> None:
+        """Inject faults: ``drop`` / ``corrupt`` {id: number of status packets to lose / corrupt},
+        ``hardware_error`` {id: Hardware Error Status bits}, and any of :data:`TRACKER_FAULTS`
+        as keywords (``tracker_missing=-1``: MISSING until cleared, ``tracker_silent=True``...)."""
+        bad = sorted(set(tracker) - set(self.TRACKER_FAULTS))
+        if bad:
+            raise ValueError(f"inject: unknown fault {bad[0]!r}; allowed: drop, corrupt, hardware_error, "
+                             + ", ".join(self.TRACKER_FAULTS))
+        with self.lock:
+            for table, faults in ((self.bus.drop, drop), (self.bus.corrupt, corrupt)):
+                for dxl_id, n in (faults or {}).items():
+                    table[int(dxl_id)] = int(n)
+            for dxl_id, bits in (hardware_error or {}).items():
+                self.servos[int(dxl_id)].set_hardware_error(int(bits))
+            for name, v in tracker.items():
+                setattr(self, name, v)
+
+    def reset_faults(self) -> None:
+        """Clear every injected fault (bus, drives' error bits, tracker)."""
+        with self.lock:
+            self.bus.drop.clear()
+            self.bus.corrupt.clear()
+            for s in self.servos.values():
+                s.set_hardware_error(0)
+            self.tracker_missing, self.tracker_quality = 0, None
+            self.tracker_out_of_volume = self.tracker_freeze = self.tracker_silent = False
+
+    def register(self, dxl_id: int, name: str) -> int:
+        """A drive's control-table item by name (e.g. ``"Torque Enable"``), as it is now."""
+        with self.lock:
+            return int(self.servos[int(dxl_id)].get(name))
+
+    def control(self, request: dict) -> dict:
+        """Answer one request of ``tendon-jax rig-sim --control`` (see :class:`RigSimProcess`):
+        ``{"op": "info" | "inject" | "reset" | "register" | "theta", ...}`` -> ``{"ok": true, ...}``
+        or ``{"ok": false, "error": ...}``."""
+        try:
+            op = request.get("op")
+            if op == "info":
+                return dict(ok=True, dynamixel_path=self.dynamixel_path, tracker_path=self.tracker_path,
+                            zero_position=self.zero_position, ids=list(self.ids), tool_handle=self.tool_handle)
+            if op == "inject":
+                self.inject(**{k: v for k, v in request.items() if k != "op"})
+                return dict(ok=True)
+            if op == "reset":
+                self.reset_faults()
+                return dict(ok=True)
+            if op == "register":
+                return dict(ok=True, value=self.register(request["id"], request["name"]))
+            if op == "theta":
+                with self.lock:
+                    return dict(ok=True, value=self.theta, overruns=self.overruns)
+            return dict(ok=False, error=f"op: unknown {op!r}; allowed: info, inject, reset, register, theta")
+        except Exception as e:  # noqa: BLE001 - the reply names it; the simulator keeps serving
+            return dict(ok=False, error=f"{type(e).__name__}: {e}")
+
     def cable_tension(self, k: int) -> float:
         """Tension [N] of cable ``k`` (0, 1) from its drive's true shaft angle."""
         c = self.cables[k]
@@ -344,6 +405,100 @@ class RigSim:
         sys.setswitchinterval(self._switch)
         self.dxl.close()
         self.tracker.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+        return False
+
+
+class RigSimProcess:
+    """:class:`RigSim` in its own process (``tendon-jax rig-sim --control``), as the rig's
+    devices are: their replies never wait on the client's interpreter lock, and the client's
+    busy-polling SDK never waits on the simulator's physics. Same fault-injection API as
+    :class:`RigSim` (:meth:`inject`, :meth:`reset_faults`, :meth:`register`), over a pipe
+    (JSON lines on the child's stdin/stdout; about 0.1 ms a request).
+
+    **Arguments:** ``rt_priority`` (the simulator's SCHED_FIFO priority, 0 = off),
+    ``tracker_rate`` [Hz], ``plant_params`` (a params file of the simulated robot),
+    ``timeout`` [s] for the child to come up (it compiles the robot's step first).
+    """
+
+    def __init__(self, *, rt_priority: int = 60, tracker_rate: float = 40.0, plant_params=None,
+                 timeout: float = 120.0):
+        import json
+        import subprocess
+
+        cmd = [sys.executable, "-m", "tendon_jax.cli", "rig-sim", "--control", "--rt-priority", str(int(rt_priority)),
+               "--tracker-rate", repr(float(tracker_rate))]
+        if plant_params is not None:
+            cmd += ["--plant-params", str(plant_params)]
+        self._json = json
+        self.proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, bufsize=1)
+        try:
+            ready, _, _ = select.select([self.proc.stdout], [], [], timeout)
+            first = self.proc.stdout.readline() if ready else ""
+            if not first.startswith("dynamixel="):
+                raise RuntimeError(f"rig-sim --control did not start within {timeout:g} s "
+                                   f"(exit code {self.proc.poll()}, first line {first!r})")
+            info = self._ask("info")
+        except BaseException:
+            self.close()
+            raise
+        self.dynamixel_path, self.tracker_path = info["dynamixel_path"], info["tracker_path"]
+        self.zero_position, self.ids, self.tool_handle = info["zero_position"], tuple(info["ids"]), info["tool_handle"]
+
+    def _ask(self, op: str, **kw):
+        if self.proc.poll() is not None:
+            raise RuntimeError(f"rig-sim: the simulator process exited (code {self.proc.returncode})")
+        self.proc.stdin.write(self._json.dumps(dict(op=op, **kw)) + "\n")
+        self.proc.stdin.flush()
+        line = self.proc.stdout.readline()
+        if not line:
+            raise RuntimeError(f"rig-sim: no reply to {op!r} (the simulator process exited: {self.proc.poll()})")
+        reply = self._json.loads(line)
+        if not reply.get("ok"):
+            raise RuntimeError(f"rig-sim: {op}: {reply.get('error')}")
+        return reply
+
+    def inject(self, **faults) -> None:
+        """As :meth:`RigSim.inject` (dict keys may be ids: they travel as JSON strings)."""
+        self._ask("inject", **faults)
+
+    def reset_faults(self) -> None:
+        """As :meth:`RigSim.reset_faults`."""
+        self._ask("reset")
+
+    def register(self, dxl_id: int, name: str) -> int:
+        """As :meth:`RigSim.register`."""
+        return int(self._ask("register", id=int(dxl_id), name=name)["value"])
+
+    @property
+    def theta(self) -> float:
+        """The simulated robot's true tip angle [rad] now."""
+        return float(self._ask("theta")["value"])
+
+    def close(self) -> None:
+        """Stop the simulator (EOF on its stdin) and wait for it (killed after 10 s)."""
+        import subprocess
+
+        if self.proc.poll() is None:
+            try:
+                self.proc.stdin.close()
+            except OSError:
+                pass
+            try:
+                self.proc.wait(timeout=10.0)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        for f in (self.proc.stdout, self.proc.stdin):
+            try:
+                f.close()
+            except OSError:
+                pass
 
     def __enter__(self):
         return self
