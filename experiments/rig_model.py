@@ -33,6 +33,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--two-knees", action="store_true",
                     help="also compare the two structures with one knee width per cable "
                     "(tendon_jax._rig_identify.TWO_KNEE_CANDIDATES; not among the default candidates)")
+    ap.add_argument("--slack-antagonist", action="store_true",
+                    help="also compare the structures whose released cable is slack in the closed-loop runs "
+                    "(tendon_jax._rig_identify.SLACK_ANTAGONIST_CANDIDATES; not among the default candidates; their "
+                    "held-out columns are not valid yet: the held-out fits stall, see the README)")
     ap.add_argument("--transients", choices=("on", "off"), default="off",
                     help="also fit the runs' slow samples between rise and steady state as statics at the commanded "
                     "lengths (tendon_jax._rig_identify.transient_samples; default off)")
@@ -49,7 +53,7 @@ def main(argv: list[str] | None = None) -> int:
     import tendon_jax as tj
     from experiments._common import DATA, load_runs
     from tendon_jax._rig_identify import (
-        CANDIDATES, DEFAULT_STRUCTURE, TWO_KNEE_CANDIDATES, Structure, anchor_scores, compare_structures, fit_rig_dynamics, load_rig_data,
+        CANDIDATES, DEFAULT_STRUCTURE, SLACK_ANTAGONIST_CANDIDATES, TWO_KNEE_CANDIDATES, Structure, anchor_scores, compare_structures, fit_rig_dynamics, load_rig_data,
         paper_controller, predict, select, sensor_setup, tension_model_scores,
     )
     from tendon_jax._rig_tune import rig_stiffness_vs_gamma, tune_gamma_rig
@@ -62,7 +66,8 @@ def main(argv: list[str] | None = None) -> int:
     data = load_rig_data(runs, calibration_dir=DATA, open_loop=DATA / "openloop_stiffness_vs_mu.csv",
                          closed_loop=[(DATA / "closedloop_stiffness_vs_gamma_8deg.csv", 8.0)],
                          transients=args.transients == "on", taut_line=args.taut_line)
-    structures = (DEFAULT_STRUCTURE,) if args.quick else CANDIDATES + (TWO_KNEE_CANDIDATES if args.two_knees else ())
+    structures = (DEFAULT_STRUCTURE,) if args.quick else CANDIDATES + (TWO_KNEE_CANDIDATES if args.two_knees else ()) + (
+        SLACK_ANTAGONIST_CANDIDATES if args.slack_antagonist else ())
     if args.quick:
         fit = tj.fit_rig(data, structures[0])
         rows = [{"label": structures[0].label, "fit": fit.scores, "cv": {}, "held_out_cost": math.nan, "_fit": fit}]

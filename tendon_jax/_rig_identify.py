@@ -297,7 +297,13 @@ class Structure:
     - ``setups``: the calibration and the open-loop stiffness were measured with load cells in
       the cables, the closed-loop runs without (Sec. 6.1): ``"shared"`` = one cable model for
       both, ``"offsets"`` = the load-cell setup has its own taut lengths Lambda (the sensors'
-      length), ``"offsets+k"`` = and its own series stiffness.
+      length), ``"offsets+k"`` = and its own series stiffness;
+    - ``antagonist_slack``: cable 2 (the released cable in every bundled experiment: all bend
+      to +theta) never taut in the closed-loop runs, as the calibration's slack branch (1.5-2.2
+      N whatever the length) and the robot's settled K_d = 5, 10 runs suggest: its taut length
+      is not fitted but pinned :data:`ANTAGONIST_SLACK_OFFSET` short of cable 1's, so that it
+      carries u_floor only (needs its own calibration setup, ``setups`` "offsets" or
+      "offsets+k"). A params file fitted so describes the rig for theta >= 0 only.
     """
 
     friction: bool = True
@@ -307,10 +313,14 @@ class Structure:
     knee: bool = False
     setups: str = "offsets+k"
     knee2: bool = False
+    antagonist_slack: bool = False
 
     def __post_init__(self):
         if self.knee2 and not self.knee:
             raise ValueError("Structure: knee2 (one knee width per cable) needs knee=True")
+        if self.antagonist_slack and self.setups == "shared":
+            raise ValueError("Structure: antagonist_slack needs the calibration's own setup (setups 'offsets' or "
+                             "'offsets+k'), since the calibration saw cable 2 taut")
 
     @property
     def label(self) -> str:
@@ -322,6 +332,7 @@ class Structure:
         bits.append(" +2k" if self.two_cables else "")
         bits.append(" +2 knees" if self.knee2 else " +knee" if self.knee else "")
         bits.append({"shared": " shared-setup", "offsets": " sensor-offsets", "offsets+k": ""}[self.setups])
+        bits.append(" slack antagonist" if self.antagonist_slack else "")
         return "".join(bits)
 
     def names(self) -> list[str]:
@@ -330,7 +341,7 @@ class Structure:
         if self.geometric:
             nm.append("g1_coef")
         nm += ["log_k1"] + (["log_k2"] if self.two_cables else [])
-        nm += ["Lambda1", "Lambda2", "log_u_floor"]
+        nm += ["Lambda1"] + ([] if self.antagonist_slack else ["Lambda2"]) + ["log_u_floor"]
         if self.friction:
             nm.append("log_sigma")
         if self.potential == "nonlinear":
@@ -373,6 +384,10 @@ def initial_vector(structure: Structure) -> np.ndarray:
 #: compiled program: z_general = c + E z_free.
 GENERAL = ("alpha1", "log_alpha2", "log_g0", "g1_coef", "log_k1", "log_k2", "Lambda1", "Lambda2", "log_u_floor",
            "log_sigma", "k_spring", "log_knee", "Lambda_cal1", "Lambda_cal2", "log_k_cal", "log_knee2")
+#: ``Structure(antagonist_slack=True)``: cable 2's taut length this far [m] short of cable 1's
+#: (its path lengthens by ~g0 n theta, 12-50 mm over the bundled set-points, which the law's
+#: length difference more than gives back: the cable stays slack in every closed-loop experiment)
+ANTAGONIST_SLACK_OFFSET = 0.05
 #: values of the parameters a structure leaves out
 _FIXED = dict(g1_coef=0.0, log_sigma=math.log(1e-12), k_spring=0.0, log_knee=math.log(2e-4), log_knee2=math.log(2e-4))
 #: a left-out parameter that equals another one (one shared cable stiffness, one setup)
@@ -388,6 +403,9 @@ def expansion(structure: Structure) -> tuple[np.ndarray, np.ndarray]:
     for i, g in enumerate(GENERAL):
         if g in names:
             E[i, names.index(g)] = 1.0
+        elif g == "Lambda2" and structure.antagonist_slack:  # pinned short of cable 1's
+            E[i, names.index("Lambda1")] = 1.0
+            c[i] = -ANTAGONIST_SLACK_OFFSET
         elif g in _TIED and _TIED[g] in names:
             E[i, names.index(_TIED[g])] = 1.0
         else:
@@ -747,6 +765,17 @@ CANDIDATES = (
 TWO_KNEE_CANDIDATES = (
     Structure(friction=True, knee=True, knee2=True),
     Structure(friction=True, two_cables=True, knee=True, knee2=True),
+)
+
+#: The released cable slack in the closed-loop runs (``Structure.antagonist_slack``), compared
+#: after :data:`CANDIDATES` by ``experiments/rig_model.py --slack-antagonist``: the hypothesis
+#: the kept model's unstable K_d = 5, 10 loops point to (session 10). Not among the default
+#: candidates: added after seeing the kept model's closed loops; and its leave-one-out numbers
+#: are not yet valid (its held-out fits stall where the calibration statics of its parameters
+#: fold: see the README's rig section).
+SLACK_ANTAGONIST_CANDIDATES = (
+    Structure(friction=True, antagonist_slack=True),
+    Structure(friction=True, knee=True, antagonist_slack=True),
 )
 
 

@@ -53,9 +53,9 @@ def test_fit_recovers_known_rig_from_synthetic_experiments():
 
 
 def test_initial_vector_names_and_priors_cover_every_structure():
-    from tendon_jax._rig_identify import CANDIDATES, PRIORS
+    from tendon_jax._rig_identify import CANDIDATES, PRIORS, SLACK_ANTAGONIST_CANDIDATES, TWO_KNEE_CANDIDATES
 
-    for st in CANDIDATES:
+    for st in CANDIDATES + TWO_KNEE_CANDIDATES + SLACK_ANTAGONIST_CANDIDATES:
         assert len(initial_vector(st)) == len(st.names())
         assert all(k in PRIORS for k in st.names())
 
@@ -225,3 +225,38 @@ def test_transient_samples_are_the_slow_samples_and_score_the_statics_at_their_c
     assert bad["rms_deg"] > 2 * math.degrees(SIGMA_TRANSIENT)
     r = eqx.filter_jit(_weighted_residuals)(other, _arrays(data), jnp.ones(1))  # in sigmas, group weight 1
     np.testing.assert_allclose(np.asarray(r), np.radians(bad["errors_deg"]) / SIGMA_TRANSIENT, rtol=1e-9)
+
+
+def test_slack_antagonist_pins_cable_2_short_so_that_it_carries_only_its_floor_in_closed_loop():
+    # Structure(antagonist_slack=True): Lambda2 is not a free parameter but Lambda1 - 50 mm; at
+    # the bundled optimum's other parameters the released cable then carries u_floor at the
+    # set-point under the law's commands (5 and 15 deg), where the default structure's
+    # (Lambda2 fitted) is taut at 5 deg.
+    from tendon_jax._rig import LengthCommand, cable_tensions, commanded_lengths
+    from tendon_jax._rig_identify import ANTAGONIST_SLACK_OFFSET, BUNDLED_OPTIMUM, DEFAULT_STRUCTURE, paper_controller
+
+    slack = Structure(friction=True, knee=True, antagonist_slack=True)
+    assert "Lambda2" not in slack.names() and len(slack.names()) == len(DEFAULT_STRUCTURE.names()) - 1
+    assert slack.label.endswith("slack antagonist")
+    with pytest.raises(ValueError, match="antagonist_slack needs the calibration's own setup"):
+        Structure(antagonist_slack=True, setups="shared")
+    base = tj.Robot.paper()
+    command = LengthCommand(k_taut=439.1, L_taut0=0.248588, k_diff=223.8, b_diff=0.5622)
+    tensions = {}
+    for st in (DEFAULT_STRUCTURE, slack):
+        z = np.array([BUNDLED_OPTIMUM[k] for k in st.names()])
+        rig = make_rig(jnp.asarray(z), st, base)
+        if st is slack:
+            assert float(rig.taut_length[1]) == pytest.approx(BUNDLED_OPTIMUM["Lambda1"] - ANTAGONIST_SLACK_OFFSET, abs=1e-12)
+            # the calibration setup keeps its own (fitted) taut lengths
+            assert float(sensor_setup(rig, jnp.asarray(z), st).taut_length[1]) == pytest.approx(BUNDLED_OPTIMUM["Lambda_cal2"])
+        for deg in (5.0, 15.0):
+            th = math.radians(deg)
+            L = commanded_lengths(paper_controller(th, 1.0, 1.0), command, th)
+            tensions[st.label, deg] = np.asarray(cable_tensions(rig, th * jnp.ones(rig.n), L))
+        u_floor = math.exp(BUNDLED_OPTIMUM["log_u_floor"])
+    assert tensions[DEFAULT_STRUCTURE.label, 5.0][1] > u_floor + 1.0  # the fitted antagonist: taut at 5 deg
+    for deg in (5.0, 15.0):
+        assert tensions[slack.label, deg][1] == pytest.approx(u_floor, abs=1e-6)
+        # the pulling cable is the same cable in both
+        assert tensions[slack.label, deg][0] == pytest.approx(tensions[DEFAULT_STRUCTURE.label, deg][0])
