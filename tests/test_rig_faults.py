@@ -2,7 +2,8 @@
 
 Each row runs the loop (200 Hz, real time) on :class:`RigSimProcess` (two simulated XM430 on a
 Protocol 2.0 pty bus and an Aurora on a pty, driven by the simulated robot, in their own process), injects one
-fault at the wire or in the law, and checks: a safe stop in the period the fault is seen
+fault at the wire or in the law (the drives through dynamixel-sdk, the tracker through
+scikit-surgerynditracker where it is installed), and checks: a safe stop in the period the fault is seen
 (no law command after it), the pretension held (short hold here) then ramped down, both
 drives' torque off at the end, and a log with every period up to the fault, the last one
 naming it. Signals are sent at each stage (connect, enable, run, stop). NaN, an exception
@@ -78,14 +79,14 @@ def _loop(rig, tmp_path, law=None, **kw):
     clock = MonotonicClock()
     cal = [DriveCalibration(zero_position=rig.zero_position, **c) for c in RIG_CABLES]
     drive = DynamixelCableDrive(rig.dynamixel_path, calibration=cal, latency_timer=8, return_delay_time=0, clock=clock)
-    tracker = AuroraTracker(PLANT.lengths, port=rig.tracker_path, client="serial", clock=clock)
+    tracker = AuroraTracker(PLANT.lengths, port=rig.tracker_path, client="auto", clock=clock)
     hw = HardwareRig(drive, tracker, clock=clock)
     kw.setdefault("overrun_streak", 0)  # a loaded CI machine: no spurious overrun stops (but the row that tests it)
     # a pretension the drives' current can show: 1 unit of Present Current is ~0.48 N on a 10 mm
     # spool, and the gear friction ~0.4 N more
     loop = ControlLoop(hw, law or _Law(), rate=200.0, limits=SafetyLimits(pretension=PRETENSION), clock=clock,
                        hold_time=HOLD, ramp_time=RAMP, tension_tolerance=1.5, log=tmp_path / "log.csv", **kw)
-    return loop, drive
+    return loop, drive, tracker
 
 
 def _reset(rig):
@@ -133,12 +134,20 @@ def _at_period(k, action):
 
 def test_rig_runs_cleanly_through_the_real_sdk(rig, tmp_path):
     _reset(rig)
-    loop, drive = _loop(rig, tmp_path)
+    loop, drive, tracker = _loop(rig, tmp_path)
     summary = loop.run(periods=120)
     assert summary.stop_reason == "completed", str(summary)
     assert summary.pretension_written and summary.hold_verified, str(summary)
     assert drive.homing_offsets == [3 * 4096, 3 * 4096]
     assert _torque_off(rig)
+    # the tracker through the vendor's SDK (scikit-surgerynditracker, ndicapi) when it is installed
+    # (the test extra): the simulator's own process leaves ndicapi's GIL-holding reads no one to block
+    try:
+        import sksurgerynditracker  # noqa: F401
+    except ImportError:
+        pass
+    else:
+        assert type(tracker._tracker).__module__ == "sksurgerynditracker.nditracker"
     # the control pipe names a bad request and keeps serving
     with pytest.raises(RuntimeError, match="unknown fault 'tracker_exploded'"):
         rig.inject(tracker_exploded=True)
@@ -174,7 +183,7 @@ def test_fault_matrix(rig, tmp_path, row):
                 raise FloatingPointError("injected")  # NaN on the virtual clock below; here an error
             inject()
 
-    loop, drive = _loop(rig, tmp_path, law=_Law(law_hook))
+    loop, drive, tracker = _loop(rig, tmp_path, law=_Law(law_hook))
     summary = loop.run(periods=400)
     kind = {"bus_timeout": "bus_error", "dropped_reply": "bus_error", "hardware_error": "motor_fault",
             "tracker_dropout": "sensor_error", "missing_tool": "invalid_reading", "stale_frame": "stale_reading",
@@ -207,7 +216,7 @@ SANITY_MS = 100.0
 def test_signal_at_each_stage_stops_within_one_period(rig, tmp_path, stage, sig):
     _reset(rig)
     guard = SignalGuard()
-    loop, drive = _loop(rig, tmp_path, signals=guard)
+    loop, drive, tracker = _loop(rig, tmp_path, signals=guard)
     kind = "keyboard_interrupt" if sig == signal.SIGINT else "sigterm"
     if stage == "connect":  # during the drive's connect sequence (after its first transactions)
         real = drive._home
