@@ -159,11 +159,7 @@ class RigSim:
         self.theta = 0.0
         self.frame = 0
         self.frame_pose = None
-        self.tracker_missing = 0  # frames reported MISSING (-1 = until cleared)
-        self.tracker_out_of_volume = False  # the tool outside the characterised volume
-        self.tracker_quality = None  # overrides the RMS figure when set
-        self.tracker_freeze = False  # repeat the last frame (its number stays)
-        self.tracker_silent = False  # no replies at all
+        self.reset_faults()  # no fault injected: the tracker's switches at their defaults
         self.aurora = _ndi.SimulatedAurora({self.tool_handle: self._tool_frame})
         self._reader = p2.PacketReader()
         self._line = bytearray()
@@ -270,8 +266,11 @@ class RigSim:
             self.bus.corrupt.clear()
             for s in self.servos.values():
                 s.set_hardware_error(0)
-            self.tracker_missing, self.tracker_quality = 0, None
-            self.tracker_out_of_volume = self.tracker_freeze = self.tracker_silent = False
+            self.tracker_missing = 0  # frames reported MISSING (-1 = until cleared)
+            self.tracker_out_of_volume = False  # the tool outside the characterised volume
+            self.tracker_quality = None  # overrides the RMS figure when set
+            self.tracker_freeze = False  # repeat the last frame (its number stays)
+            self.tracker_silent = False  # no replies at all
 
     def register(self, dxl_id: int, name: str) -> int:
         """A drive's control-table item by name (e.g. ``"Torque Enable"``), as it is now."""
