@@ -80,7 +80,7 @@ def main(argv: list[str] | None = None) -> int:
             r["external"] = {"table1_10deg_max_abs_err_deg": ev["table1"]["10deg"]["max_abs_err_deg"],
                              "caption_10deg_mean_rel": ev["stiffness_caption"]["10deg"]["mean_rel"]}
     fit = best["_fit"]
-    rig, dyn = fit_rig_dynamics(fit.rig, runs, refine=15 if args.quick else 40)
+    rig, dyn = fit_rig_dynamics(fit.rig, runs)
     lag, lag_rmse = dyn["motor_lag_s"], dyn["replay_rmse_deg"]
     rig_cal = sensor_setup(rig, fit.z, fit.structure)
     cal, _ = fit_calibration(DATA)

@@ -305,7 +305,8 @@ def _identify_rig(args, runs, cal, cal_dir) -> int:
     import numpy as np
 
     from ._rig_identify import (
-        CANDIDATES, DEFAULT_STRUCTURE, PAPER_CONTROLLER_MODEL, STANDARD, Structure, select, anchor_scores, compare_structures, fit_rig_dynamics,
+        CANDIDATES, DEFAULT_STRUCTURE, PAPER_CONTROLLER_MODEL, STANDARD, Structure, select, anchor_scores, compare_structures, compile_rig_programs,
+        fit_rig_dynamics,
         load_rig_data, tension_model_scores,
     )
     from .io import save_params
@@ -340,6 +341,8 @@ def _identify_rig(args, runs, cal, cal_dir) -> int:
     from concurrent.futures import ThreadPoolExecutor
 
     side = ThreadPoolExecutor(1)
+    # first, the programs of the fit's scores and of the dynamics fit (ready when the fit ends)
+    side.submit(compile_rig_programs, data, runs)
     baseline_f = side.submit(tension_model_scores, runs, data, cal)
     anchors_f = side.submit(anchor_scores, data)
     try:

@@ -510,7 +510,17 @@ def _predict(rig: RigPlant, a: _Arrays, rig_cal: RigPlant | None = None) -> list
     return out
 
 
-_predict_jit = eqx.filter_jit(_predict)
+def _program(name: str, fn, args, static: str = ""):
+    # ``fn(args)`` jitted; on the command line (its compilation cache on) through a traced
+    # ``jax.export`` artefact too, so a repeated identification skips Python tracing (~9 s of
+    # a warm run was tracing these programs). Plainly jitted in a library session.
+    from ._cli_cache import cached_program
+
+    return cached_program(name, fn, args, static=static)
+
+
+def _predict_jit(rig: RigPlant, a: _Arrays, rig_cal: RigPlant | None = None) -> list:
+    return _program("rig_predict", lambda x: _predict(*x), (rig, a, rig_cal))
 
 
 def _weighted_residuals(rig: RigPlant, a: _Arrays, w, rig_cal=None) -> jax.Array:
@@ -628,9 +638,13 @@ def _map_on_cores(fn, items) -> list:
         return list(pool.map(fn, items))
 
 
-@eqx.filter_jit
 def _lm(y0, weights, E, c, mask, prior_mu, prior_sd, arrays: _Arrays, base: Robot, max_steps: int):
     # One compiled program for every structure (E, c, mask are data): y holds the free values.
+    return _program("rig_lm", lambda a: _lm_traced(*a, max_steps), (y0, weights, E, c, mask, prior_mu, prior_sd, arrays, base),
+                    static=f"max_steps={int(max_steps)}")
+
+
+def _lm_traced(y0, weights, E, c, mask, prior_mu, prior_sd, arrays: _Arrays, base: Robot, max_steps: int):
     def fn(y, w):
         rig, cal = _rig_general(c + E @ y, base)
         return jnp.concatenate([_weighted_residuals(rig, arrays, w, cal), mask * (y - prior_mu) / prior_sd])
@@ -939,75 +953,143 @@ def compare_structures(data: RigData, structures=CANDIDATES, base: Robot | None 
     return rows
 
 
-@eqx.filter_jit
-def _replay_sse_batch(rig: RigPlant, lags, dampings, t, cmds, theta, mask):
-    # Summed squared theta error of every padded run (vmapped) for each (lag, D) pair (vmapped).
+def _replay_residuals(rig: RigPlant, lag, damping, t, cmds, theta, mask):
+    return _program("rig_replay_res", lambda a: _replay_residuals_traced(*a), (rig, lag, damping, t, cmds, theta, mask))
+
+
+def _replay_residuals_traced(rig: RigPlant, lag, damping, t, cmds, theta, mask):
+    # The masked theta residuals of every padded run (vmapped) for one (lag, D) pair.
     from ._rig import rig_replay
 
-    def one(lag, D):
-        r = eqx.tree_at(lambda x: (x.motor_lag, x.robot.damping), rig, (lag, D * jnp.ones_like(rig.robot.damping)))
-        pred = jax.vmap(lambda tt, cc: rig_replay(r, tt, cc).theta)(t, cmds)
-        return jnp.sum(mask * (pred - theta) ** 2)
+    r = eqx.tree_at(lambda x: (x.motor_lag, x.robot.damping), rig, (lag, damping * jnp.ones_like(rig.robot.damping)))
+    pred = jax.vmap(lambda tt, cc: rig_replay(r, tt, cc).theta)(t, cmds)
+    return (mask * (pred - theta)).ravel()
 
-    return jax.vmap(one)(lags, dampings)
+
+def _bounded_lm(rj, x0, lo, hi, max_evals: int, xtol: float = 1e-3, ftol: float = 1e-7):
+    # Levenberg-Marquardt on the host for a few parameters inside a box: a coordinate at a bound
+    # whose descent direction leaves the box is frozen (active set), the step is clipped into the
+    # box. ``rj(x) -> (r, J)``. Returns (x, cost = r.r, evaluations).
+    x = np.clip(np.asarray(x0, float), lo, hi)
+    r, J = (np.asarray(v) for v in rj(x))
+    c, lam, evals = float(r @ r), 1e-3, 1
+    while evals < max_evals and np.isfinite(c):
+        g = J.T @ r
+        free = ~(((x <= lo + 1e-12) & (g > 0)) | ((x >= hi - 1e-12) & (g < 0)))
+        if not free.any():
+            break
+        A = J.T @ J
+        d = np.maximum(np.diag(A), 1e-12 * max(float(np.max(np.diag(A))), 1e-300))
+        Af = A[np.ix_(free, free)] + lam * np.diag(d[free])
+        dx = np.zeros_like(x)
+        dx[free] = np.clip(np.linalg.solve(Af, -g[free]), -1.0, 1.0)
+        x_new = np.clip(x + dx, lo, hi)
+        if np.max(np.abs(x_new - x)) < xtol * 1e-2:
+            break
+        r2, J2 = (np.asarray(v) for v in rj(x_new))
+        c2 = float(r2 @ r2)
+        evals += 1
+        if np.isfinite(c2) and c2 < c:
+            small = (c - c2) <= ftol * c or np.max(np.abs(x_new - x)) < xtol
+            x, r, J, c, lam = x_new, r2, J2, c2, max(lam / 3.0, 1e-12)
+            if small:
+                break
+        else:
+            lam *= 4.0
+            if lam > 1e10:
+                break
+    return x, c, evals
+
+
+def _replay_arrays(runs, dt):
+    # the runs padded to one length (last sample repeated), with a mask; lengths in model labels
+    from ._identify import batch_runs
+
+    b = batch_runs(runs)
+    t, theta, mask = (jnp.asarray(x, dt) for x in (b.ts, b.theta, b.mask))
+    return t, jnp.asarray(b.lengths[..., ::-1], dt), theta, mask
+
+
+def compile_rig_programs(data: RigData, runs=(), structure: Structure | None = None, base: Robot | None = None) -> None:
+    """Compile, without fitting, the programs that :func:`fit_rig`'s scores and
+    :func:`fit_rig_dynamics` run on ``data`` and ``runs`` (one evaluation each at the
+    structure's initial values).
+
+    For a caller with a spare core: ``identify`` runs it in a thread while the fit's own
+    Levenberg-Marquardt program compiles, so those programs are ready when the fit ends (XLA
+    compiles on one thread and releases the GIL). The later calls reuse them: same shapes,
+    same static settings.
+    """
+    base = Robot.paper() if base is None else base
+    st = DEFAULT_STRUCTURE if structure is None else structure
+    z = np.asarray(initial_vector(st), float)
+    rig = make_rig(z, st, base)
+    predict(rig, data, sensor_setup(rig, z, st))
+    if runs:
+        dt = rig.motor_lag.dtype
+        _replay_residuals(rig, jnp.asarray(0.05, dt), jnp.asarray(0.3, dt), *_replay_arrays(runs, dt))
 
 
 def fit_rig_dynamics(rig: RigPlant, runs, lag_bounds=(0.005, 0.5), damping_bounds=(0.003, 3.0), grid=(4, 8),
-                     refine: int = 40) -> tuple[RigPlant, dict]:
+                     refine: int = 20) -> tuple[RigPlant, dict]:
     """The rig's dynamic parameters from the runs' trajectories: the drives' lag [s] and the links'
     viscous damping D [N m s/rad] (one value for every link) that best replay the recorded
     commanded lengths (:func:`~tendon_jax.rig_replay`; the static experiments see neither).
 
     A log-spaced ``grid`` (lag x D) of the summed squared theta error over all runs (the runs
-    padded to one length and vmapped; the grid points spread over the CPU cores), then at most
-    ``refine`` Nelder-Mead iterations in (log lag, log D) from the best grid point, all through one
-    compiled program. Returns ``(rig with both set,
+    padded to one length and vmapped; the grid points spread over the CPU cores), then from the
+    best grid point at most ``refine`` evaluations of a Levenberg-Marquardt in (log lag, log D)
+    inside the bounds, its Jacobian by forward differences (three replays per evaluation, on
+    the CPU cores; lag and damping trade off along a curved valley, a slower drive or a more
+    damped robot, which a Gauss-Newton step follows and a coordinate search does not). It
+    replaced a Nelder-Mead of ~58 sequential replays; forward-mode Jacobians cost 5.3 replays
+    (2.2 with the ROS2 steps' W frozen, but that derivative put the bundled runs' optimum 1 %
+    off). Returns ``(rig with both set,
     report)``; report keys ``motor_lag_s``, ``damping``, ``replay_rmse_deg``, ``at_bound``
-    (parameters that ended at a search bound: the data do not fix them there).
+    (parameters that ended at a search bound: the data do not fix them there), ``replays`` (how
+    many replays of all the runs it took).
     """
     lag0, D0 = float(rig.motor_lag), float(jnp.mean(rig.robot.damping))
     if not runs:
-        return rig, {"motor_lag_s": lag0, "damping": D0, "replay_rmse_deg": math.nan, "at_bound": []}
-    from ._identify import batch_runs
-
+        return rig, {"motor_lag_s": lag0, "damping": D0, "replay_rmse_deg": math.nan, "at_bound": [], "replays": 0}
     dt = rig.motor_lag.dtype
-    b = batch_runs(runs)  # padded to one length (last sample repeated), with a mask
-    t, theta, mask = (jnp.asarray(x, dt) for x in (b.ts, b.theta, b.mask))
-    cmds = jnp.asarray(b.lengths[..., ::-1], dt)  # data labels -> model labels
+    t, cmds, theta, mask = _replay_arrays(runs, dt)
     count = float(mask.sum())
+    scale = 1.0 / math.sqrt(count)
 
-    def cost(lags, Ds):
-        # one (lag, D) pair per call: one compiled program for the grid and the refinement (a
+    def res(x):
+        # the scaled residuals at x = (log lag, log D): one compiled program for every call (a
         # batch of 32 pairs cost as much per pair as 32 calls, plus a compilation of its own)
-        return np.asarray([float(_replay_sse_batch(rig, jnp.asarray([a], dt), jnp.asarray([d], dt), t, cmds, theta,
-                                                   mask)[0]) for a, d in zip(lags, Ds)]) / count
+        return np.asarray(_replay_residuals(rig, jnp.asarray(math.exp(x[0]), dt), jnp.asarray(math.exp(x[1]), dt),
+                                            t, cmds, theta, mask)) * scale
 
     L = np.geomspace(*lag_bounds, grid[0])
     D = np.geomspace(*damping_bounds, grid[1])
     LL, DD = np.meshgrid(L, D, indexing="ij")
-    cost(LL.ravel()[:1], DD.ravel()[:1])  # compile once, before the threads share the program
+    xs = np.log(np.stack([LL.ravel(), DD.ravel()], axis=1))
+    r_first = res(xs[0])  # compile once, before the threads share the program
     # the grid's replays on every core (one sequential scan each)
-    c = np.concatenate(_map_on_cores(lambda ab: cost([ab[0]], [ab[1]]), zip(LL.ravel(), DD.ravel())))
+    c = np.asarray([float(r_first @ r_first)] + [float(r @ r) for r in _map_on_cores(res, xs[1:])])
     i = int(np.argmin(c))
-    # then Nelder-Mead in (log lag, log D) from the best grid point: lag and damping trade off
-    # along a curved valley (a slower drive or a more damped robot), which coordinate searches miss
-    from scipy.optimize import minimize
-
     lo = np.log([lag_bounds[0], damping_bounds[0]])
     hi = np.log([lag_bounds[1], damping_bounds[1]])
-    x0 = np.log([LL.ravel()[i], DD.ravel()[i]])
-    res = minimize(lambda x: cost([math.exp(np.clip(x[0], lo[0], hi[0]))], [math.exp(np.clip(x[1], lo[1], hi[1]))])[0],
-                   x0, method="Nelder-Mead", options={"maxiter": refine, "xatol": 1e-2, "fatol": 1e-4 * float(c[i]),
-                                                      "initial_simplex": [x0, x0 + [0.5, 0.0], x0 + [0.0, 0.5]]})
-    x = np.clip(res.x, lo, hi)
+    x0 = xs[i]
+    fd = 1e-5  # forward differences in log space: the Jacobian's two columns, on both cores
+
+    def rj(x):
+        r0, *cols = _map_on_cores(res, [x, x + [fd, 0.0], x + [0.0, fd]])
+        return r0, np.stack([(cols[0] - r0) / fd, (cols[1] - r0) / fd], axis=1)
+
+    x, mse, evals = _bounded_lm(rj, x0, lo, hi, max_evals=max(int(refine), 1))
+    if not mse <= c[i]:  # never worse than the best grid point
+        x, mse = x0, float(c[i])
     lag, Dv = float(math.exp(x[0])), float(math.exp(x[1]))
-    mse = float(cost([lag], [Dv])[0])
     at_bound = [name for name, v, (lo, hi) in (("motor_lag", lag, lag_bounds), ("damping", Dv, damping_bounds))
                 if v < lo * 1.05 or v > hi / 1.05]
     out = eqx.tree_at(lambda x: (x.motor_lag, x.robot.damping), rig,
                       (jnp.asarray(lag, dt), jnp.asarray(Dv, dt) * jnp.ones_like(rig.robot.damping)))
     return out, {"motor_lag_s": lag, "damping": Dv, "replay_rmse_deg": math.degrees(math.sqrt(mse)),
-                 "at_bound": at_bound}
+                 "at_bound": at_bound, "replays": int(c.size + 3 * evals)}
 
 
 def fit_rig_controller(runs, gains, n: int = 6, delays=(1, 2), filters=(0.0, 0.1, 0.2, 0.5, 1.0),
