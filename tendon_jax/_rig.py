@@ -115,7 +115,11 @@ class RigPlant(eqx.Module):
     - ``motor_lag``: first-order time constant of the drives' position loop [s];
     - ``knee``: width w of the slack/taut transition [m] (a softplus knee: 0.2 mm is a sharp
       one-sided spring; a wider knee is a progressive cable, soft at low tension); one value for
-      both cables, or ``(2,)``, one per cable.
+      both cables, or ``(2,)``, one per cable;
+    - ``k_progressive``: the taut branch's stiffening with stretch [N/m^2]: the tension is
+      u_floor + k e + k_progressive e^2 / 2 on the effective stretch e = w softplus(s / w), so the
+      stiffness grows from k by k_progressive per metre of stretch (a braided or sheathed cable
+      that stiffens as it loads); 0 (the default) is a linear taut branch.
     """
 
     robot: Robot
@@ -125,6 +129,7 @@ class RigPlant(eqx.Module):
     sigma: Float[Array, ""] = eqx.field(converter=_as_float_array, default=0.0)
     motor_lag: Float[Array, ""] = eqx.field(converter=_as_float_array, default=0.05)
     knee: Float[Array, ""] = eqx.field(converter=lambda x: _as_float_array(2e-4 if x is None else x), default=2e-4)
+    k_progressive: Float[Array, ""] = eqx.field(converter=_as_float_array, default=0.0)
 
     def __check_init__(self):
         if jnp.shape(self.k_cable) != (2,) or jnp.shape(self.taut_length) != (2,):
@@ -138,6 +143,7 @@ class RigPlant(eqx.Module):
         check_positive("sigma", self.sigma, allow_zero=True)
         check_positive("motor_lag", self.motor_lag)
         check_positive("knee", self.knee)
+        check_positive("k_progressive", self.k_progressive, allow_zero=True)
         if jnp.ndim(self.knee) not in (0, 1) or jnp.size(self.knee) not in (1, 2):
             raise ValueError(f"knee: expected one width or one per cable (shape () or (2,)), got shape {jnp.shape(self.knee)}")
 
@@ -177,15 +183,22 @@ def cable_stretch(rig: RigPlant, q: Float[ArrayLike, " n"], lengths: Float[Array
 
 
 def tension_of_stretch(rig: RigPlant, s: Float[ArrayLike, " 2"]) -> Float[Array, " 2"]:
-    """u_j = u_floor + k_j w softplus(s_j / w) [N]: a one-sided spring with a smooth knee."""
+    """u_j = u_floor + k_j e_j + k_progressive e_j^2 / 2 with e_j = w softplus(s_j / w) [N]: a
+    one-sided spring with a smooth knee (linear once taut when ``k_progressive`` is 0)."""
     w = rig.knee
-    return rig.u_floor + rig.k_cable * w * jax.nn.softplus(jnp.asarray(s) / w)
+    e = w * jax.nn.softplus(jnp.asarray(s) / w)
+    return rig.u_floor + rig.k_cable * e + 0.5 * rig.k_progressive * e**2
 
 
 def stretch_of_tension(rig: RigPlant, u: Float[ArrayLike, " 2"]) -> Float[Array, " 2"]:
     """The inverse of :func:`tension_of_stretch` for u > u_floor [m]; -inf-safe below (10 w slack)."""
     w = rig.knee
-    x = (jnp.asarray(u) - rig.u_floor) / (rig.k_cable * w)
+    du = jnp.asarray(u) - rig.u_floor
+    kp = rig.k_progressive
+    # e from k e + kp e^2 / 2 = du (the root >= 0, in the form without cancellation); the linear
+    # branch's own expression where kp = 0, so that a linear rig's numbers do not move
+    e_quad = 2.0 * du / (rig.k_cable + jnp.sqrt(rig.k_cable**2 + 2.0 * kp * jnp.maximum(du, 0.0)))
+    x = jnp.where(kp > 0, e_quad / w, du / (rig.k_cable * w))
     xs = jnp.maximum(x, 1e-12)
     # log(expm1(x)) = x + log(-expm1(-x)), stable for large x.
     s = w * (xs + jnp.log(-jnp.expm1(-xs)))
@@ -396,7 +409,7 @@ def rig_to_dict(rig: RigPlant) -> dict:
         "sigma": float(rig.sigma),
         "motor_lag": float(rig.motor_lag),
         "knee": _knee_value(rig.knee),
-    }
+    } | ({"k_progressive": float(rig.k_progressive)} if float(rig.k_progressive) != 0.0 else {})
 
 
 def _knee_value(knee):
@@ -406,17 +419,20 @@ def _knee_value(knee):
 
 
 RIG_FIELDS = ("k_cable", "taut_length", "u_floor", "sigma", "motor_lag", "knee")
+#: optional on reading (absent: 0, a linear taut branch; written only when nonzero)
+RIG_OPTIONAL_FIELDS = ("k_progressive",)
 RIG_UNITS = {"k_cable": "N/m", "taut_length": "m", "u_floor": "N", "sigma": "N m/rad/N",
-             "motor_lag": "s", "knee": "m"}
+             "motor_lag": "s", "knee": "m", "k_progressive": "N/m^2"}
 
 
 def rig_from_dict(robot: Robot, d: dict, *, where: str = "rig") -> RigPlant:
-    """Build a :class:`RigPlant` from ``robot`` and a dict with exactly :data:`RIG_FIELDS`."""
+    """Build a :class:`RigPlant` from ``robot`` and a dict with exactly :data:`RIG_FIELDS` (and
+    optionally :data:`RIG_OPTIONAL_FIELDS`)."""
     from .io._params import exact_fields, finite_number
 
     if not isinstance(d, dict):
         raise ValueError(f"{where}: expected an object with the rig's fields, got {type(d).__name__}")
-    exact_fields(d, RIG_FIELDS, where)
+    exact_fields({k: v for k, v in d.items() if k not in RIG_OPTIONAL_FIELDS}, RIG_FIELDS, where)
 
     def two_numbers(v):
         return isinstance(v, list) and len(v) == 2 and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v)
@@ -424,7 +440,8 @@ def rig_from_dict(robot: Robot, d: dict, *, where: str = "rig") -> RigPlant:
     for f in ("k_cable", "taut_length"):
         if not two_numbers(d[f]):
             raise ValueError(f"{where}.{f}: expected a list of 2 numbers, got {d[f]!r}")
-    scalars = {f: finite_number(d[f], f"{where}.{f}") for f in ("u_floor", "sigma", "motor_lag")}
+    scalars = {f: finite_number(d[f], f"{where}.{f}") for f in ("u_floor", "sigma", "motor_lag") + RIG_OPTIONAL_FIELDS
+               if f in d}
     kv = d["knee"]
     if isinstance(kv, list):
         if not two_numbers(kv):

@@ -303,7 +303,14 @@ class Structure:
       N whatever the length) and the robot's settled K_d = 5, 10 runs suggest: its taut length
       is not fitted but pinned :data:`ANTAGONIST_SLACK_OFFSET` short of cable 1's, so that it
       carries u_floor only (needs its own calibration setup, ``setups`` "offsets" or
-      "offsets+k"). A params file fitted so describes the rig for theta >= 0 only.
+      "offsets+k"). A params file fitted so describes the rig for theta >= 0 only;
+    - ``progressive``: the closed-loop cables' taut branch stiffens with stretch
+      (:attr:`~tendon_jax.RigPlant.k_progressive`, fitted in log): in the kept linear model the
+      closed-loop K_T's rise with gamma is proportional to the cable stiffness (the law's tension
+      becomes a length through 0.44 N/mm and that length a tension through k), and the measured
+      rise is 2x the kept model's at 8 deg and 4.5x at 10 deg, where the pulling cable carries
+      16 and 26 N; the load-cell setup keeps a linear branch (its series compliance is the load
+      cells': needs ``setups`` "offsets+k").
     """
 
     friction: bool = True
@@ -314,6 +321,7 @@ class Structure:
     setups: str = "offsets+k"
     knee2: bool = False
     antagonist_slack: bool = False
+    progressive: bool = False
 
     def __post_init__(self):
         if self.knee2 and not self.knee:
@@ -321,6 +329,9 @@ class Structure:
         if self.antagonist_slack and self.setups == "shared":
             raise ValueError("Structure: antagonist_slack needs the calibration's own setup (setups 'offsets' or "
                              "'offsets+k'), since the calibration saw cable 2 taut")
+        if self.progressive and self.setups != "offsets+k":
+            raise ValueError("Structure: progressive needs setups 'offsets+k' (the load-cell setup keeps its own "
+                             f"linear cable), got setups {self.setups!r}")
 
     @property
     def label(self) -> str:
@@ -333,6 +344,7 @@ class Structure:
         bits.append(" +2 knees" if self.knee2 else " +knee" if self.knee else "")
         bits.append({"shared": " shared-setup", "offsets": " sensor-offsets", "offsets+k": ""}[self.setups])
         bits.append(" slack antagonist" if self.antagonist_slack else "")
+        bits.append(" +progressive" if self.progressive else "")
         return "".join(bits)
 
     def names(self) -> list[str]:
@@ -350,6 +362,8 @@ class Structure:
             nm.append("log_knee")
         if self.knee2:
             nm.append("log_knee2")
+        if self.progressive:
+            nm.append("log_kp")
         if self.setups in ("offsets", "offsets+k"):
             nm += ["Lambda_cal1", "Lambda_cal2"]
         if self.setups == "offsets+k":
@@ -367,7 +381,8 @@ PRIORS = dict(alpha1=(0.0, 1.0), log_alpha2=(0.0, math.log(10.0)), log_g0=(math.
               Lambda1=(0.252, 0.02), Lambda2=(0.252, 0.02), log_u_floor=(math.log(1.5), math.log(3.0)),
               log_sigma=(math.log(0.1), math.log(10.0)), k_spring=(0.0, 1000.0), log_knee=(math.log(1e-3), math.log(10.0)),
               log_knee2=(math.log(1e-3), math.log(10.0)),
-              Lambda_cal1=(0.252, 0.02), Lambda_cal2=(0.252, 0.02), log_k_cal=(math.log(1000.0), math.log(10.0)))
+              Lambda_cal1=(0.252, 0.02), Lambda_cal2=(0.252, 0.02), log_k_cal=(math.log(1000.0), math.log(10.0)),
+              log_kp=(math.log(1e6), math.log(100.0)))
 
 
 def initial_vector(structure: Structure) -> np.ndarray:
@@ -375,7 +390,8 @@ def initial_vector(structure: Structure) -> np.ndarray:
     init = dict(alpha1=0.05, log_alpha2=math.log(0.5), log_g0=math.log(0.02), g1_coef=-0.008,
                 log_k1=math.log(1000.0), log_k2=math.log(1000.0), Lambda1=0.255, Lambda2=0.255,
                 log_u_floor=math.log(1.5), log_sigma=math.log(0.01), k_spring=0.0,
-                log_knee=math.log(1e-3), log_knee2=math.log(1e-3), Lambda_cal1=0.255, Lambda_cal2=0.255, log_k_cal=math.log(1000.0))
+                log_knee=math.log(1e-3), log_knee2=math.log(1e-3), Lambda_cal1=0.255, Lambda_cal2=0.255, log_k_cal=math.log(1000.0),
+                log_kp=math.log(1e5))
     return np.array([init[k] for k in structure.names()])
 
 
@@ -383,7 +399,7 @@ def initial_vector(structure: Structure) -> np.ndarray:
 #: fixes some and ties others (one shared k, one setup), so that every structure is the same
 #: compiled program: z_general = c + E z_free.
 GENERAL = ("alpha1", "log_alpha2", "log_g0", "g1_coef", "log_k1", "log_k2", "Lambda1", "Lambda2", "log_u_floor",
-           "log_sigma", "k_spring", "log_knee", "Lambda_cal1", "Lambda_cal2", "log_k_cal", "log_knee2")
+           "log_sigma", "k_spring", "log_knee", "Lambda_cal1", "Lambda_cal2", "log_k_cal", "log_knee2", "log_kp", "kp_on")
 #: ``Structure(antagonist_slack=True)``: cable 2's taut length this far [m] short of cable 1's
 #: (its path lengthens by ~g0 n theta, 12-50 mm over the bundled set-points, which the law's
 #: length difference more than gives back: the cable stays slack in every closed-loop experiment)
@@ -406,6 +422,8 @@ def expansion(structure: Structure) -> tuple[np.ndarray, np.ndarray]:
         elif g == "Lambda2" and structure.antagonist_slack:  # pinned short of cable 1's
             E[i, names.index("Lambda1")] = 1.0
             c[i] = -ANTAGONIST_SLACK_OFFSET
+        elif g == "kp_on":  # 1: the progressive branch in the closed-loop cables, 0: k_progressive = 0 exactly
+            c[i] = 1.0 if structure.progressive else 0.0
         elif g in _TIED and _TIED[g] in names:
             E[i, names.index(_TIED[g])] = 1.0
         else:
@@ -430,10 +448,12 @@ def _rig_general(zg, base: Robot, motor_lag: float = 0.05) -> tuple[RigPlant, Ri
     rig = RigPlant(robot=robot, k_cable=jnp.stack([jnp.exp(d["log_k1"]), jnp.exp(d["log_k2"])]),
                    taut_length=jnp.stack([d["Lambda1"], d["Lambda2"]]), u_floor=jnp.exp(d["log_u_floor"]),
                    sigma=jnp.exp(d["log_sigma"]), motor_lag=motor_lag,
-                   knee=jnp.exp(jnp.stack([d["log_knee"], d["log_knee2"]])))
+                   knee=jnp.exp(jnp.stack([d["log_knee"], d["log_knee2"]])),
+                   k_progressive=jnp.exp(d["log_kp"]) * d["kp_on"])
     k_cal = jnp.exp(d["log_k_cal"])
-    cal = eqx.tree_at(lambda x: (x.taut_length, x.k_cable), rig,
-                      (jnp.stack([d["Lambda_cal1"], d["Lambda_cal2"]]), jnp.stack([k_cal, k_cal * jnp.exp(d["log_k2"] - d["log_k1"])])))
+    cal = eqx.tree_at(lambda x: (x.taut_length, x.k_cable, x.k_progressive), rig,
+                      (jnp.stack([d["Lambda_cal1"], d["Lambda_cal2"]]), jnp.stack([k_cal, k_cal * jnp.exp(d["log_k2"] - d["log_k1"])]),
+                       jnp.zeros_like(rig.k_progressive)))
     return rig, cal
 
 
@@ -790,6 +810,17 @@ TWO_KNEE_CANDIDATES = (
 SLACK_ANTAGONIST_CANDIDATES = (
     Structure(friction=True, antagonist_slack=True),
     Structure(friction=True, knee=True, antagonist_slack=True),
+)
+
+
+#: Closed-loop cables whose taut branch stiffens with stretch (``Structure.progressive``),
+#: compared after :data:`CANDIDATES` by ``experiments/rig_model.py --progressive``: the hypothesis
+#: that the closed-loop K_T's rise with gamma (proportional to the cable stiffness, 2x the kept
+#: model's at 8 deg, 4.5x at 10 deg) comes from a cable that stiffens as the pulling tension grows
+#: with the bend. Not among the default candidates (added after seeing the kept model's slope);
+#: on the bundled data the fit drives k_progressive to ~0 (session 11: see the README).
+PROGRESSIVE_CANDIDATES = (
+    Structure(friction=True, knee=True, progressive=True),
 )
 
 

@@ -67,6 +67,37 @@ def test_one_knee_per_cable_and_its_params_file_round_trip():
         Structure(knee2=True)
 
 
+def test_progressive_taut_branch_stiffens_with_stretch_and_inverts():
+    """k_progressive: u = u_floor + k e + kp e^2 / 2 on e = w softplus(s / w) (numpy reference),
+    stiffness k + kp e once taut; the inverse recovers the stretch; 0 is the linear branch to the
+    last bit; the params file writes it only when nonzero and reads files without it."""
+    from tendon_jax._rig import rig_from_dict, rig_to_dict
+
+    lin = make_rig()
+    rig = eqx.tree_at(lambda r: r.k_progressive, lin, jnp.asarray(2e6))
+    s = np.array([-5e-3, 4e-3])
+    w = 2e-4
+    e = w * np.log1p(np.exp(s / w))
+    want = 1.6 + np.array([20000.0, 15000.0]) * e + 0.5 * 2e6 * e**2
+    np.testing.assert_allclose(np.asarray(tension_of_stretch(rig, jnp.asarray(s))), want, rtol=1e-12)
+    k_tangent = np.asarray(jax.jacfwd(lambda x: tension_of_stretch(rig, x))(jnp.asarray(s)))[1, 1]
+    assert k_tangent == pytest.approx(15000.0 + 2e6 * e[1], rel=1e-6)  # 15 N/mm + 8 N/mm at 4 mm
+    back = np.asarray(stretch_of_tension(rig, jnp.array([5.0, 40.0])))
+    np.testing.assert_allclose(np.asarray(tension_of_stretch(rig, jnp.asarray(back))), [5.0, 40.0], rtol=1e-10)
+    zero = eqx.tree_at(lambda r: r.k_progressive, lin, jnp.asarray(0.0))
+    ss = jnp.asarray([1e-4, 3e-3])
+    np.testing.assert_array_equal(np.asarray(tension_of_stretch(zero, ss)), np.asarray(tension_of_stretch(lin, ss)))
+    assert "k_progressive" not in rig_to_dict(lin)
+    d = rig_to_dict(rig)
+    assert d["k_progressive"] == 2e6
+    assert float(rig_from_dict(rig.robot, d).k_progressive) == 2e6
+    assert float(rig_from_dict(lin.robot, rig_to_dict(lin)).k_progressive) == 0.0
+    with pytest.raises(ValueError, match="k_progressive"):
+        rig_from_dict(rig.robot, {**d, "k_progressive": -1.0})
+    with pytest.raises(ValueError, match="unknown field"):
+        rig_from_dict(rig.robot, {**d, "k_progresive": 1.0})
+
+
 def _uniform_residual_numpy(theta, L, p):
     # independent re-implementation of the uniform statics: row i of -grad U + G u at q = theta 1
     n, g0, g1, a1, a2 = 6, 0.029, -0.008, -0.3, 3.4

@@ -260,3 +260,26 @@ def test_slack_antagonist_pins_cable_2_short_so_that_it_carries_only_its_floor_i
         assert tensions[slack.label, deg][1] == pytest.approx(u_floor, abs=1e-6)
         # the pulling cable is the same cable in both
         assert tensions[slack.label, deg][0] == pytest.approx(tensions[DEFAULT_STRUCTURE.label, deg][0])
+
+
+def test_progressive_structure_is_the_kept_one_plus_a_stiffening_closed_loop_cable():
+    # Structure(progressive=True): one more free parameter (log_kp); the closed-loop cables get
+    # k_progressive = exp(log_kp), the load-cell setup keeps a linear branch; every other
+    # structure has k_progressive exactly 0 (so its fits are unchanged by the extra slot).
+    from tendon_jax._rig_identify import BUNDLED_OPTIMUM, DEFAULT_STRUCTURE, initial_vector
+
+    prog = Structure(friction=True, knee=True, progressive=True)
+    nm = prog.names()
+    assert nm[nm.index("log_knee") + 1] == "log_kp"
+    assert set(prog.names()) - set(DEFAULT_STRUCTURE.names()) == {"log_kp"}
+    assert prog.label.endswith("+progressive")
+    with pytest.raises(ValueError, match="progressive needs setups 'offsets\\+k'"):
+        Structure(progressive=True, setups="offsets")
+    base = tj.Robot.paper()
+    z = np.array([BUNDLED_OPTIMUM.get(k, v) for k, v in zip(prog.names(), initial_vector(prog))])
+    z[prog.names().index("log_kp")] = math.log(3e5)
+    rig = make_rig(jnp.asarray(z), prog, base)
+    assert float(rig.k_progressive) == pytest.approx(3e5, rel=1e-12)
+    assert float(sensor_setup(rig, jnp.asarray(z), prog).k_progressive) == 0.0
+    z0 = np.array([BUNDLED_OPTIMUM[k] for k in DEFAULT_STRUCTURE.names()])
+    assert float(make_rig(jnp.asarray(z0), DEFAULT_STRUCTURE, base).k_progressive) == 0.0
