@@ -50,6 +50,11 @@ def _commands(tmp: Path) -> dict[str, list[str]]:
         "export": ["export", "--theta-ref", "5", "--out", str(tmp / "ctrl.json")],
         "sweep": ["sweep", "--gamma", "0.1:10:4:log", "--kd", "0.1:10:4:log", "--no-progress",
                   "--out", str(tmp / "sweep.csv")],
+        # the rig plant from every bundled experiment (the default structure, no comparison)
+        "identify_rig": ["identify", *runs, "--stiffness-closed-loop", f"{DATA / 'closedloop_stiffness_vs_gamma_8deg.csv'}:8",
+                         "--stiffness-open-loop", str(DATA / "openloop_stiffness_vs_mu.csv"), "--calibration-dir", str(DATA),
+                         "--compare", "none", "--out", str(tmp / "rig.json")],
+        "stiffness_rig": ["stiffness", "--theta-ref", "8", "--gamma", "1", "--params", str(tmp / "rig.json"), "--json"],
     }
 
 
@@ -224,6 +229,8 @@ def main(argv=None) -> int:
                 ap.error(f"--only: unknown {unknown}; known {list(cmds)}")
         if "replay" in names and "identify" not in names:
             names.insert(names.index("replay"), "identify")  # replay reads identify's params file
+        if "stiffness_rig" in names and "identify_rig" not in names:
+            names.insert(names.index("stiffness_rig"), "identify_rig")
         base = _baselines(names, a.smoke)
         rows = []
         print(f"{'command':16s} {'cold [s]':>9s} {'warm [s]':>9s}  {'baseline':>9s}  ratio cold/warm  (baseline)")

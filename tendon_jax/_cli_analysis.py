@@ -188,17 +188,26 @@ def _rig_stiffness(args, spec, template, command) -> int:
 
     from ._rig import cable_tensions, closed_loop_theta, commanded_lengths, rig_closed_loop_stiffness, taut_offset_at
 
+    from ._cli_cache import cached_program
+
     ctrl = eqx.tree_at(lambda c: c.gamma, template, jnp.asarray(args.gamma, dtype=template.gamma.dtype))
     est, law_name, law = _rig_law(args, spec)  # as run (its position gain stiffens the loop) or as written
-    K_T, th = rig_closed_loop_stiffness(spec.rig, ctrl, command, estimator=est)
-    K_T, th = float(K_T), float(th)
-    th_model = float(closed_loop_theta(spec.rig, ctrl, command, estimator=est))
-    b = float(taut_offset_at(spec.rig, ctrl, command, th, estimator=est))
+
+    def report(a):
+        # one program (eagerly, each solve was dispatched op by op: ~3 s of a warm command)
+        rig, c, cmd, e = a
+        K_T, th = rig_closed_loop_stiffness(rig, c, cmd, estimator=e)
+        b = taut_offset_at(rig, c, cmd, th, estimator=e)
+        L = commanded_lengths(c, cmd, th, estimator=e) + jnp.stack([b, jnp.zeros_like(b)])
+        return {"K_T": K_T, "th": th, "th_model": closed_loop_theta(rig, c, cmd, estimator=e), "b": b, "L": L,
+                "u": cable_tensions(rig, th * jnp.ones(rig.n), L)}
+
+    r = cached_program("rig_stiffness", report, (spec.rig, ctrl, command, est))
+    K_T, th, th_model, b = (float(r[k]) for k in ("K_T", "th", "th_model", "b"))
     if not (math.isfinite(K_T) and K_T > 0 and math.isfinite(th)):
         raise CliError(f"the rig has no stable closed-loop equilibrium near theta_ref = {args.theta_ref:g} deg "
                        f"at gamma = {args.gamma:g} (K_T = {K_T:.3g} N/m)")
-    L = np.asarray(commanded_lengths(ctrl, command, th, estimator=est)) + np.array([b, 0.0])
-    u = np.asarray(cable_tensions(spec.rig, th * jnp.ones(spec.rig.n), L))
+    L, u = np.asarray(r["L"]), np.asarray(r["u"])
     out = {"plant": "rig", "theta_ref_deg": args.theta_ref, "gamma": args.gamma, "tau2_N": args.tau2,
            "K_T_N_per_mm": K_T * 1e-3, "theta_ss_deg": math.degrees(th_model), "drive_offset_mm": b * 1e3,
            "tensions_N": [float(x) for x in u], "lengths_mm": [float(x) * 1e3 for x in L],

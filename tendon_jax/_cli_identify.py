@@ -439,14 +439,21 @@ def _replay_rig(args, run, spec) -> int:
 
     # model labels: cable 1 = data cable 2 (the one shortened for theta > 0)
     cmds = np.asarray(run.lengths)[:, ::-1]
+    from ._cli_cache import cached_program
+
     rig = spec.rig if args.lag is None else eqx_replace_lag(spec.rig, args.lag)
-    tr = rig_replay(rig, jnp.asarray(run.t), jnp.asarray(cmds))
-    pred = np.degrees(np.asarray(tr.theta))
+
+    def replay(a):  # one program (its traced artefact cached: a repeated replay skips tracing)
+        tr = rig_replay(*a)
+        return {"theta": tr.theta, "u": tr.u}
+
+    tr = cached_program("rig_replay", replay, (rig, jnp.asarray(run.t), jnp.asarray(cmds)))
+    pred = np.degrees(np.asarray(tr["theta"]))
     if not np.all(np.isfinite(pred)):
         raise CliError("the rig replay failed on this run (non-finite prediction)")
     meas = run.theta_deg
     write_csv(args.out, ["time_s", "theta_deg", "u1_N", "u2_N"],
-              zip(run.t.tolist(), pred.tolist(), np.asarray(tr.u)[:, 0].tolist(), np.asarray(tr.u)[:, 1].tolist()))
+              zip(run.t.tolist(), pred.tolist(), np.asarray(tr["u"])[:, 0].tolist(), np.asarray(tr["u"])[:, 1].tolist()))
     rmse = float(np.sqrt(np.mean((pred - meas) ** 2)))
     m = run.window(4.0, 8.0)
     print(f"{run.name}: rig replay (commanded lengths -> drives' lag {float(rig.motor_lag) * 1e3:.1f} ms -> "

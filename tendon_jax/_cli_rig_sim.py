@@ -31,6 +31,8 @@ def _check_rig_args(args) -> None:
 
 def rig_simulate(args, spec, template, command) -> int:
     """``tendon-jax simulate`` on a rig params file."""
+    import types
+
     import equinox as eqx
     import jax
     import jax.numpy as jnp
@@ -52,12 +54,17 @@ def rig_simulate(args, spec, template, command) -> int:
     est = spec.estimator if spec.estimator is not None else Estimator()
     solver = rig_solver_options() if args.solver == "diffrax" else None
 
-    @jax.jit
-    def run(c, key):
-        return rig_closed_loop(spec.rig, c, command, args.duration, args.rate, noise_std=math.radians(args.noise),
-                               key=key, estimator=est, solver=solver)
+    from ._cli_cache import cached_program
 
-    tr = run(ctrl, jax.random.PRNGKey(args.seed))
+    def run(a):  # one program; its traced artefact cached (a repeated command skips tracing)
+        rig, c, cmd, e, key = a
+        tr = rig_closed_loop(rig, c, cmd, args.duration, args.rate, noise_std=math.radians(args.noise),
+                             key=key, estimator=e, solver=solver)
+        return {"t": tr.t, "theta": tr.theta, "lengths": tr.lengths, "command": tr.command, "u": tr.u}
+
+    tr = cached_program("rig_simulate", run, (spec.rig, ctrl, command, est, jax.random.PRNGKey(args.seed)),
+                        static=f"duration={args.duration!r} rate={args.rate!r} noise={args.noise!r} solver={args.solver}")
+    tr = types.SimpleNamespace(**tr)
     th = np.degrees(np.asarray(tr.theta))
     if not np.all(np.isfinite(th)) or np.any(np.abs(th) > 180.0 / spec.rig.n):
         what = ("the diffrax solve failed or hit its step budget (4000 steps per control period)"

@@ -50,12 +50,21 @@ def _with_gamma(template: Controller, gamma):
     return eqx.tree_at(lambda c: c.gamma, template, jnp.asarray(gamma, dtype=template.gamma.dtype))
 
 
-@eqx.filter_jit
 def rig_stiffness_vs_gamma(rig: RigPlant, template: Controller, command: LengthCommand, gammas, estimator=None):
     """``(K_T [N/m], theta_ss [rad])`` of the rig under ``template`` with each gamma in ``gammas`` (vmapped);
-    ``estimator``: the controller's implementation (:func:`tendon_jax.as_run_law`; ``None``: the paper's law)."""
+    ``estimator``: the controller's implementation (:func:`tendon_jax.as_run_law`; ``None``: the paper's law).
+
+    One compiled program per shape of ``gammas`` (on the command line, with its cache on, also
+    kept as a traced artefact: a repeated ``tune`` skips tracing it)."""
+    from ._cli_cache import cached_program
+
+    return cached_program("rig_k_vs_gamma", lambda a: _stiffness_vs_gamma(*a),
+                          (rig, template, command, jnp.asarray(gammas), estimator))
+
+
+def _stiffness_vs_gamma(rig, template, command, gammas, estimator):
     return jax.vmap(lambda g: rig_closed_loop_stiffness(rig, _with_gamma(template, g), command,
-                                                        estimator=estimator))(jnp.asarray(gammas))
+                                                        estimator=estimator))(gammas)
 
 
 def tune_gamma_rig(rig: RigPlant, template: Controller, command: LengthCommand, target: float,

@@ -146,3 +146,26 @@ def test_identify_passes_transients_to_the_rig_data(tmp_path, monkeypatch, capsy
     assert main(args + ["--transients", "maybe"]) == 2
     assert "--transients" in capsys.readouterr().err
     assert not (tmp_path / "p.json").exists()
+
+
+def test_rig_stiffness_is_one_cached_program_on_the_command_line(rig_params, tmp_path):
+    """A repeated rig `stiffness` (two processes on one cache folder) gives the same answer and
+    neither compiles nor traces again: the rig's K_T report is kept as one traced artefact."""
+    import os
+    import subprocess
+    import sys
+
+    _, out = rig_params
+    env = dict(os.environ, TENDON_JAX_CACHE=str(tmp_path / "cache"), JAX_PLATFORMS="cpu")
+    code = "import sys; from tendon_jax.cli import main; sys.exit(main(sys.argv[1:]))"
+    argv = [sys.executable, "-c", code, "stiffness", "--theta-ref", "8", "--gamma", "2", "--params", str(out), "--json"]
+    first = subprocess.run(argv, env=env, capture_output=True, text=True, timeout=300)
+    assert first.returncode == 0, first.stderr
+    programs = sorted(p.name for p in (tmp_path / "cache" / "programs").iterdir())
+    assert [p.split("-")[0] for p in programs] == ["rig_stiffness"]
+    entries = sorted((tmp_path / "cache").glob("*-cache"))
+    second = subprocess.run(argv, env=env, capture_output=True, text=True, timeout=300)
+    assert second.returncode == 0, second.stderr
+    assert json.loads(second.stdout.strip().splitlines()[-1]) == json.loads(first.stdout.strip().splitlines()[-1])
+    assert sorted((tmp_path / "cache").glob("*-cache")) == entries
+    assert sorted(p.name for p in (tmp_path / "cache" / "programs").iterdir()) == programs
