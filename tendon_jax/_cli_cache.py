@@ -118,6 +118,7 @@ def enable_compilation_cache(environ=None) -> Path | None:
         except (ImportError, AttributeError):
             pass
     use_persistent_cache(path)
+    _CLI_CACHE_ON[0] = True
     return path
 
 
@@ -126,6 +127,10 @@ def enable_compilation_cache(environ=None) -> Path | None:
 # ---------------------------------------------------------------------------------
 
 _SOURCE_HASH: list[str] = []
+#: set by :func:`enable_compilation_cache` (the command line): only then does :func:`cached_program`
+#: keep ``jax.export`` artefacts. A library session that turned on JAX's persistent cache itself
+#: gets plainly jitted programs, which ``jax.grad``/``vmap`` can transform (an exported call cannot).
+_CLI_CACHE_ON: list[bool] = [False]
 #: key -> the loaded program, jitted once per process (a command calls one program many times).
 _LOADED: dict = {}
 
@@ -160,7 +165,7 @@ def cached_program(name: str, fn, args, *, static: str = ""):
     from jax._src import compilation_cache as cc
 
     folder = cache_dir()
-    enabled = folder is not None and cc.is_persistent_cache_enabled()
+    enabled = _CLI_CACHE_ON[0] and folder is not None and cc.is_persistent_cache_enabled()
     dyn, stat = eqx.partition(args, eqx.is_array)
     leaves, treedef = jax.tree_util.tree_flatten(dyn)
 

@@ -6,6 +6,7 @@ Thin: parses, calls :mod:`tendon_jax._identify` and :mod:`tendon_jax.io`, prints
 from __future__ import annotations
 
 import math
+import sys
 from pathlib import Path
 
 from .cli import CliError, finite_float, positive_float, require_matplotlib, save_figure, setup_jax, write_csv
@@ -342,7 +343,7 @@ def _identify_rig(args, runs, cal, cal_dir) -> int:
 
     side = ThreadPoolExecutor(1)
     # first, the programs of the fit's scores and of the dynamics fit (ready when the fit ends)
-    side.submit(compile_rig_programs, data, runs)
+    warm_f = side.submit(compile_rig_programs, data, runs)
     baseline_f = side.submit(tension_model_scores, runs, data, cal)
     anchors_f = side.submit(anchor_scores, data)
     try:
@@ -362,6 +363,9 @@ def _identify_rig(args, runs, cal, cal_dir) -> int:
         rig, dyn = fit_rig_dynamics(fit.rig, runs)
         lag, lag_rmse = dyn["motor_lag_s"], dyn["replay_rmse_deg"]
         baseline, anchors = baseline_f.result(), anchors_f.result()
+        if warm_f.exception() is not None:  # only a warm-up: the fit compiled what it needed itself
+            print(f"note: compiling the rig programs ahead failed ({type(warm_f.exception()).__name__}: "
+                  f"{warm_f.exception()}); the fit compiled them itself", file=sys.stderr)
     finally:  # a failed fit does not wait for them
         side.shutdown(wait=False, cancel_futures=True)
     _print_comparison(rows, baseline, anchors, data.groups(), best["label"])

@@ -186,8 +186,9 @@ def tension_of_stretch(rig: RigPlant, s: Float[ArrayLike, " 2"]) -> Float[Array,
     """u_j = u_floor + k_j e_j + k_progressive e_j^2 / 2 with e_j = w softplus(s_j / w) [N]: a
     one-sided spring with a smooth knee (linear once taut when ``k_progressive`` is 0)."""
     w = rig.knee
-    e = w * jax.nn.softplus(jnp.asarray(s) / w)
-    return rig.u_floor + rig.k_cable * e + 0.5 * rig.k_progressive * e**2
+    sp = jax.nn.softplus(jnp.asarray(s) / w)
+    # (k w) sp as before k_progressive existed, so that a linear rig's numbers do not move by an ulp
+    return rig.u_floor + rig.k_cable * w * sp + 0.5 * rig.k_progressive * (w * sp) ** 2
 
 
 def stretch_of_tension(rig: RigPlant, u: Float[ArrayLike, " 2"]) -> Float[Array, " 2"]:

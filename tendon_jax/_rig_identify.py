@@ -533,7 +533,8 @@ def _predict(rig: RigPlant, a: _Arrays, rig_cal: RigPlant | None = None) -> list
 def _program(name: str, fn, args, static: str = ""):
     # ``fn(args)`` jitted; on the command line (its compilation cache on) through a traced
     # ``jax.export`` artefact too, so a repeated identification skips Python tracing (~9 s of
-    # a warm run was tracing these programs). Plainly jitted in a library session.
+    # a warm run was tracing these programs). Plainly jitted in a library session (see
+    # cached_program: artefacts only once the CLI has turned its cache on).
     from ._cli_cache import cached_program
 
     return cached_program(name, fn, args, static=static)
@@ -1004,7 +1005,7 @@ def _bounded_lm(rj, x0, lo, hi, max_evals: int, xtol: float = 1e-3, ftol: float 
     x = np.clip(np.asarray(x0, float), lo, hi)
     r, J = (np.asarray(v) for v in rj(x))
     c, lam, evals = float(r @ r), 1e-3, 1
-    while evals < max_evals and np.isfinite(c):
+    while evals < max_evals and np.isfinite(c) and np.all(np.isfinite(J)):
         g = J.T @ r
         free = ~(((x <= lo + 1e-12) & (g > 0)) | ((x >= hi - 1e-12) & (g < 0)))
         if not free.any():
@@ -1020,7 +1021,7 @@ def _bounded_lm(rj, x0, lo, hi, max_evals: int, xtol: float = 1e-3, ftol: float 
         r2, J2 = (np.asarray(v) for v in rj(x_new))
         c2 = float(r2 @ r2)
         evals += 1
-        if np.isfinite(c2) and c2 < c:
+        if np.isfinite(c2) and c2 < c and np.all(np.isfinite(J2)):
             small = (c - c2) <= ftol * c or np.max(np.abs(x_new - x)) < xtol
             x, r, J, c, lam = x_new, r2, J2, c2, max(lam / 3.0, 1e-12)
             if small:
@@ -1105,7 +1106,9 @@ def fit_rig_dynamics(rig: RigPlant, runs, lag_bounds=(0.005, 0.5), damping_bound
     lo = np.log([lag_bounds[0], damping_bounds[0]])
     hi = np.log([lag_bounds[1], damping_bounds[1]])
     x0 = xs[i]
-    fd = 1e-5  # forward differences in log space: the Jacobian's two columns, on both cores
+    # forward differences in log space (the Jacobian's two columns, on both cores); a step well
+    # above the rounding of the replays in float32 too (1e-5 would be ~80 ulps there)
+    fd = max(1e-5, 4.0 * float(np.sqrt(np.finfo(np.dtype(dt)).eps)))
 
     def rj(x):
         r0, *cols = _map_on_cores(res, [x, x + [fd, 0.0], x + [0.0, fd]])

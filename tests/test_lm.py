@@ -54,3 +54,38 @@ def test_stops_before_the_step_budget_in_either_precision(dtype):
     z, r, J, acc = _run(rosenbrock, jnp.array([-1.2, 1.0], dtype), max_steps=10_000, tol=1e-14)
     assert int(acc) < 500  # the tolerance floor (a few ulps) or lam's growth ends it, not the budget
     np.testing.assert_allclose(np.asarray(z), [1.0, 1.0], atol=1e-3 if dtype == jnp.float32 else 1e-8)
+
+
+# --- the host-side bounded LM of the rig's dynamics fit (tendon_jax._rig_identify._bounded_lm) ---
+
+
+def _rj_rosenbrock(x):
+    # Rosenbrock as residuals: r = (10 (x1 - x0^2), 1 - x0), J exact
+    r = np.array([10.0 * (x[1] - x[0] ** 2), 1.0 - x[0]])
+    J = np.array([[-20.0 * x[0], 10.0], [-1.0, 0.0]])
+    return r, J
+
+
+def test_bounded_lm_follows_a_curved_valley_inside_the_box():
+    from tendon_jax._rig_identify import _bounded_lm
+
+    x, c, evals = _bounded_lm(_rj_rosenbrock, np.array([-1.2, 1.0]), np.array([-2.0, -2.0]), np.array([2.0, 2.0]),
+                              max_evals=200)
+    np.testing.assert_allclose(x, [1.0, 1.0], atol=1e-4)
+    assert c < 1e-8 and evals < 200
+
+
+def test_bounded_lm_stops_on_an_active_bound_and_keeps_the_free_coordinate_optimal():
+    # minimum of (x0 - 3)^2 + (x1 - 0.5)^2 outside the box x0 <= 1: x0 sits on its bound, x1 at 0.5
+    from tendon_jax._rig_identify import _bounded_lm
+
+    def rj(x):
+        return np.array([x[0] - 3.0, x[1] - 0.5]), np.eye(2)
+
+    x0 = np.array([0.0, -1.0])
+    x, c, evals = _bounded_lm(rj, x0, np.array([-1.0, -1.0]), np.array([1.0, 1.0]), max_evals=50)
+    assert x[0] == 1.0 and x[1] == pytest.approx(0.5, abs=1e-6)
+    assert c == pytest.approx(4.0, abs=1e-9) and evals < 50
+    # never worse than the start, and a start outside the box is clipped into it
+    x2, c2, _ = _bounded_lm(rj, np.array([5.0, 0.5]), np.array([-1.0, -1.0]), np.array([1.0, 1.0]), max_evals=5)
+    assert x2[0] == 1.0 and c2 <= 4.0 + 1e-12

@@ -11,9 +11,25 @@ from __future__ import annotations
 import contextlib
 import os
 import tempfile
+import threading
 from collections.abc import Iterator
 from pathlib import Path
 from typing import IO
+
+
+_UMASK: list[int] = []
+_UMASK_LOCK = threading.Lock()
+
+
+def _umask() -> int:
+    # The process umask, read once: reading it means setting it (os.umask), which is process-wide,
+    # so two threads writing files at once could otherwise leave it at 0 for the whole process.
+    with _UMASK_LOCK:
+        if not _UMASK:
+            u = os.umask(0)
+            os.umask(u)
+            _UMASK.append(u)
+        return _UMASK[0]
 
 
 @contextlib.contextmanager
@@ -32,9 +48,7 @@ def atomic_write(path: str | os.PathLike, mode: str = "w", *, newline: str | Non
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)
+        os.chmod(tmp, 0o666 & ~_umask())
         kw = {} if mode == "wb" else {"newline": newline, "encoding": encoding}
         with os.fdopen(fd, mode, **kw) as fh:
             yield fh
