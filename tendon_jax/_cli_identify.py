@@ -6,7 +6,6 @@ Thin: parses, calls :mod:`tendon_jax._identify` and :mod:`tendon_jax.io`, prints
 from __future__ import annotations
 
 import math
-import sys
 from pathlib import Path
 
 from .cli import CliError, finite_float, positive_float, require_matplotlib, save_figure, setup_jax, write_csv
@@ -306,8 +305,7 @@ def _identify_rig(args, runs, cal, cal_dir) -> int:
     import numpy as np
 
     from ._rig_identify import (
-        CANDIDATES, DEFAULT_STRUCTURE, PAPER_CONTROLLER_MODEL, STANDARD, Structure, select, anchor_scores, compare_structures, compile_rig_programs,
-        fit_rig_dynamics,
+        CANDIDATES, DEFAULT_STRUCTURE, PAPER_CONTROLLER_MODEL, STANDARD, Structure, select, anchor_scores, compare_structures, fit_rig_dynamics,
         load_rig_data, tension_model_scores,
     )
     from .io import save_params
@@ -342,8 +340,6 @@ def _identify_rig(args, runs, cal, cal_dir) -> int:
     from concurrent.futures import ThreadPoolExecutor
 
     side = ThreadPoolExecutor(1)
-    # first, the programs of the fit's scores and of the dynamics fit (ready when the fit ends)
-    warm_f = side.submit(compile_rig_programs, data, runs)
     baseline_f = side.submit(tension_model_scores, runs, data, cal)
     anchors_f = side.submit(anchor_scores, data)
     try:
@@ -363,9 +359,6 @@ def _identify_rig(args, runs, cal, cal_dir) -> int:
         rig, dyn = fit_rig_dynamics(fit.rig, runs)
         lag, lag_rmse = dyn["motor_lag_s"], dyn["replay_rmse_deg"]
         baseline, anchors = baseline_f.result(), anchors_f.result()
-        if warm_f.exception() is not None:  # only a warm-up: the fit compiled what it needed itself
-            print(f"note: compiling the rig programs ahead failed ({type(warm_f.exception()).__name__}: "
-                  f"{warm_f.exception()}); the fit compiled them itself", file=sys.stderr)
     finally:  # a failed fit does not wait for them
         side.shutdown(wait=False, cancel_futures=True)
     _print_comparison(rows, baseline, anchors, data.groups(), best["label"])

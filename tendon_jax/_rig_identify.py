@@ -1042,26 +1042,6 @@ def _replay_arrays(runs, dt):
     return t, jnp.asarray(b.lengths[..., ::-1], dt), theta, mask
 
 
-def compile_rig_programs(data: RigData, runs=(), structure: Structure | None = None, base: Robot | None = None) -> None:
-    """Compile, without fitting, the programs that :func:`fit_rig`'s scores and
-    :func:`fit_rig_dynamics` run on ``data`` and ``runs`` (one evaluation each at the
-    structure's initial values).
-
-    For a caller with a spare core: ``identify`` runs it in a thread while the fit's own
-    Levenberg-Marquardt program compiles, so those programs are ready when the fit ends (XLA
-    compiles on one thread and releases the GIL). The later calls reuse them: same shapes,
-    same static settings.
-    """
-    base = Robot.paper() if base is None else base
-    st = DEFAULT_STRUCTURE if structure is None else structure
-    z = np.asarray(initial_vector(st), float)
-    rig = make_rig(z, st, base)
-    predict(rig, data, sensor_setup(rig, z, st))
-    if runs:
-        dt = rig.motor_lag.dtype
-        _replay_residuals(rig, jnp.asarray(0.05, dt), jnp.asarray(0.3, dt), *_replay_arrays(runs, dt))
-
-
 def fit_rig_dynamics(rig: RigPlant, runs, lag_bounds=(0.005, 0.5), damping_bounds=(0.003, 3.0), grid=(4, 8),
                      refine: int = 20) -> tuple[RigPlant, dict]:
     """The rig's dynamic parameters from the runs' trajectories: the drives' lag [s] and the links'
