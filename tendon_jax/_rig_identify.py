@@ -998,13 +998,15 @@ def _replay_residuals_traced(rig: RigPlant, lag, damping, t, cmds, theta, mask):
     return (mask * (pred - theta)).ravel()
 
 
-def _bounded_lm(rj, x0, lo, hi, max_evals: int, xtol: float = 1e-3, ftol: float = 1e-7):
+def _bounded_lm(res, jac, x0, lo, hi, max_evals: int, xtol: float = 1e-3, ftol: float = 1e-7, r0=None):
     # Levenberg-Marquardt on the host for a few parameters inside a box: a coordinate at a bound
     # whose descent direction leaves the box is frozen (active set), the step is clipped into the
-    # box. ``rj(x) -> (r, J)``. Returns (x, cost = r.r, evaluations).
+    # box. ``res(x) -> r``, ``jac(x, r) -> J`` (taken only at the start and at accepted points);
+    # ``r0``: the residuals at x0 if known. Returns (x, cost = r.r, residual evaluations, Jacobians).
     x = np.clip(np.asarray(x0, float), lo, hi)
-    r, J = (np.asarray(v) for v in rj(x))
-    c, lam, evals = float(r @ r), 1e-3, 1
+    r = np.asarray(res(x) if r0 is None or not np.array_equal(x, x0) else r0)
+    J = np.asarray(jac(x, r))
+    c, lam, evals, jacs = float(r @ r), 1e-3, int(r0 is None or not np.array_equal(x, x0)), 1
     while evals < max_evals and np.isfinite(c) and np.all(np.isfinite(J)):
         g = J.T @ r
         free = ~(((x <= lo + 1e-12) & (g > 0)) | ((x >= hi - 1e-12) & (g < 0)))
@@ -1018,10 +1020,14 @@ def _bounded_lm(rj, x0, lo, hi, max_evals: int, xtol: float = 1e-3, ftol: float 
         x_new = np.clip(x + dx, lo, hi)
         if np.max(np.abs(x_new - x)) < xtol * 1e-2:
             break
-        r2, J2 = (np.asarray(v) for v in rj(x_new))
+        r2 = np.asarray(res(x_new))
         c2 = float(r2 @ r2)
         evals += 1
-        if np.isfinite(c2) and c2 < c and np.all(np.isfinite(J2)):
+        J2 = None
+        if np.isfinite(c2) and c2 < c:
+            J2 = np.asarray(jac(x_new, r2))
+            jacs += 1
+        if J2 is not None and np.all(np.isfinite(J2)):
             small = (c - c2) <= ftol * c or np.max(np.abs(x_new - x)) < xtol
             x, r, J, c, lam = x_new, r2, J2, c2, max(lam / 3.0, 1e-12)
             if small:
@@ -1030,7 +1036,7 @@ def _bounded_lm(rj, x0, lo, hi, max_evals: int, xtol: float = 1e-3, ftol: float 
             lam *= 4.0
             if lam > 1e10:
                 break
-    return x, c, evals
+    return x, c, evals, jacs
 
 
 def _replay_arrays(runs, dt):
@@ -1051,8 +1057,8 @@ def fit_rig_dynamics(rig: RigPlant, runs, lag_bounds=(0.005, 0.5), damping_bound
     A log-spaced ``grid`` (lag x D) of the summed squared theta error over all runs (the runs
     padded to one length and vmapped; the grid points spread over the CPU cores), then from the
     best grid point at most ``refine`` evaluations of a Levenberg-Marquardt in (log lag, log D)
-    inside the bounds, its Jacobian by forward differences (three replays per evaluation, on
-    the CPU cores; lag and damping trade off along a curved valley, a slower drive or a more
+    inside the bounds, its Jacobian by forward differences (two replays on the CPU cores, at the
+    start and at each accepted step; lag and damping trade off along a curved valley, a slower drive or a more
     damped robot, which a Gauss-Newton step follows and a coordinate search does not). It
     replaced a Nelder-Mead of ~58 sequential replays; forward-mode Jacobians cost 5.3 replays
     (2.2 with the ROS2 steps' W frozen, but that derivative put the bundled runs' optimum 1 %
@@ -1081,7 +1087,8 @@ def fit_rig_dynamics(rig: RigPlant, runs, lag_bounds=(0.005, 0.5), damping_bound
     xs = np.log(np.stack([LL.ravel(), DD.ravel()], axis=1))
     r_first = res(xs[0])  # compile once, before the threads share the program
     # the grid's replays on every core (one sequential scan each)
-    c = np.asarray([float(r_first @ r_first)] + [float(r @ r) for r in _map_on_cores(res, xs[1:])])
+    rs = [r_first] + _map_on_cores(res, xs[1:])
+    c = np.asarray([float(r @ r) for r in rs])
     i = int(np.argmin(c))
     lo = np.log([lag_bounds[0], damping_bounds[0]])
     hi = np.log([lag_bounds[1], damping_bounds[1]])
@@ -1090,11 +1097,12 @@ def fit_rig_dynamics(rig: RigPlant, runs, lag_bounds=(0.005, 0.5), damping_bound
     # above the rounding of the replays in float32 too (1e-5 would be ~80 ulps there)
     fd = max(1e-5, 4.0 * float(np.sqrt(np.finfo(np.dtype(dt)).eps)))
 
-    def rj(x):
-        r0, *cols = _map_on_cores(res, [x, x + [fd, 0.0], x + [0.0, fd]])
-        return r0, np.stack([(cols[0] - r0) / fd, (cols[1] - r0) / fd], axis=1)
+    def jac(x, r):  # the two columns' replays on both cores
+        cols = _map_on_cores(res, [x + [fd, 0.0], x + [0.0, fd]])
+        return np.stack([(cols[0] - r) / fd, (cols[1] - r) / fd], axis=1)
 
-    x, mse, evals = _bounded_lm(rj, x0, lo, hi, max_evals=max(int(refine), 1))
+    # starts from the grid's own residuals; a trial's Jacobian only where the trial is accepted
+    x, mse, evals, jacs = _bounded_lm(res, jac, x0, lo, hi, max_evals=max(int(refine), 1), r0=rs[i])
     if not mse <= c[i]:  # never worse than the best grid point
         x, mse = x0, float(c[i])
     lag, Dv = float(math.exp(x[0])), float(math.exp(x[1]))
@@ -1103,7 +1111,7 @@ def fit_rig_dynamics(rig: RigPlant, runs, lag_bounds=(0.005, 0.5), damping_bound
     out = eqx.tree_at(lambda x: (x.motor_lag, x.robot.damping), rig,
                       (jnp.asarray(lag, dt), jnp.asarray(Dv, dt) * jnp.ones_like(rig.robot.damping)))
     return out, {"motor_lag_s": lag, "damping": Dv, "replay_rmse_deg": math.degrees(math.sqrt(mse)),
-                 "at_bound": at_bound, "replays": int(c.size + 3 * evals)}
+                 "at_bound": at_bound, "replays": int(c.size + evals + 2 * jacs)}
 
 
 def fit_rig_controller(runs, gains, n: int = 6, delays=(1, 2), filters=(0.0, 0.1, 0.2, 0.5, 1.0),

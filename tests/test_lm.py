@@ -69,8 +69,8 @@ def _rj_rosenbrock(x):
 def test_bounded_lm_follows_a_curved_valley_inside_the_box():
     from tendon_jax._rig_identify import _bounded_lm
 
-    x, c, evals = _bounded_lm(_rj_rosenbrock, np.array([-1.2, 1.0]), np.array([-2.0, -2.0]), np.array([2.0, 2.0]),
-                              max_evals=200)
+    x, c, evals, _ = _bounded_lm(lambda x: _rj_rosenbrock(x)[0], lambda x, r: _rj_rosenbrock(x)[1],
+                                 np.array([-1.2, 1.0]), np.array([-2.0, -2.0]), np.array([2.0, 2.0]), max_evals=200)
     np.testing.assert_allclose(x, [1.0, 1.0], atol=1e-4)
     assert c < 1e-8 and evals < 200
 
@@ -79,13 +79,16 @@ def test_bounded_lm_stops_on_an_active_bound_and_keeps_the_free_coordinate_optim
     # minimum of (x0 - 3)^2 + (x1 - 0.5)^2 outside the box x0 <= 1: x0 sits on its bound, x1 at 0.5
     from tendon_jax._rig_identify import _bounded_lm
 
-    def rj(x):
-        return np.array([x[0] - 3.0, x[1] - 0.5]), np.eye(2)
+    def res(x):
+        return np.array([x[0] - 3.0, x[1] - 0.5])
+
+    def jac(x, r):
+        return np.eye(2)
 
     x0 = np.array([0.0, -1.0])
-    x, c, evals = _bounded_lm(rj, x0, np.array([-1.0, -1.0]), np.array([1.0, 1.0]), max_evals=50)
+    x, c, evals, _ = _bounded_lm(res, jac, x0, np.array([-1.0, -1.0]), np.array([1.0, 1.0]), max_evals=50)
     assert x[0] == 1.0 and x[1] == pytest.approx(0.5, abs=1e-6)
     assert c == pytest.approx(4.0, abs=1e-9) and evals < 50
     # never worse than the start, and a start outside the box is clipped into it
-    x2, c2, _ = _bounded_lm(rj, np.array([5.0, 0.5]), np.array([-1.0, -1.0]), np.array([1.0, 1.0]), max_evals=5)
+    x2, c2, _, _ = _bounded_lm(res, jac, np.array([5.0, 0.5]), np.array([-1.0, -1.0]), np.array([1.0, 1.0]), max_evals=5)
     assert x2[0] == 1.0 and c2 <= 4.0 + 1e-12
