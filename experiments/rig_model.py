@@ -38,14 +38,20 @@ def main(argv: list[str] | None = None) -> int:
                          "(Structure(progressive=True); not among the default candidates)")
     ap.add_argument("--slack-antagonist", action="store_true",
                     help="also compare the structures whose released cable is slack in the closed-loop runs "
-                    "(tendon_jax._rig_identify.SLACK_ANTAGONIST_CANDIDATES; not among the default candidates; their "
-                    "held-out columns are not valid yet: the held-out fits stall, see the README)")
+                    "(tendon_jax._rig_identify.SLACK_ANTAGONIST_CANDIDATES; not among the default candidates; "
+                    "see the README)")
     ap.add_argument("--transients", choices=("on", "off"), default="off",
                     help="also fit the runs' slow samples between rise and steady state as statics at the commanded "
                     "lengths (tendon_jax._rig_identify.transient_samples; default off)")
     ap.add_argument("--taut-line", choices=("pooled", "per_run"), default="per_run",
                     help="the controller's taut-cable law read back from the runs: one line through every sample "
                     "(pooled) or one slope within the runs and the mean of their intercepts (per_run)")
+    ap.add_argument("--cv-starts", choices=("full", "all"), default="all",
+                    help="each held-out fit starts from the full fit and the seven standard starts and keeps the "
+                    "lowest training cost (all, the default: the held-out experiment never picks the fold's basin; the "
+                    "table gives each held-out cost's spread over the near-optimal starts), or from the full fit only "
+                    "(full: 8x less cross-validation work, optimistic where the cost has several basins). See "
+                    "tendon_jax.cross_validate")
     args = ap.parse_args(argv)
 
     import jax
@@ -75,7 +81,7 @@ def main(argv: list[str] | None = None) -> int:
         fit = tj.fit_rig(data, structures[0])
         rows = [{"label": structures[0].label, "fit": fit.scores, "cv": {}, "held_out_cost": math.nan, "_fit": fit}]
     else:
-        rows = compare_structures(data, structures, progress=print)
+        rows = compare_structures(data, structures, progress=print, cv_starts=args.cv_starts)
     best = select(rows) if not args.quick else rows[0]
     if not args.quick:  # every structure against the paper's text (reported; not used to select)
         for r in rows:
@@ -177,7 +183,7 @@ def main(argv: list[str] | None = None) -> int:
             osc[g_]["quasi_static_std_last_3s_deg"] = float(np.std(xq))
 
     report = {
-        "kept": best["label"], "parameters": fit.params(), "motor_lag_s": lag, "replay_rmse_deg": lag_rmse,
+        "kept": best["label"], "cv_starts": None if args.quick else args.cv_starts, "parameters": fit.params(), "motor_lag_s": lag, "replay_rmse_deg": lag_rmse,
         "dynamics": dyn,
         "comparison": [{k: v for k, v in r.items() if k != "_fit"} for r in rows],
         "tension_input": baseline, "anchors": anchors,
@@ -257,6 +263,14 @@ def _pct(x):
     return "n/a" if x is None or not math.isfinite(x) else f"{100 * x:.1f} %"
 
 
+def _spread(r) -> str:
+    """A row's held-out cost spread (``--cv-starts all``): near-optimal folds' range, folds from the full fit."""
+    if "held_out_cost_range" not in r:
+        return ""
+    lo, hi = r["held_out_cost_range"]
+    return f" ({lo:.3g}-{hi:.3g}; from the full fit {r['held_out_cost_from_full']:.3g})"
+
+
 def _write_md(path, rep, rows, data):
     groups = data.groups()
 
@@ -282,7 +296,7 @@ def _write_md(path, rep, rows, data):
         ex = r.get("external")
         ex_s = f"{ex['table1_10deg_max_abs_err_deg']:.3f} deg / {_pct(ex['caption_10deg_mean_rel'])}" if ex else ""
         lines.append(f"| {r['label']} | " + " | ".join(f"{cell(r['fit'], g)} / {cell(r['cv'], g)}" for g in groups)
-                     + f" | {r['held_out_cost']:.3g} | {ex_s} |")
+                     + f" | {r['held_out_cost']:.3g}{_spread(r)} | {ex_s} |")
     lines.append("| tension-input plant (static fit; the paper's law, no position gain) | " + " | ".join(cell(rep["tension_input"], g) for g in groups) + " | | |")
     for name, a in rep["anchors"].items():
         lines.append(f"| paper's affine fit 0.0288 gamma + 0.2332 (in-sample) | " +
@@ -291,7 +305,13 @@ def _write_md(path, rep, rows, data):
                      " | ".join(_pct(a["constant_mean_rel"]) if g == name else "" for g in groups) + " | | |")
     lines += ["", "Cells: calibration = rms tension error; regulation = max |steady-state theta error|; stiffness = "
               "mean relative error. Held-out cost = geometric mean over experiments of the held-out error in measurement "
-              "sigmas (0.15 N, 0.05 deg, 12 %).", "", "## Parameters", "", "| parameter | value | se |", "|---|---|---|"]
+              "sigmas (0.15 N, 0.05 deg, 12 %)." + (
+                  " Folds: each held-out fit keeps the lowest training cost of eight starts (the full fit and the seven "
+                  "standard ones); in brackets, the held-out cost's range over the starts within 1 of each fold's lowest "
+                  "training cost, and the held-out cost of the folds started from the full fit only."
+                  if any("held_out_cost_range" in r for r in rows) else
+                  " Folds: each held-out fit starts from the full fit (`--cv-starts all`: from eight starts)."),
+              "", "## Parameters", "", "| parameter | value | se |", "|---|---|---|"]
     for k, v in rep["parameters"].items():
         lines.append(f"| {k} | {v['value']:.5g} | {v['se']:.3g} |")
     t = rep["tune_0p3_at_8deg"]

@@ -83,10 +83,11 @@ _EXPORTS: dict[str, tuple[str, ...]] = {
         "commanded_lengths", "control_period", "initial_period_state", "rig_closed_loop",
         "rig_closed_loop_stiffness", "rig_joint_stiffness", "rig_open_loop_stiffness", "rig_replay",
         "rig_run_metrics", "rig_solver_options",
-        "rig_static_residual=static_residual", "static_tensions", "static_theta",
+        "rig_static_residual=static_residual", "static_tensions", "static_tensions_along", "static_theta",
     ),
     "_rig_identify": (
         "DEFAULT_STRUCTURE", "RigData", "RigFit", "Structure", "compare_structures", "cross_validate",
+        "held_out_cost", "held_out_cost_from_full", "held_out_cost_range",
         "fit_rig_controller", "fit_rig", "fit_rig_dynamics", "load_rig_data", "paper_controller",
     ),
 }

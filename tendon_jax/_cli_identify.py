@@ -79,7 +79,8 @@ def register(sub) -> None:
     p.add_argument("runs", nargs="+", metavar="RUN.csv", help="run files (time_s, theta_deg, L1_mm, L2_mm)")
     p.add_argument("--method", choices=("static", "trajectory", "both"), default="static")
     p.add_argument("--calibration-dir", metavar="DIR", default=None,
-                   help="folder with the calibration CSVs (default: next to the runs, or one folder up)")
+                   help="folder with the calibration CSVs (default: next to the runs, or one folder up); rig: "
+                   "their rows in the order the sweep ran (the model's statics follow the sweep)")
     p.add_argument("--out", required=True, metavar="PARAMS.json", help="params file to write")
     p.add_argument("--n", type=int, default=6, help="number of links of the model (default 6)")
     p.add_argument("--scale", type=_scale, default=None, metavar="NAME=VALUE",
@@ -119,6 +120,11 @@ def register(sub) -> None:
                    help="rig: fit and cross-validate (leave one experiment out) the candidate structures and keep "
                    "the admissible one with the lowest held-out error: standard (4 structures, default), all (8), "
                    "or none (the default structure, no cross-validation)")
+    p.add_argument("--cv-starts", choices=("full", "all"), default="full",
+                   help="rig, with --compare: each held-out fit starts from the full fit (full, default; fast, "
+                   "optimistic where the cost has several basins), or also from the seven standard starts, keeping "
+                   "the lowest training cost (all: the held-out experiment never picks the fold's basin; 8x the "
+                   "cross-validation's work; experiments/rig_model.py's default)")
     p.add_argument("--paper-statics", choices=("on", "off"), default="on",
                    help="rig: also fit the paper's own identification experiment (15 equilibria, 1-15 deg) as 'the "
                    "law's commands at theta hold the rig at theta' (default on; it describes the paper's "
@@ -346,7 +352,8 @@ def _identify_rig(args, runs, cal, cal_dir) -> int:
         if args.compare in ("standard", "all"):
             print("model comparison (leave one experiment out; held-out cost = geometric mean of the held-out errors "
                   "in measurement sigmas):")
-            rows = compare_structures(data, CANDIDATES if args.compare == "all" else STANDARD, progress=print)
+            rows = compare_structures(data, CANDIDATES if args.compare == "all" else STANDARD, progress=print,
+                                      cv_starts=args.cv_starts)
         else:
             from ._rig_identify import fit_rig
 
@@ -362,7 +369,8 @@ def _identify_rig(args, runs, cal, cal_dir) -> int:
     finally:  # a failed fit does not wait for them
         side.shutdown(wait=False, cancel_futures=True)
     _print_comparison(rows, baseline, anchors, data.groups(), best["label"])
-    print(f"kept: {best['label']}" + (" (lowest held-out cost)" if best["cv"] is not None else " (--compare none)")
+    print(f"kept: {best['label']}" + (" (within 5 % of the lowest held-out cost, the fewest parameters; the structure in use on a tie)"
+                                      if best["cv"] is not None else " (--compare none)")
           + f"; from the runs' trajectories: drives' lag {lag * 1e3:.1f} ms, link damping {dyn['damping']:.3g} N m s/rad "
           f"(replay RMSE {lag_rmse:.3f} deg" + (f"; at the search bound: {', '.join(dyn['at_bound'])}" if dyn["at_bound"] else "")
           + ")")
@@ -379,6 +387,7 @@ def _identify_rig(args, runs, cal, cal_dir) -> int:
         "parameters": fit.params(),
         "scores_in_sample": fit.scores,
         "scores_held_out": best["cv"],
+        "cross_validation_starts": None if args.compare == "none" else args.cv_starts,
         "model_comparison": [{k: v for k, v in r.items() if k != "_fit"} for r in rows]
         + [{"label": "tension-input (static fit, paper's signs, c1 fixed; the paper's law, no position gain)", "fit": baseline},
            {"label": "anchors", "fit": anchors}],

@@ -262,6 +262,64 @@ def static_tensions(rig: RigPlant, lengths: Float[ArrayLike, " 2"], theta0: floa
     return th, cable_tensions(rig, th * jnp.ones((rig.n,), th.dtype), lengths)
 
 
+#: Where a continued Newton fails, the starts it retries from [rad] (one batched solve).
+_RETRY_STARTS = tuple(float(x) for x in np.linspace(-0.8, 0.8, 9))
+
+
+def _theta_nearest_root(rig: RigPlant, L, residual, th_prev, th_failed, tol):
+    # Newton from every retry start at once (vmapped: one copy of the solve in the program), then,
+    # of the solutions that converged (|residual| <= tol), the one nearest th_prev; if none did, the
+    # smallest residual. th_failed unless that is better than it (NaN counts as worse).
+    starts = jnp.asarray(_RETRY_STARTS, dtype=jnp.result_type(float))
+    ths = jax.vmap(lambda t0: static_theta(rig, L, t0))(starts)
+    r = jnp.abs(jax.vmap(residual)(ths))
+    r = jnp.where(jnp.isnan(r), jnp.inf, r)
+    conv = r <= tol
+    j = jnp.where(jnp.any(conv), jnp.argmin(jnp.where(conv, jnp.abs(ths - th_prev), jnp.inf)), jnp.argmin(r))
+    r_failed = jnp.abs(residual(th_failed))
+    return jnp.where(~(r[j] >= r_failed), ths[j], th_failed)
+
+
+def static_tensions_along(rig: RigPlant, lengths: Float[ArrayLike, "m 2"], theta0: float = 0.05,
+                          tol: float | None = None):
+    """``(theta, u)`` along a sweep of drive lengths [m] (rows in the order the sweep ran).
+
+    Continuation: each equilibrium is solved from the previous one (Newton, as
+    :func:`static_theta`), so the solution follows the branch that the rig itself followed as its
+    drives moved (where the statics have several equilibria, a fixed start can jump between them
+    from one parameter value to the next). Where the continued Newton leaves a residual above
+    ``tol`` [N m] (default 1e-9 in float64, 1e-5 in float32: past a fold, where the branch ends and
+    the rig snaps through, or a stalled Newton) the point takes, of Newton's solutions from nine
+    starts over [-0.8, 0.8] rad, the converged one nearest the previous point. The first point
+    starts from ``theta0``. The order of the rows matters: give them as the sweep ran.
+
+    That retry runs inside a ``lax.cond``, only where it is needed, also under ``jax.jacfwd``
+    (whose vmap batches tangents, not the predicate); vmapped over sweeps it becomes a select,
+    and runs at every point (right, about ten times the work).
+    """
+    n = rig.n
+    lengths = jnp.asarray(lengths)
+    dt = jnp.result_type(float)
+    if tol is None:
+        tol = 1e-9 if dt == jnp.float64 else 1e-5
+
+    def res_at(L):
+        return lambda th: static_residual(rig, th * jnp.ones((n,), lengths.dtype), L)[0]
+
+    def body(th_prev, L):
+        res = res_at(L)
+        th_c = static_theta(rig, L, th_prev)
+
+        def fallback(th_c):
+            return _theta_nearest_root(rig, L, res, th_prev, th_c, tol)
+
+        th = jax.lax.cond(jnp.abs(res(th_c)) <= tol, lambda t: t, fallback, th_c)
+        return th, (th, cable_tensions(rig, th * jnp.ones((n,), th.dtype), L))
+
+    _, (th, u) = jax.lax.scan(body, jnp.asarray(theta0, dtype=dt), lengths)
+    return th, u
+
+
 # ---------------------------------------------------------------------------------
 # The controller as the rig ran it, statically
 # ---------------------------------------------------------------------------------

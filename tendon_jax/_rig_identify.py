@@ -3,7 +3,8 @@
 Experiments (each simulated with the controller that ran it, never with the model being fitted):
 
 - ``calibration``: load-cell sweeps of both drives; the model predicts both tensions from
-  both lengths through the statics (:func:`~tendon_jax.static_tensions`);
+  both lengths through the statics, solved along the sweep as it ran
+  (:func:`~tendon_jax.static_tensions_along`: the rows in the files' order);
 - ``regulation``: the steady states of closed-loop runs; the recorded (commanded) lengths
   are the input, the model predicts theta (:func:`~tendon_jax.static_theta`);
 - ``openloop``: transverse tip stiffness vs equal tensions mu at theta = 0, drives fixed;
@@ -39,6 +40,7 @@ from ._rig import (
     rig_closed_loop_stiffness,
     rig_open_loop_stiffness,
     static_tensions,
+    static_tensions_along,
     static_theta,
 )
 from ._robot import PAPER_ALPHA1, PAPER_ALPHA2, PAPER_C1, PAPER_C2, Robot
@@ -215,7 +217,8 @@ def load_rig_data(runs: Sequence, *, calibration_dir=None, open_loop=None, close
 
     ``runs``: :class:`tendon_jax.io.Run` objects (steady states from ``window`` [s]); runs whose
     names carry the gains (``<deg>deg_Kd<kd>_gamma<g>``) also fix the controller's length law;
-    ``calibration_dir``: folder with the two calibration CSVs; ``open_loop``: path of the
+    ``calibration_dir``: folder with the two calibration CSVs (rows in the order the sweep ran: the
+    rig's statics follow it, :func:`~tendon_jax.static_tensions_along`); ``open_loop``: path of the
     open-loop stiffness CSV; ``closed_loop``: ``[(path, theta_ref_deg), ...]``.
 
     ``paper_statics`` (default on when the runs fix the law): also use the paper's own
@@ -504,7 +507,8 @@ def _predict(rig: RigPlant, a: _Arrays, rig_cal: RigPlant | None = None) -> list
     rig_cal = rig if rig_cal is None else rig_cal
     out = []
     if a.cal_tensions.shape[0]:
-        out.append(jax.vmap(lambda L: static_tensions(rig_cal, L)[1])(a.cal_lengths))
+        # along the sweep as it ran (continuation: the branch the rig followed; see static_tensions_along)
+        out.append(static_tensions_along(rig_cal, a.cal_lengths)[1])
     if a.ps_theta.shape[0]:
         # where the law's commands at theta hold the rig (not the loop's fixed point: see
         # load_rig_data), cable 1's tension there and the law's (for the tension-scale prior)
@@ -544,28 +548,34 @@ def _predict_jit(rig: RigPlant, a: _Arrays, rig_cal: RigPlant | None = None) -> 
     return _program("rig_predict", lambda x: _predict(*x), (rig, a, rig_cal))
 
 
+def _wt(x, w):
+    # x * w, and exactly 0 where w = 0 (a held-out experiment): NaN * 0 is NaN, and a held-out
+    # prediction that fails must not steer the fold's fit by rejecting its steps
+    return jnp.where(w > 0, x * w, 0.0)
+
+
 def _weighted_residuals(rig: RigPlant, a: _Arrays, w, rig_cal=None) -> jax.Array:
     # Residuals of every experiment, each scaled by its group's weight w[group] (0 = held out).
     p = _predict(rig, a, rig_cal)
     r, i, gi = [], 0, 0
     if a.cal_tensions.shape[0]:
-        r.append(((p[i] - a.cal_tensions) / SIGMA_U).ravel() * w[gi]); i += 1; gi += 1
+        r.append(_wt(((p[i] - a.cal_tensions) / SIGMA_U).ravel(), w[gi])); i += 1; gi += 1
     if a.ps_theta.shape[0]:
         th, u1, u_law = p[i]
-        r.append((th - a.ps_theta) / SIGMA_PAPER_STATICS * w[gi])
+        r.append(_wt((th - a.ps_theta) / SIGMA_PAPER_STATICS, w[gi]))
         # tension scale: the law's tensions became lengths through a load-cell calibration, so the
         # rig's cable tension where the law holds it is the law's within a factor ~2 (no load
         # cells in the runs: without this the scale of the closed-loop tensions is free)
-        r.append(jnp.log((u1 + 1.0) / (u_law + 1.0)) / SIGMA_LOG_TENSION_SCALE * w[gi]); i += 1; gi += 1
+        r.append(_wt(jnp.log((u1 + 1.0) / (u_law + 1.0)) / SIGMA_LOG_TENSION_SCALE, w[gi])); i += 1; gi += 1
     if a.ss_theta.shape[0]:
-        r.append((p[i] - a.ss_theta) / SIGMA_THETA * w[gi + a.ss_group]); i += 1
+        r.append(_wt((p[i] - a.ss_theta) / SIGMA_THETA, w[gi + a.ss_group])); i += 1
         gi += a.n_reg
     if a.tr_theta.shape[0]:
-        r.append((p[i] - a.tr_theta) / SIGMA_TRANSIENT * w[gi]); i += 1; gi += 1
+        r.append(_wt((p[i] - a.tr_theta) / SIGMA_TRANSIENT, w[gi])); i += 1; gi += 1
     if a.ol_mu.shape[0]:
-        r.append(jnp.log(jnp.maximum(p[i], 1e-6) / a.ol_K) / a.ol_rel_sd * w[gi]); i += 1; gi += 1
+        r.append(_wt(jnp.log(jnp.maximum(p[i], 1e-6) / a.ol_K) / a.ol_rel_sd, w[gi])); i += 1; gi += 1
     for _, _, K in a.cl:
-        r.append(jnp.log(jnp.maximum(p[i], 1e-6) / K) / SIGMA_LOG_K * w[gi]); i += 1; gi += 1
+        r.append(_wt(jnp.log(jnp.maximum(p[i], 1e-6) / K) / SIGMA_LOG_K, w[gi])); i += 1; gi += 1
     return jnp.concatenate(r)
 
 
@@ -758,22 +768,92 @@ def fit_rig(data: RigData, structure: Structure | None = None, base: Robot | Non
     return RigFit(structure, z, cov, rig, cost, used, scores(rig, data, sensor_setup(rig, z, structure)), int(steps))
 
 
+#: Training costs within this of a fold's lowest count as equally good fits of the fold's data
+#: (a change of 1 in the weighted sum of squares: one standard deviation along one direction).
+NEAR_OPTIMAL_COST = 1.0
+
+
+def _score_metrics(s: dict) -> dict:
+    """The numeric summary keys of one experiment's score (those :func:`held_out_cost` reads)."""
+    return {k: v for k, v in s.items() if k in ("rms_N", "max_abs_deg", "rms_deg", "mean_rel")}
+
+
 def cross_validate(data: RigData, structure: Structure | None = None, base: Robot | None = None,
-                   full: RigFit | None = None) -> dict:
-    """Leave-one-experiment-out: for each experiment, fit on the others (warm start) and score it.
+                   full: RigFit | None = None, starts: str = "full") -> dict:
+    """Leave-one-experiment-out: for each experiment, fit on the others and score it.
+
+    ``starts``:
+
+    - ``"full"``: each fold starts from the full fit only (fast). The fold then stays in the basin
+      that the full data chose, held-out experiment included: an optimistic score where the cost
+      has several basins.
+    - ``"all"``: each fold also runs from every standard start (:func:`fit_rig`'s seven) and keeps
+      the lowest *training* cost, so that the held-out experiment does not choose the basin its
+      prediction comes from (it still shaped two of the candidates: the full fit and, on the
+      bundled data, :data:`BUNDLED_OPTIMUM`). Each score then also holds ``"starts"``: the training cost per start (the full fit's
+      first), the chosen start, the score reached from the full fit (``"from_full"``) and, over the
+      starts within :data:`NEAR_OPTIMAL_COST` of the lowest training cost (fits the training data
+      cannot tell apart), each metric's ``[min, max]`` (``"range"``). Eight times the work.
 
     Returns ``{experiment: held-out score}`` (the keys of :func:`scores`).
     """
+    if starts not in ("full", "all"):
+        raise ValueError(f"cross_validate: starts={starts!r}; allowed: 'full' or 'all'")
     groups = data.groups()
     structure = DEFAULT_STRUCTURE if structure is None else structure
     full = fit_rig(data, structure, base) if full is None else full
-    def held_out(i):
+    z_starts = [np.asarray(full.z, float)] + (_starts(structure) if starts == "all" else [])
+
+    def held_out(pair):
+        i, j = pair
         w = np.ones(len(groups))
         w[i] = 0.0
-        return fit_rig(data, structure, base, z0=full.z, weights=w).scores[groups[i]]
+        f = fit_rig(data, structure, base, z0=z_starts[j], weights=w)
+        return f.cost, f.scores[groups[i]]
 
     # the folds on every core: the full fit compiled their program
-    return dict(zip(groups, _map_on_cores(held_out, range(len(groups)))))
+    pairs = [(i, j) for i in range(len(groups)) for j in range(len(z_starts))]
+    res = dict(zip(pairs, _map_on_cores(held_out, pairs)))
+    out = {}
+    for i, g in enumerate(groups):
+        costs = np.array([res[(i, j)][0] for j in range(len(z_starts))])
+        if starts == "full":
+            out[g] = res[(i, 0)][1]
+            continue
+        ok = np.isfinite(costs)
+        j_best = int(np.argmin(np.where(ok, costs, np.inf))) if ok.any() else 0
+        s = dict(res[(i, j_best)][1])
+        near = [j for j in range(len(z_starts)) if ok[j] and costs[j] <= costs[j_best] + NEAR_OPTIMAL_COST] or [j_best]
+        rng = {}
+        for k in _score_metrics(s):
+            v = [res[(i, j)][1][k] for j in near]
+            rng[k] = [float(np.nanmin(v)), float(np.nanmax(v))] if np.any(np.isfinite(v)) else [math.nan, math.nan]
+        s["starts"] = {"train_costs": [float(c) for c in costs], "chosen": j_best, "n_near": len(near),
+                       "from_full": _score_metrics(res[(i, 0)][1]), "range": rng}
+        out[g] = s
+    return out
+
+
+def held_out_cost_range(cv: dict) -> tuple[float, float]:
+    """For a cross-validation with ``starts="all"``: :func:`held_out_cost` with every experiment at
+    the best and at the worst of its near-optimal folds' scores (the spread that the folds' start
+    choice leaves; equal bounds when each fold's optimum is unique)."""
+    lo, hi = {}, {}
+    for g, s in cv.items():
+        r = (s.get("starts") or {}).get("range")
+        if not r:
+            return math.nan, math.nan
+        lo[g] = {k: v[0] for k, v in r.items()}
+        hi[g] = {k: v[1] for k, v in r.items()}
+    return held_out_cost(lo), held_out_cost(hi)
+
+
+def held_out_cost_from_full(cv: dict) -> float:
+    """For a cross-validation with ``starts="all"``: :func:`held_out_cost` of the folds started from
+    the full fit only (what ``starts="full"`` gives)."""
+    if not all("starts" in s for s in cv.values()):
+        return math.nan
+    return held_out_cost({g: s["starts"]["from_full"] for g, s in cv.items()})
 
 
 # ---------------------------------------------------------------------------------
@@ -805,9 +885,9 @@ TWO_KNEE_CANDIDATES = (
 #: The released cable slack in the closed-loop runs (``Structure.antagonist_slack``), compared
 #: after :data:`CANDIDATES` by ``experiments/rig_model.py --slack-antagonist``: the hypothesis
 #: the kept model's unstable K_d = 5, 10 loops point to (session 10). Not among the default
-#: candidates: added after seeing the kept model's closed loops; and its leave-one-out numbers
-#: are not yet valid (its held-out fits stall where the calibration statics of its parameters
-#: fold: see the README's rig section).
+#: candidates: added after seeing the kept model's closed loops. Since the calibration statics
+#: follow the sweep (session 12) its folds cross-validate: held-out cost 6.78 / 7.21 against the
+#: kept structure's 5.87 (start-independent folds; see the README's rig section).
 SLACK_ANTAGONIST_CANDIDATES = (
     Structure(friction=True, antagonist_slack=True),
     Structure(friction=True, knee=True, antagonist_slack=True),
@@ -825,9 +905,10 @@ PROGRESSIVE_CANDIDATES = (
 )
 
 
-#: The structure the full comparison keeps on the bundled data (admissible, lowest held-out cost:
+#: The structure the full comparison keeps on the bundled data (admissible, :func:`select`:
 #: ``experiments/rig_model.py``): pre-sliding friction, one cable stiffness, a fitted slack knee
-#: (held-out cost 4.23; next: +nonlinear U_E and rig+friction 5.59, +2k 6.56). Until the
+#: (held-out cost 5.87 with start-independent folds, session 12; +2k 5.81, a tie within 5 %, so the
+#: structure in use stays; with the folds from the full fit only, 4.23 against +2k's 6.56). Until the
 #: controller's taut-cable law was read back without the damping term and with one slope within
 #: the runs (session 9), "+2k" was kept (3.18); see the README's rig section. ``fit_rig`` and
 #: ``identify --compare none`` use it.
@@ -942,23 +1023,36 @@ def admissible(row: dict, bar: float = ADMISSIBLE_STIFFNESS_REL) -> bool:
     return all(v["mean_rel"] <= bar for v in cl)
 
 
-def select(rows: list[dict], tolerance: float = 0.05) -> dict:
+def select(rows: list[dict], tolerance: float = 0.05, prefer: str | None = None) -> dict:
     """The row to keep: among the admissible structures (:func:`admissible`; all, if none is), the
-    fewest parameters among those within ``tolerance`` of the lowest held-out cost."""
+    fewest parameters among those within ``tolerance`` of the lowest held-out cost; among those,
+    the structure labelled ``prefer`` (default: :data:`DEFAULT_STRUCTURE`, the one in use) if it is
+    there, else the lowest held-out cost. A change of model needs the held-out cost to say so by
+    more than ``tolerance`` (on the bundled data the kept structure's own folds spread by ~16 %
+    over their near-optimal starts: :func:`cross_validate`, ``starts="all"``)."""
+    prefer = DEFAULT_STRUCTURE.label if prefer is None else prefer
     finite = [r for r in rows if r.get("cv") is not None and np.isfinite(r["held_out_cost"])]
     if not finite:
         return rows[0]
     finite = [r for r in finite if admissible(r)] or finite
     best = min(r["held_out_cost"] for r in finite)
     near = [r for r in finite if r["held_out_cost"] <= best * (1 + tolerance)]
-    return min(near, key=lambda r: (r["n_params"], r["held_out_cost"]))
+    fewest = min(r["n_params"] for r in near)
+    near = [r for r in near if r["n_params"] == fewest]
+    for r in near:
+        if r["label"] == prefer:
+            return r
+    return min(near, key=lambda r: r["held_out_cost"])
 
 
-def compare_structures(data: RigData, structures=CANDIDATES, base: Robot | None = None, progress=None) -> list[dict]:
+def compare_structures(data: RigData, structures=CANDIDATES, base: Robot | None = None, progress=None,
+                       cv_starts: str = "full") -> list[dict]:
     """Fit and cross-validate (leave one experiment out) each structure; rows sorted as given.
 
     Each row: ``label``, ``structure`` (dict), ``fit`` (in-sample scores), ``cv`` (held-out
     scores), ``held_out_cost`` (:func:`held_out_cost`), ``n_params``, ``fit`` object under ``_fit``.
+    ``cv_starts``: the folds' starts (:func:`cross_validate`); with ``"all"`` a row also holds
+    ``held_out_cost_from_full`` and ``held_out_cost_range`` (:func:`held_out_cost_range`).
     ``progress(msg)`` is called per structure.
     """
     rows = []
@@ -971,17 +1065,23 @@ def compare_structures(data: RigData, structures=CANDIDATES, base: Robot | None 
             if "Lambda_cal1" in st.names() and "Lambda_cal1" not in prev:
                 z0[st.names().index("Lambda_cal1")] = prev["Lambda1"]
                 z0[st.names().index("Lambda_cal2")] = prev["Lambda2"]
-        f = fit_rig(data, st, base, z0=z0)
-        if best is not None:  # and from the structure's own start: keep the better optimum
-            f2 = fit_rig(data, st, base)
-            f = f2 if f2.cost < f.cost else f
-        cv = cross_validate(data, st, base, full=f)
+        f = fit_rig(data, st, base)  # from the structure's own starts (fit_rig's seven)
+        if best is not None:  # and from the best fit so far: keep the better optimum
+            f2 = fit_rig(data, st, base, z0=z0)
+            f = f2 if np.isfinite(f2.cost) and not f2.cost >= f.cost else f
+        cv = cross_validate(data, st, base, full=f, starts=cv_starts)
         rows.append({"label": st.label, "structure": dataclasses.asdict(st), "fit": f.scores, "cv": cv,
                      "held_out_cost": held_out_cost(cv), "n_params": len(st.names()), "_fit": f})
+        extra = ""
+        if cv_starts == "all":
+            rows[-1]["held_out_cost_from_full"] = held_out_cost_from_full(cv)
+            rows[-1]["held_out_cost_range"] = list(held_out_cost_range(cv))
+            lo, hi = rows[-1]["held_out_cost_range"]
+            extra = f" (near-optimal folds {lo:.4g}-{hi:.4g}; folds from the full fit {rows[-1]['held_out_cost_from_full']:.4g})"
         if best is None or f.cost < best["_fit"].cost:
             best = rows[-1]
         if progress is not None:
-            progress(f"  {st.label:34s} in-sample cost {f.cost:10.4g}  held-out cost {rows[-1]['held_out_cost']:.4g}")
+            progress(f"  {st.label:34s} in-sample cost {f.cost:10.4g}  held-out cost {rows[-1]['held_out_cost']:.4g}" + extra)
     return rows
 
 

@@ -100,13 +100,14 @@ def test_progressive_taut_branch_stiffens_with_stretch_and_inverts():
 
 def _uniform_residual_numpy(theta, L, p):
     # independent re-implementation of the uniform statics: row i of -grad U + G u at q = theta 1
-    n, g0, g1, a1, a2 = 6, 0.029, -0.008, -0.3, 3.4
+    n, g0, g1, a1, a2 = 6, 0.029, -0.008, p.get("a1", -0.3), 3.4
+    k1, k2 = p.get("k", (20000.0, 15000.0))
     dP1 = -(g0 * n * theta + g1 * n * (1 - math.cos(theta)))
     dP2 = g0 * n * theta - g1 * n * (1 - math.cos(theta))
     w = p["knee"]
     sp = lambda x: w * math.log1p(math.exp(x / w)) if x / w < 50 else x  # noqa: E731
-    u1 = 1.6 + 20000.0 * sp(0.2535 + dP1 - L[0])
-    u2 = 1.6 + 15000.0 * sp(0.2456 + dP2 - L[1])
+    u1 = 1.6 + k1 * sp(0.2535 + dP1 - L[0])
+    u2 = 1.6 + k2 * sp(0.2456 + dP2 - L[1])
     return -(a1 * math.sin(n * theta) + a2 * theta) + (g0 + g1 * math.sin(theta)) * u1 + (g1 * math.sin(theta) - g0) * u2
 
 
@@ -118,6 +119,64 @@ def test_static_theta_matches_independent_root(L):
     assert th == pytest.approx(ref, abs=1e-9)
     r = tj.rig_static_residual(rig, th * jnp.ones(rig.n), jnp.asarray(L))
     assert float(jnp.max(jnp.abs(r))) < 1e-9
+
+
+def test_static_tensions_along_a_sweep_follow_their_branch_and_snap_through_at_its_fold():
+    """Soft cables on a non-convex U (alpha1 = -2.8): three equilibria while cable 1 is shortened
+    by up to 28 mm, one beyond (the near-straight branch folds). Solved by continuation, the sweep
+    stays on the branch it starts on (each point the independent root nearest the previous one:
+    the near branch from the default start, the bent one from theta0 = 0.4) and, past the fold,
+    takes the one root left, as the rig snaps through. A fixed start (``static_tensions``) agrees
+    before the fold and is no equilibrium after it (plain Newton stalls)."""
+    robot = tj.Robot.paper(alpha1=-2.8, alpha2=3.4, g0=0.029, g1_coef=-0.008)
+    rig = tj.RigPlant(robot=robot, k_cable=[1000.0, 1000.0], taut_length=[0.2535, 0.2456], u_floor=1.6,
+                      sigma=0.0, motor_lag=0.05, knee=2e-4)
+    p = {"knee": 2e-4, "a1": -2.8, "k": (1000.0, 1000.0)}
+    L = np.stack([0.2535 - 2e-3 * np.arange(20), np.full(20, 0.2456)], 1)
+    grid = np.linspace(-0.6, 0.7, 1301)
+    roots = []
+    for l in L:
+        r = np.array([_uniform_residual_numpy(t, l, p) for t in grid])
+        i = np.nonzero(np.diff(np.sign(r)) != 0)[0]
+        roots.append(np.array([brentq(_uniform_residual_numpy, grid[j], grid[j + 1], args=(l, p), xtol=1e-14) for j in i]))
+    n_roots = [len(r) for r in roots]
+    assert n_roots == [3] * 15 + [1] * 5, n_roots
+
+    def follows(th, start):
+        prev = start
+        for t, rr in zip(np.asarray(th), roots):
+            assert t == pytest.approx(rr[np.argmin(np.abs(rr - prev))], abs=1e-9)
+            prev = t
+
+    th_near, u_near = tj.static_tensions_along(rig, jnp.asarray(L))
+    follows(th_near, 0.05)
+    assert np.all(np.asarray(th_near)[:15] < 0) and np.all(np.asarray(th_near)[15:] > math.radians(15))  # the snap
+    th_bent, _ = tj.static_tensions_along(rig, jnp.asarray(L), theta0=0.4)
+    follows(th_bent, 0.4)
+    assert np.all(np.asarray(th_bent) > math.radians(15))
+    fixed_th, fixed_u = jax.vmap(lambda l: tj.static_tensions(rig, l))(jnp.asarray(L))
+    np.testing.assert_allclose(np.asarray(th_near)[:15], np.asarray(fixed_th)[:15], atol=1e-12)
+    np.testing.assert_allclose(np.asarray(u_near)[:15], np.asarray(fixed_u)[:15], atol=1e-9)
+    stalled = [abs(_uniform_residual_numpy(float(t), l, p)) for t, l in zip(np.asarray(fixed_th)[15:], L[15:])]
+    assert min(stalled) > 1e-3
+
+    # the derivative through the retry (past the fold) and through the continued Newton (before it):
+    # jacfwd in alpha2 against central differences of the independent root
+    def theta_of(a2):
+        r = eqx.tree_at(lambda x: x.robot.alpha2, rig, a2)
+        return tj.static_tensions_along(r, jnp.asarray(L))[0]
+
+    d = np.asarray(jax.jacfwd(theta_of)(jnp.asarray(3.4)))
+    h = 1e-5
+    for i in (10, 17):
+        def root(a2, i=i):
+            def f(t):
+                q = dict(p)
+                return _uniform_residual_numpy(t, L[i], q) + (3.4 - a2) * t  # alpha2 enters as -alpha2 theta
+            t0 = float(np.asarray(th_near)[i])
+            return brentq(f, t0 - 0.05, t0 + 0.05, xtol=1e-15)
+        fd = (root(3.4 + h) - root(3.4 - h)) / (2 * h)
+        assert d[i] == pytest.approx(fd, rel=1e-5)
 
 
 def test_calibration_branches_come_out_of_the_model():

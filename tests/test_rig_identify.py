@@ -283,3 +283,69 @@ def test_progressive_structure_is_the_kept_one_plus_a_stiffening_closed_loop_cab
     assert float(sensor_setup(rig, jnp.asarray(z), prog).k_progressive) == 0.0
     z0 = np.array([BUNDLED_OPTIMUM[k] for k in DEFAULT_STRUCTURE.names()])
     assert float(make_rig(jnp.asarray(z0), DEFAULT_STRUCTURE, base).k_progressive) == 0.0
+
+
+def test_cross_validate_all_starts_keeps_the_lowest_training_cost_and_reports_the_spread(monkeypatch):
+    """starts="all": each fold keeps the start with the lowest *training* cost (not the best held-out
+    score), and reports the range over the starts within NEAR_OPTIMAL_COST of it and the score from
+    the full fit. The fits are stand-ins with set costs: this checks the selection rule only."""
+    from types import SimpleNamespace
+
+    from tendon_jax import _rig_identify as ri
+
+    class D:
+        def groups(self):
+            return ["calibration", "openloop"]
+
+    # start 0 is the full fit's z; starts 1..3 the standard ones (here three)
+    monkeypatch.setattr(ri, "_starts", lambda st: [np.array([1.0]), np.array([2.0]), np.array([3.0])])
+    # training cost and held-out score per (held-out group, start)
+    table = {("calibration", 0): (10.5, 5.0), ("calibration", 1): (9.5, 1.0), ("calibration", 2): (9.0, 2.0),
+             ("calibration", 3): (30.0, 0.1),
+             ("openloop", 0): (7.0, 0.3), ("openloop", 1): (np.nan, 0.0), ("openloop", 2): (12.0, 0.01),
+             ("openloop", 3): (7.5, 0.5)}
+
+    def fake_fit(data, structure, base, z0, weights):
+        g = data.groups()[int(np.argmin(weights))]
+        cost, v = table[(g, int(z0[0]))]
+        key = "rms_N" if g == "calibration" else "mean_rel"
+        return SimpleNamespace(cost=cost, scores={g: {key: v, "errors_deg": []}})
+
+    monkeypatch.setattr(ri, "fit_rig", fake_fit)
+    full = SimpleNamespace(z=np.array([0.0]))
+    cv = ri.cross_validate(D(), ri.DEFAULT_STRUCTURE, full=full, starts="all")
+    c, o = cv["calibration"], cv["openloop"]
+    assert c["rms_N"] == 2.0 and c["starts"]["chosen"] == 2           # lowest training cost, not the best score
+    assert c["starts"]["n_near"] == 2 and c["starts"]["range"]["rms_N"] == [1.0, 2.0]  # 9.0 and 9.5 within 1
+    assert c["starts"]["from_full"] == {"rms_N": 5.0}
+    assert o["mean_rel"] == 0.3 and o["starts"]["chosen"] == 0          # a non-finite cost is never chosen
+    assert o["starts"]["range"]["mean_rel"] == [0.3, 0.5]
+    lo, hi = ri.held_out_cost_range(cv)
+    assert lo < ri.held_out_cost(cv) < hi  # calibration at 1.0 / 2.0 N, open loop at 30 / 50 %
+    assert lo == pytest.approx(ri.held_out_cost({"calibration": {"rms_N": 1.0}, "openloop": {"mean_rel": 0.3}}))
+    assert ri.held_out_cost_from_full(cv) == pytest.approx(ri.held_out_cost({"calibration": {"rms_N": 5.0},
+                                                                            "openloop": {"mean_rel": 0.3}}))
+    # the default keeps the old behaviour: the full fit's start only
+    cv_full = ri.cross_validate(D(), ri.DEFAULT_STRUCTURE, full=full)
+    assert cv_full["calibration"]["rms_N"] == 5.0 and "starts" not in cv_full["calibration"]
+    with pytest.raises(ValueError, match="starts"):
+        ri.cross_validate(D(), ri.DEFAULT_STRUCTURE, full=full, starts="best")
+
+
+def test_select_keeps_the_structure_in_use_unless_the_held_out_cost_says_otherwise_by_more_than_the_tolerance():
+    from tendon_jax._rig_identify import DEFAULT_STRUCTURE, select
+
+    def row(label, cost, n, cl=0.1):
+        return {"label": label, "held_out_cost": cost, "n_params": n, "cv": {}, "fit": {"closedloop_8deg": {"mean_rel": cl}}}
+
+    kept = DEFAULT_STRUCTURE.label
+    # within 5 % and as many parameters: the structure in use stays
+    assert select([row("other", 5.81, 13), row(kept, 5.87, 13)])["label"] == kept
+    # better by more than 5 %: the other one
+    assert select([row("other", 5.0, 13), row(kept, 5.87, 13)])["label"] == "other"
+    # within 5 %, fewer parameters: the simpler one, whatever is in use
+    assert select([row("simpler", 5.9, 12), row(kept, 5.87, 13)])["label"] == "simpler"
+    # the lowest held-out cost among equals when the one in use is not among them
+    assert select([row("a", 5.9, 13), row("b", 5.85, 13), row(kept, 9.0, 13)])["label"] == "b"
+    # an inadmissible structure (in-sample closed-loop K_T above 20 %) is never kept while another is
+    assert select([row("good_cv_bad_fit", 1.0, 12, cl=0.5), row(kept, 5.87, 13)])["label"] == kept
