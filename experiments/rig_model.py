@@ -46,12 +46,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--taut-line", choices=("pooled", "per_run"), default="per_run",
                     help="the controller's taut-cable law read back from the runs: one line through every sample "
                     "(pooled) or one slope within the runs and the mean of their intercepts (per_run)")
-    ap.add_argument("--cv-starts", choices=("full", "all"), default="all",
-                    help="each held-out fit starts from the full fit and the seven standard starts and keeps the "
-                    "lowest training cost (all, the default: the held-out experiment never picks the fold's basin; the "
-                    "table gives each held-out cost's spread over the near-optimal starts), or from the full fit only "
-                    "(full: 8x less cross-validation work, optimistic where the cost has several basins). See "
-                    "tendon_jax.cross_validate")
+    ap.add_argument("--cv-starts", choices=("full", "all", "pooled"), default="all",
+                    help="all (the default): each held-out fit starts from the full fit and the seven standard "
+                    "starts and keeps the lowest training cost: the held-out experiment never picks the fold's basin; "
+                    "the table gives each held-out cost's spread over the near-optimal starts. pooled: then also "
+                    "from every other fold's optimum (and the full fit from theirs) until no training cost falls "
+                    "(~1.3x the time of all; it finds deeper basins that predict the held-out experiments worse: "
+                    "docs/rig_model/pooled/). full: from the full fit only (8x less cross-validation work, "
+                    "optimistic where the cost has several basins). See tendon_jax.cross_validate")
     args = ap.parse_args(argv)
 
     import jax
@@ -185,7 +187,8 @@ def main(argv: list[str] | None = None) -> int:
     report = {
         "kept": best["label"], "cv_starts": None if args.quick else args.cv_starts, "parameters": fit.params(), "motor_lag_s": lag, "replay_rmse_deg": lag_rmse,
         "dynamics": dyn,
-        "comparison": [{k: v for k, v in r.items() if k != "_fit"} for r in rows],
+        "comparison": [{**{k: v for k, v in r.items() if k != "_fit"}, "cost": float(r["_fit"].cost),
+                        "parameters": r["_fit"].params()} for r in rows],
         "tension_input": baseline, "anchors": anchors,
         "controller": data.controller_report, "estimator": {"velocity_filter_s": float(data.estimator.velocity_filter),
                                                           "damping_scale": float(data.estimator.damping_scale),
@@ -306,8 +309,12 @@ def _write_md(path, rep, rows, data):
     lines += ["", "Cells: calibration = rms tension error; regulation = max |steady-state theta error|; stiffness = "
               "mean relative error. Held-out cost = geometric mean over experiments of the held-out error in measurement "
               "sigmas (0.15 N, 0.05 deg, 12 %)." + (
-                  " Folds: each held-out fit keeps the lowest training cost of eight starts (the full fit and the seven "
-                  "standard ones); in brackets, the held-out cost's range over the starts within 1 of each fold's lowest "
+                  {"pooled": " Folds: each held-out fit keeps the lowest training cost of its candidates: the full fit, "
+                             "the seven standard starts, then every other fold's optimum (rounds until no training cost "
+                             "falls; the full fit also starts from the folds' optima and keeps the lower cost)",
+                   "all": " Folds: each held-out fit keeps the lowest training cost of eight starts (the full fit and "
+                          "the seven standard ones)"}.get(rep.get("cv_starts"), "")
+                  + "; in brackets, the held-out cost's range over the candidates within 1 of each fold's lowest "
                   "training cost, and the held-out cost of the folds started from the full fit only."
                   if any("held_out_cost_range" in r for r in rows) else
                   " Folds: each held-out fit starts from the full fit (`--cv-starts all`: from eight starts)."),

@@ -86,7 +86,7 @@ _EXPORTS: dict[str, tuple[str, ...]] = {
         "rig_static_residual=static_residual", "static_tensions", "static_tensions_along", "static_theta",
     ),
     "_rig_identify": (
-        "DEFAULT_STRUCTURE", "RigData", "RigFit", "Structure", "compare_structures", "cross_validate",
+        "CrossValidation", "DEFAULT_STRUCTURE", "RigData", "RigFit", "Structure", "compare_structures", "cross_validate",
         "held_out_cost", "held_out_cost_from_full", "held_out_cost_range",
         "fit_rig_controller", "fit_rig", "fit_rig_dynamics", "load_rig_data", "paper_controller",
     ),

@@ -120,11 +120,12 @@ def register(sub) -> None:
                    help="rig: fit and cross-validate (leave one experiment out) the candidate structures and keep "
                    "the admissible one with the lowest held-out error: standard (4 structures, default), all (8), "
                    "or none (the default structure, no cross-validation)")
-    p.add_argument("--cv-starts", choices=("full", "all"), default="full",
+    p.add_argument("--cv-starts", choices=("full", "all", "pooled"), default="full",
                    help="rig, with --compare: each held-out fit starts from the full fit (full, default; fast, "
                    "optimistic where the cost has several basins), or also from the seven standard starts, keeping "
                    "the lowest training cost (all: the held-out experiment never picks the fold's basin; 8x the "
-                   "cross-validation's work; experiments/rig_model.py's default)")
+                   "cross-validation's work), or all and then every fold from every other fold's optimum until no "
+                   "training cost falls (pooled: ~14x; experiments/rig_model.py's default). See tendon_jax.cross_validate")
     p.add_argument("--paper-statics", choices=("on", "off"), default="on",
                    help="rig: also fit the paper's own identification experiment (15 equilibria, 1-15 deg) as 'the "
                    "law's commands at theta hold the rig at theta' (default on; it describes the paper's "
@@ -311,7 +312,7 @@ def _identify_rig(args, runs, cal, cal_dir) -> int:
     import numpy as np
 
     from ._rig_identify import (
-        CANDIDATES, DEFAULT_STRUCTURE, PAPER_CONTROLLER_MODEL, STANDARD, Structure, select, anchor_scores, compare_structures, fit_rig_dynamics,
+        CANDIDATES, DEFAULT_STRUCTURE, PAPER_CONTROLLER_MODEL, SELECT_TOLERANCE, STANDARD, Structure, select, anchor_scores, compare_structures, fit_rig_dynamics,
         load_rig_data, tension_model_scores,
     )
     from .io import save_params
@@ -369,7 +370,7 @@ def _identify_rig(args, runs, cal, cal_dir) -> int:
     finally:  # a failed fit does not wait for them
         side.shutdown(wait=False, cancel_futures=True)
     _print_comparison(rows, baseline, anchors, data.groups(), best["label"])
-    print(f"kept: {best['label']}" + (" (within 5 % of the lowest held-out cost, the fewest parameters; the structure in use on a tie)"
+    print(f"kept: {best['label']}" + (f" (within {100 * SELECT_TOLERANCE:g} % of the lowest held-out cost, the fewest parameters; the structure in use on a tie)"
                                       if best["cv"] is not None else " (--compare none)")
           + f"; from the runs' trajectories: drives' lag {lag * 1e3:.1f} ms, link damping {dyn['damping']:.3g} N m s/rad "
           f"(replay RMSE {lag_rmse:.3f} deg" + (f"; at the search bound: {', '.join(dyn['at_bound'])}" if dyn["at_bound"] else "")

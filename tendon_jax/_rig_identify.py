@@ -778,8 +778,22 @@ def _score_metrics(s: dict) -> dict:
     return {k: v for k, v in s.items() if k in ("rms_N", "max_abs_deg", "rms_deg", "mean_rel")}
 
 
+class CrossValidation(dict):
+    """:func:`cross_validate`'s result: ``{experiment: held-out score}``, and ``full``: the full fit,
+    improved when (``starts="pooled"``) a fold's solution started it at a lower cost; ``rounds``:
+    the pooled rounds run (0 for the other modes)."""
+
+    full = None
+    rounds = 0
+
+
+#: ``starts="pooled"``: at most this many rounds of starting every problem from the others' optima.
+POOLED_MAX_ROUNDS = 3
+
+
 def cross_validate(data: RigData, structure: Structure | None = None, base: Robot | None = None,
-                   full: RigFit | None = None, starts: str = "full") -> dict:
+                   full: RigFit | None = None, starts: str = "full", max_rounds: int = POOLED_MAX_ROUNDS,
+                   progress=None) -> CrossValidation:
     """Leave-one-experiment-out: for each experiment, fit on the others and score it.
 
     ``starts``:
@@ -794,43 +808,111 @@ def cross_validate(data: RigData, structure: Structure | None = None, base: Robo
       first), the chosen start, the score reached from the full fit (``"from_full"``) and, over the
       starts within :data:`NEAR_OPTIMAL_COST` of the lowest training cost (fits the training data
       cannot tell apart), each metric's ``[min, max]`` (``"range"``). Eight times the work.
+    - ``"pooled"``: ``"all"``, then rounds in which every fold also starts from every other fold's
+      optimum and from the full fit, and the full fit from every fold's optimum (each problem keeps
+      its lowest training cost), until no problem's cost falls (at most ``max_rounds``). The folds'
+      data overlap in all experiments but two, so one fold's basin is a good start for another: a
+      fold's result then no longer depends on which basins its own eight starts happened to reach
+      (a richer pool can only lower a fold's training cost, and selection stays by training cost
+      alone). ``"starts"`` also names each candidate's ``"origin"``.
 
-    Returns ``{experiment: held-out score}`` (the keys of :func:`scores`).
+    ``progress(msg)``, if given, is called once per pooled round.
+    Returns a :class:`CrossValidation` (``{experiment: held-out score}``, the keys of :func:`scores`).
     """
-    if starts not in ("full", "all"):
-        raise ValueError(f"cross_validate: starts={starts!r}; allowed: 'full' or 'all'")
+    if starts not in ("full", "all", "pooled"):
+        raise ValueError(f"cross_validate: starts={starts!r}; allowed: 'full', 'all' or 'pooled'")
+    if int(max_rounds) < 0:
+        raise ValueError(f"cross_validate: max_rounds={max_rounds!r}; allowed: an integer >= 0")
     groups = data.groups()
     structure = DEFAULT_STRUCTURE if structure is None else structure
     full = fit_rig(data, structure, base) if full is None else full
-    z_starts = [np.asarray(full.z, float)] + (_starts(structure) if starts == "all" else [])
+    z_starts = [np.asarray(full.z, float)] + (_starts(structure) if starts != "full" else [])
+    origins = ["full fit"] + [f"start {k}" for k in range(1, len(z_starts))]
+    n_folds = len(groups)
+
+    def fold_fit(i, z0):
+        w = np.ones(n_folds)
+        if i is not None:
+            w[i] = 0.0
+        return fit_rig(data, structure, base, z0=z0, weights=w)
 
     def held_out(pair):
         i, j = pair
-        w = np.ones(len(groups))
-        w[i] = 0.0
-        f = fit_rig(data, structure, base, z0=z_starts[j], weights=w)
-        return f.cost, f.scores[groups[i]]
+        f = fold_fit(i, z_starts[j])
+        return f.cost, f.scores[groups[i]], np.asarray(f.z, float)
 
     # the folds on every core: the full fit compiled their program
-    pairs = [(i, j) for i in range(len(groups)) for j in range(len(z_starts))]
+    pairs = [(i, j) for i in range(n_folds) for j in range(len(z_starts))]
     res = dict(zip(pairs, _map_on_cores(held_out, pairs)))
-    out = {}
+    # per fold: the candidates tried, as (origin, training cost, held-out score, z)
+    trials = [[(origins[j], *res[(i, j)]) for j in range(len(z_starts))] for i in range(n_folds)]
+
+    def best_of(tr):
+        c = np.array([t[1] for t in tr])
+        ok = np.isfinite(c)
+        return int(np.argmin(np.where(ok, c, np.inf))) if ok.any() else 0
+
+    rounds = 0
+    if starts == "pooled":
+        def falls(c_new, c_old):
+            return np.isfinite(c_new) and not (np.isfinite(c_old) and c_new >= c_old - 1e-9 * (1 + abs(c_old)))
+
+        # the new candidates of a round: each fold's optimum (round 1) or the optima that moved, and
+        # the full fit once it has moved; each problem starts from the others' (not its own)
+        new = {i: trials[i][best_of(trials[i])][3] for i in range(n_folds)}
+        full_moved = False
+        for rnd in range(1, int(max_rounds) + 1):
+            jobs = [(i, src) for i in range(n_folds) for src in new if src != i]
+            jobs += [(None, src) for src in new if src is not None]  # the full fit from the folds' optima
+            if full_moved:
+                jobs += [(i, None) for i in range(n_folds)]
+            if not jobs:
+                break
+            rounds = rnd
+            zs = dict(new)
+            if full_moved:
+                zs[None] = np.asarray(full.z, float)
+            fits = _map_on_cores(lambda job: fold_fit(job[0], zs[job[1]]), jobs)
+            old_best = [trials[i][best_of(trials[i])][1] for i in range(n_folds)]
+            full_moved = False
+            for (i, src), f in zip(jobs, fits):
+                if i is None:
+                    if falls(f.cost, full.cost):
+                        full, full_moved = f, True
+                    continue
+                origin = f"full fit (round {rnd})" if src is None else f"fold {groups[src]} (round {rnd})"
+                trials[i].append((origin, f.cost, f.scores[groups[i]], np.asarray(f.z, float)))
+            new = {}
+            for i in range(n_folds):
+                j = best_of(trials[i])
+                if falls(trials[i][j][1], old_best[i]):
+                    new[i] = trials[i][j][3]
+            if progress is not None:
+                progress(f"    pooled round {rnd}: {len(jobs)} fits; {len(new)} fold optima"
+                         f"{' and the full fit' if full_moved else ''} fell")
+            if not new and not full_moved:
+                break
+    out = CrossValidation()
     for i, g in enumerate(groups):
-        costs = np.array([res[(i, j)][0] for j in range(len(z_starts))])
         if starts == "full":
-            out[g] = res[(i, 0)][1]
+            out[g] = trials[i][0][2]
             continue
+        tr = trials[i]
+        costs = np.array([t[1] for t in tr])
         ok = np.isfinite(costs)
-        j_best = int(np.argmin(np.where(ok, costs, np.inf))) if ok.any() else 0
-        s = dict(res[(i, j_best)][1])
-        near = [j for j in range(len(z_starts)) if ok[j] and costs[j] <= costs[j_best] + NEAR_OPTIMAL_COST] or [j_best]
+        j_best = best_of(tr)
+        s = dict(tr[j_best][2])
+        near = [j for j in range(len(tr)) if ok[j] and costs[j] <= costs[j_best] + NEAR_OPTIMAL_COST] or [j_best]
         rng = {}
         for k in _score_metrics(s):
-            v = [res[(i, j)][1][k] for j in near]
+            v = [tr[j][2][k] for j in near]
             rng[k] = [float(np.nanmin(v)), float(np.nanmax(v))] if np.any(np.isfinite(v)) else [math.nan, math.nan]
         s["starts"] = {"train_costs": [float(c) for c in costs], "chosen": j_best, "n_near": len(near),
-                       "from_full": _score_metrics(res[(i, 0)][1]), "range": rng}
+                       "from_full": _score_metrics(tr[0][2]), "range": rng}
+        if starts == "pooled":
+            s["starts"]["origin"] = [t[0] for t in tr]
         out[g] = s
+    out.full, out.rounds = full, rounds
     return out
 
 
@@ -1023,7 +1105,11 @@ def admissible(row: dict, bar: float = ADMISSIBLE_STIFFNESS_REL) -> bool:
     return all(v["mean_rel"] <= bar for v in cl)
 
 
-def select(rows: list[dict], tolerance: float = 0.05, prefer: str | None = None) -> dict:
+#: :func:`select`'s default tolerance: structures within this (relative) of the lowest held-out cost are equals.
+SELECT_TOLERANCE = 0.05
+
+
+def select(rows: list[dict], tolerance: float = SELECT_TOLERANCE, prefer: str | None = None) -> dict:
     """The row to keep: among the admissible structures (:func:`admissible`; all, if none is), the
     fewest parameters among those within ``tolerance`` of the lowest held-out cost; among those,
     the structure labelled ``prefer`` (default: :data:`DEFAULT_STRUCTURE`, the one in use) if it is
@@ -1051,8 +1137,9 @@ def compare_structures(data: RigData, structures=CANDIDATES, base: Robot | None 
 
     Each row: ``label``, ``structure`` (dict), ``fit`` (in-sample scores), ``cv`` (held-out
     scores), ``held_out_cost`` (:func:`held_out_cost`), ``n_params``, ``fit`` object under ``_fit``.
-    ``cv_starts``: the folds' starts (:func:`cross_validate`); with ``"all"`` a row also holds
-    ``held_out_cost_from_full`` and ``held_out_cost_range`` (:func:`held_out_cost_range`).
+    ``cv_starts``: the folds' starts (:func:`cross_validate`); with ``"all"`` or ``"pooled"`` a row
+    also holds ``held_out_cost_from_full``, ``held_out_cost_range`` (:func:`held_out_cost_range`) and
+    ``cv_rounds`` (the pooled rounds run; with ``"pooled"`` the row's full fit is the improved one).
     ``progress(msg)`` is called per structure.
     """
     rows = []
@@ -1069,11 +1156,13 @@ def compare_structures(data: RigData, structures=CANDIDATES, base: Robot | None 
         if best is not None:  # and from the best fit so far: keep the better optimum
             f2 = fit_rig(data, st, base, z0=z0)
             f = f2 if np.isfinite(f2.cost) and not f2.cost >= f.cost else f
-        cv = cross_validate(data, st, base, full=f, starts=cv_starts)
+        cv = cross_validate(data, st, base, full=f, starts=cv_starts, progress=progress)
+        f = cv.full  # pooled: the full fit improved from a fold's optimum, where one started it lower
         rows.append({"label": st.label, "structure": dataclasses.asdict(st), "fit": f.scores, "cv": cv,
                      "held_out_cost": held_out_cost(cv), "n_params": len(st.names()), "_fit": f})
         extra = ""
-        if cv_starts == "all":
+        if cv_starts in ("all", "pooled"):
+            rows[-1]["cv_rounds"] = cv.rounds
             rows[-1]["held_out_cost_from_full"] = held_out_cost_from_full(cv)
             rows[-1]["held_out_cost_range"] = list(held_out_cost_range(cv))
             lo, hi = rows[-1]["held_out_cost_range"]

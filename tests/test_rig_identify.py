@@ -309,7 +309,7 @@ def test_cross_validate_all_starts_keeps_the_lowest_training_cost_and_reports_th
         g = data.groups()[int(np.argmin(weights))]
         cost, v = table[(g, int(z0[0]))]
         key = "rms_N" if g == "calibration" else "mean_rel"
-        return SimpleNamespace(cost=cost, scores={g: {key: v, "errors_deg": []}})
+        return SimpleNamespace(cost=cost, z=np.asarray(z0), scores={g: {key: v, "errors_deg": []}})
 
     monkeypatch.setattr(ri, "fit_rig", fake_fit)
     full = SimpleNamespace(z=np.array([0.0]))
@@ -330,6 +330,54 @@ def test_cross_validate_all_starts_keeps_the_lowest_training_cost_and_reports_th
     assert cv_full["calibration"]["rms_N"] == 5.0 and "starts" not in cv_full["calibration"]
     with pytest.raises(ValueError, match="starts"):
         ri.cross_validate(D(), ri.DEFAULT_STRUCTURE, full=full, starts="best")
+
+
+def test_cross_validate_pooled_starts_each_fold_from_the_others_optima_until_no_cost_falls(monkeypatch):
+    """starts="pooled": after the eight starts, every fold starts from every other fold's optimum
+    (and the full fit from theirs) in rounds, keeps the lowest training cost, and stops when no cost
+    falls. Stand-in fits on a set landscape: problem x start -> (training cost, optimum reached)."""
+    from types import SimpleNamespace
+
+    from tendon_jax import _rig_identify as ri
+
+    class D:
+        def groups(self):
+            return ["a", "b", "c"]
+
+    monkeypatch.setattr(ri, "_starts", lambda st: [np.array([1.0]), np.array([2.0])])
+    # (problem, start) -> (cost, optimum); problem "full" is every weight 1; default: stays, cost 100
+    land = {("a", 1): (10.0, 11), ("b", 2): (5.0, 22), ("c", 0): (7.0, 33),
+            ("a", 22): (8.0, 44),          # a from b's optimum: lower -> a's optimum moves (round 1)
+            ("c", 44): (6.0, 55),          # c from a's new optimum: lower again (round 2)
+            ("full", 55): (3.0, 66),       # the full fit from c's optimum falls (round 3): round 4 starts the folds from it
+            ("b", 66): (4.0, 77)}          # ... and b from the improved full fit: lower (round 3)
+    calls = []
+
+    def fake_fit(data, structure, base, z0, weights):
+        g = "full" if np.all(np.asarray(weights) == 1) else data.groups()[int(np.argmin(weights))]
+        calls.append((g, int(z0[0])))
+        cost, zo = land.get((g, int(z0[0])), (100.0, int(z0[0])))
+        return SimpleNamespace(cost=cost, z=np.array([float(zo)]), scores={g: {"rms_N": float(zo)}})
+
+    monkeypatch.setattr(ri, "fit_rig", fake_fit)
+    full = SimpleNamespace(z=np.array([0.0]), cost=50.0)
+    cv = ri.cross_validate(D(), ri.DEFAULT_STRUCTURE, full=full, starts="pooled", max_rounds=5)
+    assert cv["a"]["rms_N"] == 44 and cv["a"]["starts"]["origin"][cv["a"]["starts"]["chosen"]] == "fold b (round 1)"
+    assert cv["c"]["rms_N"] == 55 and cv["c"]["starts"]["origin"][cv["c"]["starts"]["chosen"]] == "fold a (round 2)"
+    assert cv["b"]["rms_N"] == 77 and cv["b"]["starts"]["origin"][cv["b"]["starts"]["chosen"]] == "full fit (round 4)"
+    assert cv.full.cost == 3.0 and float(cv.full.z[0]) == 66.0  # the improved full fit comes back
+    assert cv["a"]["starts"]["from_full"] == {"rms_N": 0.0}  # the original full fit's fold
+    # round 4 started the folds from the improved full fit; b fell, so round 5 started the others
+    # from b's new optimum, and nothing fell: done
+    assert cv.rounds == 5
+    assert ("a", 77) in calls and ("c", 77) in calls and ("full", 77) in calls
+    assert ("a", 11) not in calls[3 * 3:]  # a fold never restarts from its own optimum
+    # no round needed: max_rounds=0 is the eight starts ("all")
+    calls.clear()
+    cv0 = ri.cross_validate(D(), ri.DEFAULT_STRUCTURE, full=full, starts="pooled", max_rounds=0)
+    assert cv0.rounds == 0 and len(calls) == 9 and cv0["a"]["rms_N"] == 11
+    with pytest.raises(ValueError, match="max_rounds"):
+        ri.cross_validate(D(), ri.DEFAULT_STRUCTURE, full=full, starts="pooled", max_rounds=-1)
 
 
 def test_select_keeps_the_structure_in_use_unless_the_held_out_cost_says_otherwise_by_more_than_the_tolerance():
