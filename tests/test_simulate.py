@@ -195,7 +195,10 @@ class TestSampledData:
     def test_fast_sampling_approaches_continuous(self, robot):
         """With K_d n^2 below the plant's own damping, a faster loop tracks the continuous law better."""
         c = tj.Controller.for_robot(robot, theta_ref=5 * DEG, gamma=1.0, K_d=0.02)
-        ts = jnp.linspace(0.0, 2.0, 21)
+        # the first second (the largest gaps are in the first 0.3 s; over 2 s: the same 0.45 and
+        # 2.93 deg): the save grid of test_float32_runs' reference and of the 200 Hz run below, so
+        # the continuous and the 200 Hz programs are compiled once for the file
+        ts = jnp.linspace(0.0, 1.0, 11)
         cont = tj.simulate_closed_loop(robot, c, ts)
         s200 = tj.simulate_closed_loop(robot, c, ts, rate=200.0)
         s20 = tj.simulate_closed_loop(robot, c, ts, rate=20.0)
