@@ -240,13 +240,18 @@ def external_validation(rig, command, gam_meas, estimator=None) -> dict:
 
     tab = np.genfromtxt(DATA / "paper_text" / "table1_steady_states.csv", delimiter=",", names=True)
     out = {"table1": {}, "stiffness_caption": {}}
+    import equinox as eqx
+    import jax
+
+    # every row's statics in one compiled program (a row at a time compiled a Newton scan per row:
+    # ~0.3 s each, 36 rows per structure)
+    statics = eqx.filter_jit(lambda rig_, L_, th_: jax.vmap(lambda l, t: static_theta(rig_, l, t))(L_, th_))
     for deg in sorted(set(tab["theta_ref_deg"])):
         rows = tab[tab["theta_ref_deg"] == deg]
-        err = []
-        for r in rows:
-            th = math.radians(r["rms_deg"])
-            L = commanded_lengths(paper_controller(math.radians(deg), r["gamma"], r["K_d"]), command, th, estimator=estimator)
-            err.append(math.degrees(float(static_theta(rig, L, th))) - r["rms_deg"])
+        th0 = np.radians(np.asarray(rows["rms_deg"], float))
+        L = np.stack([np.asarray(commanded_lengths(paper_controller(math.radians(deg), r["gamma"], r["K_d"]), command,
+                                                   th, estimator=estimator)) for r, th in zip(rows, th0)])
+        err = list(np.degrees(np.asarray(statics(rig, L, th0))) - np.asarray(rows["rms_deg"], float))
         out["table1"][f"{deg:g}deg"] = {"mean_err_deg": float(np.mean(err)), "max_abs_err_deg": float(np.max(np.abs(err))),
                                        "errors_deg": [float(e) for e in err]}
     cap = np.genfromtxt(DATA / "paper_text" / "stiffness_10deg_caption.csv", delimiter=",", names=True)
