@@ -36,6 +36,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--progressive", action="store_true",
                     help="also compare the structures whose closed-loop cables stiffen with stretch "
                          "(Structure(progressive=True); not among the default candidates)")
+    ap.add_argument("--one-sensor-offset", action="store_true",
+                    help="also compare the kept structure with one load-cell offset for both cables' taut lengths "
+                    "(Structure(setups='sensor+k'); not among the default candidates)")
     ap.add_argument("--slack-antagonist", action="store_true",
                     help="also compare the structures whose released cable is slack in the closed-loop runs "
                     "(tendon_jax._rig_identify.SLACK_ANTAGONIST_CANDIDATES; not among the default candidates; "
@@ -64,7 +67,7 @@ def main(argv: list[str] | None = None) -> int:
     import tendon_jax as tj
     from experiments._common import DATA, load_runs
     from tendon_jax._rig_identify import (
-        CANDIDATES, DEFAULT_STRUCTURE, PROGRESSIVE_CANDIDATES, SLACK_ANTAGONIST_CANDIDATES, TWO_KNEE_CANDIDATES, Structure, anchor_scores, compare_structures, fit_rig_dynamics, load_rig_data,
+        CANDIDATES, DEFAULT_STRUCTURE, PROGRESSIVE_CANDIDATES, SENSOR_OFFSET_CANDIDATES, SLACK_ANTAGONIST_CANDIDATES, TWO_KNEE_CANDIDATES, Structure, anchor_scores, compare_structures, fit_rig_dynamics, load_rig_data,
         paper_controller, predict, select, sensor_setup, tension_model_scores,
     )
     from tendon_jax._rig_tune import rig_stiffness_vs_gamma, tune_gamma_rig
@@ -78,7 +81,8 @@ def main(argv: list[str] | None = None) -> int:
                          closed_loop=[(DATA / "closedloop_stiffness_vs_gamma_8deg.csv", 8.0)],
                          transients=args.transients == "on", taut_line=args.taut_line)
     structures = (DEFAULT_STRUCTURE,) if args.quick else CANDIDATES + (TWO_KNEE_CANDIDATES if args.two_knees else ()) + (
-        SLACK_ANTAGONIST_CANDIDATES if args.slack_antagonist else ()) + (PROGRESSIVE_CANDIDATES if args.progressive else ())
+        SLACK_ANTAGONIST_CANDIDATES if args.slack_antagonist else ()) + (PROGRESSIVE_CANDIDATES if args.progressive else ()) + (
+        SENSOR_OFFSET_CANDIDATES if args.one_sensor_offset else ())
     if args.quick:
         fit = tj.fit_rig(data, structures[0])
         rows = [{"label": structures[0].label, "fit": fit.scores, "cv": {}, "held_out_cost": math.nan, "_fit": fit}]

@@ -244,13 +244,18 @@ def static_theta(rig: RigPlant, lengths: Float[ArrayLike, " 2"], theta0: float =
     With no tip load every row of the statics is the same at a uniform q (both input
     models), so this 1-d root is an equilibrium of the n-link rig.
     """
-    n = rig.n
     lengths = jnp.asarray(lengths)
+    return _newton_theta(_uniform_residual(rig, lengths), theta0)
 
-    def res(th):
-        return static_residual(rig, th * jnp.ones((n,), lengths.dtype), lengths)[0]
 
-    return _newton_theta(res, theta0)
+def _uniform_residual(rig: RigPlant, lengths):
+    # theta -> the first row of the statics at q = theta 1 (every row is the same there)
+    return lambda th: static_residual(rig, th * jnp.ones((rig.n,), lengths.dtype), lengths)[0]
+
+
+def _tensions_at(rig: RigPlant, th, lengths):
+    # the cable tensions [N] at the uniform equilibrium q = th 1 under drive lengths [m]
+    return cable_tensions(rig, th * jnp.ones((rig.n,), th.dtype), lengths)
 
 
 def static_tensions(rig: RigPlant, lengths: Float[ArrayLike, " 2"], theta0: float = 0.05):
@@ -259,7 +264,7 @@ def static_tensions(rig: RigPlant, lengths: Float[ArrayLike, " 2"], theta0: floa
     This is the model's calibration curve: a load-cell sweep of the drives reads ``u``.
     """
     th = static_theta(rig, lengths, theta0)
-    return th, cable_tensions(rig, th * jnp.ones((rig.n,), th.dtype), lengths)
+    return th, _tensions_at(rig, th, lengths)
 
 
 #: Where a continued Newton fails, the starts it retries from [rad] (one batched solve).
@@ -297,24 +302,20 @@ def static_tensions_along(rig: RigPlant, lengths: Float[ArrayLike, "m 2"], theta
     (whose vmap batches tangents, not the predicate); vmapped over sweeps it becomes a select,
     and runs at every point (right, about ten times the work).
     """
-    n = rig.n
     lengths = jnp.asarray(lengths)
     dt = jnp.result_type(float)
     if tol is None:
         tol = 1e-9 if dt == jnp.float64 else 1e-5
 
-    def res_at(L):
-        return lambda th: static_residual(rig, th * jnp.ones((n,), lengths.dtype), L)[0]
-
     def body(th_prev, L):
-        res = res_at(L)
+        res = _uniform_residual(rig, L)
         th_c = static_theta(rig, L, th_prev)
 
         def fallback(th_c):
             return _theta_nearest_root(rig, L, res, th_prev, th_c, tol)
 
         th = jax.lax.cond(jnp.abs(res(th_c)) <= tol, lambda t: t, fallback, th_c)
-        return th, (th, cable_tensions(rig, th * jnp.ones((n,), th.dtype), L))
+        return th, (th, _tensions_at(rig, th, L))
 
     _, (th, u) = jax.lax.scan(body, jnp.asarray(theta0, dtype=dt), lengths)
     return th, u

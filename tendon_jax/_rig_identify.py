@@ -300,7 +300,9 @@ class Structure:
     - ``setups``: the calibration and the open-loop stiffness were measured with load cells in
       the cables, the closed-loop runs without (Sec. 6.1): ``"shared"`` = one cable model for
       both, ``"offsets"`` = the load-cell setup has its own taut lengths Lambda (the sensors'
-      length), ``"offsets+k"`` = and its own series stiffness;
+      length), ``"offsets+k"`` = and its own series stiffness; ``"sensor+k"`` = "offsets+k" with
+      one offset for both cables (Lambda_cal_j = Lambda_j + delta_cal: the same load cell inserted
+      in each cable lengthens both paths alike);
     - ``antagonist_slack``: cable 2 (the released cable in every bundled experiment: all bend
       to +theta) never taut in the closed-loop runs, as the calibration's slack branch (1.5-2.2
       N whatever the length) and the robot's settled K_d = 5, 10 runs suggest: its taut length
@@ -332,6 +334,10 @@ class Structure:
         if self.antagonist_slack and self.setups == "shared":
             raise ValueError("Structure: antagonist_slack needs the calibration's own setup (setups 'offsets' or "
                              "'offsets+k'), since the calibration saw cable 2 taut")
+        if self.setups not in ("shared", "offsets", "offsets+k", "sensor+k"):
+            raise ValueError(f"Structure: setups={self.setups!r}; allowed: 'shared', 'offsets', 'offsets+k', 'sensor+k'")
+        if self.antagonist_slack and self.setups == "sensor+k":
+            raise ValueError("Structure: antagonist_slack pins Lambda2; use setups 'offsets' or 'offsets+k'")
         if self.progressive and self.setups != "offsets+k":
             raise ValueError("Structure: progressive needs setups 'offsets+k' (the load-cell setup keeps its own "
                              f"linear cable), got setups {self.setups!r}")
@@ -345,7 +351,7 @@ class Structure:
         bits.append(" +nonlinear U_E" if self.potential == "nonlinear" else "")
         bits.append(" +2k" if self.two_cables else "")
         bits.append(" +2 knees" if self.knee2 else " +knee" if self.knee else "")
-        bits.append({"shared": " shared-setup", "offsets": " sensor-offsets", "offsets+k": ""}[self.setups])
+        bits.append({"shared": " shared-setup", "offsets": " sensor-offsets", "offsets+k": "", "sensor+k": " one sensor offset"}[self.setups])
         bits.append(" slack antagonist" if self.antagonist_slack else "")
         bits.append(" +progressive" if self.progressive else "")
         return "".join(bits)
@@ -369,7 +375,9 @@ class Structure:
             nm.append("log_kp")
         if self.setups in ("offsets", "offsets+k"):
             nm += ["Lambda_cal1", "Lambda_cal2"]
-        if self.setups == "offsets+k":
+        if self.setups == "sensor+k":
+            nm.append("delta_cal")
+        if self.setups in ("offsets+k", "sensor+k"):
             nm.append("log_k_cal")
         return nm
 
@@ -385,7 +393,7 @@ PRIORS = dict(alpha1=(0.0, 1.0), log_alpha2=(0.0, math.log(10.0)), log_g0=(math.
               log_sigma=(math.log(0.1), math.log(10.0)), k_spring=(0.0, 1000.0), log_knee=(math.log(1e-3), math.log(10.0)),
               log_knee2=(math.log(1e-3), math.log(10.0)),
               Lambda_cal1=(0.252, 0.02), Lambda_cal2=(0.252, 0.02), log_k_cal=(math.log(1000.0), math.log(10.0)),
-              log_kp=(math.log(1e6), math.log(100.0)))
+              log_kp=(math.log(1e6), math.log(100.0)), delta_cal=(0.0, 0.02))
 
 
 def initial_vector(structure: Structure) -> np.ndarray:
@@ -394,7 +402,7 @@ def initial_vector(structure: Structure) -> np.ndarray:
                 log_k1=math.log(1000.0), log_k2=math.log(1000.0), Lambda1=0.255, Lambda2=0.255,
                 log_u_floor=math.log(1.5), log_sigma=math.log(0.01), k_spring=0.0,
                 log_knee=math.log(1e-3), log_knee2=math.log(1e-3), Lambda_cal1=0.255, Lambda_cal2=0.255, log_k_cal=math.log(1000.0),
-                log_kp=math.log(1e5))
+                log_kp=math.log(1e5), delta_cal=0.0)
     return np.array([init[k] for k in structure.names()])
 
 
@@ -427,6 +435,9 @@ def expansion(structure: Structure) -> tuple[np.ndarray, np.ndarray]:
             c[i] = -ANTAGONIST_SLACK_OFFSET
         elif g == "kp_on":  # 1: the progressive branch in the closed-loop cables, 0: k_progressive = 0 exactly
             c[i] = 1.0 if structure.progressive else 0.0
+        elif g in ("Lambda_cal1", "Lambda_cal2") and "delta_cal" in names:  # Lambda_j + one sensor offset
+            E[i, names.index("Lambda1" if g == "Lambda_cal1" else "Lambda2")] = 1.0
+            E[i, names.index("delta_cal")] = 1.0
         elif g in _TIED and _TIED[g] in names:
             E[i, names.index(_TIED[g])] = 1.0
         else:
@@ -985,6 +996,10 @@ SLACK_ANTAGONIST_CANDIDATES = (
 PROGRESSIVE_CANDIDATES = (
     Structure(friction=True, knee=True, progressive=True),
 )
+
+#: The kept structure with one load-cell offset for both cables (``setups="sensor+k"``): not
+#: among the default candidates (``experiments/rig_model.py --one-sensor-offset``).
+SENSOR_OFFSET_CANDIDATES = (Structure(friction=True, knee=True, setups="sensor+k"),)
 
 
 #: The structure the full comparison keeps on the bundled data (admissible, :func:`select`:

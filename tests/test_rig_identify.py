@@ -285,6 +285,32 @@ def test_progressive_structure_is_the_kept_one_plus_a_stiffening_closed_loop_cab
     assert float(make_rig(jnp.asarray(z0), DEFAULT_STRUCTURE, base).k_progressive) == 0.0
 
 
+def test_one_sensor_offset_setup_shifts_both_cables_taut_lengths_by_one_delta():
+    # setups="sensor+k": the load-cell setup's taut lengths are the runs' plus one shared offset
+    # (Lambda_cal_j = Lambda_j + delta_cal), its own stiffness k_cal; the runs' rig is unchanged.
+    from tendon_jax._rig_identify import PRIORS, initial_vector
+
+    st = Structure(friction=True, knee=True, setups="sensor+k")
+    nm = st.names()
+    assert "delta_cal" in nm and "log_k_cal" in nm and "Lambda_cal1" not in nm and "Lambda_cal2" not in nm
+    assert len(initial_vector(st)) == len(nm) and all(k in PRIORS for k in nm)
+    assert st.label.endswith("one sensor offset")
+    z = initial_vector(st)
+    z[nm.index("Lambda1")], z[nm.index("Lambda2")] = 0.251, 0.247
+    z[nm.index("delta_cal")] = 0.0042
+    z[nm.index("log_k_cal")] = math.log(600.0)
+    base = tj.Robot.paper()
+    rig = make_rig(jnp.asarray(z), st, base)
+    cal = sensor_setup(rig, jnp.asarray(z), st)
+    np.testing.assert_allclose(np.asarray(rig.taut_length), [0.251, 0.247], rtol=0, atol=1e-15)
+    np.testing.assert_allclose(np.asarray(cal.taut_length), [0.2552, 0.2512], rtol=0, atol=1e-15)
+    np.testing.assert_allclose(np.asarray(cal.k_cable), [600.0, 600.0], rtol=1e-12)
+    with pytest.raises(ValueError, match="setups='sensor'"):
+        Structure(setups="sensor")
+    with pytest.raises(ValueError, match="antagonist_slack pins Lambda2"):
+        Structure(antagonist_slack=True, setups="sensor+k")
+
+
 def test_cross_validate_all_starts_keeps_the_lowest_training_cost_and_reports_the_spread(monkeypatch):
     """starts="all": each fold keeps the start with the lowest *training* cost (not the best held-out
     score), and reports the range over the starts within NEAR_OPTIMAL_COST of it and the score from
