@@ -53,7 +53,7 @@ def main(argv: list[str] | None = None) -> int:
                     help="all (the default): each held-out fit starts from the full fit and the seven standard "
                     "starts and keeps the lowest training cost: the held-out experiment never picks the fold's basin; "
                     "the table gives each held-out cost's spread over the near-optimal starts. pooled: then also "
-                    "from every other fold's optimum (and the full fit from theirs) until no training cost falls "
+                    "from every other fold's optimum (and the full fit from theirs) until no training cost falls (at most 3 rounds) "
                     "(~1.3x the time of all; it finds deeper basins that predict the held-out experiments worse: "
                     "docs/rig_model/pooled/). full: from the full fit only (8x less cross-validation work, "
                     "optimistic where the cost has several basins). See tendon_jax.cross_validate")
@@ -320,7 +320,8 @@ def _write_md(path, rep, rows, data):
               "sigmas (0.15 N, 0.05 deg, 12 %)." + (
                   {"pooled": " Folds: each held-out fit keeps the lowest training cost of its candidates: the full fit, "
                              "the seven standard starts, then every other fold's optimum (rounds until no training cost "
-                             "falls; the full fit also starts from the folds' optima and keeps the lower cost)",
+                             "falls, at most 3 rounds; the full fit also starts from the folds' optima and keeps the lower cost: the "
+                             "row's in-sample cells are that fit's, the folds \"from the full fit\" start from the one before)",
                    "all": " Folds: each held-out fit keeps the lowest training cost of eight starts (the full fit and "
                           "the seven standard ones)"}.get(rep.get("cv_starts"), "")
                   + "; in brackets, the held-out cost's range over the candidates within 1 of each fold's lowest "

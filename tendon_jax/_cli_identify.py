@@ -124,8 +124,9 @@ def register(sub) -> None:
                    help="rig, with --compare: each held-out fit starts from the full fit (full, default; fast, "
                    "optimistic where the cost has several basins), or also from the seven standard starts, keeping "
                    "the lowest training cost (all: the held-out experiment never picks the fold's basin; 8x the "
-                   "cross-validation's work), or all and then every fold from every other fold's optimum until no "
-                   "training cost falls (pooled: ~14x; experiments/rig_model.py's default). See tendon_jax.cross_validate")
+                   "cross-validation's work; experiments/rig_model.py's default), or all and then every fold from "
+                   "every other fold's optimum until no training cost falls, at most 3 rounds (pooled: ~1.3x the "
+                   "time of all on the bundled data). See tendon_jax.cross_validate")
     p.add_argument("--paper-statics", choices=("on", "off"), default="on",
                    help="rig: also fit the paper's own identification experiment (15 equilibria, 1-15 deg) as 'the "
                    "law's commands at theta hold the rig at theta' (default on; it describes the paper's "

@@ -792,10 +792,12 @@ def _score_metrics(s: dict) -> dict:
 class CrossValidation(dict):
     """:func:`cross_validate`'s result: ``{experiment: held-out score}``, and ``full``: the full fit,
     improved when (``starts="pooled"``) a fold's solution started it at a lower cost; ``rounds``:
-    the pooled rounds run (0 for the other modes)."""
+    the pooled rounds run (0 for the other modes); ``converged``: False when the pooled rounds
+    stopped at ``max_rounds`` with a cost still falling (True otherwise)."""
 
     full = None
     rounds = 0
+    converged = True
 
 
 #: ``starts="pooled"``: at most this many rounds of starting every problem from the others' optima.
@@ -825,7 +827,8 @@ def cross_validate(data: RigData, structure: Structure | None = None, base: Robo
       data overlap in all experiments but two, so one fold's basin is a good start for another: a
       fold's result then no longer depends on which basins its own eight starts happened to reach
       (a richer pool can only lower a fold's training cost, and selection stays by training cost
-      alone). ``"starts"`` also names each candidate's ``"origin"``.
+      alone). ``"starts"`` also names each candidate's ``"origin"``. ``"from_full"`` stays the
+      fold started from the full fit as given (not the improved one in ``.full``).
 
     ``progress(msg)``, if given, is called once per pooled round.
     Returns a :class:`CrossValidation` (``{experiment: held-out score}``, the keys of :func:`scores`).
@@ -870,14 +873,17 @@ def cross_validate(data: RigData, structure: Structure | None = None, base: Robo
 
         # the new candidates of a round: each fold's optimum (round 1) or the optima that moved, and
         # the full fit once it has moved; each problem starts from the others' (not its own)
-        new = {i: trials[i][best_of(trials[i])][3] for i in range(n_folds)}
+        new = {i: trials[i][best_of(trials[i])][3] for i in range(n_folds)
+               if np.isfinite(trials[i][best_of(trials[i])][1])}  # a failed fold offers no start
         full_moved = False
+        converged = False
         for rnd in range(1, int(max_rounds) + 1):
             jobs = [(i, src) for i in range(n_folds) for src in new if src != i]
             jobs += [(None, src) for src in new if src is not None]  # the full fit from the folds' optima
             if full_moved:
                 jobs += [(i, None) for i in range(n_folds)]
             if not jobs:
+                converged = True
                 break
             rounds = rnd
             zs = dict(new)
@@ -900,9 +906,13 @@ def cross_validate(data: RigData, structure: Structure | None = None, base: Robo
                     new[i] = trials[i][j][3]
             if progress is not None:
                 progress(f"    pooled round {rnd}: {len(jobs)} fits; {len(new)} fold optima"
-                         f"{' and the full fit' if full_moved else ''} fell")
+                         f"{' and the full fit' if full_moved else ''} fell"
+                         + (f" (stopping at max_rounds={int(max_rounds)})" if rnd == int(max_rounds) and (new or full_moved) else ""))
             if not new and not full_moved:
+                converged = True
                 break
+        else:
+            converged = not new and not full_moved
     out = CrossValidation()
     for i, g in enumerate(groups):
         if starts == "full":
@@ -924,11 +934,12 @@ def cross_validate(data: RigData, structure: Structure | None = None, base: Robo
             s["starts"]["origin"] = [t[0] for t in tr]
         out[g] = s
     out.full, out.rounds = full, rounds
+    out.converged = converged if starts == "pooled" else True
     return out
 
 
 def held_out_cost_range(cv: dict) -> tuple[float, float]:
-    """For a cross-validation with ``starts="all"``: :func:`held_out_cost` with every experiment at
+    """For a cross-validation with ``starts="all"`` or ``"pooled"``: :func:`held_out_cost` with every experiment at
     the best and at the worst of its near-optimal folds' scores (the spread that the folds' start
     choice leaves; equal bounds when each fold's optimum is unique)."""
     lo, hi = {}, {}
@@ -942,8 +953,8 @@ def held_out_cost_range(cv: dict) -> tuple[float, float]:
 
 
 def held_out_cost_from_full(cv: dict) -> float:
-    """For a cross-validation with ``starts="all"``: :func:`held_out_cost` of the folds started from
-    the full fit only (what ``starts="full"`` gives)."""
+    """For a cross-validation with ``starts="all"`` or ``"pooled"``: :func:`held_out_cost` of the
+    folds started from the full fit as given only (what ``starts="full"`` gives)."""
     if not all("starts" in s for s in cv.values()):
         return math.nan
     return held_out_cost({g: s["starts"]["from_full"] for g, s in cv.items()})
@@ -1154,8 +1165,10 @@ def compare_structures(data: RigData, structures=CANDIDATES, base: Robot | None 
     scores), ``held_out_cost`` (:func:`held_out_cost`), ``n_params``, ``fit`` object under ``_fit``.
     ``cv_starts``: the folds' starts (:func:`cross_validate`); with ``"all"`` or ``"pooled"`` a row
     also holds ``held_out_cost_from_full``, ``held_out_cost_range`` (:func:`held_out_cost_range`) and
-    ``cv_rounds`` (the pooled rounds run; with ``"pooled"`` the row's full fit is the improved one).
-    ``progress(msg)`` is called per structure.
+    ``cv_rounds`` and ``cv_converged`` (the pooled rounds run, and whether they ended with no cost
+    falling rather than at the cap). With ``"pooled"`` the row's full fit (``_fit``, ``fit``, its
+    cost) is the improved one, while ``held_out_cost_from_full`` scores the folds started from the
+    fit before the rounds. ``progress(msg)`` is called per structure and per pooled round.
     """
     rows = []
     best = None
@@ -1178,6 +1191,7 @@ def compare_structures(data: RigData, structures=CANDIDATES, base: Robot | None 
         extra = ""
         if cv_starts in ("all", "pooled"):
             rows[-1]["cv_rounds"] = cv.rounds
+            rows[-1]["cv_converged"] = bool(cv.converged)
             rows[-1]["held_out_cost_from_full"] = held_out_cost_from_full(cv)
             rows[-1]["held_out_cost_range"] = list(held_out_cost_range(cv))
             lo, hi = rows[-1]["held_out_cost_range"]

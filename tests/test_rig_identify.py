@@ -376,7 +376,7 @@ def test_cross_validate_pooled_starts_each_fold_from_the_others_optima_until_no_
             ("a", 22): (8.0, 44),          # a from b's optimum: lower -> a's optimum moves (round 1)
             ("c", 44): (6.0, 55),          # c from a's new optimum: lower again (round 2)
             ("full", 55): (3.0, 66),       # the full fit from c's optimum falls (round 3): round 4 starts the folds from it
-            ("b", 66): (4.0, 77)}          # ... and b from the improved full fit: lower (round 3)
+            ("b", 66): (4.0, 77)}          # ... and b from the improved full fit: lower (round 4)
     calls = []
 
     def fake_fit(data, structure, base, z0, weights):
@@ -395,13 +395,20 @@ def test_cross_validate_pooled_starts_each_fold_from_the_others_optima_until_no_
     assert cv["a"]["starts"]["from_full"] == {"rms_N": 0.0}  # the original full fit's fold
     # round 4 started the folds from the improved full fit; b fell, so round 5 started the others
     # from b's new optimum, and nothing fell: done
-    assert cv.rounds == 5
+    assert cv.rounds == 5 and cv.converged
     assert ("a", 77) in calls and ("c", 77) in calls and ("full", 77) in calls
+    # only what moved is offered again: 9 starts, round 1 every fold from the two others and the
+    # full fit from all three (9), then one moved optimum a round (2 folds + the full fit: 3), and
+    # in round 4 the improved full fit to the three folds
+    assert len(calls) == 9 + 9 + 3 + 3 + 3 + 3
     assert ("a", 11) not in calls[3 * 3:]  # a fold never restarts from its own optimum
     # no round needed: max_rounds=0 is the eight starts ("all")
     calls.clear()
     cv0 = ri.cross_validate(D(), ri.DEFAULT_STRUCTURE, full=full, starts="pooled", max_rounds=0)
-    assert cv0.rounds == 0 and len(calls) == 9 and cv0["a"]["rms_N"] == 11
+    assert cv0.rounds == 0 and len(calls) == 9 and cv0["a"]["rms_N"] == 11 and not cv0.converged
+    cv2 = ri.cross_validate(D(), ri.DEFAULT_STRUCTURE, full=full, starts="pooled", max_rounds=2)
+    assert cv2.rounds == 2 and not cv2.converged  # c's optimum still falling at the cap
+    assert ri.cross_validate(D(), ri.DEFAULT_STRUCTURE, full=full, starts="all").converged
     with pytest.raises(ValueError, match="max_rounds"):
         ri.cross_validate(D(), ri.DEFAULT_STRUCTURE, full=full, starts="pooled", max_rounds=-1)
 
