@@ -120,8 +120,8 @@ def register(sub) -> None:
                    help="rig: fit and cross-validate (leave one experiment out) the candidate structures and keep "
                    "the admissible one with the lowest held-out error: standard (4 structures, default), all (8), "
                    "or none (the default structure, no cross-validation)")
-    p.add_argument("--cv-starts", choices=("full", "all", "pooled"), default="full",
-                   help="rig, with --compare: each held-out fit starts from the full fit (full, default; fast, "
+    p.add_argument("--cv-starts", choices=("full", "all", "pooled"), default=None,
+                   help="rig, with --compare standard or all: each held-out fit starts from the full fit (full, default; fast, "
                    "optimistic where the cost has several basins), or also from the seven standard starts, keeping "
                    "the lowest training cost (all: the held-out experiment never picks the fold's basin; 8x the "
                    "cross-validation's work; experiments/rig_model.py's default), or all and then every fold from "
@@ -201,12 +201,20 @@ def cmd_identify(args) -> int:
         raise CliError("--steps, --starts and --stride must be >= 1")
     if not args.window[0] < args.window[1]:
         raise CliError(f"--window: need T0 < T1, got {args.window[0]} {args.window[1]}")
+    rig_data_given = bool(args.stiffness_closed_loop or args.stiffness_open_loop)
+    if args.cv_starts is not None and (args.plant == "tension" or (args.plant == "auto" and not rig_data_given)):
+        raise CliError("--cv-starts: chooses the rig plant's cross-validation starts (--plant rig, or stiffness files "
+                       "given); this identification is of the tension-input plant")
+    if args.cv_starts is not None and args.compare == "none":
+        raise CliError(f"--cv-starts {args.cv_starts}: with --compare none nothing is cross-validated; use --compare "
+                       "standard or all")
+    args.cv_starts = args.cv_starts or "full"
     runs = [read_run(f) for f in args.runs]
     cal_dir = _find_calibration_dir(args.runs, args.calibration_dir)
     cal, cal_report = fit_calibration(cal_dir)
     plant = args.plant
     if plant == "auto":
-        plant = "rig" if (args.stiffness_closed_loop or args.stiffness_open_loop) else "tension"
+        plant = "rig" if rig_data_given else "tension"
     if plant == "rig":
         return _identify_rig(args, runs, cal, cal_dir)
     print(f"calibration from {cal_dir}: u(L) = max({cal_report['refit']['u2_vs_L2']['intercept_N']:.4g} "

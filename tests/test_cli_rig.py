@@ -120,6 +120,21 @@ def test_bad_stiffness_argument_is_one_line(tmp_path, capsys):
     assert "FILE.csv:THETA_DEG" in capsys.readouterr().err
 
 
+def test_cv_starts_without_a_cross_validation_is_refused_in_one_line(tmp_path, capsys):
+    """--cv-starts with --compare none, or for the tension-input plant, would be ignored: refused
+    before any file is read or written."""
+    run = str(DATA / "closed_loop" / "regulation_5deg_Kd1_gamma1.csv")
+    out = tmp_path / "p.json"
+    rig = ["--stiffness-closed-loop", f"{DATA / 'closedloop_stiffness_vs_gamma_8deg.csv'}:8", "--calibration-dir", str(DATA)]
+    assert main(["identify", run, *rig, "--compare", "none", "--cv-starts", "all", "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "--cv-starts all" in err and "--compare none" in err and len(err.splitlines()) == 1
+    assert main(["identify", run, "--cv-starts", "pooled", "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "tension-input" in err and len(err.splitlines()) == 1
+    assert not out.exists()
+
+
 def test_identify_passes_transients_to_the_rig_data(tmp_path, monkeypatch, capsys):
     """``--transients on|off`` reaches load_rig_data (stopped there: the fit itself is tested above);
     any other value is a one-line usage error."""
