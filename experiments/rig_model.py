@@ -15,6 +15,7 @@ figures into ``--out``.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import math
 import sys
@@ -226,6 +227,19 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
+@functools.lru_cache(maxsize=None)
+def _batched_static_theta():
+    """``static_theta`` over rows of lengths and starts, jitted once for the process: every row and
+    every structure's rig share one compiled program (a row at a time compiled a Newton scan per
+    row, ~0.3 s each, 36 rows per structure)."""
+    import equinox as eqx
+    import jax
+
+    from tendon_jax._rig import static_theta
+
+    return eqx.filter_jit(lambda rig, L, th0: jax.vmap(lambda l, t: static_theta(rig, l, t))(L, th0))
+
+
 def external_validation(rig, command, gam_meas, estimator=None) -> dict:
     """The rig model against what the paper reports only in its text (``data/paper_text/``): never fitted.
 
@@ -236,7 +250,7 @@ def external_validation(rig, command, gam_meas, estimator=None) -> dict:
     """
     import numpy as np
 
-    from tendon_jax._rig import commanded_lengths, static_theta
+    from tendon_jax._rig import commanded_lengths
     from tendon_jax._rig_identify import paper_controller
     from tendon_jax._rig_tune import rig_stiffness_vs_gamma
 
@@ -244,12 +258,7 @@ def external_validation(rig, command, gam_meas, estimator=None) -> dict:
 
     tab = np.genfromtxt(DATA / "paper_text" / "table1_steady_states.csv", delimiter=",", names=True)
     out = {"table1": {}, "stiffness_caption": {}}
-    import equinox as eqx
-    import jax
-
-    # every row's statics in one compiled program (a row at a time compiled a Newton scan per row:
-    # ~0.3 s each, 36 rows per structure)
-    statics = eqx.filter_jit(lambda rig_, L_, th_: jax.vmap(lambda l, t: static_theta(rig_, l, t))(L_, th_))
+    statics = _batched_static_theta()
     for deg in sorted(set(tab["theta_ref_deg"])):
         rows = tab[tab["theta_ref_deg"] == deg]
         th0 = np.radians(np.asarray(rows["rms_deg"], float))
@@ -276,7 +285,7 @@ def _pct(x):
 
 
 def _spread(r) -> str:
-    """A row's held-out cost spread (``--cv-starts all``): near-optimal folds' range, folds from the full fit."""
+    """A row's held-out cost spread (``--cv-starts all`` or ``pooled``): near-optimal folds' range, folds from the full fit."""
     if "held_out_cost_range" not in r:
         return ""
     lo, hi = r["held_out_cost_range"]

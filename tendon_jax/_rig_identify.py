@@ -873,8 +873,8 @@ def cross_validate(data: RigData, structure: Structure | None = None, base: Robo
 
         # the new candidates of a round: each fold's optimum (round 1) or the optima that moved, and
         # the full fit once it has moved; each problem starts from the others' (not its own)
-        new = {i: trials[i][best_of(trials[i])][3] for i in range(n_folds)
-               if np.isfinite(trials[i][best_of(trials[i])][1])}  # a failed fold offers no start
+        optima = [trials[i][best_of(trials[i])] for i in range(n_folds)]
+        new = {i: t[3] for i, t in enumerate(optima) if np.isfinite(t[1])}  # a failed fold offers no start
         full_moved = False
         converged = False
         for rnd in range(1, int(max_rounds) + 1):
