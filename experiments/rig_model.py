@@ -69,7 +69,7 @@ def main(argv: list[str] | None = None) -> int:
     from experiments._common import DATA, load_runs
     from tendon_jax._rig_identify import (
         CANDIDATES, DEFAULT_STRUCTURE, PROGRESSIVE_CANDIDATES, SENSOR_OFFSET_CANDIDATES, SLACK_ANTAGONIST_CANDIDATES, TWO_KNEE_CANDIDATES, Structure, anchor_scores, compare_structures, fit_rig_dynamics, load_rig_data,
-        paper_controller, predict, select, sensor_setup, tension_model_scores,
+        paper_controller, predict, replay_runs, select, sensor_setup, tension_model_scores,
     )
     from tendon_jax._rig_tune import rig_stiffness_vs_gamma, tune_gamma_rig
     from tendon_jax.io import fit_calibration
@@ -161,9 +161,10 @@ def main(argv: list[str] | None = None) -> int:
 
     reg_rows = []
     traces = []
-    for r, (th_, g_, kd_) in zip(runs if not args.quick else runs[:2], gains):
-        rp = tj.rig_replay(rig, r.t, np.asarray(r.lengths)[:, ::-1])
-        rep_deg = np.degrees(np.asarray(rp.theta))
+    reg_runs = runs if not args.quick else runs[:2]
+    replays = replay_runs(rig, reg_runs)  # one program for every run
+    for r, (th_, g_, kd_), rep_th in zip(reg_runs, gains, replays):
+        rep_deg = np.degrees(rep_th)
         cl_t, cl_deg, cl_ss, cl_std, cl_rise = loop_stats(sim(paper_controller(math.radians(th_), g_, kd_)))
         w = (r.t >= 4) & (r.t <= 8)
         meas_ss = float(r.theta_deg[w].mean())
@@ -415,8 +416,13 @@ def _plots(out, rep, curves, traces, data, pred, rig, rig_cal):
     mu = np.linspace(0, 46, 60)
     import jax
 
-    ax[1].plot(mu, np.asarray(jax.vmap(lambda m: __import__("tendon_jax").rig_open_loop_stiffness(rig_cal, m))(mu)) * 1e-3,
-               label="rig model")
+    import equinox as eqx
+
+    from tendon_jax import rig_open_loop_stiffness
+
+    # one compiled program (vmapped eagerly, every primitive was compiled on its own: ~10 s)
+    curve = eqx.filter_jit(lambda r, m: jax.vmap(lambda x: rig_open_loop_stiffness(r, x))(m))
+    ax[1].plot(mu, np.asarray(curve(rig_cal, jax.numpy.asarray(mu))) * 1e-3, label="rig model")
     ax[1].set_xlabel("mu [N]")
     ax[1].set_ylabel("K_T [N/mm]")
     ax[1].legend(fontsize=7)

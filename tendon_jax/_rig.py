@@ -227,15 +227,24 @@ def static_residual(
 
 
 def _newton_theta(residual, theta0, iters: int = 20, max_step: float = 0.1):
-    # Scalar Newton with a step limit; residual(theta) -> scalar. Unrolled under lax.scan so
-    # that gradients with respect to the parameters flow (they converge with the iterates).
-    def body(th, _):
-        r, dr = jax.value_and_grad(residual)(th)
-        step = jnp.clip(-r / jnp.where(jnp.abs(dr) > 1e-12, dr, -1e-12), -max_step, max_step)
-        return th + step, None
+    # Scalar Newton with a step limit; residual(theta) -> scalar. Its derivative with respect to
+    # whatever ``residual`` closes over is the implicit function theorem's at the last iterate,
+    # d theta = -(dr/dtheta)^-1 dr (``lax.custom_root``), not the iterates' own: one linearisation
+    # at the root instead of forward-over-reverse through every iteration.
+    def solve(f, th0):
+        def body(th, _):
+            r, dr = jax.value_and_grad(f)(th)
+            step = jnp.clip(-r / jnp.where(jnp.abs(dr) > 1e-12, dr, -1e-12), -max_step, max_step)
+            return th + step, None
 
-    th, _ = jax.lax.scan(body, jnp.asarray(theta0, dtype=jnp.result_type(float)), None, length=iters)
-    return th
+        th, _ = jax.lax.scan(body, th0, None, length=iters)
+        return th
+
+    def tangent_solve(g, y):  # g: the linear map dr/dtheta (a scalar)
+        return y / g(jnp.ones_like(y))
+
+    th0 = jnp.asarray(theta0, dtype=jnp.result_type(float))
+    return jax.lax.custom_root(residual, th0, solve, tangent_solve)
 
 
 def static_theta(rig: RigPlant, lengths: Float[ArrayLike, " 2"], theta0: float = 0.05) -> Float[Array, ""]:

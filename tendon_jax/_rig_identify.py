@@ -1257,6 +1257,25 @@ def _bounded_lm(res, jac, x0, lo, hi, max_evals: int, xtol: float = 1e-3, ftol: 
     return x, c, evals, jacs
 
 
+def replay_runs(rig: RigPlant, runs) -> list[np.ndarray]:
+    """Each run's recorded commanded lengths replayed through ``rig`` (:func:`~tendon_jax.rig_replay`):
+    the predicted theta [rad] per run, at the run's own samples.
+
+    The runs padded to one length and vmapped: one compiled program for every run (a replay per
+    run compiled one program per run length, ~1 s each)."""
+    if not runs:
+        return []
+    t, cmds, _, _ = _replay_arrays(runs, rig.motor_lag.dtype)
+    th = np.asarray(_program("rig_replay_all", lambda a: _replay_all_traced(*a), (rig, t, cmds)))
+    return [th[i, : len(r.t)] for i, r in enumerate(runs)]
+
+
+def _replay_all_traced(rig: RigPlant, t, cmds):
+    from ._rig import rig_replay
+
+    return jax.vmap(lambda tt, cc: rig_replay(rig, tt, cc).theta)(t, cmds)
+
+
 def _replay_arrays(runs, dt):
     # the runs padded to one length (last sample repeated), with a mask; lengths in model labels
     from ._identify import batch_runs
@@ -1326,8 +1345,10 @@ def fit_rig_dynamics(rig: RigPlant, runs, lag_bounds=(0.005, 0.5), damping_bound
     lag, Dv = float(math.exp(x[0])), float(math.exp(x[1]))
     at_bound = [name for name, v, (lo, hi) in (("motor_lag", lag, lag_bounds), ("damping", Dv, damping_bounds))
                 if v < lo * 1.05 or v > hi / 1.05]
+    # full_like keeps each field's dtype and weak type, so that every compiled program taking the
+    # rig (scores, stiffness curves) serves it without tracing and compiling again
     out = eqx.tree_at(lambda x: (x.motor_lag, x.robot.damping), rig,
-                      (jnp.asarray(lag, dt), jnp.asarray(Dv, dt) * jnp.ones_like(rig.robot.damping)))
+                      (jnp.full_like(rig.motor_lag, lag), jnp.full_like(rig.robot.damping, Dv)))
     return out, {"motor_lag_s": lag, "damping": Dv, "replay_rmse_deg": math.degrees(math.sqrt(mse)),
                  "at_bound": at_bound, "replays": int(c.size + evals + 2 * jacs)}
 

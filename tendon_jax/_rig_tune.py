@@ -54,12 +54,26 @@ def rig_stiffness_vs_gamma(rig: RigPlant, template: Controller, command: LengthC
     """``(K_T [N/m], theta_ss [rad])`` of the rig under ``template`` with each gamma in ``gammas`` (vmapped);
     ``estimator``: the controller's implementation (:func:`tendon_jax.as_run_law`; ``None``: the paper's law).
 
-    One compiled program per shape of ``gammas`` (on the command line, with its cache on, also
-    kept as a traced artefact: a repeated ``tune`` skips tracing it)."""
+    ``gammas`` is padded (its last value repeated) to a power of two of at least
+    :data:`GAMMA_BATCH`, so that every call up to that many gammas (a grid, then a bisection's
+    single points) is one compiled program (on the command line, with its cache on, also kept as
+    a traced artefact: a repeated ``tune`` skips tracing it)."""
     from ._cli_cache import cached_program
 
-    return cached_program("rig_k_vs_gamma", lambda a: _stiffness_vs_gamma(*a),
-                          (rig, template, command, jnp.asarray(gammas), estimator))
+    g = np.atleast_1d(np.asarray(jnp.asarray(gammas)))  # host side: no eager op to compile per shape
+    if g.ndim != 1 or g.shape[0] == 0:
+        raise ValueError(f"gammas: expected a non-empty 1-d array, got shape {tuple(g.shape)}")
+    m = g.shape[0]
+    size = max(GAMMA_BATCH, 1 << (m - 1).bit_length())
+    g = np.concatenate([g, np.full(size - m, g[-1], g.dtype)])
+    K, th = cached_program("rig_k_vs_gamma", lambda a: _stiffness_vs_gamma(*a),
+                           (rig, template, command, jnp.asarray(g), estimator))
+    return jnp.asarray(np.asarray(K)[:m]), jnp.asarray(np.asarray(th)[:m])
+
+
+#: :func:`rig_stiffness_vs_gamma` evaluates at least this many gammas per call (one compiled
+#: program for a tuning's grid and its bisection; ~3 ms a call once compiled)
+GAMMA_BATCH = 64
 
 
 def _stiffness_vs_gamma(rig, template, command, gammas, estimator):

@@ -218,6 +218,31 @@ def test_closed_loop_stiffness_equals_finite_force_response():
     assert float(K_T) == pytest.approx(eps / delta, rel=1e-5)
 
 
+def test_stiffness_vs_gamma_pads_to_one_program_and_returns_each_gamma_unpadded():
+    # every call up to GAMMA_BATCH gammas is the same compiled program (a tuning's grid and its
+    # bisection's single points); each value is the point's own closed-loop stiffness
+    from tendon_jax._cli_cache import _LOADED
+    from tendon_jax._rig_tune import GAMMA_BATCH, rig_stiffness_vs_gamma
+
+    rig = make_rig(sigma=0.2)
+    command = tj.LengthCommand.paper(L_taut0=0.2485)
+    tpl = tj.paper_controller(math.radians(8), gamma=1.0)
+    gs = np.array([0.3, 1.0, 3.0])
+    K, th = rig_stiffness_vs_gamma(rig, tpl, command, gs)
+    assert K.shape == th.shape == (3,)
+    n_programs = len(_LOADED)
+    for i, g in enumerate(gs):
+        k1, th1 = rig_stiffness_vs_gamma(rig, tpl, command, np.array([g]))
+        ref, _ = tj.rig_closed_loop_stiffness(rig, eqx.tree_at(lambda c: c.gamma, tpl, jnp.asarray(g)), command)
+        assert k1.shape == (1,) and float(k1[0]) == pytest.approx(float(K[i]), rel=1e-12)
+        assert float(K[i]) == pytest.approx(float(ref), rel=1e-9)
+    K_full, _ = rig_stiffness_vs_gamma(rig, tpl, command, np.geomspace(0.1, 10.0, GAMMA_BATCH))
+    assert K_full.shape == (GAMMA_BATCH,) and len(_LOADED) == n_programs  # no new program
+    assert np.all(np.diff(np.asarray(K_full)) > 0)  # K_T rises with gamma on this rig
+    with pytest.raises(ValueError, match="gammas"):
+        rig_stiffness_vs_gamma(rig, tpl, command, np.array([]))
+
+
 def test_stiffness_at_the_set_point_uses_the_drive_offset_that_holds_it_there():
     # at="set_point" linearises at theta* with the small offset b of cable 1's command that makes
     # theta* a steady state (the robot sat at its set-point when pushed)
@@ -316,6 +341,28 @@ def test_taut_damping_off_keeps_the_damping_out_of_the_taut_cable_only():
     assert abs(L_on[0] - L_off[0]) > 1e-4 and v > 0  # the damping term moved the taut cable by > 0.1 mm
     with pytest.raises(ValueError, match="taut_damping"):
         tj.Estimator(taut_damping=1)
+
+
+def test_replay_runs_equals_each_runs_own_replay():
+    # the runs padded to one length and vmapped (one program) replay each run as rig_replay does
+    from types import SimpleNamespace
+
+    from tendon_jax._rig_identify import replay_runs
+
+    rig = make_rig(lag=0.08)
+    L_a, L_b = np.array([0.2490, 0.2540]), np.array([0.2390, 0.2610])
+    runs = []
+    for T, t_step in ((2.0, 0.4), (3.1, 0.9)):
+        t = np.arange(0, T, 0.05)
+        cmds = np.where((t >= t_step)[:, None], L_b, L_a)
+        # a run's lengths are (L2, L1) in the files' labels; replay_runs flips them like identify
+        runs.append(SimpleNamespace(t=t, theta=np.zeros_like(t), lengths=cmds[:, ::-1], name=f"r{T}"))
+    got = replay_runs(rig, runs)
+    for r, th in zip(runs, got):
+        ref = np.asarray(tj.rig_replay(rig, jnp.asarray(r.t), jnp.asarray(r.lengths[:, ::-1])).theta)
+        assert th.shape == r.t.shape
+        np.testing.assert_allclose(th, ref, rtol=0, atol=1e-12)
+    assert replay_runs(rig, []) == []
 
 
 def test_replay_settles_at_static_equilibrium_with_the_drives_lag():
