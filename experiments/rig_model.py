@@ -69,7 +69,7 @@ def main(argv: list[str] | None = None) -> int:
     from experiments._common import DATA, load_runs
     from tendon_jax._rig_identify import (
         CANDIDATES, DEFAULT_STRUCTURE, PROGRESSIVE_CANDIDATES, SENSOR_OFFSET_CANDIDATES, SLACK_ANTAGONIST_CANDIDATES, TWO_KNEE_CANDIDATES, Structure, anchor_scores, compare_structures, fit_rig_dynamics, load_rig_data,
-        paper_controller, predict, replay_runs, select, sensor_setup, tension_model_scores,
+        closed_loop_behaviour, paper_controller, predict, replay_runs, select, sensor_setup, tension_model_scores,
     )
     from tendon_jax._rig_tune import rig_stiffness_vs_gamma, tune_gamma_rig
     from tendon_jax.io import fit_calibration
@@ -97,6 +97,13 @@ def main(argv: list[str] | None = None) -> int:
                              "caption_10deg_mean_rel": ev["stiffness_caption"]["10deg"]["mean_rel"]}
     fit = best["_fit"]
     rig, dyn = fit_rig_dynamics(fit.rig, runs)
+    # every structure's closed loops as the runs ran them, with its own dynamics from the runs'
+    # trajectories (reported beside the comparison; not used to select)
+    for r in rows:
+        rig_r = rig if r is best else fit_rig_dynamics(r["_fit"].rig, runs)[0]
+        b = closed_loop_behaviour(rig_r, runs, data.command, data.estimator)
+        r["closed_loop"] = {k: v for k, v in b.items() if k != "runs"}
+        r["closed_loop"]["unsettled"] = [x["run"].replace("regulation_", "") for x in b["runs"] if not x["settled"]]
     lag, lag_rmse = dyn["motor_lag_s"], dyn["replay_rmse_deg"]
     rig_cal = sensor_setup(rig, fit.z, fit.structure)
     cal, _ = fit_calibration(DATA)
@@ -293,6 +300,16 @@ def _spread(r) -> str:
     return f" ({lo:.3g}-{hi:.3g}; from the full fit {r['held_out_cost_from_full']:.3g})"
 
 
+def _loop_cell(b):
+    # "settle 5/9 (not: Kd10_gamma1, ...); gamma 10: settles (std 0.0014 deg)"
+    if not b:
+        return ""
+    miss = f" (not: {', '.join(x.replace('5deg_', '') for x in b['unsettled'])})" if b["unsettled"] else ""
+    g10 = "oscillates" if b["gamma10_oscillates"] else "settles"
+    return (f"{b['settled']}/{b['of']} settle{miss}; gamma 10 {g10} (std {b['gamma10_std_last_3s_deg']:.2g} deg): "
+            f"{b['reproduced']}/{b['of_total']}")
+
+
 def _write_md(path, rep, rows, data):
     groups = data.groups()
 
@@ -312,19 +329,20 @@ def _write_md(path, rep, rows, data):
              f"{rep['controller']['taut_law']['rms_mm_without_damping']:.2f} mm without, "
              f"{rep['controller']['taut_law']['rms_mm_with_damping']:.2f} mm with); the length difference carries it.", "",
              "## Model comparison (in-sample / held out: leave one experiment out)", "",
-             "| model | " + " | ".join(groups) + " | held-out cost | 10 deg: Table 1 ss / caption K_T (not used to select) |",
-             "|---" * (len(groups) + 3) + "|"]
+             "| model | " + " | ".join(groups) + " | held-out cost | 10 deg: Table 1 ss / caption K_T (not used to select) "
+             "| closed loop as run: runs that settle like the robot, gamma = 10 oscillates (not used to select) |",
+             "|---" * (len(groups) + 4) + "|"]
     for r in rows:
         ex = r.get("external")
         ex_s = f"{ex['table1_10deg_max_abs_err_deg']:.3f} deg / {_pct(ex['caption_10deg_mean_rel'])}" if ex else ""
         lines.append(f"| {r['label']} | " + " | ".join(f"{cell(r['fit'], g)} / {cell(r['cv'], g)}" for g in groups)
-                     + f" | {r['held_out_cost']:.3g}{_spread(r)} | {ex_s} |")
-    lines.append("| tension-input plant (static fit; the paper's law, no position gain) | " + " | ".join(cell(rep["tension_input"], g) for g in groups) + " | | |")
+                     + f" | {r['held_out_cost']:.3g}{_spread(r)} | {ex_s} | {_loop_cell(r.get('closed_loop'))} |")
+    lines.append("| tension-input plant (static fit; the paper's law, no position gain) | " + " | ".join(cell(rep["tension_input"], g) for g in groups) + " | | | |")
     for name, a in rep["anchors"].items():
         lines.append(f"| paper's affine fit 0.0288 gamma + 0.2332 (in-sample) | " +
-                     " | ".join(_pct(a["paper_affine_mean_rel"]) if g == name else "" for g in groups) + " | | |")
+                     " | ".join(_pct(a["paper_affine_mean_rel"]) if g == name else "" for g in groups) + " | | | |")
         lines.append("| constant (in-sample mean) | " +
-                     " | ".join(_pct(a["constant_mean_rel"]) if g == name else "" for g in groups) + " | | |")
+                     " | ".join(_pct(a["constant_mean_rel"]) if g == name else "" for g in groups) + " | | | |")
     lines += ["", "Cells: calibration = rms tension error; regulation = max |steady-state theta error|; stiffness = "
               "mean relative error. Held-out cost = geometric mean over experiments of the held-out error in measurement "
               "sigmas (0.15 N, 0.05 deg, 12 %)." + (
@@ -337,7 +355,14 @@ def _write_md(path, rep, rows, data):
                   + "; in brackets, the held-out cost's range over the candidates within 1 of each fold's lowest "
                   "training cost, and the held-out cost of the folds started from the full fit only."
                   if any("held_out_cost_range" in r for r in rows) else
-                  " Folds: each held-out fit starts from the full fit (`--cv-starts all`: from eight starts)."),
+                  " Folds: each held-out fit starts from the full fit (`--cv-starts all`: from eight starts).")
+              + " Closed loop as run: each structure with its own drives' lag and link damping from the runs' "
+              "trajectories, every bundled run simulated with the controller as it ran (its gains, the read-back "
+              "estimator and length law, the runs' rate, 0.02 deg tracker noise) and the paper's gamma = 10 at 5 deg; a "
+              "run settles like the robot when its std over 4-8 s is <= 0.1 deg and its mean within 0.5 deg of the "
+              "measured steady state (every bundled run settled), gamma = 10 oscillates when its std over the last 3 s "
+              "exceeds 0.1 deg (the paper, Sec. 6: gamma = 10 oscillates, gamma <= 5 settles); "
+              "`tendon_jax.closed_loop_behaviour`.",
               "", "## Parameters", "", "| parameter | value | se |", "|---|---|---|"]
     for k, v in rep["parameters"].items():
         lines.append(f"| {k} | {v['value']:.5g} | {v['se']:.3g} |")

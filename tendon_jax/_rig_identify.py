@@ -37,6 +37,7 @@ from ._rig import (
     cable_tensions,
     closed_loop_theta,
     commanded_lengths,
+    rig_closed_loop,
     rig_closed_loop_stiffness,
     rig_open_loop_stiffness,
     static_tensions,
@@ -1255,6 +1256,78 @@ def _bounded_lm(res, jac, x0, lo, hi, max_evals: int, xtol: float = 1e-3, ftol: 
             if lam > 1e10:
                 break
     return x, c, evals, jacs
+
+
+#: :func:`closed_loop_behaviour`: a simulated run settles like the robot when over 4..8 s its
+#: theta's standard deviation is at most ``SETTLE_STD_DEG`` and its mean within ``SETTLE_ERR_DEG``
+#: of the run's measured steady state (every bundled run settled: 4.92-4.96 deg at 5 deg, 14.76 deg
+#: at 15 deg, Table 1's ranges within ~0.1 deg); gamma = 10 oscillates (the paper, Sec. 6) when the
+#: standard deviation over its last 3 s exceeds ``SETTLE_STD_DEG``.
+SETTLE_STD_DEG = 0.1
+SETTLE_ERR_DEG = 0.5
+
+
+def closed_loop_behaviour(rig: RigPlant, runs, command: LengthCommand, estimator, rate: float | None = None,
+                          noise_std_deg: float = 0.02, duration: float = 11.0, window=(4.0, 8.0)) -> dict:
+    """What the rig does in closed loop, the controller as it ran, against what the robot did.
+
+    Each run whose name carries its gains (:func:`gains_from_name`) is simulated with
+    :func:`~tendon_jax.rig_closed_loop` (the paper's controller with the run's gains, ``command``
+    and ``estimator`` as read back from the runs, tracker noise ``noise_std_deg``, from rest), and
+    so is the paper's gamma = 10 at 5 deg (K_d = 1), which oscillated on the robot (Sec. 6:
+    gamma <= 5 settles). One compiled program for all of them (the controllers batched).
+    ``rate`` [Hz]: the loop's rate (default: the runs' median sample rate, ~19.3 Hz for the
+    bundled ones). ``rig`` should carry the dynamics (:func:`fit_rig_dynamics`): the loop's
+    stability depends on the drives' lag and the links' damping.
+
+    Returns ``runs`` (per run: name, gains, measured and simulated steady state [deg], simulated
+    std [deg], ``settled``), ``settled`` / ``of`` (how many settle like the robot,
+    :data:`SETTLE_STD_DEG`, :data:`SETTLE_ERR_DEG`), ``gamma10_std_last_3s_deg``,
+    ``gamma10_oscillates``, and ``reproduced`` / ``of_total`` (the runs that settle plus the
+    gamma = 10 oscillation, out of all of them).
+    """
+    cases = []
+    for r in runs:
+        gg = gains_from_name(r.name)
+        if gg is None:
+            continue
+        th_deg, kd, g = gg
+        # the 15-deg run's caption says gamma = 0.1, its statistics gamma = 1 (as load_rig_data)
+        g = 1.0 if (abs(th_deg - 15) < 1e-9 and abs(g - 0.1) < 1e-9) else g
+        ss, _, _ = r.steady_state(*window)
+        cases.append((r.name, th_deg, g, kd, math.degrees(float(ss))))
+    if rate is None:
+        dts = np.concatenate([np.diff(np.asarray(r.t, float)) for r in runs]) if runs else np.zeros(0)
+        rate = float(1.0 / np.median(dts)) if dts.size else 18.0
+    if not (math.isfinite(rate) and rate > 0):
+        raise ValueError(f"rate: expected a loop rate > 0 [Hz], got {rate!r}")
+    ctrls = [paper_controller(math.radians(c[1]), c[2], c[3], n=rig.n) for c in cases]
+    ctrls.append(paper_controller(math.radians(5.0), 10.0, 1.0, n=rig.n))
+    batch = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *ctrls)
+    noise = math.radians(noise_std_deg)
+
+    def sims(a):
+        rg, cmd, est, cs = a
+        return jax.vmap(lambda c: rig_closed_loop(rg, c, cmd, duration, rate, noise_std=noise, estimator=est).theta)(cs)
+
+    th = np.degrees(np.asarray(_program("rig_cl_behaviour", sims, (rig, command, estimator, batch),
+                                        static=f"{duration!r},{rate!r},{noise!r}")))
+    t = np.arange(th.shape[1]) / rate
+    win = (t >= window[0]) & (t <= window[1])
+    out_runs = []
+    for (name, th_deg, g, kd, meas), x in zip(cases, th[:-1]):
+        finite = bool(np.all(np.isfinite(x)))
+        ss = float(np.mean(x[win])) if finite else math.nan
+        sd = float(np.std(x[win])) if finite else math.nan
+        settled = finite and sd <= SETTLE_STD_DEG and abs(ss - meas) <= SETTLE_ERR_DEG
+        out_runs.append({"run": name, "theta_ref_deg": th_deg, "gamma": g, "K_d": kd, "measured_ss_deg": meas,
+                         "ss_deg": ss, "std_deg": sd, "settled": bool(settled)})
+    last = th[-1][t >= t[-1] - 3.0]
+    sd10 = float(np.std(last)) if np.all(np.isfinite(last)) else math.inf
+    osc = bool(sd10 > SETTLE_STD_DEG)
+    k = sum(r["settled"] for r in out_runs)
+    return {"runs": out_runs, "settled": int(k), "of": len(out_runs), "gamma10_std_last_3s_deg": sd10,
+            "gamma10_oscillates": osc, "reproduced": int(k + osc), "of_total": len(out_runs) + 1, "rate_hz": rate}
 
 
 def replay_runs(rig: RigPlant, runs) -> list[np.ndarray]:

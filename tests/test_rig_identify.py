@@ -430,3 +430,56 @@ def test_select_keeps_the_structure_in_use_unless_the_held_out_cost_says_otherwi
     assert select([row("a", 5.9, 13), row("b", 5.85, 13), row(kept, 9.0, 13)])["label"] == "b"
     # an inadmissible structure (in-sample closed-loop K_T above 20 %) is never kept while another is
     assert select([row("good_cv_bad_fit", 1.0, 12, cl=0.5), row(kept, 5.87, 13)])["label"] == kept
+
+
+def test_closed_loop_behaviour_scores_each_run_as_its_own_closed_loop_and_flags_what_does_not_settle():
+    """Every run named with its gains is the rig's closed loop with those gains (batched: the same
+    numbers as one rig_closed_loop each); a run settles when the simulation's 4-8 s mean is within
+    0.5 deg of the measured steady state and its std <= 0.1 deg; a diverged loop does not settle;
+    gamma = 10 at 5 deg is added."""
+    from tendon_jax._rig_identify import SETTLE_ERR_DEG, closed_loop_behaviour, paper_controller
+
+    robot = tj.Robot.paper(alpha1=-0.3, alpha2=3.4, g0=0.029, g1_coef=-0.008)
+    rig = tj.RigPlant(robot=robot, k_cable=[20000.0, 15000.0], taut_length=[0.2535, 0.2456], u_floor=1.6,
+                      sigma=0.0, motor_lag=0.05, knee=2e-4)
+    command = tj.LengthCommand.paper(L_taut0=0.2485)
+    est = tj.Estimator()
+    rate = 20.0
+    t = np.arange(0, 10.0, 1 / rate)
+
+    def sim(th, g, kd):
+        tr = tj.rig_closed_loop(rig, paper_controller(math.radians(th), g, kd), command, 11.0, rate,
+                                noise_std=math.radians(0.02), estimator=est)
+        return np.asarray(tr.theta)
+
+    # (theta*, gamma, K_d, offset of the "measured" run from its simulation [rad]): on this rig
+    # K_d = 0.1 settles, K_d = 5 diverges; the third run settles 1 deg away from what it "measured"
+    cases = [(5, 1.0, 0.1, 0.0), (5, 1.0, 5.0, 0.0), (5, 10.0, 0.1, math.radians(2 * SETTLE_ERR_DEG))]
+    runs, sims = [], []
+    for th, g, kd, off in cases:
+        x = sim(th, g, kd)
+        sims.append(np.degrees(x))
+        meas = np.where(np.isfinite(x), x, math.radians(th))[: t.size] + off
+        name = f"regulation_{th}deg_Kd{str(kd).replace('.', 'p')}_gamma{str(g).replace('.', 'p')}"
+        runs.append(tj.io.Run(t=t, theta=meas, lengths=np.full((t.size, 2), 0.25), name=name))
+    runs.append(tj.io.Run(t=t, theta=np.zeros_like(t), lengths=np.full((t.size, 2), 0.25), name="no_gains_here"))
+    b = closed_loop_behaviour(rig, runs, command, est, rate=rate)
+    assert b["of"] == 3 and b["of_total"] == 4
+    ts = np.arange(sims[0].size) / rate
+    w = (ts >= 4) & (ts <= 8)
+    for r, x in zip(b["runs"], sims):
+        if np.all(np.isfinite(x)):
+            assert r["ss_deg"] == pytest.approx(float(np.mean(x[w])), abs=1e-10)
+            assert r["std_deg"] == pytest.approx(float(np.std(x[w])), abs=1e-10)
+        else:
+            assert math.isnan(r["ss_deg"])
+    assert [r["settled"] for r in b["runs"]] == [True, False, False]
+    assert b["runs"][2]["std_deg"] <= 0.1  # steady, but 1 deg from what it measured
+    x10 = np.degrees(sim(5, 10.0, 1.0))
+    assert b["gamma10_std_last_3s_deg"] == pytest.approx(float(np.std(x10[ts >= ts[-1] - 3.0])), abs=1e-10)
+    assert b["gamma10_oscillates"] == (float(np.std(x10[ts >= ts[-1] - 3.0])) > 0.1)
+    assert b["settled"] == 1 and b["reproduced"] == 1 + int(b["gamma10_oscillates"])
+    # by default the loop runs at the runs' median sample rate
+    assert closed_loop_behaviour(rig, runs[:1], command, est)["rate_hz"] == pytest.approx(rate, rel=1e-12)
+    with pytest.raises(ValueError, match="rate"):
+        closed_loop_behaviour(rig, runs, command, est, rate=-1.0)
