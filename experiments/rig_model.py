@@ -304,7 +304,7 @@ def _loop_cell(b):
     # "settle 5/9 (not: Kd10_gamma1, ...); gamma 10: settles (std 0.0014 deg)"
     if not b:
         return ""
-    miss = f" (not: {', '.join(x.replace('5deg_', '') for x in b['unsettled'])})" if b["unsettled"] else ""
+    miss = f" (not: {', '.join(b['unsettled'])})" if b["unsettled"] else ""
     g10 = "oscillates" if b["gamma10_oscillates"] else "settles"
     return (f"{b['settled']}/{b['of']} settle{miss}; gamma 10 {g10} (std {b['gamma10_std_last_3s_deg']:.2g} deg): "
             f"{b['reproduced']}/{b['of_total']}")
