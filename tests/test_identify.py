@@ -1,6 +1,7 @@
 """Static and trajectory identification (issue 4): synthetic recovery, scale fix, gradients, real data."""
 
 import diffrax
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -145,18 +146,44 @@ TRUE_TRAJ = {"alpha1": 2.0, "alpha2": 0.05, "c1": 1.2, "c2": -1.0, "inertia_scal
 SOLVER = diffrax.Tsit5()
 
 
+@eqx.filter_jit
+def _replay_reference(robot, cal, lag, delay, t, lengths):
+    # the adaptive core at tight tolerances; jitted here with every input an argument, so that
+    # each synthetic run is one compiled program (eagerly, every call compiled its own solve)
+    return tj.simulate_replay(robot, cal, lag, delay, t, lengths, solver=SOLVER, rtol=1e-10, atol=1e-12)
+
+
+@eqx.filter_jit
+def _replay_fast(robot, cal, lag, delay, t, lengths, substeps=8):
+    return tj._identify.simulate_replay_fast(robot, cal, lag, delay, t, lengths, substeps=substeps)
+
+
+def _true(name):
+    return jnp.asarray(TRUE_TRAJ[name], dtype=jnp.result_type(float))
+
+
+_RUNS_CACHE: dict = {}
+
+
 def _synthetic_runs(noise_deg=0.0, seed=0, cal=CAL, l1_share=0.7):
+    # several tests share the same runs (frozen Runs: computed once per process)
+    key = (noise_deg, seed, id(cal), l1_share)
+    if key not in _RUNS_CACHE:
+        _RUNS_CACHE[key] = (cal, _make_synthetic_runs(noise_deg, seed, cal, l1_share))
+    return list(_RUNS_CACHE[key][1])
+
+
+def _make_synthetic_runs(noise_deg, seed, cal, l1_share):
     t = np.linspace(0.0, 1.0, 26)
     ramp = (1 - np.exp(-t / 0.2)) ** 2  # smooth start: no kink in the interpolated input at t = delay
     out = []
     for amp in (6.0, 12.0):
         lengths = 1e-3 * np.stack([252 + l1_share * amp * ramp, 252 - amp * ramp], 1)
-        theta = tj.simulate_replay(tj.model_robot(BASE, [TRUE_TRAJ[k] for k in tj._identify.TRAJ_NAMES]), cal,
-                                   TRUE_TRAJ["lag"], TRUE_TRAJ["delay"], t, lengths, solver=SOLVER,
-                                   rtol=1e-10, atol=1e-12)
+        theta = _replay_reference(tj.model_robot(BASE, [TRUE_TRAJ[k] for k in tj._identify.TRAJ_NAMES]), cal,
+                                  _true("lag"), _true("delay"), jnp.asarray(t), jnp.asarray(lengths))
         theta = np.asarray(theta) + np.radians(noise_deg) * np.random.default_rng(seed + int(amp)).standard_normal(t.shape)
         out.append(tj.io.Run(t, theta, lengths, name=f"syn{amp:g}"))
-    return out
+    return tuple(out)
 
 
 def test_gradient_through_the_solve_matches_finite_differences():
@@ -250,12 +277,10 @@ def test_fast_replay_matches_the_adaptive_core():
     p = [TRUE_TRAJ[k] for k in tj._identify.TRAJ_NAMES]
     robot = tj.model_robot(BASE, p)
     for r in runs:
-        ref = np.asarray(tj.simulate_replay(robot, CAL, TRUE_TRAJ["lag"], TRUE_TRAJ["delay"], r.t, r.lengths,
-                                            solver=SOLVER, rtol=1e-10, atol=1e-12))
-        fast = np.asarray(jax.jit(lambda: tj._identify.simulate_replay_fast(
-            robot, CAL, TRUE_TRAJ["lag"], TRUE_TRAJ["delay"], r.t, r.lengths))())
-        coarse = np.asarray(jax.jit(lambda: tj._identify.simulate_replay_fast(
-            robot, CAL, TRUE_TRAJ["lag"], TRUE_TRAJ["delay"], r.t, r.lengths, substeps=2))())
+        args = (robot, CAL, _true("lag"), _true("delay"), jnp.asarray(r.t), jnp.asarray(r.lengths))
+        ref = np.asarray(_replay_reference(*args))
+        fast = np.asarray(_replay_fast(*args))
+        coarse = np.asarray(_replay_fast(*args, substeps=2))
         err, err2 = np.max(np.abs(fast - ref)), np.max(np.abs(coarse - ref))
         assert err < 1e-2 * np.max(np.abs(ref))  # first order in the input coupling: 0.54 % at 8 substeps
         assert err < 0.5 * err2  # and it converges with the substeps (1.6 % at 2)
@@ -270,8 +295,7 @@ def test_trajectory_lm_on_the_fast_replay_recovers_known_parameters():
     robot = tj.model_robot(BASE, p)
     runs = []
     for r in _synthetic_runs():
-        th = np.asarray(tj._identify.simulate_replay_fast(robot, CAL, TRUE_TRAJ["lag"], TRUE_TRAJ["delay"], r.t,
-                                                          r.lengths))
+        th = np.asarray(_replay_fast(robot, CAL, _true("lag"), _true("delay"), jnp.asarray(r.t), jnp.asarray(r.lengths)))
         th = th + np.radians(0.02) * np.random.default_rng(len(runs)).standard_normal(th.shape)
         runs.append(tj.io.Run(r.t, th, r.lengths, name=r.name))
     free = ("alpha1", "c2", "lag")
