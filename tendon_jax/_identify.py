@@ -509,11 +509,24 @@ def simulate_replay(
     at q = 0. State (q, p, L_f); ``solver`` default Kvaerno5 (the rigid body is stiff).
     ``adjoint``: a diffrax adjoint (``diffrax.ForwardMode()`` for forward-mode
     derivatives; default recursive checkpointing for reverse mode).
+
+    Jitted (every input an argument, ``lag`` and ``delay`` too): a repeated call with the same
+    shapes and settings runs the compiled solve again instead of compiling its own.
     """
+    return _simulate_replay_jit(robot, calibration, _float_array(lag), _float_array(delay), jnp.asarray(ts),
+                                jnp.asarray(lengths), rtol=rtol, atol=atol, adjoint=adjoint, solver=solver,
+                                max_steps=max_steps)
+
+
+def _float_array(x):
+    x = jnp.asarray(x)
+    return x if jnp.issubdtype(x.dtype, jnp.floating) else x.astype(jnp.result_type(float))
+
+
+@eqx.filter_jit
+def _simulate_replay_jit(robot, calibration, lag, delay, ts, lengths, *, rtol, atol, adjoint, solver, max_steps):
     import diffrax
 
-    ts = jnp.asarray(ts)
-    lengths = jnp.asarray(lengths)
     dtype = ts.dtype
     n = robot.n
 

@@ -307,3 +307,21 @@ def test_trajectory_lm_on_the_fast_replay_recovers_known_parameters():
         assert fit.ci[i, 0] <= TRUE_TRAJ[k] <= fit.ci[i, 1], (k, fit.values[i], fit.ci[i])
     assert np.sqrt(fit.loss) < 0.03  # ~ the 0.02 deg noise
     assert fit.sigma_deg == pytest.approx(0.02, rel=0.5)
+
+
+def test_simulate_replay_called_again_runs_without_compiling(caplog):
+    # jitted with every input an argument: another lag, delay or run of the same shape reuses
+    # the compiled solve (it compiled one per call when the inputs were closed over)
+    import logging
+
+    runs = _synthetic_runs()
+    robot = tj.model_robot(BASE, [TRUE_TRAJ[k] for k in tj._identify.TRAJ_NAMES])
+    first = tj.simulate_replay(robot, CAL, 0.15, 0.02, runs[0].t, runs[0].lengths, solver=SOLVER)
+    with jax.log_compiles(), caplog.at_level(logging.WARNING):
+        again = tj.simulate_replay(robot, CAL, 0.12, 0.03, runs[1].t, runs[1].lengths, solver=SOLVER)
+        same = tj.simulate_replay(robot, CAL, 0.15, 0.02, runs[0].t, runs[0].lengths, solver=SOLVER)
+    compiled = [r.getMessage() for r in caplog.records if "Finished XLA compilation" in r.getMessage()
+                and "diffeqsolve" in r.getMessage()]
+    assert compiled == []
+    np.testing.assert_array_equal(np.asarray(same), np.asarray(first))
+    assert np.all(np.isfinite(np.asarray(again))) and not np.allclose(np.asarray(again), np.asarray(first))
