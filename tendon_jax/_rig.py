@@ -240,8 +240,9 @@ def _newton_theta(residual, theta0, iters: int = 20, max_step: float = 0.1):
         th, _ = jax.lax.scan(body, th0, None, length=iters)
         return th
 
-    def tangent_solve(g, y):  # g: the linear map dr/dtheta (a scalar)
-        return y / g(jnp.ones_like(y))
+    def tangent_solve(g, y):  # g: the linear map dr/dtheta (a scalar), guarded as the solve's step
+        d = g(jnp.ones_like(y))
+        return y / jnp.where(jnp.abs(d) > 1e-12, d, -1e-12)
 
     th0 = jnp.asarray(theta0, dtype=jnp.result_type(float))
     return jax.lax.custom_root(residual, th0, solve, tangent_solve)

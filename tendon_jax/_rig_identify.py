@@ -1277,14 +1277,17 @@ def closed_loop_behaviour(rig: RigPlant, runs, command: LengthCommand, estimator
     so is the paper's gamma = 10 at 5 deg (K_d = 1), which oscillated on the robot (Sec. 6:
     gamma <= 5 settles). One compiled program for all of them (the controllers batched).
     ``rate`` [Hz]: the loop's rate (default: the runs' median sample rate, ~19.3 Hz for the
-    bundled ones). ``rig`` should carry the dynamics (:func:`fit_rig_dynamics`): the loop's
-    stability depends on the drives' lag and the links' damping.
+    bundled ones; 18 Hz, the paper's, when no run has two samples). ``rig`` should carry the
+    dynamics (:func:`fit_rig_dynamics`): the loop's stability depends on the drives' lag and the
+    links' damping.
 
     Returns ``runs`` (per run: name, gains, measured and simulated steady state [deg], simulated
-    std [deg], ``settled``), ``settled`` / ``of`` (how many settle like the robot,
-    :data:`SETTLE_STD_DEG`, :data:`SETTLE_ERR_DEG`), ``gamma10_std_last_3s_deg``,
-    ``gamma10_oscillates``, and ``reproduced`` / ``of_total`` (the runs that settle plus the
-    gamma = 10 oscillation, out of all of them).
+    std [deg], ``settled``; a diverged simulation does not settle), ``settled`` / ``of`` (how many
+    settle like the robot, :data:`SETTLE_STD_DEG`, :data:`SETTLE_ERR_DEG`),
+    ``gamma10_std_last_3s_deg`` (inf where the gamma = 10 loop diverged), ``gamma10_oscillates``
+    (a diverged loop counts: the paper calls gamma = 10 "unstable performance"), ``reproduced`` /
+    ``of_total`` (the runs that settle plus the gamma = 10 oscillation, out of all of them) and
+    ``rate_hz``.
     """
     cases = []
     for r in runs:

@@ -54,7 +54,8 @@ def rig_stiffness_vs_gamma(rig: RigPlant, template: Controller, command: LengthC
     """``(K_T [N/m], theta_ss [rad])`` of the rig under ``template`` with each gamma in ``gammas`` (vmapped);
     ``estimator``: the controller's implementation (:func:`tendon_jax.as_run_law`; ``None``: the paper's law).
 
-    ``gammas`` is padded (its last value repeated) to a power of two of at least
+    Host side (not traceable: ``gammas`` and the results pass through numpy); a scalar gamma
+    is one point, shape ``(1,)``. ``gammas`` is padded (its last value repeated) to a power of two of at least
     :data:`GAMMA_BATCH`, so that every call up to that many gammas (a grid, then a bisection's
     single points) is one compiled program (on the command line, with its cache on, also kept as
     a traced artefact: a repeated ``tune`` skips tracing it)."""
