@@ -69,7 +69,7 @@ def main(argv: list[str] | None = None) -> int:
     from experiments._common import DATA, load_runs
     from tendon_jax._rig_identify import (
         CANDIDATES, DEFAULT_STRUCTURE, PROGRESSIVE_CANDIDATES, SENSOR_OFFSET_CANDIDATES, SLACK_ANTAGONIST_CANDIDATES, TWO_KNEE_CANDIDATES, Structure, anchor_scores, compare_structures, fit_rig_dynamics, load_rig_data,
-        closed_loop_behaviour, paper_controller, predict, replay_runs, select, sensor_setup, tension_model_scores,
+        closed_loop_behaviour, gains_as_run, paper_controller, predict, replay_runs, runs_rate, select, sensor_setup, tension_model_scores,
     )
     from tendon_jax._rig_tune import rig_stiffness_vs_gamma, tune_gamma_rig
     from tendon_jax.io import fit_calibration
@@ -140,12 +140,9 @@ def main(argv: list[str] | None = None) -> int:
         th = float(tj.closed_loop_theta(rig, paper_controller(math.radians(deg)), data.command, estimator=data.estimator))
         ss_pred[deg] = math.degrees(th)
     # --- regulation: replay (commanded lengths in) and closed loop (controller as run)
-    gains = []
-    for r in runs:
-        th_, kd_, g_ = tj._rig_identify.gains_from_name(r.name)
-        gains.append((th_, 1.0 if th_ == 15 else g_, kd_))
+    gains = [gains_as_run(r.name) for r in runs]  # (theta*, gamma, K_d) as each run ran
     # the loop's rate as the runs ran it (their median sample interval: ~19.3 Hz; the paper says ~18)
-    rate = float(1.0 / np.median(np.concatenate([np.diff(np.asarray(r.t)) for r in runs])))
+    rate = runs_rate(runs)
 
     def loop(dynamic):
         return jax.jit(lambda c: tj.rig_closed_loop(rig, c, data.command, 11.0, rate, noise_std=math.radians(0.02),

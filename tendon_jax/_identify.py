@@ -46,7 +46,7 @@ from jaxtyping import Array, ArrayLike, Float
 
 # diffrax, optax and optimistix are imported in the functions that trace them: the static fit,
 # and a warm command line that loads its compiled programs, never need them (~0.3 s of imports).
-from ._robot import PAPER_ALPHA1, PAPER_ALPHA2, PAPER_C1, PAPER_C2, Robot
+from ._robot import PAPER_ALPHA1, PAPER_ALPHA2, PAPER_C1, PAPER_C2, Robot, _as_float_array
 from ._dynamics import vector_field
 
 STATIC_NAMES = ("alpha1", "alpha2", "c1", "c2")
@@ -513,14 +513,9 @@ def simulate_replay(
     Jitted (every input an argument, ``lag`` and ``delay`` too): a repeated call with the same
     shapes and settings runs the compiled solve again instead of compiling its own.
     """
-    return _simulate_replay_jit(robot, calibration, _float_array(lag), _float_array(delay), jnp.asarray(ts),
+    return _simulate_replay_jit(robot, calibration, _as_float_array(lag), _as_float_array(delay), jnp.asarray(ts),
                                 jnp.asarray(lengths), rtol=rtol, atol=atol, adjoint=adjoint, solver=solver,
                                 max_steps=max_steps)
-
-
-def _float_array(x):
-    x = jnp.asarray(x)
-    return x if jnp.issubdtype(x.dtype, jnp.floating) else x.astype(jnp.result_type(float))
 
 
 @eqx.filter_jit

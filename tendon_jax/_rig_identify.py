@@ -193,6 +193,25 @@ def gains_from_name(name: str):
     return f(m["th"]), f(m["kd"]), f(m["g"])
 
 
+def gains_as_run(name: str):
+    """``(theta_ref [deg], gamma, K_d)`` that a run named like ``regulation_5deg_Kd1_gamma0p1`` ran
+    with, or ``None``: :func:`gains_from_name`, with the one correction the data README records (the
+    15-deg run's caption says gamma = 0.1, its statistics are the gamma = 1 row)."""
+    gg = gains_from_name(name)
+    if gg is None:
+        return None
+    th_deg, kd, g = gg
+    g = 1.0 if (abs(th_deg - 15) < 1e-9 and abs(g - 0.1) < 1e-9) else g
+    return th_deg, g, kd
+
+
+def runs_rate(runs, default: float = 18.0) -> float:
+    """The runs' loop rate [Hz]: one over their median sample interval (~19.3 Hz for the bundled
+    runs; ``default``, the paper's ~18 Hz, when no run has two samples)."""
+    dts = np.concatenate([np.diff(np.asarray(r.t, float)) for r in runs]) if runs else np.zeros(0)
+    return float(1.0 / np.median(dts)) if dts.size else float(default)
+
+
 def transient_samples(run, t_range=(1.0, 4.0), max_rate_deg_s: float = 1.0, every: int = 2):
     """A run's slow samples between its rise and its steady state: ``(lengths (k, 2) [m], model
     labels, theta (k,) [rad], times (k,) [s])``.
@@ -251,13 +270,11 @@ def load_rig_data(runs: Sequence, *, calibration_dir=None, open_loop=None, close
         ss_l.append([L[1], L[0]])
         ss_t.append(th)
         names.append(r.name)
-        gg = gains_from_name(r.name)
+        gg = gains_as_run(r.name)
         setp.append(round(math.degrees(th)) if gg is None else gg[0])
         if gg is not None:
             gl_runs.append(r)
-            # the 15-deg run's caption says gamma = 0.1, its statistics gamma = 1 (data README)
-            g = 1.0 if (abs(gg[0] - 15) < 1e-9 and abs(gg[2] - 0.1) < 1e-9) else gg[2]
-            gl.append((math.radians(gg[0]), g, gg[1]))
+            gl.append((math.radians(gg[0]), gg[1], gg[2]))
     if gl_runs:
         command, estimator, ctrl_report = fit_rig_controller(gl_runs, gl, n, taut_line=taut_line)
     else:
@@ -1271,7 +1288,7 @@ def closed_loop_behaviour(rig: RigPlant, runs, command: LengthCommand, estimator
                           noise_std_deg: float = 0.02, duration: float = 11.0, window=(4.0, 8.0)) -> dict:
     """What the rig does in closed loop, the controller as it ran, against what the robot did.
 
-    Each run whose name carries its gains (:func:`gains_from_name`) is simulated with
+    Each run whose name carries its gains (:func:`gains_as_run`) is simulated with
     :func:`~tendon_jax.rig_closed_loop` (the paper's controller with the run's gains, ``command``
     and ``estimator`` as read back from the runs, tracker noise ``noise_std_deg``, from rest), and
     so is the paper's gamma = 10 at 5 deg (K_d = 1), which oscillated on the robot (Sec. 6:
@@ -1291,17 +1308,12 @@ def closed_loop_behaviour(rig: RigPlant, runs, command: LengthCommand, estimator
     """
     cases = []
     for r in runs:
-        gg = gains_from_name(r.name)
+        gg = gains_as_run(r.name)
         if gg is None:
             continue
-        th_deg, kd, g = gg
-        # the 15-deg run's caption says gamma = 0.1, its statistics gamma = 1 (as load_rig_data)
-        g = 1.0 if (abs(th_deg - 15) < 1e-9 and abs(g - 0.1) < 1e-9) else g
         ss, _, _ = r.steady_state(*window)
-        cases.append((r.name, th_deg, g, kd, math.degrees(float(ss))))
-    if rate is None:
-        dts = np.concatenate([np.diff(np.asarray(r.t, float)) for r in runs]) if runs else np.zeros(0)
-        rate = float(1.0 / np.median(dts)) if dts.size else 18.0
+        cases.append((r.name, *gg, math.degrees(float(ss))))
+    rate = runs_rate(runs) if rate is None else rate
     if not (math.isfinite(rate) and rate > 0):
         raise ValueError(f"rate: expected a loop rate > 0 [Hz], got {rate!r}")
     ctrls = [paper_controller(math.radians(c[1]), c[2], c[3], n=rig.n) for c in cases]

@@ -146,10 +146,9 @@ TRUE_TRAJ = {"alpha1": 2.0, "alpha2": 0.05, "c1": 1.2, "c2": -1.0, "inertia_scal
 SOLVER = diffrax.Tsit5()
 
 
-@eqx.filter_jit
 def _replay_reference(robot, cal, lag, delay, t, lengths):
-    # the adaptive core at tight tolerances; jitted here with every input an argument, so that
-    # each synthetic run is one compiled program (eagerly, every call compiled its own solve)
+    # the adaptive core at tight tolerances (simulate_replay is jitted: one compiled program
+    # serves every synthetic run of one shape)
     return tj.simulate_replay(robot, cal, lag, delay, t, lengths, solver=SOLVER, rtol=1e-10, atol=1e-12)
 
 
