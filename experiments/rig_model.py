@@ -99,10 +99,13 @@ def main(argv: list[str] | None = None) -> int:
     rig, dyn = fit_rig_dynamics(fit.rig, runs)
     # every structure's closed loops as the runs ran them, with its own dynamics from the runs'
     # trajectories (reported beside the comparison; not used to select)
+    kept_traces = None
     for r in rows:
         rig_r = rig if r is best else fit_rig_dynamics(r["_fit"].rig, runs)[0]
-        b = closed_loop_behaviour(rig_r, runs, data.command, data.estimator)
-        r["closed_loop"] = {k: v for k, v in b.items() if k != "runs"}
+        b = closed_loop_behaviour(rig_r, runs, data.command, data.estimator, traces=r is best)
+        if r is best:  # the kept structure's loops, reused for the regulation table and plots below
+            kept_traces = b["traces"]
+        r["closed_loop"] = {k: v for k, v in b.items() if k not in ("runs", "traces")}
         r["closed_loop"]["unsettled"] = [x["run"].replace("regulation_", "") for x in b["runs"] if not x["settled"]]
     lag, lag_rmse = dyn["motor_lag_s"], dyn["replay_rmse_deg"]
     rig_cal = sensor_setup(rig, fit.z, fit.structure)
@@ -154,9 +157,21 @@ def main(argv: list[str] | None = None) -> int:
     sim_qs = loop(False)
     rise = lambda tt, x, ss: float(tt[np.argmax(x >= 0.9 * ss)]) if np.any(x >= 0.9 * ss) else math.nan  # noqa: E731
 
-    def loop_stats(cl):
-        # (t, theta [deg], steady state and spread over 4..8 s, rise to 90 % of it); nan if it diverged
-        t, deg = np.asarray(cl.t), np.degrees(np.asarray(cl.theta))
+    def closed(th_deg, g_, kd_):
+        # the kept rig's closed loop as run: closed_loop_behaviour's trajectory where it simulated
+        # these gains (the same settings), else simulated here
+        for case, x in zip(kept_traces["cases"], kept_traces["theta_deg"]):
+            if case == (th_deg, g_, kd_):
+                return np.asarray(kept_traces["t_s"]), np.asarray(x)
+        return as_deg(sim(paper_controller(math.radians(th_deg), g_, kd_)))
+
+    def as_deg(cl):  # a RigTrajectory -> (t [s], theta [deg])
+        return np.asarray(cl.t), np.degrees(np.asarray(cl.theta))
+
+    def loop_stats(traj):
+        # traj = (t [s], theta [deg]) -> (t, theta, steady state and spread over 4..8 s, rise to 90 %
+        # of it); nan if it diverged
+        t, deg = traj
         if not np.all(np.isfinite(deg)):
             return t, deg, math.nan, math.nan, math.nan
         win = (t >= 4) & (t <= 8)
@@ -169,7 +184,7 @@ def main(argv: list[str] | None = None) -> int:
     replays = replay_runs(rig, reg_runs)  # one program for every run
     for r, (th_, g_, kd_), rep_th in zip(reg_runs, gains, replays):
         rep_deg = np.degrees(rep_th)
-        cl_t, cl_deg, cl_ss, cl_std, cl_rise = loop_stats(sim(paper_controller(math.radians(th_), g_, kd_)))
+        cl_t, cl_deg, cl_ss, cl_std, cl_rise = loop_stats(closed(th_, g_, kd_))
         w = (r.t >= 4) & (r.t <= 8)
         meas_ss = float(r.theta_deg[w].mean())
         reg_rows.append({
@@ -180,15 +195,14 @@ def main(argv: list[str] | None = None) -> int:
             "rise_measured_s": rise(r.t, r.theta_deg, meas_ss), "rise_closed_loop_s": cl_rise,
         })
         if not args.quick:
-            _, _, qs_ss, qs_std, qs_rise = loop_stats(sim_qs(paper_controller(math.radians(th_), g_, kd_)))
+            _, _, qs_ss, qs_std, qs_rise = loop_stats(as_deg(sim_qs(paper_controller(math.radians(th_), g_, kd_))))
             reg_rows[-1].update({"quasi_static_ss_deg": qs_ss, "quasi_static_std_deg": qs_std,
                                  "rise_quasi_static_s": qs_rise})
         traces.append((r, rep_deg, cl_t, cl_deg))
     # gamma at 5 deg, K_d = 1: settles or oscillates?
     osc = {}
     for g_ in (1.0, 5.0, 10.0) if not args.quick else (10.0,):
-        cl = sim(paper_controller(math.radians(5), g_, 1.0))
-        x = np.degrees(np.asarray(cl.theta))[-int(round(3 * rate)):]
+        x = closed(5.0, g_, 1.0)[1][-int(round(3 * rate)):]
         osc[g_] = {"std_last_3s_deg": float(np.std(x)), "ptp_last_3s_deg": float(np.ptp(x))}
         if not args.quick:
             xq = np.degrees(np.asarray(sim_qs(paper_controller(math.radians(5), g_, 1.0)).theta))[-int(round(3 * rate)):]

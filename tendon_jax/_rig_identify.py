@@ -1285,7 +1285,8 @@ SETTLE_ERR_DEG = 0.5
 
 
 def closed_loop_behaviour(rig: RigPlant, runs, command: LengthCommand, estimator, rate: float | None = None,
-                          noise_std_deg: float = 0.02, duration: float = 11.0, window=(4.0, 8.0)) -> dict:
+                          noise_std_deg: float = 0.02, duration: float = 11.0, window=(4.0, 8.0),
+                          traces: bool = False) -> dict:
     """What the rig does in closed loop, the controller as it ran, against what the robot did.
 
     Each run whose name carries its gains (:func:`gains_as_run`) is simulated with
@@ -1304,7 +1305,10 @@ def closed_loop_behaviour(rig: RigPlant, runs, command: LengthCommand, estimator
     ``gamma10_std_last_3s_deg`` (inf where the gamma = 10 loop diverged), ``gamma10_oscillates``
     (a diverged loop counts: the paper calls gamma = 10 "unstable performance"), ``reproduced`` /
     ``of_total`` (the runs that settle plus the gamma = 10 oscillation, out of all of them) and
-    ``rate_hz``.
+    ``rate_hz``. ``traces=True`` adds ``traces``: ``t_s`` (the loop's sample times [s], ``(T,)``)
+    and ``theta_deg``, ``(cases, T)`` numpy, one row per simulated case in the order of ``cases``,
+    a list of ``(theta_star_deg, gamma, K_d)`` (the runs', then the gamma = 10 loop): the same
+    trajectories a caller would get from :func:`~tendon_jax.rig_closed_loop` with these settings.
     """
     cases = []
     for r in runs:
@@ -1317,7 +1321,8 @@ def closed_loop_behaviour(rig: RigPlant, runs, command: LengthCommand, estimator
     if not (math.isfinite(rate) and rate > 0):
         raise ValueError(f"rate: expected a loop rate > 0 [Hz], got {rate!r}")
     ctrls = [paper_controller(math.radians(c[1]), c[2], c[3], n=rig.n) for c in cases]
-    ctrls.append(paper_controller(math.radians(5.0), 10.0, 1.0, n=rig.n))
+    gamma10 = (5.0, 10.0, 1.0)  # (theta* [deg], gamma, K_d) of the paper's oscillating loop
+    ctrls.append(paper_controller(math.radians(gamma10[0]), gamma10[1], gamma10[2], n=rig.n))
     batch = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *ctrls)
     noise = math.radians(noise_std_deg)
 
@@ -1341,8 +1346,11 @@ def closed_loop_behaviour(rig: RigPlant, runs, command: LengthCommand, estimator
     sd10 = float(np.std(last)) if np.all(np.isfinite(last)) else math.inf
     osc = bool(sd10 > SETTLE_STD_DEG)
     k = sum(r["settled"] for r in out_runs)
-    return {"runs": out_runs, "settled": int(k), "of": len(out_runs), "gamma10_std_last_3s_deg": sd10,
-            "gamma10_oscillates": osc, "reproduced": int(k + osc), "of_total": len(out_runs) + 1, "rate_hz": rate}
+    out = {"runs": out_runs, "settled": int(k), "of": len(out_runs), "gamma10_std_last_3s_deg": sd10,
+           "gamma10_oscillates": osc, "reproduced": int(k + osc), "of_total": len(out_runs) + 1, "rate_hz": rate}
+    if traces:
+        out["traces"] = {"t_s": t, "theta_deg": th, "cases": [(c[1], c[2], c[3]) for c in cases] + [gamma10]}
+    return out
 
 
 def replay_runs(rig: RigPlant, runs) -> list[np.ndarray]:

@@ -436,7 +436,7 @@ def test_closed_loop_behaviour_scores_each_run_as_its_own_closed_loop_and_flags_
     """Every run named with its gains is the rig's closed loop with those gains (batched: the same
     numbers as one rig_closed_loop each); a run settles when the simulation's 4-8 s mean is within
     0.5 deg of the measured steady state and its std <= 0.1 deg; a diverged loop does not settle;
-    gamma = 10 at 5 deg is added."""
+    gamma = 10 at 5 deg is added; on request the simulated trajectories come back, one row per case."""
     from tendon_jax._rig_identify import SETTLE_ERR_DEG, closed_loop_behaviour, paper_controller
 
     robot = tj.Robot.paper(alpha1=-0.3, alpha2=3.4, g0=0.029, g1_coef=-0.008)
@@ -462,9 +462,21 @@ def test_closed_loop_behaviour_scores_each_run_as_its_own_closed_loop_and_flags_
         meas = np.where(np.isfinite(x), x, math.radians(th))[: t.size] + off
         name = f"regulation_{th}deg_Kd{str(kd).replace('.', 'p')}_gamma{str(g).replace('.', 'p')}"
         runs.append(tj.io.Run(t=t, theta=meas, lengths=np.full((t.size, 2), 0.25), name=name))
-    runs.append(tj.io.Run(t=t, theta=np.zeros_like(t), lengths=np.full((t.size, 2), 0.25), name="no_gains_here"))
-    b = closed_loop_behaviour(rig, runs, command, est, rate=rate)
+    # a run without gains in its name, between the others: skipped, the rows stay aligned with the runs
+    runs.insert(1, tj.io.Run(t=t, theta=np.zeros_like(t), lengths=np.full((t.size, 2), 0.25), name="no_gains_here"))
+    b = closed_loop_behaviour(rig, runs, command, est, rate=rate, traces=True)
     assert b["of"] == 3 and b["of_total"] == 4
+    # the trajectories themselves, on request: one row per case (the runs', then gamma = 10)
+    tr = b["traces"]
+    assert tr["cases"] == [(th, g, kd) for th, g, kd, _ in cases] + [(5.0, 10.0, 1.0)]
+    assert tr["theta_deg"].shape == (4, sims[0].size) and tr["t_s"].shape == (sims[0].size,)
+    np.testing.assert_allclose(tr["t_s"], np.arange(sims[0].size) / rate, rtol=1e-12)
+    for x, row in zip(sims, tr["theta_deg"]):
+        if np.all(np.isfinite(x)):
+            np.testing.assert_allclose(row, x, rtol=1e-9, atol=1e-9)
+        else:  # a diverging loop amplifies rounding: where it leaves the numbers differs, not that it does
+            assert not np.all(np.isfinite(row))
+    assert "traces" not in closed_loop_behaviour(rig, runs[:1], command, est, rate=rate)
     ts = np.arange(sims[0].size) / rate
     w = (ts >= 4) & (ts <= 8)
     for r, x in zip(b["runs"], sims):
@@ -476,6 +488,7 @@ def test_closed_loop_behaviour_scores_each_run_as_its_own_closed_loop_and_flags_
     assert [r["settled"] for r in b["runs"]] == [True, False, False]
     assert b["runs"][2]["std_deg"] <= 0.1  # steady, but 1 deg from what it measured
     x10 = np.degrees(sim(5, 10.0, 1.0))
+    np.testing.assert_allclose(tr["theta_deg"][3], x10, rtol=1e-9, atol=1e-9)
     assert b["gamma10_std_last_3s_deg"] == pytest.approx(float(np.std(x10[ts >= ts[-1] - 3.0])), abs=1e-10)
     assert b["gamma10_oscillates"] == (float(np.std(x10[ts >= ts[-1] - 3.0])) > 0.1)
     assert b["settled"] == 1 and b["reproduced"] == 1 + int(b["gamma10_oscillates"])
