@@ -135,14 +135,19 @@ def _rig_law(args, spec):
                  f"{float(est.damping_scale):+.3g} K_d (--law paper: the law as written, what export/run execute)")
 
 
-def rig_setup(params: str | None, controller_params: str | None, theta_ref_deg: float, tau2: float, law=None):
+def rig_setup(params: str | None, controller_params: str | None, theta_ref_deg: float, tau2: float, law=None,
+              require_feasible: bool = True):
     """``(spec, template controller, command)`` for a rig params file, or ``None`` for a tension-input one.
 
     The template is the controller at ``theta_ref_deg`` [deg] and ``tau2`` [N] (gamma = K_d = 1)
     whose model comes from ``controller_params`` (default: the rig file's ``controller_model``).
     ``law`` (``--law``, rig files only) is checked here; :func:`_rig_law` applies it.
+    ``require_feasible``: refuse (``CliError``, with the tau2 that would do) a set-point whose law
+    asks for a negative cable tension (the controller cannot hold it; the rig would pay the cable
+    out instead, as the length law extrapolates: ``stiffness``/``tune``); ``simulate`` passes
+    ``False`` and says so beside its run.
     """
-    from . import Controller
+    from . import Controller, is_feasible
     from .io import load_plant
 
     if params is None:
@@ -178,7 +183,15 @@ def rig_setup(params: str | None, controller_params: str | None, theta_ref_deg: 
         check_workspace(template)  # the controller's own input map must hold the set-point
     except ValueError as e:
         raise CliError(f"--theta-ref: {e}") from None
+    if require_feasible and not bool(is_feasible(template)):
+        # the law's tensions at the set-point do not depend on gamma (grad U_d(q_star) = 0)
+        raise CliError(infeasible_tension_message(template, theta_ref_deg, tau2))
     return spec, template, spec.length_command
+
+
+#: ``stiffness`` on the rig warns when the model's loop settles farther than this [deg] from theta_ref
+#: (the measured runs settled 0.04-0.24 deg from theirs: 4.92-4.96 deg at 5 deg, 14.76 deg at 15 deg).
+RIG_SETPOINT_NOTE_DEG = 0.5
 
 
 def _rig_stiffness(args, spec, template, command) -> int:
@@ -219,6 +232,12 @@ def _rig_stiffness(args, spec, template, command) -> int:
           "(model labels: cable 1 bends towards +theta)")
     print(f"controller: {law}")
     out["law"] = law_name
+    off = abs(math.degrees(th_model) - args.theta_ref)
+    if off > RIG_SETPOINT_NOTE_DEG:
+        out["warning"] = (f"the model's own loop settles {off:.3g} deg from theta_ref (at {math.degrees(th_model):.4g} deg): "
+                          f"K_T is for the tip held at theta_ref by the {b * 1e3:+.3g} mm drive offset; the robot settled "
+                          "within 0.3 deg of its set-points in every bundled run, so read this as the model's limit here")
+        print(f"warning: {out['warning']}")
     if args.json:
         print(json.dumps(out))
     return 0

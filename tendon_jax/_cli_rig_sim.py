@@ -81,6 +81,13 @@ def rig_simulate(args, spec, template, command) -> int:
     print(f"theta(end) = {th[-1]:.5f} deg (target {args.theta_ref:g}; mean of the last 2 s {th[w].mean():.5f}, "
           f"std {th[w].std():.3g}), cable tensions in [{u.min():.4g}, {u.max():.4g}] N "
           f"(rig plant, {args.rate:g} Hz, solver {args.solver})")
+    from . import is_feasible
+
+    if not bool(is_feasible(template)):  # simulated all the same: what the rig does with such a law
+        from ._cli_analysis import infeasible_tension_message
+
+        print(f"note: {infeasible_tension_message(template, args.theta_ref, args.tau2)}: the law does not hold "
+              "this set-point (its length law pays the cable out instead)")
     print(f"wrote {args.out}" + (f" and {args.plot}" if args.plot else ""))
     return 0
 

@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._control import Controller
+from ._control import Controller, equilibrium_tensions, is_feasible, min_feasible_tau2
 from ._rig import LengthCommand, RigPlant, rig_closed_loop_stiffness
 
 
@@ -89,13 +89,24 @@ def tune_gamma_rig(rig: RigPlant, template: Controller, command: LengthCommand, 
     ``template`` gives the controller's model, set-point, tau2 (its gamma is replaced);
     ``estimator`` the controller's implementation (the params file's; ``None``: the paper's law).
     Infeasible targets (outside the K_T reached over ``gamma_range``) return
-    ``feasible=False`` with the reachable range in ``message``.
+    ``feasible=False`` with the reachable range in ``message``; so does a set-point whose law
+    asks for a negative cable tension with the template's tau2 (the message names the tau2 that
+    would hold it; the rig is not simulated then).
     """
     if not (isinstance(target, (int, float)) and math.isfinite(target) and target > 0):
         raise ValueError(f"target: expected a stiffness > 0 [N/m], got {target!r}")
     lo, hi = gamma_range
     if not (0 < lo < hi and math.isfinite(hi)):
         raise ValueError(f"gamma_range: expected 0 < lo < hi, got {gamma_range!r}")
+    if not bool(is_feasible(template)):
+        # the law's tensions at the set-point do not depend on gamma (grad U_d(q_star) = 0)
+        u = np.asarray(equilibrium_tensions(template))
+        need = float(min_feasible_tau2(template))
+        msg = (f"target infeasible: holding theta_ref = {math.degrees(float(template.theta_ref)):.4g} deg needs tensions "
+               f"u = ({u[0]:.4g}, {u[1]:.4g}) N outside [0, u_max] with tau2 = {float(template.tau2):g} N"
+               + (f"; tau2 >= {need:.4g} N is needed" if math.isfinite(need) else "; no tau2 holds it"))
+        return RigGammaTuning(math.nan, math.nan, target, False, (math.nan, math.nan), math.nan, msg, False,
+                              (np.empty(0), np.empty(0)))
     gs = np.geomspace(lo, hi, grid)
     K, th = (np.asarray(x) for x in rig_stiffness_vs_gamma(rig, template, command, gs, estimator))
     ok = np.isfinite(K) & (K > 0)

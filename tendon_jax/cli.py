@@ -272,7 +272,7 @@ def cmd_simulate(args) -> int:
     from ._cli_analysis import rig_setup
     from ._cli_rig_sim import rig_simulate
 
-    rig = rig_setup(args.params, args.controller_params, args.theta_ref, args.tau2)
+    rig = rig_setup(args.params, args.controller_params, args.theta_ref, args.tau2, require_feasible=False)
     if rig is not None:
         return rig_simulate(args, *rig)
     robot = load_robot(args.params)

@@ -114,6 +114,28 @@ def test_tune_on_the_rig_and_an_unreachable_target(rig_params, capsys):
     assert "not reachable" in err and "N/mm" in err
 
 
+def test_a_set_point_the_law_cannot_hold_is_refused_and_a_far_one_is_flagged(rig_params, capsys):
+    """theta* = -8 deg with tau2* = 0: the paper's law asks for u1 < 0, so stiffness and tune refuse
+    in one line with the tau2* that would hold it (before, the rig reported a K_T at +0.6 deg,
+    held at -8 deg by a 97 mm drive offset); simulate runs it and says so. Where the model's own
+    loop settles far from theta*, stiffness says so (a warning, in --json too)."""
+    d, out = rig_params
+    from tendon_jax import min_feasible_tau2, paper_controller
+
+    need = float(min_feasible_tau2(paper_controller(math.radians(-8), gamma=1.0)))
+    for argv in (["stiffness", "--theta-ref", "-8", "--gamma", "1"], ["tune", "--target-stiffness", "0.3", "--theta-ref", "-8"]):
+        assert main([*argv, "--params", str(out)]) == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and f"--tau2 >= {need:.4g}" in err
+    assert main(["simulate", "--theta-ref", "-8", "--duration", "2", "--params", str(out), "--out", str(d / "neg.csv")]) == 0
+    assert f"use --tau2 >= {need:.4g}" in capsys.readouterr().out
+    assert main(["stiffness", "--theta-ref", "8", "--gamma", "1", "--params", str(out), "--json"]) == 0
+    assert "warning" not in _json_last(capsys)  # the model's loop settles 0.33 deg from 8 deg
+    assert main(["stiffness", "--theta-ref", "20", "--gamma", "1", "--params", str(out), "--json"]) == 0
+    res = _json_last(capsys)
+    assert abs(res["theta_ss_deg"] - 20) > 0.5 and "settles" in res["warning"]
+
+
 def test_bad_stiffness_argument_is_one_line(tmp_path, capsys):
     assert main(["identify", str(DATA / "closed_loop" / "regulation_5deg_Kd1_gamma1.csv"), "--stiffness-closed-loop",
                  "nofile.csv", "--out", str(tmp_path / "p.json")]) == 2

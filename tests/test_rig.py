@@ -243,6 +243,24 @@ def test_stiffness_vs_gamma_pads_to_one_program_and_returns_each_gamma_unpadded(
         rig_stiffness_vs_gamma(rig, tpl, command, np.array([]))
 
 
+def test_tune_on_the_rig_refuses_a_set_point_whose_law_asks_for_a_negative_tension():
+    # at theta* < 0 with tau2* = 0 the paper's law needs u1 < 0 (its length law would pay cable 1
+    # out instead): refused before any solve, naming the tau2* that holds it; with that tau2* it tunes
+    from tendon_jax._rig_tune import tune_gamma_rig
+
+    rig = make_rig(sigma=0.2)
+    command = tj.LengthCommand.paper(L_taut0=0.2485)
+    tpl = tj.paper_controller(math.radians(-8), gamma=1.0)
+    u = np.asarray(tj.equilibrium_tensions(tpl))
+    assert u[0] < 0 <= u[1]  # the law itself, not the rig: an independent check of the premise
+    res = tune_gamma_rig(rig, tpl, command, 300.0)
+    need = float(tj.min_feasible_tau2(tpl))
+    assert not res.feasible and math.isnan(res.gamma) and res.grid[0].size == 0
+    assert "tau2 >= " in res.message and f"{need:.4g}" in res.message
+    ok = tune_gamma_rig(rig, eqx.tree_at(lambda c: c.tau2, tpl, jnp.asarray(need + 1.0)), command, 300.0, grid=9)
+    assert ok.grid[0].size == 9  # simulated: the set-point is held with that tau2*
+
+
 def test_stiffness_at_the_set_point_uses_the_drive_offset_that_holds_it_there():
     # at="set_point" linearises at theta* with the small offset b of cable 1's command that makes
     # theta* a steady state (the robot sat at its set-point when pushed)
