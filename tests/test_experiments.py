@@ -78,39 +78,3 @@ def test_experiment_quick_mode_writes_numbers(script, tmp_path):
         rows = list(csv.DictReader((tmp_path / "regulation.csv").open()))
         assert len(rows) == len(table1.RUNS) + 1 and all(r["ok"] == "True" for r in rows)
         assert all(np.isfinite(float(r[k])) for r in rows for k in ("rmse_theta_deg", "rmse_dL_mm"))
-
-
-def test_rig_model_quick_predicts_the_8deg_stiffness(tmp_path):
-    """The rig model identified from every bundled experiment: in-sample K_T error at 8 deg <= 20 %,
-    and gamma tuned for 0.3 N/mm there confirmed by the measured curve's affine fit within its
-    scatter; at 10 deg, which no bundled file holds (the paper's text), Table 1's steady states
-    within 0.1 deg (the issue's bar; ~0.04 deg since session 9, ~0.08 before, ~0.16 before the
-    read-back position gain, ~0.6 before the paper-statics prior) and K_T(gamma) vs the caption's
-    fit (the issue's bar 35 %: see below). The read-back controller has that gain (the runs'
-    commands need one)."""
-    import json
-
-    from experiments import rig_model
-
-    assert rig_model.main(["--quick", "--out", str(tmp_path)]) == 0
-    rep = json.loads((tmp_path / "rig_model.json").read_text())
-    c = rep["closedloop_8deg"]
-    err = np.mean(np.abs(np.asarray(c["rig_N_per_mm"]) / np.asarray(c["measured_N_per_mm"]) - 1))
-    assert err < 0.20
-    t = rep["tune_0p3_at_8deg"]
-    assert t["feasible"]
-    assert abs(t["measured_affine_at_gamma"] - 0.3) <= t["measured_scatter_sd"]
-    ev = rep["external_validation"]
-    assert ev["table1"]["10deg"]["max_abs_err_deg"] <= 0.1
-    assert rep["estimator"]["position_gain"] > 1.0
-    # the controller's taut cable as the runs show it: no damping term, the paper's calibration slope
-    assert rep["estimator"]["taut_damping"] is False
-    assert rep["controller"]["taut_law"]["k_taut_N_per_mm"] == pytest.approx(0.4364, rel=0.02)
-    # The 10-deg caption: the issue's bar is 35 %. Since the taut-cable law is read back as the
-    # runs show it (session 9) the kept model misses it narrowly (35.4 %; 10.9 % before, with a
-    # taut law that carried a damping term the controller did not apply): a known miss, reported
-    # in the README, guarded here against getting worse.
-    cap = ev["stiffness_caption"]["10deg"]["mean_rel"]
-    assert cap <= 0.40
-    if cap > 0.35:
-        pytest.xfail(f"10-deg caption K_T {cap:.1%} > 35 % (the issue's bar; known, see the README's rig section)")

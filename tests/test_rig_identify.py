@@ -3,6 +3,7 @@
 import math
 from pathlib import Path
 
+import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -173,14 +174,10 @@ def test_fit_rig_dynamics_recovers_the_damping_and_lag_of_synthetic_replays():
 
 
 def eqx_set_damping(robot, d):
-    import equinox as eqx
-
     return eqx.tree_at(lambda r: r.damping, robot, d * jnp.ones_like(robot.damping))
 
 
 def eqx_set_damping_rig(rig, d, lag):
-    import equinox as eqx
-
     return eqx.tree_at(lambda r: (r.robot.damping, r.motor_lag), rig,
                        (d * jnp.ones_like(rig.robot.damping), jnp.asarray(lag, rig.motor_lag.dtype)))
 
@@ -447,10 +444,12 @@ def test_closed_loop_behaviour_scores_each_run_as_its_own_closed_loop_and_flags_
     rate = 20.0
     t = np.arange(0, 10.0, 1 / rate)
 
+    @eqx.filter_jit  # one compiled reference for every case (eagerly each call compiled its scan)
+    def _sim(ctrl):
+        return tj.rig_closed_loop(rig, ctrl, command, 11.0, rate, noise_std=math.radians(0.02), estimator=est).theta
+
     def sim(th, g, kd):
-        tr = tj.rig_closed_loop(rig, paper_controller(math.radians(th), g, kd), command, 11.0, rate,
-                                noise_std=math.radians(0.02), estimator=est)
-        return np.asarray(tr.theta)
+        return np.asarray(_sim(paper_controller(math.radians(th), g, kd)))
 
     # (theta*, gamma, K_d, offset of the "measured" run from its simulation [rad]): on this rig
     # K_d = 0.1 settles, K_d = 5 diverges; the third run settles 1 deg away from what it "measured"
