@@ -30,9 +30,9 @@ trap 'rm -rf "$logs"' EXIT
 
 # The slowest files first (measured, 2 cores), so that no long file starts last; the rest in
 # name order. A file missing from the list still runs; a listed file that is gone is skipped.
-slow_first=(test_simulate test_experiments test_fast_exp test_fast_run test_cli_rig test_identify
-            test_tune test_sweep test_fast test_rig_identify test_contact test_cli_device test_stiffness
-            test_rig_sim)
+slow_first=(test_simulate test_experiments test_fast_exp test_fast_run test_tune test_cli_rig test_fast
+            test_rig_identify test_identify test_contact test_sweep test_rig test_rig_sim test_cli_device
+            test_stiffness)
 # Files whose simulated devices must answer inside the vendors' SDK timeouts (the Dynamixel
 # SDK waits ~20 ms for a status packet at latency timer 8): they run alone, after the others.
 # The simulator stands in for hardware that answers in microseconds on its own MCU; sharing the
