@@ -350,8 +350,10 @@ def _write_md(path, rep, rows, data):
                      + f" | {r['held_out_cost']:.3g}{_spread(r)} | {ex_s} | {_loop_cell(r.get('closed_loop'))} |")
     lines.append("| tension-input plant (static fit; the paper's law, no position gain) | " + " | ".join(cell(rep["tension_input"], g) for g in groups) + " | | | |")
     for name, a in rep["anchors"].items():
-        lines.append(f"| paper's affine fit 0.0288 gamma + 0.2332 (in-sample) | " +
-                     " | ".join(_pct(a["paper_affine_mean_rel"]) if g == name else "" for g in groups) + " | | | |")
+        if a["paper_affine"] is not None:
+            pa = a["paper_affine"]
+            lines.append(f"| paper's affine fit {pa[0]:g} gamma + {pa[1]:g} (in-sample) | " +
+                         " | ".join(_pct(a["paper_affine_mean_rel"]) if g == name else "" for g in groups) + " | | | |")
         lines.append("| constant (in-sample mean) | " +
                      " | ".join(_pct(a["constant_mean_rel"]) if g == name else "" for g in groups) + " | | | |")
     lines += ["", "Cells: calibration = rms tension error; regulation = max |steady-state theta error|; stiffness = "

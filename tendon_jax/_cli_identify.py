@@ -109,10 +109,10 @@ def register(sub) -> None:
                    help="which plant to identify: the paper's tension-input model, or the rig (length-driven "
                    "elastic cables, identified from every experiment at once); auto = rig when stiffness "
                    "files are given, else tension")
-    p.add_argument("--stiffness-closed-loop", action="append", default=[], type=_stiffness_arg,
+    p.add_argument("--stiffness-closed-loop", action="extend", nargs="+", default=[], type=_stiffness_arg,
                    metavar="FILE.csv:THETA_DEG",
                    help="closed-loop K_T vs gamma at set-point THETA_DEG (columns gamma, stiffness_N_per_mm), "
-                   "measured under the paper's controller; repeatable")
+                   "measured under the paper's controller; several files after one flag, or the flag repeated")
     p.add_argument("--stiffness-open-loop", metavar="FILE.csv", default=None,
                    help="open-loop K_T vs equal tensions mu at theta = 0 (columns mu_N, stiffness_mean_N_per_mm, "
                    "stiffness_minus_1sd_N_per_mm, stiffness_plus_1sd_N_per_mm)")
@@ -384,6 +384,15 @@ def _identify_rig(args, runs, cal, cal_dir) -> int:
           + f"; from the runs' trajectories: drives' lag {lag * 1e3:.1f} ms, link damping {dyn['damping']:.3g} N m s/rad "
           f"(replay RMSE {lag_rmse:.3f} deg" + (f"; at the search bound: {', '.join(dyn['at_bound'])}" if dyn["at_bound"] else "")
           + ")")
+    if dyn["excluded_runs"]:
+        print(f"warning: the replay of {', '.join(dyn['excluded_runs'])} diverges at every drives' lag and damping tried "
+              "(the fitted statics make the replay's step unstable there, e.g. a near-rigid cable: k_cable "
+              f"{', '.join(f'{float(k) * 1e-3:.4g}' for k in np.atleast_1d(np.asarray(fit.rig.k_cable)))} N/mm): left out of the "
+              "dynamics fit; `replay`/`simulate` of such runs may fail on this params file")
+    if dyn["diverged_grid_points"]:
+        print(f"warning: at {dyn['diverged_grid_points']} of {dyn['grid_points']} (drives' lag, damping) grid points a run's "
+              "replay diverged (the replay's fixed step is unstable there for these statics); the dynamics fit kept to "
+              "the others, so the lag and damping above may be where the step is stable rather than what the runs say")
 
     for name, v in fit.params().items():
         print(f"  {name:12s} {v['value']:12.5g} +- {v['se']:.3g}")
@@ -441,8 +450,12 @@ def _print_comparison(rows, baseline, anchors, groups, best_label):
     cells = "".join(f"{_cell(baseline, g)}/{'':>11s}" for g in groups)
     print(f"  {'tension-input (law as written)':36s}{cells}")
     for name, a in anchors.items():
-        print(f"  anchors on {name}: paper's affine fit 0.0288 gamma + 0.2332 (in-sample) "
-              f"{100 * a['paper_affine_mean_rel']:.1f} %, constant (in-sample) {100 * a['constant_mean_rel']:.1f} %")
+        pa = a["paper_affine"]
+        paper = ("no paper fit at this set-point" if pa is None else
+                 f"paper's affine fit {pa[0]:g} gamma + {pa[1]:g} {100 * a['paper_affine_mean_rel']:.1f} %")
+        ow = a["own_affine"]
+        print(f"  anchors on {name} (in-sample): {paper}, the series' own affine fit {ow[0]:.4g} gamma + {ow[1]:.4g} "
+              f"{100 * a['own_affine_mean_rel']:.1f} %, constant {100 * a['constant_mean_rel']:.1f} %")
     print("  (calibration: rms tension error; regulation: max |theta| error over the runs' steady states; "
           "stiffness: mean relative error)")
 

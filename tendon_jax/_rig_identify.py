@@ -1125,14 +1125,31 @@ def tension_model_scores(runs, data: RigData, calibration) -> dict:
     return out
 
 
+#: The paper's own affine fits K_T = kappa1 gamma + kappa2 [N/mm] of its closed-loop stiffness, by
+#: set-point [deg] (Sec. 6; 8 deg: the bundled series, 10 deg: the caption's second fit).
+PAPER_AFFINE_FITS = {8.0: (0.0288, 0.2332), 10.0: (0.0805, 0.4305)}
+
+
 def anchor_scores(data: RigData) -> dict:
-    """The two anchors for the closed-loop stiffness: the paper's affine fit 0.0288 gamma + 0.2332
-    N/mm (fitted to the 8-deg series itself) and a constant (the series' mean, in-sample)."""
+    """Anchors for each closed-loop stiffness series, all in-sample: the paper's affine fit at its
+    set-point (:data:`PAPER_AFFINE_FITS`; ``None`` at a set-point the paper gives none for), the
+    series' own least-squares affine fit in gamma, and a constant (the series' mean).
+
+    Per series: ``theta_ref_deg``, ``paper_affine`` ``(kappa1, kappa2)`` [N/mm] or ``None``,
+    ``paper_affine_mean_rel`` (``None`` without one), ``own_affine``, ``own_affine_mean_rel``,
+    ``constant_mean_rel``.
+    """
     out = {}
-    for _, gammas, K, name in data.cl_sets:
-        aff = (0.0288 * gammas + 0.2332) * 1e3
-        out[name] = {"paper_affine_mean_rel": float(np.mean(np.abs(aff / K - 1))),
-                     "constant_mean_rel": float(np.mean(np.abs(np.mean(K) / K - 1)))}
+    for thr, gammas, K, name in data.cl_sets:
+        th = round(math.degrees(float(thr)), 6)
+        g, k = np.asarray(gammas, float), np.asarray(K, float)
+        paper = PAPER_AFFINE_FITS.get(th)
+        own = np.polyfit(g, k * 1e-3, 1) if g.size >= 2 and np.ptp(g) > 0 else np.array([0.0, np.mean(k) * 1e-3])
+        rel = lambda pred: float(np.mean(np.abs(pred / k - 1)))  # noqa: E731
+        out[name] = {"theta_ref_deg": th, "paper_affine": paper,
+                     "paper_affine_mean_rel": None if paper is None else rel((paper[0] * g + paper[1]) * 1e3),
+                     "own_affine": (float(own[0]), float(own[1])), "own_affine_mean_rel": rel((own[0] * g + own[1]) * 1e3),
+                     "constant_mean_rel": rel(np.full_like(k, np.mean(k)))}
     return out
 
 
@@ -1396,32 +1413,53 @@ def fit_rig_dynamics(rig: RigPlant, runs, lag_bounds=(0.005, 0.5), damping_bound
     replaced a Nelder-Mead of ~58 sequential replays; forward-mode Jacobians cost 5.3 replays
     (2.2 with the ROS2 steps' W frozen, but that derivative put the bundled runs' optimum 1 %
     off). Returns ``(rig with both set,
-    report)``; report keys ``motor_lag_s``, ``damping``, ``replay_rmse_deg``, ``at_bound``
-    (parameters that ended at a search bound: the data do not fix them there), ``replays`` (how
-    many replays of all the runs it took).
+    report)``; report keys ``motor_lag_s``, ``damping``, ``replay_rmse_deg`` (over the runs
+    used), ``at_bound`` (parameters that ended at a search bound: the data do not fix them there),
+    ``replays`` (how many replays of all the runs it took), ``excluded_runs`` (the names of runs
+    whose replay diverged at every grid point: left out of the fit, which is over the others;
+    ``ValueError`` if that is every run), ``diverged_grid_points`` / ``grid_points`` (grid points
+    where a kept run's replay diverged: excluded from the search, so the optimum may sit where the
+    replay's fixed step is stable rather than where the data put it).
     """
     lag0, D0 = float(rig.motor_lag), float(jnp.mean(rig.robot.damping))
     if not runs:
-        return rig, {"motor_lag_s": lag0, "damping": D0, "replay_rmse_deg": math.nan, "at_bound": [], "replays": 0}
+        return rig, {"motor_lag_s": lag0, "damping": D0, "replay_rmse_deg": math.nan, "at_bound": [], "replays": 0,
+                     "excluded_runs": [], "diverged_grid_points": 0, "grid_points": 0}
     dt = rig.motor_lag.dtype
     t, cmds, theta, mask = _replay_arrays(runs, dt)
-    count = float(mask.sum())
-    scale = 1.0 / math.sqrt(count)
+    m_np = np.asarray(mask)
+    keep = np.ones(len(runs), bool)  # the runs the fit uses (see the grid below)
 
-    def res(x):
-        # the scaled residuals at x = (log lag, log D): one compiled program for every call (a
-        # batch of 32 pairs cost as much per pair as 32 calls, plus a compilation of its own)
+    def raw(x):
+        # the residuals at x = (log lag, log D), (runs, samples): one compiled program for every
+        # call (a batch of 32 pairs cost as much per pair as 32 calls, plus a compilation of its own)
         return np.asarray(_replay_residuals(rig, jnp.asarray(math.exp(x[0]), dt), jnp.asarray(math.exp(x[1]), dt),
-                                            t, cmds, theta, mask)) * scale
+                                            t, cmds, theta, mask)).reshape(m_np.shape)
 
     L = np.geomspace(*lag_bounds, grid[0])
     D = np.geomspace(*damping_bounds, grid[1])
     LL, DD = np.meshgrid(L, D, indexing="ij")
     xs = np.log(np.stack([LL.ravel(), DD.ravel()], axis=1))
-    r_first = res(xs[0])  # compile once, before the threads share the program
+    r_first = raw(xs[0])  # compile once, before the threads share the program
     # the grid's replays on every core (one sequential scan each)
-    rs = [r_first] + _map_on_cores(res, xs[1:])
-    c = np.asarray([float(r @ r) for r in rs])
+    raws = [r_first] + _map_on_cores(raw, xs[1:])
+    # A run whose replay diverges at every grid point (the rig's statics make its step unstable,
+    # e.g. a near-rigid cable at that run's tensions) would make every cost non-finite: it is left
+    # out and named in the report; a grid point where a kept run diverges costs inf.
+    keep[:] = [any(np.all(np.isfinite(rr[j])) for rr in raws) for j in range(len(runs))]
+    if not keep.any():
+        raise ValueError("fit_rig_dynamics: every run's replay diverges at every (lag, damping) of the grid; the rig's "
+                         "statics make the replay's step unstable (check k_cable and knee)")
+    scale = 1.0 / math.sqrt(float(m_np[keep].sum()))
+
+    def kept(rr):  # the kept runs' residuals, scaled, flat
+        return np.where(keep[:, None], rr, 0.0).ravel() * scale
+
+    def res(x):
+        return kept(raw(x))
+
+    rs = [kept(rr) for rr in raws]
+    c = np.asarray([float(r @ r) if np.all(np.isfinite(r)) else math.inf for r in rs])
     i = int(np.argmin(c))
     lo = np.log([lag_bounds[0], damping_bounds[0]])
     hi = np.log([lag_bounds[1], damping_bounds[1]])
@@ -1446,7 +1484,9 @@ def fit_rig_dynamics(rig: RigPlant, runs, lag_bounds=(0.005, 0.5), damping_bound
     out = eqx.tree_at(lambda x: (x.motor_lag, x.robot.damping), rig,
                       (jnp.full_like(rig.motor_lag, lag), jnp.full_like(rig.robot.damping, Dv)))
     return out, {"motor_lag_s": lag, "damping": Dv, "replay_rmse_deg": math.degrees(math.sqrt(mse)),
-                 "at_bound": at_bound, "replays": int(c.size + evals + 2 * jacs)}
+                 "at_bound": at_bound, "replays": int(c.size + evals + 2 * jacs),
+                 "excluded_runs": [r.name for r, k in zip(runs, keep) if not k],
+                 "diverged_grid_points": int(np.sum(~np.isfinite(c))), "grid_points": int(c.size)}
 
 
 def fit_rig_controller(runs, gains, n: int = 6, delays=(1, 2), filters=(0.0, 0.1, 0.2, 0.5, 1.0),

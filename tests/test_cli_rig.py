@@ -136,6 +136,22 @@ def test_a_set_point_the_law_cannot_hold_is_refused_and_a_far_one_is_flagged(rig
     assert abs(res["theta_ss_deg"] - 20) > 0.5 and "settles" in res["warning"]
 
 
+def test_several_closed_loop_stiffness_files_after_one_flag(tmp_path, capsys):
+    """`--stiffness-closed-loop A.csv:8 B.csv:10` (the issue's contract) and the flag repeated both
+    give every file: the second one here does not exist and is named (before, argparse refused the
+    second value after one flag as an unrecognized argument)."""
+    run = str(DATA / "closed_loop" / "regulation_5deg_Kd1_gamma1.csv")
+    k8 = f"{DATA / 'closedloop_stiffness_vs_gamma_8deg.csv'}:8"
+    missing = str(tmp_path / "k10.csv")
+    for flags in (["--stiffness-closed-loop", k8, f"{missing}:10"],
+                  ["--stiffness-closed-loop", k8, "--stiffness-closed-loop", f"{missing}:10"]):
+        assert main(["identify", run, *flags, "--calibration-dir", str(DATA), "--compare", "none",
+                     "--out", str(tmp_path / "p.json")]) == 2
+        err = capsys.readouterr().err.strip()
+        assert err.endswith(f"--stiffness-closed-loop {missing}: no such file"), err
+        assert not (tmp_path / "p.json").exists()
+
+
 def test_bad_stiffness_argument_is_one_line(tmp_path, capsys):
     assert main(["identify", str(DATA / "closed_loop" / "regulation_5deg_Kd1_gamma1.csv"), "--stiffness-closed-loop",
                  "nofile.csv", "--out", str(tmp_path / "p.json")]) == 2

@@ -151,7 +151,10 @@ def test_bundled_runs_taut_cable_has_no_damping_term_and_the_papers_calibration_
 
 def test_fit_rig_dynamics_recovers_the_damping_and_lag_of_synthetic_replays():
     # Runs replayed through a rig of known link damping and drives' lag: the fit from the
-    # trajectories alone gets both back (and says nothing is at a search bound).
+    # trajectories alone gets both back (and says nothing is at a search bound). A run whose
+    # replay diverges at every grid point (here a corrupt command sample; on the bundled runs a
+    # near-rigid fitted cable did it to the 15-deg run) is left out and named, not allowed to make
+    # every cost NaN (before: the fit returned the grid's first point, RMSE nan, unannounced).
     from tendon_jax._rig_identify import fit_rig_dynamics
     from tendon_jax.io import Run
 
@@ -165,12 +168,19 @@ def test_fit_rig_dynamics_recovers_the_damping_and_lag_of_synthetic_replays():
         cmds = np.where((t >= 0.5)[:, None], np.array(b), np.array(a))
         th = np.asarray(tj.rig_replay(truth, jnp.asarray(t), jnp.asarray(cmds)).theta)
         runs.append(Run(t=t, theta=th, lengths=cmds[:, ::-1], name=f"step{k}"))
+    bad = runs[0].lengths.copy()
+    bad[30] = np.nan
+    runs.append(Run(t=t, theta=runs[0].theta, lengths=bad, name="corrupt"))
     start = eqx_set_damping_rig(truth, 1.0, 0.1)
     got, rep = fit_rig_dynamics(start, runs)
+    assert rep["excluded_runs"] == ["corrupt"] and rep["diverged_grid_points"] == 0 and rep["grid_points"] == 32
     assert rep["damping"] == pytest.approx(0.2, rel=0.03)
     assert rep["motor_lag_s"] == pytest.approx(0.03, rel=0.05)
     assert rep["at_bound"] == [] and rep["replay_rmse_deg"] < 1e-3
     assert float(got.robot.damping[0]) == pytest.approx(rep["damping"])
+    # every run diverging (the same shapes: the same compiled replay) is an error, not a fit
+    with pytest.raises(ValueError, match="every run's replay diverges"):
+        fit_rig_dynamics(start, [Run(t=t, theta=r.theta, lengths=bad, name=r.name) for r in runs])
 
 
 def eqx_set_damping(robot, d):
@@ -495,3 +505,30 @@ def test_closed_loop_behaviour_scores_each_run_as_its_own_closed_loop_and_flags_
     assert closed_loop_behaviour(rig, runs[:1], command, est)["rate_hz"] == pytest.approx(rate, rel=1e-12)
     with pytest.raises(ValueError, match="rate"):
         closed_loop_behaviour(rig, runs, command, est, rate=-1.0)
+
+
+def test_anchor_scores_use_the_papers_fit_only_at_its_own_set_points():
+    """The paper's affine fits exist at 8 and 10 deg only; every series also gets its own
+    least-squares affine fit and a constant (all in-sample). Before, the 8-deg fit was reported
+    as "the paper's" for a series at any set-point."""
+    import types
+
+    from tendon_jax._rig_identify import anchor_scores
+
+    g = np.array([0.1, 1.0, 2.0, 5.0, 10.0])
+    k8 = np.array([0.198, 0.270, 0.259, 0.40, 0.51]) * 1e3  # N/m
+    k12 = (0.05 * g + 0.6) * 1e3 * np.array([1.0, 1.1, 0.9, 1.05, 1.0])
+    data = types.SimpleNamespace(cl_sets=[(math.radians(8.0), g, k8, "closedloop_8deg"),
+                                          (math.radians(12.0), g, k12, "closedloop_12deg")])
+    a = anchor_scores(data)
+    assert a["closedloop_8deg"]["paper_affine"] == (0.0288, 0.2332)
+    np.testing.assert_allclose(a["closedloop_8deg"]["paper_affine_mean_rel"],
+                               np.mean(np.abs((0.0288 * g + 0.2332) * 1e3 / k8 - 1)), rtol=1e-12)
+    assert a["closedloop_12deg"]["paper_affine"] is None and a["closedloop_12deg"]["paper_affine_mean_rel"] is None
+    for name, k in (("closedloop_8deg", k8), ("closedloop_12deg", k12)):
+        # the least-squares line by its normal equations (N/mm)
+        A = np.stack([g, np.ones_like(g)], 1)
+        ref = np.linalg.solve(A.T @ A, A.T @ (k * 1e-3))
+        np.testing.assert_allclose(a[name]["own_affine"], ref, rtol=1e-10)
+        np.testing.assert_allclose(a[name]["own_affine_mean_rel"], np.mean(np.abs(A @ ref * 1e3 / k - 1)), rtol=1e-10)
+        np.testing.assert_allclose(a[name]["constant_mean_rel"], np.mean(np.abs(k.mean() / k - 1)), rtol=1e-12)
