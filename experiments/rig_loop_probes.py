@@ -215,7 +215,7 @@ def main(argv: list[str] | None = None) -> int:
     from tendon_jax._fast import geometry
 
     rate = ri.runs_rate(runs)
-    period, substeps, n = 1.0 / rate, 8, rig.n
+    period, substeps, n = 1.0 / rate, rig.substeps, rig.n
 
     def period_map(rg, ctrl):
         geo = geometry(rg.robot)

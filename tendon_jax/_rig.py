@@ -119,7 +119,12 @@ class RigPlant(eqx.Module):
     - ``k_progressive``: the taut branch's stiffening with stretch [N/m^2]: the tension is
       u_floor + k e + k_progressive e^2 / 2 on the effective stretch e = w softplus(s / w), so the
       stiffness grows from k by k_progressive per metre of stretch (a braided or sheathed cable
-      that stiffens as it loads); 0 (the default) is a linear taut branch.
+      that stiffens as it loads); 0 (the default) is a linear taut branch;
+    - ``substeps`` (static): ROS2 steps per sample interval or control period that
+      :func:`rig_replay` and :func:`rig_closed_loop` take by default (8: within 0.015 deg of 32 on
+      the bundled runs' fitted rig). A near-rigid cable needs more (its step otherwise diverges or
+      errs by tenths of a degree): :func:`~tendon_jax.fit_rig_dynamics` raises it where the
+      replays show that, and the params file keeps it.
     """
 
     robot: Robot
@@ -130,8 +135,11 @@ class RigPlant(eqx.Module):
     motor_lag: Float[Array, ""] = eqx.field(converter=_as_float_array, default=0.05)
     knee: Float[Array, ""] = eqx.field(converter=lambda x: _as_float_array(2e-4 if x is None else x), default=2e-4)
     k_progressive: Float[Array, ""] = eqx.field(converter=_as_float_array, default=0.0)
+    substeps: int = eqx.field(static=True, default=8)
 
     def __check_init__(self):
+        if not (isinstance(self.substeps, int) and not isinstance(self.substeps, bool) and self.substeps >= 1):
+            raise ValueError(f"substeps: expected an integer >= 1 (ROS2 steps per sample interval), got {self.substeps!r}")
         if jnp.shape(self.k_cable) != (2,) or jnp.shape(self.taut_length) != (2,):
             raise ValueError(
                 f"k_cable, taut_length: expected shape (2,) (one per cable), got "
@@ -479,7 +487,8 @@ def rig_to_dict(rig: RigPlant) -> dict:
         "sigma": float(rig.sigma),
         "motor_lag": float(rig.motor_lag),
         "knee": _knee_value(rig.knee),
-    } | ({"k_progressive": float(rig.k_progressive)} if float(rig.k_progressive) != 0.0 else {})
+    } | ({"k_progressive": float(rig.k_progressive)} if float(rig.k_progressive) != 0.0 else {}) \
+      | ({"substeps": int(rig.substeps)} if rig.substeps != 8 else {})
 
 
 def _knee_value(knee):
@@ -489,8 +498,8 @@ def _knee_value(knee):
 
 
 RIG_FIELDS = ("k_cable", "taut_length", "u_floor", "sigma", "motor_lag", "knee")
-#: optional on reading (absent: 0, a linear taut branch; written only when nonzero)
-RIG_OPTIONAL_FIELDS = ("k_progressive",)
+#: optional on reading (absent: 0, a linear taut branch, and 8 substeps; written only when not those)
+RIG_OPTIONAL_FIELDS = ("k_progressive", "substeps")
 RIG_UNITS = {"k_cable": "N/m", "taut_length": "m", "u_floor": "N", "sigma": "N m/rad/N",
              "motor_lag": "s", "knee": "m", "k_progressive": "N/m^2"}
 
@@ -510,8 +519,13 @@ def rig_from_dict(robot: Robot, d: dict, *, where: str = "rig") -> RigPlant:
     for f in ("k_cable", "taut_length"):
         if not two_numbers(d[f]):
             raise ValueError(f"{where}.{f}: expected a list of 2 numbers, got {d[f]!r}")
-    scalars = {f: finite_number(d[f], f"{where}.{f}") for f in ("u_floor", "sigma", "motor_lag") + RIG_OPTIONAL_FIELDS
+    scalars = {f: finite_number(d[f], f"{where}.{f}") for f in ("u_floor", "sigma", "motor_lag", "k_progressive")
                if f in d}
+    if "substeps" in d:
+        v = d["substeps"]
+        if not (isinstance(v, int) and not isinstance(v, bool) and 1 <= v <= 1024):
+            raise ValueError(f"{where}.substeps: expected an integer in 1 .. 1024, got {v!r}")
+        scalars["substeps"] = v
     kv = d["knee"]
     if isinstance(kv, list):
         if not two_numbers(kv):
@@ -660,15 +674,17 @@ def _rest_state(rig: RigPlant, lengths, theta0=0.0):
 
 
 def rig_replay(rig: RigPlant, t: Float[ArrayLike, " T"], commands: Float[ArrayLike, "T 2"],
-               substeps: int = 8, dynamic: bool = True) -> RigTrajectory:
+               substeps: int | None = None, dynamic: bool = True) -> RigTrajectory:
     """Drive the rig open loop with recorded commanded lengths (model labels, each held until the next sample).
 
     The drives follow the command with :attr:`RigPlant.motor_lag`; the robot's mechanics
     (M, D, U, the cables as springs) are integrated by ROS2 (``dynamic=True``, ``substeps``
-    steps per sample interval) or taken quasi-static. Starts at rest at the static
-    equilibrium of the first command. ``theta`` is the tip angle / n.
+    steps per sample interval, default :attr:`RigPlant.substeps`) or taken quasi-static. Starts
+    at rest at the static equilibrium of the first command. ``theta`` is the tip angle / n.
     """
     from ._fast import geometry
+
+    substeps = rig.substeps if substeps is None else substeps
 
     t = jnp.asarray(t)
     cmds = jnp.asarray(commands)
@@ -731,14 +747,14 @@ def rig_solver_options(max_steps: int = 4000, rtol: float = 1e-6, atol: float = 
 
 
 def rig_closed_loop(rig: RigPlant, ctrl: Controller, command: LengthCommand, duration: float, rate: float = 18.0,
-                    substeps: int = 8, noise_std: float = 0.0, key=None, lengths0=None,
+                    substeps: int | None = None, noise_std: float = 0.0, key=None, lengths0=None,
                     dynamic: bool = True, estimator: Estimator = Estimator(), solver=None) -> RigTrajectory:
     """The rig under ``ctrl`` as it ran: tracker angle, finite-difference velocity, one period of delay,
     tensions -> lengths through ``command``, the drives' lag, the robot's mechanics.
 
     Each period runs :func:`control_period` (with ``estimator``) on the tracker angle (tip angle / n, plus white
     noise of ``noise_std`` [rad]), then the plant under the held command: ``substeps`` ROS2
-    steps (the fast fixed-grid scheme, default), or, with ``solver`` a
+    steps (default :attr:`RigPlant.substeps`; the fast fixed-grid scheme, default), or, with ``solver`` a
     :class:`~tendon_jax.SolverOptions` (use :func:`rig_solver_options`: the default chord
     iteration stalls at the slack knee), the adaptive diffrax core over the period (the drives'
     lag in closed form inside the solve; a failed solve gives NaN from there on). ``duration``
@@ -747,6 +763,7 @@ def rig_closed_loop(rig: RigPlant, ctrl: Controller, command: LengthCommand, dur
     """
     from ._fast import geometry
 
+    substeps = rig.substeps if substeps is None else substeps
     n = rig.n
     period = 1.0 / rate
     steps = int(round(duration * rate)) + 1

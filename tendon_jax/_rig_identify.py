@@ -1399,7 +1399,7 @@ def _replay_arrays(runs, dt):
 
 
 def fit_rig_dynamics(rig: RigPlant, runs, lag_bounds=(0.005, 0.5), damping_bounds=(0.003, 3.0), grid=(4, 8),
-                     refine: int = 20) -> tuple[RigPlant, dict]:
+                     refine: int = 20, max_substeps: int = 64) -> tuple[RigPlant, dict]:
     """The rig's dynamic parameters from the runs' trajectories: the drives' lag [s] and the links'
     viscous damping D [N m s/rad] (one value for every link) that best replay the recorded
     commanded lengths (:func:`~tendon_jax.rig_replay`; the static experiments see neither).
@@ -1419,8 +1419,43 @@ def fit_rig_dynamics(rig: RigPlant, runs, lag_bounds=(0.005, 0.5), damping_bound
     whose replay diverged at every grid point: left out of the fit, which is over the others;
     ``ValueError`` if that is every run), ``diverged_grid_points`` / ``grid_points`` (grid points
     where a kept run's replay diverged: excluded from the search, so the optimum may sit where the
-    replay's fixed step is stable rather than where the data put it).
+    replay's fixed step is stable rather than where the data put it), ``substeps`` (the ROS2 steps
+    per sample the fit used and the returned rig carries, :attr:`~tendon_jax.RigPlant.substeps`):
+    where a replay diverged (a run left out, or grid points lost) the fit is run again with 4x
+    the rig's substeps, up to ``max_substeps`` (a near-rigid fitted cable needs 32: at 8 its
+    replays diverge or err by 0.1-0.5 deg; the bundled runs' kept rig: within 0.015 deg of 32
+    at 8, so no refit), and ``substeps_tried``; ``non_finite_runs``: runs with a non-finite
+    sample (a corrupt record), left out up front (also in ``excluded_runs``).
     """
+    # a run with non-finite samples (a corrupt record) is left out up front: no step size mends it
+    corrupt = [r.name for r in runs if not (np.all(np.isfinite(np.asarray(r.lengths))) and np.all(np.isfinite(np.asarray(r.theta))))]
+    if corrupt:
+        if len(corrupt) == len(runs):
+            raise ValueError(f"fit_rig_dynamics: every run has non-finite samples ({', '.join(corrupt)})")
+        out, rep = fit_rig_dynamics(rig, [r for r in runs if r.name not in corrupt], lag_bounds, damping_bounds, grid,
+                                    refine, max_substeps)
+        return out, rep | {"excluded_runs": corrupt + rep["excluded_runs"], "non_finite_runs": corrupt}
+    tried = []
+    while True:
+        tried.append(rig.substeps)
+        finer = 4 * rig.substeps <= max_substeps
+        try:
+            out, rep = _fit_rig_dynamics_at(rig, runs, lag_bounds, damping_bounds, grid, refine)
+        except _EveryReplayDiverges:
+            if not finer:
+                raise
+        else:
+            if not (rep["excluded_runs"] or rep["diverged_grid_points"]) or not finer:
+                return out, rep | {"substeps": rig.substeps, "substeps_tried": tried, "non_finite_runs": []}
+        rig = dataclasses.replace(rig, substeps=4 * rig.substeps)
+
+
+class _EveryReplayDiverges(ValueError):
+    pass
+
+
+def _fit_rig_dynamics_at(rig: RigPlant, runs, lag_bounds, damping_bounds, grid, refine) -> tuple[RigPlant, dict]:
+    # fit_rig_dynamics at the rig's own substeps
     lag0, D0 = float(rig.motor_lag), float(jnp.mean(rig.robot.damping))
     if not runs:
         return rig, {"motor_lag_s": lag0, "damping": D0, "replay_rmse_deg": math.nan, "at_bound": [], "replays": 0,
@@ -1448,8 +1483,9 @@ def fit_rig_dynamics(rig: RigPlant, runs, lag_bounds=(0.005, 0.5), damping_bound
     # out and named in the report; a grid point where a kept run diverges costs inf.
     keep[:] = [any(np.all(np.isfinite(rr[j])) for rr in raws) for j in range(len(runs))]
     if not keep.any():
-        raise ValueError("fit_rig_dynamics: every run's replay diverges at every (lag, damping) of the grid; the rig's "
-                         "statics make the replay's step unstable (check k_cable and knee)")
+        raise _EveryReplayDiverges(
+            f"fit_rig_dynamics: every run's replay diverges at every (lag, damping) of the grid at {rig.substeps} "
+            "substeps per sample; the rig's statics make the replay's step unstable (check k_cable and knee)")
     scale = 1.0 / math.sqrt(float(m_np[keep].sum()))
 
     def kept(rr):  # the kept runs' residuals, scaled, flat

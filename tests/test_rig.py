@@ -67,6 +67,30 @@ def test_one_knee_per_cable_and_its_params_file_round_trip():
         Structure(knee2=True)
 
 
+def test_substeps_travel_with_the_rig_into_replays_and_params_files():
+    """RigPlant.substeps (static, default 8) is what rig_replay and rig_closed_loop take by default;
+    a params file writes it only when it is not 8 and reads it back; a bad value is refused."""
+    import dataclasses
+
+    from tendon_jax._rig import rig_from_dict, rig_to_dict
+
+    rig = make_rig(sigma=0.2)
+    fine = dataclasses.replace(rig, substeps=32)
+    t = jnp.arange(0.0, 1.0, 0.05)
+    cmds = jnp.where((t >= 0.2)[:, None], jnp.array([0.2440, 0.2560]), jnp.array([0.2490, 0.2540]))
+    np.testing.assert_array_equal(np.asarray(tj.rig_replay(fine, t, cmds).theta),
+                                  np.asarray(tj.rig_replay(rig, t, cmds, substeps=32).theta))
+    assert not np.array_equal(np.asarray(tj.rig_replay(rig, t, cmds).theta), np.asarray(tj.rig_replay(fine, t, cmds).theta))
+    assert "substeps" not in rig_to_dict(rig) and rig_to_dict(fine)["substeps"] == 32
+    assert rig_from_dict(rig.robot, rig_to_dict(fine)).substeps == 32
+    assert rig_from_dict(rig.robot, rig_to_dict(rig)).substeps == 8
+    for bad in (0, 2.5, True, 5000):
+        with pytest.raises(ValueError, match="substeps"):
+            rig_from_dict(rig.robot, {**rig_to_dict(rig), "substeps": bad})
+    with pytest.raises(ValueError, match="substeps"):
+        dataclasses.replace(rig, substeps=0)
+
+
 def test_progressive_taut_branch_stiffens_with_stretch_and_inverts():
     """k_progressive: u = u_floor + k e + kp e^2 / 2 on e = w softplus(s / w) (numpy reference),
     stiffness k + kp e once taut; the inverse recovers the stretch; 0 is the linear branch to the

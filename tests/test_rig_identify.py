@@ -151,10 +151,9 @@ def test_bundled_runs_taut_cable_has_no_damping_term_and_the_papers_calibration_
 
 def test_fit_rig_dynamics_recovers_the_damping_and_lag_of_synthetic_replays():
     # Runs replayed through a rig of known link damping and drives' lag: the fit from the
-    # trajectories alone gets both back (and says nothing is at a search bound). A run whose
-    # replay diverges at every grid point (here a corrupt command sample; on the bundled runs a
-    # near-rigid fitted cable did it to the 15-deg run) is left out and named, not allowed to make
-    # every cost NaN (before: the fit returned the grid's first point, RMSE nan, unannounced).
+    # trajectories alone gets both back (and says nothing is at a search bound). A run with a
+    # corrupt (non-finite) sample is left out and named, not allowed to make every cost NaN
+    # (before: the fit returned the grid's first point, RMSE nan, unannounced).
     from tendon_jax._rig_identify import fit_rig_dynamics
     from tendon_jax.io import Run
 
@@ -173,13 +172,13 @@ def test_fit_rig_dynamics_recovers_the_damping_and_lag_of_synthetic_replays():
     runs.append(Run(t=t, theta=runs[0].theta, lengths=bad, name="corrupt"))
     start = eqx_set_damping_rig(truth, 1.0, 0.1)
     got, rep = fit_rig_dynamics(start, runs)
-    assert rep["excluded_runs"] == ["corrupt"] and rep["diverged_grid_points"] == 0 and rep["grid_points"] == 32
+    assert rep["excluded_runs"] == rep["non_finite_runs"] == ["corrupt"]
+    assert rep["diverged_grid_points"] == 0 and rep["grid_points"] == 32 and rep["substeps_tried"] == [8]
     assert rep["damping"] == pytest.approx(0.2, rel=0.03)
     assert rep["motor_lag_s"] == pytest.approx(0.03, rel=0.05)
     assert rep["at_bound"] == [] and rep["replay_rmse_deg"] < 1e-3
     assert float(got.robot.damping[0]) == pytest.approx(rep["damping"])
-    # every run diverging (the same shapes: the same compiled replay) is an error, not a fit
-    with pytest.raises(ValueError, match="every run's replay diverges"):
+    with pytest.raises(ValueError, match="every run has non-finite samples"):
         fit_rig_dynamics(start, [Run(t=t, theta=r.theta, lengths=bad, name=r.name) for r in runs])
 
 
@@ -532,3 +531,26 @@ def test_anchor_scores_use_the_papers_fit_only_at_its_own_set_points():
         np.testing.assert_allclose(a[name]["own_affine"], ref, rtol=1e-10)
         np.testing.assert_allclose(a[name]["own_affine_mean_rel"], np.mean(np.abs(A @ ref * 1e3 / k - 1)), rtol=1e-10)
         np.testing.assert_allclose(a[name]["constant_mean_rel"], np.mean(np.abs(k.mean() / k - 1)), rtol=1e-12)
+
+
+def test_fit_rig_dynamics_refines_the_step_where_a_stiff_rig_replay_diverges():
+    """A rig whose cable is near-rigid (198 N/mm: identify's fit with a 10-deg stiffness series
+    added, kept in tests/data): at the default 8 substeps per sample the 15-deg run's replay
+    diverges at 10 of the 32 grid points (and errs by tenths of a degree where it does not), so
+    the fit runs again at 32, and the rig it returns carries that (replays and closed loops on it
+    take 32 by default; the params file keeps it)."""
+    from conftest import DATA
+    from tendon_jax._rig_identify import fit_rig_dynamics
+    from tendon_jax.io import load_plant, read_run
+
+    rig = load_plant(Path(__file__).parent / "data" / "stiff_cable_rig.json").rig
+    assert rig.substeps == 8
+    run = read_run(DATA / "closed_loop" / "regulation_15deg_Kd1_gamma0p1.csv")
+    t, cmds = jnp.asarray(run.t), jnp.asarray(np.asarray(run.lengths)[:, ::-1])
+    assert not np.all(np.isfinite(np.asarray(tj.rig_replay(rig, t, cmds).theta)))  # the premise, at 8
+    got, rep = fit_rig_dynamics(rig, [run])
+    assert rep["substeps_tried"] == [8, 32] and rep["substeps"] == 32 == got.substeps
+    assert rep["excluded_runs"] == [] and math.isfinite(rep["replay_rmse_deg"]) and rep["replay_rmse_deg"] < 1.0
+    th = np.asarray(tj.rig_replay(got, t, cmds).theta)  # the rig's own substeps: finite now
+    assert np.all(np.isfinite(th))
+    np.testing.assert_allclose(th, np.asarray(tj.rig_replay(got, t, cmds, substeps=32).theta), rtol=0, atol=0)
