@@ -233,10 +233,15 @@ def _rig_stiffness(args, spec, template, command) -> int:
     print(f"controller: {law}")
     out["law"] = law_name
     off = abs(math.degrees(th_model) - args.theta_ref)
-    if off > RIG_SETPOINT_NOTE_DEG:
+    if not math.isfinite(th_model):
+        out["theta_ss_deg"] = None
+        out["warning"] = ("the model's own loop has no steady state near theta_ref (its fixed-point solve failed): K_T is "
+                          f"for the tip held at theta_ref by the {b * 1e3:+.3g} mm drive offset; treat it with care")
+    elif off > RIG_SETPOINT_NOTE_DEG:
         out["warning"] = (f"the model's own loop settles {off:.3g} deg from theta_ref (at {math.degrees(th_model):.4g} deg): "
-                          f"K_T is for the tip held at theta_ref by the {b * 1e3:+.3g} mm drive offset; the robot settled "
-                          "within 0.3 deg of its set-points in every bundled run, so read this as the model's limit here")
+                          f"K_T is for the tip held at theta_ref by the {b * 1e3:+.3g} mm drive offset; a robot whose loop "
+                          "settles at its set-point needs no such offset, so read this as where the model is weak")
+    if "warning" in out:
         print(f"warning: {out['warning']}")
     if args.json:
         print(json.dumps(out))

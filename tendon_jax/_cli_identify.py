@@ -52,7 +52,8 @@ def _stiffness_arg(text: str) -> tuple[str, float]:
     import argparse
 
     if ":" not in text:
-        raise argparse.ArgumentTypeError(f"expected FILE.csv:THETA_DEG, got {text!r}")
+        raise argparse.ArgumentTypeError(f"expected FILE.csv:THETA_DEG, got {text!r} (the flag takes every value "
+                                         "after it: give the run files before it, or end its list with --)")
     path, deg = text.rsplit(":", 1)
     try:
         d = finite_float(deg)
@@ -384,8 +385,14 @@ def _identify_rig(args, runs, cal, cal_dir) -> int:
           + f"; from the runs' trajectories: drives' lag {lag * 1e3:.1f} ms, link damping {dyn['damping']:.3g} N m s/rad "
           f"(replay RMSE {lag_rmse:.3f} deg" + (f"; at the search bound: {', '.join(dyn['at_bound'])}" if dyn["at_bound"] else "")
           + ")")
-    if dyn["excluded_runs"]:
-        print(f"warning: the replay of {', '.join(dyn['excluded_runs'])} diverges at every drives' lag and damping tried "
+    if dyn["non_finite_runs"]:
+        print(f"warning: {', '.join(dyn['non_finite_runs'])}: non-finite samples; left out of the dynamics fit")
+    diverged = [r for r in dyn["excluded_runs"] if r not in dyn["non_finite_runs"]]
+    if dyn["substeps_tried"][-1] != dyn["substeps_tried"][0]:
+        print(f"the replays diverged at {dyn['substeps_tried'][0]} ROS2 steps per sample: the dynamics were fitted at "
+              f"{dyn['substeps']}, which the params file keeps (replay and simulate on it take ~{dyn['substeps'] // dyn['substeps_tried'][0]}x longer)")
+    if diverged:
+        print(f"warning: the replay of {', '.join(diverged)} diverges at every drives' lag and damping tried "
               "(the fitted statics make the replay's step unstable there, e.g. a near-rigid cable: k_cable "
               f"{', '.join(f'{float(k) * 1e-3:.4g}' for k in np.atleast_1d(np.asarray(fit.rig.k_cable)))} N/mm): left out of the "
               "dynamics fit; `replay`/`simulate` of such runs may fail on this params file")

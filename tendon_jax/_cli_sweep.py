@@ -92,7 +92,7 @@ def cmd_sweep(args) -> int:
     from ._cli_analysis import rig_setup
     from ._cli_rig_sim import rig_sweep
 
-    rig = rig_setup(args.params, args.controller_params, 5.0, 0.0)
+    rig = rig_setup(args.params, args.controller_params, 5.0, 0.0, require_feasible=False)
     robot = load_robot(args.params) if rig is None else None
     axes = {}
     try:

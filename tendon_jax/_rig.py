@@ -138,8 +138,8 @@ class RigPlant(eqx.Module):
     substeps: int = eqx.field(static=True, default=8)
 
     def __check_init__(self):
-        if not (isinstance(self.substeps, int) and not isinstance(self.substeps, bool) and self.substeps >= 1):
-            raise ValueError(f"substeps: expected an integer >= 1 (ROS2 steps per sample interval), got {self.substeps!r}")
+        if not (isinstance(self.substeps, int) and not isinstance(self.substeps, bool) and 1 <= self.substeps <= 1024):
+            raise ValueError(f"substeps: expected an integer in 1 .. 1024 (ROS2 steps per sample interval), got {self.substeps!r}")
         if jnp.shape(self.k_cable) != (2,) or jnp.shape(self.taut_length) != (2,):
             raise ValueError(
                 f"k_cable, taut_length: expected shape (2,) (one per cable), got "

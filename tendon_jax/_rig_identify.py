@@ -1399,7 +1399,7 @@ def _replay_arrays(runs, dt):
 
 
 def fit_rig_dynamics(rig: RigPlant, runs, lag_bounds=(0.005, 0.5), damping_bounds=(0.003, 3.0), grid=(4, 8),
-                     refine: int = 20, max_substeps: int = 64) -> tuple[RigPlant, dict]:
+                     refine: int = 20, max_substeps: int = 32) -> tuple[RigPlant, dict]:
     """The rig's dynamic parameters from the runs' trajectories: the drives' lag [s] and the links'
     viscous damping D [N m s/rad] (one value for every link) that best replay the recorded
     commanded lengths (:func:`~tendon_jax.rig_replay`; the static experiments see neither).
@@ -1415,30 +1415,32 @@ def fit_rig_dynamics(rig: RigPlant, runs, lag_bounds=(0.005, 0.5), damping_bound
     off). Returns ``(rig with both set,
     report)``; report keys ``motor_lag_s``, ``damping``, ``replay_rmse_deg`` (over the runs
     used), ``at_bound`` (parameters that ended at a search bound: the data do not fix them there),
-    ``replays`` (how many replays of all the runs it took), ``excluded_runs`` (the names of runs
-    whose replay diverged at every grid point: left out of the fit, which is over the others;
-    ``ValueError`` if that is every run), ``diverged_grid_points`` / ``grid_points`` (grid points
+    ``replays`` (how many replays of all the runs it took), ``excluded_runs`` (the names of the runs
+    left out, the fit being over the others: those with non-finite samples and those whose replay
+    diverged at every grid point at the last substeps tried; ``ValueError`` if that is every run), ``diverged_grid_points`` / ``grid_points`` (grid points
     where a kept run's replay diverged: excluded from the search, so the optimum may sit where the
     replay's fixed step is stable rather than where the data put it), ``substeps`` (the ROS2 steps
     per sample the fit used and the returned rig carries, :attr:`~tendon_jax.RigPlant.substeps`):
     where a replay diverged (a run left out, or grid points lost) the fit is run again with 4x
-    the rig's substeps, up to ``max_substeps`` (a near-rigid fitted cable needs 32: at 8 its
-    replays diverge or err by 0.1-0.5 deg; the bundled runs' kept rig: within 0.015 deg of 32
+    the rig's substeps (at most ``max_substeps``; by default 8, then 32: a near-rigid fitted cable needs 32, at 8 its
+    replays diverge or err by 0.1-0.5 deg, and at 32 its transients still move by up to ~0.4 deg
+    at 64 while its steady states agree to 1e-5 deg; the bundled runs' kept rig: within 0.015 deg of 32
     at 8, so no refit), and ``substeps_tried``; ``non_finite_runs``: runs with a non-finite
     sample (a corrupt record), left out up front (also in ``excluded_runs``).
     """
     # a run with non-finite samples (a corrupt record) is left out up front: no step size mends it
-    corrupt = [r.name for r in runs if not (np.all(np.isfinite(np.asarray(r.lengths))) and np.all(np.isfinite(np.asarray(r.theta))))]
-    if corrupt:
-        if len(corrupt) == len(runs):
+    finite = [all(np.all(np.isfinite(np.asarray(x))) for x in (r.t, r.lengths, r.theta)) for r in runs]
+    if not all(finite):
+        corrupt = [r.name for r, f in zip(runs, finite) if not f]
+        if not any(finite):
             raise ValueError(f"fit_rig_dynamics: every run has non-finite samples ({', '.join(corrupt)})")
-        out, rep = fit_rig_dynamics(rig, [r for r in runs if r.name not in corrupt], lag_bounds, damping_bounds, grid,
+        out, rep = fit_rig_dynamics(rig, [r for r, f in zip(runs, finite) if f], lag_bounds, damping_bounds, grid,
                                     refine, max_substeps)
         return out, rep | {"excluded_runs": corrupt + rep["excluded_runs"], "non_finite_runs": corrupt}
     tried = []
     while True:
         tried.append(rig.substeps)
-        finer = 4 * rig.substeps <= max_substeps
+        finer = rig.substeps < max_substeps
         try:
             out, rep = _fit_rig_dynamics_at(rig, runs, lag_bounds, damping_bounds, grid, refine)
         except _EveryReplayDiverges:
@@ -1447,7 +1449,7 @@ def fit_rig_dynamics(rig: RigPlant, runs, lag_bounds=(0.005, 0.5), damping_bound
         else:
             if not (rep["excluded_runs"] or rep["diverged_grid_points"]) or not finer:
                 return out, rep | {"substeps": rig.substeps, "substeps_tried": tried, "non_finite_runs": []}
-        rig = dataclasses.replace(rig, substeps=4 * rig.substeps)
+        rig = dataclasses.replace(rig, substeps=min(4 * rig.substeps, max_substeps))
 
 
 class _EveryReplayDiverges(ValueError):

@@ -101,10 +101,14 @@ def tune_gamma_rig(rig: RigPlant, template: Controller, command: LengthCommand, 
     if not bool(is_feasible(template)):
         # the law's tensions at the set-point do not depend on gamma (grad U_d(q_star) = 0)
         u = np.asarray(equilibrium_tensions(template))
-        need = float(min_feasible_tau2(template))
+        um = float(template.u_max)
         msg = (f"target infeasible: holding theta_ref = {math.degrees(float(template.theta_ref)):.4g} deg needs tensions "
-               f"u = ({u[0]:.4g}, {u[1]:.4g}) N outside [0, u_max] with tau2 = {float(template.tau2):g} N"
-               + (f"; tau2 >= {need:.4g} N is needed" if math.isfinite(need) else "; no tau2 holds it"))
+               f"u = ({u[0]:.4g}, {u[1]:.4g}) N outside [0, u_max = {um:g}] with tau2 = {float(template.tau2):g} N")
+        if np.any(u < 0):
+            need = float(min_feasible_tau2(template))
+            msg += f"; tau2 >= {need:.4g} N is needed" if math.isfinite(need) else "; no tau2 holds it"
+        else:
+            msg += "; above u_max: a lower tau2 or a higher u_max"
         return RigGammaTuning(math.nan, math.nan, target, False, (math.nan, math.nan), math.nan, msg, False,
                               (np.empty(0), np.empty(0)))
     gs = np.geomspace(lo, hi, grid)

@@ -150,6 +150,9 @@ def test_several_closed_loop_stiffness_files_after_one_flag(tmp_path, capsys):
         err = capsys.readouterr().err.strip()
         assert err.endswith(f"--stiffness-closed-loop {missing}: no such file"), err
         assert not (tmp_path / "p.json").exists()
+    # a run file after the flag is taken as one of its values: the error says where runs go
+    assert main(["identify", "--stiffness-closed-loop", k8, run, "--out", str(tmp_path / "p.json")]) == 2
+    assert "give the run files before it" in capsys.readouterr().err
 
 
 def test_bad_stiffness_argument_is_one_line(tmp_path, capsys):
@@ -227,7 +230,7 @@ def test_rig_stiffness_is_one_cached_program_on_the_command_line(rig_params, tmp
 # The rig model's experiment (experiments/rig_model.py --quick) runs here, after the identification
 # above, in the same process: it fits the same data with the same compiled programs, which this
 # process already holds (in a process of its own it took ~59 s in a suite run, here ~19 s).
-def test_rig_model_quick_predicts_the_8deg_stiffness(tmp_path):
+def test_rig_model_quick_predicts_the_8deg_stiffness(rig_params, tmp_path):  # rig_params: the identification first
     """The rig model identified from every bundled experiment: in-sample K_T error at 8 deg <= 20 %,
     and gamma tuned for 0.3 N/mm there confirmed by the measured curve's affine fit within its
     scatter; at 10 deg, which no bundled file holds (the paper's text), Table 1's steady states

@@ -178,6 +178,10 @@ def test_fit_rig_dynamics_recovers_the_damping_and_lag_of_synthetic_replays():
     assert rep["motor_lag_s"] == pytest.approx(0.03, rel=0.05)
     assert rep["at_bound"] == [] and rep["replay_rmse_deg"] < 1e-3
     assert float(got.robot.damping[0]) == pytest.approx(rep["damping"])
+    # corrupt runs are told apart by position, not name (two runs may share one)
+    twin = Run(t=t, theta=runs[0].theta, lengths=bad, name=runs[0].name)
+    _, rep2 = fit_rig_dynamics(start, [runs[0], twin, runs[1]])
+    assert rep2["non_finite_runs"] == ["step0"] and rep2["damping"] == pytest.approx(rep["damping"], rel=1e-6)
     with pytest.raises(ValueError, match="every run has non-finite samples"):
         fit_rig_dynamics(start, [Run(t=t, theta=r.theta, lengths=bad, name=r.name) for r in runs])
 
@@ -553,4 +557,7 @@ def test_fit_rig_dynamics_refines_the_step_where_a_stiff_rig_replay_diverges():
     assert rep["excluded_runs"] == [] and math.isfinite(rep["replay_rmse_deg"]) and rep["replay_rmse_deg"] < 1.0
     th = np.asarray(tj.rig_replay(got, t, cmds).theta)  # the rig's own substeps: finite now
     assert np.all(np.isfinite(th))
-    np.testing.assert_allclose(th, np.asarray(tj.rig_replay(got, t, cmds, substeps=32).theta), rtol=0, atol=0)
+    # its steady state converged: at 64 substeps the same within 1e-3 deg over t >= 4 s (in the
+    # transient 32 and 64 still differ by up to ~0.4 deg on this rig: the knee, see the CHANGELOG)
+    d = np.abs(np.degrees(th - np.asarray(tj.rig_replay(got, t, cmds, substeps=64).theta)))
+    assert np.max(d[np.asarray(run.t) >= 4.0]) < 1e-3

@@ -212,13 +212,14 @@ class TestSampledData:
         and harmless at 20 Hz, where the velocity has died out by the next sample."""
         c = tj.Controller.for_robot(robot, theta_ref=5 * DEG, gamma=1.0, K_d=1.0)
         ts = jnp.linspace(0.0, 2.0, 21)
-        # 0.5 s at 200 Hz (100 periods) already swings 9-18 deg about theta* at t = 0.2-0.5 s (from
+        # 0.5 s at 200 Hz (100 periods) already swings 9-18 deg past theta* at t = 0.2-0.5 s (from
         # rest at 0: 14 deg past it at 0.1 s); each unstable second costs ~4e4 adaptive steps, ~11 s
         # on 2 cores (2 s took ~60 s, 1 s ~25 s with its compile)
         s200 = tj.simulate_closed_loop(robot, c, ts[:6], rate=200.0)
         s20 = tj.simulate_closed_loop(robot, c, ts, rate=20.0)
         assert abs(float(s20.theta[-1]) / DEG - 5.0) < 0.1
-        assert float(jnp.min(jnp.abs(s200.theta[-4:] / DEG - 5.0))) > 1.0  # every sample at t = 0.2 .. 0.5 s
+        # more than the initial 5 deg error from theta*: an overshoot that no stable approach from rest makes
+        assert float(jnp.max(jnp.abs(s200.theta[-4:] / DEG - 5.0))) > 5.0  # t = 0.2 .. 0.5 s
         assert int(s200.n_saturated) > 0
 
     def test_noise_delay_and_step_carry(self, robot):
