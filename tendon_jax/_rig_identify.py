@@ -1415,7 +1415,7 @@ def fit_rig_dynamics(rig: RigPlant, runs, lag_bounds=(0.005, 0.5), damping_bound
     off). Returns ``(rig with both set,
     report)``; report keys ``motor_lag_s``, ``damping``, ``replay_rmse_deg`` (over the runs
     used), ``at_bound`` (parameters that ended at a search bound: the data do not fix them there),
-    ``replays`` (how many replays of all the runs it took), ``excluded_runs`` (the names of the runs
+    ``replays`` (how many replays of all the runs it took at the substeps it ended with), ``excluded_runs`` (the names of the runs
     left out, the fit being over the others: those with non-finite samples and those whose replay
     diverged at every grid point at the last substeps tried; ``ValueError`` if that is every run), ``diverged_grid_points`` / ``grid_points`` (grid points
     where a kept run's replay diverged: excluded from the search, so the optimum may sit where the
