@@ -83,8 +83,10 @@ def main(argv: list[str] | None = None) -> int:
     from tendon_jax import _rig, _rig_identify as ri
 
     runs = load_runs()
+    # theta read by tip angle: the reading these probes were measured with (session 15; the kept
+    # model reads it by tip position since session 18, see the README's rig section)
     data = tj.load_rig_data(runs, calibration_dir=DATA, open_loop=DATA / "openloop_stiffness_vs_mu.csv",
-                            closed_loop=[(DATA / "closedloop_stiffness_vs_gamma_8deg.csv", 8.0)])
+                            closed_loop=[(DATA / "closedloop_stiffness_vs_gamma_8deg.csv", 8.0)], tip_reading="angle")
     fit = tj.fit_rig(data, ri.DEFAULT_STRUCTURE)
     rig, _ = ri.fit_rig_dynamics(fit.rig, runs)
     est, command = data.estimator, data.command

@@ -58,6 +58,11 @@ def main(argv: list[str] | None = None) -> int:
                     "(~1.3x the time of all; it finds deeper basins that predict the held-out experiments worse: "
                     "docs/rig_model/pooled/). full: from the full fit only (8x less cross-validation work, "
                     "optimistic where the cost has several basins). See tendon_jax.cross_validate")
+    ap.add_argument("--tip-reading", choices=("angle", "position"), default="position",
+                    help="how the rig's tracker turned the tip pose into theta (tendon_jax.Estimator.tip_reading): "
+                    "the candidates are fitted with this one, and the default structure also with the other, both "
+                    "cross-validated (the runs' theta is the estimate itself: only the held-out cost can tell them "
+                    "apart). Default position: the paper (Sec. 6) estimates q from the tip's coordinate")
     args = ap.parse_args(argv)
 
     import jax
@@ -78,9 +83,12 @@ def main(argv: list[str] | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     runs = load_runs()
-    data = load_rig_data(runs, calibration_dir=DATA, open_loop=DATA / "openloop_stiffness_vs_mu.csv",
-                         closed_loop=[(DATA / "closedloop_stiffness_vs_gamma_8deg.csv", 8.0)],
-                         transients=args.transients == "on", taut_line=args.taut_line)
+    def data_for(reading):
+        return load_rig_data(runs, calibration_dir=DATA, open_loop=DATA / "openloop_stiffness_vs_mu.csv",
+                             closed_loop=[(DATA / "closedloop_stiffness_vs_gamma_8deg.csv", 8.0)],
+                             transients=args.transients == "on", taut_line=args.taut_line, tip_reading=reading)
+
+    data = data_for(args.tip_reading)
     structures = (DEFAULT_STRUCTURE,) if args.quick else CANDIDATES + (TWO_KNEE_CANDIDATES if args.two_knees else ()) + (
         SLACK_ANTAGONIST_CANDIDATES if args.slack_antagonist else ()) + (PROGRESSIVE_CANDIDATES if args.progressive else ()) + (
         SENSOR_OFFSET_CANDIDATES if args.one_sensor_offset else ())
@@ -89,20 +97,34 @@ def main(argv: list[str] | None = None) -> int:
         rows = [{"label": structures[0].label, "fit": fit.scores, "cv": {}, "held_out_cost": math.nan, "_fit": fit}]
     else:
         rows = compare_structures(data, structures, progress=print, cv_starts=args.cv_starts)
+        # the other tip reading, the default structure: a hypothesis about the controller that only
+        # the held-out cost can test (the runs record the estimate, not the pose)
+        other = {"angle": "position", "position": "angle"}[args.tip_reading]
+        data_other = data_for(other)
+        extra = compare_structures(data_other, (DEFAULT_STRUCTURE,), progress=print, cv_starts=args.cv_starts)
+        for r in extra:
+            r["label"] += f", theta from the tip {other}"
+            r["_data"] = data_other
+        rows += extra
+    for r in rows:
+        r.setdefault("_data", data)
+        r["tip_reading"] = r["_data"].estimator.tip_reading
     best = select(rows) if not args.quick else rows[0]
+    data = best["_data"]
     if not args.quick:  # every structure against the paper's text (reported; not used to select)
         for r in rows:
-            ev = external_validation(r["_fit"].rig, data.command, gam_meas=data.cl_sets[0][1], estimator=data.estimator)
+            d_r = r["_data"]
+            ev = external_validation(r["_fit"].rig, d_r.command, gam_meas=d_r.cl_sets[0][1], estimator=d_r.estimator)
             r["external"] = {"table1_10deg_max_abs_err_deg": ev["table1"]["10deg"]["max_abs_err_deg"],
                              "caption_10deg_mean_rel": ev["stiffness_caption"]["10deg"]["mean_rel"]}
     fit = best["_fit"]
-    rig, dyn = fit_rig_dynamics(fit.rig, runs)
+    rig, dyn = fit_rig_dynamics(fit.rig, runs, tip_reading=data.estimator.tip_reading)
     # every structure's closed loops as the runs ran them, with its own dynamics from the runs'
     # trajectories (reported beside the comparison; not used to select)
     kept_traces = None
     for r in rows:
-        rig_r = rig if r is best else fit_rig_dynamics(r["_fit"].rig, runs)[0]
-        b = closed_loop_behaviour(rig_r, runs, data.command, data.estimator, traces=r is best)
+        rig_r = rig if r is best else fit_rig_dynamics(r["_fit"].rig, runs, tip_reading=r["tip_reading"])[0]
+        b = closed_loop_behaviour(rig_r, runs, r["_data"].command, r["_data"].estimator, traces=r is best)
         if r is best:  # the kept structure's loops, reused for the regulation table and plots below
             kept_traces = b["traces"]
         r["closed_loop"] = {k: v for k, v in b.items() if k not in ("runs", "traces")}
@@ -181,7 +203,7 @@ def main(argv: list[str] | None = None) -> int:
     reg_rows = []
     traces = []
     reg_runs = runs if not args.quick else runs[:2]
-    replays = replay_runs(rig, reg_runs)  # one program for every run
+    replays = replay_runs(rig, reg_runs, data.estimator.tip_reading)  # one program for every run
     for r, (th_, g_, kd_), rep_th in zip(reg_runs, gains, replays):
         rep_deg = np.degrees(rep_th)
         cl_t, cl_deg, cl_ss, cl_std, cl_rise = loop_stats(closed(th_, g_, kd_))
@@ -211,14 +233,15 @@ def main(argv: list[str] | None = None) -> int:
     report = {
         "kept": best["label"], "cv_starts": None if args.quick else args.cv_starts, "parameters": fit.params(), "motor_lag_s": lag, "replay_rmse_deg": lag_rmse,
         "dynamics": dyn,
-        "comparison": [{**{k: v for k, v in r.items() if k != "_fit"}, "cost": float(r["_fit"].cost),
+        "comparison": [{**{k: v for k, v in r.items() if k not in ("_fit", "_data")}, "cost": float(r["_fit"].cost),
                         "parameters": r["_fit"].params()} for r in rows],
         "tension_input": baseline, "anchors": anchors,
         "controller": data.controller_report, "estimator": {"velocity_filter_s": float(data.estimator.velocity_filter),
                                                           "damping_scale": float(data.estimator.damping_scale),
                                                           "delay": data.estimator.delay,
                                                           "position_gain": float(data.estimator.position_gain),
-                                                          "taut_damping": bool(data.estimator.taut_damping)},
+                                                          "taut_damping": bool(data.estimator.taut_damping),
+                                                          "tip_reading": data.estimator.tip_reading},
         "closedloop_8deg": {"gamma": g_meas.tolist(), "measured_N_per_mm": k_meas.tolist(),
                             "rig_N_per_mm": (pred["closedloop_8deg"] * 1e-3).tolist(), "tension_N_per_mm": kt_tension},
         "openloop": {"mu_N": data.ol_mu.tolist(), "measured_N_per_mm": (data.ol_K * 1e-3).tolist(),
@@ -332,7 +355,8 @@ def _write_md(path, rep, rows, data):
              f"{rep['dynamics']['damping']:.3g} N m s/rad (replay RMSE {rep['replay_rmse_deg']:.3f} deg). The experiments' "
              f"controller, read back from its recorded commands: damping term {rep['estimator']['damping_scale']:+.3g} K_d on "
              f"a {rep['estimator']['velocity_filter_s']:.3g} s filtered velocity, position gain "
-             f"{rep['estimator']['position_gain']:.3g} N m/rad, {rep['estimator']['delay']} period(s) of delay; the taut "
+             f"{rep['estimator']['position_gain']:.3g} N m/rad, {rep['estimator']['delay']} period(s) of delay, theta "
+             f"from the tip {rep['estimator'].get('tip_reading', 'angle')} (the kept row's reading); the taut "
              f"cable's command L = {rep['controller']['taut_law']['L_taut0_mm']:.3f} mm - u / "
              f"{rep['controller']['taut_law']['k_taut_N_per_mm']:.4f} N/mm (one slope within the runs; the paper's "
              f"calibration of that cable: 0.4364 N/mm) from the law's tension "

@@ -84,6 +84,7 @@ _EXPORTS: dict[str, tuple[str, ...]] = {
         "rig_closed_loop_stiffness", "rig_joint_stiffness", "rig_open_loop_stiffness", "rig_replay",
         "rig_run_metrics", "rig_solver_options",
         "rig_static_residual=static_residual", "static_tensions", "static_tensions_along", "static_theta",
+        "tracker_theta", "TIP_READINGS",
     ),
     "_rig_identify": (
         "CrossValidation", "DEFAULT_STRUCTURE", "RigData", "RigFit", "Structure", "compare_structures", "cross_validate",

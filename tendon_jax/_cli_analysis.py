@@ -126,10 +126,16 @@ LAW_HELP = ("rig params file only: which implementation of the law drives the ri
 
 
 def _rig_law(args, spec):
-    """``(estimator, name, description)`` for ``--law``: the estimator is ``None`` for the paper's law
-    as written (name ``"paper"``), else the file's (``"as-run"``)."""
+    """``(estimator, name, description)`` for ``--law``: the paper's law as written (name ``"paper"``:
+    ``None``, or the default :class:`~tendon_jax.Estimator` with the file's ``tip_reading``: how the
+    rig's tracker reads theta is the sensor's, not the law's), else the file's (``"as-run"``)."""
     est = spec.estimator
     if args.law == "paper" or est is None:
+        if est is not None and est.tip_reading != "angle":
+            from ._rig import Estimator
+
+            return (Estimator(tip_reading=est.tip_reading), "paper",
+                    f"the paper's law as written (what export/run execute), theta from the tip {est.tip_reading}")
         return None, "paper", "the paper's law as written (what export/run execute)"
     return est, "as-run", (f"the law as the paper's rig ran it: position gain {float(est.position_gain):.3g} N m/rad, damping "
                  f"{float(est.damping_scale):+.3g} K_d (--law paper: the law as written, what export/run execute)")

@@ -128,6 +128,12 @@ def register(sub) -> None:
                    "cross-validation's work; experiments/rig_model.py's default), or all and then every fold from "
                    "every other fold's optimum until no training cost falls, at most 3 rounds (pooled: ~1.3x the "
                    "time of all on the bundled data). See tendon_jax.cross_validate")
+    p.add_argument("--tip-reading", choices=("angle", "position"), default="position",
+                   help="rig: how the tracker turned the tip pose into theta in the experiments (the closed-loop "
+                   "stiffness's push bends the links unequally, and the two readings then differ): position (default: "
+                   "the paper, Sec. 6, estimates q from the tip's coordinate; the lower held-out cost on the bundled "
+                   "data, experiments/rig_model.py) or angle (the tip tangent's angle / n). Saved in the params file's "
+                   "estimator; the hardware loop's [aurora] method should match it")
     p.add_argument("--paper-statics", choices=("on", "off"), default="on",
                    help="rig: also fit the paper's own identification experiment (15 equilibria, 1-15 deg) as 'the "
                    "law's commands at theta hold the rig at theta' (default on; it describes the paper's "
@@ -336,7 +342,8 @@ def _identify_rig(args, runs, cal, cal_dir) -> int:
     try:
         data = load_rig_data(runs, calibration_dir=cal_dir, open_loop=args.stiffness_open_loop,
                              closed_loop=args.stiffness_closed_loop, window=tuple(args.window), n=args.n,
-                             paper_statics=args.paper_statics == "on", transients=args.transients == "on")
+                             paper_statics=args.paper_statics == "on", transients=args.transients == "on",
+                             tip_reading=args.tip_reading)
     except ValueError as e:
         raise CliError(str(e)) from None
     print(f"rig identification from {len(runs)} run(s), calibration {cal_dir}, "
@@ -348,7 +355,7 @@ def _identify_rig(args, runs, cal, cal_dir) -> int:
           + (f": {rep['taut_law']['rms_mm']:.2g} mm rms" if rep else "") + "), "
           f"the paper's difference law; velocity filter {float(est.velocity_filter):.2g} s, damping applied as "
           f"{float(est.damping_scale):+.3g} K_d, a position gain of {float(est.position_gain):.3g} N m/rad, "
-          f"{est.delay} period(s) of delay"
+          f"{est.delay} period(s) of delay, theta from the tip {est.tip_reading} (--tip-reading)"
           + (f" (recorded L1 - L2 to {rep['chosen']['geomean_run_rms_mm']:.3g} mm rms, geometric mean over the runs; with one period of delay and the raw "
              f"velocity "
              f"{rep['nominal_estimator_rms_mm']:.3g} mm)" if rep else ""))
@@ -374,7 +381,7 @@ def _identify_rig(args, runs, cal, cal_dir) -> int:
                      "held_out_cost": float("nan"), "n_params": len(st.names()), "_fit": f}]
         best = select(rows)
         fit = best["_fit"]
-        rig, dyn = fit_rig_dynamics(fit.rig, runs)
+        rig, dyn = fit_rig_dynamics(fit.rig, runs, tip_reading=data.estimator.tip_reading)
         lag, lag_rmse = dyn["motor_lag_s"], dyn["replay_rmse_deg"]
         baseline, anchors = baseline_f.result(), anchors_f.result()
     finally:  # a failed fit does not wait for them
@@ -480,10 +487,12 @@ def _replay_rig(args, run, spec) -> int:
     rig = spec.rig if args.lag is None else eqx_replace_lag(spec.rig, args.lag)
 
     def replay(a):  # one program (its traced artefact cached: a repeated replay skips tracing)
-        tr = rig_replay(*a)
+        tr = rig_replay(*a, tip_reading=reading)
         return {"theta": tr.theta, "u": tr.u}
 
-    tr = cached_program("rig_replay", replay, (rig, jnp.asarray(run.t), jnp.asarray(cmds)))
+    # theta as the rig's tracker reads it (the params file's estimator; a run records that estimate)
+    reading = spec.estimator.tip_reading if spec.estimator is not None else "angle"
+    tr = cached_program("rig_replay", replay, (rig, jnp.asarray(run.t), jnp.asarray(cmds)), static=reading)
     pred = np.degrees(np.asarray(tr["theta"]))
     if not np.all(np.isfinite(pred)):
         raise CliError("the rig replay failed on this run (non-finite prediction)")

@@ -347,7 +347,7 @@ def static_tensions_along(rig: RigPlant, lengths: Float[ArrayLike, "m 2"], theta
 def as_run_law(ctrl: Controller, theta_hat, theta_dot_hat=0.0, estimator=None) -> ControlOutput:
     """The law's output for an estimated theta [rad] and theta_dot [rad/s], as the rig ran it.
 
-    The law sees q_hat = theta_hat 1 (the tip angle / n: what the tracker gives). With an
+    The law sees q_hat = theta_hat 1 (what the tracker gives, :func:`tracker_theta`). With an
     ``estimator`` (:class:`Estimator`) the damping term is scaled by its ``damping_scale`` and
     tau1 gets its proportional term -position_gain (theta_hat - theta_star) / g(theta_hat);
     ``None`` is the paper's law as written.
@@ -374,7 +374,7 @@ def commanded_lengths(ctrl: Controller, command: LengthCommand, theta_hat, theta
                       estimator=None) -> Float[Array, " 2"]:
     """Lengths [m] the controller commands for an estimated theta [rad] and theta_dot [rad/s].
 
-    The law sees q_hat = theta_hat 1 (the tip angle / n: what the tracker gives); ``estimator``:
+    The law sees q_hat = theta_hat 1 (what the tracker gives, :func:`tracker_theta`); ``estimator``:
     the rig's implementation of it (see :func:`as_run_law`; ``None``: the paper's law).
     """
     return command.lengths(as_run_law(ctrl, theta_hat, theta_dot_hat, estimator).u)
@@ -439,8 +439,9 @@ def rig_closed_loop_stiffness(rig: RigPlant, ctrl: Controller, command: LengthCo
 
     The paper's protocol (Sec. 6.3): a linear actuator displaces the tip by a small delta_x
     perpendicular to the tangent while the controller runs; K_T = f_ext / delta_x. For a
-    small delta_x the controller settles (theta from the tip angle, theta_dot = 0), so this
-    is the static linearisation of the rig's closed loop, its lengths L_cmd(q_sum / n).
+    small delta_x the controller settles (theta from the tracker, :func:`tracker_theta` with the
+    estimator's ``tip_reading``; theta_dot = 0), so this
+    is the static linearisation of the rig's closed loop, its lengths L_cmd(theta_hat(q)).
 
     ``at``: where the loop sits when it is pushed: ``"set_point"`` (default: at theta*, with the
     small drive offset :func:`taut_offset_at` that puts it there, as the robot was) or
@@ -459,7 +460,9 @@ def rig_closed_loop_stiffness(rig: RigPlant, ctrl: Controller, command: LengthCo
         raise ValueError(f"at: expected 'set_point' or 'steady_state', got {at!r}")
     q = th * jnp.ones((rig.n,), th.dtype)
     off = jnp.stack([b, jnp.zeros_like(b)])
-    K = rig_joint_stiffness(rig, q, lambda qq: commanded_lengths(ctrl, command, jnp.mean(qq), estimator=estimator) + off)
+    reading = "angle" if estimator is None else estimator.tip_reading
+    K = rig_joint_stiffness(rig, q, lambda qq: commanded_lengths(ctrl, command, tracker_theta(rig.robot, qq, reading),
+                                                                 estimator=estimator) + off)
     return _transverse(rig.robot, q, K), th
 
 
@@ -545,6 +548,37 @@ def rig_from_dict(robot: Robot, d: dict, *, where: str = "rig") -> RigPlant:
 # ---------------------------------------------------------------------------------
 
 
+#: how the tracker's tip pose becomes theta (:attr:`Estimator.tip_reading`)
+TIP_READINGS = ("angle", "position")
+
+
+def tracker_theta(robot: Robot, q, tip_reading: str = "angle", iters: int = 6) -> Float[Array, ""]:
+    """theta [rad] as the tip tracker estimates it from the robot's configuration ``q`` ``(n,)``.
+
+    ``"angle"``: the tip tangent's angle / n = mean(q). ``"position"``: the equal-angle bend
+    whose tip is nearest the tip point (Gauss-Newton from the chord's direction, ``iters``
+    steps: machine precision on an equal-angle bend; the same estimate as
+    :func:`tendon_jax.device.theta_from_position`, which the hardware loop runs). Differentiable.
+    """
+    q = jnp.asarray(q)
+    if tip_reading == "angle":
+        return jnp.mean(q)
+    if tip_reading != "position":
+        raise ValueError(f"tip_reading: expected one of {', '.join(TIP_READINGS)}, got {tip_reading!r}")
+    n = q.shape[-1]
+    phi = jnp.cumsum(q)
+    l = robot.lengths.astype(q.dtype)
+    xy = jnp.stack([jnp.sum(l * jnp.cos(phi)), jnp.sum(l * jnp.sin(phi))])
+    k = jnp.arange(1, n + 1, dtype=q.dtype)
+    th = 2.0 * jnp.arctan2(xy[1], xy[0]) / (n + 1)  # exact for equal links on an equal-angle bend
+    for _ in range(iters):
+        c, s = jnp.cos(k * th), jnp.sin(k * th)
+        r = jnp.stack([jnp.sum(l * c), jnp.sum(l * s)]) - xy
+        j = jnp.stack([-jnp.sum(l * k * s), jnp.sum(l * k * c)])
+        th = th - (j @ r) / (j @ j)
+    return th
+
+
 class Estimator(eqx.Module):
     """How the rig's controller estimates the velocity and delays its command.
 
@@ -565,6 +599,15 @@ class Estimator(eqx.Module):
       the damping term, their taut cable's command has a coefficient of -0.34 to 0.17 (per unit of
       K_d n v / g; K_d >= 1) against 2.0 to 6.5 for the length difference
       (:func:`tendon_jax.fit_rig_controller` decides it from the residuals). Static.
+    - ``tip_reading``: how the tracker's tip pose becomes theta (:func:`tracker_theta`): ``"angle"``
+      (the tip tangent's angle / n, the default) or ``"position"`` (the equal-angle bend whose tip
+      is nearest the measured tip point: the paper, Sec. 6, estimates q "together with the
+      coordinate z_e and some basic geometric relations"). The two agree on an equal-angle bend;
+      under the stiffness protocol's push (the q_i no longer equal) the position reading sees
+      more of the deflection. The runs cannot tell them apart (their theta is the estimate
+      itself); ``experiments/rig_model.py --tip-reading`` compares them by cross-validation.
+      Static; the device layer's :class:`~tendon_jax.device.AuroraTracker` ``method`` is the same
+      choice on the hardware.
     """
 
     velocity_filter: Float[Array, ""] = eqx.field(converter=_as_float_array, default=0.0)
@@ -572,8 +615,11 @@ class Estimator(eqx.Module):
     delay: int = eqx.field(static=True, default=1)
     position_gain: Float[Array, ""] = eqx.field(converter=_as_float_array, default=0.0)
     taut_damping: bool = eqx.field(static=True, default=True)
+    tip_reading: str = eqx.field(static=True, default="angle")
 
     def __check_init__(self):
+        if self.tip_reading not in TIP_READINGS:
+            raise ValueError(f"tip_reading: expected one of {', '.join(TIP_READINGS)}, got {self.tip_reading!r}")
         if not isinstance(self.taut_damping, bool):
             raise ValueError(f"taut_damping: expected True or False, got {self.taut_damping!r}")
         check_positive("velocity_filter", self.velocity_filter, allow_zero=True)
@@ -607,7 +653,7 @@ def control_period(ctrl: Controller, command: LengthCommand, state: PeriodState,
                    estimator: Estimator = Estimator()):
     """One period of the rig's controller: measure -> estimate -> law -> command.
 
-    ``theta_meas`` [rad] is the tracker's tip angle / n, ``period`` [s]. The velocity is the
+    ``theta_meas`` [rad] is the tracker's theta (:func:`tracker_theta`), ``period`` [s]. The velocity is the
     finite difference of two tracker angles (optionally filtered, see :class:`Estimator`); the
     law's tensions become lengths through ``command``; the command reaches the drives
     ``estimator.delay`` periods later. Returns ``(lengths to apply now [m], new state, law
@@ -674,13 +720,16 @@ def _rest_state(rig: RigPlant, lengths, theta0=0.0):
 
 
 def rig_replay(rig: RigPlant, t: Float[ArrayLike, " T"], commands: Float[ArrayLike, "T 2"],
-               substeps: int | None = None, dynamic: bool = True) -> RigTrajectory:
+               substeps: int | None = None, dynamic: bool = True, tip_reading: str = "angle") -> RigTrajectory:
     """Drive the rig open loop with recorded commanded lengths (model labels, each held until the next sample).
 
     The drives follow the command with :attr:`RigPlant.motor_lag`; the robot's mechanics
     (M, D, U, the cables as springs) are integrated by ROS2 (``dynamic=True``, ``substeps``
     steps per sample interval, default :attr:`RigPlant.substeps`) or taken quasi-static. Starts
-    at rest at the static equilibrium of the first command. ``theta`` is the tip angle / n.
+    at rest at the static equilibrium of the first command. ``theta`` is what the tracker reads
+    (:func:`tracker_theta` with ``tip_reading``: the recorded theta of a run is that estimate; the
+    readings differ by up to ~0.01 deg in the bundled runs' transients, where the links bend
+    unequally).
     """
     from ._fast import geometry
 
@@ -695,7 +744,7 @@ def rig_replay(rig: RigPlant, t: Float[ArrayLike, " T"], commands: Float[ArrayLi
     def step(carry, x):
         hk, cmd = x
         L_act, y = carry
-        out = (jnp.mean(y[:n]), L_act, cable_tensions(rig, y[:n], L_act))
+        out = (tracker_theta(rig.robot, y[:n], tip_reading), L_act, cable_tensions(rig, y[:n], L_act))
         carry = _rig_substeps(rig, geo, (L_act, y), cmd, hk / substeps, substeps, dynamic)
         return carry, out
 
@@ -752,8 +801,8 @@ def rig_closed_loop(rig: RigPlant, ctrl: Controller, command: LengthCommand, dur
     """The rig under ``ctrl`` as it ran: tracker angle, finite-difference velocity, one period of delay,
     tensions -> lengths through ``command``, the drives' lag, the robot's mechanics.
 
-    Each period runs :func:`control_period` (with ``estimator``) on the tracker angle (tip angle / n, plus white
-    noise of ``noise_std`` [rad]), then the plant under the held command: ``substeps`` ROS2
+    Each period runs :func:`control_period` (with ``estimator``) on the tracker's theta (:func:`tracker_theta` with
+    ``estimator.tip_reading``, plus white noise of ``noise_std`` [rad]), then the plant under the held command: ``substeps`` ROS2
     steps (default :attr:`RigPlant.substeps`; the fast fixed-grid scheme, default), or, with ``solver`` a
     :class:`~tendon_jax.SolverOptions` (use :func:`rig_solver_options`: the default chord
     iteration stalls at the slack knee), the adaptive diffrax core over the period (the drives'
@@ -777,7 +826,7 @@ def rig_closed_loop(rig: RigPlant, ctrl: Controller, command: LengthCommand, dur
     def step(carry, x):
         e, k = x
         L_act, y, st = carry
-        th = jnp.mean(y[:n])
+        th = tracker_theta(rig.robot, y[:n], estimator.tip_reading)
         L_app, st, _ = control_period(ctrl, command, st, th + e, period, estimator)
         out = (th, L_act, L_app, cable_tensions(rig, y[:n], L_act))
         if solver is None:

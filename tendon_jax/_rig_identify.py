@@ -232,7 +232,7 @@ def transient_samples(run, t_range=(1.0, 4.0), max_rate_deg_s: float = 1.0, ever
 
 def load_rig_data(runs: Sequence, *, calibration_dir=None, open_loop=None, closed_loop=(), window=(4.0, 8.0),
                   n: int = 6, paper_statics: bool = True, transients: bool = False,
-                  taut_line: str = "per_run") -> RigData:
+                  taut_line: str = "per_run", tip_reading: str = "angle") -> RigData:
     """Gather every experiment into a :class:`RigData` (host side).
 
     ``runs``: :class:`tendon_jax.io.Run` objects (steady states from ``window`` [s]); runs whose
@@ -255,6 +255,9 @@ def load_rig_data(runs: Sequence, *, calibration_dir=None, open_loop=None, close
     ``transients``: also use every run's slow samples between its rise and its steady state as
     statics at the commanded lengths (:func:`transient_samples`; experiment ``transients``).
     ``taut_line``: how the controller's taut-cable law is read back (:func:`fit_rig_controller`).
+    ``tip_reading``: how the rig's tracker turned the tip pose into theta
+    (:attr:`~tendon_jax.Estimator.tip_reading`; the recorded theta cannot tell, so it is a
+    hypothesis: ``experiments/rig_model.py --tip-reading`` compares both by cross-validation).
     """
     ss_l, ss_t, names, gl_runs, gl, setp = [], [], [], [], [], []
     tr_l, tr_t, tr_n = [np.zeros((0, 2))], [np.zeros(0)], []
@@ -276,11 +279,12 @@ def load_rig_data(runs: Sequence, *, calibration_dir=None, open_loop=None, close
             gl_runs.append(r)
             gl.append((math.radians(gg[0]), gg[1], gg[2]))
     if gl_runs:
-        command, estimator, ctrl_report = fit_rig_controller(gl_runs, gl, n, taut_line=taut_line)
+        command, estimator, ctrl_report = fit_rig_controller(gl_runs, gl, n, taut_line=taut_line,
+                                                             tip_reading=tip_reading)
     else:
         from ._rig import Estimator
 
-        command, estimator, ctrl_report = LengthCommand.paper(), Estimator(), None
+        command, estimator, ctrl_report = LengthCommand.paper(), Estimator(tip_reading=tip_reading), None
     if calibration_dir is not None:
         cal_l, cal_u = read_calibration_pairs(calibration_dir)
     else:
@@ -1238,16 +1242,17 @@ def compare_structures(data: RigData, structures=CANDIDATES, base: Robot | None 
     return rows
 
 
-def _replay_residuals(rig: RigPlant, lag, damping, t, cmds, theta, mask):
-    return _program("rig_replay_res", lambda a: _replay_residuals_traced(*a), (rig, lag, damping, t, cmds, theta, mask))
+def _replay_residuals(rig: RigPlant, lag, damping, t, cmds, theta, mask, tip_reading: str = "angle"):
+    return _program("rig_replay_res", lambda a: _replay_residuals_traced(*a, tip_reading=tip_reading),
+                    (rig, lag, damping, t, cmds, theta, mask), static=tip_reading)
 
 
-def _replay_residuals_traced(rig: RigPlant, lag, damping, t, cmds, theta, mask):
+def _replay_residuals_traced(rig: RigPlant, lag, damping, t, cmds, theta, mask, tip_reading: str = "angle"):
     # The masked theta residuals of every padded run (vmapped) for one (lag, D) pair.
     from ._rig import rig_replay
 
     r = eqx.tree_at(lambda x: (x.motor_lag, x.robot.damping), rig, (lag, damping * jnp.ones_like(rig.robot.damping)))
-    pred = jax.vmap(lambda tt, cc: rig_replay(r, tt, cc).theta)(t, cmds)
+    pred = jax.vmap(lambda tt, cc: rig_replay(r, tt, cc, tip_reading=tip_reading).theta)(t, cmds)
     return (mask * (pred - theta)).ravel()
 
 
@@ -1370,23 +1375,25 @@ def closed_loop_behaviour(rig: RigPlant, runs, command: LengthCommand, estimator
     return out
 
 
-def replay_runs(rig: RigPlant, runs) -> list[np.ndarray]:
+def replay_runs(rig: RigPlant, runs, tip_reading: str = "angle") -> list[np.ndarray]:
     """Each run's recorded commanded lengths replayed through ``rig`` (:func:`~tendon_jax.rig_replay`):
-    the predicted theta [rad] per run, at the run's own samples.
+    the predicted theta [rad] per run, at the run's own samples, as the tracker reads it
+    (``tip_reading``, :attr:`~tendon_jax.Estimator.tip_reading`).
 
     The runs padded to one length and vmapped: one compiled program for every run (a replay per
     run compiled one program per run length, ~1 s each)."""
     if not runs:
         return []
     t, cmds, _, _ = _replay_arrays(runs, rig.motor_lag.dtype)
-    th = np.asarray(_program("rig_replay_all", lambda a: _replay_all_traced(*a), (rig, t, cmds)))
+    th = np.asarray(_program("rig_replay_all", lambda a: _replay_all_traced(*a, tip_reading=tip_reading), (rig, t, cmds),
+                             static=tip_reading))
     return [th[i, : len(r.t)] for i, r in enumerate(runs)]
 
 
-def _replay_all_traced(rig: RigPlant, t, cmds):
+def _replay_all_traced(rig: RigPlant, t, cmds, tip_reading: str = "angle"):
     from ._rig import rig_replay
 
-    return jax.vmap(lambda tt, cc: rig_replay(rig, tt, cc).theta)(t, cmds)
+    return jax.vmap(lambda tt, cc: rig_replay(rig, tt, cc, tip_reading=tip_reading).theta)(t, cmds)
 
 
 def _replay_arrays(runs, dt):
@@ -1399,7 +1406,7 @@ def _replay_arrays(runs, dt):
 
 
 def fit_rig_dynamics(rig: RigPlant, runs, lag_bounds=(0.005, 0.5), damping_bounds=(0.003, 3.0), grid=(4, 8),
-                     refine: int = 20, max_substeps: int = 32) -> tuple[RigPlant, dict]:
+                     refine: int = 20, max_substeps: int = 32, tip_reading: str = "angle") -> tuple[RigPlant, dict]:
     """The rig's dynamic parameters from the runs' trajectories: the drives' lag [s] and the links'
     viscous damping D [N m s/rad] (one value for every link) that best replay the recorded
     commanded lengths (:func:`~tendon_jax.rig_replay`; the static experiments see neither).
@@ -1426,7 +1433,9 @@ def fit_rig_dynamics(rig: RigPlant, runs, lag_bounds=(0.005, 0.5), damping_bound
     replays diverge or err by 0.1-0.5 deg, and at 32 its transients still move by up to ~0.4 deg
     at 64 while its steady states agree to 1e-5 deg; the bundled runs' kept rig: within 0.015 deg of 32
     at 8, so no refit), and ``substeps_tried``; ``non_finite_runs``: runs with a non-finite
-    sample (a corrupt record), left out up front (also in ``excluded_runs``).
+    sample (a corrupt record), left out up front (also in ``excluded_runs``). ``tip_reading``: how
+    the runs' tracker read theta (:attr:`~tendon_jax.Estimator.tip_reading`; the replays are
+    compared as that reading).
     """
     # a run with non-finite samples (a corrupt record) is left out up front: no step size mends it
     finite = [all(np.all(np.isfinite(np.asarray(x))) for x in (r.t, r.lengths, r.theta)) for r in runs]
@@ -1435,14 +1444,14 @@ def fit_rig_dynamics(rig: RigPlant, runs, lag_bounds=(0.005, 0.5), damping_bound
         if not any(finite):
             raise ValueError(f"fit_rig_dynamics: every run has non-finite samples ({', '.join(corrupt)})")
         out, rep = fit_rig_dynamics(rig, [r for r, f in zip(runs, finite) if f], lag_bounds, damping_bounds, grid,
-                                    refine, max_substeps)
+                                    refine, max_substeps, tip_reading)
         return out, rep | {"excluded_runs": corrupt + rep["excluded_runs"], "non_finite_runs": corrupt}
     tried = []
     while True:
         tried.append(rig.substeps)
         finer = rig.substeps < max_substeps
         try:
-            out, rep = _fit_rig_dynamics_at(rig, runs, lag_bounds, damping_bounds, grid, refine)
+            out, rep = _fit_rig_dynamics_at(rig, runs, lag_bounds, damping_bounds, grid, refine, tip_reading)
         except _EveryReplayDiverges:
             if not finer:
                 raise
@@ -1456,7 +1465,8 @@ class _EveryReplayDiverges(ValueError):
     pass
 
 
-def _fit_rig_dynamics_at(rig: RigPlant, runs, lag_bounds, damping_bounds, grid, refine) -> tuple[RigPlant, dict]:
+def _fit_rig_dynamics_at(rig: RigPlant, runs, lag_bounds, damping_bounds, grid, refine,
+                         tip_reading: str = "angle") -> tuple[RigPlant, dict]:
     # fit_rig_dynamics at the rig's own substeps
     lag0, D0 = float(rig.motor_lag), float(jnp.mean(rig.robot.damping))
     if not runs:
@@ -1471,7 +1481,7 @@ def _fit_rig_dynamics_at(rig: RigPlant, runs, lag_bounds, damping_bounds, grid, 
         # the residuals at x = (log lag, log D), (runs, samples): one compiled program for every
         # call (a batch of 32 pairs cost as much per pair as 32 calls, plus a compilation of its own)
         return np.asarray(_replay_residuals(rig, jnp.asarray(math.exp(x[0]), dt), jnp.asarray(math.exp(x[1]), dt),
-                                            t, cmds, theta, mask)).reshape(m_np.shape)
+                                            t, cmds, theta, mask, tip_reading)).reshape(m_np.shape)
 
     L = np.geomspace(*lag_bounds, grid[0])
     D = np.geomspace(*damping_bounds, grid[1])
@@ -1528,7 +1538,7 @@ def _fit_rig_dynamics_at(rig: RigPlant, runs, lag_bounds, damping_bounds, grid, 
 
 
 def fit_rig_controller(runs, gains, n: int = 6, delays=(1, 2), filters=(0.0, 0.1, 0.2, 0.5, 1.0),
-                       position_gain: bool = True, taut_line: str = "per_run"):
+                       position_gain: bool = True, taut_line: str = "per_run", tip_reading: str = "angle"):
     """Identify the controller that ran from its own recorded commands: the tension -> length law,
     the command delay, the velocity filter, the damping term's effective scale and the
     proportional term the implementation added (:class:`~tendon_jax.Estimator`).
@@ -1549,7 +1559,9 @@ def fit_rig_controller(runs, gains, n: int = 6, delays=(1, 2), filters=(0.0, 0.1
     0.61 mm), while one line through every sample (``"pooled"``) gives a biased 0.4151 N/mm
     (that one run spans most of the tension range and sits lower). Returns
     ``(command, estimator, report)``; ``report`` has the rms residuals [mm] per candidate and
-    the taut law (both residuals, the runs' intercepts).
+    the taut law (both residuals, the runs' intercepts). ``tip_reading`` is carried into the
+    estimator as given (:attr:`~tendon_jax.Estimator.tip_reading`: the recorded theta, the
+    estimate itself, cannot tell the tracker's reading apart).
     """
     from ._rig import Estimator
 
@@ -1645,7 +1657,7 @@ def fit_rig_controller(runs, gains, n: int = 6, delays=(1, 2), filters=(0.0, 0.1
     taut_damping = bool(taut[True][2] < taut[False][2])
     l0, inv_k, taut_rms, offsets = taut[taut_damping]
     est = Estimator(velocity_filter=est.velocity_filter, damping_scale=est.damping_scale, delay=est.delay,
-                    position_gain=est.position_gain, taut_damping=taut_damping)
+                    position_gain=est.position_gain, taut_damping=taut_damping, tip_reading=tip_reading)
     cmd = LengthCommand(k_taut=1.0 / inv_k, L_taut0=l0, k_diff=base.k_diff, b_diff=base.b_diff)
     nominal = next((r for r in table if r["delay"] == 1 and r["velocity_filter_s"] == 0.0), None)
     # the nominal candidate (delay 1, raw velocity: the paper's description of its loop), with its

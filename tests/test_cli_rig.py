@@ -257,7 +257,8 @@ def test_rig_model_quick_predicts_the_8deg_stiffness(rig_params, tmp_path):  # r
     assert rep["estimator"]["taut_damping"] is False
     assert rep["controller"]["taut_law"]["k_taut_N_per_mm"] == pytest.approx(0.4364, rel=0.02)
     # The 10-deg caption: the bar is 35 %. Since the taut-cable law is read back as the
-    # runs show it (session 9) the kept model misses it narrowly (35.4 %; 10.9 % before, with a
+    # runs show it (session 9) the kept model misses it narrowly (35.2 % read by tip position since
+    # session 18, 35.4 % by tip angle; 10.9 % before, with a
     # taut law that carried a damping term the controller did not apply): a known miss, reported
     # in the README, guarded here against getting worse.
     cap = ev["stiffness_caption"]["10deg"]["mean_rel"]

@@ -218,28 +218,73 @@ def test_calibration_branches_come_out_of_the_model():
     np.testing.assert_allclose(u[:, 1], 1.6, atol=1e-2)  # flat: the residual tension (within 10 mN)
 
 
-def _tip_equilibrium(rig, ctrl, command, f, q0):
+def _tip_equilibrium(rig, ctrl, command, f, q0, reading="angle"):
     # independent n-dim root find of the closed loop under a tip force (no linearisation)
     def fn(q, _):
-        L = tj.commanded_lengths(ctrl, command, jnp.mean(q))
+        L = tj.commanded_lengths(ctrl, command, tj.tracker_theta(rig.robot, q, reading))
         return tj.rig_static_residual(rig, q, L, f)
 
     return optx.root_find(fn, optx.Newton(rtol=1e-10, atol=1e-12), q0, max_steps=200, throw=False).value
 
 
-def test_closed_loop_stiffness_equals_finite_force_response():
+@pytest.mark.parametrize("reading", ["angle", "position"])
+def test_closed_loop_stiffness_equals_finite_force_response(reading):
     rig = make_rig(sigma=0.0)
     ctrl = tj.paper_controller(math.radians(8), gamma=3.0)
     command = tj.LengthCommand.paper(L_taut0=0.2485)
-    K_T, th = tj.rig_closed_loop_stiffness(rig, ctrl, command, at="steady_state")
+    est = None if reading == "angle" else tj.Estimator(tip_reading=reading)
+    K_T, th = tj.rig_closed_loop_stiffness(rig, ctrl, command, at="steady_state", estimator=est)
     q0 = th * jnp.ones(rig.n)
     n_perp = np.asarray(tj.transverse_direction(q0))
     eps = 1e-4  # N
-    q1 = _tip_equilibrium(rig, ctrl, command, jnp.asarray(eps * n_perp), q0)
-    q2 = _tip_equilibrium(rig, ctrl, command, jnp.asarray(-eps * n_perp), q0)
+    q1 = _tip_equilibrium(rig, ctrl, command, jnp.asarray(eps * n_perp), q0, reading)
+    q2 = _tip_equilibrium(rig, ctrl, command, jnp.asarray(-eps * n_perp), q0, reading)
     x = lambda q: np.asarray(tj.tip_pose(rig.robot, q))[:2]  # noqa: E731
     delta = (x(q1) - x(q2)) @ n_perp / 2
     assert float(K_T) == pytest.approx(eps / delta, rel=1e-5)
+
+
+def test_tracker_theta_readings_agree_on_an_equal_bend_and_match_the_hardware_estimate():
+    # The pose -> theta estimate the rig's loop sees (Estimator.tip_reading) against the device
+    # layer's own (numpy Gauss-Newton, what AuroraTracker(method="position") runs on the hardware).
+    from tendon_jax.device import theta_from_pose
+    from tendon_jax.device._aurora import pose_for_theta, theta_from_position
+
+    robot = tj.Robot.paper(6)
+    lengths = np.asarray(robot.lengths)
+    assert lengths[0] != lengths[1]  # unequal links: the chord's direction alone is not exact
+    for th in (0.0, math.radians(3.0), math.radians(-9.0)):
+        q = th * jnp.ones(6)
+        for reading in ("angle", "position"):
+            assert float(tj.tracker_theta(robot, q, reading)) == pytest.approx(th, abs=1e-13)
+        est = theta_from_pose(pose_for_theta(lengths, th), np.eye(4), lengths)
+        assert est["theta_position"] == pytest.approx(th, abs=1e-12)
+    rng = np.random.default_rng(3)
+    for _ in range(5):  # unequal bends: the tip pushed, the links bent unequally
+        q = math.radians(8.0) + rng.normal(0.0, math.radians(1.5), 6)
+        phi = np.cumsum(q)
+        xy = (np.sum(lengths * np.cos(phi)), np.sum(lengths * np.sin(phi)))
+        ref, _ = theta_from_position(lengths, xy, theta0=0.1)
+        assert float(tj.tracker_theta(robot, jnp.asarray(q), "position")) == pytest.approx(ref, abs=1e-12)
+        assert float(tj.tracker_theta(robot, jnp.asarray(q), "angle")) == pytest.approx(np.mean(q), abs=1e-15)
+    # its gradient (what the closed-loop stiffness linearises) against central differences of
+    # the hardware's estimate; a push (dq_i ~ the lever arm to the tip) reads larger by position
+    q0 = np.full(6, math.radians(8.0))
+    grad = np.asarray(jax.grad(lambda qq: tj.tracker_theta(robot, qq, "position"))(jnp.asarray(q0)))
+
+    def hw(q):
+        phi = np.cumsum(q)
+        return theta_from_position(lengths, (np.sum(lengths * np.cos(phi)), np.sum(lengths * np.sin(phi))), 0.14)[0]
+
+    h = 1e-6
+    fd = np.array([(hw(q0 + h * e) - hw(q0 - h * e)) / (2 * h) for e in np.eye(6)])
+    np.testing.assert_allclose(grad, fd, rtol=1e-6, atol=1e-9)
+    lever = np.cumsum(lengths[::-1])[::-1]  # joint i's distance to the tip (straight chain)
+    assert grad @ lever > 1.1 * np.mean(lever)  # the angle reading's response is mean(lever)
+    with pytest.raises(ValueError, match="tip_reading"):
+        tj.Estimator(tip_reading="pose")
+    with pytest.raises(ValueError, match="tip_reading"):
+        tj.tracker_theta(robot, q0, "pose")
 
 
 def test_stiffness_vs_gamma_pads_to_one_program_and_returns_each_gamma_unpadded():
@@ -422,3 +467,9 @@ def test_replay_settles_at_static_equilibrium_with_the_drives_lag():
     # the dynamic mechanics and the quasi-static limit agree once settled
     tq = tj.rig_replay(rig, t, cmds, dynamic=False)
     assert float(jnp.max(jnp.abs(tq.theta[-10:] - tr.theta[-10:]))) < 1e-5
+    # read by tip position (Estimator.tip_reading): the same at rest, different while the links
+    # bend unequally in the transient
+    tp = tj.rig_replay(rig, t, cmds, tip_reading="position")
+    assert float(tp.theta[-1]) == pytest.approx(th_end, abs=1e-6)
+    np.testing.assert_allclose(np.asarray(tp.lengths), np.asarray(tr.lengths), rtol=0, atol=0)
+    assert float(jnp.max(jnp.abs(tp.theta - tr.theta))) > 1e-6

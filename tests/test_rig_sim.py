@@ -108,6 +108,24 @@ def test_simulated_rig_device_settles_at_the_statics_of_its_commanded_lengths():
     assert np.allclose(r.current_tensions, np.asarray(cables), rtol=1e-3)
     assert r.tensions == (9.0, 1.0)
     assert dev.state == "finalized"
+    # read by tip position (Estimator.tip_reading): mid-transient the links bend unequally and the
+    # device reports the hardware's estimate of the pose (numpy), which the simulations' reading
+    # (jax) must match
+    clock = VirtualClock()
+    dev = SimulatedRig(rig, COMMAND, clock=clock, tip_reading="position")
+    with dev:
+        seen = []
+        for _ in range(30):
+            clock.advance(0.005)
+            r = dev.read()
+            dev.write(u)
+            q = np.asarray(r.extra["q"])
+            seen.append((r.theta, float(tj.tracker_theta(rig.robot, jnp.asarray(q), "position")), q))
+    for th, ref, q in seen:
+        assert th == pytest.approx(ref, abs=1e-12)
+    assert max(np.ptp(q) for _, _, q in seen) > 1e-5  # the links did bend unequally
+    with pytest.raises(ValueError, match="tip_reading"):
+        SimulatedRig(rig, COMMAND, tip_reading="chord")
 
 
 def test_run_on_the_simulated_rig(rig_file, tmp_path, capsys):
@@ -154,4 +172,17 @@ def test_params_file_keeps_the_estimator_position_gain_and_taut_damping(tmp_path
     doc["estimator"]["taut_damping"] = 0
     p.write_text(json.dumps(doc))
     with pytest.raises(ValueError, match="taut_damping"):
+        load_plant(p)
+    # the tracker's reading travels too (written only when not the tip angle); absent: the angle
+    est = tj.Estimator(velocity_filter=0.5, delay=2, tip_reading="position")
+    save_params(p, rig.robot, rig=rig, length_command=COMMAND, controller_model=PAPER_CONTROLLER_MODEL, estimator=est)
+    assert json.loads(p.read_text())["estimator"]["tip_reading"] == "position"
+    assert load_plant(p).estimator.tip_reading == "position"
+    doc = json.loads(p.read_text())
+    del doc["estimator"]["tip_reading"]
+    p.write_text(json.dumps(doc))
+    assert load_plant(p).estimator.tip_reading == "angle"
+    doc["estimator"]["tip_reading"] = "pose"
+    p.write_text(json.dumps(doc))
+    with pytest.raises(ValueError, match="tip_reading"):
         load_plant(p)

@@ -3,8 +3,8 @@
 What the real rig does with a tension command, in software: the loop writes the law's tensions
 ``u`` [N]; the drives turn them into commanded cable lengths with the rig's calibration
 (:class:`tendon_jax.LengthCommand`, as the paper's rig did), follow them with their lag, and the
-cables, elastic and one-sided, bend the robot (:class:`tendon_jax.RigPlant`). A read reports the
-tip angle / n and, as ``current_tensions``, the cables' actual tensions (what the drives'
+cables, elastic and one-sided, bend the robot (:class:`tendon_jax.RigPlant`). A read reports theta
+as the tracker estimates it (``tip_reading``) and, as ``current_tensions``, the cables' actual tensions (what the drives'
 currents hold), which on the rig are *not* the commanded ones.
 
 Between reads the plant runs ROS2 steps of the rig's mechanics (the same step as
@@ -36,12 +36,20 @@ class SimulatedRig(Device):
     - ``sample_rate``: the theta sensor's rate [Hz] (40 for an Aurora; ``None``: every read);
     - ``chunk``: longest integration chunk [s] (default 5 ms), ``substeps`` ROS2 steps each;
     - ``slack``: how much the drives pay out when they are disabled [m] (the cables go slack);
-    - ``seed``: noise seed; ``history``: how many written commands ``writes`` keeps.
+    - ``seed``: noise seed; ``history``: how many written commands ``writes`` keeps;
+    - ``tip_reading``: how the tracker's pose becomes the theta read (:attr:`tendon_jax.Estimator.tip_reading`:
+      ``"angle"`` = mean(q), ``"position"`` = the equal-angle bend nearest the tip point, as
+      :class:`AuroraTracker` with ``method="position"``); ``extra["theta_true"]`` is that estimate
+      without noise, ``extra["q"]`` the configuration.
     """
 
     def __init__(self, rig, command, *, clock=None, noise_std: float = 0.0, sample_rate: float | None = None,
-                 chunk: float = 0.005, substeps: int = 10, slack: float = 0.02, seed: int = 0, history: int = 1000):
+                 chunk: float = 0.005, substeps: int = 10, slack: float = 0.02, seed: int = 0, history: int = 1000,
+                 tip_reading: str = "angle"):
         super().__init__()
+        if tip_reading not in ("angle", "position"):
+            raise ValueError(f"tip_reading: expected 'angle' or 'position', got {tip_reading!r}")
+        self.tip_reading = tip_reading
         if not noise_std >= 0:
             raise ValueError(f"noise_std: must be >= 0 rad, got {noise_std}")
         if not (math.isfinite(chunk) and chunk > 0):
@@ -117,7 +125,7 @@ class SimulatedRig(Device):
         if not np.all(np.isfinite(y)):
             raise DeviceError("simulated rig: the plant's state is not finite (the loop drove it unstable)")
         q = y[: self.n]
-        theta_true = float(np.mean(q))
+        theta_true = self._estimate(q)
         theta = theta_true + (self._rng.normal(0.0, self.noise_std) if self.noise_std > 0 else 0.0)
         u_cable = np.asarray(self._u_cable)
         L = np.asarray(self._L_act)
@@ -151,7 +159,17 @@ class SimulatedRig(Device):
     def _disconnect(self) -> None:
         pass
 
+    def _estimate(self, q) -> float:
+        if self.tip_reading == "angle":
+            return float(np.mean(q))
+        from ._aurora import theta_from_position
+
+        lengths = np.asarray(self.rig.robot.lengths, float)
+        phi = np.cumsum(q)
+        xy = (float(np.sum(lengths * np.cos(phi))), float(np.sum(lengths * np.sin(phi))))
+        return theta_from_position(lengths, xy, theta0=float(np.mean(q)))[0]
+
     @property
     def theta_true(self) -> float:
-        """The plant's true theta = mean(q) [rad] at the last read."""
-        return float(np.mean(np.asarray(self._y[: self.n])))
+        """The tracker's noise-free theta at the plant's state (``tip_reading``; ``"angle"``: mean(q)) [rad]."""
+        return self._estimate(np.asarray(self._y[: self.n]))

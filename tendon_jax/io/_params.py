@@ -115,7 +115,8 @@ def save_params(path: str | Path, robot: Robot, meta: dict[str, Any] | None = No
         doc["estimator"] = {"velocity_filter": float(estimator.velocity_filter),
                             "damping_scale": float(estimator.damping_scale), "delay": int(estimator.delay),
                             "position_gain": float(estimator.position_gain),
-                            "taut_damping": bool(estimator.taut_damping)}
+                            "taut_damping": bool(estimator.taut_damping)} | (
+            {"tip_reading": estimator.tip_reading} if estimator.tip_reading != "angle" else {})
     if meta is not None:
         doc["meta"] = meta
     write_text_atomic(path, json.dumps(doc, indent=2) + "\n")  # a failure leaves the old file whole
@@ -221,20 +222,24 @@ def load_plant(path: str | Path) -> PlantSpec:
         from .._rig import Estimator
 
         e = doc["estimator"]
-        # position_gain and taut_damping are optional (files written before they existed: 0 and
-        # true, the paper's law)
-        if not isinstance(e, dict) or sorted(set(e) - {"position_gain", "taut_damping"}) != [
+        # position_gain, taut_damping and tip_reading are optional (files written before they
+        # existed: 0, true and "angle", the paper's law read from the tip angle)
+        if not isinstance(e, dict) or sorted(set(e) - {"position_gain", "taut_damping", "tip_reading"}) != [
                 "damping_scale", "delay", "velocity_filter"]:
             raise ValueError(f"{path}: estimator: expected exactly velocity_filter, damping_scale, delay "
-                             "(and optionally position_gain, taut_damping)")
+                             "(and optionally position_gain, taut_damping, tip_reading)")
         if not isinstance(e.get("taut_damping", True), bool):
             raise ValueError(f"{path}: estimator.taut_damping: expected true or false, got {e['taut_damping']!r}")
+        if e.get("tip_reading", "angle") not in ("angle", "position"):
+            raise ValueError(f"{path}: estimator.tip_reading: expected \"angle\" or \"position\", "
+                             f"got {e['tip_reading']!r}")
         if isinstance(e["delay"], bool) or not isinstance(e["delay"], int):
             raise ValueError(f"{path}: estimator.delay: expected an integer >= 1, got {e['delay']!r}")
         fields = tuple(k for k in ("velocity_filter", "damping_scale", "position_gain") if k in e)
         v = _numbers({k: e[k] for k in fields}, fields, f"{path}: estimator")
         try:
-            est = Estimator(delay=e["delay"], taut_damping=e.get("taut_damping", True), **v)
+            est = Estimator(delay=e["delay"], taut_damping=e.get("taut_damping", True),
+                            tip_reading=e.get("tip_reading", "angle"), **v)
         except ValueError as err:
             raise ValueError(f"{path}: estimator.{err}") from None
     return PlantSpec(robot, rig, cmd, model, meta, str(path), est)
