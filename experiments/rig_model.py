@@ -103,6 +103,8 @@ def main(argv: list[str] | None = None) -> int:
         data_other = data_for(other)
         extra = compare_structures(data_other, (DEFAULT_STRUCTURE,), progress=print, cv_starts=args.cv_starts)
         for r in extra:
+            # relabelled, so select()'s preference for the structure in use (on a tie within 5 %)
+            # goes to the --tip-reading given: the other reading must win by more than that
             r["label"] += f", theta from the tip {other}"
             r["_data"] = data_other
         rows += extra

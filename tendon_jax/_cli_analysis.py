@@ -135,10 +135,12 @@ def _rig_law(args, spec):
             from ._rig import Estimator
 
             return (Estimator(tip_reading=est.tip_reading), "paper",
-                    f"the paper's law as written (what export/run execute), theta from the tip {est.tip_reading}")
+                    f"the paper's law as written (what export/run execute; on the hardware with [aurora] method = "
+                    f"\"{est.tip_reading}\"), theta from the tip {est.tip_reading}")
         return None, "paper", "the paper's law as written (what export/run execute)"
     return est, "as-run", (f"the law as the paper's rig ran it: position gain {float(est.position_gain):.3g} N m/rad, damping "
-                 f"{float(est.damping_scale):+.3g} K_d (--law paper: the law as written, what export/run execute)")
+                 f"{float(est.damping_scale):+.3g} K_d, theta from the tip {est.tip_reading} (--law paper: the law as "
+                 "written, what export/run execute)")
 
 
 def rig_setup(params: str | None, controller_params: str | None, theta_ref_deg: float, tau2: float, law=None,

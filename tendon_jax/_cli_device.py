@@ -469,11 +469,6 @@ def _hardware_device(args, robot, tables, clock):
         drive = DynamixelCableDrive(args.port, baudrate=args.baudrate, ids=tuple(args.ids), calibration=calibration,
                                     u_max=args.u_max, clock=clock, **drive_kw, **tables.get("dynamixel", {}))
         aur = dict(tables.get("aurora", {}))
-        method, note = tracker_method(_rig_plant_spec(args.params), aur.get("method"))
-        if method is not None:
-            aur["method"] = method
-        if note:
-            print(note, file=sys.stderr)
         if "base_transform" in aur:
             aur["base_transform"] = np.asarray(aur["base_transform"], float)
         if "tracker" in backends:
@@ -507,26 +502,6 @@ def cmd_export(args) -> int:
 def _interrupted(guard, when: str) -> int:
     print(f"tendon-jax: {guard.kind} {when}: stopped before the device was touched", file=sys.stderr)
     return guard.exit_code
-
-
-def tracker_method(rig_spec, configured: str | None) -> tuple[str | None, str | None]:
-    """``(method, note)``: how the Aurora's pose becomes theta on the hardware.
-
-    A rig params file (``--params``, from ``identify``) says how the tracker read theta in the
-    experiments it was fitted to (``estimator.tip_reading``): with no ``[aurora] method`` in the
-    config that reading is used (so the robot runs as it was modelled); a configured method that
-    differs is kept, with a warning. ``None`` method: the tracker's default (the tip angle).
-    """
-    reading = rig_spec.estimator.tip_reading if rig_spec is not None and rig_spec.estimator is not None else None
-    if reading is None:
-        return configured, None
-    if configured is None:
-        return reading, f"tendon-jax run: tracker method {reading!r}, as the rig params file's estimator.tip_reading"
-    if configured != reading:
-        return configured, (f"tendon-jax run: warning: [aurora] method = {configured!r}, but the rig params file was "
-                            f"identified with theta read by tip {reading} (estimator.tip_reading): the model's "
-                            "closed-loop stiffness assumes that reading")
-    return configured, None
 
 
 def _rig_plant_spec(path):

@@ -128,12 +128,12 @@ def register(sub) -> None:
                    "cross-validation's work; experiments/rig_model.py's default), or all and then every fold from "
                    "every other fold's optimum until no training cost falls, at most 3 rounds (pooled: ~1.3x the "
                    "time of all on the bundled data). See tendon_jax.cross_validate")
-    p.add_argument("--tip-reading", choices=("angle", "position"), default="position",
+    p.add_argument("--tip-reading", choices=("angle", "position"), default=None,
                    help="rig: how the tracker turned the tip pose into theta in the experiments (the closed-loop "
                    "stiffness's push bends the links unequally, and the two readings then differ): position (default: "
                    "the paper, Sec. 6, estimates q from the tip's coordinate; the lower held-out cost on the bundled "
                    "data, experiments/rig_model.py) or angle (the tip tangent's angle / n). Saved in the params file's "
-                   "estimator; the hardware loop's [aurora] method should match it")
+                   "estimator; the hardware loop's [aurora] method should match it. Rig only")
     p.add_argument("--paper-statics", choices=("on", "off"), default="on",
                    help="rig: also fit the paper's own identification experiment (15 equilibria, 1-15 deg) as 'the "
                    "law's commands at theta hold the rig at theta' (default on; it describes the paper's "
@@ -212,6 +212,9 @@ def cmd_identify(args) -> int:
     if args.cv_starts is not None and (args.plant == "tension" or (args.plant == "auto" and not rig_data_given)):
         raise CliError("--cv-starts: chooses the rig plant's cross-validation starts (--plant rig, or stiffness files "
                        "given); this identification is of the tension-input plant")
+    if args.tip_reading is not None and (args.plant == "tension" or (args.plant == "auto" and not rig_data_given)):
+        raise CliError(f"--tip-reading {args.tip_reading}: how the rig's tracker read theta (--plant rig, or stiffness "
+                       "files given); this identification is of the tension-input plant")
     if args.cv_starts is not None and args.compare == "none":
         raise CliError(f"--cv-starts {args.cv_starts}: with --compare none nothing is cross-validated; use --compare "
                        "standard or all")
@@ -343,7 +346,7 @@ def _identify_rig(args, runs, cal, cal_dir) -> int:
         data = load_rig_data(runs, calibration_dir=cal_dir, open_loop=args.stiffness_open_loop,
                              closed_loop=args.stiffness_closed_loop, window=tuple(args.window), n=args.n,
                              paper_statics=args.paper_statics == "on", transients=args.transients == "on",
-                             tip_reading=args.tip_reading)
+                             tip_reading=args.tip_reading or "position")
     except ValueError as e:
         raise CliError(str(e)) from None
     print(f"rig identification from {len(runs)} run(s), calibration {cal_dir}, "
@@ -436,6 +439,9 @@ def _identify_rig(args, runs, cal, cal_dir) -> int:
     save_params(out, rig.robot, meta, rig=rig, length_command=data.command, controller_model=PAPER_CONTROLLER_MODEL,
                 estimator=data.estimator)
     print(f"wrote {out} ({time.perf_counter() - t0:.1f} s)")
+    if data.estimator.tip_reading != "angle":
+        print(f"the model reads theta by tip {data.estimator.tip_reading} (--tip-reading): on the hardware set "
+              f"[aurora] method = \"{data.estimator.tip_reading}\" in run's --config (the tracker's default is the tip angle)")
     return 0
 
 

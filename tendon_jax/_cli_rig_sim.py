@@ -1,7 +1,7 @@
 """``simulate`` and ``sweep`` on the rig plant (a params file with ``plant: rig``).
 
 The rig is driven as it ran: the controller's law (its model from the params file's
-``controller_model`` or ``--controller-params``) on the tracker angle, its tensions turned into
+``controller_model`` or ``--controller-params``) on the tracker's theta, its tensions turned into
 commanded lengths by the file's ``length_command``, the estimator read back from the runs,
 the drives' lag, and the mechanics with elastic one-sided cables (:func:`tendon_jax.rig_closed_loop`).
 One sample per control period.

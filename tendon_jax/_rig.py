@@ -401,7 +401,7 @@ def rig_joint_stiffness(rig: RigPlant, q, lengths_of_q) -> Float[Array, "n n"]:
     """Joint stiffness K = -d/dq [static_residual(q, L(q))] + sigma (u1 + u2) I [N m/rad].
 
     ``lengths_of_q(q) -> (2,)``: fixed drives (open loop) or the controller's command from
-    the tip angle (closed loop). The sigma term is the pre-sliding joint friction (small
+    the tracker's theta (closed loop). The sigma term is the pre-sliding joint friction (small
     displacements only).
     """
     q = jnp.asarray(q)
@@ -552,15 +552,19 @@ def rig_from_dict(robot: Robot, d: dict, *, where: str = "rig") -> RigPlant:
 TIP_READINGS = ("angle", "position")
 
 
-def tracker_theta(robot: Robot, q, tip_reading: str = "angle", iters: int = 6) -> Float[Array, ""]:
+def tracker_theta(robot: Robot, q, tip_reading: str = "angle", iters: int = 8) -> Float[Array, ""]:
     """theta [rad] as the tip tracker estimates it from the robot's configuration ``q`` ``(n,)``.
 
     ``"angle"``: the tip tangent's angle / n = mean(q). ``"position"``: the equal-angle bend
-    whose tip is nearest the tip point (Gauss-Newton from the chord's direction, ``iters``
-    steps: machine precision on an equal-angle bend; the same estimate as
-    :func:`tendon_jax.device.theta_from_position`, which the hardware loop runs). Differentiable.
+    whose tip is nearest the tip point, both in-plane coordinates (Gauss-Newton from the chord's
+    direction, ``iters`` steps: exact on an equal-angle bend, and within 1e-13 rad of the
+    converged estimate of :func:`tendon_jax.device.theta_from_position`, which the hardware loop
+    runs, for links spread by 10 deg about 8 deg). Differentiable (unrolled). One configuration
+    at a time (vmap for a batch).
     """
     q = jnp.asarray(q)
+    if q.ndim != 1:
+        raise ValueError(f"q: expected one configuration of shape (n,), got shape {q.shape} (vmap for a batch)")
     if tip_reading == "angle":
         return jnp.mean(q)
     if tip_reading != "position":
@@ -632,7 +636,7 @@ class Estimator(eqx.Module):
 class PeriodState(eqx.Module):
     """What the rig's controller carries from one period to the next.
 
-    - ``theta_prev``: the previous tracker angle [rad] (for the finite-difference velocity);
+    - ``theta_prev``: the previous tracker theta [rad] (for the finite-difference velocity);
     - ``v_filt``: the filtered velocity estimate [rad/s];
     - ``pending``: ``(delay, 2)`` commands computed but not yet applied [m], oldest first.
     """
@@ -654,7 +658,7 @@ def control_period(ctrl: Controller, command: LengthCommand, state: PeriodState,
     """One period of the rig's controller: measure -> estimate -> law -> command.
 
     ``theta_meas`` [rad] is the tracker's theta (:func:`tracker_theta`), ``period`` [s]. The velocity is the
-    finite difference of two tracker angles (optionally filtered, see :class:`Estimator`); the
+    finite difference of two tracker readings (optionally filtered, see :class:`Estimator`); the
     law's tensions become lengths through ``command``; the command reaches the drives
     ``estimator.delay`` periods later. Returns ``(lengths to apply now [m], new state, law
     tensions [N])``. Pure: the same function runs in every simulation of the rig (and is what a
@@ -728,7 +732,7 @@ def rig_replay(rig: RigPlant, t: Float[ArrayLike, " T"], commands: Float[ArrayLi
     steps per sample interval, default :attr:`RigPlant.substeps`) or taken quasi-static. Starts
     at rest at the static equilibrium of the first command. ``theta`` is what the tracker reads
     (:func:`tracker_theta` with ``tip_reading``: the recorded theta of a run is that estimate; the
-    readings differ by up to ~0.01 deg in the bundled runs' transients, where the links bend
+    readings differ by up to 0.014 deg in the bundled runs' transients, where the links bend
     unequally).
     """
     from ._fast import geometry
@@ -798,7 +802,7 @@ def rig_solver_options(max_steps: int = 4000, rtol: float = 1e-6, atol: float = 
 def rig_closed_loop(rig: RigPlant, ctrl: Controller, command: LengthCommand, duration: float, rate: float = 18.0,
                     substeps: int | None = None, noise_std: float = 0.0, key=None, lengths0=None,
                     dynamic: bool = True, estimator: Estimator = Estimator(), solver=None) -> RigTrajectory:
-    """The rig under ``ctrl`` as it ran: tracker angle, finite-difference velocity, one period of delay,
+    """The rig under ``ctrl`` as it ran: the tracker's theta, finite-difference velocity, one period of delay,
     tensions -> lengths through ``command``, the drives' lag, the robot's mechanics.
 
     Each period runs :func:`control_period` (with ``estimator``) on the tracker's theta (:func:`tracker_theta` with

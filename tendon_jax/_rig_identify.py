@@ -852,6 +852,8 @@ def cross_validate(data: RigData, structure: Structure | None = None, base: Robo
       alone). ``"starts"`` also names each candidate's ``"origin"``. ``"from_full"`` stays the
       fold started from the full fit as given (not the improved one in ``.full``).
 
+    A regulation fold also leaves out the ``transients`` experiment (when the data has one: its
+    runs' slow samples next to the held-out steady states would leak into the training set).
     ``progress(msg)``, if given, is called once per pooled round.
     Returns a :class:`CrossValidation` (``{experiment: held-out score}``, the keys of :func:`scores`).
     """
@@ -870,6 +872,11 @@ def cross_validate(data: RigData, structure: Structure | None = None, base: Robo
         w = np.ones(n_folds)
         if i is not None:
             w[i] = 0.0
+            # a regulation fold holds out its runs' transients too (load_rig_data(transients=True)):
+            # their last slow samples lie next to the steady state held out, which would leak into
+            # the training set. The experiment has one weight, so every run's transients go with it
+            if groups[i].startswith("regulation_") and "transients" in groups:
+                w[groups.index("transients")] = 0.0
         return fit_rig(data, structure, base, z0=z0, weights=w)
 
     def held_out(pair):

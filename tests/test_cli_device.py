@@ -503,20 +503,3 @@ def test_rig_sim_first_line_and_config(tmp_path):
         p.send_signal(signal.SIGTERM)
         assert p.wait(timeout=20) == 0
 
-
-def test_hardware_tracker_reads_theta_as_the_rig_params_file_was_identified():
-    # identify's rig file says how the experiments' tracker read theta (Estimator.tip_reading); the
-    # hardware loop's Aurora uses that reading unless the config sets one (a different one: warned)
-    from types import SimpleNamespace
-
-    from tendon_jax._cli_device import tracker_method
-
-    pos = SimpleNamespace(estimator=tj.Estimator(tip_reading="position"))
-    assert tracker_method(None, None) == (None, None)
-    assert tracker_method(None, "angle") == ("angle", None)
-    assert tracker_method(SimpleNamespace(estimator=None), None) == (None, None)
-    m, note = tracker_method(pos, None)
-    assert m == "position" and "estimator.tip_reading" in note
-    assert tracker_method(pos, "position") == ("position", None)
-    m, note = tracker_method(pos, "angle")
-    assert m == "angle" and "warning" in note and "position" in note

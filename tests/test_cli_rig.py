@@ -50,6 +50,32 @@ def test_identify_writes_a_rig_params_file(rig_params):
     assert doc["controller_model"]["g0"] == pytest.approx(1.2143)
     assert doc["meta"]["model_comparison"]
     assert doc["meta"]["scores_in_sample"]["closedloop_8deg"]["mean_rel"] < 0.20
+    assert doc["estimator"]["tip_reading"] == "position"  # identify's default (the paper's estimate)
+
+
+def test_rig_stiffness_reads_theta_as_the_params_file_says_with_either_law(rig_params, tmp_path, capsys):
+    # The tracker's reading is the sensor's, not the law's: --law paper keeps the file's (position).
+    # Read by position the push moves theta_hat more, so the law's gamma term (the only part that
+    # grows with gamma) answers it more: a steeper K_T(gamma) than the same file read by angle,
+    # with either law (the gamma-independent rest, the model compensation and the position gain,
+    # moves the intercept either way).
+    _, out = rig_params
+    doc = json.loads(out.read_text())
+    del doc["estimator"]["tip_reading"]
+    angle = tmp_path / "angle.json"
+    angle.write_text(json.dumps(doc))
+    for law in ("paper", "as-run"):
+        slope = {}
+        for name, f in (("position", out), ("angle", angle)):
+            k = []
+            for g in ("0.1", "10"):
+                assert main(["stiffness", "--theta-ref", "8", "--gamma", g, "--params", str(f), "--law", law,
+                             "--json"]) == 0
+                k.append(_json_last(capsys)["K_T_N_per_mm"])
+            slope[name] = (k[1] - k[0]) / 9.9
+        assert slope["position"] > 1.1 * slope["angle"] > 0, (law, slope)
+    assert main(["stiffness", "--theta-ref", "8", "--gamma", "5", "--params", str(out)]) == 0
+    assert "theta from the tip position" in capsys.readouterr().out
 
 
 def test_stiffness_of_the_rig_matches_the_measured_8deg_curve(rig_params, capsys):
@@ -173,6 +199,10 @@ def test_cv_starts_without_a_cross_validation_is_refused_in_one_line(tmp_path, c
     assert main(["identify", run, "--cv-starts", "pooled", "--out", str(out)]) == 2
     err = capsys.readouterr().err.strip()
     assert "tension-input" in err and len(err.splitlines()) == 1
+    # so is --tip-reading (how the rig's tracker read theta) for the tension-input plant
+    assert main(["identify", run, "--tip-reading", "angle", "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "--tip-reading angle" in err and "tension-input" in err and len(err.splitlines()) == 1
     assert not out.exists()
 
 

@@ -365,6 +365,20 @@ def test_friction_adds_load_proportional_joint_stiffness():
     assert ks[0] < ks[1] < ks[2]
 
 
+def test_closed_loop_reads_the_tracker_as_the_estimator_says():
+    # Estimator.tip_reading in rig_closed_loop: the law sees the position estimate, which differs
+    # from the tip angle / n only while the links bend unequally (the transient), so both loops
+    # head for the same rest
+    rig = make_rig()
+    ctrl = tj.paper_controller(math.radians(5), gamma=1.0, K_d=0.5)
+    command = tj.LengthCommand.paper(L_taut0=0.2485)
+    a = tj.rig_closed_loop(rig, ctrl, command, 4.0, 18.0)
+    p = tj.rig_closed_loop(rig, ctrl, command, 4.0, 18.0, estimator=tj.Estimator(tip_reading="position"))
+    d = np.degrees(np.abs(np.asarray(p.theta - a.theta)))
+    assert d.max() > 1e-3  # the transient: a different estimate, a different command
+    assert d[-1] < 0.02 * d.max()
+
+
 def test_control_period_delay_and_velocity():
     ctrl = tj.paper_controller(math.radians(5), gamma=1.0, K_d=0.5)
     command = tj.LengthCommand.paper(L_taut0=0.2485)

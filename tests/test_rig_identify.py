@@ -368,6 +368,34 @@ def test_cross_validate_all_starts_keeps_the_lowest_training_cost_and_reports_th
         ri.cross_validate(D(), ri.DEFAULT_STRUCTURE, full=full, starts="best")
 
 
+def test_cross_validate_holds_out_the_transients_with_a_regulation_fold(monkeypatch):
+    """A regulation fold leaves out the transients experiment too (its runs' slow samples lie next
+    to the held-out steady states); the other folds leave out only their own experiment."""
+    from types import SimpleNamespace
+
+    from tendon_jax import _rig_identify as ri
+
+    groups = ["calibration", "regulation_5deg", "regulation_15deg", "transients", "closedloop_8deg"]
+
+    class D:
+        def groups(self):
+            return groups
+
+    seen = {}
+
+    def fake_fit(data, structure, base, z0, weights):
+        off = tuple(g for g, w in zip(groups, weights) if w == 0)
+        seen[off[0]] = off
+        return SimpleNamespace(cost=1.0, z=np.asarray(z0), scores={g: {"max_abs_deg": 0.1, "errors_deg": []}
+                                                                     for g in groups})
+
+    monkeypatch.setattr(ri, "fit_rig", fake_fit)
+    ri.cross_validate(D(), ri.DEFAULT_STRUCTURE, full=SimpleNamespace(z=np.array([0.0])))
+    assert seen == {"calibration": ("calibration",), "regulation_5deg": ("regulation_5deg", "transients"),
+                    "regulation_15deg": ("regulation_15deg", "transients"), "transients": ("transients",),
+                    "closedloop_8deg": ("closedloop_8deg",)}
+
+
 def test_cross_validate_pooled_starts_each_fold_from_the_others_optima_until_no_cost_falls(monkeypatch):
     """starts="pooled": after the eight starts, every fold starts from every other fold's optimum
     (and the full fit from theirs) in rounds, keeps the lowest training cost, and stops when no cost
