@@ -1009,7 +1009,8 @@ CANDIDATES = (
 #: --two-knees`` (docs/rig_model/two_knees/). Not among the candidates (a choice made in session 7,
 #: not revised after seeing later results): "+2 knees" holds out better (cost 2.43 against 4.23 in
 #: session 9) with the kept model's stiffness, but replays the runs 2.7x worse (0.515 against
-#: 0.189 deg) and misses Table 1 at 10 deg (0.154 deg); see the README.
+#: 0.189 deg) and misses Table 1 at 10 deg (0.154 deg); see the README. Session 18 (theta read by
+#: tip position, folds from eight starts): it holds out at 7.08 against the kept 4.93.
 TWO_KNEE_CANDIDATES = (
     Structure(friction=True, knee=True, knee2=True),
     Structure(friction=True, two_cables=True, knee=True, knee2=True),
@@ -1020,7 +1021,8 @@ TWO_KNEE_CANDIDATES = (
 #: the kept model's unstable K_d = 5, 10 loops point to (session 10). Not among the default
 #: candidates: added after seeing the kept model's closed loops. Since the calibration statics
 #: follow the sweep (session 12) its folds cross-validate: held-out cost 6.78 / 7.21 against the
-#: kept structure's 5.87 (start-independent folds; see the README's rig section).
+#: kept structure's 5.87 (start-independent folds; see the README's rig section). Session 18 (by
+#: tip position): 9.29 / 8.39 against 4.93.
 SLACK_ANTAGONIST_CANDIDATES = (
     Structure(friction=True, antagonist_slack=True),
     Structure(friction=True, knee=True, antagonist_slack=True),
@@ -1032,7 +1034,9 @@ SLACK_ANTAGONIST_CANDIDATES = (
 #: that the closed-loop K_T's rise with gamma (proportional to the cable stiffness, 2x the kept
 #: model's at 8 deg, 4.5x at 10 deg) comes from a cable that stiffens as the pulling tension grows
 #: with the bend. Not among the default candidates (added after seeing the kept model's slope);
-#: on the bundled data the fit drives k_progressive to ~0 (session 11: see the README).
+#: on the bundled data the fit drives k_progressive to ~0 (session 11: see the README). Session 18
+#: (by tip position): k_p 1.1e4 +- 5.7e4 N/m^2, held out at 3.81 against the kept 4.93 through two
+#: folds; not made a default candidate (the README's tracker's-reading paragraph).
 PROGRESSIVE_CANDIDATES = (
     Structure(friction=True, knee=True, progressive=True),
 )
@@ -1044,7 +1048,8 @@ SENSOR_OFFSET_CANDIDATES = (Structure(friction=True, knee=True, setups="sensor+k
 
 #: The structure the full comparison keeps on the bundled data (admissible, :func:`select`:
 #: ``experiments/rig_model.py``): pre-sliding friction, one cable stiffness, a fitted slack knee
-#: (held-out cost 5.87 with start-independent folds, session 12; +2k 5.81, a tie within 5 %, so the
+#: (read by tip position since session 18: held-out cost 4.93, +2k 6.42; before, by tip angle:
+#: 5.87 with start-independent folds, session 12; +2k 5.81, a tie within 5 %, so the
 #: structure in use stays; with the folds from the full fit only, 4.23 against +2k's 6.56). Until the
 #: controller's taut-cable law was read back without the damping term and with one slope within
 #: the runs (session 9), "+2k" was kept (3.18); see the README's rig section. ``fit_rig`` and
