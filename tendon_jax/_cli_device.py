@@ -580,7 +580,7 @@ def _build_run(args, tables, guard):
 
             device = SimulatedRig(rig_spec.rig, rig_spec.length_command, clock=clock,
                                   noise_std=math.radians(args.noise), sample_rate=args.sensor_rate, seed=args.seed,
-                                  tip_reading=rig_spec.estimator.tip_reading if rig_spec.estimator else "angle")
+                                  tip_reading=rig_spec.tip_reading)
         else:
             device = SimulatedRobot(
                 plant, clock=clock, noise_std=math.radians(args.noise), delay=args.delay,

@@ -492,12 +492,13 @@ def _replay_rig(args, run, spec) -> int:
 
     rig = spec.rig if args.lag is None else eqx_replace_lag(spec.rig, args.lag)
 
+    # theta as the rig's tracker reads it (the params file's estimator; a run records that estimate)
+    reading = spec.tip_reading
+
     def replay(a):  # one program (its traced artefact cached: a repeated replay skips tracing)
         tr = rig_replay(*a, tip_reading=reading)
         return {"theta": tr.theta, "u": tr.u}
 
-    # theta as the rig's tracker reads it (the params file's estimator; a run records that estimate)
-    reading = spec.estimator.tip_reading if spec.estimator is not None else "angle"
     tr = cached_program("rig_replay", replay, (rig, jnp.asarray(run.t), jnp.asarray(cmds)), static=reading)
     pred = np.degrees(np.asarray(tr["theta"]))
     if not np.all(np.isfinite(pred)):

@@ -524,11 +524,8 @@ def rig_from_dict(robot: Robot, d: dict, *, where: str = "rig") -> RigPlant:
             raise ValueError(f"{where}.{f}: expected a list of 2 numbers, got {d[f]!r}")
     scalars = {f: finite_number(d[f], f"{where}.{f}") for f in ("u_floor", "sigma", "motor_lag", "k_progressive")
                if f in d}
-    if "substeps" in d:
-        v = d["substeps"]
-        if not (isinstance(v, int) and not isinstance(v, bool) and 1 <= v <= 1024):
-            raise ValueError(f"{where}.substeps: expected an integer in 1 .. 1024, got {v!r}")
-        scalars["substeps"] = v
+    if "substeps" in d:  # checked by RigPlant itself (an integer in 1 .. 1024), named with ``where`` below
+        scalars["substeps"] = d["substeps"]
     kv = d["knee"]
     if isinstance(kv, list):
         if not two_numbers(kv):

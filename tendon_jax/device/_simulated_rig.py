@@ -47,8 +47,10 @@ class SimulatedRig(Device):
                  chunk: float = 0.005, substeps: int = 10, slack: float = 0.02, seed: int = 0, history: int = 1000,
                  tip_reading: str = "angle"):
         super().__init__()
-        if tip_reading not in ("angle", "position"):
-            raise ValueError(f"tip_reading: expected 'angle' or 'position', got {tip_reading!r}")
+        from .._rig import TIP_READINGS
+
+        if tip_reading not in TIP_READINGS:
+            raise ValueError(f"tip_reading: expected one of {', '.join(TIP_READINGS)}, got {tip_reading!r}")
         self.tip_reading = tip_reading
         if not noise_std >= 0:
             raise ValueError(f"noise_std: must be >= 0 rad, got {noise_std}")

@@ -162,6 +162,12 @@ class PlantSpec:
         self.estimator = estimator
 
     @property
+    def tip_reading(self) -> str:
+        """How the rig's tracker reads theta (the estimator's :attr:`~tendon_jax.Estimator.tip_reading`;
+        ``"angle"`` without an estimator)."""
+        return self.estimator.tip_reading if self.estimator is not None else "angle"
+
+    @property
     def plant(self) -> str:
         """``"rig"`` or ``"tension"``."""
         return "rig" if self.rig is not None else "tension"
@@ -230,9 +236,6 @@ def load_plant(path: str | Path) -> PlantSpec:
                              "(and optionally position_gain, taut_damping, tip_reading)")
         if not isinstance(e.get("taut_damping", True), bool):
             raise ValueError(f"{path}: estimator.taut_damping: expected true or false, got {e['taut_damping']!r}")
-        if e.get("tip_reading", "angle") not in ("angle", "position"):
-            raise ValueError(f"{path}: estimator.tip_reading: expected \"angle\" or \"position\", "
-                             f"got {e['tip_reading']!r}")
         if isinstance(e["delay"], bool) or not isinstance(e["delay"], int):
             raise ValueError(f"{path}: estimator.delay: expected an integer >= 1, got {e['delay']!r}")
         fields = tuple(k for k in ("velocity_filter", "damping_scale", "position_gain") if k in e)
