@@ -81,6 +81,7 @@ _EXPORTS: dict[str, tuple[str, ...]] = {
         "LengthCommand", "Estimator", "PeriodState", "RigPlant", "RigTrajectory",
         "as_run_law", "cable_path_change", "cable_stretch", "cable_tensions", "closed_loop_theta",
         "commanded_lengths", "control_period", "initial_period_state", "rig_closed_loop",
+        "friction_slip", "friction_torque",
         "rig_closed_loop_stiffness", "rig_joint_stiffness", "rig_open_loop_stiffness", "rig_replay",
         "rig_run_metrics", "rig_solver_options",
         "rig_static_residual=static_residual", "static_tensions", "static_tensions_along", "static_theta",

@@ -424,16 +424,18 @@ def _kinetic(geo, q, v):
     return 0.5 * (m + m.T), kin, kin_q, kin_v, nn
 
 
-def _local_force(plant, q, v, u_of, tip_force):
-    # The cheap (O(n)) part of p_dot: -grad U - D v + G(q) u(q, v) + J_tip^T f.
+def _local_force(plant, q, v, u_of, tip_force, joint_torque=None):
+    # The cheap (O(n)) part of p_dot: -grad U - D v + G(q) u(q, v) + J_tip^T f (+ a joint torque).
     u, aux = u_of(q, v)
-    return _passive_local_force(plant, q, v, tip_force) + input_matrix(plant, q) @ u, aux
+    g = _passive_local_force(plant, q, v, tip_force) + input_matrix(plant, q) @ u
+    return (g if joint_torque is None else g + joint_torque(q, v)), aux
 
 
-def force_jacobian(plant: Robot, geo: Geometry, q, v, u_of, tip_force=None):
+def force_jacobian(plant: Robot, geo: Geometry, q, v, u_of, tip_force=None, joint_torque=None):
     """p_dot = g(q, v) of eq. (1) (u = ``u_of(q, v)``, written without a linear solve) and its exact Jacobian.
 
-    ``u_of(q, v) -> (u (2,), aux)`` gives the tensions [N] (a law, or a held constant).
+    ``u_of(q, v) -> (u (2,), aux)`` gives the tensions [N] (a law, or a held constant);
+    ``joint_torque(q, v) -> (n,)`` [N m], optional, a torque added at the joints (the rig's friction).
     The kinetic terms (M(q), the velocity term and their derivatives) are in closed form
     (see :func:`_kinetic`); only the cheap local part (potential, damping, input matrix,
     the law, tip force) goes through ``jax.jacfwd``. Returns
@@ -443,24 +445,26 @@ def force_jacobian(plant: Robot, geo: Geometry, q, v, u_of, tip_force=None):
     m, kin, kin_q, kin_v, nn = _kinetic(geo, q, v)
 
     def local(z):
-        g, aux = _local_force(plant, z[:n], z[n:], u_of, tip_force)
+        g, aux = _local_force(plant, z[:n], z[n:], u_of, tip_force, joint_torque)
         return g, (g, aux)
 
     jac, (g, aux) = jax.jacfwd(local, has_aux=True)(jnp.concatenate([q, v]))
     return m, g + kin, jac[:, :n] + kin_q, jac[:, n:] + kin_v, nn, aux
 
 
-def ros2_step_fast(plant: Robot, geo: Geometry, u_of, tip_force, y, h, differentiate_jacobian: bool = True):
+def ros2_step_fast(plant: Robot, geo: Geometry, u_of, tip_force, y, h, differentiate_jacobian: bool = True,
+                   joint_torque=None):
     """One ROS2 step (as :func:`ros2_step_mechanical`) with the analytic Jacobian of :func:`force_jacobian`.
 
-    ``y = (q, p)`` ``(2n,)``, ``h`` [s]; ``u_of(q, v) -> (u, aux)``. Returns ``(y_next, aux(y))``.
+    ``y = (q, p)`` ``(2n,)``, ``h`` [s]; ``u_of(q, v) -> (u, aux)``; ``joint_torque(q, v) -> (n,)``
+    [N m], optional, added at the joints. Returns ``(y_next, aux(y))``.
     """
     n = y.shape[0] // 2
     q, p = y[:n], y[n:]
     if differentiate_jacobian:
         m = _mass(geo, q)
         v = _solve(m, p)
-        m_w, g, g_q, g_v, nn, aux = force_jacobian(plant, geo, q, v, u_of, tip_force)
+        m_w, g, g_q, g_v, nn, aux = force_jacobian(plant, geo, q, v, u_of, tip_force, joint_torque)
     else:
         # The sensitivity equations of the W-method (W held fixed): the first stage's tangent
         # needs no derivative of its own, it is linear in the Jacobian blocks the step has
@@ -473,7 +477,7 @@ def ros2_step_fast(plant: Robot, geo: Geometry, u_of, tip_force, y, h, different
         q0, p0 = sg(q), sg(p)
         m_lu = lu_nopivot(_mass(geo, q0))
         v0 = lu_solve_nopivot(m_lu, p0)
-        m_w, g, g_q, g_v, nn, _ = force_jacobian(plant, geo, q0, v0, u_of, tip_force)
+        m_w, g, g_q, g_v, nn, _ = force_jacobian(plant, geo, q0, v0, u_of, tip_force, joint_torque)
         m_w, g_q, g_v, nn = (sg(x) for x in (m_w, g_q, g_v, nn))
         dq, dp = q - q0, p - p0
         dv = lu_solve_nopivot(sg(m_lu), dp - nn @ dq)
@@ -482,7 +486,7 @@ def ros2_step_fast(plant: Robot, geo: Geometry, u_of, tip_force, y, h, different
         aux = u_of(q, v)[1]  # what the step records, with its full tangent
 
     def g_only(qq, vv):
-        return _kinetic_force(geo, qq, vv) + _local_force(plant, qq, vv, u_of, tip_force)[0]
+        return _kinetic_force(geo, qq, vv) + _local_force(plant, qq, vv, u_of, tip_force, joint_torque)[0]
 
     return _ros2_blocks(lambda qq: _mass(geo, qq), g_only, q, p, v, g, m_w, g_q, g_v, nn, h), aux
 

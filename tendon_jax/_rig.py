@@ -112,6 +112,12 @@ class RigPlant(eqx.Module):
     - ``taut_length``: ``(2,)`` Lambda_j, commanded length at which cable j is just taut at q = 0 [m];
     - ``u_floor``: residual tension of a slack cable [N];
     - ``sigma``: pre-sliding joint-friction stiffness per newton of total cable load [N m/rad/N];
+    - ``friction_range``: the joints' pre-sliding range z_c [rad] in the dynamics: each joint is
+      held by an elastoplastic spring -sigma (u1 + u2) clip(q_i - a_i, -z_c, z_c) whose anchor a_i
+      slips once |q_i - a_i| reaches z_c (a stop operator: the Coulomb level sigma (u1 + u2) z_c grows
+      with the load as the stiffness does). 0 (the default): the friction acts in the
+      small-displacement stiffness only (the push protocols), not in :func:`rig_replay` and
+      :func:`rig_closed_loop`;
     - ``motor_lag``: first-order time constant of the drives' position loop [s];
     - ``knee``: width w of the slack/taut transition [m] (a softplus knee: 0.2 mm is a sharp
       one-sided spring; a wider knee is a progressive cable, soft at low tension); one value for
@@ -132,6 +138,7 @@ class RigPlant(eqx.Module):
     taut_length: Float[Array, " 2"] = eqx.field(converter=_as_float_array)
     u_floor: Float[Array, ""] = eqx.field(converter=_as_float_array)
     sigma: Float[Array, ""] = eqx.field(converter=_as_float_array, default=0.0)
+    friction_range: Float[Array, ""] = eqx.field(converter=_as_float_array, default=0.0)
     motor_lag: Float[Array, ""] = eqx.field(converter=_as_float_array, default=0.05)
     knee: Float[Array, ""] = eqx.field(converter=lambda x: _as_float_array(2e-4 if x is None else x), default=2e-4)
     k_progressive: Float[Array, ""] = eqx.field(converter=_as_float_array, default=0.0)
@@ -149,6 +156,7 @@ class RigPlant(eqx.Module):
         check_finite("taut_length", self.taut_length)
         check_positive("u_floor", self.u_floor, allow_zero=True)
         check_positive("sigma", self.sigma, allow_zero=True)
+        check_positive("friction_range", self.friction_range, allow_zero=True)
         check_positive("motor_lag", self.motor_lag)
         check_positive("knee", self.knee)
         check_positive("k_progressive", self.k_progressive, allow_zero=True)
@@ -491,6 +499,7 @@ def rig_to_dict(rig: RigPlant) -> dict:
         "motor_lag": float(rig.motor_lag),
         "knee": _knee_value(rig.knee),
     } | ({"k_progressive": float(rig.k_progressive)} if float(rig.k_progressive) != 0.0 else {}) \
+      | ({"friction_range": float(rig.friction_range)} if float(rig.friction_range) != 0.0 else {}) \
       | ({"substeps": int(rig.substeps)} if rig.substeps != 8 else {})
 
 
@@ -501,10 +510,11 @@ def _knee_value(knee):
 
 
 RIG_FIELDS = ("k_cable", "taut_length", "u_floor", "sigma", "motor_lag", "knee")
-#: optional on reading (absent: 0, a linear taut branch, and 8 substeps; written only when not those)
-RIG_OPTIONAL_FIELDS = ("k_progressive", "substeps")
+#: optional on reading (absent: 0, a linear taut branch; 0, no friction in the dynamics; 8 substeps;
+#: written only when not those)
+RIG_OPTIONAL_FIELDS = ("k_progressive", "friction_range", "substeps")
 RIG_UNITS = {"k_cable": "N/m", "taut_length": "m", "u_floor": "N", "sigma": "N m/rad/N",
-             "motor_lag": "s", "knee": "m", "k_progressive": "N/m^2"}
+             "motor_lag": "s", "knee": "m", "k_progressive": "N/m^2", "friction_range": "rad"}
 
 
 def rig_from_dict(robot: Robot, d: dict, *, where: str = "rig") -> RigPlant:
@@ -522,7 +532,7 @@ def rig_from_dict(robot: Robot, d: dict, *, where: str = "rig") -> RigPlant:
     for f in ("k_cable", "taut_length"):
         if not two_numbers(d[f]):
             raise ValueError(f"{where}.{f}: expected a list of 2 numbers, got {d[f]!r}")
-    scalars = {f: finite_number(d[f], f"{where}.{f}") for f in ("u_floor", "sigma", "motor_lag", "k_progressive")
+    scalars = {f: finite_number(d[f], f"{where}.{f}") for f in ("u_floor", "sigma", "motor_lag", "k_progressive", "friction_range")
                if f in d}
     if "substeps" in d:  # checked by RigPlant itself (an integer in 1 .. 1024), named with ``where`` below
         scalars["substeps"] = d["substeps"]
@@ -693,23 +703,45 @@ class RigTrajectory(eqx.Module):
     u: Float[Array, "T 2"]
 
 
+def friction_torque(rig: RigPlant, q, lengths, anchor) -> Float[Array, " n"]:
+    """The joints' elastoplastic friction torque [N m], ``(n,)``: -sigma (u1 + u2) clip(q - a, -z_c, z_c).
+
+    ``anchor`` ``a`` ``(n,)``: where each joint stuck; ``z_c`` = :attr:`RigPlant.friction_range`
+    (0: no friction torque). See :func:`friction_slip` for the anchor's update.
+    """
+    k_f = rig.sigma * jnp.sum(cable_tensions(rig, q, lengths))
+    tau = -k_f * jnp.clip(q - anchor, -rig.friction_range, rig.friction_range)
+    # z_c = 0: no torque and no Jacobian either (clip's derivative at a tie is not 0, and the
+    # ROS2 step uses the Jacobian): the dynamics then do not see the friction at all
+    return jnp.where(rig.friction_range > 0, tau, jnp.zeros_like(tau))
+
+
+def friction_slip(rig: RigPlant, q, anchor) -> Float[Array, " n"]:
+    """The friction anchor after the joints moved to ``q``: it follows q where |q - a| exceeds z_c
+    (the stop operator, exact for a path sampled at the integrator's steps)."""
+    return q - jnp.clip(q - anchor, -rig.friction_range, rig.friction_range)
+
+
 def _rig_substeps(rig: RigPlant, geo, state, L_app, h, substeps: int, dynamic: bool):
-    # The rig over one held command: the drives' lag (exact), then the mechanics. ``dynamic``:
-    # one ROS2 step of the full port-Hamiltonian mechanics per substep (L-stable, exact
-    # Jacobian; the cables' stiffness is in it through u(q, L)); otherwise quasi-static
-    # (the robot at its static equilibrium for the drives' lengths).
+    # The rig over one held command: the drives' lag (exact), then the mechanics. ``state`` =
+    # (drive lengths, (q, p), friction anchor). ``dynamic``: one ROS2 step of the full
+    # port-Hamiltonian mechanics per substep (L-stable, exact Jacobian; the cables' stiffness
+    # is in it through u(q, L), the joints' friction through its torque at the step's anchor,
+    # which slips after the step); otherwise quasi-static (the robot at its static equilibrium
+    # for the drives' lengths, without the friction).
     n = rig.n
 
     def sub(c, _):
-        L_act, y = c
+        L_act, y, a = c
         L_act = _motor(L_act, L_app, h, rig.motor_lag)
         if dynamic:
             u_of = lambda q, v: (cable_tensions(rig, q, L_act), None)  # noqa: E731
-            y, _ = ros2_step_fast(rig.robot, geo, u_of, None, y, h)
+            jt = lambda q, v: friction_torque(rig, q, L_act, a)  # noqa: E731
+            y, _ = ros2_step_fast(rig.robot, geo, u_of, None, y, h, joint_torque=jt)
         else:
             th = static_theta(rig, L_act, jnp.mean(y[:n]))
             y = jnp.concatenate([th * jnp.ones((n,), y.dtype), jnp.zeros((n,), y.dtype)])
-        return (L_act, y), None
+        return (L_act, y, friction_slip(rig, y[:n], a)), None
 
     return jax.lax.scan(sub, state, None, length=substeps)[0]
 
@@ -744,13 +776,13 @@ def rig_replay(rig: RigPlant, t: Float[ArrayLike, " T"], commands: Float[ArrayLi
 
     def step(carry, x):
         hk, cmd = x
-        L_act, y = carry
+        L_act, y, _ = carry
         out = (tracker_theta(rig.robot, y[:n], tip_reading), L_act, cable_tensions(rig, y[:n], L_act))
-        carry = _rig_substeps(rig, geo, (L_act, y), cmd, hk / substeps, substeps, dynamic)
+        carry = _rig_substeps(rig, geo, carry, cmd, hk / substeps, substeps, dynamic)
         return carry, out
 
     y0 = _rest_state(rig, cmds[0])
-    _, (th, L, u) = jax.lax.scan(step, (cmds[0], y0), (h, cmds))
+    _, (th, L, u) = jax.lax.scan(step, (cmds[0], y0, y0[:n]), (h, cmds))
     return RigTrajectory(t=t, theta=th, lengths=L, command=cmds, u=u)
 
 
@@ -807,13 +839,25 @@ def rig_closed_loop(rig: RigPlant, ctrl: Controller, command: LengthCommand, dur
     steps (default :attr:`RigPlant.substeps`; the fast fixed-grid scheme, default), or, with ``solver`` a
     :class:`~tendon_jax.SolverOptions` (use :func:`rig_solver_options`: the default chord
     iteration stalls at the slack knee), the adaptive diffrax core over the period (the drives'
-    lag in closed form inside the solve; a failed solve gives NaN from there on). ``duration``
+    lag in closed form inside the solve; a failed solve gives NaN from there on; not for a rig
+    whose joints' friction acts in the dynamics, :attr:`RigPlant.friction_range` > 0: refused,
+    or NaN where friction_range is traced). ``duration``
     [s], ``rate`` [Hz]. Starts at rest with the drives at ``lengths0`` [m] (default: the
     command for zero tension). Sampled once per period (``t = k / rate``).
     """
     from ._fast import geometry
 
     substeps = rig.substeps if substeps is None else substeps
+    if solver is not None:
+        try:
+            z_c = float(rig.friction_range)
+        except (TypeError, jax.errors.ConcretizationTypeError):
+            z_c = 0.0  # traced: a friction_range > 0 gives NaN (below)
+        if z_c > 0:
+            raise ValueError(
+                f"solver: the diffrax core does not carry the joints' friction state; this rig has "
+                f"friction_range = {rig.friction_range} rad (use the fast scheme, solver=None, or a rig with "
+                "friction_range = 0)")
     n = rig.n
     period = 1.0 / rate
     steps = int(round(duration * rate)) + 1
@@ -826,19 +870,19 @@ def rig_closed_loop(rig: RigPlant, ctrl: Controller, command: LengthCommand, dur
 
     def step(carry, x):
         e, k = x
-        L_act, y, st = carry
+        L_act, y, a, st = carry
         th = tracker_theta(rig.robot, y[:n], estimator.tip_reading)
         L_app, st, _ = control_period(ctrl, command, st, th + e, period, estimator)
         out = (th, L_act, L_app, cable_tensions(rig, y[:n], L_act))
         if solver is None:
-            L_act, y = _rig_substeps(rig, geo, (L_act, y), L_app, period / substeps, substeps, dynamic)
+            L_act, y, a = _rig_substeps(rig, geo, (L_act, y, a), L_app, period / substeps, substeps, dynamic)
         else:
             (L_act, y), ok = _rig_period_diffrax(rig, (L_act, y), L_app, k * period, period, solver)
-            y = jnp.where(ok, y, jnp.nan)
-        return (L_act, y, st), out
+            y = jnp.where(ok & (rig.friction_range == 0), y, jnp.nan)
+        return (L_act, y, a, st), out
 
     st0 = initial_period_state(jnp.mean(y0[:n]), L0, estimator)
-    _, (th, L, Lc, u) = jax.lax.scan(step, (L0, y0, st0), (noise, ks))
+    _, (th, L, Lc, u) = jax.lax.scan(step, (L0, y0, y0[:n], st0), (noise, ks))
     return RigTrajectory(t=jnp.arange(steps) * period, theta=th, lengths=L, command=Lc, u=u)
 
 

@@ -80,10 +80,11 @@ class SimulatedRig(Device):
         rig, substeps = self.rig, self.substeps
 
         @jax.jit
-        def advance(L_act, y, L_cmd, h):
-            L_act, y = _rig_substeps(rig, geometry(rig.robot), (L_act, y), L_cmd, h / substeps, substeps, True)
+        def advance(L_act, y, a, L_cmd, h):
+            # a: the joints' friction anchor (RigPlant.friction_range)
+            L_act, y, a = _rig_substeps(rig, geometry(rig.robot), (L_act, y, a), L_cmd, h / substeps, substeps, True)
             u = cable_tensions(rig, y[: rig.n], L_act)
-            return L_act, y, u
+            return L_act, y, a, u
 
         self._advance = advance
         command = self.command
@@ -97,10 +98,11 @@ class SimulatedRig(Device):
         self._L_cmd = self._lengths(np.zeros(2))
         self._L_act = self._L_cmd
         self._y = _rest_state(self.rig, self._L_cmd)
+        self._anchor = self._y[: self.n]
         self._u_cable = cable_tensions(self.rig, self._y[: self.n], self._L_act)
         self._u_written = np.zeros(2)
         # compile now (a 1 us throw-away chunk), never in the loop
-        _ = [np.asarray(x) for x in self._advance(self._L_act, self._y, self._L_cmd, 1e-6)]
+        _ = [np.asarray(x) for x in self._advance(self._L_act, self._y, self._anchor, self._L_cmd, 1e-6)]
         self._last_sample = None
         self._last_frame = -1
 
@@ -115,7 +117,8 @@ class SimulatedRig(Device):
             return
         k = max(1, math.ceil(gap / self.chunk))
         for _ in range(k):
-            self._L_act, self._y, self._u_cable = self._advance(self._L_act, self._y, self._L_cmd, gap / k)
+            self._L_act, self._y, self._anchor, self._u_cable = self._advance(self._L_act, self._y, self._anchor,
+                                                                              self._L_cmd, gap / k)
 
     def _read(self) -> Reading:
         now = self.clock.now()

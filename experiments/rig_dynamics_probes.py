@@ -1,0 +1,197 @@
+"""Two probes of the kept rig model's dynamics against the runs (issue 11, session 19).
+
+The kept structure's closed loops, simulated as the runs ran them, leave K_d = 5, 10 (a slow
+mode) and gamma <= 0.1 (a 6 Hz cycle) unsettled where the robot settled. This script fits the
+kept structure as ``experiments/rig_model.py`` does (every bundled experiment, theta from the tip
+position, the drives' lag and the links' damping from the runs' trajectories) and measures:
+
+A. **The approach, and the released cable's authority near rest.** Each run's recorded
+   commands replayed through the model (``replay_runs``), against the recorded theta, by time
+   window. Then, for the K_d >= 5 runs, whose released cable (the antagonist) was paid out
+   during the rise and reeled back in over 2-4 s while the pulling cable stood still: the
+   measured change of theta over that reel-in against the model's, and the authority it implies
+   (deg per mm of the antagonist's length, the pulling cable's small change removed with the
+   model's own sensitivity) beside the model's local sensitivity at rest. With the read-back
+   law's reversed damping term (a positive velocity feedback through the antagonist's command)
+   the quasi-static loop is unstable when b = S_antagonist * dL_antagonist/dv exceeds the
+   velocity filter's time constant: b is printed per K_d for both sensitivities.
+B. **The joints' friction in the dynamics** (:attr:`tendon_jax.RigPlant.friction_range`, the
+   elastoplastic stop operator whose small-displacement stiffness is the kept model's
+   sigma (u1 + u2)): for a few pre-sliding ranges z_c, the drives' lag and the links' damping
+   refitted from the replays, the replays' rms error and steady-state errors, and the closed
+   loops as run.
+
+Nothing here changes the library or selects a model; it prints one line per number and writes
+``dynamics_probes.md`` into ``--out``.
+
+    python experiments/rig_dynamics_probes.py [--out DIR] [--ranges 0,1e-4,3e-4,1e-3]
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+if str(HERE.parent) not in sys.path:
+    sys.path.insert(0, str(HERE.parent))
+
+#: time windows [s] of the approach table
+WINDOWS = ((0.2, 0.5), (0.5, 1.0), (1.0, 1.5), (1.5, 2.0), (2.0, 2.5), (2.5, 3.0), (4.0, 8.0))
+
+
+def _window_mean(t, x, a, b):
+    import numpy as np
+
+    w = (t >= a) & (t < b)
+    return float(np.mean(x[w]))
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", default=str(HERE / "out" / "rig_dynamics_probes"), help="output folder")
+    ap.add_argument("--ranges", default="0,1e-4,3e-4,1e-3",
+                    help="probe B's pre-sliding ranges z_c [rad], comma-separated (default: %(default)s)")
+    args = ap.parse_args(argv)
+    try:
+        ranges = [float(x) for x in args.ranges.split(",")]
+    except ValueError:
+        ap.error(f"--ranges: expected comma-separated numbers [rad], got {args.ranges!r}")
+    if any(not (math.isfinite(z) and z >= 0) for z in ranges):
+        ap.error(f"--ranges: every range must be a finite number >= 0 [rad], got {args.ranges!r}")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    t_start = time.perf_counter()
+
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    import equinox as eqx
+    import jax.numpy as jnp
+    import numpy as np
+
+    import tendon_jax as tj
+    from experiments._common import DATA, load_runs
+    from tendon_jax import _rig, _rig_identify as ri
+
+    lines: list[str] = []
+
+    def say(s=""):
+        print(s, flush=True)
+        lines.append(s)
+
+    runs = load_runs()
+    data = tj.load_rig_data(runs, calibration_dir=DATA, open_loop=DATA / "openloop_stiffness_vs_mu.csv",
+                            closed_loop=[(DATA / "closedloop_stiffness_vs_gamma_8deg.csv", 8.0)], tip_reading="position")
+    fit = tj.fit_rig(data, ri.DEFAULT_STRUCTURE)
+    est, command = data.estimator, data.command
+    rig, dyn = ri.fit_rig_dynamics(fit.rig, runs, tip_reading=est.tip_reading)
+    say("# Probes of the kept rig model's dynamics")
+    say()
+    say(f"Kept structure ({ri.DEFAULT_STRUCTURE.label}), theta from the tip position; drives' lag "
+        f"{dyn['motor_lag_s'] * 1e3:.1f} ms, link damping {dyn['damping']:.3f} N m s/rad, replay RMSE "
+        f"{dyn['replay_rmse_deg']:.3f} deg; the read-back law: damping term {float(est.damping_scale):+.3f} K_d on a "
+        f"{float(est.velocity_filter):.2f} s filtered velocity, {est.delay} periods of delay.")
+
+    # --- A. the approach
+    say()
+    say("## A. The approach: replayed minus measured theta [deg], by window")
+    say()
+    say("| run | " + " | ".join(f"{a:g}-{b:g} s" for a, b in WINDOWS) + " |")
+    say("|---|" + "---|" * len(WINDOWS))
+    pred = ri.replay_runs(rig, runs, est.tip_reading)
+    for r, p in zip(runs, pred):
+        t, th = np.asarray(r.t), np.asarray(r.theta)
+        cells = [f"{math.degrees(_window_mean(t, p, a, b) - _window_mean(t, th, a, b)):+.3f}" for a, b in WINDOWS]
+        say(f"| {r.name.replace('regulation_', '')} | " + " | ".join(cells) + " |")
+
+    say()
+    say("The K_d >= 5 runs' reel-in: the antagonist (data L1) reeled in from a window to the 4-8 s rest, the pulling "
+        "cable (data L2) nearly still.")
+    say()
+    say("| run | from | dL antagonist [mm] | dL puller [mm] | measured dtheta [deg] | model dtheta [deg] | "
+        "implied authority [deg/mm] | model's at rest [deg/mm] |")
+    say("|---|---|---|---|---|---|---|---|")
+
+    def sensitivities(L_model):
+        # d theta / d L_j at the statics [deg/mm], model labels (cable 1 pulls, cable 2 = data L1)
+        L = jnp.asarray(L_model)
+        f = lambda LL: _rig.static_theta(rig, LL, 0.08)  # noqa: E731
+        return np.degrees(np.asarray(jax.jacfwd(f)(L))) * 1e-3
+
+    implied_all, model_s = [], None
+    for r, p in zip(runs, pred):
+        g = ri.gains_as_run(r.name)
+        if g is None or g[2] < 5:
+            continue
+        t, th = np.asarray(r.t), np.asarray(r.theta)
+        L = np.asarray(r.lengths)  # data labels: [:, 0] = L1 (antagonist), [:, 1] = L2 (puller)
+        rest = [_window_mean(t, L[:, j], 4.0, 8.0) for j in (0, 1)]
+        s = sensitivities(np.array([rest[1], rest[0]]))  # (puller, antagonist)
+        model_s = s
+        for a, b in ((2.0, 2.5), (2.5, 3.0)):
+            dla = (rest[0] - _window_mean(t, L[:, 0], a, b)) * 1e3
+            dlp = (rest[1] - _window_mean(t, L[:, 1], a, b)) * 1e3
+            dth_m = math.degrees(_window_mean(t, th, 4.0, 8.0) - _window_mean(t, th, a, b))
+            dth_p = math.degrees(_window_mean(t, p, 4.0, 8.0) - _window_mean(t, p, a, b))
+            implied = (dth_m - s[0] * dlp) / dla
+            implied_all.append(implied)
+            say(f"| {r.name.replace('regulation_', '')} | {a:g}-{b:g} s | {dla:+.2f} | {dlp:+.3f} | {dth_m:+.4f} | "
+                f"{dth_p:+.4f} | {implied:+.3f} | {s[1]:+.3f} |")
+
+    # the slow mode's criterion: b = S_antagonist * dL_antagonist/dv against the velocity filter
+    th5 = math.radians(4.95)
+    tau_f = float(est.velocity_filter)
+    say()
+    if model_s is not None and implied_all:
+        s_meas = float(np.median(implied_all))
+        say(f"Slow-mode criterion (quasi-static loop, reversed damping: unstable when b > the velocity filter's "
+            f"{tau_f:.2f} s), b = S_antagonist x dL_antagonist/dv at 5 deg:")
+        say()
+        say("| K_d | dL_antagonist/dv [mm per deg/s] | b, model's S [s] | b, the runs' S [s] |")
+        say("|---|---|---|---|")
+        for kd in (1.0, 5.0, 10.0):
+            ctrl = ri.paper_controller(math.radians(5.0), 1.0, kd, n=rig.n)
+
+            def lengths_at(v):
+                u = _rig.as_run_law(ctrl, th5, v, est).u
+                u_t = _rig.as_run_law(ctrl, th5, 0.0, est).u[..., 0]
+                return command.lengths(u, u_taut=None if est.taut_damping else u_t)
+
+            dldv = float(jax.jacfwd(lengths_at)(jnp.asarray(0.0))[1]) * 1e3 * math.radians(1.0)
+            say(f"| {kd:g} | {dldv:.3f} | {model_s[1] * dldv:.3f} | {s_meas * dldv:.3f} |")
+        say()
+        say(f"(the runs' S: the median implied authority above, {s_meas:+.3f} deg/mm, against the model's "
+            f"{model_s[1]:+.3f} deg/mm at rest)")
+
+    # --- B. the joints' friction in the dynamics
+    say()
+    say("## B. The joints' friction in the dynamics (friction_range z_c)")
+    say()
+    say("| z_c [rad] | lag [ms] | damping [N m s/rad] | replay RMSE [deg] | replay ss error rms / max [deg] | "
+        "closed loops that settle | unsettled (4-8 s std, ss minus measured [deg]) |")
+    say("|---|---|---|---|---|---|---|")
+    for z_c in ranges:
+        rz = eqx.tree_at(lambda x: x.friction_range, fit.rig, jnp.asarray(z_c, fit.rig.sigma.dtype))
+        rz, dz = ri.fit_rig_dynamics(rz, runs, tip_reading=est.tip_reading)
+        pz = ri.replay_runs(rz, runs, est.tip_reading)
+        err = np.concatenate([x - np.asarray(r.theta) for x, r in zip(pz, runs)])
+        sse = [math.degrees(_window_mean(np.asarray(r.t), x, 4.0, 8.0) - _window_mean(np.asarray(r.t), np.asarray(r.theta), 4.0, 8.0))
+               for x, r in zip(pz, runs)]
+        b = ri.closed_loop_behaviour(rz, runs, command, est)
+        uns = ", ".join(f"{x['run'].replace('regulation_', '')} ({x['std_deg']:.3f}, {x['ss_deg'] - x['measured_ss_deg']:+.3f})"
+                        for x in b["runs"] if not x["settled"])
+        say(f"| {z_c:g} | {dz['motor_lag_s'] * 1e3:.1f} | {dz['damping']:.3f} | {math.degrees(math.sqrt(np.mean(err ** 2))):.4f} | "
+            f"{math.sqrt(np.mean(np.square(sse))):.3f} / {max(map(abs, sse)):.3f} | {b['settled']}/{b['of']} | {uns or '-'} |")
+    say()
+    say(f"({time.perf_counter() - t_start:.1f} s)")
+    (out / "dynamics_probes.md").write_text("\n".join(lines) + "\n")
+    print(f"wrote {out / 'dynamics_probes.md'}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
