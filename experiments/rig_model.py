@@ -68,6 +68,8 @@ def main(argv: list[str] | None = None) -> int:
     import jax
 
     jax.config.update("jax_enable_x64", True)
+    import equinox as eqx
+    import jax.numpy as jnp
     import numpy as np
 
     import tendon_jax as tj
@@ -162,10 +164,24 @@ def main(argv: list[str] | None = None) -> int:
     # --- external validation: measurements the paper reports only in its text (never fitted)
     external = external_validation(rig, data.command, gam_meas=data.cl_sets[0][1], estimator=data.estimator)
     # --- closed-loop steady states at the runs' set-points and beyond (static, controller as run)
-    ss_pred = {}
+    # with their spread from the drives' zero: each run's taut-cable law has its own intercept
+    # (fit_rig_controller, sd over the runs), which the loop turns into theta with the sensitivity
+    # d theta_ss / d L_taut0 (implicit derivative through the Newton solve)
+    ss_pred, ss_band = {}, {}
+    sd_l0 = ((data.controller_report or {}).get("taut_law") or {}).get("run_intercept_sd_mm")
     for deg in (5.0, 10.0, 15.0) if not args.quick else (5.0,):
-        th = float(tj.closed_loop_theta(rig, paper_controller(math.radians(deg)), data.command, estimator=data.estimator))
-        ss_pred[deg] = math.degrees(th)
+        ctrl_d = paper_controller(math.radians(deg))
+
+        def ss_of(l0, ctrl_d=ctrl_d):
+            cmd = eqx.tree_at(lambda c: c.L_taut0, data.command, l0)
+            return tj.closed_loop_theta(rig, ctrl_d, cmd, estimator=data.estimator)
+
+        th, dth = jax.jvp(ss_of, (data.command.L_taut0,), (jnp.ones_like(data.command.L_taut0),))
+        ss_pred[deg] = math.degrees(float(th))
+        sens = math.degrees(float(dth)) * 1e-3  # deg per mm of the taut law's intercept
+        ss_band[deg] = {"sensitivity_deg_per_mm": sens,
+                        "sd_deg": abs(sens) * sd_l0 if sd_l0 is not None else math.nan}
+    table1_ss = _table1_steady_states()
     # --- regulation: replay (commanded lengths in) and closed loop (controller as run)
     gains = [gains_as_run(r.name) for r in runs]  # (theta*, gamma, K_d) as each run ran
     # the loop's rate as the runs ran it (their median sample interval: ~19.3 Hz; the paper says ~18)
@@ -254,7 +270,9 @@ def main(argv: list[str] | None = None) -> int:
                              "reachable_N_per_mm": [x * 1e-3 for x in tuned.reachable],
                              "measured_affine_at_gamma": at_tuned, "measured_scatter_sd": resid_sd,
                              "measured_near": [[float(a), float(b)] for a, b in zip(g_meas[near], k_meas[near])]},
-        "external_validation": external, "closed_loop_steady_state_deg": ss_pred, "regulation": reg_rows, "oscillation_5deg_Kd1": osc,
+        "external_validation": external, "closed_loop_steady_state_deg": ss_pred,
+        "closed_loop_steady_state_band": {"taut_intercept_sd_mm": sd_l0, **{f"{d:g}deg": v for d, v in ss_band.items()}},
+        "table1_steady_states_deg": table1_ss, "regulation": reg_rows, "oscillation_5deg_Kd1": osc,
         "time_s": time.perf_counter() - t0,
     }
     (out / "rig_model.json").write_text(json.dumps(report, indent=1, default=float) + "\n")
@@ -282,6 +300,21 @@ def _batched_static_theta():
     from tendon_jax._rig import static_theta
 
     return eqx.filter_jit(lambda rig, L, th0: jax.vmap(lambda l, t: static_theta(rig, l, t))(L, th0))
+
+
+def _table1_steady_states() -> dict:
+    """Table 1's steady states per set-point (the paper's text, never fitted): ``{"5": (lowest,
+    highest, mean)}`` of the 12 runs' RMS of theta [deg] (the RMS of theta itself: about its mean)."""
+    import numpy as np
+
+    from experiments._common import DATA
+
+    tab = np.genfromtxt(DATA / "paper_text" / "table1_steady_states.csv", delimiter=",", names=True)
+    out = {}
+    for d in np.unique(tab["theta_ref_deg"]):
+        x = tab["rms_deg"][tab["theta_ref_deg"] == d]
+        out[f"{d:g}"] = (float(x.min()), float(x.max()), float(x.mean()))
+    return out
 
 
 def external_validation(rig, command, gam_meas, estimator=None) -> dict:
@@ -423,8 +456,19 @@ def _write_md(path, rep, rows, data):
                      f"(rig's own affine fit {a[0]:.4f} gamma + {a[1]:.4f}) | "
                      f"{'<= 20 % (the bundled points)' if d == '8deg' else '<= 35 % (never seen)'} |")
     lines += ["", "## Closed-loop steady states (controller as run, static)", ""]
+    band = rep["closed_loop_steady_state_band"]
+    if band["taut_intercept_sd_mm"] is not None:
+        lines += [f"Each +- is one sd of the runs' own taut-cable intercepts ({band['taut_intercept_sd_mm']:.2f} mm: the "
+                  "drives' zero moved between experiments) through the loop's sensitivity to that intercept: how far "
+                  "a closed-loop steady state at a set-point no run has seen can be trusted.", ""]
     for d, th in rep["closed_loop_steady_state_deg"].items():
-        lines.append(f"- theta* = {d:g} deg: the rig settles at {th:.4f} deg")
+        b_d = band.get(f"{d:g}deg", {})
+        meas = rep["table1_steady_states_deg"].get(f"{d:g}")
+        lines.append(f"- theta* = {d:g} deg: the rig settles at {th:.4f} +- {b_d.get('sd_deg', math.nan):.2f} deg "
+                     f"({b_d.get('sensitivity_deg_per_mm', math.nan):+.3f} deg per mm of the intercept)"
+                     + (f"; Table 1's 12 runs there: {meas[0]:.2f}-{meas[1]:.2f} deg, mean {meas[2]:.3f}"
+                        + (" (never fitted)" if f"{d:g}" == "10" else " (its cells include the bundled runs)")
+                        if meas else ""))
     lines += ["", "## Regulation runs", "", "| run | measured ss | replay RMSE | replay ss err | closed-loop ss | "
               "closed-loop std | rise measured | rise closed loop |", "|---|---|---|---|---|---|---|---|"]
     for r in rep["regulation"]:

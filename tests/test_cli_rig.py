@@ -286,6 +286,12 @@ def test_rig_model_quick_predicts_the_8deg_stiffness(rig_params, tmp_path):  # r
     # the controller's taut cable as the runs show it: no damping term, the paper's calibration slope
     assert rep["estimator"]["taut_damping"] is False
     assert rep["controller"]["taut_law"]["k_taut_N_per_mm"] == pytest.approx(0.4364, rel=0.02)
+    # the closed-loop steady state's band: the runs' intercept spread through the loop's sensitivity
+    band = rep["closed_loop_steady_state_band"]
+    assert band["taut_intercept_sd_mm"] == pytest.approx(rep["controller"]["taut_law"]["run_intercept_sd_mm"])
+    b5 = band["5deg"]
+    assert 0.0 < b5["sd_deg"] == pytest.approx(abs(b5["sensitivity_deg_per_mm"]) * band["taut_intercept_sd_mm"])
+    assert abs(rep["closed_loop_steady_state_deg"]["5.0"] - rep["table1_steady_states_deg"]["5"][2]) < 2 * b5["sd_deg"]
     # The 10-deg caption: the issue's bar is 35 %. Since the taut-cable law is read back as the
     # runs show it (session 9) the kept model misses it narrowly (35.2 % read by tip position since
     # session 18, 35.4 % by tip angle; 10.9 % before, with a
