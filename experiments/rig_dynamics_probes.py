@@ -18,8 +18,8 @@ A. **The approach, and the released cable's authority near rest.** Each run's re
 B. **The joints' friction in the dynamics** (:attr:`tendon_jax.RigPlant.friction_range`, the
    elastoplastic stop operator whose small-displacement stiffness is the kept model's
    sigma (u1 + u2)): for a few pre-sliding ranges z_c, the drives' lag and the links' damping
-   refitted from the replays, the replays' rms error and steady-state errors, and the closed
-   loops as run.
+   refitted from the replays, the replays' rms error and steady-state errors, the closed
+   loops as run, and Table 1's 36 cells (the paper's text, never fitted) simulated as run.
 
 Nothing here changes the library or selects a model; it prints one line per number and writes
 ``dynamics_probes.md`` into ``--out``.
@@ -30,6 +30,7 @@ Nothing here changes the library or selects a model; it prints one line per numb
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import sys
 import time
@@ -69,7 +70,6 @@ def main(argv: list[str] | None = None) -> int:
     import jax
 
     jax.config.update("jax_enable_x64", True)
-    import equinox as eqx
     import jax.numpy as jnp
     import numpy as np
 
@@ -142,6 +142,33 @@ def main(argv: list[str] | None = None) -> int:
             say(f"| {r.name.replace('regulation_', '')} | {a:g}-{b:g} s | {dla:+.2f} | {dlp:+.3f} | {dth_m:+.4f} | "
                 f"{dth_p:+.4f} | {implied:+.3f} | {s[1]:+.3f} |")
 
+    # what the runs' steady states say about the same sensitivities: theta at rest against the
+    # commands at rest across the 5-deg runs (both cables' commands move together between runs)
+    rest = []
+    for r in runs:
+        g = ri.gains_as_run(r.name)
+        if g is None or abs(g[0] - 5.0) > 1e-9:
+            continue
+        t, L = np.asarray(r.t), np.asarray(r.lengths)
+        rest.append((_window_mean(t, L[:, 1], 4.0, 8.0) * 1e3, _window_mean(t, L[:, 0], 4.0, 8.0) * 1e3,
+                     math.degrees(_window_mean(t, np.asarray(r.theta), 4.0, 8.0))))
+    if len(rest) >= 4 and model_s is not None:
+        x = np.asarray(rest)
+        y = x[:, 2]
+        def rms(e):
+            return float(np.sqrt(np.mean(np.square(e))))
+        dl = x[:, :2] - x[:, :2].mean(axis=0)
+        model_pred = y.mean() + dl @ model_s
+        A = np.column_stack([np.ones(len(y)), dl])
+        coef, *_ = np.linalg.lstsq(A, y, rcond=None)
+        say()
+        say(f"The {len(y)} 5-deg runs at rest (4-8 s): commands spread by {np.ptp(x[:, 0]):.2f} mm (puller) and "
+            f"{np.ptp(x[:, 1]):.2f} mm (antagonist), correlation {np.corrcoef(x[:, 0], x[:, 1])[0, 1]:.2f}; theta "
+            f"about a constant: rms {rms(y - y.mean()):.4f} deg; with the model's sensitivities "
+            f"({model_s[0]:+.3f}, {model_s[1]:+.3f} deg/mm): rms {rms(y - model_pred):.4f} deg; least squares "
+            f"({coef[1]:+.3f}, {coef[2]:+.3f} deg/mm, 3 parameters on {len(y)} runs): rms {rms(y - A @ coef):.4f} deg. "
+            "The steady states do not tell the antagonist's authority apart from none; the reel-in does.")
+
     # the slow mode's criterion: b = S_antagonist * dL_antagonist/dv against the velocity filter
     th5 = math.radians(4.95)
     tau_f = float(est.velocity_filter)
@@ -168,14 +195,43 @@ def main(argv: list[str] | None = None) -> int:
             f"{model_s[1]:+.3f} deg/mm at rest)")
 
     # --- B. the joints' friction in the dynamics
+    # Table 1's 36 cells (the paper's text, never fitted: theta* = 5, 10, 15 deg x gamma x K_d), each
+    # simulated as run from rest: a cell settles like the robot when its 4-8 s std is <= 0.1 deg and
+    # its mean within 0.5 deg of the cell's reported RMS of theta (about its mean); every cell did
+    tab = np.genfromtxt(DATA / "paper_text" / "table1_steady_states.csv", delimiter=",", names=True)
+    cells = [(float(a), float(g), float(k), float(m)) for a, g, k, m in
+             zip(tab["theta_ref_deg"], tab["gamma"], tab["K_d"], tab["rms_deg"])]
+    rate = ri.runs_rate(runs)
+    batch = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *[ri.paper_controller(math.radians(a), g, k, n=fit.rig.n)
+                                                              for a, g, k, _ in cells])
+
+    @jax.jit
+    def table1_loops(rg, cs):
+        return jax.vmap(lambda c: tj.rig_closed_loop(rg, c, command, 11.0, rate, noise_std=math.radians(0.02),
+                                                     estimator=est).theta)(cs)
+
+    def table1_settle(rg):
+        th = np.degrees(np.asarray(table1_loops(rg, batch)))
+        t = np.arange(th.shape[1]) / rate
+        w = (t >= 4.0) & (t <= 8.0)
+        ok = [bool(np.all(np.isfinite(x)) and np.std(x[w]) <= ri.SETTLE_STD_DEG and abs(np.mean(x[w]) - c[3]) <= ri.SETTLE_ERR_DEG)
+              for x, c in zip(th, cells)]
+        fails = [f"{c[0]:g}/{c[1]:g}/{c[2]:g}" for c, o in zip(cells, ok) if not o]
+        return sum(ok), fails
+
     say()
     say("## B. The joints' friction in the dynamics (friction_range z_c)")
     say()
+    say("Table 1's cells: the paper's 36 closed-loop runs (theta* / gamma / K_d), never fitted, each simulated as run "
+        "from rest; a cell settles like the robot with a 4-8 s std <= 0.1 deg and a mean within 0.5 deg of the "
+        "reported one (the robot: all 36).")
+    say()
     say("| z_c [rad] | lag [ms] | damping [N m s/rad] | replay RMSE [deg] | replay ss error rms / max [deg] | "
-        "closed loops that settle | unsettled (4-8 s std, ss minus measured [deg]) |")
-    say("|---|---|---|---|---|---|---|")
+        "closed loops that settle | unsettled (4-8 s std, ss minus measured [deg]) | Table 1's cells that settle | "
+        "Table 1's cells that do not |")
+    say("|---|---|---|---|---|---|---|---|---|")
     for z_c in ranges:
-        rz = eqx.tree_at(lambda x: x.friction_range, fit.rig, jnp.asarray(z_c, fit.rig.sigma.dtype))
+        rz = dataclasses.replace(fit.rig, friction_range=z_c)  # a static field: one program per value
         rz, dz = ri.fit_rig_dynamics(rz, runs, tip_reading=est.tip_reading)
         pz = ri.replay_runs(rz, runs, est.tip_reading)
         err = np.concatenate([x - np.asarray(r.theta) for x, r in zip(pz, runs)])
@@ -184,8 +240,10 @@ def main(argv: list[str] | None = None) -> int:
         b = ri.closed_loop_behaviour(rz, runs, command, est)
         uns = ", ".join(f"{x['run'].replace('regulation_', '')} ({x['std_deg']:.3f}, {x['ss_deg'] - x['measured_ss_deg']:+.3f})"
                         for x in b["runs"] if not x["settled"])
+        n_t1, t1_fails = table1_settle(rz)
         say(f"| {z_c:g} | {dz['motor_lag_s'] * 1e3:.1f} | {dz['damping']:.3f} | {math.degrees(math.sqrt(np.mean(err ** 2))):.4f} | "
-            f"{math.sqrt(np.mean(np.square(sse))):.3f} / {max(map(abs, sse)):.3f} | {b['settled']}/{b['of']} | {uns or '-'} |")
+            f"{math.sqrt(np.mean(np.square(sse))):.3f} / {max(map(abs, sse)):.3f} | {b['settled']}/{b['of']} | {uns or '-'} | "
+            f"{n_t1}/{len(cells)} | {', '.join(t1_fails) or '-'} |")
     say()
     say(f"({time.perf_counter() - t_start:.1f} s)")
     (out / "dynamics_probes.md").write_text("\n".join(lines) + "\n")

@@ -226,6 +226,8 @@ def main(argv: list[str] | None = None) -> int:
             L_act, y = x[:2], x[2:2 + 2 * n]
             st = _rig.PeriodState(x[2 + 2 * n], x[3 + 2 * n], x[4 + 2 * n:].reshape(d, 2))
             L_app, st, _ = _rig.control_period(ctrl, command, st, jnp.mean(y[:n]), period, est)
+            # the friction anchor restarts at q each period: right for this rig (friction_range = 0, no
+            # friction in the dynamics); a rig with friction_range > 0 would need it in the state x
             L_act, y, _ = _rig._rig_substeps(rg, geo, (L_act, y, y[:n]), L_app, period / substeps, substeps, True)
             return jnp.concatenate([L_act, y, st.theta_prev[None], st.v_filt[None], st.pending.ravel()])
 

@@ -52,6 +52,9 @@ def rig_simulate(args, spec, template, command) -> int:
     if args.u_max is not None:
         ctrl = eqx.tree_at(lambda c: c.u_max, ctrl, jnp.asarray(float(args.u_max)))
     est = spec.estimator if spec.estimator is not None else Estimator()
+    if args.solver == "diffrax" and spec.rig.friction_range > 0:
+        raise CliError(f"--solver diffrax: {spec.path}: rig.friction_range = {spec.rig.friction_range:g} rad (the joints' "
+                       "friction in the dynamics), which the diffrax core does not carry; use --solver fast")
     solver = rig_solver_options() if args.solver == "diffrax" else None
 
     from ._cli_cache import cached_program

@@ -35,6 +35,8 @@ Everything here is a pure function of equinox modules: jit, vmap and grad go thr
 
 from __future__ import annotations
 
+import math
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -100,6 +102,17 @@ class LengthCommand(eqx.Module):
         return jnp.stack([l1, l2], axis=-1)
 
 
+def _static_number(x):
+    # a number (Python, numpy or a concrete 0-d array) as a float for a static field; anything else
+    # is left as given for __check_init__ to refuse with the field's name
+    if isinstance(x, bool):
+        return x
+    try:
+        return float(x) if np.ndim(x) == 0 else x
+    except (TypeError, ValueError, jax.errors.ConcretizationTypeError):
+        return x
+
+
 class RigPlant(eqx.Module):
     """The robot as the rig drives it: mechanics plus length-driven elastic unilateral cables.
 
@@ -112,12 +125,6 @@ class RigPlant(eqx.Module):
     - ``taut_length``: ``(2,)`` Lambda_j, commanded length at which cable j is just taut at q = 0 [m];
     - ``u_floor``: residual tension of a slack cable [N];
     - ``sigma``: pre-sliding joint-friction stiffness per newton of total cable load [N m/rad/N];
-    - ``friction_range``: the joints' pre-sliding range z_c [rad] in the dynamics: each joint is
-      held by an elastoplastic spring -sigma (u1 + u2) clip(q_i - a_i, -z_c, z_c) whose anchor a_i
-      slips once |q_i - a_i| reaches z_c (a stop operator: the Coulomb level sigma (u1 + u2) z_c grows
-      with the load as the stiffness does). 0 (the default): the friction acts in the
-      small-displacement stiffness only (the push protocols), not in :func:`rig_replay` and
-      :func:`rig_closed_loop`;
     - ``motor_lag``: first-order time constant of the drives' position loop [s];
     - ``knee``: width w of the slack/taut transition [m] (a softplus knee: 0.2 mm is a sharp
       one-sided spring; a wider knee is a progressive cable, soft at low tension); one value for
@@ -126,6 +133,14 @@ class RigPlant(eqx.Module):
       u_floor + k e + k_progressive e^2 / 2 on the effective stretch e = w softplus(s / w), so the
       stiffness grows from k by k_progressive per metre of stretch (a braided or sheathed cable
       that stiffens as it loads); 0 (the default) is a linear taut branch;
+    - ``friction_range``: the joints' pre-sliding range z_c [rad] in the dynamics: each joint is
+      held by an elastoplastic spring -sigma (u1 + u2) clip(q_i - a_i, -z_c, z_c) whose anchor a_i
+      slips once |q_i - a_i| reaches z_c (a stop operator: the Coulomb level sigma (u1 + u2) z_c grows
+      with the load as the stiffness does). 0 (the default): the friction acts in the
+      small-displacement stiffness only (the push protocols), not in :func:`rig_replay` and
+      :func:`rig_closed_loop`. Static (a Python float: a rig without it compiles no friction
+      terms; each value compiles its own program). The quasi-static loops (``dynamic=False``)
+      and the diffrax core do not carry it (the latter refuses a rig with z_c > 0);
     - ``substeps`` (static): ROS2 steps per sample interval or control period that
       :func:`rig_replay` and :func:`rig_closed_loop` take by default (8: within 0.015 deg of 32 on
       the bundled runs' fitted rig). A near-rigid cable needs more (its step otherwise diverges or
@@ -138,10 +153,10 @@ class RigPlant(eqx.Module):
     taut_length: Float[Array, " 2"] = eqx.field(converter=_as_float_array)
     u_floor: Float[Array, ""] = eqx.field(converter=_as_float_array)
     sigma: Float[Array, ""] = eqx.field(converter=_as_float_array, default=0.0)
-    friction_range: Float[Array, ""] = eqx.field(converter=_as_float_array, default=0.0)
     motor_lag: Float[Array, ""] = eqx.field(converter=_as_float_array, default=0.05)
     knee: Float[Array, ""] = eqx.field(converter=lambda x: _as_float_array(2e-4 if x is None else x), default=2e-4)
     k_progressive: Float[Array, ""] = eqx.field(converter=_as_float_array, default=0.0)
+    friction_range: float = eqx.field(static=True, converter=_static_number, default=0.0)
     substeps: int = eqx.field(static=True, default=8)
 
     def __check_init__(self):
@@ -156,7 +171,9 @@ class RigPlant(eqx.Module):
         check_finite("taut_length", self.taut_length)
         check_positive("u_floor", self.u_floor, allow_zero=True)
         check_positive("sigma", self.sigma, allow_zero=True)
-        check_positive("friction_range", self.friction_range, allow_zero=True)
+        z = self.friction_range
+        if not (isinstance(z, float) and math.isfinite(z) and z >= 0.0):
+            raise ValueError(f"friction_range: expected a finite number >= 0 [rad] (the joints' pre-sliding range), got {z!r}")
         check_positive("motor_lag", self.motor_lag)
         check_positive("knee", self.knee)
         check_positive("k_progressive", self.k_progressive, allow_zero=True)
@@ -710,10 +727,14 @@ def friction_torque(rig: RigPlant, q, lengths, anchor) -> Float[Array, " n"]:
     (0: no friction torque). See :func:`friction_slip` for the anchor's update.
     """
     k_f = rig.sigma * jnp.sum(cable_tensions(rig, q, lengths))
-    tau = -k_f * jnp.clip(q - anchor, -rig.friction_range, rig.friction_range)
-    # z_c = 0: no torque and no Jacobian either (clip's derivative at a tie is not 0, and the
-    # ROS2 step uses the Jacobian): the dynamics then do not see the friction at all
-    return jnp.where(rig.friction_range > 0, tau, jnp.zeros_like(tau))
+    x = q - anchor
+    z_c = rig.friction_range
+    # clip(x, -z_c, z_c), with the stuck/slipping decision made with a margin: its derivative (the
+    # ROS2 step's Jacobian) is 1 strictly inside and 0 on the edge where the anchor has just
+    # slipped, so rounding cannot flip it between runs (jnp.clip's is 0.5 at a tie); the value
+    # differs from the clip by at most 1e-9 z_c
+    stuck = jnp.abs(x) < z_c * (1.0 - 1e-9)
+    return -k_f * jnp.where(stuck, x, jnp.sign(x) * z_c)
 
 
 def friction_slip(rig: RigPlant, q, anchor) -> Float[Array, " n"]:
@@ -736,7 +757,8 @@ def _rig_substeps(rig: RigPlant, geo, state, L_app, h, substeps: int, dynamic: b
         L_act = _motor(L_act, L_app, h, rig.motor_lag)
         if dynamic:
             u_of = lambda q, v: (cable_tensions(rig, q, L_act), None)  # noqa: E731
-            jt = lambda q, v: friction_torque(rig, q, L_act, a)  # noqa: E731
+            # no friction terms at all for z_c = 0 (static): the step is the frictionless one
+            jt = None if rig.friction_range == 0.0 else (lambda q, v: friction_torque(rig, q, L_act, a))  # noqa: E731
             y, _ = ros2_step_fast(rig.robot, geo, u_of, None, y, h, joint_torque=jt)
         else:
             th = static_theta(rig, L_act, jnp.mean(y[:n]))
@@ -840,24 +862,18 @@ def rig_closed_loop(rig: RigPlant, ctrl: Controller, command: LengthCommand, dur
     :class:`~tendon_jax.SolverOptions` (use :func:`rig_solver_options`: the default chord
     iteration stalls at the slack knee), the adaptive diffrax core over the period (the drives'
     lag in closed form inside the solve; a failed solve gives NaN from there on; not for a rig
-    whose joints' friction acts in the dynamics, :attr:`RigPlant.friction_range` > 0: refused,
-    or NaN where friction_range is traced). ``duration``
+    whose joints' friction acts in the dynamics, :attr:`RigPlant.friction_range` > 0: refused). ``duration``
     [s], ``rate`` [Hz]. Starts at rest with the drives at ``lengths0`` [m] (default: the
     command for zero tension). Sampled once per period (``t = k / rate``).
     """
     from ._fast import geometry
 
     substeps = rig.substeps if substeps is None else substeps
-    if solver is not None:
-        try:
-            z_c = float(rig.friction_range)
-        except (TypeError, jax.errors.ConcretizationTypeError):
-            z_c = 0.0  # traced: a friction_range > 0 gives NaN (below)
-        if z_c > 0:
-            raise ValueError(
-                f"solver: the diffrax core does not carry the joints' friction state; this rig has "
-                f"friction_range = {rig.friction_range} rad (use the fast scheme, solver=None, or a rig with "
-                "friction_range = 0)")
+    if solver is not None and rig.friction_range > 0:  # static: known here even under jit
+        raise ValueError(
+            f"solver: the diffrax core does not carry the joints' friction state; this rig has "
+            f"friction_range = {rig.friction_range} rad (use the fast scheme, solver=None, or a rig with "
+            "friction_range = 0)")
     n = rig.n
     period = 1.0 / rate
     steps = int(round(duration * rate)) + 1
@@ -878,7 +894,7 @@ def rig_closed_loop(rig: RigPlant, ctrl: Controller, command: LengthCommand, dur
             L_act, y, a = _rig_substeps(rig, geo, (L_act, y, a), L_app, period / substeps, substeps, dynamic)
         else:
             (L_act, y), ok = _rig_period_diffrax(rig, (L_act, y), L_app, k * period, period, solver)
-            y = jnp.where(ok & (rig.friction_range == 0), y, jnp.nan)
+            y = jnp.where(ok, y, jnp.nan)
         return (L_act, y, a, st), out
 
     st0 = initial_period_state(jnp.mean(y0[:n]), L0, estimator)

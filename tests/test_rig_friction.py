@@ -118,10 +118,45 @@ def test_friction_range_in_params_files_and_its_checks():
         rig_from_dict(rig.robot, {**d, "friction_range": -1e-3})
     with pytest.raises(ValueError, match="friction_range"):
         rig_from_dict(rig.robot, {**d, "friction_range": "x"})
-    ctrl = tj.paper_controller(0.05, gamma=1.0)
+    with pytest.raises(ValueError, match="friction_range: expected a finite number >= 0"):
+        make_rig(friction_range=-1e-3)
+    with pytest.raises(ValueError, match="friction_range: expected a finite number >= 0"):
+        make_rig(friction_range=float("nan"))
+    assert make_rig(friction_range=np.float32(3e-4)).friction_range == pytest.approx(3e-4)  # a static Python float
+
+
+def test_the_closed_loop_carries_the_anchor_as_a_replay_of_its_own_commands_does():
+    """rig_closed_loop with friction: its theta equals rig_replay's on the commands it applied (the
+    same substeps, the same stop operator carried across periods), and differs from the
+    frictionless loop's; the diffrax core refuses such a rig, also under jit."""
+    rig = dataclasses.replace(make_rig(sigma=2.0, friction_range=2e-3), substeps=4)
+    ctrl = tj.paper_controller(0.05, gamma=1.0, K_d=0.1)
     cmd = tj.LengthCommand.paper()
-    with pytest.raises(ValueError, match="friction_range = 0.0003"):
-        tj.rig_closed_loop(rig, ctrl, cmd, 0.5, solver=tj.rig_solver_options())
-    # the fast scheme carries the anchor through the closed loop
-    tr = tj.rig_closed_loop(dataclasses.replace(rig, substeps=4), ctrl, cmd, 0.5)
+    loop = jax.jit(lambda r, c: tj.rig_closed_loop(r, c, cmd, 1.5))
+    tr = loop(rig, ctrl)
+    rp = tj.rig_replay(rig, tr.t, tr.command, substeps=4)
     assert np.all(np.isfinite(np.asarray(tr.theta)))
+    # the loop applies command k over [t_k, t_k+1]; the replay starts at rest at the first command, as the loop does
+    np.testing.assert_allclose(np.asarray(rp.theta), np.asarray(tr.theta), atol=1e-12)
+    free = loop(dataclasses.replace(rig, friction_range=0.0), ctrl)
+    assert np.max(np.abs(np.asarray(free.theta) - np.asarray(tr.theta))) > 1e-4
+    with pytest.raises(ValueError, match="friction_range = 0.002"):
+        jax.jit(lambda c: tj.rig_closed_loop(rig, c, cmd, 0.5, solver=tj.rig_solver_options()))(ctrl)
+
+
+def test_simulate_refuses_the_diffrax_core_for_a_rig_with_friction(tmp_path, capsys):
+    import json
+    from pathlib import Path
+
+    from tendon_jax.cli import main
+
+    doc = json.loads((Path(__file__).parent / "data" / "stiff_cable_rig.json").read_text())
+    doc["rig"]["friction_range"] = 3e-4
+    p = tmp_path / "fric.json"
+    p.write_text(json.dumps(doc))
+    out = tmp_path / "r.csv"
+    assert main(["simulate", "--theta-ref", "5", "--duration", "1", "--params", str(p), "--solver", "diffrax",
+                 "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "rig.friction_range = 0.0003" in err and "--solver fast" in err and len(err.strip().splitlines()) == 1
+    assert not out.exists()
