@@ -20,11 +20,13 @@ B. **The joints' friction in the dynamics** (:attr:`tendon_jax.RigPlant.friction
    sigma (u1 + u2)): for a few pre-sliding ranges z_c, the drives' lag and the links' damping
    refitted from the replays, the replays' rms error and steady-state errors, the closed
    loops as run, and Table 1's 36 cells (the paper's text, never fitted) simulated as run.
+C. **z_c chosen without the run it predicts**: leave one bundled run out, choose z_c by the other
+   runs' closed loops as run, and ask whether the held-out run settles with it.
 
 Nothing here changes the library or selects a model; it prints one line per number and writes
 ``dynamics_probes.md`` into ``--out``.
 
-    python experiments/rig_dynamics_probes.py [--out DIR] [--ranges 0,1e-4,3e-4,1e-3]
+    python experiments/rig_dynamics_probes.py [--out DIR] [--ranges 0,1e-4,2e-4,3e-4,5e-4,1e-3]
 """
 
 from __future__ import annotations
@@ -54,7 +56,7 @@ def _window_mean(t, x, a, b):
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default=str(HERE / "out" / "rig_dynamics_probes"), help="output folder")
-    ap.add_argument("--ranges", default="0,1e-4,3e-4,1e-3",
+    ap.add_argument("--ranges", default="0,1e-4,2e-4,3e-4,5e-4,1e-3",
                     help="probe B's pre-sliding ranges z_c [rad], comma-separated (default: %(default)s)")
     args = ap.parse_args(argv)
     try:
@@ -230,6 +232,7 @@ def main(argv: list[str] | None = None) -> int:
         "closed loops that settle | unsettled (4-8 s std, ss minus measured [deg]) | Table 1's cells that settle | "
         "Table 1's cells that do not |")
     say("|---|---|---|---|---|---|---|---|---|")
+    per_range = {}  # z_c -> each bundled run's closed loop as run (for C)
     for z_c in ranges:
         rz = dataclasses.replace(fit.rig, friction_range=z_c)  # a static field: one program per value
         rz, dz = ri.fit_rig_dynamics(rz, runs, tip_reading=est.tip_reading)
@@ -240,10 +243,43 @@ def main(argv: list[str] | None = None) -> int:
         b = ri.closed_loop_behaviour(rz, runs, command, est)
         uns = ", ".join(f"{x['run'].replace('regulation_', '')} ({x['std_deg']:.3f}, {x['ss_deg'] - x['measured_ss_deg']:+.3f})"
                         for x in b["runs"] if not x["settled"])
+        per_range[z_c] = b["runs"]
         n_t1, t1_fails = table1_settle(rz)
         say(f"| {z_c:g} | {dz['motor_lag_s'] * 1e3:.1f} | {dz['damping']:.3f} | {math.degrees(math.sqrt(np.mean(err ** 2))):.4f} | "
             f"{math.sqrt(np.mean(np.square(sse))):.3f} / {max(map(abs, sse)):.3f} | {b['settled']}/{b['of']} | {uns or '-'} | "
             f"{n_t1}/{len(cells)} | {', '.join(t1_fails) or '-'} |")
+    # --- C. z_c chosen without the run it predicts: leave one run out over the bundled closed loops
+    if len(ranges) > 1:
+        say()
+        say("## C. z_c chosen by leave-one-run-out over the bundled closed loops")
+        say()
+        say("Each fold chooses z_c from the other runs' closed loops as run (the most that settle like the robot, "
+            "then the smallest mean |steady-state error|, then the smaller z_c) and predicts the held-out run with "
+            "it. The lag and damping are each z_c's fit to all the runs' replays (part B), which the replays leave "
+            "nearly unchanged.")
+        say()
+        say("| held-out run | z_c chosen [rad] | held-out run settles (std, ss minus measured [deg]) | with z_c = 0 |")
+        say("|---|---|---|---|")
+        names = [x["run"] for x in per_range[ranges[0]]]
+        n_ok = n_ok0 = 0
+        chosen = []
+        z0 = min(ranges)
+        for i, nm in enumerate(names):
+            def score(z):
+                rows = [x for j, x in enumerate(per_range[z]) if j != i]
+                errs = [abs(x["ss_deg"] - x["measured_ss_deg"]) for x in rows if math.isfinite(x["ss_deg"])]
+                return (-sum(x["settled"] for x in rows), float(np.mean(errs)) if errs else math.inf, z)
+            z = min(ranges, key=score)
+            chosen.append(z)
+            x, x0 = per_range[z][i], per_range[z0][i]
+            n_ok += x["settled"]
+            n_ok0 += x0["settled"]
+            say(f"| {nm.replace('regulation_', '')} | {z:g} | {'yes' if x['settled'] else 'no'} ({x['std_deg']:.3f}, "
+                f"{x['ss_deg'] - x['measured_ss_deg']:+.3f}) | {'yes' if x0['settled'] else 'no'} ({x0['std_deg']:.3f}, "
+                f"{x0['ss_deg'] - x0['measured_ss_deg']:+.3f}) |")
+        say()
+        say(f"Held out: {n_ok} of {len(names)} runs settle like the robot with the z_c their folds chose "
+            f"(chosen: {', '.join(f'{z:g}' for z in sorted(set(chosen)))}), {n_ok0} with z_c = {z0:g}.")
     say()
     say(f"({time.perf_counter() - t_start:.1f} s)")
     (out / "dynamics_probes.md").write_text("\n".join(lines) + "\n")
