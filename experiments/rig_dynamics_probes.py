@@ -199,7 +199,8 @@ def main(argv: list[str] | None = None) -> int:
     # --- B. the joints' friction in the dynamics
     # Table 1's 36 cells (the paper's text, never fitted: theta* = 5, 10, 15 deg x gamma x K_d), each
     # simulated as run from rest: a cell settles like the robot when its 4-8 s std is <= 0.1 deg and
-    # its mean within 0.5 deg of the cell's reported RMS of theta (about its mean); every cell did
+    # its mean within 0.5 deg of the cell's reported RMS of theta (about its mean); the robot's own
+    # [min, max] over 4-8 s spans under 0.4 deg in 32 of the 36 cells
     tab = np.genfromtxt(DATA / "paper_text" / "table1_steady_states.csv", delimiter=",", names=True)
     cells = [(float(a), float(g), float(k), float(m)) for a, g, k, m in
              zip(tab["theta_ref_deg"], tab["gamma"], tab["K_d"], tab["rms_deg"])]
@@ -226,7 +227,7 @@ def main(argv: list[str] | None = None) -> int:
     say()
     say("Table 1's cells: the paper's 36 closed-loop runs (theta* / gamma / K_d), never fitted, each simulated as run "
         "from rest; a cell settles like the robot with a 4-8 s std <= 0.1 deg and a mean within 0.5 deg of the "
-        "reported one (the robot: all 36).")
+        "reported one (the robot's own [min, max] over 4-8 s spans under 0.4 deg in 32 of the 36 cells).")
     say()
     say("| z_c [rad] | lag [ms] | damping [N m s/rad] | replay RMSE [deg] | replay ss error rms / max [deg] | "
         "closed loops that settle | unsettled (4-8 s std, ss minus measured [deg]) | Table 1's cells that settle | "
