@@ -255,20 +255,21 @@ def main(argv: list[str] | None = None) -> int:
         say("## C. z_c chosen by leave-one-run-out over the bundled closed loops")
         say()
         say("Each fold chooses z_c from the other runs' closed loops as run (the most that settle like the robot, "
-            "then the smallest mean |steady-state error|, then the smaller z_c) and predicts the held-out run with "
-            "it. The lag and damping are each z_c's fit to all the runs' replays (part B), which the replays leave "
-            "nearly unchanged.")
+            "then the smallest mean |steady-state error| of those that settle, then the smaller z_c) and predicts the "
+            "held-out run with it. The statics, the lag and the damping are each z_c's fit to all nine runs (part B; "
+            "the replays leave the lag and damping nearly unchanged): only z_c is chosen without the held-out run.")
         say()
-        say("| held-out run | z_c chosen [rad] | held-out run settles (std, ss minus measured [deg]) | with z_c = 0 |")
+        z0 = min(ranges)
+        say(f"| held-out run | z_c chosen [rad] | held-out run settles (std, ss minus measured [deg]) | with z_c = {z0:g} |")
         say("|---|---|---|---|")
         names = [x["run"] for x in per_range[ranges[0]]]
         n_ok = n_ok0 = 0
         chosen = []
-        z0 = min(ranges)
         for i, nm in enumerate(names):
             def score(z):
                 rows = [x for j, x in enumerate(per_range[z]) if j != i]
-                errs = [abs(x["ss_deg"] - x["measured_ss_deg"]) for x in rows if math.isfinite(x["ss_deg"])]
+                # the steady-state error of the runs that settle (an oscillating loop's mean is no steady state)
+                errs = [abs(x["ss_deg"] - x["measured_ss_deg"]) for x in rows if x["settled"]]
                 return (-sum(x["settled"] for x in rows), float(np.mean(errs)) if errs else math.inf, z)
             z = min(ranges, key=score)
             chosen.append(z)

@@ -165,10 +165,20 @@ def main(argv: list[str] | None = None) -> int:
     external = external_validation(rig, data.command, gam_meas=data.cl_sets[0][1], estimator=data.estimator)
     # --- closed-loop steady states at the runs' set-points and beyond (static, controller as run)
     # with their spread from the drives' zero: each run's taut-cable law has its own intercept
-    # (fit_rig_controller, sd over the runs), which the loop turns into theta with the sensitivity
-    # d theta_ss / d L_taut0 (implicit derivative through the Newton solve)
+    # (fit_rig_controller), which the loop turns into theta with the sensitivity d theta_ss / d L_taut0
+    # (implicit derivative through the Newton solve). Two spreads: within the runs of one set-point
+    # (pooled, the eight 5-deg runs: one series of experiments) and over all the runs (the 15-deg
+    # run's intercept sits 1.6 mm below: a shift between series, which one run cannot measure)
     ss_pred, ss_band = {}, {}
-    sd_l0 = ((data.controller_report or {}).get("taut_law") or {}).get("run_intercept_sd_mm")
+    taut = (data.controller_report or {}).get("taut_law") or {}
+    sd_l0 = taut.get("run_intercept_sd_mm")
+    icepts = taut.get("run_intercepts_mm") or []
+    setpts = [g[0] for g in (gains_as_run(r.name) for r in runs) if g is not None]
+    sd_within = None
+    if len(icepts) == len(setpts) and icepts:
+        dev = [x - np.mean([y for y, t in zip(icepts, setpts) if t == s_]) for x, s_ in zip(icepts, setpts)]
+        dof = len(icepts) - len(set(setpts))
+        sd_within = float(np.sqrt(np.sum(np.square(dev)) / dof)) if dof > 0 else None
     for deg in (5.0, 10.0, 15.0) if not args.quick else (5.0,):
         ctrl_d = paper_controller(math.radians(deg))
 
@@ -180,7 +190,8 @@ def main(argv: list[str] | None = None) -> int:
         ss_pred[deg] = math.degrees(float(th))
         sens = math.degrees(float(dth)) * 1e-3  # deg per mm of the taut law's intercept
         ss_band[deg] = {"sensitivity_deg_per_mm": sens,
-                        "sd_deg": abs(sens) * sd_l0 if sd_l0 is not None else math.nan}
+                        "sd_deg": abs(sens) * sd_l0 if sd_l0 is not None else math.nan,
+                        "sd_within_deg": abs(sens) * sd_within if sd_within is not None else math.nan}
     table1_ss = _table1_steady_states()
     # --- regulation: replay (commanded lengths in) and closed loop (controller as run)
     gains = [gains_as_run(r.name) for r in runs]  # (theta*, gamma, K_d) as each run ran
@@ -271,7 +282,8 @@ def main(argv: list[str] | None = None) -> int:
                              "measured_affine_at_gamma": at_tuned, "measured_scatter_sd": resid_sd,
                              "measured_near": [[float(a), float(b)] for a, b in zip(g_meas[near], k_meas[near])]},
         "external_validation": external, "closed_loop_steady_state_deg": ss_pred,
-        "closed_loop_steady_state_band": {"taut_intercept_sd_mm": sd_l0, **{f"{d:g}deg": v for d, v in ss_band.items()}},
+        "closed_loop_steady_state_band": {"taut_intercept_sd_mm": sd_l0, "taut_intercept_sd_within_mm": sd_within,
+                                          **{f"{d:g}deg": v for d, v in ss_band.items()}},
         "table1_steady_states_deg": table1_ss, "regulation": reg_rows, "oscillation_5deg_Kd1": osc,
         "time_s": time.perf_counter() - t0,
     }
@@ -457,17 +469,23 @@ def _write_md(path, rep, rows, data):
                      f"{'<= 20 % (the bundled points)' if d == '8deg' else '<= 35 % (never seen)'} |")
     lines += ["", "## Closed-loop steady states (controller as run, static)", ""]
     band = rep["closed_loop_steady_state_band"]
-    if band["taut_intercept_sd_mm"] is not None:
-        lines += [f"Each +- is one sd of the runs' own taut-cable intercepts ({band['taut_intercept_sd_mm']:.2f} mm: the "
-                  "drives' zero moved between experiments) through the loop's sensitivity to that intercept: how far "
-                  "a closed-loop steady state at a set-point no run has seen can be trusted.", ""]
+    have_band = band["taut_intercept_sd_mm"] is not None
+    if have_band:
+        w = band.get("taut_intercept_sd_within_mm")
+        lines += [f"Each +- is one sd of the runs' own taut-cable intercepts (the drives' zero) through the loop's "
+                  f"sensitivity to that intercept: first within the runs of one set-point ({w if w is not None else math.nan:.2f} mm, "
+                  f"pooled: one series of experiments), then over all the runs ({band['taut_intercept_sd_mm']:.2f} mm: the "
+                  "15-deg run's intercept sits 1.6 mm below the others, a shift between series that one run cannot "
+                  "measure). How far a closed-loop steady state at a set-point no run has seen can be trusted.", ""]
     for d, th in rep["closed_loop_steady_state_deg"].items():
         b_d = band.get(f"{d:g}deg", {})
         meas = rep["table1_steady_states_deg"].get(f"{d:g}")
-        lines.append(f"- theta* = {d:g} deg: the rig settles at {th:.4f} +- {b_d.get('sd_deg', math.nan):.2f} deg "
+        pm = (f" +- {b_d.get('sd_within_deg', math.nan):.2f} / +- {b_d.get('sd_deg', math.nan):.2f} deg" if have_band
+              else " deg (no band: the taut law has no per-run intercepts)")
+        lines.append(f"- theta* = {d:g} deg: the rig settles at {th:.4f}{pm} "
                      f"({b_d.get('sensitivity_deg_per_mm', math.nan):+.3f} deg per mm of the intercept)"
                      + (f"; Table 1's 12 runs there: {meas[0]:.2f}-{meas[1]:.2f} deg, mean {meas[2]:.3f}"
-                        + (" (never fitted)" if f"{d:g}" == "10" else " (its cells include the bundled runs)")
+                        + (" (never fitted)" if f"{d:g}" == "10" else " (some of its cells are bundled runs)")
                         if meas else ""))
     lines += ["", "## Regulation runs", "", "| run | measured ss | replay RMSE | replay ss err | closed-loop ss | "
               "closed-loop std | rise measured | rise closed loop |", "|---|---|---|---|---|---|---|---|"]

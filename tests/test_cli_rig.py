@@ -290,7 +290,12 @@ def test_rig_model_quick_predicts_the_8deg_stiffness(rig_params, tmp_path):  # r
     band = rep["closed_loop_steady_state_band"]
     assert band["taut_intercept_sd_mm"] == pytest.approx(rep["controller"]["taut_law"]["run_intercept_sd_mm"])
     b5 = band["5deg"]
+    assert b5["sensitivity_deg_per_mm"] == pytest.approx(0.24, abs=0.03)  # the kept loop's (d theta_ss / d L_taut0)
     assert 0.0 < b5["sd_deg"] == pytest.approx(abs(b5["sensitivity_deg_per_mm"]) * band["taut_intercept_sd_mm"])
+    # within one set-point's runs (the eight 5-deg ones) the intercepts spread far less than over all nine
+    icepts = np.asarray(rep["controller"]["taut_law"]["run_intercepts_mm"])
+    assert band["taut_intercept_sd_within_mm"] < 0.5 * band["taut_intercept_sd_mm"]
+    assert band["taut_intercept_sd_within_mm"] <= np.ptp(np.sort(icepts)[1:])  # the 15-deg run's is the lowest
     assert abs(rep["closed_loop_steady_state_deg"]["5.0"] - rep["table1_steady_states_deg"]["5"][2]) < 2 * b5["sd_deg"]
     # The 10-deg caption: the bar is 35 %. Since the taut-cable law is read back as the
     # runs show it (session 9) the kept model misses it narrowly (35.2 % read by tip position since

@@ -379,6 +379,28 @@ def test_closed_loop_reads_the_tracker_as_the_estimator_says():
     assert d[-1] < 0.02 * d.max()
 
 
+def test_closed_loop_steady_state_derivative_matches_central_differences():
+    """d theta_ss / d L_taut0 by jax.jvp through closed_loop_theta (the Newton solve's implicit
+    derivative; experiments/rig_model.py's steady-state band) against central differences of
+    converged solves."""
+    import equinox as eqx
+
+    rig = make_rig()
+    ctrl = tj.paper_controller(math.radians(5), gamma=1.0)
+    est = tj.Estimator(position_gain=5.0, delay=2, damping_scale=-0.85, velocity_filter=0.5)
+    command = tj.LengthCommand.paper(L_taut0=0.2485)
+
+    def ss(l0):
+        return tj.closed_loop_theta(rig, ctrl, eqx.tree_at(lambda c: c.L_taut0, command, l0), estimator=est)
+
+    l0 = jnp.asarray(0.2485)
+    th, dth = jax.jvp(ss, (l0,), (jnp.ones_like(l0),))
+    h = 1e-6
+    fd = (float(ss(l0 + h)) - float(ss(l0 - h))) / (2 * h)
+    assert abs(float(dth)) > 1.0  # rad per m: the intercept moves the loop's rest
+    assert float(dth) == pytest.approx(fd, rel=1e-4)
+
+
 def test_control_period_delay_and_velocity():
     ctrl = tj.paper_controller(math.radians(5), gamma=1.0, K_d=0.5)
     command = tj.LengthCommand.paper(L_taut0=0.2485)
