@@ -763,7 +763,8 @@ def _rig_substeps(rig: RigPlant, geo, state, L_app, h, substeps: int, dynamic: b
         else:
             th = static_theta(rig, L_act, jnp.mean(y[:n]))
             y = jnp.concatenate([th * jnp.ones((n,), y.dtype), jnp.zeros((n,), y.dtype)])
-        return (L_act, y, friction_slip(rig, y[:n], a)), None
+        # z_c = 0: the anchor is q itself (what the stop operator gives), without computing it
+        return (L_act, y, y[:n] if rig.friction_range == 0.0 else friction_slip(rig, y[:n], a)), None
 
     return jax.lax.scan(sub, state, None, length=substeps)[0]
 

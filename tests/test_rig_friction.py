@@ -8,6 +8,7 @@ inside the Coulomb band; and with friction_range = 0 the dynamics do not see the
 
 import dataclasses
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -27,9 +28,13 @@ def make_rig(sigma=0.5, friction_range=0.0):
                        sigma=sigma, motor_lag=0.01, knee=2e-4, friction_range=friction_range)
 
 
+#: one compiled replay per (shapes, static fields) for the whole file: rigs that differ only in
+#: their array fields (sigma) share it
+_REPLAY = eqx.filter_jit(tj.rig_replay)
+
+
 def _replay(rig, cmds, dt=0.02):
-    t = jnp.arange(cmds.shape[0]) * dt
-    return jax.jit(lambda r, c: tj.rig_replay(r, t, c).theta)(rig, cmds)
+    return _REPLAY(rig, jnp.arange(cmds.shape[0]) * dt, cmds).theta
 
 
 def _rest(rig, L):
@@ -80,9 +85,7 @@ def test_a_move_that_slips_ends_inside_the_coulomb_band_and_keeps_a_memory():
     q_rest = _rest(make_rig(), L0)
 
     def end_state(rig):
-        t = jnp.arange(path.shape[0]) * 0.02
-        tr = jax.jit(lambda r: tj.rig_replay(r, t, path))(rig)
-        return tr
+        return _REPLAY(rig, jnp.arange(path.shape[0]) * 0.02, path)
 
     fric = make_rig(friction_range=z_c)
     tr = end_state(fric)
