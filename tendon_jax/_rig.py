@@ -287,7 +287,15 @@ def static_theta(rig: RigPlant, lengths: Float[ArrayLike, " 2"], theta0: float =
     With no tip load every row of the statics is the same at a uniform q (both input
     models), so this 1-d root is an equilibrium of the n-link rig.
     """
-    lengths = jnp.asarray(lengths)
+    return _static_theta_jit(rig, jnp.asarray(lengths), jnp.asarray(theta0, dtype=jnp.result_type(float)))
+
+
+# The public solves and simulations below are thin wrappers over ``eqx.filter_jit`` programs:
+# called eagerly, a ``lax.scan`` or ``custom_root`` is traced and compiled again on every call
+# (its body is a new closure each time), 0.1-3 s per call; jitted, a repeated call with the same
+# shapes and static options reuses the compiled program. Inside a trace they inline as before.
+@eqx.filter_jit
+def _static_theta_jit(rig, lengths, theta0):
     return _newton_theta(_uniform_residual(rig, lengths), theta0)
 
 
@@ -345,10 +353,15 @@ def static_tensions_along(rig: RigPlant, lengths: Float[ArrayLike, "m 2"], theta
     (whose vmap batches tangents, not the predicate); vmapped over sweeps it becomes a select,
     and runs at every point (right, about ten times the work).
     """
-    lengths = jnp.asarray(lengths)
     dt = jnp.result_type(float)
     if tol is None:
         tol = 1e-9 if dt == jnp.float64 else 1e-5
+    return _static_tensions_along_jit(rig, jnp.asarray(lengths), jnp.asarray(theta0, dtype=dt), float(tol))
+
+
+@eqx.filter_jit
+def _static_tensions_along_jit(rig, lengths, theta0, tol):
+    dt = jnp.result_type(float)
 
     def body(th_prev, L):
         res = _uniform_residual(rig, L)
@@ -360,7 +373,7 @@ def static_tensions_along(rig: RigPlant, lengths: Float[ArrayLike, "m 2"], theta
         th = jax.lax.cond(jnp.abs(res(th_c)) <= tol, lambda t: t, fallback, th_c)
         return th, (th, _tensions_at(rig, th, L))
 
-    _, (th, u) = jax.lax.scan(body, jnp.asarray(theta0, dtype=dt), lengths)
+    _, (th, u) = jax.lax.scan(body, theta0.astype(dt), lengths)
     return th, u
 
 
@@ -413,6 +426,11 @@ def closed_loop_theta(rig: RigPlant, ctrl: Controller, command: LengthCommand, t
     theta solves the statics with L = L_cmd(theta): where the real robot settles, which is
     not theta_star when the controller's model is not the rig.
     """
+    return _closed_loop_theta_jit(rig, ctrl, command, None if theta0 is None else jnp.asarray(theta0), estimator)
+
+
+@eqx.filter_jit
+def _closed_loop_theta_jit(rig, ctrl, command, theta0, estimator):
     n = rig.n
 
     def res(th):
@@ -475,14 +493,20 @@ def rig_closed_loop_stiffness(rig: RigPlant, ctrl: Controller, command: LengthCo
     ``estimator``: the controller's implementation (:func:`as_run_law`; its position gain
     stiffens the loop; ``None``: the paper's law).
     """
+    if at not in ("set_point", "steady_state"):
+        raise ValueError(f"at: expected 'set_point' or 'steady_state', got {at!r}")
+    return _rig_closed_loop_stiffness_jit(rig, ctrl, command, None if theta0 is None else jnp.asarray(theta0),
+                                          at, estimator)
+
+
+@eqx.filter_jit
+def _rig_closed_loop_stiffness_jit(rig, ctrl, command, theta0, at, estimator):
     if at == "steady_state":
         th = closed_loop_theta(rig, ctrl, command, theta0, estimator)
         b = jnp.zeros_like(th)
     elif at == "set_point":
         th = jnp.asarray(ctrl.theta_ref)
         b = taut_offset_at(rig, ctrl, command, th, estimator)
-    else:
-        raise ValueError(f"at: expected 'set_point' or 'steady_state', got {at!r}")
     q = th * jnp.ones((rig.n,), th.dtype)
     off = jnp.stack([b, jnp.zeros_like(b)])
     reading = "angle" if estimator is None else estimator.tip_reading
@@ -787,12 +811,14 @@ def rig_replay(rig: RigPlant, t: Float[ArrayLike, " T"], commands: Float[ArrayLi
     readings differ by up to 0.014 deg in the bundled runs' transients, where the links bend
     unequally).
     """
+    substeps = rig.substeps if substeps is None else int(substeps)
+    return _rig_replay_jit(rig, jnp.asarray(t), jnp.asarray(commands), substeps, bool(dynamic), tip_reading)
+
+
+@eqx.filter_jit
+def _rig_replay_jit(rig, t, cmds, substeps, dynamic, tip_reading):
     from ._fast import geometry
 
-    substeps = rig.substeps if substeps is None else substeps
-
-    t = jnp.asarray(t)
-    cmds = jnp.asarray(commands)
     n = rig.n
     geo = geometry(rig.robot)
     h = jnp.diff(t, append=t[-1:])
@@ -867,21 +893,27 @@ def rig_closed_loop(rig: RigPlant, ctrl: Controller, command: LengthCommand, dur
     [s], ``rate`` [Hz]. Starts at rest with the drives at ``lengths0`` [m] (default: the
     command for zero tension). Sampled once per period (``t = k / rate``).
     """
-    from ._fast import geometry
-
-    substeps = rig.substeps if substeps is None else substeps
+    substeps = rig.substeps if substeps is None else int(substeps)
     if solver is not None and rig.friction_range > 0:  # static: known here even under jit
         raise ValueError(
             f"solver: the diffrax core does not carry the joints' friction state; this rig has "
             f"friction_range = {rig.friction_range} rad (use the fast scheme, solver=None, or a rig with "
             "friction_range = 0)")
-    n = rig.n
-    period = 1.0 / rate
     steps = int(round(duration * rate)) + 1
-    geo = geometry(rig.robot)
-    L0 = command.lengths(jnp.zeros(2)) if lengths0 is None else jnp.asarray(lengths0)
-    y0 = _rest_state(rig, L0)
     key = jax.random.PRNGKey(0) if key is None else key
+    return _rig_closed_loop_jit(rig, ctrl, command, steps, 1.0 / rate, substeps, jnp.asarray(noise_std), key,
+                                None if lengths0 is None else jnp.asarray(lengths0), bool(dynamic), estimator, solver)
+
+
+@eqx.filter_jit
+def _rig_closed_loop_jit(rig, ctrl, command, steps, period, substeps, noise_std, key, lengths0, dynamic, estimator,
+                         solver):
+    from ._fast import geometry
+
+    n = rig.n
+    geo = geometry(rig.robot)
+    L0 = command.lengths(jnp.zeros(2)) if lengths0 is None else lengths0
+    y0 = _rest_state(rig, L0)
     noise = noise_std * jax.random.normal(key, (steps,))
     ks = jnp.arange(steps)
 

@@ -509,3 +509,36 @@ def test_replay_settles_at_static_equilibrium_with_the_drives_lag():
     assert float(tp.theta[-1]) == pytest.approx(th_end, abs=1e-6)
     np.testing.assert_allclose(np.asarray(tp.lengths), np.asarray(tr.lengths), rtol=0, atol=0)
     assert float(jnp.max(jnp.abs(tp.theta - tr.theta))) > 1e-6
+
+
+def test_repeated_calls_reuse_one_compiled_program():
+    # The public rig solves and simulations are jitted programs: a second call with new values
+    # (other lengths, another rig of the same structure, another gamma) traces and compiles
+    # nothing. Called eagerly, each lax.scan / custom_root was traced and compiled again on every
+    # call (~2 s per replay or closed loop, ~0.3 s per static solve).
+    traced = []
+    listener = lambda event, duration, **kw: traced.append(event)  # noqa: E731
+    jax.monitoring.register_event_duration_secs_listener(listener)
+    try:
+        t = jnp.arange(0.0, 0.6, 0.05)
+        cmds = jnp.where((t >= 0.2)[:, None], jnp.array([0.2390, 0.2610]), jnp.array([0.2490, 0.2540]))
+        cmd = tj.LengthCommand.paper()
+        calls = [
+            lambda rig, k: tj.rig_replay(rig, t, cmds + 1e-5 * k).theta,
+            lambda rig, k: tj.rig_closed_loop(rig, tj.paper_controller(math.radians(5), gamma=1.0 + k), cmd, 0.3).theta,
+            lambda rig, k: tj.static_theta(rig, cmds[-1] + 1e-5 * k),
+            lambda rig, k: tj.static_tensions_along(rig, cmds + 1e-5 * k)[0],
+            lambda rig, k: tj.closed_loop_theta(rig, tj.paper_controller(math.radians(8), gamma=1.0 + k), cmd),
+            lambda rig, k: tj.rig_closed_loop_stiffness(rig, tj.paper_controller(math.radians(8), gamma=1.0 + k), cmd)[0],
+        ]
+        rig, other = make_rig(lag=0.05), make_rig(lag=0.08)
+        first = [np.asarray(f(rig, 0)) for f in calls]
+        del traced[:]
+        again = [np.asarray(f(other, 1)) for f in calls]
+        compiled = [e for e in traced if e in ("/jax/core/compile/jaxpr_trace_duration",
+                                                 "/jax/core/compile/backend_compile_duration")]
+        assert not compiled, compiled
+        # and the second calls computed something else (the inputs did reach the programs)
+        assert all(np.all(np.isfinite(b)) and not np.array_equal(a, b) for a, b in zip(first, again))
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listener)
