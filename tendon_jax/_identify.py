@@ -978,7 +978,13 @@ def replay_theta(
     robot: Robot, calibration, run, *, lag: float = 1e-3, delay: float = 0.0, rtol: float = 1e-6, atol: float = 1e-8
 ) -> np.ndarray:
     """Convenience: :func:`simulate_replay` of one :class:`tendon_jax.io.Run` at its time stamps [rad]."""
-    f = eqx.filter_jit(simulate_replay)
-    out = f(robot, calibration, jnp.asarray(lag), jnp.asarray(delay), jnp.asarray(run.t), jnp.asarray(run.lengths),
-            rtol=rtol, atol=atol)
+    # simulate_replay is one jitted program already (wrapping it in a new jit per call compiled it
+    # every call); the parameters strongly typed, so that Robot.paper()'s (weakly typed) and a fitted
+    # robot's share that program instead of tracing and compiling one each
+    def strong(x):
+        return x.astype(x.dtype) if eqx.is_array(x) and x.weak_type else x
+
+    robot, calibration = jax.tree_util.tree_map(strong, (robot, calibration))
+    out = simulate_replay(robot, calibration, jnp.asarray(lag, dtype=jnp.result_type(float)),
+                          jnp.asarray(delay, dtype=jnp.result_type(float)), run.t, run.lengths, rtol=rtol, atol=atol)
     return np.asarray(out)
