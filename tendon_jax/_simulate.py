@@ -89,8 +89,10 @@ class SolverOptions(eqx.Module):
     """
 
     solver: Any = eqx.field(default_factory=diffrax.Kvaerno5)
-    rtol: float = 1e-6
-    atol: float = 1e-9
+    # arrays (weakly typed, so a float32 solve stays float32): another tolerance is another value
+    # of the same compiled program, not a program of its own
+    rtol: float = eqx.field(default=1e-6, converter=jnp.asarray)
+    atol: float = eqx.field(default=1e-9, converter=jnp.asarray)
     dt0: float | None = 1e-4
     fixed_step: float | None = None
     max_steps: int = eqx.field(static=True, default=100_000)

@@ -475,15 +475,18 @@ def test_closed_loop_behaviour_scores_each_run_as_its_own_closed_loop_and_flags_
     numbers as one rig_closed_loop each); a run settles when the simulation's 4-8 s mean is within
     0.5 deg of the measured steady state and its std <= 0.1 deg; a diverged loop does not settle;
     gamma = 10 at 5 deg is added; on request the simulated trajectories come back, one row per case."""
-    from tendon_jax._rig_identify import SETTLE_ERR_DEG, closed_loop_behaviour, paper_controller
+    from tendon_jax._rig_identify import SETTLE_ERR_DEG, closed_loop_behaviour, paper_controller, runs_rate
 
     robot = tj.Robot.paper(alpha1=-0.3, alpha2=3.4, g0=0.029, g1_coef=-0.008)
     rig = tj.RigPlant(robot=robot, k_cable=[20000.0, 15000.0], taut_length=[0.2535, 0.2456], u_floor=1.6,
                       sigma=0.0, motor_lag=0.05, knee=2e-4)
     command = tj.LengthCommand.paper(L_taut0=0.2485)
     est = tj.Estimator()
-    rate = 20.0
-    t = np.arange(0, 10.0, 1 / rate)
+    t = np.arange(0, 10.0, 1 / 20.0)
+    # the runs' own rate (20 Hz to the rounding of their time stamps): every call below, the default
+    # rate's too, is then one compiled program (the loop's rate is static in it)
+    rate = runs_rate([tj.io.Run(t=t, theta=np.zeros_like(t), lengths=np.full((t.size, 2), 0.25), name="t")])
+    assert rate == pytest.approx(20.0, rel=1e-12)
 
     @eqx.filter_jit  # one compiled reference for every case (eagerly each call compiled its scan)
     def _sim(ctrl):
@@ -516,7 +519,7 @@ def test_closed_loop_behaviour_scores_each_run_as_its_own_closed_loop_and_flags_
             np.testing.assert_allclose(row, x, rtol=1e-9, atol=1e-9)
         else:  # a diverging loop amplifies rounding: where it leaves the numbers differs, not that it does
             assert not np.all(np.isfinite(row))
-    assert "traces" not in closed_loop_behaviour(rig, runs[:1], command, est, rate=rate)
+    assert "traces" not in closed_loop_behaviour(rig, runs, command, est, rate=rate)
     ts = np.arange(sims[0].size) / rate
     w = (ts >= 4) & (ts <= 8)
     for r, x in zip(b["runs"], sims):
@@ -533,7 +536,7 @@ def test_closed_loop_behaviour_scores_each_run_as_its_own_closed_loop_and_flags_
     assert b["gamma10_oscillates"] == (float(np.std(x10[ts >= ts[-1] - 3.0])) > 0.1)
     assert b["settled"] == 1 and b["reproduced"] == 1 + int(b["gamma10_oscillates"])
     # by default the loop runs at the runs' median sample rate
-    assert closed_loop_behaviour(rig, runs[:1], command, est)["rate_hz"] == pytest.approx(rate, rel=1e-12)
+    assert closed_loop_behaviour(rig, runs, command, est)["rate_hz"] == pytest.approx(20.0, rel=1e-12)
     with pytest.raises(ValueError, match="rate"):
         closed_loop_behaviour(rig, runs, command, est, rate=-1.0)
 

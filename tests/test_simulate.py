@@ -69,6 +69,8 @@ def test_no_retrace_when_only_values_change(robot):
     c2 = tj.Controller.for_robot(robot, theta_ref=7 * DEG, gamma=2.5, K_d=0.3, tau2=1.0)
     plant2 = tj.Robot.paper(link_mass=0.02, alpha1=7.0, damping=0.5)
     tj.simulate_closed_loop(plant2, c2, TS)
+    # the tolerances are values too: another rtol / atol runs the same compiled solve
+    tj.simulate_closed_loop(plant2, c2, TS, options=tj.SolverOptions(rtol=1e-7, atol=1e-10))
     assert TRACE_COUNT == before
 
 
