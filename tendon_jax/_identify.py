@@ -570,10 +570,16 @@ def simulate_replay_fast(
     (measured at the trajectory fit's parameters); first order in the input coupling, tested on
     synthetic runs in ``tests/test_identify.py`` (0.54 % of the motion at 8 substeps).
     """
+    # jitted (every value an argument): a repeated call with the same shapes reuses the program
+    # (called eagerly, its scan was traced and compiled again on every call)
+    return _simulate_replay_fast_jit(robot, calibration, jnp.asarray(lag), jnp.asarray(delay), jnp.asarray(ts),
+                                     jnp.asarray(lengths), int(substeps))
+
+
+@eqx.filter_jit
+def _simulate_replay_fast_jit(robot, calibration, lag, delay, ts, lengths, substeps):
     from ._fast import geometry, ros2_step_fast
 
-    ts = jnp.asarray(ts)
-    lengths = jnp.asarray(lengths)
     dtype = ts.dtype
     n = robot.n
     geo = geometry(robot)
