@@ -142,10 +142,18 @@ def test_exp_gradient_matches_finite_differences(robot):
 
     x = jnp.array([1.0, 1.0])
     fixed = dataclasses.replace(F.EXP_OPTIONS, max_squarings=40)  # reverse mode needs the fixed-length loop
-    f = jax.jit(lambda x: loss(x, F.EXP_OPTIONS))
-    np.testing.assert_allclose(f(x), jax.jit(lambda x: loss(x, fixed))(x), rtol=1e-12)
-    grad = jax.jit(jax.grad(lambda x: loss(x, fixed)))(x)
-    fwd = jax.jit(jax.jacfwd(lambda x: loss(x, F.EXP_OPTIONS)))(x)  # the adaptive while loop: forward mode
+    # two compiled programs, each returning the loss beside its derivative (the loss's own
+    # program would be a third compilation): the fixed loop in reverse mode, the adaptive while
+    # loop in forward mode; the finite differences take the adaptive loss's values from the second
+    value_grad = jax.jit(jax.value_and_grad(lambda x: loss(x, fixed)))
+    value_fwd = jax.jit(jax.jacfwd(lambda x: (lambda v: (v, v))(loss(x, F.EXP_OPTIONS)), has_aux=True))
+
+    def f(x):
+        return value_fwd(x)[1]
+
+    v_fixed, grad = value_grad(x)
+    fwd, v = value_fwd(x)
+    np.testing.assert_allclose(v, v_fixed, rtol=1e-12)
     # eps = 1e-4: the squarings amplify rounding to ~1e-11 relative noise in the loss, which
     # smaller eps would turn into finite-difference error (measured: 2.5e-7 at 1e-4, 1e-5 at 1e-6)
     eps = 1e-4

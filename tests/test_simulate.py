@@ -131,8 +131,14 @@ def test_check_grads_through_fixed_step_solve():
     # One compiled program per derivative (jax.test_util.check_grads traces and compiles the
     # jvp, the vjp and its transposition check separately: ~4x the compile time), both against
     # central differences of the jitted loss, at check_grads' tolerances.
-    f = jax.jit(lambda p: loss(p, diffrax.RecursiveCheckpointAdjoint()))
-    rev = jax.jit(jax.grad(lambda p: loss(p, diffrax.RecursiveCheckpointAdjoint())))(x)
+    # (the finite differences take the loss's values from the reverse-mode program, value_and_grad:
+    # a third program for the loss alone would be one more compilation)
+    value_grad = jax.jit(jax.value_and_grad(lambda p: loss(p, diffrax.RecursiveCheckpointAdjoint())))
+
+    def f(p):
+        return value_grad(p)[0]
+
+    rev = value_grad(x)[1]
     fwd = jax.jit(jax.jacfwd(lambda p: loss(p, diffrax.ForwardMode())))(x)
     eps = 1e-4
     fd = np.array([(f(x + eps * e) - f(x - eps * e)) / (2 * eps) for e in jnp.eye(2)])
