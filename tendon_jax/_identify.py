@@ -988,7 +988,7 @@ def replay_theta(
     # every call); the parameters strongly typed, so that Robot.paper()'s (weakly typed) and a fitted
     # robot's share that program instead of tracing and compiling one each
     def strong(x):
-        return x.astype(x.dtype) if eqx.is_array(x) and x.weak_type else x
+        return x.astype(x.dtype) if eqx.is_array(x) and getattr(x, "weak_type", False) else x
 
     robot, calibration = jax.tree_util.tree_map(strong, (robot, calibration))
     out = simulate_replay(robot, calibration, jnp.asarray(lag, dtype=jnp.result_type(float)),

@@ -293,7 +293,8 @@ def static_theta(rig: RigPlant, lengths: Float[ArrayLike, " 2"], theta0: float =
 # The public solves and simulations below are thin wrappers over ``eqx.filter_jit`` programs:
 # called eagerly, a ``lax.scan`` or ``custom_root`` is traced and compiled again on every call
 # (its body is a new closure each time), 0.1-3 s per call; jitted, a repeated call with the same
-# shapes and static options reuses the compiled program. Inside a trace they inline as before.
+# shapes and static options reuses the compiled program. Inside a user's trace they are nested
+# jitted calls (the same numbers).
 @eqx.filter_jit
 def _static_theta_jit(rig, lengths, theta0):
     return _newton_theta(_uniform_residual(rig, lengths), theta0)
@@ -356,7 +357,8 @@ def static_tensions_along(rig: RigPlant, lengths: Float[ArrayLike, "m 2"], theta
     dt = jnp.result_type(float)
     if tol is None:
         tol = 1e-9 if dt == jnp.float64 else 1e-5
-    return _static_tensions_along_jit(rig, jnp.asarray(lengths), jnp.asarray(theta0, dtype=dt), float(tol))
+    return _static_tensions_along_jit(rig, jnp.asarray(lengths), jnp.asarray(theta0, dtype=dt),
+                                      jnp.asarray(tol, dtype=dt))
 
 
 @eqx.filter_jit

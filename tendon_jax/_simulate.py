@@ -74,7 +74,10 @@ class SolverOptions(eqx.Module):
 
     - ``solver``: any diffrax solver (default ``Kvaerno5()``);
     - ``rtol``, ``atol``: tolerances of the PID step-size controller (and of the
-      implicit solver's Newton iteration);
+      implicit solver's Newton iteration); stored as (weakly typed) arrays, so another value
+      runs the same compiled solve. Like any module with array fields, ``SolverOptions`` is
+      then not hashable: pass it to ``jax.jit`` as an ordinary argument (or through
+      ``eqx.filter_jit``), not as a static one;
     - ``dt0``: first step [s] (default 1e-4; the PID grows it by up to 10x per step).
       ``None`` lets diffrax choose, but its automatic choice has NaN derivatives when
       started from rest (q = p = 0), which breaks ``jax.grad``/``jvp`` through the solve;
