@@ -32,6 +32,7 @@ def main(argv=None) -> int:
     import jax.numpy as jnp
 
     import tendon_jax as tj
+    from tendon_jax._rig import taut_offset_at
 
     duration = 0.6 if args.smoke else 8.0
 
@@ -54,6 +55,8 @@ def main(argv=None) -> int:
             r, tj.paper_controller(math.radians(8), gamma=1.0 + k), command, estimator=est),
         "rig_closed_loop_stiffness": lambda r, k: tj.rig_closed_loop_stiffness(
             r, tj.paper_controller(math.radians(8), gamma=1.0 + k), command, estimator=est)[0],
+        "taut_offset_at": lambda r, k: taut_offset_at(
+            r, tj.paper_controller(math.radians(8), gamma=1.0 + k), command, math.radians(8), estimator=est),
     }
     rows = {}
     for name, f in calls.items():

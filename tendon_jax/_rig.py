@@ -467,8 +467,12 @@ def taut_offset_at(rig: RigPlant, ctrl: Controller, command: LengthCommand, thet
     A small bias of the drives' zero or of the calibration, which is how the real loop sits at
     its set-point (the runs settle within 0.07-0.24 deg of theta*): solved by Newton in b.
     """
+    return _taut_offset_at_jit(rig, ctrl, command, jnp.asarray(theta), estimator)
+
+
+@eqx.filter_jit
+def _taut_offset_at_jit(rig, ctrl, command, th, estimator):
     n = rig.n
-    th = jnp.asarray(theta)
     q = th * jnp.ones((n,), th.dtype)
     L = commanded_lengths(ctrl, command, th, estimator=estimator)
 

@@ -11,7 +11,7 @@ import pytest
 from scipy.optimize import brentq
 
 import tendon_jax as tj
-from tendon_jax._rig import stretch_of_tension, tension_of_stretch
+from tendon_jax._rig import stretch_of_tension, taut_offset_at, tension_of_stretch
 
 
 def make_rig(input_model="per_link", sigma=0.0, knee=2e-4, lag=0.05):
@@ -530,6 +530,8 @@ def test_repeated_calls_reuse_one_compiled_program():
             lambda rig, k: tj.static_tensions_along(rig, cmds + 1e-5 * k)[0],
             lambda rig, k: tj.closed_loop_theta(rig, tj.paper_controller(math.radians(8), gamma=1.0 + k), cmd),
             lambda rig, k: tj.rig_closed_loop_stiffness(rig, tj.paper_controller(math.radians(8), gamma=1.0 + k), cmd)[0],
+            lambda rig, k: taut_offset_at(rig, tj.paper_controller(math.radians(8), gamma=1.0 + k), cmd,
+                                             math.radians(8 + k)),  # (at theta* gamma does not move it)
         ]
         rig, other = make_rig(lag=0.05), make_rig(lag=0.08)
         first = [np.asarray(f(rig, 0)) for f in calls]
