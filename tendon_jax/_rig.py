@@ -363,8 +363,6 @@ def static_tensions_along(rig: RigPlant, lengths: Float[ArrayLike, "m 2"], theta
 
 @eqx.filter_jit
 def _static_tensions_along_jit(rig, lengths, theta0, tol):
-    dt = jnp.result_type(float)
-
     def body(th_prev, L):
         res = _uniform_residual(rig, L)
         th_c = static_theta(rig, L, th_prev)
@@ -375,7 +373,7 @@ def _static_tensions_along_jit(rig, lengths, theta0, tol):
         th = jax.lax.cond(jnp.abs(res(th_c)) <= tol, lambda t: t, fallback, th_c)
         return th, (th, _tensions_at(rig, th, L))
 
-    _, (th, u) = jax.lax.scan(body, theta0.astype(dt), lengths)
+    _, (th, u) = jax.lax.scan(body, theta0, lengths)
     return th, u
 
 

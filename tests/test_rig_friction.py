@@ -8,7 +8,6 @@ inside the Coulomb band; and with friction_range = 0 the dynamics do not see the
 
 import dataclasses
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -28,13 +27,10 @@ def make_rig(sigma=0.5, friction_range=0.0):
                        sigma=sigma, motor_lag=0.01, knee=2e-4, friction_range=friction_range)
 
 
-#: one compiled replay per (shapes, static fields) for the whole file: rigs that differ only in
-#: their array fields (sigma) share it
-_REPLAY = eqx.filter_jit(tj.rig_replay)
-
-
 def _replay(rig, cmds, dt=0.02):
-    return _REPLAY(rig, jnp.arange(cmds.shape[0]) * dt, cmds).theta
+    # rig_replay is one compiled program per (shapes, static fields): rigs that differ only in their
+    # array fields (sigma) share it
+    return tj.rig_replay(rig, jnp.arange(cmds.shape[0]) * dt, cmds).theta
 
 
 def _rest(rig, L):
@@ -85,7 +81,7 @@ def test_a_move_that_slips_ends_inside_the_coulomb_band_and_keeps_a_memory():
     q_rest = _rest(make_rig(), L0)
 
     def end_state(rig):
-        return _REPLAY(rig, jnp.arange(path.shape[0]) * 0.02, path)
+        return tj.rig_replay(rig, jnp.arange(path.shape[0]) * 0.02, path)
 
     fric = make_rig(friction_range=z_c)
     tr = end_state(fric)
@@ -135,13 +131,12 @@ def test_the_closed_loop_carries_the_anchor_as_a_replay_of_its_own_commands_does
     rig = dataclasses.replace(make_rig(sigma=2.0, friction_range=2e-3), substeps=4)
     ctrl = tj.paper_controller(0.05, gamma=1.0, K_d=0.1)
     cmd = tj.LengthCommand.paper()
-    loop = jax.jit(lambda r, c: tj.rig_closed_loop(r, c, cmd, 1.5))
-    tr = loop(rig, ctrl)
+    tr = tj.rig_closed_loop(rig, ctrl, cmd, 1.5)
     rp = tj.rig_replay(rig, tr.t, tr.command, substeps=4)
     assert np.all(np.isfinite(np.asarray(tr.theta)))
     # the loop applies command k over [t_k, t_k+1]; the replay starts at rest at the first command, as the loop does
     np.testing.assert_allclose(np.asarray(rp.theta), np.asarray(tr.theta), atol=1e-12)
-    free = loop(dataclasses.replace(rig, friction_range=0.0), ctrl)
+    free = tj.rig_closed_loop(dataclasses.replace(rig, friction_range=0.0), ctrl, cmd, 1.5)
     assert np.max(np.abs(np.asarray(free.theta) - np.asarray(tr.theta))) > 1e-4
     with pytest.raises(ValueError, match="friction_range = 0.002"):
         jax.jit(lambda c: tj.rig_closed_loop(rig, c, cmd, 0.5, solver=tj.rig_solver_options()))(ctrl)

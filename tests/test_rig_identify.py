@@ -488,12 +488,9 @@ def test_closed_loop_behaviour_scores_each_run_as_its_own_closed_loop_and_flags_
     rate = runs_rate([tj.io.Run(t=t, theta=np.zeros_like(t), lengths=np.full((t.size, 2), 0.25), name="t")])
     assert rate == pytest.approx(20.0, rel=1e-12)
 
-    @eqx.filter_jit  # one compiled reference for every case (eagerly each call compiled its scan)
-    def _sim(ctrl):
-        return tj.rig_closed_loop(rig, ctrl, command, 11.0, rate, noise_std=math.radians(0.02), estimator=est).theta
-
-    def sim(th, g, kd):
-        return np.asarray(_sim(paper_controller(math.radians(th), g, kd)))
+    def sim(th, g, kd):  # one compiled program for every case (rig_closed_loop is jitted)
+        return np.asarray(tj.rig_closed_loop(rig, paper_controller(math.radians(th), g, kd), command, 11.0, rate,
+                                             noise_std=math.radians(0.02), estimator=est).theta)
 
     # (theta*, gamma, K_d, offset of the "measured" run from its simulation [rad]): on this rig
     # K_d = 0.1 settles, K_d = 5 diverges; the third run settles 1 deg away from what it "measured"
