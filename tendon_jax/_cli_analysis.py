@@ -202,28 +202,37 @@ def rig_setup(params: str | None, controller_params: str | None, theta_ref_deg: 
 RIG_SETPOINT_NOTE_DEG = 0.5
 
 
+def _rig_report(a):
+    # K_T, the drive offset that holds theta_ref, the lengths and tensions there and the model's own
+    # steady state: one program (eagerly, each solve was dispatched op by op: ~3 s of a warm command)
+    import jax.numpy as jnp
+
+    from ._rig import cable_tensions, closed_loop_theta, commanded_lengths, rig_closed_loop_stiffness, taut_offset_at
+
+    rig, c, cmd, e = a
+    K_T, th = rig_closed_loop_stiffness(rig, c, cmd, estimator=e)
+    b = taut_offset_at(rig, c, cmd, th, estimator=e)
+    L = commanded_lengths(c, cmd, th, estimator=e) + jnp.stack([b, jnp.zeros_like(b)])
+    return {"K_T": K_T, "th": th, "th_model": closed_loop_theta(rig, c, cmd, estimator=e), "b": b, "L": L,
+            "u": cable_tensions(rig, th * jnp.ones(rig.n), L)}
+
+
+def _rig_point(spec, ctrl, command, est) -> dict:
+    """:func:`_rig_report` of the rig file ``spec`` under ``ctrl`` (one cached program)."""
+    from ._cli_cache import cached_program
+
+    return cached_program("rig_stiffness", _rig_report, (spec.rig, ctrl, command, est))
+
+
 def _rig_stiffness(args, spec, template, command) -> int:
     import equinox as eqx
     import jax.numpy as jnp
     import numpy as np
 
-    from ._rig import cable_tensions, closed_loop_theta, commanded_lengths, rig_closed_loop_stiffness, taut_offset_at
-
-    from ._cli_cache import cached_program
-
     ctrl = eqx.tree_at(lambda c: c.gamma, template, jnp.asarray(args.gamma, dtype=template.gamma.dtype))
     est, law_name, law = _rig_law(args, spec)  # as run (its position gain stiffens the loop) or as written
 
-    def report(a):
-        # one program (eagerly, each solve was dispatched op by op: ~3 s of a warm command)
-        rig, c, cmd, e = a
-        K_T, th = rig_closed_loop_stiffness(rig, c, cmd, estimator=e)
-        b = taut_offset_at(rig, c, cmd, th, estimator=e)
-        L = commanded_lengths(c, cmd, th, estimator=e) + jnp.stack([b, jnp.zeros_like(b)])
-        return {"K_T": K_T, "th": th, "th_model": closed_loop_theta(rig, c, cmd, estimator=e), "b": b, "L": L,
-                "u": cable_tensions(rig, th * jnp.ones(rig.n), L)}
-
-    r = cached_program("rig_stiffness", report, (spec.rig, ctrl, command, est))
+    r = _rig_point(spec, ctrl, command, est)
     K_T, th, th_model, b = (float(r[k]) for k in ("K_T", "th", "th_model", "b"))
     if not (math.isfinite(K_T) and K_T > 0 and math.isfinite(th)):
         raise CliError(f"the rig has no stable closed-loop equilibrium near theta_ref = {args.theta_ref:g} deg "
@@ -251,9 +260,22 @@ def _rig_stiffness(args, spec, template, command) -> int:
                           "settles at its set-point needs no such offset, so read this as where the model is weak")
     if "warning" in out:
         print(f"warning: {out['warning']}")
+    out["extrapolation"] = _domain_notes(spec, args.theta_ref, gamma=args.gamma, tensions=u, drive_offset_mm=b * 1e3)
     if args.json:
         print(json.dumps(out))
     return 0
+
+
+def _domain_notes(spec, theta_ref_deg: float, **kw) -> list[str]:
+    """The rig file's extrapolation notes (:func:`tendon_jax._rig_identify.extrapolation_notes`), each
+    printed as one ``extrapolation:`` line; ``[]`` for a file without an identification domain."""
+    from ._rig_identify import extrapolation_notes
+
+    meta = spec.meta or {}
+    notes = extrapolation_notes(meta.get("domain"), theta_ref_deg, held_out=meta.get("scores_held_out"), **kw)
+    for n in notes:
+        print(f"extrapolation: {n}")
+    return notes
 
 
 def cmd_stiffness(args) -> int:
@@ -310,6 +332,8 @@ def cmd_stiffness(args) -> int:
 
 
 def _rig_tune(args, spec, template, command) -> int:
+    import numpy as np
+
     from ._rig_tune import tune_gamma_rig
 
     if args.overshoot is not None or args.settling is not None:
@@ -331,6 +355,16 @@ def _rig_tune(args, spec, template, command) -> int:
           f"{args.target_stiffness:g}; reachable [{res.reachable[0] * 1e-3:.4g}, {res.reachable[1] * 1e-3:.4g}] N/mm "
           f"for gamma in [{args.gamma_min:g}, {args.gamma_max:g}]), pushed at {math.degrees(res.theta_ss):.4g} deg")
     print(f"controller: {law}")
+    if (spec.meta or {}).get("domain"):  # the tensions and drive offset at the tuned gamma, for the notes
+        import equinox as eqx
+        import jax.numpy as jnp
+
+        ctrl = eqx.tree_at(lambda c: c.gamma, template, jnp.asarray(res.gamma, dtype=template.gamma.dtype))
+        pt = _rig_point(spec, ctrl, command, est)
+        u, b = [float(x) for x in np.asarray(pt["u"])], float(pt["b"]) * 1e3
+    else:
+        u, b = None, None
+    out["extrapolation"] = _domain_notes(spec, args.theta_ref, gamma=res.gamma, tensions=u, drive_offset_mm=b)
     if not res.monotone:
         print("warning: K_T(gamma) is not monotone on the search grid; the smallest gamma reaching the target was taken")
     if args.json:

@@ -423,6 +423,7 @@ def _identify_rig(args, runs, cal, cal_dir) -> int:
         "parameters": fit.params(),
         "scores_in_sample": fit.scores,
         "scores_held_out": best["cv"],
+        "domain": data.domain(),
         "cross_validation_starts": None if args.compare == "none" else args.cv_starts,
         "model_comparison": [{k: v for k, v in r.items() if k != "_fit"} for r in rows]
         + [{"label": "tension-input (static fit, paper's signs, c1 fixed; the paper's law, no position gain)", "fit": baseline},
@@ -513,6 +514,10 @@ def _replay_rig(args, run, spec) -> int:
     if m.sum() >= 1:
         print(f"steady state (4..8 s): predicted {pred[m].mean():.4f} deg, measured {meas[m].mean():.4f} deg, "
               f"error {pred[m].mean() - meas[m].mean():+.4f} deg")
+    from ._cli_analysis import _domain_notes
+
+    k = np.argmax(np.abs(pred))  # the sample farthest from rest
+    _domain_notes(spec, float(pred[k]), tensions=float(np.max(np.asarray(tr["u"]))), theta_label="the replay's largest theta")
     if args.plot:
         plt = require_matplotlib()
         fig, ax = plt.subplots(figsize=(7, 4))

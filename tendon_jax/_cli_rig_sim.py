@@ -91,6 +91,9 @@ def rig_simulate(args, spec, template, command) -> int:
 
         print(f"note: {infeasible_tension_message(template, args.theta_ref, args.tau2)}: the law does not hold "
               "this set-point (its length law pays the cable out instead)")
+    from ._cli_analysis import _domain_notes
+
+    _domain_notes(spec, args.theta_ref, tensions=u.max() if u.size and np.isfinite(u).all() else None)
     print(f"wrote {args.out}" + (f" and {args.plot}" if args.plot else ""))
     return 0
 

@@ -136,6 +136,88 @@ class RigData:
         g += [s[3] for s in self.cl_sets]
         return g
 
+    def domain(self) -> dict:
+        """Where the experiments put the model (host side, degrees / N / mm): what an identified
+        params file can be trusted on without extrapolating (see :func:`extrapolation_notes`).
+
+        Keys: ``statics_theta_deg`` ([min, max] of the thetas whose statics were fitted: the
+        runs' steady states, the paper's statics, the transients' samples), ``runs_theta_deg``
+        (the runs' steady states alone), ``stiffness_closed_loop`` (per closed-loop stiffness
+        series: its ``theta_ref_deg`` and ``gamma`` range), ``open_loop_mu_N`` ([min, max] or
+        ``None``), ``max_tension_N`` (the largest cable tension any experiment measured: the
+        calibration's and the open-loop pretensions mu, both with load cells; the closed-loop
+        runs measured none) and ``drive_offset_mm`` ([min, max] of
+        the runs' own taut-cable intercepts about the law's, the drives being zeroed run by run;
+        ``None`` without the read-back law).
+        """
+        deg = lambda x: [float(np.degrees(np.min(x))), float(np.degrees(np.max(x)))]  # noqa: E731
+        th = np.concatenate([np.asarray(x, float).ravel() for x in (self.ss_theta, self.ps_theta, self.tr_theta)])
+        u = np.concatenate([np.asarray(self.cal_tensions, float).ravel(), np.asarray(self.ol_mu, float).ravel()])
+        off = None
+        taut = (self.controller_report or {}).get("taut_law") or {}
+        if taut.get("run_intercepts_mm"):
+            b = np.asarray(taut["run_intercepts_mm"], float) - float(taut["L_taut0_mm"])
+            off = [float(b.min()), float(b.max())]
+        return {
+            "statics_theta_deg": deg(th) if th.size else None,
+            "runs_theta_deg": deg(self.ss_theta) if len(self.ss_theta) else None,
+            "stiffness_closed_loop": [{"name": name, "theta_ref_deg": float(np.degrees(thr)),
+                                       "gamma": [float(np.min(gs)), float(np.max(gs))]}
+                                      for thr, gs, _, name in self.cl_sets],
+            "open_loop_mu_N": [float(np.min(self.ol_mu)), float(np.max(self.ol_mu))] if len(self.ol_mu) else None,
+            "max_tension_N": float(np.max(u)) if u.size else None,
+            "drive_offset_mm": off,
+        }
+
+
+def extrapolation_notes(domain: dict | None, theta_ref_deg: float, gamma: float | None = None, tensions=None,
+                        drive_offset_mm: float | None = None, held_out: dict | None = None,
+                        theta_label: str = "theta_ref") -> list[str]:
+    """One sentence per way a rig prediction leaves the identification's :meth:`RigData.domain`.
+
+    ``domain``: a params file's ``meta["domain"]`` (``None``, a file written before it existed:
+    no notes); ``theta_ref_deg`` [deg]; ``gamma`` (a stiffness prediction: checked against the
+    closed-loop stiffness series); ``tensions`` [N] (the cables' at the set-point, or the most a
+    run reached); ``drive_offset_mm`` (the taut-cable offset that holds the set-point, against
+    the runs' own drive zeros); ``held_out``: ``meta["scores_held_out"]`` (cross-validation, if it
+    ran), whose held-out stiffness errors are quoted where K_T is extrapolated; ``theta_label``:
+    what ``theta_ref_deg`` is, in the sentence (e.g. a replay's steady state). Host side.
+    """
+    if not domain:
+        return []
+    notes = []
+    lo_hi = domain.get("statics_theta_deg")
+    if lo_hi and not (lo_hi[0] - 1e-9 <= theta_ref_deg <= lo_hi[1] + 1e-9):
+        notes.append(f"{theta_label} = {theta_ref_deg:.4g} deg is outside the thetas whose statics were identified "
+                     f"({lo_hi[0]:.3g}-{lo_hi[1]:.3g} deg): the rig's statics there are extrapolated")
+    series = domain.get("stiffness_closed_loop") or []
+    if gamma is not None and series:
+        at = [s for s in series if abs(s["theta_ref_deg"] - theta_ref_deg) < 0.05]
+        if not at:
+            seen = ", ".join(f"{s['theta_ref_deg']:g}" for s in series)
+            errs = [(s["name"], (held_out or {}).get(s["name"], {}).get("mean_rel")) for s in series]
+            errs = [f"{100 * e:.0f} % ({n})" for n, e in errs if e is not None]
+            notes.append(f"K_T was measured at theta_ref = {seen} deg only: at {theta_ref_deg:g} deg it is the model's "
+                         "prediction" + (f"; with that curve held out the model predicted it to a mean relative error of "
+                                         f"{', '.join(errs)}" if errs else ""))
+        else:
+            g_lo, g_hi = min(s["gamma"][0] for s in at), max(s["gamma"][1] for s in at)
+            if not (g_lo - 1e-12 <= gamma <= g_hi + 1e-12):
+                notes.append(f"gamma = {gamma:g} is outside the measured K_T series at {theta_ref_deg:g} deg "
+                             f"(gamma {g_lo:g}-{g_hi:g}): extrapolated in gamma")
+    u_max = domain.get("max_tension_N")
+    if tensions is not None and u_max is not None:
+        u = float(np.max(np.asarray(tensions, float)))
+        if u > u_max:
+            notes.append(f"the pulling cable carries {u:.4g} N here, more than any measured tension ({u_max:.4g} N, the "
+                         "calibration): the cables' law is extrapolated")
+    off = domain.get("drive_offset_mm")
+    if drive_offset_mm is not None and off is not None and math.isfinite(drive_offset_mm) \
+            and not (off[0] <= drive_offset_mm <= off[1]):
+        notes.append(f"holding theta_ref needs a {drive_offset_mm:+.3g} mm drive offset, outside the runs' own drive zeros "
+                     f"({off[0]:+.3g} to {off[1]:+.3g} mm about the law's)")
+    return notes
+
 
 def read_calibration_pairs(directory: str | Path) -> tuple[np.ndarray, np.ndarray]:
     """``(lengths, tensions)`` in model labels [m, N] from the two paired calibration CSVs.

@@ -162,6 +162,66 @@ def test_a_set_point_the_law_cannot_hold_is_refused_and_a_far_one_is_flagged(rig
     assert abs(res["theta_ss_deg"] - 20) > 0.5 and "settles" in res["warning"]
 
 
+def test_predictions_outside_the_identification_domain_say_so(rig_params, tmp_path, capsys):
+    """identify writes where its experiments put the model (meta.domain, from the bundled files
+    themselves: the statics at 1-15 deg with the paper's, K_T at 8 deg for gamma 0.1-10, tensions
+    up to the open-loop pretension's 46 N, the runs' drive zeros); stiffness, tune, simulate and replay
+    name each way a prediction leaves it, and a file without a domain gives no notes."""
+    d, out = rig_params
+    dom = json.loads(out.read_text())["meta"]["domain"]
+    cal = np.loadtxt(DATA / "calibration_u2_vs_L2.csv", delimiter=",", skiprows=1)[:, 1]
+    dl = np.loadtxt(DATA / "calibration_tau1_vs_dL.csv", delimiter=",", skiprows=1)[:, 1]
+    mu = np.loadtxt(DATA / "openloop_stiffness_vs_mu.csv", delimiter=",", skiprows=1)[:, 0]
+    assert dom["max_tension_N"] == pytest.approx(max(cal.max(), (cal + dl).max(), mu.max()))
+    assert dom["statics_theta_deg"] == pytest.approx([1.0, 15.0])
+    assert dom["stiffness_closed_loop"] == [{"name": "closedloop_8deg", "theta_ref_deg": 8.0, "gamma": [0.1, 10.0]}]
+    lo, hi = dom["drive_offset_mm"]
+    assert lo < 0 < hi and hi - lo < 5.0
+
+    def notes(argv):
+        assert main([*argv, "--params", str(out), "--json"]) == 0
+        return _json_last(capsys)["extrapolation"]
+
+    at8 = notes(["stiffness", "--theta-ref", "8", "--gamma", "2"])
+    assert at8 == []  # inside the data: 16.6 N, gamma 2 at the measured 8 deg
+    assert any("gamma = 20 is outside" in n for n in notes(["stiffness", "--theta-ref", "8", "--gamma", "20"]))
+    assert any("K_T was measured at theta_ref = 8 deg only" in n for n in notes(["stiffness", "--theta-ref", "10", "--gamma", "2"]))
+    far = notes(["stiffness", "--theta-ref", "18", "--gamma", "2"])
+    assert any("outside the thetas whose statics were identified (1-15 deg)" in n for n in far)
+    assert any("more than any measured tension" in n for n in far)
+    assert any("measured at" in n for n in notes(["tune", "--target-stiffness", "1", "--theta-ref", "12"]))
+    assert main(["simulate", "--theta-ref", "18", "--duration", "2", "--params", str(out), "--out", str(d / "s18.csv")]) == 0
+    assert "extrapolation: theta_ref = 18 deg is outside" in capsys.readouterr().out
+    # a params file written before the domain existed: the same answers, no notes
+    doc = json.loads(out.read_text())
+    del doc["meta"]["domain"]
+    old = tmp_path / "old.json"
+    old.write_text(json.dumps(doc))
+    assert main(["stiffness", "--theta-ref", "18", "--gamma", "2", "--params", str(old), "--json"]) == 0
+    assert _json_last(capsys)["extrapolation"] == []
+
+
+def test_extrapolation_notes_each_rule():
+    from tendon_jax._rig_identify import extrapolation_notes
+
+    dom = {"statics_theta_deg": [1.0, 15.0], "stiffness_closed_loop": [{"name": "k8", "theta_ref_deg": 8.0, "gamma": [0.1, 10.0]}],
+           "max_tension_N": 14.5, "drive_offset_mm": [-1.5, 0.4]}
+    assert extrapolation_notes(None, 30.0, gamma=1.0, tensions=[100.0, 1.0]) == []
+    assert extrapolation_notes(dom, 8.0, gamma=1.0, tensions=[14.0, 2.0], drive_offset_mm=0.0) == []
+    (n,) = extrapolation_notes(dom, 10.0, gamma=1.0, held_out={"k8": {"mean_rel": 0.834}})
+    assert "measured at theta_ref = 8 deg only" in n and "83 % (k8)" in n
+    (n,) = extrapolation_notes(dom, 8.0, gamma=0.05)
+    assert "gamma = 0.05 is outside" in n
+    (n,) = extrapolation_notes(dom, 0.5)
+    assert "0.5 deg is outside" in n
+    (n,) = extrapolation_notes(dom, 8.0, tensions=[20.0, 1.0])
+    assert "20 N" in n
+    (n,) = extrapolation_notes(dom, 8.0, drive_offset_mm=88.9)
+    assert "+88.9 mm" in n
+    (n,) = extrapolation_notes(dom, 16.0, theta_label="the replay's largest theta")
+    assert n.startswith("the replay's largest theta = 16 deg")
+
+
 def test_several_closed_loop_stiffness_files_after_one_flag(tmp_path, capsys):
     """`--stiffness-closed-loop A.csv:8 B.csv:10` (the issue's contract) and the flag repeated both
     give every file: the second one here does not exist and is named (before, argparse refused the
