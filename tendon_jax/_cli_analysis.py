@@ -336,9 +336,6 @@ def _rig_tune(args, spec, template, command) -> int:
 
     from ._rig_tune import tune_gamma_rig
 
-    if args.overshoot is not None or args.settling is not None:
-        raise CliError("--overshoot/--settling: transient tuning on the rig plant is not available yet; tune gamma "
-                       "alone (the rig's static stiffness) or use a tension-input params file")
     t0 = time.perf_counter()
     est, law_name, law = _rig_law(args, spec)
     res = tune_gamma_rig(spec.rig, template, command, args.target_stiffness * 1e3,
@@ -346,6 +343,11 @@ def _rig_tune(args, spec, template, command) -> int:
     if not res.feasible:
         raise CliError(res.message)
     kd = 1.0 if args.kd is None else args.kd
+    check = (spec.meta or {}).get("closed_loop_as_run")
+    transient = None
+    if args.overshoot is not None or args.settling is not None:
+        transient = _rig_tune_kd(args, spec, template, command, est, res.gamma, kd, check)
+        kd = transient.K_d
     out = {"plant": "rig", "gamma": res.gamma, "K_d": kd, "tau2_N": args.tau2, "theta_ref_deg": args.theta_ref,
            "K_T_N_per_mm": res.K_T_N_per_mm, "target_N_per_mm": args.target_stiffness, "feasible": True,
            "reachable_N_per_mm": [res.reachable[0] * 1e-3, res.reachable[1] * 1e-3],
@@ -354,6 +356,15 @@ def _rig_tune(args, spec, template, command) -> int:
     print(f"gamma = {res.gamma:.6g} N m/rad gives K_T = {res.K_T_N_per_mm:.6g} N/mm on the rig (target "
           f"{args.target_stiffness:g}; reachable [{res.reachable[0] * 1e-3:.4g}, {res.reachable[1] * 1e-3:.4g}] N/mm "
           f"for gamma in [{args.gamma_min:g}, {args.gamma_max:g}]), pushed at {math.degrees(res.theta_ss):.4g} deg")
+    if transient is not None:
+        out["overshoot_pct"] = _fmt(transient.overshoot_pct)
+        out["settling_time_s"] = _fmt(transient.settling_time)
+        out["transient_rate_hz"] = transient.rate
+        out["closed_loop_check"] = None if check is None else {k: check.get(k) for k in ("settled", "of", "gamma10_oscillates")}
+        print(f"K_d = {kd:.6g} N m s/rad: overshoot {transient.overshoot_pct:.3g} %, 2 % settling "
+              f"{transient.settling_time:.3g} s about where the rig model settles ({math.degrees(transient.final_theta):.4g} deg; "
+              f"its step from rest as run, {transient.rate:.3g} Hz, noise {args.noise:g} deg)")
+        print("note: " + _transient_caveat(check))
     print(f"controller: {law}")
     if (spec.meta or {}).get("domain"):  # the tensions and drive offset at the tuned gamma, for the notes
         import equinox as eqx
@@ -370,6 +381,43 @@ def _rig_tune(args, spec, template, command) -> int:
     if args.json:
         print(json.dumps(out))
     return 0
+
+
+def _rig_tune_kd(args, spec, template, command, est, gamma, kd, check):
+    """:func:`~tendon_jax._rig_tune.tune_kd_rig` at the tuned gamma, at the identification's loop rate
+    (the runs' ``meta.closed_loop_as_run.rate_hz``; 18 Hz, the paper's, without it); refuses an
+    unmet spec in one line with the best candidate and the model's check against the runs."""
+    import equinox as eqx
+    import jax.numpy as jnp
+
+    from ._cli_cache import cached_program
+    from ._rig_tune import tune_kd_rig
+
+    rate = float((check or {}).get("rate_hz") or 18.0)
+    dt = template.gamma.dtype
+    ctrl = eqx.tree_at(lambda c: (c.gamma, c.K_d), template, (jnp.asarray(gamma, dt), jnp.asarray(kd, dt)))
+    k = tune_kd_rig(spec.rig, ctrl, command, overshoot_pct=math.inf if args.overshoot is None else args.overshoot,
+                    settling_time=math.inf if args.settling is None else args.settling, rate=rate,
+                    noise_std=math.radians(args.noise), estimator=est, runner=cached_program)
+    if not k.feasible:
+        raise CliError(f"{k.message} ({_transient_caveat(check)})")
+    return k
+
+
+def _transient_caveat(check) -> str:
+    """What the params file's closed-loop check says about the rig model's transients, one sentence."""
+    if not check or not check.get("runs"):
+        return ("the params file has no closed-loop check of the model against the runs (identify --closed-loop-check "
+                "on): how well the rig model's transients match the robot's is unknown")
+    rows = check["runs"]
+
+    def rng(key):
+        v = [math.inf if r.get(key) is None else float(r[key]) for r in rows]
+        return f"{min(v):.3g}-{max(v):.3g}"
+
+    return (f"the model's transients, not yet the robot's: in identify's check {check['settled']} of {check['of']} runs "
+            f"settle like the robot, overshoot {rng('overshoot_pct')} % (the robot's {rng('measured_overshoot_pct')} %), "
+            f"2 % settling {rng('settling_time_s')} s (the robot's {rng('measured_settling_time_s')} s)")
 
 
 def cmd_tune(args) -> int:

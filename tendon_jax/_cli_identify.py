@@ -117,6 +117,10 @@ def register(sub) -> None:
     p.add_argument("--stiffness-open-loop", metavar="FILE.csv", default=None,
                    help="open-loop K_T vs equal tensions mu at theta = 0 (columns mu_N, stiffness_mean_N_per_mm, "
                    "stiffness_minus_1sd_N_per_mm, stiffness_plus_1sd_N_per_mm)")
+    p.add_argument("--closed-loop-check", choices=("on", "off"), default="on",
+                   help="rig: simulate the kept model's closed loop as each run ran and compare it with the run "
+                   "(settling, overshoot, settling time; printed and kept in the params file's "
+                   "meta.closed_loop_as_run, which `tune --overshoot/--settling` on the rig quotes); ~5 s the first time")
     p.add_argument("--compare", choices=("standard", "all", "none"), default="standard",
                    help="rig: fit and cross-validate (leave one experiment out) the candidate structures and keep "
                    "the admissible one with the lowest held-out error: standard (4 structures, default), all (8), "
@@ -413,6 +417,7 @@ def _identify_rig(args, runs, cal, cal_dir) -> int:
 
     for name, v in fit.params().items():
         print(f"  {name:12s} {v['value']:12.5g} +- {v['se']:.3g}")
+    behaviour = _closed_loop_check(rig, runs, data) if args.closed_loop_check == "on" else None
     meta = {
         "plant": "rig: length-driven elastic unilateral cables (tendon_jax.RigPlant)",
         "data_files": [str(Path(f)) for f in args.runs],
@@ -437,6 +442,7 @@ def _identify_rig(args, runs, cal, cal_dir) -> int:
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     meta["controller_identification"] = data.controller_report
+    meta["closed_loop_as_run"] = _json_finite(behaviour)  # null: a loop that never settles (inf) or diverged
     save_params(out, rig.robot, meta, rig=rig, length_command=data.command, controller_model=PAPER_CONTROLLER_MODEL,
                 estimator=data.estimator)
     print(f"wrote {out} ({time.perf_counter() - t0:.1f} s)")
@@ -444,6 +450,42 @@ def _identify_rig(args, runs, cal, cal_dir) -> int:
         print(f"the model reads theta by tip {data.estimator.tip_reading} (--tip-reading): on the hardware set "
               f"[aurora] method = \"{data.estimator.tip_reading}\" in run's --config (the tracker's default is the tip angle)")
     return 0
+
+
+def _json_finite(x):
+    """``x`` with every non-finite float replaced by ``None`` (strict JSON: null)."""
+    if isinstance(x, dict):
+        return {k: _json_finite(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_json_finite(v) for v in x]
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    return x
+
+
+def _closed_loop_check(rig, runs, data):
+    """The kept rig's closed loops simulated as the runs ran, against the runs (printed; for the
+    params file's ``meta.closed_loop_as_run``): how far its dynamics can be trusted. ``None`` when
+    no run's name carries its gains."""
+    from ._rig_identify import SETTLE_ERR_DEG, SETTLE_STD_DEG, closed_loop_behaviour, gains_as_run
+
+    if not any(gains_as_run(r.name) is not None for r in runs):
+        return None
+    b = closed_loop_behaviour(rig, runs, data.command, data.estimator)
+    rows = b["runs"]
+
+    def span(key):
+        v = [r[key] for r in rows]
+        return "-".join(f"{x:.3g}" for x in (min(v), max(v))) if len(set(v)) > 1 else f"{v[0]:.3g}"
+
+    bad = [r["run"] for r in rows if not r["settled"]]
+    print(f"closed loop as run (the kept rig from rest, the controller as read back, {b['rate_hz']:.3g} Hz): "
+          f"{b['settled']} of {b['of']} runs settle like the robot (std <= {SETTLE_STD_DEG:g} deg over 4-8 s, "
+          f"within {SETTLE_ERR_DEG:g} deg of the measured steady state)" + (f"; not: {', '.join(bad)}" if bad else "")
+          + f"; step overshoot {span('overshoot_pct')} % (the robot's {span('measured_overshoot_pct')} %), 2 % settling "
+          f"{span('settling_time_s')} s (the robot's {span('measured_settling_time_s')} s); the paper's gamma = 10 at "
+          f"5 deg {'oscillates' if b['gamma10_oscillates'] else 'settles'} (the robot's oscillated)")
+    return b
 
 
 def eqx_replace_lag(rig, lag: float):

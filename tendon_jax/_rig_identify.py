@@ -1416,7 +1416,9 @@ def closed_loop_behaviour(rig: RigPlant, runs, command: LengthCommand, estimator
     links' damping.
 
     Returns ``runs`` (per run: name, gains, measured and simulated steady state [deg], simulated
-    std [deg], ``settled``; a diverged simulation does not settle), ``settled`` / ``of`` (how many
+    std [deg], ``settled``, a diverged simulation does not settle; the step response's overshoot
+    and 2 % settling time, :func:`~tendon_jax._rig_tune.rig_step_metrics` over 0 .. ``window[1]``,
+    simulated (``overshoot_pct``, ``settling_time_s``) and measured (``measured_...``)), ``settled`` / ``of`` (how many
     settle like the robot, :data:`SETTLE_STD_DEG`, :data:`SETTLE_ERR_DEG`),
     ``gamma10_std_last_3s_deg`` (inf where the gamma = 10 loop diverged), ``gamma10_oscillates``
     (a diverged loop counts: the paper calls gamma = 10 "unstable performance"), ``reproduced`` /
@@ -1426,13 +1428,18 @@ def closed_loop_behaviour(rig: RigPlant, runs, command: LengthCommand, estimator
     a list of ``(theta_star_deg, gamma, K_d)`` (the runs', then the gamma = 10 loop): the same
     trajectories a caller would get from :func:`~tendon_jax.rig_closed_loop` with these settings.
     """
-    cases = []
+    from ._rig_tune import rig_step_metrics
+
+    cases, measured = [], []
     for r in runs:
         gg = gains_as_run(r.name)
         if gg is None:
             continue
         ss, _, _ = r.steady_state(*window)
         cases.append((r.name, *gg, math.degrees(float(ss))))
+        span = np.asarray(r.t) <= window[1]  # both step responses over 0 .. window[1]
+        measured.append({k: float(v) for k, v in rig_step_metrics(np.asarray(r.t)[span], np.radians(
+            np.asarray(r.theta_deg)[span])).items() if k in ("overshoot_pct", "settling_time")})
     rate = runs_rate(runs) if rate is None else rate
     if not (math.isfinite(rate) and rate > 0):
         raise ValueError(f"rate: expected a loop rate > 0 [Hz], got {rate!r}")
@@ -1451,13 +1458,17 @@ def closed_loop_behaviour(rig: RigPlant, runs, command: LengthCommand, estimator
     t = np.arange(th.shape[1]) / rate
     win = (t >= window[0]) & (t <= window[1])
     out_runs = []
-    for (name, th_deg, g, kd, meas), x in zip(cases, th[:-1]):
+    span = t <= window[1]
+    for (name, th_deg, g, kd, meas), x, mm in zip(cases, th[:-1], measured):
         finite = bool(np.all(np.isfinite(x)))
         ss = float(np.mean(x[win])) if finite else math.nan
         sd = float(np.std(x[win])) if finite else math.nan
         settled = finite and sd <= SETTLE_STD_DEG and abs(ss - meas) <= SETTLE_ERR_DEG
+        sm = rig_step_metrics(t[span], np.radians(x[span]))
         out_runs.append({"run": name, "theta_ref_deg": th_deg, "gamma": g, "K_d": kd, "measured_ss_deg": meas,
-                         "ss_deg": ss, "std_deg": sd, "settled": bool(settled)})
+                         "ss_deg": ss, "std_deg": sd, "settled": bool(settled),
+                         "overshoot_pct": float(sm["overshoot_pct"]), "settling_time_s": float(sm["settling_time"]),
+                         "measured_overshoot_pct": mm["overshoot_pct"], "measured_settling_time_s": mm["settling_time"]})
     last = th[-1][t >= t[-1] - 3.0]
     sd10 = float(np.std(last)) if np.all(np.isfinite(last)) else math.inf
     osc = bool(sd10 > SETTLE_STD_DEG)

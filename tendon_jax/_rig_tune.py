@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._control import Controller, equilibrium_tensions, is_feasible, min_feasible_tau2
-from ._rig import LengthCommand, RigPlant, rig_closed_loop_stiffness
+from ._rig import LengthCommand, RigPlant, rig_closed_loop, rig_closed_loop_stiffness
 
 
 @dataclasses.dataclass
@@ -145,3 +145,153 @@ def tune_gamma_rig(rig: RigPlant, template: Controller, command: LengthCommand, 
     Kg, thg = (float(np.asarray(x)[0]) for x in rig_stiffness_vs_gamma(rig, template, command, np.array([g]), estimator))
     msg = f"gamma = {g:.6g} gives K_T = {Kg * 1e-3:.6g} N/mm on the rig at {math.degrees(thg):.4g} deg"
     return RigGammaTuning(g, Kg, target, True, reach, thg, msg, monotone, (gs, K))
+
+
+# ---------------------------------------------------------------------------------
+# K_d for a transient spec, on the rig as it ran
+# ---------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class RigKdTuning:
+    """Result of :func:`tune_kd_rig` (host side, SI units).
+
+    - ``K_d``: the gain found [N m s/rad] (nan when no candidate meets the spec);
+    - ``feasible``; ``overshoot_pct``, ``settling_time`` [s], ``final_theta`` [rad] (where the
+      loop settles), ``std_last`` [rad] (its spread over the final window) at ``K_d`` or, when
+      infeasible, at ``best_K_d`` (the candidate with the smallest worst spec ratio);
+    - ``spec``: (max overshoot [%], max settling time [s]);
+    - ``candidates``: ``(K_d, overshoot_pct, settling_time)`` for every run (the grid, then the
+      refinement between the best grid point's neighbours); ``message``: why infeasible (else empty);
+    - ``rate`` [Hz], ``horizon`` [s]: the loop simulated.
+    """
+
+    K_d: float
+    feasible: bool
+    overshoot_pct: float
+    settling_time: float
+    final_theta: float
+    std_last: float
+    best_K_d: float
+    spec: tuple
+    candidates: tuple
+    message: str
+    rate: float = 18.0
+    horizon: float = 8.0
+
+
+def rig_step_metrics(t, theta, window: float = 1.5, band: float = 0.02) -> dict:
+    """Overshoot [%] and ``band`` settling time [s] of a rig step response (traceable, vmap-able).
+
+    Relative to where the run settles (the mean over the last ``window`` s), not to theta*: the
+    rig settles a little off its set-point (the drives' zero, the model's statics), and a band
+    of 2 % of a 5 deg step is 0.1 deg. ``settling_time`` is the first time after which theta stays
+    within ``band`` of the step about that final value, ``inf`` when it leaves the band inside
+    the final window (an oscillation, or a drift) or the run is not finite. Keys also
+    ``final_theta`` [rad] and ``std_last`` [rad]. numpy in, numpy out (a measured run, host side:
+    no compilation per run length); jax arrays or tracers in, jax out.
+    """
+    xp = np if isinstance(t, np.ndarray) and isinstance(theta, np.ndarray) else jnp
+    t, th = xp.asarray(t), xp.asarray(theta)
+    last = t >= t[-1] - window
+    w = last.astype(th.dtype)
+    fin = xp.sum(th * w) / xp.sum(w)
+    std = xp.sqrt(xp.sum((th - fin) ** 2 * w) / xp.sum(w))
+    step = fin - th[0]
+    e = (th - fin) * xp.sign(step) / xp.maximum(xp.abs(step), 1e-12)  # > 0: beyond the final value
+    over = 100.0 * xp.maximum(xp.max(e), 0.0)
+    outside = xp.abs(e) > band
+    last_out = xp.max(xp.where(outside, xp.arange(th.shape[0]), -1))
+    settle = xp.where(last_out < 0, 0.0, t[xp.clip(last_out + 1, 0, th.shape[0] - 1)] - t[0])
+    settled = (last_out < 0) | ~last[xp.clip(last_out, 0, th.shape[0] - 1)]
+    ok = xp.all(xp.isfinite(th))
+    return {"overshoot_pct": xp.where(ok, over, xp.inf), "settling_time": xp.where(ok & settled, settle, xp.inf),
+            "final_theta": fin, "std_last": std}
+
+
+def _kd_batch(rig, ctrl, command, kds, duration, rate, noise_std, key, estimator, band):
+    def one(kd):
+        c = eqx.tree_at(lambda c: c.K_d, ctrl, kd)
+        tr = rig_closed_loop(rig, c, command, duration, rate, noise_std=noise_std, key=key, estimator=estimator)
+        return rig_step_metrics(tr.t, tr.theta, band=band)
+
+    return jax.vmap(one)(kds)
+
+
+def _kd_program(a):
+    rig, ctrl, command, kds, noise, key, est, (horizon, rate, band) = a
+    return _kd_batch(rig, ctrl, command, kds, horizon, rate, noise, key, est, band)
+
+
+_kd_program_jit = eqx.filter_jit(_kd_program)
+
+
+def tune_kd_rig(rig: RigPlant, ctrl: Controller, command: LengthCommand, *, overshoot_pct: float = 5.0,
+                settling_time: float = 2.0, kd_range=(0.01, 10.0), n_batch: int = 32, rate: float = 18.0,
+                noise_std: float = math.radians(0.02), key=None, horizon: float | None = None, band: float = 0.02,
+                estimator=None, runner=None) -> RigKdTuning:
+    """K_d [N m s/rad] for which the rig's step from rest meets overshoot <= ``overshoot_pct`` % and
+    2 % settling <= ``settling_time`` s, simulated as it ran (:func:`~tendon_jax.rig_closed_loop`).
+
+    ``ctrl``: the controller (its gamma, tau2, theta* and model; its K_d is replaced); ``estimator``
+    the controller's implementation (the params file's: its damping term's scale and sign
+    included, :attr:`~tendon_jax.Estimator.damping_scale`); ``rate`` [Hz] (the rig's ~18 Hz),
+    tracker noise ``noise_std`` [rad] with a fixed ``key`` (deterministic); ``horizon`` [s]
+    (default max(8, settling_time + 4): one program for every spec up to 4 s). Metrics: :func:`rig_step_metrics` (about the final
+    value). Method: ``n_batch`` log-spaced K_d in ``kd_range`` as one vmapped program, then
+    ``n_batch`` more between the best one's neighbours (the same program): the candidate with the
+    smallest worst ratio to the spec is returned, ``feasible`` False (with the best candidate in
+    ``message``) when none meets it. ``inf`` leaves a spec term out. ``runner(name, fn, args)``: how
+    the batch runs (the command line's cached program; default ``jax.jit``).
+    """
+    if not (overshoot_pct >= 0 and settling_time > 0):
+        raise ValueError(f"spec: need overshoot_pct >= 0 and settling_time > 0, got {overshoot_pct}, {settling_time}")
+    lo, hi = (float(x) for x in kd_range)
+    if not (0 < lo < hi and math.isfinite(hi)):
+        raise ValueError(f"kd_range: need 0 < K_d_min < K_d_max < inf, got {kd_range}")
+    if not (isinstance(n_batch, int) and n_batch >= 3):
+        raise ValueError(f"n_batch: expected an integer >= 3, got {n_batch!r}")
+    if not (math.isfinite(rate) and rate > 0):
+        raise ValueError(f"rate: expected a control rate > 0 [Hz], got {rate!r}")
+    if horizon is None:
+        horizon = max(8.0, float(settling_time) + 4.0) if math.isfinite(settling_time) else 8.0
+    if not (math.isfinite(horizon) and horizon > 0):
+        raise ValueError(f"horizon: expected a duration > 0 [s], got {horizon!r}")
+    from ._rig import Estimator
+
+    estimator = Estimator() if estimator is None else estimator
+    key = jax.random.PRNGKey(0) if key is None else key
+    spec = (float(overshoot_pct), float(settling_time))
+    dt = ctrl.gamma.dtype
+    settings = (float(horizon), float(rate), float(band))  # host values: static, in the program's key
+
+    def run(kds):
+        args = (rig, ctrl, command, jnp.asarray(kds, dt), jnp.asarray(noise_std, dt), key, estimator, settings)
+        out = runner("rig_tune_kd", _kd_program, args) if runner is not None else _kd_program_jit(args)
+        return {k: np.asarray(v) for k, v in out.items()}
+
+    def ratio(o, s):
+        r_o = 0.0 if math.isinf(spec[0]) else (o / spec[0] if spec[0] > 0 else (0.0 if o <= 0 else math.inf))
+        r_s = 0.0 if math.isinf(spec[1]) else s / spec[1]
+        return max(r_o, r_s) if math.isfinite(o) and math.isfinite(s) else math.inf
+
+    kd1 = np.geomspace(lo, hi, n_batch)
+    m1 = run(kd1)
+    r1 = [ratio(o, s) for o, s in zip(m1["overshoot_pct"], m1["settling_time"])]
+    i = int(np.argmin(r1))
+    kd2 = np.geomspace(kd1[max(i - 1, 0)], kd1[min(i + 1, n_batch - 1)], n_batch + 2)[1:-1]
+    m2 = run(kd2)
+    kds = np.concatenate([kd1, kd2])
+    m = {k: np.concatenate([m1[k], m2[k]]) for k in m1}
+    r = np.asarray([ratio(o, s) for o, s in zip(m["overshoot_pct"], m["settling_time"])])
+    j = int(np.argmin(r))  # ties: the first, i.e. the grid's smallest K_d
+    feasible = bool(r[j] <= 1.0)
+    cands = tuple((float(k), float(o), float(s)) for k, o, s in zip(kds, m["overshoot_pct"], m["settling_time"]))
+    msg = "" if feasible else (
+        f"no K_d in [{lo:g}, {hi:g}] meets overshoot <= {spec[0]:g} % and 2 % settling <= {spec[1]:g} s on the rig "
+        f"({rate:.3g} Hz, noise {math.degrees(noise_std):.3g} deg): best K_d = "
+        f"{kds[j]:.4g} gives overshoot {m['overshoot_pct'][j]:.3g} %, settling {m['settling_time'][j]:.3g} s")
+    return RigKdTuning(K_d=float(kds[j]) if feasible else math.nan, feasible=feasible,
+                       overshoot_pct=float(m["overshoot_pct"][j]), settling_time=float(m["settling_time"][j]),
+                       final_theta=float(m["final_theta"][j]), std_last=float(m["std_last"][j]), best_K_d=float(kds[j]),
+                       spec=spec, candidates=cands, message=msg, rate=float(rate), horizon=float(horizon))

@@ -201,6 +201,78 @@ def test_predictions_outside_the_identification_domain_say_so(rig_params, tmp_pa
     assert _json_last(capsys)["extrapolation"] == []
 
 
+def test_identify_checks_the_closed_loops_against_the_runs(rig_params, capsys):
+    """meta.closed_loop_as_run: every bundled run simulated as it ran, beside the run's own step
+    metrics (recomputed here from the run files)."""
+    from tendon_jax._rig_tune import rig_step_metrics
+
+    _, out = rig_params
+    chk = json.loads(out.read_text())["meta"]["closed_loop_as_run"]
+    assert chk["of"] == 9 and 0 <= chk["settled"] <= 9 and len(chk["runs"]) == 9
+    assert 18.0 < chk["rate_hz"] < 21.0
+    for r in chk["runs"]:
+        d = np.loadtxt(DATA / "closed_loop" / f"{r['run']}.csv", delimiter=",", skiprows=1)
+        sel = d[:, 0] <= 8.0
+        m = rig_step_metrics(d[sel, 0], np.radians(d[sel, 1]))
+        assert r["measured_overshoot_pct"] == pytest.approx(float(m["overshoot_pct"]), abs=1e-9)
+        assert r["measured_settling_time_s"] == pytest.approx(float(m["settling_time"]), abs=1e-9)
+        assert r["measured_overshoot_pct"] < 1.0  # the robot: overdamped at every bundled gain
+        assert r["settling_time_s"] is None or r["settling_time_s"] >= 0  # null: the model's loop never settles
+
+
+def test_tune_k_d_on_the_rig_meets_the_spec_in_a_simulation_of_its_own(rig_params, tmp_path, capsys):
+    """tune --overshoot/--settling on a rig file: the K_d it returns, simulated by `simulate` (the same
+    loop, rate, noise and seed), has the overshoot and settling time tune reported; an unmet spec is
+    refused in one line with the best candidate and the model's check against the runs."""
+    from tendon_jax._rig_tune import rig_step_metrics
+
+    _, out = rig_params
+    assert main(["tune", "--target-stiffness", "0.3", "--theta-ref", "8", "--params", str(out), "--overshoot", "5",
+                 "--settling", "3", "--json"]) == 0
+    text = capsys.readouterr().out
+    res = json.loads(text.strip().splitlines()[-1])
+    assert "the model's transients, not yet the robot's" in text
+    assert res["overshoot_pct"] <= 5 and res["settling_time_s"] <= 3 and 0.01 <= res["K_d"] <= 10
+    sim = tmp_path / "kd.csv"
+    assert main(["simulate", "--theta-ref", "8", "--gamma", repr(res["gamma"]), "--kd", repr(res["K_d"]), "--rate",
+                 repr(res["transient_rate_hz"]), "--duration", "8", "--noise", "0.02", "--params", str(out),
+                 "--out", str(sim)]) == 0  # tune's tracker noise (simulate's default is none)
+    d = np.loadtxt(sim, delimiter=",", skiprows=1, usecols=(0, 1))
+    m = rig_step_metrics(d[:, 0], np.radians(d[:, 1]))
+    assert float(m["overshoot_pct"]) == pytest.approx(res["overshoot_pct"], rel=1e-6, abs=1e-6)
+    assert float(m["settling_time"]) == pytest.approx(res["settling_time_s"], abs=1e-6)
+    capsys.readouterr()
+    assert main(["tune", "--target-stiffness", "0.3", "--theta-ref", "8", "--params", str(out), "--overshoot", "0",
+                 "--settling", "0.2"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "no K_d in [0.01, 10]" in err and "best K_d" in err and "of 9 runs" in err
+
+
+def test_rig_step_metrics_against_closed_forms():
+    """A first-order step settles into 2 % at tau ln 50 with no overshoot; a second-order one
+    overshoots by exp(-pi zeta / sqrt(1 - zeta^2)); a loop still swinging in the final window
+    never settles; the numpy and jax paths agree."""
+    import jax.numpy as jnp
+
+    from tendon_jax._rig_tune import rig_step_metrics
+
+    t = np.linspace(0.0, 20.0, 20001)
+    m = rig_step_metrics(t, 1.0 - np.exp(-t / 0.5))
+    assert float(m["overshoot_pct"]) == pytest.approx(0.0, abs=1e-9)
+    assert float(m["settling_time"]) == pytest.approx(0.5 * math.log(50.0), abs=2e-3)
+    z, wn = 0.3, 4.0
+    wd = wn * math.sqrt(1 - z**2)
+    y = 1 - np.exp(-z * wn * t) * (np.cos(wd * t) + z / math.sqrt(1 - z**2) * np.sin(wd * t))
+    m = rig_step_metrics(t, 0.1 * y)
+    assert float(m["overshoot_pct"]) == pytest.approx(100 * math.exp(-math.pi * z / math.sqrt(1 - z**2)), rel=1e-4)
+    mj = rig_step_metrics(jnp.asarray(t), jnp.asarray(0.1 * y))
+    for k in m:
+        assert float(mj[k]) == pytest.approx(float(m[k]), rel=1e-9, abs=1e-12)
+    swing = 1.0 - np.exp(-t) + 0.05 * np.sin(3 * t)
+    assert math.isinf(float(rig_step_metrics(t, swing)["settling_time"]))
+    assert math.isinf(float(rig_step_metrics(t, np.where(t > 5, np.nan, 1.0 - np.exp(-t)))["overshoot_pct"]))
+
+
 def test_extrapolation_notes_each_rule():
     from tendon_jax._rig_identify import extrapolation_notes
 
