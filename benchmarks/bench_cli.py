@@ -55,6 +55,8 @@ def _commands(tmp: Path) -> dict[str, list[str]]:
                          "--stiffness-open-loop", str(DATA / "openloop_stiffness_vs_mu.csv"), "--calibration-dir", str(DATA),
                          "--compare", "none", "--out", str(tmp / "rig.json")],
         "stiffness_rig": ["stiffness", "--theta-ref", "8", "--gamma", "1", "--params", str(tmp / "rig.json"), "--json"],
+        "tune_transient_rig": ["tune", "--target-stiffness", "0.3", "--theta-ref", "8", "--overshoot", "5", "--settling",
+                               "3", "--params", str(tmp / "rig.json"), "--json"],
     }
 
 
@@ -229,8 +231,9 @@ def main(argv=None) -> int:
                 ap.error(f"--only: unknown {unknown}; known {list(cmds)}")
         if "replay" in names and "identify" not in names:
             names.insert(names.index("replay"), "identify")  # replay reads identify's params file
-        if "stiffness_rig" in names and "identify_rig" not in names:
-            names.insert(names.index("stiffness_rig"), "identify_rig")
+        for rig_cmd in ("stiffness_rig", "tune_transient_rig"):  # they read identify_rig's params file
+            if rig_cmd in names and "identify_rig" not in names:
+                names.insert(names.index(rig_cmd), "identify_rig")
         base = _baselines(names, a.smoke)
         rows = []
         print(f"{'command':16s} {'cold [s]':>9s} {'warm [s]':>9s}  {'baseline':>9s}  ratio cold/warm  (baseline)")

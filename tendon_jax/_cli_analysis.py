@@ -86,7 +86,8 @@ def register(subparsers) -> None:
         description=(
             "Find gamma so that the model's transverse tip stiffness at theta_ref equals the target "
             "(to 0.1 %). With --overshoot and/or --settling, also tune K_d on the 20 Hz sampled-data loop "
-            "with measurement noise. An unreachable target exits with status 2 and the reachable range."
+            "with measurement noise (on a rig params file: on the rig's closed loop as it ran, at the runs' rate, "
+            "the fast scheme). An unreachable target exits with status 2 and the reachable range."
         ),
     )
     t.add_argument("--target-stiffness", type=positive_float, required=True, metavar="N_PER_MM",
@@ -346,6 +347,9 @@ def _rig_tune(args, spec, template, command) -> int:
     check = (spec.meta or {}).get("closed_loop_as_run")
     transient = None
     if args.overshoot is not None or args.settling is not None:
+        if args.solver == "diffrax":
+            raise CliError("--solver diffrax: K_d on a rig params file is tuned on the fast scheme (2 x 32 closed loops "
+                           "at once); check the result with `simulate --params ... --solver diffrax`")
         transient = _rig_tune_kd(args, spec, template, command, est, res.gamma, kd, check)
         kd = transient.K_d
     out = {"plant": "rig", "gamma": res.gamma, "K_d": kd, "tau2_N": args.tau2, "theta_ref_deg": args.theta_ref,
@@ -360,10 +364,16 @@ def _rig_tune(args, spec, template, command) -> int:
         out["overshoot_pct"] = _fmt(transient.overshoot_pct)
         out["settling_time_s"] = _fmt(transient.settling_time)
         out["transient_rate_hz"] = transient.rate
+        out["final_theta_deg"] = math.degrees(transient.final_theta)
         out["closed_loop_check"] = None if check is None else {k: check.get(k) for k in ("settled", "of", "gamma10_oscillates")}
         print(f"K_d = {kd:.6g} N m s/rad: overshoot {transient.overshoot_pct:.3g} %, 2 % settling "
               f"{transient.settling_time:.3g} s about where the rig model settles ({math.degrees(transient.final_theta):.4g} deg; "
               f"its step from rest as run, {transient.rate:.3g} Hz, noise {args.noise:g} deg)")
+        off = abs(math.degrees(transient.final_theta) - args.theta_ref)
+        if off > RIG_SETPOINT_NOTE_DEG:
+            out["warning"] = (f"the rig model's loop settles {off:.3g} deg from theta_ref (at "
+                              f"{math.degrees(transient.final_theta):.4g} deg): the transient is about that steady state")
+            print(f"warning: {out['warning']}")
         print("note: " + _transient_caveat(check))
     print(f"controller: {law}")
     if (spec.meta or {}).get("domain"):  # the tensions and drive offset at the tuned gamma, for the notes

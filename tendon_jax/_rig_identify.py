@@ -146,7 +146,7 @@ class RigData:
         series: its ``theta_ref_deg`` and ``gamma`` range), ``open_loop_mu_N`` ([min, max] or
         ``None``), ``max_tension_N`` (the largest cable tension any experiment measured: the
         calibration's and the open-loop pretensions mu, both with load cells; the closed-loop
-        runs measured none) and ``drive_offset_mm`` ([min, max] of
+        runs measured none) and ``max_tension_source`` (which of the two) and ``drive_offset_mm`` ([min, max] of
         the runs' own taut-cable intercepts about the law's, the drives being zeroed run by run;
         ``None`` without the read-back law).
         """
@@ -166,6 +166,8 @@ class RigData:
                                       for thr, gs, _, name in self.cl_sets],
             "open_loop_mu_N": [float(np.min(self.ol_mu)), float(np.max(self.ol_mu))] if len(self.ol_mu) else None,
             "max_tension_N": float(np.max(u)) if u.size else None,
+            "max_tension_source": (None if not u.size else "the open-loop pretension"
+                                   if len(self.ol_mu) and float(np.max(self.ol_mu)) >= float(np.max(u)) else "the calibration"),
             "drive_offset_mm": off,
         }
 
@@ -209,8 +211,9 @@ def extrapolation_notes(domain: dict | None, theta_ref_deg: float, gamma: float 
     if tensions is not None and u_max is not None:
         u = float(np.max(np.asarray(tensions, float)))
         if u > u_max:
-            notes.append(f"the pulling cable carries {u:.4g} N here, more than any measured tension ({u_max:.4g} N, the "
-                         "calibration): the cables' law is extrapolated")
+            src = domain.get("max_tension_source")
+            notes.append(f"the pulling cable carries {u:.4g} N here, more than any measured tension ({u_max:.4g} N"
+                         + (f", {src}" if src else "") + "): the cables' law is extrapolated")
     off = domain.get("drive_offset_mm")
     if drive_offset_mm is not None and off is not None and math.isfinite(drive_offset_mm) \
             and not (off[0] <= drive_offset_mm <= off[1]):

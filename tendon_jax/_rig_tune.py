@@ -197,11 +197,9 @@ def rig_step_metrics(t, theta, window: float = 1.5, band: float = 0.02) -> dict:
     w = last.astype(th.dtype)
     fin = xp.sum(th * w) / xp.sum(w)
     std = xp.sqrt(xp.sum((th - fin) ** 2 * w) / xp.sum(w))
-    step = fin - th[0]
-    e = (th - fin) * xp.sign(step) / xp.maximum(xp.abs(step), 1e-12)  # > 0: beyond the final value
-    over = 100.0 * xp.maximum(xp.max(e), 0.0)
-    outside = xp.abs(e) > band
-    last_out = xp.max(xp.where(outside, xp.arange(th.shape[0]), -1))
+    from ._tune import _overshoot_last_outside  # the tension plant's step metrics, about the final value
+
+    over, last_out = _overshoot_last_outside(th, fin, band, xp)
     settle = xp.where(last_out < 0, 0.0, t[xp.clip(last_out + 1, 0, th.shape[0] - 1)] - t[0])
     settled = (last_out < 0) | ~last[xp.clip(last_out, 0, th.shape[0] - 1)]
     ok = xp.all(xp.isfinite(th))
@@ -241,8 +239,10 @@ def tune_kd_rig(rig: RigPlant, ctrl: Controller, command: LengthCommand, *, over
     value). Method: ``n_batch`` log-spaced K_d in ``kd_range`` as one vmapped program, then
     ``n_batch`` more between the best one's neighbours (the same program): the candidate with the
     smallest worst ratio to the spec is returned, ``feasible`` False (with the best candidate in
-    ``message``) when none meets it. ``inf`` leaves a spec term out. ``runner(name, fn, args)``: how
-    the batch runs (the command line's cached program; default ``jax.jit``).
+    ``message``) when none meets it. ``inf`` leaves a spec term out (an overshoot-only spec does not ask
+    the loop to settle; a diverged run fails every spec). The ratios are :func:`tendon_jax._tune.tune_kd`'s
+    (an overshoot spec of 0 is read as 1e-3 %). ``runner(name, fn, args)``: how the batch runs
+    (the command line's cached program; default ``equinox.filter_jit``).
     """
     if not (overshoot_pct >= 0 and settling_time > 0):
         raise ValueError(f"spec: need overshoot_pct >= 0 and settling_time > 0, got {overshoot_pct}, {settling_time}")
@@ -270,10 +270,10 @@ def tune_kd_rig(rig: RigPlant, ctrl: Controller, command: LengthCommand, *, over
         out = runner("rig_tune_kd", _kd_program, args) if runner is not None else _kd_program_jit(args)
         return {k: np.asarray(v) for k, v in out.items()}
 
+    from ._tune import _ratios  # the tension plant's spec ratios (an overshoot spec of 0 counts as 1e-3 %)
+
     def ratio(o, s):
-        r_o = 0.0 if math.isinf(spec[0]) else (o / spec[0] if spec[0] > 0 else (0.0 if o <= 0 else math.inf))
-        r_s = 0.0 if math.isinf(spec[1]) else s / spec[1]
-        return max(r_o, r_s) if math.isfinite(o) and math.isfinite(s) else math.inf
+        return float(max(*_ratios(o, s, spec[0], spec[1], np)))
 
     kd1 = np.geomspace(lo, hi, n_batch)
     m1 = run(kd1)

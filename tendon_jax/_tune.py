@@ -329,15 +329,19 @@ class StepMetrics(eqx.Module):
     final_error: Float[Array, ""]
 
 
+def _overshoot_last_outside(th, ref, band, xp=jnp):
+    """``(overshoot [%], index of the last sample outside the band)`` of a step from ``th[0]`` to
+    ``ref`` (-1: never outside); the band is a fraction of the step. ``xp``: numpy or jax.numpy."""
+    step = ref - th[0]
+    e = (th - ref) * xp.sign(step) / xp.abs(step)  # > 0: beyond the target
+    over = 100.0 * xp.maximum(xp.max(e), 0.0)
+    return over, xp.max(xp.where(xp.abs(e) > band, xp.arange(th.shape[0]), -1))
+
+
 def step_metrics(traj: Trajectory, theta_ref, band: float = 0.02) -> StepMetrics:
     """Exact overshoot [%] and settling time [s] (``band`` = 0.02 for 2 %) of ``traj``."""
     th = traj.theta
-    step = theta_ref - th[0]
-    sgn = jnp.sign(step)
-    e = (th - theta_ref) * sgn / jnp.abs(step)  # > 0: beyond the target
-    over = 100.0 * jnp.maximum(jnp.max(e), 0.0)
-    outside = jnp.abs(e) > band
-    last_out = jnp.max(jnp.where(outside, jnp.arange(th.shape[0]), -1))
+    over, last_out = _overshoot_last_outside(th, theta_ref, band)
     ts = traj.ts
     settle = jnp.where(last_out < 0, ts[0],
                        jnp.where(last_out >= th.shape[0] - 1, jnp.inf,

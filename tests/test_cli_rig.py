@@ -192,6 +192,9 @@ def test_predictions_outside_the_identification_domain_say_so(rig_params, tmp_pa
     assert any("measured at" in n for n in notes(["tune", "--target-stiffness", "1", "--theta-ref", "12"]))
     assert main(["simulate", "--theta-ref", "18", "--duration", "2", "--params", str(out), "--out", str(d / "s18.csv")]) == 0
     assert "extrapolation: theta_ref = 18 deg is outside" in capsys.readouterr().out
+    assert main(["replay", str(d / "regulation_15deg_Kd1_gamma0p1.csv"), "--params", str(out), "--out",
+                 str(d / "r15.csv")]) == 0
+    assert "extrapolation: the pulling cable carries" in capsys.readouterr().out  # ~76 N against 46 N measured
     # a params file written before the domain existed: the same answers, no notes
     doc = json.loads(out.read_text())
     del doc["meta"]["domain"]
@@ -216,8 +219,18 @@ def test_identify_checks_the_closed_loops_against_the_runs(rig_params, capsys):
         m = rig_step_metrics(d[sel, 0], np.radians(d[sel, 1]))
         assert r["measured_overshoot_pct"] == pytest.approx(float(m["overshoot_pct"]), abs=1e-9)
         assert r["measured_settling_time_s"] == pytest.approx(float(m["settling_time"]), abs=1e-9)
+        th = d[sel, 1]
+        fin = th[d[sel, 0] >= d[sel, 0][-1] - 1.5].mean()
+        assert r["measured_overshoot_pct"] == pytest.approx(100 * max(th.max() - fin, 0) / (fin - th[0]), rel=1e-9)
         assert r["measured_overshoot_pct"] < 1.0  # the robot: overdamped at every bundled gain
-        assert r["settling_time_s"] is None or r["settling_time_s"] >= 0  # null: the model's loop never settles
+    # null in the file (strict JSON) where the model's loop never enters its band
+    assert all(r["settling_time_s"] is None or r["settling_time_s"] > 0 for r in chk["runs"])
+
+    def floats(x):
+        return [v for y in (x.values() if isinstance(x, dict) else x) for v in floats(y)] \
+            if isinstance(x, (dict, list)) else [x] if isinstance(x, float) else []
+
+    assert all(math.isfinite(v) for v in floats(chk))  # no Infinity / NaN: strict JSON
 
 
 def test_tune_k_d_on_the_rig_meets_the_spec_in_a_simulation_of_its_own(rig_params, tmp_path, capsys):
@@ -259,12 +272,17 @@ def test_rig_step_metrics_against_closed_forms():
     t = np.linspace(0.0, 20.0, 20001)
     m = rig_step_metrics(t, 1.0 - np.exp(-t / 0.5))
     assert float(m["overshoot_pct"]) == pytest.approx(0.0, abs=1e-9)
-    assert float(m["settling_time"]) == pytest.approx(0.5 * math.log(50.0), abs=2e-3)
+    # the first sample after the last one outside the band: t = 0.5 ln 50 = 1.95601 -> 1.957 on this grid
+    assert float(m["settling_time"]) == pytest.approx(math.ceil(0.5 * math.log(50.0) * 1000) / 1000, abs=1e-9)
     z, wn = 0.3, 4.0
     wd = wn * math.sqrt(1 - z**2)
     y = 1 - np.exp(-z * wn * t) * (np.cos(wd * t) + z / math.sqrt(1 - z**2) * np.sin(wd * t))
     m = rig_step_metrics(t, 0.1 * y)
     assert float(m["overshoot_pct"]) == pytest.approx(100 * math.exp(-math.pi * z / math.sqrt(1 - z**2)), rel=1e-4)
+    out = [i for i in range(len(t)) if abs(0.1 * y[i] - float(m["final_theta"])) > 0.02 * abs(float(m["final_theta"]))]
+    assert float(m["settling_time"]) == pytest.approx(t[out[-1] + 1], abs=1e-12)  # a loop, independently
+    envelope = math.log(1.0 / (0.02 * math.sqrt(1 - z**2))) / (z * wn)  # |e| <= exp(-z wn t) / sqrt(1 - z^2)
+    assert 0.75 * envelope < float(m["settling_time"]) <= envelope + 1e-3
     mj = rig_step_metrics(jnp.asarray(t), jnp.asarray(0.1 * y))
     for k in m:
         assert float(mj[k]) == pytest.approx(float(m[k]), rel=1e-9, abs=1e-12)
