@@ -141,7 +141,7 @@ def _baselines(names, smoke):
     if "simulate" in names:
         r, c = _paper(5.0)
         out["simulate"] = ("scipy solve_ivp LSODA, 10 s at 20 Hz", timed(lambda: scipy_zoh_run(NumpyModel(r, c))))
-    if "stiffness" in names or "tune" in names:
+    if "stiffness" in names or "tune" in names or "tune_transient" in names:  # tune_transient adds to tune
         r, c = _paper(8.0)
         out["stiffness"] = ("scipy root + finite differences", timed(lambda: scipy_stiffness(NumpyModel(r, c), c.theta_ref)))
 
@@ -236,7 +236,7 @@ def main(argv=None) -> int:
                 names.insert(names.index(rig_cmd), "identify_rig")
         base = _baselines(names, a.smoke)
         rows = []
-        print(f"{'command':16s} {'cold [s]':>9s} {'warm [s]':>9s}  {'baseline':>9s}  ratio cold/warm  (baseline)")
+        print(f"{'command':18s} {'cold [s]':>9s} {'warm [s]':>9s}  {'baseline':>9s}  ratio cold/warm  (baseline)")
         for name in names:
             cache = tmp / f"cache_{name}"
             cold, rc1, err1 = _time_cli(cmds[name], cache)
@@ -247,7 +247,7 @@ def main(argv=None) -> int:
             rows.append(row)
             ratio = f"{cold / b_s:8.0f}x / {warm / b_s:6.0f}x" if math.isfinite(b_s) else f"{'-':>8s}   {'-':>6s} "
             bs = f"{b_s:9.3f}" if math.isfinite(b_s) else f"{'-':>9s}"
-            print(f"{name:16s} {cold:9.2f} {warm:9.2f}  {bs}  {ratio}  ({b_what or 'no scipy equivalent'})"
+            print(f"{name:18s} {cold:9.2f} {warm:9.2f}  {bs}  {ratio}  ({b_what or 'no scipy equivalent'})"
                   + ("" if rc1 == rc2 == 0 else f"  FAILED rc {rc1}/{rc2}: {err1 or err2}"), flush=True)
         if a.json:
             print(json.dumps({"rows": rows, "cpus": os.cpu_count()}))

@@ -23,6 +23,7 @@ import contextlib
 import csv
 import io
 import json
+import math
 import shlex
 import sys
 import time
@@ -142,6 +143,7 @@ def main(argv: list[str] | None = None) -> int:
     _, rig_k_out = run_cli(["stiffness", "--theta-ref", "8", "--gamma", repr(gamma), "--params", rig_params,
                             "--law", "paper", "--json"], log)
     rig_tuned["K_T_at_tension_gamma_N_per_mm"] = last_json(rig_k_out)["K_T_N_per_mm"]
+    rig_tuned["closed_loop_as_run"] = json.loads(Path(rig_params).read_text())["meta"].get("closed_loop_as_run")
     run_cli(["replay", replay_run, "--params", rig_params, "--out", str(out / "rig_replay.csv"),
              "--plot", str(out / "rig_replay.png")], log)
 
@@ -204,6 +206,20 @@ def write_report(out: Path, log: list, tuned: dict, k_meas: float, target: float
                          f"(reachable [{rig_tuned['reachable_N_per_mm'][0]:.3g}, {rig_tuned['reachable_N_per_mm'][1]:.3g}] "
                          f"N/mm); the tension-input model's gamma above gives K_T = "
                          f"{rig_tuned['K_T_at_tension_gamma_N_per_mm']:.3g} N/mm on the rig plant")
+    if rig_tuned is not None:
+        for note in rig_tuned.get("extrapolation") or []:
+            lines.insert(-2, f"  - extrapolation: {note}")
+        chk = rig_tuned.get("closed_loop_as_run")
+        if chk and chk.get("runs"):
+            def span(key):
+                v = [math.inf if r.get(key) is None else float(r[key]) for r in chk["runs"]]
+                return f"{min(v):.3g}-{max(v):.3g}"
+
+            lines.insert(-2, f"- the rig model's closed loops simulated as each run ran (identify's check): "
+                             f"{chk['settled']} of {chk['of']} settle like the robot; step overshoot {span('overshoot_pct')} % "
+                             f"(the robot's {span('measured_overshoot_pct')} %), 2 % settling {span('settling_time_s')} s "
+                             f"(the robot's {span('measured_settling_time_s')} s): its statics and stiffness are what "
+                             "it predicts, its transients not yet")
     pics = ["replay.png", "rig_replay.png", "tuned_20Hz.png"] + (["sweep.png"] if sweep_ok else [])
     for p in pics:
         if (out / p).exists():
