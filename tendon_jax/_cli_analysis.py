@@ -417,8 +417,9 @@ def _rig_tune_kd(args, spec, template, command, est, gamma, kd, check):
 def _transient_caveat(check) -> str:
     """What the params file's closed-loop check says about the rig model's transients, one sentence."""
     if not check or not check.get("runs"):
-        return ("the params file has no closed-loop check of the model against the runs (identify --closed-loop-check "
-                "on): how well the rig model's transients match the robot's is unknown")
+        return ("the params file has no closed-loop check of the model against the runs (identify runs it with "
+                "--closed-loop-check on, the default, when the runs' names carry their gains, <deg>deg_Kd<kd>_gamma<g>): "
+                "how well the rig model's transients match the robot's is unknown")
     rows = check["runs"]
 
     def rng(key):

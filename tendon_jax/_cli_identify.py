@@ -470,6 +470,8 @@ def _closed_loop_check(rig, runs, data):
     from ._rig_identify import SETTLE_ERR_DEG, SETTLE_STD_DEG, closed_loop_behaviour, gains_as_run
 
     if not any(gains_as_run(r.name) is not None for r in runs):
+        print("closed loop as run: not checked (no run's name carries its gains, <deg>deg_Kd<kd>_gamma<g>, so the "
+              "controller that ran each one is unknown)")
         return None
     b = closed_loop_behaviour(rig, runs, data.command, data.estimator)
     rows = b["runs"]

@@ -261,10 +261,24 @@ def test_tune_k_d_on_the_rig_meets_the_spec_in_a_simulation_of_its_own(rig_param
     assert len(err.splitlines()) == 1 and "no K_d in [0.01, 10]" in err and "best K_d" in err and "of 9 runs" in err
 
 
+def test_without_the_runs_gains_the_closed_loop_check_says_it_did_not_run(capsys):
+    """Runs whose names do not carry their gains: no controller to simulate them with, so no check,
+    and tune's caveat says the model's transients are unchecked (not that they match)."""
+    import types
+
+    from tendon_jax._cli_analysis import _transient_caveat
+    from tendon_jax._cli_identify import _closed_loop_check
+
+    assert _closed_loop_check(None, [types.SimpleNamespace(name="run1")], None) is None
+    assert "not checked" in capsys.readouterr().out
+    assert "unknown" in _transient_caveat(None) and "unknown" in _transient_caveat({"runs": []})
+
+
 def test_rig_step_metrics_against_closed_forms():
     """A first-order step settles into 2 % at tau ln 50 with no overshoot; a second-order one
     overshoots by exp(-pi zeta / sqrt(1 - zeta^2)); a loop still swinging in the final window
     never settles; the numpy and jax paths agree."""
+    import jax
     import jax.numpy as jnp
 
     from tendon_jax._rig_tune import rig_step_metrics
@@ -283,7 +297,7 @@ def test_rig_step_metrics_against_closed_forms():
     assert float(m["settling_time"]) == pytest.approx(t[out[-1] + 1], abs=1e-12)  # a loop, independently
     envelope = math.log(1.0 / (0.02 * math.sqrt(1 - z**2))) / (z * wn)  # |e| <= exp(-z wn t) / sqrt(1 - z^2)
     assert 0.75 * envelope < float(m["settling_time"]) <= envelope + 1e-3
-    mj = rig_step_metrics(jnp.asarray(t), jnp.asarray(0.1 * y))
+    mj = jax.jit(rig_step_metrics)(jnp.asarray(t), jnp.asarray(0.1 * y))  # the traced path, one program
     for k in m:
         assert float(mj[k]) == pytest.approx(float(m[k]), rel=1e-9, abs=1e-12)
     swing = 1.0 - np.exp(-t) + 0.05 * np.sin(3 * t)
