@@ -23,7 +23,6 @@ import contextlib
 import csv
 import io
 import json
-import math
 import shlex
 import sys
 import time
@@ -211,15 +210,11 @@ def write_report(out: Path, log: list, tuned: dict, k_meas: float, target: float
             lines.insert(-2, f"  - extrapolation: {note}")
         chk = rig_tuned.get("closed_loop_as_run")
         if chk and chk.get("runs"):
-            def span(key):
-                v = [math.inf if r.get(key) is None else float(r[key]) for r in chk["runs"]]
-                return f"{min(v):.3g}-{max(v):.3g}"
+            from tendon_jax._rig_identify import step_metrics_summary
 
             lines.insert(-2, f"- the rig model's closed loops simulated as each run ran (identify's check): "
-                             f"{chk['settled']} of {chk['of']} settle like the robot; step overshoot {span('overshoot_pct')} % "
-                             f"(the robot's {span('measured_overshoot_pct')} %), 2 % settling {span('settling_time_s')} s "
-                             f"(the robot's {span('measured_settling_time_s')} s): its statics and stiffness are what "
-                             "it predicts, its transients not yet")
+                             f"{chk['settled']} of {chk['of']} settle like the robot; {step_metrics_summary(chk)}: its "
+                             "statics and stiffness are what it predicts, its transients not yet")
     pics = ["replay.png", "rig_replay.png", "tuned_20Hz.png"] + (["sweep.png"] if sweep_ok else [])
     for p in pics:
         if (out / p).exists():

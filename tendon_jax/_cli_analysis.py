@@ -420,15 +420,10 @@ def _transient_caveat(check) -> str:
         return ("the params file has no closed-loop check of the model against the runs (identify runs it with "
                 "--closed-loop-check on, the default, when the runs' names carry their gains, <deg>deg_Kd<kd>_gamma<g>): "
                 "how well the rig model's transients match the robot's is unknown")
-    rows = check["runs"]
-
-    def rng(key):
-        v = [math.inf if r.get(key) is None else float(r[key]) for r in rows]
-        return f"{min(v):.3g}-{max(v):.3g}"
+    from ._rig_identify import step_metrics_summary
 
     return (f"the model's transients, not yet the robot's: in identify's check {check['settled']} of {check['of']} runs "
-            f"settle like the robot, overshoot {rng('overshoot_pct')} % (the robot's {rng('measured_overshoot_pct')} %), "
-            f"2 % settling {rng('settling_time_s')} s (the robot's {rng('measured_settling_time_s')} s)")
+            f"settle like the robot, {step_metrics_summary(check)}")
 
 
 def cmd_tune(args) -> int:

@@ -467,25 +467,18 @@ def _closed_loop_check(rig, runs, data):
     """The kept rig's closed loops simulated as the runs ran, against the runs (printed; for the
     params file's ``meta.closed_loop_as_run``): how far its dynamics can be trusted. ``None`` when
     no run's name carries its gains."""
-    from ._rig_identify import SETTLE_ERR_DEG, SETTLE_STD_DEG, closed_loop_behaviour, gains_as_run
+    from ._rig_identify import SETTLE_ERR_DEG, SETTLE_STD_DEG, closed_loop_behaviour, gains_as_run, step_metrics_summary
 
     if not any(gains_as_run(r.name) is not None for r in runs):
         print("closed loop as run: not checked (no run's name carries its gains, <deg>deg_Kd<kd>_gamma<g>, so the "
               "controller that ran each one is unknown)")
         return None
     b = closed_loop_behaviour(rig, runs, data.command, data.estimator)
-    rows = b["runs"]
-
-    def span(key):
-        v = [r[key] for r in rows]
-        return "-".join(f"{x:.3g}" for x in (min(v), max(v))) if len(set(v)) > 1 else f"{v[0]:.3g}"
-
-    bad = [r["run"] for r in rows if not r["settled"]]
+    bad = [r["run"] for r in b["runs"] if not r["settled"]]
     print(f"closed loop as run (the kept rig from rest, the controller as read back, {b['rate_hz']:.3g} Hz): "
           f"{b['settled']} of {b['of']} runs settle like the robot (std <= {SETTLE_STD_DEG:g} deg over 4-8 s, "
           f"within {SETTLE_ERR_DEG:g} deg of the measured steady state)" + (f"; not: {', '.join(bad)}" if bad else "")
-          + f"; step overshoot {span('overshoot_pct')} % (the robot's {span('measured_overshoot_pct')} %), 2 % settling "
-          f"{span('settling_time_s')} s (the robot's {span('measured_settling_time_s')} s); the paper's gamma = 10 at "
+          + f"; {step_metrics_summary(b)}; the paper's gamma = 10 at "
           f"5 deg {'oscillates' if b['gamma10_oscillates'] else 'settles'} (the robot's oscillated)")
     return b
 

@@ -939,6 +939,15 @@ def _rig_closed_loop_jit(rig, ctrl, command, steps, period, substeps, noise_std,
     return RigTrajectory(t=jnp.arange(steps) * period, theta=th, lengths=L, command=Lc, u=u)
 
 
+def final_window(t, theta, window: float, xp=jnp):
+    """``(mask of the last window [s], mean, std)`` of ``theta`` over it: where a run ends up and its
+    spread there (chatter, oscillation). ``xp``: numpy or jax.numpy."""
+    last = t >= t[-1] - window
+    w = last.astype(theta.dtype)
+    fin = xp.sum(theta * w) / xp.sum(w)
+    return last, fin, xp.sqrt(xp.sum(((theta - fin) ** 2) * w) / xp.sum(w))
+
+
 def rig_run_metrics(traj: RigTrajectory, theta_ref, window: float = 2.0) -> dict:
     """Step-response metrics of a rig run (traceable, so vmap-able over a sweep).
 
@@ -948,10 +957,7 @@ def rig_run_metrics(traj: RigTrajectory, theta_ref, window: float = 2.0) -> dict
     ``max_tension_N``, ``ok`` (finite).
     """
     t, th = traj.t, traj.theta
-    last = t >= t[-1] - window
-    w = last.astype(th.dtype)
-    fin = jnp.sum(th * w) / jnp.sum(w)
-    std = jnp.sqrt(jnp.sum(((th - fin) ** 2) * w) / jnp.sum(w))
+    _, fin, std = final_window(t, th, window)
     sgn = jnp.sign(fin)
     over = jnp.maximum(jnp.max(sgn * th) - jnp.abs(fin), 0.0) / jnp.maximum(jnp.abs(fin), 1e-12)
     hit = sgn * th >= 0.9 * jnp.abs(fin)

@@ -1483,6 +1483,19 @@ def closed_loop_behaviour(rig: RigPlant, runs, command: LengthCommand, estimator
     return out
 
 
+def step_metrics_summary(behaviour: dict) -> str:
+    """The step metrics of :func:`closed_loop_behaviour` (or a params file's ``meta.closed_loop_as_run``,
+    where a loop that never settles is ``None``) over the runs, model against robot, as text."""
+    rows = behaviour["runs"]
+
+    def span(key):
+        v = [math.inf if r.get(key) is None else float(r[key]) for r in rows]
+        return f"{min(v):.3g}-{max(v):.3g}" if len(set(v)) > 1 else f"{v[0]:.3g}"
+
+    return (f"step overshoot {span('overshoot_pct')} % (the robot's {span('measured_overshoot_pct')} %), 2 % settling "
+            f"{span('settling_time_s')} s (the robot's {span('measured_settling_time_s')} s)")
+
+
 def replay_runs(rig: RigPlant, runs, tip_reading: str = "angle") -> list[np.ndarray]:
     """Each run's recorded commanded lengths replayed through ``rig`` (:func:`~tendon_jax.rig_replay`):
     the predicted theta [rad] per run, at the run's own samples, as the tracker reads it

@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._control import Controller, equilibrium_tensions, is_feasible, min_feasible_tau2
-from ._rig import LengthCommand, RigPlant, rig_closed_loop, rig_closed_loop_stiffness
+from ._rig import LengthCommand, RigPlant, final_window, rig_closed_loop, rig_closed_loop_stiffness
 
 
 @dataclasses.dataclass
@@ -193,10 +193,7 @@ def rig_step_metrics(t, theta, window: float = 1.5, band: float = 0.02) -> dict:
     """
     xp = np if isinstance(t, np.ndarray) and isinstance(theta, np.ndarray) else jnp
     t, th = xp.asarray(t), xp.asarray(theta)
-    last = t >= t[-1] - window
-    w = last.astype(th.dtype)
-    fin = xp.sum(th * w) / xp.sum(w)
-    std = xp.sqrt(xp.sum((th - fin) ** 2 * w) / xp.sum(w))
+    last, fin, std = final_window(t, th, window, xp)  # as rig_run_metrics
     from ._tune import _overshoot_last_outside  # the tension plant's step metrics, about the final value
 
     over, last_out = _overshoot_last_outside(th, fin, band, xp)
