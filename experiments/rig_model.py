@@ -40,6 +40,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--one-sensor-offset", action="store_true",
                     help="also compare the kept structure with one load-cell offset for both cables' taut lengths "
                     "(Structure(setups='sensor+k'); not among the default candidates)")
+    ap.add_argument("--common-offset", action="store_true",
+                    help="also compare the structures whose stiffness experiments are held at their set-point by a "
+                    "drive offset of both commands (the mode of the runs' own zeros) instead of cable 1's alone "
+                    "(tendon_jax._rig_identify.COMMON_OFFSET_CANDIDATES; not among the default candidates)")
     ap.add_argument("--slack-antagonist", action="store_true",
                     help="also compare the structures whose released cable is slack in the closed-loop runs "
                     "(tendon_jax._rig_identify.SLACK_ANTAGONIST_CANDIDATES; not among the default candidates; "
@@ -75,7 +79,7 @@ def main(argv: list[str] | None = None) -> int:
     import tendon_jax as tj
     from experiments._common import DATA, load_runs
     from tendon_jax._rig_identify import (
-        CANDIDATES, DEFAULT_STRUCTURE, PROGRESSIVE_CANDIDATES, SENSOR_OFFSET_CANDIDATES, SLACK_ANTAGONIST_CANDIDATES, TWO_KNEE_CANDIDATES, Structure, anchor_scores, compare_structures, fit_rig_dynamics, load_rig_data,
+        CANDIDATES, COMMON_OFFSET_CANDIDATES, DEFAULT_STRUCTURE, PROGRESSIVE_CANDIDATES, SENSOR_OFFSET_CANDIDATES, SLACK_ANTAGONIST_CANDIDATES, TWO_KNEE_CANDIDATES, Structure, anchor_scores, compare_structures, fit_rig_dynamics, load_rig_data,
         closed_loop_behaviour, gains_as_run, paper_controller, predict, replay_runs, runs_rate, select, sensor_setup, tension_model_scores,
     )
     from tendon_jax._rig_tune import rig_stiffness_vs_gamma, tune_gamma_rig
@@ -93,7 +97,7 @@ def main(argv: list[str] | None = None) -> int:
     data = data_for(args.tip_reading)
     structures = (DEFAULT_STRUCTURE,) if args.quick else CANDIDATES + (TWO_KNEE_CANDIDATES if args.two_knees else ()) + (
         SLACK_ANTAGONIST_CANDIDATES if args.slack_antagonist else ()) + (PROGRESSIVE_CANDIDATES if args.progressive else ()) + (
-        SENSOR_OFFSET_CANDIDATES if args.one_sensor_offset else ())
+        SENSOR_OFFSET_CANDIDATES if args.one_sensor_offset else ()) + (COMMON_OFFSET_CANDIDATES if args.common_offset else ())
     if args.quick:
         fit = tj.fit_rig(data, structures[0])
         rows = [{"label": structures[0].label, "fit": fit.scores, "cv": {}, "held_out_cost": math.nan, "_fit": fit}]

@@ -208,12 +208,13 @@ def _rig_report(a):
     # steady state: one program (eagerly, each solve was dispatched op by op: ~3 s of a warm command)
     import jax.numpy as jnp
 
-    from ._rig import cable_tensions, closed_loop_theta, commanded_lengths, rig_closed_loop_stiffness, taut_offset_at
+    from ._rig import (cable_tensions, closed_loop_theta, commanded_lengths, drive_offset, rig_closed_loop_stiffness,
+                       taut_offset_at)
 
     rig, c, cmd, e = a
     K_T, th = rig_closed_loop_stiffness(rig, c, cmd, estimator=e)
     b = taut_offset_at(rig, c, cmd, th, estimator=e)
-    L = commanded_lengths(c, cmd, th, estimator=e) + jnp.stack([b, jnp.zeros_like(b)])
+    L = commanded_lengths(c, cmd, th, estimator=e) + drive_offset(b, rig.offset_share)
     return {"K_T": K_T, "th": th, "th_model": closed_loop_theta(rig, c, cmd, estimator=e), "b": b, "L": L,
             "u": cable_tensions(rig, th * jnp.ones(rig.n), L)}
 
@@ -235,6 +236,10 @@ def _rig_stiffness(args, spec, template, command) -> int:
 
     r = _rig_point(spec, ctrl, command, est)
     K_T, th, th_model, b = (float(r[k]) for k in ("K_T", "th", "th_model", "b"))
+    if not math.isfinite(b):
+        raise CliError(f"no drive-zero offset (both cables' commands shifted together, as the runs' zeros are) holds "
+                       f"this rig at theta_ref = {args.theta_ref:g} deg: its commanded lengths there leave the cables "
+                       "unable to balance the robot; the rig model is not valid at this set-point")
     if not (math.isfinite(K_T) and K_T > 0 and math.isfinite(th)):
         raise CliError(f"the rig has no stable closed-loop equilibrium near theta_ref = {args.theta_ref:g} deg "
                        f"at gamma = {args.gamma:g} (K_T = {K_T:.3g} N/m)")

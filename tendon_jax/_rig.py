@@ -141,6 +141,10 @@ class RigPlant(eqx.Module):
       :func:`rig_closed_loop`. Static (a Python float: a rig without it compiles no friction
       terms; each value compiles its own program). The quasi-static loops (``dynamic=False``)
       and the diffrax core do not carry it (the latter refuses a rig with z_c > 0);
+    - ``offset_share``: how a drive offset that holds an experiment at its set-point (the
+      stiffness protocols, :func:`taut_offset_at`) moves the two commands: cable 1's by b and
+      cable 2's by ``offset_share`` b (:func:`drive_offset`). 0 (the default): cable 1's alone;
+      1: both together, the mode in which the bundled runs' own zeros vary;
     - ``substeps`` (static): ROS2 steps per sample interval or control period that
       :func:`rig_replay` and :func:`rig_closed_loop` take by default (8: within 0.015 deg of 32 on
       the bundled runs' fitted rig). A near-rigid cable needs more (its step otherwise diverges or
@@ -156,6 +160,7 @@ class RigPlant(eqx.Module):
     motor_lag: Float[Array, ""] = eqx.field(converter=_as_float_array, default=0.05)
     knee: Float[Array, ""] = eqx.field(converter=lambda x: _as_float_array(2e-4 if x is None else x), default=2e-4)
     k_progressive: Float[Array, ""] = eqx.field(converter=_as_float_array, default=0.0)
+    offset_share: Float[Array, ""] = eqx.field(converter=_as_float_array, default=0.0)
     friction_range: float = eqx.field(static=True, converter=_static_number, default=0.0)
     substeps: int = eqx.field(static=True, default=8)
 
@@ -177,6 +182,7 @@ class RigPlant(eqx.Module):
         check_positive("motor_lag", self.motor_lag)
         check_positive("knee", self.knee)
         check_positive("k_progressive", self.k_progressive, allow_zero=True)
+        check_finite("offset_share", self.offset_share)
         if jnp.ndim(self.knee) not in (0, 1) or jnp.size(self.knee) not in (1, 2):
             raise ValueError(f"knee: expected one width or one per cable (shape () or (2,)), got shape {jnp.shape(self.knee)}")
 
@@ -459,11 +465,37 @@ def _transverse(robot, q, K):
     return 1.0 / (d @ jnp.linalg.solve(K, d))
 
 
+#: |static residual| [N m] below which :func:`taut_offset_at`'s offset counts as found (else NaN)
+OFFSET_RESIDUAL_TOL = 1e-9
+
+
+def drive_offset(b, share=0.0) -> Float[Array, " 2"]:
+    """The commanded lengths' change [m] for a drive offset ``b`` [m]: cable 1's by b, cable 2's by
+    ``share`` b (:attr:`RigPlant.offset_share`: 0, the default, cable 1 alone; 1, both together).
+
+    The bundled runs' recorded commands vary from run to run in the common mode: each run's
+    taut-cable law has its own intercept (sd 0.18 mm over the eight 5-deg runs, 0.61 mm with the
+    15-deg run), which the antagonist's command inherits (``L2 = L1 + ...``, :class:`LengthCommand`),
+    while the length difference's per-run offset has an sd of 0.02 mm, at most 0.06 mm (the
+    seven 5-deg runs with K_d <= 5, whose taut intercepts have an sd of 0.19 mm;
+    ``fit_rig_controller``'s ``run_difference_offsets_mm``). The offset that holds a stiffness
+    experiment at its set-point is mostly the model's own error there (on the kept model at 8 deg
+    -0.46 mm on cable 1, +0.82 mm shared: 2.4-4.3 times the runs' spread within a series), and
+    which mode absorbs that better is for the held-out error to say: measured in session 22 it
+    ties (README, "The drive offset").
+    """
+    b = jnp.asarray(b)
+    return jnp.stack([b, jnp.asarray(share, b.dtype) * b])
+
+
 def taut_offset_at(rig: RigPlant, ctrl: Controller, command: LengthCommand, theta, estimator=None) -> Float[Array, ""]:
-    """The length offset b [m] on cable 1's command that makes q = theta 1 a steady state of the rig.
+    """The drive offset b [m] (:func:`drive_offset`: cable 1's command by b, cable 2's by the rig's
+    ``offset_share`` b) that makes q = theta 1 a steady state of the rig.
 
     A small bias of the drives' zero or of the calibration, which is how the real loop sits at
-    its set-point (the runs settle within 0.07-0.24 deg of theta*): solved by Newton in b.
+    its set-point (the runs settle within 0.07-0.24 deg of theta*; their own zeros spread over
+    2 mm): solved by Newton in b; NaN when no offset holds theta (not the last iterate: a shared
+    offset acts on the net torque only through the two cables' difference, so a rig may have none).
     """
     return _taut_offset_at_jit(rig, ctrl, command, jnp.asarray(theta), estimator)
 
@@ -475,9 +507,13 @@ def _taut_offset_at_jit(rig, ctrl, command, th, estimator):
     L = commanded_lengths(ctrl, command, th, estimator=estimator)
 
     def res(b):
-        return static_residual(rig, q, L + jnp.stack([b, jnp.zeros_like(b)]))[0]
+        return static_residual(rig, q, L + drive_offset(b, rig.offset_share))[0]
 
-    return _newton_theta(res, jnp.zeros_like(th), iters=20, max_step=5e-3)
+    b = _newton_theta(res, jnp.zeros_like(th), iters=30, max_step=5e-3)
+    # a shared offset moves the net torque only through the cables' difference (both taut: their
+    # stiffnesses' difference; one slack: the other alone), so a rig may have no such offset at
+    # all: NaN then, not the last iterate
+    return jnp.where(jnp.abs(res(b)) <= OFFSET_RESIDUAL_TOL, b, jnp.nan)
 
 
 def rig_closed_loop_stiffness(rig: RigPlant, ctrl: Controller, command: LengthCommand, theta0=None,
@@ -512,7 +548,7 @@ def _rig_closed_loop_stiffness_jit(rig, ctrl, command, theta0, at, estimator):
         th = jnp.asarray(ctrl.theta_ref)
         b = taut_offset_at(rig, ctrl, command, th, estimator)
     q = th * jnp.ones((rig.n,), th.dtype)
-    off = jnp.stack([b, jnp.zeros_like(b)])
+    off = drive_offset(b, rig.offset_share)
     reading = "angle" if estimator is None else estimator.tip_reading
     K = rig_joint_stiffness(rig, q, lambda qq: commanded_lengths(ctrl, command, tracker_theta(rig.robot, qq, reading),
                                                                  estimator=estimator) + off)
@@ -544,6 +580,7 @@ def rig_to_dict(rig: RigPlant) -> dict:
         "motor_lag": float(rig.motor_lag),
         "knee": _knee_value(rig.knee),
     } | ({"k_progressive": float(rig.k_progressive)} if float(rig.k_progressive) != 0.0 else {}) \
+      | ({"offset_share": float(rig.offset_share)} if float(rig.offset_share) != 0.0 else {}) \
       | ({"friction_range": float(rig.friction_range)} if float(rig.friction_range) != 0.0 else {}) \
       | ({"substeps": int(rig.substeps)} if rig.substeps != 8 else {})
 
@@ -555,11 +592,11 @@ def _knee_value(knee):
 
 
 RIG_FIELDS = ("k_cable", "taut_length", "u_floor", "sigma", "motor_lag", "knee")
-#: optional on reading (absent: 0, a linear taut branch; 0, no friction in the dynamics; 8 substeps;
-#: written only when not those)
-RIG_OPTIONAL_FIELDS = ("k_progressive", "friction_range", "substeps")
+#: optional on reading (absent: 0, a linear taut branch; 0, a set-point's drive offset on cable 1's
+#: command alone; 0, no friction in the dynamics; 8 substeps; written only when not those)
+RIG_OPTIONAL_FIELDS = ("k_progressive", "offset_share", "friction_range", "substeps")
 RIG_UNITS = {"k_cable": "N/m", "taut_length": "m", "u_floor": "N", "sigma": "N m/rad/N",
-             "motor_lag": "s", "knee": "m", "k_progressive": "N/m^2", "friction_range": "rad"}
+             "motor_lag": "s", "knee": "m", "k_progressive": "N/m^2", "offset_share": "1", "friction_range": "rad"}
 
 
 def rig_from_dict(robot: Robot, d: dict, *, where: str = "rig") -> RigPlant:
@@ -577,7 +614,7 @@ def rig_from_dict(robot: Robot, d: dict, *, where: str = "rig") -> RigPlant:
     for f in ("k_cable", "taut_length"):
         if not two_numbers(d[f]):
             raise ValueError(f"{where}.{f}: expected a list of 2 numbers, got {d[f]!r}")
-    scalars = {f: finite_number(d[f], f"{where}.{f}") for f in ("u_floor", "sigma", "motor_lag", "k_progressive", "friction_range")
+    scalars = {f: finite_number(d[f], f"{where}.{f}") for f in ("u_floor", "sigma", "motor_lag", "k_progressive", "offset_share", "friction_range")
                if f in d}
     if "substeps" in d:  # checked by RigPlant itself (an integer in 1 .. 1024), named with ``where`` below
         scalars["substeps"] = d["substeps"]

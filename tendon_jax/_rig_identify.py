@@ -423,6 +423,9 @@ class Structure:
       rise is 2x the kept model's at 8 deg and 4.5x at 10 deg, where the pulling cable carries
       16 and 26 N; the load-cell setup keeps a linear branch (its series compliance is the load
       cells': needs ``setups`` "offsets+k").
+    - ``drive_offset``: how the offset that holds a stiffness experiment at its set-point moves
+      the commands (:attr:`~tendon_jax.RigPlant.offset_share`): ``"cable1"`` (the default) cable
+      1's alone, ``"both"`` both together (the mode in which the runs' own zeros vary).
     """
 
     friction: bool = True
@@ -434,8 +437,11 @@ class Structure:
     knee2: bool = False
     antagonist_slack: bool = False
     progressive: bool = False
+    drive_offset: str = "cable1"
 
     def __post_init__(self):
+        if self.drive_offset not in ("cable1", "both"):
+            raise ValueError(f"Structure: drive_offset={self.drive_offset!r}; allowed: 'cable1' or 'both'")
         if self.knee2 and not self.knee:
             raise ValueError("Structure: knee2 (one knee width per cable) needs knee=True")
         if self.antagonist_slack and self.setups == "shared":
@@ -461,6 +467,7 @@ class Structure:
         bits.append({"shared": " shared-setup", "offsets": " sensor-offsets", "offsets+k": "", "sensor+k": " one sensor offset"}[self.setups])
         bits.append(" slack antagonist" if self.antagonist_slack else "")
         bits.append(" +progressive" if self.progressive else "")
+        bits.append(" +common drive offset" if self.drive_offset == "both" else "")
         return "".join(bits)
 
     def names(self) -> list[str]:
@@ -517,7 +524,8 @@ def initial_vector(structure: Structure) -> np.ndarray:
 #: fixes some and ties others (one shared k, one setup), so that every structure is the same
 #: compiled program: z_general = c + E z_free.
 GENERAL = ("alpha1", "log_alpha2", "log_g0", "g1_coef", "log_k1", "log_k2", "Lambda1", "Lambda2", "log_u_floor",
-           "log_sigma", "k_spring", "log_knee", "Lambda_cal1", "Lambda_cal2", "log_k_cal", "log_knee2", "log_kp", "kp_on")
+           "log_sigma", "k_spring", "log_knee", "Lambda_cal1", "Lambda_cal2", "log_k_cal", "log_knee2", "log_kp", "kp_on",
+           "offset_share")
 #: ``Structure(antagonist_slack=True)``: cable 2's taut length this far [m] short of cable 1's
 #: (its path lengthens by ~g0 n theta, 12-50 mm over the bundled set-points, which the law's
 #: length difference more than gives back: the cable stays slack in every closed-loop experiment)
@@ -542,6 +550,8 @@ def expansion(structure: Structure) -> tuple[np.ndarray, np.ndarray]:
             c[i] = -ANTAGONIST_SLACK_OFFSET
         elif g == "kp_on":  # 1: the progressive branch in the closed-loop cables, 0: k_progressive = 0 exactly
             c[i] = 1.0 if structure.progressive else 0.0
+        elif g == "offset_share":  # how the set-point's drive offset moves cable 2's command (RigPlant.offset_share)
+            c[i] = 1.0 if structure.drive_offset == "both" else 0.0
         elif g in ("Lambda_cal1", "Lambda_cal2") and "delta_cal" in names:  # Lambda_j + one sensor offset
             E[i, names.index("Lambda1" if g == "Lambda_cal1" else "Lambda2")] = 1.0
             E[i, names.index("delta_cal")] = 1.0
@@ -570,7 +580,7 @@ def _rig_general(zg, base: Robot, motor_lag: float = 0.05) -> tuple[RigPlant, Ri
                    taut_length=jnp.stack([d["Lambda1"], d["Lambda2"]]), u_floor=jnp.exp(d["log_u_floor"]),
                    sigma=jnp.exp(d["log_sigma"]), motor_lag=motor_lag,
                    knee=jnp.exp(jnp.stack([d["log_knee"], d["log_knee2"]])),
-                   k_progressive=jnp.exp(d["log_kp"]) * d["kp_on"])
+                   k_progressive=jnp.exp(d["log_kp"]) * d["kp_on"], offset_share=d["offset_share"])
     k_cal = jnp.exp(d["log_k_cal"])
     cal = eqx.tree_at(lambda x: (x.taut_length, x.k_cable, x.k_progressive), rig,
                       (jnp.stack([d["Lambda_cal1"], d["Lambda_cal2"]]), jnp.stack([k_cal, k_cal * jnp.exp(d["log_k2"] - d["log_k1"])]),
@@ -881,7 +891,10 @@ def fit_rig(data: RigData, structure: Structure | None = None, base: Robot | Non
     # unidentifiable direction as perfectly known); dof as counted here
     from ._identify import normal_matrix_inverse
 
-    cov = normal_matrix_inverse(Jf) * cost / dof
+    if np.isfinite(cost) and np.all(np.isfinite(Jf)):
+        cov = normal_matrix_inverse(Jf) * cost / dof
+    else:  # no start gave a finite cost (a start where the model has no steady state to fit): no covariance
+        cost, cov = float("nan"), np.full((k, k), np.nan)
     rig = make_rig(z, structure, base)
     return RigFit(structure, z, cov, rig, cost, used, scores(rig, data, sensor_setup(rig, z, structure)), int(steps))
 
@@ -1124,6 +1137,17 @@ SLACK_ANTAGONIST_CANDIDATES = (
 #: folds; not made a default candidate (the README's tracker's-reading paragraph).
 PROGRESSIVE_CANDIDATES = (
     Structure(friction=True, knee=True, progressive=True),
+)
+
+#: The set-point's drive offset on both commands (``Structure.drive_offset="both"``), compared
+#: after :data:`CANDIDATES` by ``experiments/rig_model.py --common-offset``
+#: (docs/rig_model/common_offset/): the mode in which the bundled runs' own zeros vary
+#: (``fit_rig_controller``'s ``run_difference_offsets_mm``). Not among the default candidates
+#: (added in session 22 after seeing the kept model's 10-deg caption): it ties the kept structure
+#: by held-out cost and trades the 10-deg stiffness for the 10-deg statics (the README).
+COMMON_OFFSET_CANDIDATES = (
+    Structure(friction=True, drive_offset="both"),
+    Structure(friction=True, knee=True, drive_offset="both"),
 )
 
 #: The kept structure with one load-cell offset for both cables (``setups="sensor+k"``): not
@@ -1680,7 +1704,10 @@ def fit_rig_controller(runs, gains, n: int = 6, delays=(1, 2), filters=(0.0, 0.1
     0.61 mm), while one line through every sample (``"pooled"``) gives a biased 0.4151 N/mm
     (that one run spans most of the tension range and sits lower). Returns
     ``(command, estimator, report)``; ``report`` has the rms residuals [mm] per candidate and
-    the taut law (both residuals, the runs' intercepts). ``tip_reading`` is carried into the
+    the taut law (both residuals, the runs' intercepts) and ``run_difference_offsets_mm``, each
+    run's mean residual of the length difference under the chosen estimator (the bundled 5-deg
+    runs with K_d <= 5: sd 0.02 mm, at most 0.06, where their taut intercepts' sd is 0.19 mm: the runs'
+    zeros move both cables together, :func:`~tendon_jax._rig.drive_offset`). ``tip_reading`` is carried into the
     estimator as given (:attr:`~tendon_jax.Estimator.tip_reading`: the recorded theta, the
     estimate itself, cannot tell the tracker's reading apart).
     """
@@ -1712,7 +1739,7 @@ def fit_rig_controller(runs, gains, n: int = 6, delays=(1, 2), filters=(0.0, 0.1
             out[i] = a * out[i - 1] + (1 - a) * v[i]
         return out
 
-    table = []
+    table, run_means = [], {}
     for delay in delays:
         for tau in filters:
             xs, rs, who = [], [], []
@@ -1740,6 +1767,8 @@ def fit_rig_controller(runs, gains, n: int = 6, delays=(1, 2), filters=(0.0, 0.1
                 w = 1.0 / np.maximum(run_ms[who], 1e-16)
             rms = float(np.sqrt(np.mean(e ** 2)))
             geo = float(np.exp(np.mean(0.5 * np.log(np.maximum(run_ms, 1e-16)))))
+            # each run's mean residual of the length difference: a per-run offset of L1 - L2
+            run_means[(delay, tau)] = [float(np.mean(e[who == i])) for i in range(len(per_run))]
             table.append({"delay": delay, "velocity_filter_s": tau, "damping_scale": float(coef[0]),
                           "position_gain": float(coef[1]), "rms_mm": rms * 1e3, "geomean_run_rms_mm": geo * 1e3})
     best = min(table, key=lambda row: row["geomean_run_rms_mm"])
@@ -1788,5 +1817,6 @@ def fit_rig_controller(runs, gains, n: int = 6, delays=(1, 2), filters=(0.0, 0.1
                            "damping_term": taut_damping, "rms_mm_with_damping": taut[True][2] * 1e3,
                            "rms_mm_without_damping": taut[False][2] * 1e3, "line": taut_line,
                            "run_intercepts_mm": [o * 1e3 for o in offsets],
-                           "run_intercept_sd_mm": float(np.std(offsets, ddof=1) * 1e3) if len(offsets) > 1 else None}}
+                           "run_intercept_sd_mm": float(np.std(offsets, ddof=1) * 1e3) if len(offsets) > 1 else None},
+              "run_difference_offsets_mm": [x * 1e3 for x in run_means[(best["delay"], best["velocity_filter_s"])]]}
     return cmd, est, report

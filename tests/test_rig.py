@@ -20,6 +20,13 @@ def make_rig(input_model="per_link", sigma=0.0, knee=2e-4, lag=0.05):
                        sigma=sigma, motor_lag=lag, knee=knee)
 
 
+def held_command():
+    """A length law whose difference leaves make_rig's cable 2 slack near 8 deg, so that a drive
+    offset of both commands (``tendon_jax._rig.drive_offset``) holds the set-point: with the
+    paper's b_diff (0.56 N) this rig's cable 2 stays taut at every common offset and none does."""
+    return tj.LengthCommand(k_taut=436.4, L_taut0=0.2485, k_diff=223.8, b_diff=5.0)
+
+
 @pytest.mark.parametrize("input_model", ["per_link", "lumped"])
 def test_virtual_work_path_derivative_is_minus_G(input_model):
     # dL_j/dq = -G_j(q): a tension u_j does work -u_j dP_j, so G u is the generalised force.
@@ -330,26 +337,43 @@ def test_tune_on_the_rig_refuses_a_set_point_whose_law_asks_for_a_negative_tensi
     assert ok.grid[0].size == 9  # simulated: the set-point is held with that tau2*
 
 
-def test_stiffness_at_the_set_point_uses_the_drive_offset_that_holds_it_there():
-    # at="set_point" linearises at theta* with the small offset b of cable 1's command that makes
-    # theta* a steady state (the robot sat at its set-point when pushed)
-    from tendon_jax._rig import taut_offset_at
+@pytest.mark.parametrize("share", [0.0, 1.0])
+def test_stiffness_at_the_set_point_uses_the_drive_offset_that_holds_it_there(share):
+    # at="set_point" linearises at theta* with the small drive offset b that makes theta* a
+    # steady state (the robot sat at its set-point when pushed): on cable 1's command alone
+    # (offset_share 0, the default) or on both (1: the mode in which the runs' zeros vary)
+    from tendon_jax._rig import _transverse, drive_offset, taut_offset_at
 
-    rig = make_rig(sigma=0.2)
-    command = tj.LengthCommand.paper(L_taut0=0.2485)
+    rig = eqx.tree_at(lambda r: r.offset_share, make_rig(sigma=0.2), jnp.asarray(share))
     ctrl = tj.paper_controller(math.radians(8), gamma=3.0)
     th = math.radians(8)
+    paper = tj.LengthCommand.paper(L_taut0=0.2485)
+    if share:
+        # with the paper's length difference (b_diff 0.56 N) this rig's cable 2 stays taut at every
+        # common offset and none holds theta*: NaN, not the last Newton iterate (which was b = 7.8 mm
+        # with a 0.26 N m residual, both cables slack); a difference that leaves cable 2 slack has one
+        assert math.isnan(float(taut_offset_at(rig, ctrl, paper, th)))
+        assert math.isnan(float(tj.rig_closed_loop_stiffness(rig, ctrl, paper)[0]))
+        command = held_command()
+    else:
+        command = paper
     b = float(taut_offset_at(rig, ctrl, command, th))
-    r = tj.rig_static_residual(rig, th * jnp.ones(6), tj.commanded_lengths(ctrl, command, th) + jnp.array([b, 0.0]))
-    assert float(jnp.max(jnp.abs(r))) < 1e-9
+    off = jnp.array([b, share * b])
+    assert np.asarray(drive_offset(b, share)).tolist() == np.asarray(off).tolist()
+    r = tj.rig_static_residual(rig, th * jnp.ones(6), tj.commanded_lengths(ctrl, command, th) + off)
+    assert float(jnp.max(jnp.abs(r))) < 1e-9 and abs(b) > 1e-5  # an offset was needed, and it holds theta*
     k_sp, th_sp = tj.rig_closed_loop_stiffness(rig, ctrl, command)
     assert float(th_sp) == pytest.approx(th) and float(k_sp) > 0
     # with that offset in the command, the steady-state reading at theta* is the same number
-    off = jnp.array([b, 0.0])
     K = tj.rig_joint_stiffness(rig, th * jnp.ones(6), lambda qq: tj.commanded_lengths(ctrl, command, jnp.mean(qq)) + off)
-    from tendon_jax._rig import _transverse
-
     assert float(_transverse(rig.robot, th * jnp.ones(6), K)) == pytest.approx(float(k_sp), rel=1e-12)
+    # the params file carries the mode (written only when not the default)
+    from tendon_jax._rig import rig_from_dict, rig_to_dict
+
+    d = rig_to_dict(rig)
+    assert ("offset_share" in d) == bool(share)
+    back = rig_from_dict(rig.robot, d)
+    assert float(back.offset_share) == share
 
 
 def test_friction_adds_load_proportional_joint_stiffness():

@@ -123,6 +123,13 @@ def test_taut_line_per_run_removes_run_offsets_that_bias_one_pooled_line():
     assert float(cmd.k_taut) == pytest.approx(436.4, rel=0.005)
     assert float(cmd.L_taut0) == pytest.approx(0.2487 - 0.75e-3, abs=2e-5)
     assert rep["taut_law"]["run_intercepts_mm"] == pytest.approx([248.7, 247.2], abs=0.02)
+    # the zeros moved both cables together: the length difference has no per-run offset ...
+    assert rep["run_difference_offsets_mm"] == pytest.approx([0.0, 0.0], abs=0.01)
+    # ... and one data column moved alone shows up there, as that run's offset
+    moved = [runs[0], Run(t=runs[1].t, theta=runs[1].theta, lengths=np.asarray(runs[1].lengths) + np.array([1e-3, 0.0]),
+                          name=runs[1].name)]
+    _, _, rep_m = fit_rig_controller(moved, gains, n, delays=(2,), filters=(0.5,), taut_line="per_run")
+    assert rep_m["run_difference_offsets_mm"][1] - rep_m["run_difference_offsets_mm"][0] == pytest.approx(1.0, abs=0.02)
     cmd_p, _, _ = fit_rig_controller(runs, gains, n, delays=(2,), filters=(0.5,), taut_line="pooled")
     assert abs(float(cmd_p.k_taut) / 436.4 - 1) > 0.02  # the pooled line's slope is off
     with pytest.raises(ValueError, match="taut_line"):
@@ -147,6 +154,13 @@ def test_bundled_runs_taut_cable_has_no_damping_term_and_the_papers_calibration_
     assert est.taut_damping is False
     assert taut["rms_mm_without_damping"] < 0.5 * taut["rms_mm_with_damping"]
     assert float(cmd.k_taut) * 1e-3 == pytest.approx(0.4364, rel=0.02)
+    # the runs' zeros move both commands together (tendon_jax._rig.drive_offset): over the 5-deg
+    # runs the law fits (K_d <= 5) the taut intercepts' sd is 0.19 mm, the difference's 0.02 mm
+    five = [i for i, r in enumerate(runs) if gains_from_name(r.name)[0] == 5 and gains_from_name(r.name)[1] <= 5]
+    assert len(five) == 7
+    sd_taut = np.std(np.asarray(taut["run_intercepts_mm"])[five], ddof=1)
+    sd_diff = np.std(np.asarray(rep["run_difference_offsets_mm"])[five], ddof=1)
+    assert sd_taut > 0.1 and sd_diff < 0.25 * sd_taut
 
 
 def test_fit_rig_dynamics_recovers_the_damping_and_lag_of_synthetic_replays():
