@@ -237,9 +237,13 @@ def _rig_stiffness(args, spec, template, command) -> int:
     r = _rig_point(spec, ctrl, command, est)
     K_T, th, th_model, b = (float(r[k]) for k in ("K_T", "th", "th_model", "b"))
     if not math.isfinite(b):
-        raise CliError(f"no drive-zero offset (both cables' commands shifted together, as the runs' zeros are) holds "
-                       f"this rig at theta_ref = {args.theta_ref:g} deg: its commanded lengths there leave the cables "
-                       "unable to balance the robot; the rig model is not valid at this set-point")
+        from ._rig import offset_mode
+
+        own = (f"its own loop settles at {math.degrees(th_model):.4g} deg" if math.isfinite(th_model)
+               else "its own loop has no steady state near it either")
+        raise CliError(f"no drive offset ({offset_mode(spec.rig.offset_share)}) holds this rig at theta_ref = "
+                       f"{args.theta_ref:g} deg, where the K_T protocol pushes the robot ({own}): the cables, moved so, "
+                       "cannot balance the robot there, so the model gives no K_T at this set-point")
     if not (math.isfinite(K_T) and K_T > 0 and math.isfinite(th)):
         raise CliError(f"the rig has no stable closed-loop equilibrium near theta_ref = {args.theta_ref:g} deg "
                        f"at gamma = {args.gamma:g} (K_T = {K_T:.3g} N/m)")

@@ -465,8 +465,21 @@ def _transverse(robot, q, K):
     return 1.0 / (d @ jnp.linalg.solve(K, d))
 
 
-#: |static residual| [N m] below which :func:`taut_offset_at`'s offset counts as found (else NaN)
-OFFSET_RESIDUAL_TOL = 1e-9
+#: |static residual| [N m] below which :func:`taut_offset_at`'s offset counts as found (else NaN),
+#: by dtype (as :func:`static_tensions_along`'s default: Newton's converged residuals are 1e-16 to
+#: 1e-14 N m in float64, 1e-7 to 1e-6 in float32; a failed solve leaves 1e-2 to 40 N m)
+OFFSET_RESIDUAL_TOL = {"float64": 1e-9, "float32": 1e-5}
+
+
+def offset_mode(share) -> str:
+    """Which commands a drive offset moves, in words (for messages): ``share`` =
+    :attr:`RigPlant.offset_share`."""
+    share = float(share)
+    if share == 0.0:
+        return "cable 1's command alone"
+    if share == 1.0:
+        return "both cables' commands together"
+    return f"cable 1's command, and cable 2's by {share:g} of it"
 
 
 def drive_offset(b, share=0.0) -> Float[Array, " 2"]:
@@ -513,7 +526,8 @@ def _taut_offset_at_jit(rig, ctrl, command, th, estimator):
     # a shared offset moves the net torque only through the cables' difference (both taut: their
     # stiffnesses' difference; one slack: the other alone), so a rig may have no such offset at
     # all: NaN then, not the last iterate
-    return jnp.where(jnp.abs(res(b)) <= OFFSET_RESIDUAL_TOL, b, jnp.nan)
+    tol = OFFSET_RESIDUAL_TOL.get(jnp.dtype(b.dtype).name, 1e-5)
+    return jnp.where(jnp.abs(res(b)) <= tol, b, jnp.nan)
 
 
 def rig_closed_loop_stiffness(rig: RigPlant, ctrl: Controller, command: LengthCommand, theta0=None,

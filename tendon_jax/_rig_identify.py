@@ -893,8 +893,9 @@ def fit_rig(data: RigData, structure: Structure | None = None, base: Robot | Non
 
     if np.isfinite(cost) and np.all(np.isfinite(Jf)):
         cov = normal_matrix_inverse(Jf) * cost / dof
-    else:  # no start gave a finite cost (a start where the model has no steady state to fit): no covariance
-        cost, cov = float("nan"), np.full((k, k), np.nan)
+    else:  # no start gave a finite cost (one where the model has no steady state to fit), or no finite
+        # Jacobian at the best: no covariance (the cost stays what it is, NaN or not)
+        cov = np.full((k, k), np.nan)
     rig = make_rig(z, structure, base)
     return RigFit(structure, z, cov, rig, cost, used, scores(rig, data, sensor_setup(rig, z, structure)), int(steps))
 
@@ -1144,7 +1145,7 @@ PROGRESSIVE_CANDIDATES = (
 #: (docs/rig_model/common_offset/): the mode in which the bundled runs' own zeros vary
 #: (``fit_rig_controller``'s ``run_difference_offsets_mm``). Not among the default candidates
 #: (added in session 22 after seeing the kept model's 10-deg caption): it ties the kept structure
-#: by held-out cost and trades the 10-deg stiffness for the 10-deg statics (the README).
+#: by held-out cost and gains the 10-deg stiffness at the cost of the 10-deg statics (the README).
 COMMON_OFFSET_CANDIDATES = (
     Structure(friction=True, drive_offset="both"),
     Structure(friction=True, knee=True, drive_offset="both"),

@@ -342,7 +342,7 @@ def test_stiffness_at_the_set_point_uses_the_drive_offset_that_holds_it_there(sh
     # at="set_point" linearises at theta* with the small drive offset b that makes theta* a
     # steady state (the robot sat at its set-point when pushed): on cable 1's command alone
     # (offset_share 0, the default) or on both (1: the mode in which the runs' zeros vary)
-    from tendon_jax._rig import _transverse, drive_offset, taut_offset_at
+    from tendon_jax._rig import _transverse, drive_offset, offset_mode, taut_offset_at
 
     rig = eqx.tree_at(lambda r: r.offset_share, make_rig(sigma=0.2), jnp.asarray(share))
     ctrl = tj.paper_controller(math.radians(8), gamma=3.0)
@@ -358,8 +358,7 @@ def test_stiffness_at_the_set_point_uses_the_drive_offset_that_holds_it_there(sh
     else:
         command = paper
     b = float(taut_offset_at(rig, ctrl, command, th))
-    off = jnp.array([b, share * b])
-    assert np.asarray(drive_offset(b, share)).tolist() == np.asarray(off).tolist()
+    off = drive_offset(b, share)
     r = tj.rig_static_residual(rig, th * jnp.ones(6), tj.commanded_lengths(ctrl, command, th) + off)
     assert float(jnp.max(jnp.abs(r))) < 1e-9 and abs(b) > 1e-5  # an offset was needed, and it holds theta*
     k_sp, th_sp = tj.rig_closed_loop_stiffness(rig, ctrl, command)
@@ -367,6 +366,12 @@ def test_stiffness_at_the_set_point_uses_the_drive_offset_that_holds_it_there(sh
     # with that offset in the command, the steady-state reading at theta* is the same number
     K = tj.rig_joint_stiffness(rig, th * jnp.ones(6), lambda qq: tj.commanded_lengths(ctrl, command, jnp.mean(qq)) + off)
     assert float(_transverse(rig.robot, th * jnp.ones(6), K)) == pytest.approx(float(k_sp), rel=1e-12)
+    assert np.asarray(off).tolist() == ([b, b] if share else [b, 0.0])
+    assert offset_mode(share) == ("both cables' commands together" if share else "cable 1's command alone")
+    # where no offset holds the set-point, NaN with either mode (here 30 deg, which the cables
+    # cannot hold: before, the last Newton iterate, unchecked)
+    far = tj.paper_controller(math.radians(30), gamma=3.0)
+    assert math.isnan(float(taut_offset_at(rig, far, command, math.radians(30))))
     # the params file carries the mode (written only when not the default)
     from tendon_jax._rig import rig_from_dict, rig_to_dict
 
@@ -374,6 +379,21 @@ def test_stiffness_at_the_set_point_uses_the_drive_offset_that_holds_it_there(sh
     assert ("offset_share" in d) == bool(share)
     back = rig_from_dict(rig.robot, d)
     assert float(back.offset_share) == share
+
+
+def test_drive_offset_is_found_in_float32_too():
+    # the offset's residual test is by dtype (Newton's converged float32 residual is ~1e-7 N m,
+    # above float64's 1e-9 tolerance: every set-point was NaN in float32 with one tolerance)
+    from tendon_jax._rig import taut_offset_at
+
+    with jax.enable_x64(False):
+        rig = make_rig(sigma=0.2)
+        ctrl = tj.paper_controller(math.radians(5), gamma=1.0)
+        b = taut_offset_at(rig, ctrl, tj.LengthCommand.paper(L_taut0=0.2485), jnp.float32(math.radians(5)))
+        assert b.dtype == jnp.float32 and math.isfinite(float(b))
+    b64 = float(taut_offset_at(make_rig(sigma=0.2), tj.paper_controller(math.radians(5), gamma=1.0),
+                               tj.LengthCommand.paper(L_taut0=0.2485), math.radians(5)))
+    assert float(b) == pytest.approx(b64, abs=1e-6)
 
 
 def test_friction_adds_load_proportional_joint_stiffness():

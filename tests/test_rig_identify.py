@@ -53,6 +53,26 @@ def test_fit_recovers_known_rig_from_synthetic_experiments():
     assert fit.scores["closedloop_8deg"]["mean_rel"] < 0.01
 
 
+def test_a_fit_whose_every_start_has_no_finite_cost_reports_nan_not_a_crash(monkeypatch):
+    # a start where the model has no steady state to fit (e.g. no drive offset holds a stiffness
+    # experiment's set-point) leaves the Levenberg-Marquardt with NaN residuals: the fit reports a
+    # NaN cost and covariance (before: numpy's SVD raised "did not converge" in the covariance)
+    import tendon_jax._rig_identify as ri
+
+    st = Structure(friction=True, setups="shared")
+    z_true = np.array([ri.BUNDLED_OPTIMUM.get(k, v) for k, v in zip(st.names(), ri.initial_vector(st))])
+    data = _synthetic(st, z_true)
+
+    def failed(y0, w, E, c, mask, mu, sd, arrays, base, max_steps):
+        r = jnp.full((40,), jnp.nan)
+        return y0, r, jnp.full((40, y0.shape[0]), jnp.nan), 0
+
+    monkeypatch.setattr(ri, "_lm", failed)
+    bad = fit_rig(data, st, z0=z_true)
+    assert math.isnan(bad.cost) and bad.covariance.shape == (len(z_true),) * 2 and np.all(np.isnan(bad.covariance))
+    np.testing.assert_array_equal(bad.z, z_true)  # the start, returned as it was
+
+
 def test_initial_vector_names_and_priors_cover_every_structure():
     from tendon_jax._rig_identify import CANDIDATES, PRIORS, SLACK_ANTAGONIST_CANDIDATES, TWO_KNEE_CANDIDATES
 
@@ -307,6 +327,23 @@ def test_progressive_structure_is_the_kept_one_plus_a_stiffening_closed_loop_cab
     assert float(sensor_setup(rig, jnp.asarray(z), prog).k_progressive) == 0.0
     z0 = np.array([BUNDLED_OPTIMUM[k] for k in DEFAULT_STRUCTURE.names()])
     assert float(make_rig(jnp.asarray(z0), DEFAULT_STRUCTURE, base).k_progressive) == 0.0
+
+
+def test_common_drive_offset_structure_carries_offset_share_1_into_both_setups():
+    # Structure(drive_offset="both"): no new free parameter; the runs' rig (and the load-cell
+    # setup built from it) get offset_share = 1, every other structure 0 exactly
+    from tendon_jax._rig_identify import BUNDLED_OPTIMUM, COMMON_OFFSET_CANDIDATES, DEFAULT_STRUCTURE
+
+    st = Structure(friction=True, knee=True, drive_offset="both")
+    assert st.names() == DEFAULT_STRUCTURE.names() and st.label.endswith("+common drive offset")
+    assert all(c.drive_offset == "both" for c in COMMON_OFFSET_CANDIDATES)
+    with pytest.raises(ValueError, match="drive_offset='cable2'"):
+        Structure(drive_offset="cable2")
+    base = tj.Robot.paper()
+    z = jnp.asarray([BUNDLED_OPTIMUM[k] for k in st.names()])
+    rig = make_rig(z, st, base)
+    assert float(rig.offset_share) == 1.0 and float(sensor_setup(rig, z, st).offset_share) == 1.0
+    assert float(make_rig(z, DEFAULT_STRUCTURE, base).offset_share) == 0.0
 
 
 def test_one_sensor_offset_setup_shifts_both_cables_taut_lengths_by_one_delta():
