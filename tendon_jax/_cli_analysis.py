@@ -236,31 +236,47 @@ def _rig_stiffness(args, spec, template, command) -> int:
 
     r = _rig_point(spec, ctrl, command, est)
     K_T, th, th_model, b = (float(r[k]) for k in ("K_T", "th", "th_model", "b"))
+    at = "set_point"
     if not math.isfinite(b):
-        from ._rig import offset_mode
+        # no drive offset holds theta_ref: push the robot where the model's own loop settles instead
+        # (said in a warning), or refuse when it has no steady state near theta_ref either
+        from ._rig import cable_tensions, commanded_lengths, offset_mode, rig_closed_loop_stiffness
 
-        own = (f"its own loop settles at {math.degrees(th_model):.4g} deg" if math.isfinite(th_model)
-               else "its own loop has no steady state near it either")
-        raise CliError(f"no drive offset ({offset_mode(spec.rig.offset_share)}) holds this rig at theta_ref = "
-                       f"{args.theta_ref:g} deg, where the K_T protocol pushes the robot ({own}): the cables, moved so, "
-                       "cannot balance the robot there, so the model gives no K_T at this set-point")
+        why = (f"no drive offset ({offset_mode(spec.rig.offset_share)}) holds this rig at theta_ref = "
+               f"{args.theta_ref:g} deg: the cables, moved so, cannot balance the robot there")
+        if not math.isfinite(th_model):
+            raise CliError(f"{why}, and the model's own loop has no steady state near it either, so the model gives "
+                           "no K_T at this set-point")
+        K_T, th = (float(x) for x in rig_closed_loop_stiffness(spec.rig, ctrl, command, theta0=math.radians(args.theta_ref),
+                                                                at="steady_state", estimator=est))
+        L = np.asarray(commanded_lengths(ctrl, command, th, estimator=est))
+        r = {"L": L, "u": np.asarray(cable_tensions(spec.rig, th * jnp.ones(spec.rig.n), jnp.asarray(L)))}
+        at, b = "steady_state", math.nan
     if not (math.isfinite(K_T) and K_T > 0 and math.isfinite(th)):
         raise CliError(f"the rig has no stable closed-loop equilibrium near theta_ref = {args.theta_ref:g} deg "
                        f"at gamma = {args.gamma:g} (K_T = {K_T:.3g} N/m)")
     L, u = np.asarray(r["L"]), np.asarray(r["u"])
     out = {"plant": "rig", "theta_ref_deg": args.theta_ref, "gamma": args.gamma, "tau2_N": args.tau2,
-           "K_T_N_per_mm": K_T * 1e-3, "theta_ss_deg": math.degrees(th_model), "drive_offset_mm": b * 1e3,
+           "K_T_N_per_mm": K_T * 1e-3, "theta_ss_deg": math.degrees(th_model), "at": at,
+           "drive_offset_mm": b * 1e3 if at == "set_point" else None,
            "tensions_N": [float(x) for x in u], "lengths_mm": [float(x) * 1e3 for x in L],
            "controller_model": {f: float(getattr(ctrl, f)) for f in ("alpha1", "alpha2", "g0", "g1_coef")}}
-    print(f"K_T = {K_T * 1e-3:.6g} N/mm  (rig plant, transverse, pushed at theta_ref = {args.theta_ref:g} deg, "
-          f"gamma = {args.gamma:g}; a {b * 1e3:+.3f} mm drive offset holds it there; without it the model's loop "
-          f"would settle at {math.degrees(th_model):.4f} deg)")
+    if at == "set_point":
+        print(f"K_T = {K_T * 1e-3:.6g} N/mm  (rig plant, transverse, pushed at theta_ref = {args.theta_ref:g} deg, "
+              f"gamma = {args.gamma:g}; a {b * 1e3:+.3f} mm drive offset holds it there; without it the model's loop "
+              f"would settle at {math.degrees(th_model):.4f} deg)")
+    else:
+        print(f"K_T = {K_T * 1e-3:.6g} N/mm  (rig plant, transverse, pushed where the model's own loop settles, "
+              f"{math.degrees(th):.4f} deg, not at theta_ref = {args.theta_ref:g} deg; gamma = {args.gamma:g})")
     print(f"cable tensions {u[0]:.4g}, {u[1]:.4g} N at commanded lengths {L[0] * 1e3:.3f}, {L[1] * 1e3:.3f} mm "
           "(model labels: cable 1 bends towards +theta)")
     print(f"controller: {law}")
     out["law"] = law_name
     off = abs(math.degrees(th_model) - args.theta_ref)
-    if not math.isfinite(th_model):
+    if at == "steady_state":
+        out["warning"] = (f"{why}; K_T is the model's at its own steady state, {math.degrees(th):.4g} deg ({off:.3g} deg from "
+                          "theta_ref): read it as where the model is weak, not as the robot's stiffness at theta_ref")
+    elif not math.isfinite(th_model):
         out["theta_ss_deg"] = None
         out["warning"] = ("the model's own loop has no steady state near theta_ref (its fixed-point solve failed): K_T is "
                           f"for the tip held at theta_ref by the {b * 1e3:+.3g} mm drive offset; treat it with care")
@@ -270,7 +286,8 @@ def _rig_stiffness(args, spec, template, command) -> int:
                           "settles at its set-point needs no such offset, so read this as where the model is weak")
     if "warning" in out:
         print(f"warning: {out['warning']}")
-    out["extrapolation"] = _domain_notes(spec, args.theta_ref, gamma=args.gamma, tensions=u, drive_offset_mm=b * 1e3)
+    out["extrapolation"] = _domain_notes(spec, args.theta_ref, gamma=args.gamma, tensions=u,
+                                         drive_offset_mm=b * 1e3 if at == "set_point" else None)
     if args.json:
         print(json.dumps(out))
     return 0

@@ -161,12 +161,16 @@ def test_a_set_point_the_law_cannot_hold_is_refused_and_a_far_one_is_flagged(rig
     res = _json_last(capsys)
     assert abs(res["theta_ss_deg"] - 20) > 0.5 and "settles" in res["warning"]
     # at 2 deg no offset of cable 1's command holds the fitted rig (both cables at their floor, the
-    # statics' residual still +0.012 N m): one line naming the offset's mode (before, a K_T at a
-    # last Newton iterate, which did not hold it)
-    for argv in (["stiffness", "--theta-ref", "2", "--gamma", "1"], ["tune", "--target-stiffness", "0.3", "--theta-ref", "2"]):
-        assert main([*argv, "--params", str(out)]) == 2
-        err = capsys.readouterr().err.strip()
-        assert len(err.splitlines()) == 1 and "no drive offset (cable 1's command alone) holds this rig" in err
+    # statics' residual still +0.012 N m; before, a K_T at the last Newton iterate, which did not
+    # hold it): stiffness pushes where the model's own loop settles and says so; tune refuses in
+    # one line naming the offset's mode
+    assert main(["stiffness", "--theta-ref", "2", "--gamma", "1", "--params", str(out), "--json"]) == 0
+    res = _json_last(capsys)
+    assert res["at"] == "steady_state" and res["drive_offset_mm"] is None and res["K_T_N_per_mm"] > 0
+    assert abs(res["theta_ss_deg"] - 2) > 0.1 and "no drive offset (cable 1's command alone)" in res["warning"]
+    assert main(["tune", "--target-stiffness", "0.3", "--theta-ref", "2", "--params", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "no drive offset (cable 1's command alone) holds this rig" in err
 
 
 def test_predictions_outside_the_identification_domain_say_so(rig_params, tmp_path, capsys):
