@@ -1,4 +1,4 @@
-"""Two probes of the kept rig model's dynamics against the runs (issue 11, session 19).
+"""Probes of the kept rig model's dynamics against the runs (issue 11, sessions 19 and 22).
 
 The kept structure's closed loops, simulated as the runs ran them, leave K_d = 5, 10 (a slow
 mode) and gamma <= 0.1 (a 6 Hz cycle) unsettled where the robot settled. This script fits the
@@ -22,11 +22,17 @@ B. **The joints' friction in the dynamics** (:attr:`tendon_jax.RigPlant.friction
    loops as run, and Table 1's 36 cells (the paper's text, never fitted) simulated as run.
 C. **z_c chosen without the run it predicts**: leave one bundled run out, choose z_c by the other
    runs' closed loops as run, and ask whether the held-out run settles with it.
+D. **The recorded commands' time alignment** (session 22): each command applied k samples before
+   its time stamp (the replays lag the measured rise and the drives' lag sits at its bound). For
+   each k, the lag and damping refitted from the runs' replays; then leave one run out: each fold
+   refits them on the other runs at every k, chooses k by those runs' replay RMSE, and predicts
+   the held-out run's replay; with the closed loops as run of each k's refit (the read-back delay).
 
 Nothing here changes the library or selects a model; it prints one line per number and writes
 ``dynamics_probes.md`` into ``--out``.
 
     python experiments/rig_dynamics_probes.py [--out DIR] [--ranges 0,1e-4,2e-4,3e-4,5e-4,1e-3]
+        [--shifts 0,1,2] [--parts ABCD]
 """
 
 from __future__ import annotations
@@ -58,7 +64,19 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", default=str(HERE / "out" / "rig_dynamics_probes"), help="output folder")
     ap.add_argument("--ranges", default="0,1e-4,2e-4,3e-4,5e-4,1e-3",
                     help="probe B's pre-sliding ranges z_c [rad], comma-separated (default: %(default)s)")
+    ap.add_argument("--shifts", default="0,1,2",
+                    help="probe D's command time shifts [samples, >= 0], comma-separated (default: %(default)s)")
+    ap.add_argument("--parts", default="ABCD", help="which probes to run (default: %(default)s; C needs B)")
     args = ap.parse_args(argv)
+    parts = set(args.parts.upper())
+    if not parts or not parts <= set("ABCD"):
+        ap.error(f"--parts: expected letters from ABCD, got {args.parts!r}")
+    try:
+        shifts = [int(x) for x in args.shifts.split(",")]
+    except ValueError:
+        ap.error(f"--shifts: expected comma-separated integers [samples], got {args.shifts!r}")
+    if any(k < 0 for k in shifts) or 0 not in shifts:
+        ap.error(f"--shifts: every shift must be >= 0 and 0 must be among them, got {args.shifts!r}")
     try:
         ranges = [float(x) for x in args.ranges.split(",")]
     except ValueError:
@@ -99,6 +117,21 @@ def main(argv: list[str] | None = None) -> int:
         f"{float(est.velocity_filter):.2f} s filtered velocity, {est.delay} periods of delay.")
 
     # --- A. the approach
+    if "A" in parts:
+        _part_a(say, ri, runs, rig, fit, est, command, np, math, jnp, _rig)
+    if "B" in parts:
+        _parts_bc(say, ri, tj, runs, fit, est, command, ranges, np, math, dataclasses, "C" in parts)
+    if "D" in parts:
+        _part_d(say, ri, runs, fit, est, command, shifts, np, math)
+    say()
+    say(f"({time.perf_counter() - t_start:.1f} s)")
+    (out / "dynamics_probes.md").write_text("\n".join(lines) + "\n")
+    print(f"wrote {out / 'dynamics_probes.md'}")
+    return 0
+
+
+def _part_a(say, ri, runs, rig, fit, est, command, np, math, jnp, _rig):
+    import jax
     say()
     say("## A. The approach: replayed minus measured theta [deg], by window")
     say()
@@ -196,6 +229,13 @@ def main(argv: list[str] | None = None) -> int:
         say(f"(the runs' S: the median implied authority above, {s_meas:+.3f} deg/mm, against the model's "
             f"{model_s[1]:+.3f} deg/mm at rest)")
 
+
+
+def _parts_bc(say, ri, tj, runs, fit, est, command, ranges, np, math, dataclasses, with_c):
+    import jax
+    import jax.numpy as jnp
+
+    from experiments._common import DATA
     # --- B. the joints' friction in the dynamics
     # Table 1's 36 cells (the paper's text, never fitted: theta* = 5, 10, 15 deg x gamma x K_d), each
     # simulated as run from rest: a cell settles like the robot when its 4-8 s std is <= 0.1 deg and
@@ -250,7 +290,7 @@ def main(argv: list[str] | None = None) -> int:
             f"{math.sqrt(np.mean(np.square(sse))):.3f} / {max(map(abs, sse)):.3f} | {b['settled']}/{b['of']} | {uns or '-'} | "
             f"{n_t1}/{len(cells)} | {', '.join(t1_fails) or '-'} |")
     # --- C. z_c chosen without the run it predicts: leave one run out over the bundled closed loops
-    if len(ranges) > 1:
+    if with_c and len(ranges) > 1:
         say()
         say("## C. z_c chosen by leave-one-run-out over the bundled closed loops")
         say()
@@ -282,11 +322,71 @@ def main(argv: list[str] | None = None) -> int:
         say()
         say(f"Held out: {n_ok} of {len(names)} runs settle like the robot with the z_c their folds chose "
             f"(chosen: {', '.join(f'{z:g}' for z in sorted(set(chosen)))}), {n_ok0} with z_c = {z0:g}.")
+
+
+def _shifted(run, k: int):
+    """``run`` with each command applied ``k`` samples before its time stamp (the last one held)."""
+    import numpy as np
+
+    from tendon_jax.io import Run
+
+    L = np.asarray(run.lengths)
+    if k:
+        L = np.concatenate([L[k:], np.repeat(L[-1:], k, 0)], 0)
+    return Run(t=run.t, theta=run.theta, lengths=L, name=run.name)
+
+
+def _part_d(say, ri, runs, fit, est, command, shifts, np, math):
+    # --- D. the recorded commands' time alignment, chosen without the run it predicts
+    def rmse_deg(rg, rs):
+        pred = ri.replay_runs(rg, rs, est.tip_reading)
+        return [math.degrees(math.sqrt(float(np.mean((p - np.asarray(r.theta)) ** 2)))) for p, r in zip(pred, rs)]
+
     say()
-    say(f"({time.perf_counter() - t_start:.1f} s)")
-    (out / "dynamics_probes.md").write_text("\n".join(lines) + "\n")
-    print(f"wrote {out / 'dynamics_probes.md'}")
-    return 0
+    say("## D. The recorded commands' time alignment (each command applied k samples before its stamp)")
+    say()
+    say("Each k: the drives' lag and the links' damping refitted from all nine runs' replays (`fit_rig_dynamics`), "
+        "the statics the kept fit's; the closed loops as run with that rig and the read-back law (its delay as read "
+        "back: if the log stamps each command k periods late, the physical delay is that minus k).")
+    say()
+    say("| k | lag [ms] | damping [N m s/rad] | replay RMSE [deg] | rise (0.2-1.5 s) rms [deg] | per run [deg] | "
+        "closed loops that settle |")
+    say("|---|---|---|---|---|---|---|")
+    for k in shifts:
+        rs = [_shifted(r, k) for r in runs]
+        rg, dk = ri.fit_rig_dynamics(fit.rig, rs, tip_reading=est.tip_reading)
+        pred = ri.replay_runs(rg, rs, est.tip_reading)
+        err = [np.degrees(p - np.asarray(r.theta)) for p, r in zip(pred, rs)]
+        rise = math.sqrt(float(np.mean(np.concatenate([e[(np.asarray(r.t) > 0.2) & (np.asarray(r.t) < 1.5)] ** 2
+                                                         for e, r in zip(err, rs)]))))
+        per = ", ".join(f"{math.sqrt(float(np.mean(e ** 2))):.3f}" for e in err)
+        b = ri.closed_loop_behaviour(rg, runs, command, est)
+        say(f"| {k} | {dk['motor_lag_s'] * 1e3:.1f} | {dk['damping']:.3f} | {dk['replay_rmse_deg']:.4f} | {rise:.3f} | "
+            f"{per} | {b['settled']}/{b['of']} |")
+    say()
+    say("Leave one run out: each fold refits the lag and damping on the other eight runs at every k, chooses the k of "
+        "their lowest replay RMSE, and replays the held-out run (its own commands, shifted by that k).")
+    say()
+    say("| held-out run | k chosen | held-out replay RMSE [deg] | with k = 0 |")
+    say("|---|---|---|---|")
+    held, held0, chosen = [], [], []
+    for i, r in enumerate(runs):
+        rest = [x for j, x in enumerate(runs) if j != i]
+        trial = {}
+        for k in shifts:
+            rs = [_shifted(x, k) for x in rest]
+            rg, dk = ri.fit_rig_dynamics(fit.rig, rs, tip_reading=est.tip_reading)
+            trial[k] = (dk["replay_rmse_deg"], rmse_deg(rg, [_shifted(r, k)])[0])
+        k = min(shifts, key=lambda kk: (trial[kk][0], kk))
+        chosen.append(k)
+        held.append(trial[k][1])
+        held0.append(trial[0][1])
+        say(f"| {r.name.replace('regulation_', '')} | {k} | {trial[k][1]:.3f} | {trial[0][1]:.3f} |")
+    say()
+    rms = lambda xs: math.sqrt(float(np.mean(np.square(xs))))  # noqa: E731
+    say(f"Held out: replay RMSE {rms(held):.4f} deg over the nine folds with the k they chose "
+        f"(chosen: {', '.join(str(k) for k in sorted(set(chosen)))}), {rms(held0):.4f} deg with k = 0; "
+        f"lower in {sum(a < b - 1e-12 for a, b in zip(held, held0))} of {len(runs)} runs.")
 
 
 if __name__ == "__main__":

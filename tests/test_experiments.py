@@ -78,3 +78,21 @@ def test_experiment_quick_mode_writes_numbers(script, tmp_path):
         rows = list(csv.DictReader((tmp_path / "regulation.csv").open()))
         assert len(rows) == len(table1.RUNS) + 1 and all(r["ok"] == "True" for r in rows)
         assert all(np.isfinite(float(r[k])) for r in rows for k in ("rmse_theta_deg", "rmse_dL_mm"))
+
+
+def test_rig_dynamics_probes_shift_and_arguments():
+    # probe D's time alignment: each command applied k samples before its stamp, the last held;
+    # bad --shifts / --parts stop before any work (argparse's exit 2)
+    import numpy as np
+
+    from experiments import rig_dynamics_probes as rdp
+    from tendon_jax.io import Run
+
+    L = np.arange(10.0).reshape(5, 2)
+    run = Run(t=np.arange(5) * 0.05, theta=np.zeros(5), lengths=L, name="x")
+    np.testing.assert_array_equal(np.asarray(rdp._shifted(run, 0).lengths), L)
+    np.testing.assert_array_equal(np.asarray(rdp._shifted(run, 2).lengths), np.vstack([L[2:], L[-1:], L[-1:]]))
+    for argv in (["--shifts", "1,2"], ["--shifts", "0,-1"], ["--shifts", "a"], ["--parts", "AX"]):
+        with pytest.raises(SystemExit) as e:
+            rdp.main(argv)
+        assert e.value.code == 2
