@@ -71,6 +71,8 @@ def main(argv: list[str] | None = None) -> int:
     parts = set(args.parts.upper())
     if not parts or not parts <= set("ABCD"):
         ap.error(f"--parts: expected letters from ABCD, got {args.parts!r}")
+    if "C" in parts and "B" not in parts:
+        ap.error("--parts: C (z_c chosen by leave-one-run-out) needs B (the z_c scan it chooses from)")
     try:
         shifts = [int(x) for x in args.shifts.split(",")]
     except ValueError:
@@ -104,6 +106,9 @@ def main(argv: list[str] | None = None) -> int:
         lines.append(s)
 
     runs = load_runs()
+    if "D" in parts and max(shifts) >= min(len(r.t) for r in runs):
+        ap.error(f"--shifts: {max(shifts)} samples is not shorter than the shortest run "
+                 f"({min(len(r.t) for r in runs)} samples)")
     data = tj.load_rig_data(runs, calibration_dir=DATA, open_loop=DATA / "openloop_stiffness_vs_mu.csv",
                             closed_loop=[(DATA / "closedloop_stiffness_vs_gamma_8deg.csv", 8.0)], tip_reading="position")
     fit = tj.fit_rig(data, ri.DEFAULT_STRUCTURE)
@@ -348,6 +353,10 @@ def _part_d(say, ri, runs, fit, est, command, shifts, np, math):
     say("Each k: the drives' lag and the links' damping refitted from all nine runs' replays (`fit_rig_dynamics`), "
         "the statics the kept fit's; the closed loops as run with that rig and the read-back law (its delay as read "
         "back: if the log stamps each command k periods late, the physical delay is that minus k).")
+    say()
+    say("The statics (the kept fit) saw every run's steady state, so the held-out replay errors below are held out "
+        "in their dynamics (lag, damping, k) only: the comparison between the k is fair, their absolute level "
+        "partly in sample.")
     say()
     say("| k | lag [ms] | damping [N m s/rad] | replay RMSE [deg] | rise (0.2-1.5 s) rms [deg] | per run [deg] | "
         "closed loops that settle |")

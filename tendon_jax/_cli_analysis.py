@@ -253,7 +253,8 @@ def _rig_stiffness(args, spec, template, command) -> int:
         r = {"L": L, "u": np.asarray(cable_tensions(spec.rig, th * jnp.ones(spec.rig.n), jnp.asarray(L)))}
         at, b = "steady_state", math.nan
     if not (math.isfinite(K_T) and K_T > 0 and math.isfinite(th)):
-        raise CliError(f"the rig has no stable closed-loop equilibrium near theta_ref = {args.theta_ref:g} deg "
+        raise CliError((f"{why}; and at the model's own steady state " if at == "steady_state" else "")
+                       + f"the rig has no stable closed-loop equilibrium near theta_ref = {args.theta_ref:g} deg "
                        f"at gamma = {args.gamma:g} (K_T = {K_T:.3g} N/m)")
     L, u = np.asarray(r["L"]), np.asarray(r["u"])
     out = {"plant": "rig", "theta_ref_deg": args.theta_ref, "gamma": args.gamma, "tau2_N": args.tau2,
@@ -286,8 +287,11 @@ def _rig_stiffness(args, spec, template, command) -> int:
                           "settles at its set-point needs no such offset, so read this as where the model is weak")
     if "warning" in out:
         print(f"warning: {out['warning']}")
-    out["extrapolation"] = _domain_notes(spec, args.theta_ref, gamma=args.gamma, tensions=u,
-                                         drive_offset_mm=b * 1e3 if at == "set_point" else None)
+    if at == "set_point":
+        out["extrapolation"] = _domain_notes(spec, args.theta_ref, gamma=args.gamma, tensions=u, drive_offset_mm=b * 1e3)
+    else:  # K_T was taken at the model's own steady state: that is the theta to judge
+        out["extrapolation"] = _domain_notes(spec, math.degrees(th), gamma=args.gamma, tensions=u,
+                                             theta_label="the model's steady state")
     if args.json:
         print(json.dumps(out))
     return 0

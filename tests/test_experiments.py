@@ -92,7 +92,7 @@ def test_rig_dynamics_probes_shift_and_arguments():
     run = Run(t=np.arange(5) * 0.05, theta=np.zeros(5), lengths=L, name="x")
     np.testing.assert_array_equal(np.asarray(rdp._shifted(run, 0).lengths), L)
     np.testing.assert_array_equal(np.asarray(rdp._shifted(run, 2).lengths), np.vstack([L[2:], L[-1:], L[-1:]]))
-    for argv in (["--shifts", "1,2"], ["--shifts", "0,-1"], ["--shifts", "a"], ["--parts", "AX"]):
+    for argv in (["--shifts", "1,2"], ["--shifts", "0,-1"], ["--shifts", "a"], ["--parts", "AX"], ["--parts", "C"]):
         with pytest.raises(SystemExit) as e:
             rdp.main(argv)
         assert e.value.code == 2
