@@ -240,10 +240,9 @@ def _rig_stiffness(args, spec, template, command) -> int:
     if not math.isfinite(b):
         # no drive offset holds theta_ref: push the robot where the model's own loop settles instead
         # (said in a warning), or refuse when it has no steady state near theta_ref either
-        from ._rig import cable_tensions, commanded_lengths, offset_mode, rig_closed_loop_stiffness
+        from ._rig import cable_tensions, commanded_lengths, no_offset_reason, rig_closed_loop_stiffness
 
-        why = (f"no drive offset ({offset_mode(spec.rig.offset_share)}) holds this rig at theta_ref = "
-               f"{args.theta_ref:g} deg: the cables, moved so, cannot balance the robot there")
+        why = no_offset_reason(spec.rig, args.theta_ref)
         if not math.isfinite(th_model):
             raise CliError(f"{why}, and the model's own loop has no steady state near it either, so the model gives "
                            "no K_T at this set-point")

@@ -482,6 +482,12 @@ def offset_mode(share) -> str:
     return f"cable 1's command, and cable 2's by {share:g} of it"
 
 
+def no_offset_reason(rig: RigPlant, theta_ref_deg: float) -> str:
+    """Why a rig gives no K_T at ``theta_ref_deg`` when :func:`taut_offset_at` is NaN (for messages)."""
+    return (f"no drive offset ({offset_mode(rig.offset_share)}) holds this rig at theta_ref = {theta_ref_deg:.4g} deg, "
+            "where the K_T protocol pushes the robot: the cables, moved so, cannot balance the robot there")
+
+
 def drive_offset(b, share=0.0) -> Float[Array, " 2"]:
     """The commanded lengths' change [m] for a drive offset ``b`` [m]: cable 1's by b, cable 2's by
     ``share`` b (:attr:`RigPlant.offset_share`: 0, the default, cable 1 alone; 1, both together).

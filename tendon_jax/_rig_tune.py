@@ -115,14 +115,13 @@ def tune_gamma_rig(rig: RigPlant, template: Controller, command: LengthCommand, 
     K, th = (np.asarray(x) for x in rig_stiffness_vs_gamma(rig, template, command, gs, estimator))
     ok = np.isfinite(K) & (K > 0)
     if not ok.any():
-        from ._rig import offset_mode, taut_offset_at
+        from ._rig import no_offset_reason, taut_offset_at
 
         msg = "the rig has no stable closed-loop equilibrium at this set-point for any gamma searched"
         # the drive offset that holds theta_ref does not depend on gamma: say so when it is what failed
         if not math.isfinite(float(taut_offset_at(rig, template, command, template.theta_ref, estimator))):
-            msg = (f"no drive offset ({offset_mode(rig.offset_share)}) holds this rig at theta_ref = "
-                   f"{math.degrees(float(template.theta_ref)):.4g} deg, where the K_T protocol pushes the robot: the "
-                   "cables, moved so, cannot balance the robot there, so the model gives no K_T at this set-point")
+            msg = (f"{no_offset_reason(rig, math.degrees(float(template.theta_ref)))}, so the model gives no K_T at "
+                   "this set-point")
         return RigGammaTuning(math.nan, math.nan, target, False, (math.nan, math.nan), math.nan, msg, False, (gs, K))
     reach = (float(K[ok].min()), float(K[ok].max()))
     monotone = bool(np.all(np.diff(K[ok]) > 0))
