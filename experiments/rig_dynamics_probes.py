@@ -333,12 +333,10 @@ def _shifted(run, k: int):
     """``run`` with each command applied ``k`` samples before its time stamp (the last one held)."""
     import numpy as np
 
+    from tendon_jax import lead_commands
     from tendon_jax.io import Run
 
-    L = np.asarray(run.lengths)
-    if k:
-        L = np.concatenate([L[k:], np.repeat(L[-1:], k, 0)], 0)
-    return Run(t=run.t, theta=run.theta, lengths=L, name=run.name)
+    return Run(t=run.t, theta=run.theta, lengths=np.asarray(lead_commands(np.asarray(run.lengths), k)), name=run.name)
 
 
 def _part_d(say, ri, runs, fit, est, command, shifts, np, math):

@@ -79,7 +79,7 @@ def main(argv: list[str] | None = None) -> int:
     import tendon_jax as tj
     from experiments._common import DATA, load_runs
     from tendon_jax._rig_identify import (
-        CANDIDATES, COMMON_OFFSET_CANDIDATES, DEFAULT_STRUCTURE, PROGRESSIVE_CANDIDATES, SENSOR_OFFSET_CANDIDATES, SLACK_ANTAGONIST_CANDIDATES, TWO_KNEE_CANDIDATES, Structure, anchor_scores, compare_structures, fit_rig_dynamics, load_rig_data,
+        CANDIDATES, COMMON_OFFSET_CANDIDATES, DEFAULT_STRUCTURE, PROGRESSIVE_CANDIDATES, SENSOR_OFFSET_CANDIDATES, SLACK_ANTAGONIST_CANDIDATES, TWO_KNEE_CANDIDATES, Structure, anchor_scores, compare_structures, fit_rig_loop_dynamics, load_rig_data,
         closed_loop_behaviour, gains_as_run, paper_controller, predict, replay_runs, runs_rate, select, sensor_setup, tension_model_scores,
     )
     from tendon_jax._rig_tune import rig_stiffness_vs_gamma, tune_gamma_rig
@@ -126,13 +126,14 @@ def main(argv: list[str] | None = None) -> int:
             r["external"] = {"table1_10deg_max_abs_err_deg": ev["table1"]["10deg"]["max_abs_err_deg"],
                              "caption_10deg_mean_rel": ev["stiffness_caption"]["10deg"]["mean_rel"]}
     fit = best["_fit"]
-    rig, dyn = fit_rig_dynamics(fit.rig, runs, tip_reading=data.estimator.tip_reading)
+    # the dynamics and the recorded commands' time alignment (which sets the loop's own delay)
+    rig, loop_est, dyn = fit_rig_loop_dynamics(fit.rig, runs, data.estimator)
     # every structure's closed loops as the runs ran them, with its own dynamics from the runs'
     # trajectories (reported beside the comparison; not used to select)
     kept_traces = None
     for r in rows:
-        rig_r = rig if r is best else fit_rig_dynamics(r["_fit"].rig, runs, tip_reading=r["tip_reading"])[0]
-        b = closed_loop_behaviour(rig_r, runs, r["_data"].command, r["_data"].estimator, traces=r is best)
+        rig_r, est_r = (rig, loop_est) if r is best else fit_rig_loop_dynamics(r["_fit"].rig, runs, r["_data"].estimator)[:2]
+        b = closed_loop_behaviour(rig_r, runs, r["_data"].command, est_r, traces=r is best)
         if r is best:  # the kept structure's loops, reused for the regulation table and plots below
             kept_traces = b["traces"]
         r["closed_loop"] = {k: v for k, v in b.items() if k not in ("runs", "traces")}
@@ -204,7 +205,7 @@ def main(argv: list[str] | None = None) -> int:
 
     def loop(dynamic):
         return jax.jit(lambda c: tj.rig_closed_loop(rig, c, data.command, 11.0, rate, noise_std=math.radians(0.02),
-                                                    estimator=data.estimator, dynamic=dynamic))
+                                                    estimator=loop_est, dynamic=dynamic))
 
     sim = loop(True)
     # the same loop with the robot following its statics at every instant (RigPlant mechanics
@@ -271,7 +272,8 @@ def main(argv: list[str] | None = None) -> int:
         "tension_input": baseline, "anchors": anchors,
         "controller": data.controller_report, "estimator": {"velocity_filter_s": float(data.estimator.velocity_filter),
                                                           "damping_scale": float(data.estimator.damping_scale),
-                                                          "delay": data.estimator.delay,
+                                                          "delay": loop_est.delay,
+                                                          "read_back_delay": data.estimator.delay,
                                                           "position_gain": float(data.estimator.position_gain),
                                                           "taut_damping": bool(data.estimator.taut_damping),
                                                           "tip_reading": data.estimator.tip_reading},
@@ -403,10 +405,15 @@ def _write_md(path, rep, rows, data):
     lines = ["# The rig model against every measurement", "",
              f"Kept: **{rep['kept']}** (among the admissible structures, in-sample closed-loop K_T within 20 %: the fewest parameters within 5 % of the lowest held-out cost). From the runs' trajectories: drives' lag {rep['motor_lag_s'] * 1e3:.1f} ms"
              f"{' (at its search bound)' if 'motor_lag' in rep['dynamics']['at_bound'] else ''}, link damping "
-             f"{rep['dynamics']['damping']:.3g} N m s/rad (replay RMSE {rep['replay_rmse_deg']:.3f} deg). The experiments' "
+             f"{rep['dynamics']['damping']:.3g} N m s/rad (replay RMSE {rep['replay_rmse_deg']:.3f} deg), each recorded "
+             f"command applied {rep['dynamics']['command_lead']} sample(s) before its time stamp (replay RMSE by lead: "
+             + ", ".join(f"{k}: {v:.3f} deg" for k, v in rep['dynamics']['lead_replay_rmse_deg'].items())
+             + "; `tendon_jax.fit_rig_loop_dynamics`). The experiments' "
              f"controller, read back from its recorded commands: damping term {rep['estimator']['damping_scale']:+.3g} K_d on "
              f"a {rep['estimator']['velocity_filter_s']:.3g} s filtered velocity, position gain "
-             f"{rep['estimator']['position_gain']:.3g} N m/rad, {rep['estimator']['delay']} period(s) of delay, theta "
+             f"{rep['estimator']['position_gain']:.3g} N m/rad, {rep['estimator']['delay']} period(s) of delay "
+             f"between measurement and drive ({rep['estimator'].get('read_back_delay', rep['estimator']['delay'])} as "
+             "read back from the stamps), theta "
              f"from the tip {rep['estimator'].get('tip_reading', 'angle')} (the kept row's reading); the taut "
              f"cable's command L = {rep['controller']['taut_law']['L_taut0_mm']:.3f} mm - u / "
              f"{rep['controller']['taut_law']['k_taut_N_per_mm']:.4f} N/mm (one slope within the runs; the paper's "

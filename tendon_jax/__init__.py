@@ -81,7 +81,7 @@ _EXPORTS: dict[str, tuple[str, ...]] = {
         "LengthCommand", "Estimator", "PeriodState", "RigPlant", "RigTrajectory",
         "as_run_law", "cable_path_change", "cable_stretch", "cable_tensions", "closed_loop_theta",
         "commanded_lengths", "control_period", "initial_period_state", "rig_closed_loop",
-        "friction_slip", "friction_torque",
+        "friction_slip", "friction_torque", "lead_commands",
         "rig_closed_loop_stiffness", "rig_joint_stiffness", "rig_open_loop_stiffness", "rig_replay",
         "rig_run_metrics", "rig_solver_options",
         "rig_static_residual=static_residual", "static_tensions", "static_tensions_along", "static_theta",
@@ -90,7 +90,7 @@ _EXPORTS: dict[str, tuple[str, ...]] = {
     "_rig_identify": (
         "CrossValidation", "DEFAULT_STRUCTURE", "RigData", "RigFit", "Structure", "compare_structures", "cross_validate",
         "held_out_cost", "held_out_cost_from_full", "held_out_cost_range",
-        "fit_rig_controller", "fit_rig", "fit_rig_dynamics", "load_rig_data", "paper_controller",
+        "fit_rig_controller", "fit_rig", "fit_rig_dynamics", "fit_rig_loop_dynamics", "load_rig_data", "paper_controller",
         "closed_loop_behaviour", "replay_runs", "extrapolation_notes",
     ),
     "_rig_tune": (

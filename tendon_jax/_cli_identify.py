@@ -138,6 +138,11 @@ def register(sub) -> None:
                    "the paper, Sec. 6, estimates q from the tip's coordinate; the lower held-out cost on the bundled "
                    "data, experiments/rig_model.py) or angle (the tip tangent's angle / n). Saved in the params file's "
                    "estimator; the hardware loop's [aurora] method should match it. Rig only")
+    p.add_argument("--command-lead", type=_lead_arg, default=None, metavar="auto|K",
+                   help="rig: how many samples before its time stamp each recorded command took effect (a log that "
+                   "stamps commands late): auto (default) chooses it by the replays' RMSE among 0 .. the read-back "
+                   "delay - 1 (the bundled runs: 1, which leave-one-run-out also chooses in every fold); K fixes it. "
+                   "The params file's estimator delay is the read-back delay minus it (the loop's physical delay)")
     p.add_argument("--paper-statics", choices=("on", "off"), default="on",
                    help="rig: also fit the paper's own identification experiment (15 equilibria, 1-15 deg) as 'the "
                    "law's commands at theta hold the rig at theta' (default on; it describes the paper's "
@@ -219,6 +224,9 @@ def cmd_identify(args) -> int:
     if args.tip_reading is not None and (args.plant == "tension" or (args.plant == "auto" and not rig_data_given)):
         raise CliError(f"--tip-reading {args.tip_reading}: how the rig's tracker read theta (--plant rig, or stiffness "
                        "files given); this identification is of the tension-input plant")
+    if args.command_lead is not None and (args.plant == "tension" or (args.plant == "auto" and not rig_data_given)):
+        raise CliError(f"--command-lead {args.command_lead}: the rig's recorded commands' time alignment (--plant rig, or "
+                       "stiffness files given); this identification is of the tension-input plant")
     if args.cv_starts is not None and args.compare == "none":
         raise CliError(f"--cv-starts {args.cv_starts}: with --compare none nothing is cross-validated; use --compare "
                        "standard or all")
@@ -327,6 +335,21 @@ def cmd_identify(args) -> int:
     return 0
 
 
+def _lead_arg(s: str):
+    """``--command-lead``: ``auto`` or an integer >= 0 [samples]."""
+    import argparse
+
+    if s == "auto":
+        return s
+    try:
+        k = int(s)
+    except ValueError:
+        k = -1
+    if k < 0:
+        raise argparse.ArgumentTypeError(f"expected auto or an integer >= 0 [samples], got {s!r}")
+    return k
+
+
 def _identify_rig(args, runs, cal, cal_dir) -> int:
     """``identify --plant rig``: every experiment at once, model comparison, params file."""
     import dataclasses
@@ -335,8 +358,8 @@ def _identify_rig(args, runs, cal, cal_dir) -> int:
     import numpy as np
 
     from ._rig_identify import (
-        CANDIDATES, DEFAULT_STRUCTURE, PAPER_CONTROLLER_MODEL, SELECT_TOLERANCE, STANDARD, Structure, select, anchor_scores, compare_structures, fit_rig_dynamics,
-        load_rig_data, tension_model_scores,
+        CANDIDATES, DEFAULT_STRUCTURE, PAPER_CONTROLLER_MODEL, SELECT_TOLERANCE, STANDARD, Structure, select, anchor_scores, compare_structures,
+        fit_rig_loop_dynamics, load_rig_data, tension_model_scores,
     )
     from .io import save_params
 
@@ -366,6 +389,11 @@ def _identify_rig(args, runs, cal, cal_dir) -> int:
           + (f" (recorded L1 - L2 to {rep['chosen']['geomean_run_rms_mm']:.3g} mm rms, geometric mean over the runs; with one period of delay and the raw "
              f"velocity "
              f"{rep['nominal_estimator_rms_mm']:.3g} mm)" if rep else ""))
+    read_back = data.estimator.delay  # periods between a recorded theta and the recorded command it made
+    lead = "auto" if args.command_lead is None else args.command_lead
+    if lead != "auto" and lead >= read_back:
+        raise CliError(f"--command-lead {lead}: must be below the read-back delay of {read_back} period(s) "
+                       "(the loop's delay, read-back minus lead, is at least one period)")
     # the tension-input baseline and the anchors do not depend on the fit: computed meanwhile, on the
     # other core (a thread; XLA releases the GIL while it compiles and runs)
     from concurrent.futures import ThreadPoolExecutor
@@ -388,7 +416,7 @@ def _identify_rig(args, runs, cal, cal_dir) -> int:
                      "held_out_cost": float("nan"), "n_params": len(st.names()), "_fit": f}]
         best = select(rows)
         fit = best["_fit"]
-        rig, dyn = fit_rig_dynamics(fit.rig, runs, tip_reading=data.estimator.tip_reading)
+        rig, estimator, dyn = fit_rig_loop_dynamics(fit.rig, runs, data.estimator, lead)
         lag, lag_rmse = dyn["motor_lag_s"], dyn["replay_rmse_deg"]
         baseline, anchors = baseline_f.result(), anchors_f.result()
     finally:  # a failed fit does not wait for them
@@ -398,7 +426,7 @@ def _identify_rig(args, runs, cal, cal_dir) -> int:
                                       if best["cv"] is not None else " (--compare none)")
           + f"; from the runs' trajectories: drives' lag {lag * 1e3:.1f} ms, link damping {dyn['damping']:.3g} N m s/rad "
           f"(replay RMSE {lag_rmse:.3f} deg" + (f"; at the search bound: {', '.join(dyn['at_bound'])}" if dyn["at_bound"] else "")
-          + ")")
+          + ")" + _lead_summary(dyn))
     if dyn["non_finite_runs"]:
         print(f"warning: {', '.join(dyn['non_finite_runs'])}: non-finite samples; left out of the dynamics fit")
     diverged = [r for r in dyn["excluded_runs"] if r not in dyn["non_finite_runs"]]
@@ -417,7 +445,7 @@ def _identify_rig(args, runs, cal, cal_dir) -> int:
 
     for name, v in fit.params().items():
         print(f"  {name:12s} {v['value']:12.5g} +- {v['se']:.3g}")
-    behaviour = _closed_loop_check(rig, runs, data) if args.closed_loop_check == "on" else None
+    behaviour = _closed_loop_check(rig, runs, data, estimator) if args.closed_loop_check == "on" else None
     meta = {
         "plant": "rig: length-driven elastic unilateral cables (tendon_jax.RigPlant)",
         "data_files": [str(Path(f)) for f in args.runs],
@@ -434,6 +462,9 @@ def _identify_rig(args, runs, cal, cal_dir) -> int:
         + [{"label": "tension-input (static fit, paper's signs, c1 fixed; the paper's law, no position gain)", "fit": baseline},
            {"label": "anchors", "fit": anchors}],
         "motor_lag": {"value_s": lag, "replay_rmse_deg": lag_rmse},
+        "command_lead": {"samples": dyn["command_lead"], "candidates": dyn["lead_candidates"],
+                         "replay_rmse_deg": dyn["lead_replay_rmse_deg"], "read_back_delay": read_back,
+                         "loop_delay": estimator.delay},
         "dynamics": dyn,
         "controller_of_the_experiments": "the paper's: alpha1 8.6114, alpha2 0.001, c1 1.2143, c2 -2.9015, ~18 Hz",
         "time_s": time.perf_counter() - t0,
@@ -444,7 +475,7 @@ def _identify_rig(args, runs, cal, cal_dir) -> int:
     meta["controller_identification"] = data.controller_report
     meta["closed_loop_as_run"] = _json_finite(behaviour)  # null: a loop that never settles (inf) or diverged
     save_params(out, rig.robot, meta, rig=rig, length_command=data.command, controller_model=PAPER_CONTROLLER_MODEL,
-                estimator=data.estimator)
+                estimator=estimator)
     print(f"wrote {out} ({time.perf_counter() - t0:.1f} s)")
     if data.estimator.tip_reading != "angle":
         print(f"the model reads theta by tip {data.estimator.tip_reading} (--tip-reading): on the hardware set "
@@ -463,19 +494,30 @@ def _json_finite(x):
     return x
 
 
-def _closed_loop_check(rig, runs, data):
+def _lead_summary(dyn) -> str:
+    """``identify``'s words on the commands' time alignment (:attr:`~tendon_jax.RigPlant.command_lead`)."""
+    k, by = dyn["command_lead"], dyn["lead_replay_rmse_deg"]
+    others = ", ".join(f"{v:.3f} deg at {j}" for j, v in by.items() if int(j) != k)
+    return (f"; each recorded command applied {k} sample(s) before its stamp" + (f" (replay RMSE {others})" if others else "")
+            + f": the loop's delay {dyn['loop_delay']} period(s), {dyn['read_back_delay']} as read back (--command-lead)")
+
+
+def _closed_loop_check(rig, runs, data, estimator=None):
     """The kept rig's closed loops simulated as the runs ran, against the runs (printed; for the
     params file's ``meta.closed_loop_as_run``): how far its dynamics can be trusted. ``None`` when
-    no run's name carries its gains."""
+    no run's name carries its gains. ``estimator``: the loop's (default ``data.estimator``, as read
+    back)."""
     from ._rig_identify import SETTLE_ERR_DEG, SETTLE_STD_DEG, closed_loop_behaviour, gains_as_run, step_metrics_summary
 
     if not any(gains_as_run(r.name) is not None for r in runs):
         print("closed loop as run: not checked (no run's name carries its gains, <deg>deg_Kd<kd>_gamma<g>, so the "
               "controller that ran each one is unknown)")
         return None
-    b = closed_loop_behaviour(rig, runs, data.command, data.estimator)
+    est = data.estimator if estimator is None else estimator
+    b = closed_loop_behaviour(rig, runs, data.command, est)
     bad = [r["run"] for r in b["runs"] if not r["settled"]]
-    print(f"closed loop as run (the kept rig from rest, the controller as read back, {b['rate_hz']:.3g} Hz): "
+    print(f"closed loop as run (the kept rig from rest, the controller as read back with {est.delay} period(s) of "
+          f"delay, {b['rate_hz']:.3g} Hz): "
           f"{b['settled']} of {b['of']} runs settle like the robot (std <= {SETTLE_STD_DEG:g} deg over 4-8 s, "
           f"within {SETTLE_ERR_DEG:g} deg of the measured steady state)" + (f"; not: {', '.join(bad)}" if bad else "")
           + f"; {step_metrics_summary(b)}; the paper's gamma = 10 at "

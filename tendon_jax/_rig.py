@@ -113,6 +113,10 @@ def _static_number(x):
         return x
 
 
+#: the largest :attr:`RigPlant.command_lead` accepted [samples]
+MAX_COMMAND_LEAD = 64
+
+
 class RigPlant(eqx.Module):
     """The robot as the rig drives it: mechanics plus length-driven elastic unilateral cables.
 
@@ -149,7 +153,13 @@ class RigPlant(eqx.Module):
       :func:`rig_replay` and :func:`rig_closed_loop` take by default (8: within 0.015 deg of 32 on
       the bundled runs' fitted rig). A near-rigid cable needs more (its step otherwise diverges or
       errs by tenths of a degree): :func:`~tendon_jax.fit_rig_dynamics` raises it where the
-      replays show that, and the params file keeps it.
+      replays show that, and the params file keeps it;
+    - ``command_lead`` (static): samples by which each recorded command took effect before its
+      time stamp (a log that stamps each command late); :func:`rig_replay` applies it to the
+      commands it is given (:func:`lead_commands`), the closed loops (which make their own
+      commands) do not. 0 (the default): as stamped. :func:`~tendon_jax.fit_rig_dynamics` chooses
+      it among ``leads``; on the bundled runs 1, a period: the read-back delay of 2 periods
+      (:func:`~tendon_jax.fit_rig_controller`) is then 1 period between measurement and drive.
     """
 
     robot: Robot
@@ -163,8 +173,13 @@ class RigPlant(eqx.Module):
     offset_share: Float[Array, ""] = eqx.field(converter=_as_float_array, default=0.0)
     friction_range: float = eqx.field(static=True, converter=_static_number, default=0.0)
     substeps: int = eqx.field(static=True, default=8)
+    command_lead: int = eqx.field(static=True, default=0)
 
     def __check_init__(self):
+        lead = self.command_lead
+        if not (isinstance(lead, int) and not isinstance(lead, bool) and 0 <= lead <= MAX_COMMAND_LEAD):
+            raise ValueError(f"command_lead: expected an integer in 0 .. {MAX_COMMAND_LEAD} (samples by which a recorded "
+                             f"command took effect before its time stamp), got {lead!r}")
         if not (isinstance(self.substeps, int) and not isinstance(self.substeps, bool) and 1 <= self.substeps <= 1024):
             raise ValueError(f"substeps: expected an integer in 1 .. 1024 (ROS2 steps per sample interval), got {self.substeps!r}")
         if jnp.shape(self.k_cable) != (2,) or jnp.shape(self.taut_length) != (2,):
@@ -602,7 +617,8 @@ def rig_to_dict(rig: RigPlant) -> dict:
     } | ({"k_progressive": float(rig.k_progressive)} if float(rig.k_progressive) != 0.0 else {}) \
       | ({"offset_share": float(rig.offset_share)} if float(rig.offset_share) != 0.0 else {}) \
       | ({"friction_range": float(rig.friction_range)} if float(rig.friction_range) != 0.0 else {}) \
-      | ({"substeps": int(rig.substeps)} if rig.substeps != 8 else {})
+      | ({"substeps": int(rig.substeps)} if rig.substeps != 8 else {}) \
+      | ({"command_lead": int(rig.command_lead)} if rig.command_lead else {})
 
 
 def _knee_value(knee):
@@ -613,10 +629,12 @@ def _knee_value(knee):
 
 RIG_FIELDS = ("k_cable", "taut_length", "u_floor", "sigma", "motor_lag", "knee")
 #: optional on reading (absent: 0, a linear taut branch; 0, a set-point's drive offset on cable 1's
-#: command alone; 0, no friction in the dynamics; 8 substeps; written only when not those)
-RIG_OPTIONAL_FIELDS = ("k_progressive", "offset_share", "friction_range", "substeps")
+#: command alone; 0, no friction in the dynamics; 8 substeps; the commands as stamped; written only
+#: when not those)
+RIG_OPTIONAL_FIELDS = ("k_progressive", "offset_share", "friction_range", "substeps", "command_lead")
 RIG_UNITS = {"k_cable": "N/m", "taut_length": "m", "u_floor": "N", "sigma": "N m/rad/N",
-             "motor_lag": "s", "knee": "m", "k_progressive": "N/m^2", "offset_share": "1", "friction_range": "rad"}
+             "motor_lag": "s", "knee": "m", "k_progressive": "N/m^2", "offset_share": "1", "friction_range": "rad",
+             "command_lead": "samples"}
 
 
 def rig_from_dict(robot: Robot, d: dict, *, where: str = "rig") -> RigPlant:
@@ -636,8 +654,9 @@ def rig_from_dict(robot: Robot, d: dict, *, where: str = "rig") -> RigPlant:
             raise ValueError(f"{where}.{f}: expected a list of 2 numbers, got {d[f]!r}")
     scalars = {f: finite_number(d[f], f"{where}.{f}") for f in ("u_floor", "sigma", "motor_lag", "k_progressive", "offset_share", "friction_range")
                if f in d}
-    if "substeps" in d:  # checked by RigPlant itself (an integer in 1 .. 1024), named with ``where`` below
-        scalars["substeps"] = d["substeps"]
+    for f in ("substeps", "command_lead"):  # checked by RigPlant itself (integers), named with ``where`` below
+        if f in d:
+            scalars[f] = d[f]
     kv = d["knee"]
     if isinstance(kv, list):
         if not two_numbers(kv):
@@ -870,10 +889,28 @@ def rig_replay(rig: RigPlant, t: Float[ArrayLike, " T"], commands: Float[ArrayLi
     at rest at the static equilibrium of the first command. ``theta`` is what the tracker reads
     (:func:`tracker_theta` with ``tip_reading``: the recorded theta of a run is that estimate; the
     readings differ by up to 0.014 deg in the bundled runs' transients, where the links bend
-    unequally).
+    unequally). Each command is applied :attr:`RigPlant.command_lead` samples before its time
+    stamp (:func:`lead_commands`); the returned ``command`` is as applied.
     """
     substeps = rig.substeps if substeps is None else int(substeps)
-    return _rig_replay_jit(rig, jnp.asarray(t), jnp.asarray(commands), substeps, bool(dynamic), tip_reading)
+    cmds = lead_commands(jnp.asarray(commands), rig.command_lead)
+    return _rig_replay_jit(rig, jnp.asarray(t), cmds, substeps, bool(dynamic), tip_reading)
+
+
+def lead_commands(commands: Float[ArrayLike, "... T 2"], lead: int) -> Float[Array, "... T 2"]:
+    """Recorded commands ``(..., T, 2)`` as applied when each took effect ``lead`` samples before
+    its time stamp: sample k gets command k + lead, the last command held over the final ``lead``
+    samples (a run padded by repeating its last sample stays so)."""
+    c = jnp.asarray(commands)
+    lead = int(lead)
+    if lead < 0:
+        raise ValueError(f"lead: expected an integer >= 0 [samples], got {lead!r}")
+    if lead == 0:
+        return c
+    T = c.shape[-2]
+    if lead >= T:
+        raise ValueError(f"lead: {lead} samples is not shorter than the {T} commands given")
+    return jnp.concatenate([c[..., lead:, :], jnp.repeat(c[..., -1:, :], lead, axis=-2)], axis=-2)
 
 
 @eqx.filter_jit

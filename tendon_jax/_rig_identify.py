@@ -1552,7 +1552,8 @@ def _replay_arrays(runs, dt):
 
 
 def fit_rig_dynamics(rig: RigPlant, runs, lag_bounds=(0.005, 0.5), damping_bounds=(0.003, 3.0), grid=(4, 8),
-                     refine: int = 20, max_substeps: int = 32, tip_reading: str = "angle") -> tuple[RigPlant, dict]:
+                     refine: int = 20, max_substeps: int = 32, tip_reading: str = "angle",
+                     leads=None) -> tuple[RigPlant, dict]:
     """The rig's dynamic parameters from the runs' trajectories: the drives' lag [s] and the links'
     viscous damping D [N m s/rad] (one value for every link) that best replay the recorded
     commanded lengths (:func:`~tendon_jax.rig_replay`; the static experiments see neither).
@@ -1582,7 +1583,24 @@ def fit_rig_dynamics(rig: RigPlant, runs, lag_bounds=(0.005, 0.5), damping_bound
     sample (a corrupt record), left out up front (also in ``excluded_runs``). ``tip_reading``: how
     the runs' tracker read theta (:attr:`~tendon_jax.Estimator.tip_reading`; the replays are
     compared as that reading).
+
+    ``leads``: the candidate :attr:`~tendon_jax.RigPlant.command_lead` values [samples] (default:
+    the rig's own alone). Each candidate gets the grid and the search on the commands applied that
+    many samples early (the first candidate's optimum one more start: from it alone the search can
+    stall on the lag's bound), and the lowest replay RMSE is kept (ties to the earlier candidate);
+    each candidate costs about one more fit. ``grid_points``/``diverged_grid_points`` are the kept
+    candidate's. On the bundled runs
+    ``leads=(0, 1)`` keeps 1: 0.168 against 0.187 deg, and leaving one run out every fold chooses 1
+    (held-out replay RMSE 0.169 against 0.188 deg, ``experiments/rig_dynamics_probes.py --parts D``).
+    Report keys ``command_lead`` (the one kept) and ``lead_replay_rmse_deg`` (``{lead: RMSE}``).
     """
+    leads = (rig.command_lead,) if leads is None else tuple(leads)
+    if not leads or any(isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 0 for k in leads):
+        raise ValueError(f"leads: expected one or more integers >= 0 [samples], got {leads!r}")
+    leads = tuple(dict.fromkeys(int(k) for k in leads))
+    shortest = min((len(np.asarray(r.t)) for r in runs), default=None)
+    if shortest is not None and max(leads) >= shortest:
+        raise ValueError(f"leads: {max(leads)} samples is not shorter than the shortest run ({shortest} samples)")
     # a run with non-finite samples (a corrupt record) is left out up front: no step size mends it
     finite = [all(np.all(np.isfinite(np.asarray(x))) for x in (r.t, r.lengths, r.theta)) for r in runs]
     if not all(finite):
@@ -1590,14 +1608,14 @@ def fit_rig_dynamics(rig: RigPlant, runs, lag_bounds=(0.005, 0.5), damping_bound
         if not any(finite):
             raise ValueError(f"fit_rig_dynamics: every run has non-finite samples ({', '.join(corrupt)})")
         out, rep = fit_rig_dynamics(rig, [r for r, f in zip(runs, finite) if f], lag_bounds, damping_bounds, grid,
-                                    refine, max_substeps, tip_reading)
+                                    refine, max_substeps, tip_reading, leads)
         return out, rep | {"excluded_runs": corrupt + rep["excluded_runs"], "non_finite_runs": corrupt}
     tried = []
     while True:
         tried.append(rig.substeps)
         finer = rig.substeps < max_substeps
         try:
-            out, rep = _fit_rig_dynamics_at(rig, runs, lag_bounds, damping_bounds, grid, refine, tip_reading)
+            out, rep = _fit_rig_dynamics_at(rig, runs, lag_bounds, damping_bounds, grid, refine, tip_reading, leads)
         except _EveryReplayDiverges:
             if not finer:
                 raise
@@ -1607,35 +1625,67 @@ def fit_rig_dynamics(rig: RigPlant, runs, lag_bounds=(0.005, 0.5), damping_bound
         rig = dataclasses.replace(rig, substeps=min(4 * rig.substeps, max_substeps))
 
 
+def fit_rig_loop_dynamics(rig: RigPlant, runs, estimator, lead="auto", **kwargs):
+    """The rig's dynamics and its loop's own delay from the runs: :func:`fit_rig_dynamics` with the
+    recorded commands' time alignment (:attr:`~tendon_jax.RigPlant.command_lead`) chosen among
+    0 .. ``estimator.delay`` - 1 (``lead="auto"``) or fixed (an integer), and ``estimator`` (the
+    controller as read back from the recorded commands, :func:`fit_rig_controller`) with its delay
+    the read-back delay minus the lead: a command stamped k periods late was read back k periods too
+    slow, and the loop's delay between measurement and drive stays >= 1 period. Returns ``(rig,
+    loop estimator, report)``, report = :func:`fit_rig_dynamics`'s plus ``read_back_delay``,
+    ``loop_delay`` and ``lead_candidates``. ``kwargs`` go to :func:`fit_rig_dynamics`
+    (``tip_reading`` defaults to the estimator's)."""
+    read_back = estimator.delay
+    if lead == "auto":
+        leads = tuple(range(read_back))
+    elif isinstance(lead, (int, np.integer)) and not isinstance(lead, bool) and 0 <= lead < read_back:
+        leads = (int(lead),)
+    else:
+        raise ValueError(f"lead: expected 'auto' or an integer in 0 .. {read_back - 1} (below the read-back delay of "
+                         f"{read_back} period(s): the loop's delay, read-back minus lead, is at least one period), got {lead!r}")
+    kwargs.setdefault("tip_reading", estimator.tip_reading)
+    out, rep = fit_rig_dynamics(rig, runs, leads=leads, **kwargs)
+    loop = dataclasses.replace(estimator, delay=read_back - rep["command_lead"])
+    return out, loop, rep | {"read_back_delay": read_back, "loop_delay": loop.delay, "lead_candidates": list(leads)}
+
+
 class _EveryReplayDiverges(ValueError):
     pass
 
 
 def _fit_rig_dynamics_at(rig: RigPlant, runs, lag_bounds, damping_bounds, grid, refine,
-                         tip_reading: str = "angle") -> tuple[RigPlant, dict]:
+                         tip_reading: str = "angle", leads=(0,)) -> tuple[RigPlant, dict]:
     # fit_rig_dynamics at the rig's own substeps
+    from ._rig import lead_commands
+
     lag0, D0 = float(rig.motor_lag), float(jnp.mean(rig.robot.damping))
     if not runs:
         return rig, {"motor_lag_s": lag0, "damping": D0, "replay_rmse_deg": math.nan, "at_bound": [], "replays": 0,
-                     "excluded_runs": [], "diverged_grid_points": 0, "grid_points": 0}
+                     "excluded_runs": [], "diverged_grid_points": 0, "grid_points": 0,
+                     "command_lead": rig.command_lead, "lead_replay_rmse_deg": {}}
     dt = rig.motor_lag.dtype
-    t, cmds, theta, mask = _replay_arrays(runs, dt)
+    t, cmds0, theta, mask = _replay_arrays(runs, dt)
     m_np = np.asarray(mask)
     keep = np.ones(len(runs), bool)  # the runs the fit uses (see the grid below)
+    # the replays take the commands as given (the lead is applied here, to the data: one compiled
+    # program serves every candidate), the returned rig carries the lead kept
+    base = dataclasses.replace(rig, command_lead=0) if rig.command_lead else rig
 
-    def raw(x):
-        # the residuals at x = (log lag, log D), (runs, samples): one compiled program for every
-        # call (a batch of 32 pairs cost as much per pair as 32 calls, plus a compilation of its own)
-        return np.asarray(_replay_residuals(rig, jnp.asarray(math.exp(x[0]), dt), jnp.asarray(math.exp(x[1]), dt),
-                                            t, cmds, theta, mask, tip_reading)).reshape(m_np.shape)
+    def raw(x, cm):
+        # the residuals at x = (log lag, log D) on the commands cm, (runs, samples): one compiled
+        # program for every call (a batch of 32 pairs cost as much per pair as 32 calls, plus a
+        # compilation of its own)
+        return np.asarray(_replay_residuals(base, jnp.asarray(math.exp(x[0]), dt), jnp.asarray(math.exp(x[1]), dt),
+                                            t, cm, theta, mask, tip_reading)).reshape(m_np.shape)
 
     L = np.geomspace(*lag_bounds, grid[0])
     D = np.geomspace(*damping_bounds, grid[1])
     LL, DD = np.meshgrid(L, D, indexing="ij")
     xs = np.log(np.stack([LL.ravel(), DD.ravel()], axis=1))
-    r_first = raw(xs[0])  # compile once, before the threads share the program
+    lead_cmds = {k: lead_commands(cmds0, k) for k in leads}
+    r_first = raw(xs[0], lead_cmds[leads[0]])  # compile once, before the threads share the program
     # the grid's replays on every core (one sequential scan each)
-    raws = [r_first] + _map_on_cores(raw, xs[1:])
+    raws = [r_first] + _map_on_cores(lambda x: raw(x, lead_cmds[leads[0]]), xs[1:])
     # A run whose replay diverges at every grid point (the rig's statics make its step unstable,
     # e.g. a near-rigid cable at that run's tensions) would make every cost non-finite: it is left
     # out and named in the report; a grid point where a kept run diverges costs inf.
@@ -1649,27 +1699,40 @@ def _fit_rig_dynamics_at(rig: RigPlant, runs, lag_bounds, damping_bounds, grid, 
     def kept(rr):  # the kept runs' residuals, scaled, flat
         return np.where(keep[:, None], rr, 0.0).ravel() * scale
 
-    def res(x):
-        return kept(raw(x))
+    def cost(r):
+        return float(r @ r) if np.all(np.isfinite(r)) else math.inf
 
-    rs = [kept(rr) for rr in raws]
-    c = np.asarray([float(r @ r) if np.all(np.isfinite(r)) else math.inf for r in rs])
-    i = int(np.argmin(c))
     lo = np.log([lag_bounds[0], damping_bounds[0]])
     hi = np.log([lag_bounds[1], damping_bounds[1]])
-    x0 = xs[i]
     # forward differences in log space (the Jacobian's two columns, on both cores); a step well
     # above the rounding of the replays in float32 too (1e-5 would be ~80 ulps there)
     fd = max(1e-5, 4.0 * float(np.sqrt(np.finfo(np.dtype(dt)).eps)))
+    best, by_lead, replays, x_first = None, {}, 0, None
+    for k in leads:
+        def res(x, cm=lead_cmds[k]):  # the kept runs' scaled residuals at x
+            return kept(raw(x, cm))
 
-    def jac(x, r):  # the two columns' replays on both cores
-        cols = _map_on_cores(res, [x + [fd, 0.0], x + [0.0, fd]])
-        return np.stack([(cols[0] - r) / fd, (cols[1] - r) / fd], axis=1)
+        def jac(x, r, res=res):  # the two columns' replays on both cores
+            cols = _map_on_cores(res, [x + [fd, 0.0], x + [0.0, fd]])
+            return np.stack([(cols[0] - r) / fd, (cols[1] - r) / fd], axis=1)
 
-    # starts from the grid's own residuals; a trial's Jacobian only where the trial is accepted
-    x, mse, evals, jacs = _bounded_lm(res, jac, x0, lo, hi, max_evals=max(int(refine), 1), r0=rs[i])
-    if not mse <= c[i]:  # never worse than the best grid point
-        x, mse = x0, float(c[i])
+        # each lead its own grid (a lead moves the valley: from the first lead's optimum, at a
+        # bound, the search can stall on that bound), and the first lead's optimum beside it
+        starts = list(xs) + ([] if x_first is None else [x_first])
+        rs = [kept(rr) for rr in raws] if x_first is None else _map_on_cores(res, starts)
+        c = np.asarray([cost(r) for r in rs])
+        i = int(np.argmin(c))
+        # starts from the grid's own residuals; a trial's Jacobian only where the trial is accepted
+        x, mse, evals, jacs = _bounded_lm(res, jac, starts[i], lo, hi, max_evals=max(int(refine), 1), r0=rs[i])
+        if not mse <= c[i]:  # never worse than the best start
+            x, mse = starts[i], float(c[i])
+        replays += int(c.size + evals + 2 * jacs)
+        by_lead[k] = mse
+        if x_first is None:
+            x_first = x
+        if best is None or mse < best[1]:  # ties: the earlier lead
+            best = (x, mse, k, int(np.sum(~np.isfinite(c[:len(xs)]))))
+    x, mse, lead, diverged = best
     lag, Dv = float(math.exp(x[0])), float(math.exp(x[1]))
     at_bound = [name for name, v, (lo, hi) in (("motor_lag", lag, lag_bounds), ("damping", Dv, damping_bounds))
                 if v < lo * 1.05 or v > hi / 1.05]
@@ -1677,10 +1740,15 @@ def _fit_rig_dynamics_at(rig: RigPlant, runs, lag_bounds, damping_bounds, grid, 
     # rig (scores, stiffness curves) serves it without tracing and compiling again
     out = eqx.tree_at(lambda x: (x.motor_lag, x.robot.damping), rig,
                       (jnp.full_like(rig.motor_lag, lag), jnp.full_like(rig.robot.damping, Dv)))
+    if out.command_lead != lead:
+        out = dataclasses.replace(out, command_lead=lead)
     return out, {"motor_lag_s": lag, "damping": Dv, "replay_rmse_deg": math.degrees(math.sqrt(mse)),
-                 "at_bound": at_bound, "replays": int(c.size + evals + 2 * jacs),
+                 "command_lead": lead,
+                 "lead_replay_rmse_deg": {str(k): math.degrees(math.sqrt(v)) if math.isfinite(v) else math.inf
+                                          for k, v in by_lead.items()},
+                 "at_bound": at_bound, "replays": replays,
                  "excluded_runs": [r.name for r, k in zip(runs, keep) if not k],
-                 "diverged_grid_points": int(np.sum(~np.isfinite(c))), "grid_points": int(c.size)}
+                 "diverged_grid_points": diverged, "grid_points": len(xs)}
 
 
 def fit_rig_controller(runs, gains, n: int = 6, delays=(1, 2), filters=(0.0, 0.1, 0.2, 0.5, 1.0),

@@ -45,7 +45,13 @@ def test_identify_writes_a_rig_params_file(rig_params):
     _, out = rig_params
     doc = json.loads(out.read_text())
     assert doc["plant"] == "rig"
-    assert set(doc["rig"]) == {"k_cable", "taut_length", "u_floor", "sigma", "motor_lag", "knee"}
+    assert set(doc["rig"]) == {"k_cable", "taut_length", "u_floor", "sigma", "motor_lag", "knee", "command_lead"}
+    # the bundled runs' commands took effect a sample before their stamps: the loop's own delay is
+    # then one period, the read-back's two less that lead
+    lead = doc["meta"]["command_lead"]
+    assert doc["rig"]["command_lead"] == lead["samples"] == 1 and lead["candidates"] == [0, 1]
+    assert lead["read_back_delay"] == 2 and doc["estimator"]["delay"] == lead["loop_delay"] == 1
+    assert lead["replay_rmse_deg"]["1"] < lead["replay_rmse_deg"]["0"]
     assert 0.005 < doc["robot"]["g0"] < 0.1  # a lever arm in metres: the cables' stretch fixes the scale
     assert doc["controller_model"]["g0"] == pytest.approx(1.2143)
     assert doc["meta"]["model_comparison"]
@@ -378,6 +384,12 @@ def test_cv_starts_without_a_cross_validation_is_refused_in_one_line(tmp_path, c
     assert main(["identify", run, "--tip-reading", "angle", "--out", str(out)]) == 2
     err = capsys.readouterr().err.strip()
     assert "--tip-reading angle" in err and "tension-input" in err and len(err.splitlines()) == 1
+    # and --command-lead (the rig's recorded commands' time alignment)
+    assert main(["identify", run, "--command-lead", "1", "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "--command-lead 1" in err and "tension-input" in err and len(err.splitlines()) == 1
+    assert main(["identify", run, *rig, "--command-lead", "-1", "--out", str(out)]) == 2
+    assert "--command-lead: expected auto or an integer >= 0 [samples], got '-1'" in capsys.readouterr().err
     assert not out.exists()
 
 

@@ -98,6 +98,39 @@ def test_substeps_travel_with_the_rig_into_replays_and_params_files():
         dataclasses.replace(rig, substeps=0)
 
 
+def test_command_lead_applies_each_recorded_command_early_and_travels_in_params_files():
+    """RigPlant.command_lead (static, samples): rig_replay applies command k + lead at sample k, the
+    last held (a numpy reference); 0 is the commands as stamped; a params file writes it only when
+    nonzero and reads it back; a bad value is refused, naming the field."""
+    import dataclasses
+
+    from tendon_jax._rig import rig_from_dict, rig_to_dict
+
+    rig = make_rig(sigma=0.2)
+    t = jnp.arange(0.0, 1.0, 0.05)
+    cmds = np.where((np.asarray(t) >= 0.2)[:, None], [0.2440, 0.2560], [0.2490, 0.2540])
+    cmds[-3:] = [0.2470, 0.2550]  # a change near the end: the held tail is its last command
+    ref = np.vstack([cmds[2:], cmds[-1:], cmds[-1:]])
+    np.testing.assert_array_equal(np.asarray(tj.lead_commands(cmds, 2)), ref)
+    np.testing.assert_array_equal(np.asarray(tj.lead_commands(np.stack([cmds, cmds]), 2)), np.stack([ref, ref]))
+    np.testing.assert_array_equal(np.asarray(tj.lead_commands(cmds, 0)), cmds)
+    led = dataclasses.replace(rig, command_lead=2)
+    tr = tj.rig_replay(led, t, jnp.asarray(cmds))
+    np.testing.assert_array_equal(np.asarray(tr.theta), np.asarray(tj.rig_replay(rig, t, jnp.asarray(ref)).theta))
+    np.testing.assert_array_equal(np.asarray(tr.command), ref)
+    assert not np.array_equal(np.asarray(tr.theta), np.asarray(tj.rig_replay(rig, t, jnp.asarray(cmds)).theta))
+    assert "command_lead" not in rig_to_dict(rig) and rig_to_dict(led)["command_lead"] == 2
+    assert rig_from_dict(rig.robot, rig_to_dict(led)).command_lead == 2
+    assert rig_from_dict(rig.robot, rig_to_dict(rig)).command_lead == 0
+    for bad in (-1, 1.0, True, 1000):
+        with pytest.raises(ValueError, match=r"rig\.command_lead"):
+            rig_from_dict(rig.robot, {**rig_to_dict(rig), "command_lead": bad})
+    with pytest.raises(ValueError, match="lead: expected an integer >= 0"):
+        tj.lead_commands(cmds, -1)
+    with pytest.raises(ValueError, match="not shorter than the 20 commands"):
+        tj.lead_commands(cmds, 20)
+
+
 def test_progressive_taut_branch_stiffens_with_stretch_and_inverts():
     """k_progressive: u = u_floor + k e + kp e^2 / 2 on e = w softplus(s / w) (numpy reference),
     stiffness k + kp e once taut; the inverse recovers the stretch; 0 is the linear branch to the
