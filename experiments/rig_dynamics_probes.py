@@ -27,6 +27,7 @@ D. **The recorded commands' time alignment** (session 22): each command applied 
    each k, the lag and damping refitted from the runs' replays; then leave one run out: each fold
    refits them on the other runs at every k, chooses k by those runs' replay RMSE, and predicts
    the held-out run's replay; with the closed loops as run of each k's refit (the read-back delay).
+   Adopted in session 23 (``tendon_jax.fit_rig_loop_dynamics``): parts A-C probe the model with it.
 
 Nothing here changes the library or selects a model; it prints one line per number and writes
 ``dynamics_probes.md`` into ``--out``.
@@ -112,22 +113,26 @@ def main(argv: list[str] | None = None) -> int:
     data = tj.load_rig_data(runs, calibration_dir=DATA, open_loop=DATA / "openloop_stiffness_vs_mu.csv",
                             closed_loop=[(DATA / "closedloop_stiffness_vs_gamma_8deg.csv", 8.0)], tip_reading="position")
     fit = tj.fit_rig(data, ri.DEFAULT_STRUCTURE)
-    est, command = data.estimator, data.command
-    rig, dyn = ri.fit_rig_dynamics(fit.rig, runs, tip_reading=est.tip_reading)
+    command = data.command
+    # the kept model as identify makes it (session 23): the commands' lead chosen with the lag and
+    # damping, the loop's delay the read-back's minus it
+    rig, est, dyn = ri.fit_rig_loop_dynamics(fit.rig, runs, data.estimator)
     say("# Probes of the kept rig model's dynamics")
     say()
     say(f"Kept structure ({ri.DEFAULT_STRUCTURE.label}), theta from the tip position; drives' lag "
-        f"{dyn['motor_lag_s'] * 1e3:.1f} ms, link damping {dyn['damping']:.3f} N m s/rad, replay RMSE "
-        f"{dyn['replay_rmse_deg']:.3f} deg; the read-back law: damping term {float(est.damping_scale):+.3f} K_d on a "
-        f"{float(est.velocity_filter):.2f} s filtered velocity, {est.delay} periods of delay.")
+        f"{dyn['motor_lag_s'] * 1e3:.1f} ms, link damping {dyn['damping']:.3f} N m s/rad, each recorded command applied "
+        f"{rig.command_lead} sample(s) before its stamp, replay RMSE {dyn['replay_rmse_deg']:.3f} deg; the read-back "
+        f"law: damping term {float(est.damping_scale):+.3f} K_d on a {float(est.velocity_filter):.2f} s filtered "
+        f"velocity, {est.delay} period(s) of loop delay ({data.estimator.delay} as read back). Parts A-C probe this "
+        "model; part D measures the lead itself (sessions 22-23), from the statics' fit at lead 0.")
 
     # --- A. the approach
     if "A" in parts:
         _part_a(say, ri, runs, rig, fit, est, command, np, math, jnp, _rig)
     if "B" in parts:
-        _parts_bc(say, ri, tj, runs, fit, est, command, ranges, np, math, dataclasses, "C" in parts)
+        _parts_bc(say, ri, tj, runs, rig, est, command, ranges, np, math, dataclasses, "C" in parts)
     if "D" in parts:
-        _part_d(say, ri, runs, fit, est, command, shifts, np, math)
+        _part_d(say, ri, runs, fit, data.estimator, command, shifts, np, math)
     say()
     say(f"({time.perf_counter() - t_start:.1f} s)")
     (out / "dynamics_probes.md").write_text("\n".join(lines) + "\n")
@@ -236,7 +241,7 @@ def _part_a(say, ri, runs, rig, fit, est, command, np, math, jnp, _rig):
 
 
 
-def _parts_bc(say, ri, tj, runs, fit, est, command, ranges, np, math, dataclasses, with_c):
+def _parts_bc(say, ri, tj, runs, rig, est, command, ranges, np, math, dataclasses, with_c):
     import jax
     import jax.numpy as jnp
 
@@ -250,7 +255,7 @@ def _parts_bc(say, ri, tj, runs, fit, est, command, ranges, np, math, dataclasse
     cells = [(float(a), float(g), float(k), float(m)) for a, g, k, m in
              zip(tab["theta_ref_deg"], tab["gamma"], tab["K_d"], tab["rms_deg"])]
     rate = ri.runs_rate(runs)
-    batch = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *[ri.paper_controller(math.radians(a), g, k, n=fit.rig.n)
+    batch = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *[ri.paper_controller(math.radians(a), g, k, n=rig.n)
                                                               for a, g, k, _ in cells])
 
     @jax.jit
@@ -280,8 +285,8 @@ def _parts_bc(say, ri, tj, runs, fit, est, command, ranges, np, math, dataclasse
     say("|---|---|---|---|---|---|---|---|---|")
     per_range = {}  # z_c -> each bundled run's closed loop as run (for C)
     for z_c in ranges:
-        rz = dataclasses.replace(fit.rig, friction_range=z_c)  # a static field: one program per value
-        rz, dz = ri.fit_rig_dynamics(rz, runs, tip_reading=est.tip_reading)
+        rz = dataclasses.replace(rig, friction_range=z_c)  # a static field: one program per value
+        rz, dz = ri.fit_rig_dynamics(rz, runs, tip_reading=est.tip_reading)  # at the kept lead
         pz = ri.replay_runs(rz, runs, est.tip_reading)
         err = np.concatenate([x - np.asarray(r.theta) for x, r in zip(pz, runs)])
         sse = [math.degrees(_window_mean(np.asarray(r.t), x, 4.0, 8.0) - _window_mean(np.asarray(r.t), np.asarray(r.theta), 4.0, 8.0))
@@ -329,50 +334,47 @@ def _parts_bc(say, ri, tj, runs, fit, est, command, ranges, np, math, dataclasse
             f"(chosen: {', '.join(f'{z:g}' for z in sorted(set(chosen)))}), {n_ok0} with z_c = {z0:g}.")
 
 
-def _shifted(run, k: int):
-    """``run`` with each command applied ``k`` samples before its time stamp (the last one held)."""
-    import numpy as np
-
-    from tendon_jax import lead_commands
-    from tendon_jax.io import Run
-
-    return Run(t=run.t, theta=run.theta, lengths=np.asarray(lead_commands(np.asarray(run.lengths), k)), name=run.name)
-
-
 def _part_d(say, ri, runs, fit, est, command, shifts, np, math):
     # --- D. the recorded commands' time alignment, chosen without the run it predicts
     def rmse_deg(rg, rs):
         pred = ri.replay_runs(rg, rs, est.tip_reading)
         return [math.degrees(math.sqrt(float(np.mean((p - np.asarray(r.theta)) ** 2)))) for p, r in zip(pred, rs)]
 
+    def refit(rs, k):  # the lag and damping at lead k (RigPlant.command_lead: the replays start at the
+        # first command as stamped, where the drives stood before the log)
+        return ri.fit_rig_dynamics(fit.rig, rs, tip_reading=est.tip_reading, leads=(k,))
+
     say()
     say("## D. The recorded commands' time alignment (each command applied k samples before its stamp)")
     say()
     say("Each k: the drives' lag and the links' damping refitted from all nine runs' replays (`fit_rig_dynamics`), "
-        "the statics the kept fit's; the closed loops as run with that rig and the read-back law (its delay as read "
-        "back: if the log stamps each command k periods late, the physical delay is that minus k).")
+        "the statics the kept fit's; the closed loops as run with that rig and the read-back law, its delay the "
+        "read-back's minus k (a log that stamps each command k periods late; n/a where k exceeds the read-back).")
     say()
     say("The statics (the kept fit) saw every run's steady state, so the held-out replay errors below are held out "
         "in their dynamics (lag, damping, k) only: the comparison between the k is fair, their absolute level "
         "partly in sample.")
     say()
     say("| k | lag [ms] | damping [N m s/rad] | replay RMSE [deg] | rise (0.2-1.5 s) rms [deg] | per run [deg] | "
-        "closed loops that settle |")
-    say("|---|---|---|---|---|---|---|")
+        "loop delay [periods] | closed loops that settle |")
+    say("|---|---|---|---|---|---|---|---|")
     for k in shifts:
-        rs = [_shifted(r, k) for r in runs]
-        rg, dk = ri.fit_rig_dynamics(fit.rig, rs, tip_reading=est.tip_reading)
-        pred = ri.replay_runs(rg, rs, est.tip_reading)
-        err = [np.degrees(p - np.asarray(r.theta)) for p, r in zip(pred, rs)]
+        rg, dk = refit(runs, k)
+        pred = ri.replay_runs(rg, runs, est.tip_reading)
+        err = [np.degrees(p - np.asarray(r.theta)) for p, r in zip(pred, runs)]
         rise = math.sqrt(float(np.mean(np.concatenate([e[(np.asarray(r.t) > 0.2) & (np.asarray(r.t) < 1.5)] ** 2
-                                                         for e, r in zip(err, rs)]))))
+                                                         for e, r in zip(err, runs)]))))
         per = ", ".join(f"{math.sqrt(float(np.mean(e ** 2))):.3f}" for e in err)
-        b = ri.closed_loop_behaviour(rg, runs, command, est)
+        if k <= est.delay:
+            b = ri.closed_loop_behaviour(rg, runs, command, dataclasses.replace(est, delay=est.delay - k))
+            loops = f"{est.delay - k} | {b['settled']}/{b['of']}"
+        else:
+            loops = "n/a | n/a"
         say(f"| {k} | {dk['motor_lag_s'] * 1e3:.1f} | {dk['damping']:.3f} | {dk['replay_rmse_deg']:.4f} | {rise:.3f} | "
-            f"{per} | {b['settled']}/{b['of']} |")
+            f"{per} | {loops} |")
     say()
     say("Leave one run out: each fold refits the lag and damping on the other eight runs at every k, chooses the k of "
-        "their lowest replay RMSE, and replays the held-out run (its own commands, shifted by that k).")
+        "their lowest replay RMSE, and replays the held-out run (its own commands, led by that k).")
     say()
     say("| held-out run | k chosen | held-out replay RMSE [deg] | with k = 0 |")
     say("|---|---|---|---|")
@@ -381,9 +383,8 @@ def _part_d(say, ri, runs, fit, est, command, shifts, np, math):
         rest = [x for j, x in enumerate(runs) if j != i]
         trial = {}
         for k in shifts:
-            rs = [_shifted(x, k) for x in rest]
-            rg, dk = ri.fit_rig_dynamics(fit.rig, rs, tip_reading=est.tip_reading)
-            trial[k] = (dk["replay_rmse_deg"], rmse_deg(rg, [_shifted(r, k)])[0])
+            rg, dk = refit(rest, k)
+            trial[k] = (dk["replay_rmse_deg"], rmse_deg(rg, [r])[0])
         k = min(shifts, key=lambda kk: (trial[kk][0], kk))
         chosen.append(k)
         held.append(trial[k][1])

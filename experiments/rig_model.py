@@ -412,7 +412,7 @@ def _write_md(path, rep, rows, data):
              f"controller, read back from its recorded commands: damping term {rep['estimator']['damping_scale']:+.3g} K_d on "
              f"a {rep['estimator']['velocity_filter_s']:.3g} s filtered velocity, position gain "
              f"{rep['estimator']['position_gain']:.3g} N m/rad, {rep['estimator']['delay']} period(s) of delay "
-             f"between measurement and drive ({rep['estimator'].get('read_back_delay', rep['estimator']['delay'])} as "
+             f"between measurement and drive ({rep['estimator']['read_back_delay']} as "
              "read back from the stamps), theta "
              f"from the tip {rep['estimator'].get('tip_reading', 'angle')} (the kept row's reading); the taut "
              f"cable's command L = {rep['controller']['taut_law']['L_taut0_mm']:.3f} mm - u / "

@@ -141,8 +141,9 @@ def register(sub) -> None:
     p.add_argument("--command-lead", type=_lead_arg, default=None, metavar="auto|K",
                    help="rig: how many samples before its time stamp each recorded command took effect (a log that "
                    "stamps commands late): auto (default) chooses it by the replays' RMSE among 0 .. the read-back "
-                   "delay - 1 (the bundled runs: 1, which leave-one-run-out also chooses in every fold); K fixes it. "
-                   "The params file's estimator delay is the read-back delay minus it (the loop's physical delay)")
+                   "delay (the bundled runs: 2, which leave-one-run-out also chooses in every fold); K fixes it. "
+                   "The params file's estimator delay is the read-back delay minus it (the loop's own delay; 0: a "
+                   "command applied from its measurement's sample on)")
     p.add_argument("--paper-statics", choices=("on", "off"), default="on",
                    help="rig: also fit the paper's own identification experiment (15 equilibria, 1-15 deg) as 'the "
                    "law's commands at theta hold the rig at theta' (default on; it describes the paper's "
@@ -358,7 +359,7 @@ def _identify_rig(args, runs, cal, cal_dir) -> int:
     import numpy as np
 
     from ._rig_identify import (
-        CANDIDATES, DEFAULT_STRUCTURE, PAPER_CONTROLLER_MODEL, SELECT_TOLERANCE, STANDARD, Structure, select, anchor_scores, compare_structures,
+        CANDIDATES, DEFAULT_STRUCTURE, PAPER_CONTROLLER_MODEL, SELECT_TOLERANCE, STANDARD, Structure, select, anchor_scores, command_leads, compare_structures,
         fit_rig_loop_dynamics, load_rig_data, tension_model_scores,
     )
     from .io import save_params
@@ -385,15 +386,16 @@ def _identify_rig(args, runs, cal, cal_dir) -> int:
           + (f": {rep['taut_law']['rms_mm']:.2g} mm rms" if rep else "") + "), "
           f"the paper's difference law; velocity filter {float(est.velocity_filter):.2g} s, damping applied as "
           f"{float(est.damping_scale):+.3g} K_d, a position gain of {float(est.position_gain):.3g} N m/rad, "
-          f"{est.delay} period(s) of delay, theta from the tip {est.tip_reading} (--tip-reading)"
+          f"{est.delay} period(s) of delay as read back from the stamps, theta from the tip {est.tip_reading} (--tip-reading)"
           + (f" (recorded L1 - L2 to {rep['chosen']['geomean_run_rms_mm']:.3g} mm rms, geometric mean over the runs; with one period of delay and the raw "
              f"velocity "
              f"{rep['nominal_estimator_rms_mm']:.3g} mm)" if rep else ""))
     read_back = data.estimator.delay  # periods between a recorded theta and the recorded command it made
     lead = "auto" if args.command_lead is None else args.command_lead
-    if lead != "auto" and lead >= read_back:
-        raise CliError(f"--command-lead {lead}: must be below the read-back delay of {read_back} period(s) "
-                       "(the loop's delay, read-back minus lead, is at least one period)")
+    try:  # refused before any fit
+        command_leads(read_back, lead)
+    except ValueError as e:
+        raise CliError(f"--command-lead {lead}: {str(e).removeprefix('lead: ')}") from None
     # the tension-input baseline and the anchors do not depend on the fit: computed meanwhile, on the
     # other core (a thread; XLA releases the GIL while it compiles and runs)
     from concurrent.futures import ThreadPoolExecutor
@@ -462,10 +464,10 @@ def _identify_rig(args, runs, cal, cal_dir) -> int:
         + [{"label": "tension-input (static fit, paper's signs, c1 fixed; the paper's law, no position gain)", "fit": baseline},
            {"label": "anchors", "fit": anchors}],
         "motor_lag": {"value_s": lag, "replay_rmse_deg": lag_rmse},
-        "command_lead": {"samples": dyn["command_lead"], "candidates": dyn["lead_candidates"],
-                         "replay_rmse_deg": dyn["lead_replay_rmse_deg"], "read_back_delay": read_back,
-                         "loop_delay": estimator.delay},
-        "dynamics": dyn,
+        "command_lead": _json_finite({"samples": dyn["command_lead"], "candidates": dyn["lead_candidates"],
+                                      "replay_rmse_deg": dyn["lead_replay_rmse_deg"], "read_back_delay": read_back,
+                                      "loop_delay": estimator.delay}),
+        "dynamics": _json_finite(dyn),
         "controller_of_the_experiments": "the paper's: alpha1 8.6114, alpha2 0.001, c1 1.2143, c2 -2.9015, ~18 Hz",
         "time_s": time.perf_counter() - t0,
         "calibration": cal.to_dict(),
@@ -502,21 +504,20 @@ def _lead_summary(dyn) -> str:
             + f": the loop's delay {dyn['loop_delay']} period(s), {dyn['read_back_delay']} as read back (--command-lead)")
 
 
-def _closed_loop_check(rig, runs, data, estimator=None):
+def _closed_loop_check(rig, runs, data, estimator):
     """The kept rig's closed loops simulated as the runs ran, against the runs (printed; for the
     params file's ``meta.closed_loop_as_run``): how far its dynamics can be trusted. ``None`` when
-    no run's name carries its gains. ``estimator``: the loop's (default ``data.estimator``, as read
-    back)."""
+    no run's name carries its gains. ``estimator``: the loop's (:func:`~tendon_jax.fit_rig_loop_dynamics`;
+    ``data.estimator`` is the read-back's)."""
     from ._rig_identify import SETTLE_ERR_DEG, SETTLE_STD_DEG, closed_loop_behaviour, gains_as_run, step_metrics_summary
 
     if not any(gains_as_run(r.name) is not None for r in runs):
         print("closed loop as run: not checked (no run's name carries its gains, <deg>deg_Kd<kd>_gamma<g>, so the "
               "controller that ran each one is unknown)")
         return None
-    est = data.estimator if estimator is None else estimator
-    b = closed_loop_behaviour(rig, runs, data.command, est)
+    b = closed_loop_behaviour(rig, runs, data.command, estimator)
     bad = [r["run"] for r in b["runs"] if not r["settled"]]
-    print(f"closed loop as run (the kept rig from rest, the controller as read back with {est.delay} period(s) of "
+    print(f"closed loop as run (the kept rig from rest, the controller as read back with {estimator.delay} period(s) of "
           f"delay, {b['rate_hz']:.3g} Hz): "
           f"{b['settled']} of {b['of']} runs settle like the robot (std <= {SETTLE_STD_DEG:g} deg over 4-8 s, "
           f"within {SETTLE_ERR_DEG:g} deg of the measured steady state)" + (f"; not: {', '.join(bad)}" if bad else "")

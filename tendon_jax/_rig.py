@@ -117,6 +117,11 @@ def _static_number(x):
 MAX_COMMAND_LEAD = 64
 
 
+def _static_int(x):
+    # a numpy integer as a Python int for a static field; anything else left for __check_init__
+    return int(x) if isinstance(x, np.integer) else x
+
+
 class RigPlant(eqx.Module):
     """The robot as the rig drives it: mechanics plus length-driven elastic unilateral cables.
 
@@ -158,8 +163,9 @@ class RigPlant(eqx.Module):
       time stamp (a log that stamps each command late); :func:`rig_replay` applies it to the
       commands it is given (:func:`lead_commands`), the closed loops (which make their own
       commands) do not. 0 (the default): as stamped. :func:`~tendon_jax.fit_rig_dynamics` chooses
-      it among ``leads``; on the bundled runs 1, a period: the read-back delay of 2 periods
-      (:func:`~tendon_jax.fit_rig_controller`) is then 1 period between measurement and drive.
+      it among ``leads``; on the bundled runs 2: the read-back delay of 2 periods
+      (:func:`~tendon_jax.fit_rig_controller`) is then a command applied from its measurement's
+      own sample on (:attr:`Estimator.delay` 0, :func:`~tendon_jax.fit_rig_loop_dynamics`).
     """
 
     robot: Robot
@@ -173,7 +179,7 @@ class RigPlant(eqx.Module):
     offset_share: Float[Array, ""] = eqx.field(converter=_as_float_array, default=0.0)
     friction_range: float = eqx.field(static=True, converter=_static_number, default=0.0)
     substeps: int = eqx.field(static=True, default=8)
-    command_lead: int = eqx.field(static=True, default=0)
+    command_lead: int = eqx.field(static=True, converter=_static_int, default=0)
 
     def __check_init__(self):
         lead = self.command_lead
@@ -718,7 +724,9 @@ class Estimator(eqx.Module):
       velocity [s] (0 = the raw difference);
     - ``damping_scale``: the damping term is applied as ``damping_scale * K_d`` (1 = the paper's
       law; the bundled runs' recorded commands show -1, see ``experiments/rig_model.py``);
-    - ``delay``: periods between the measurement and the command reaching the drives (static, >= 1);
+    - ``delay``: periods between the measurement and the command reaching the drives (static, >= 0;
+      0: the command computed from a measurement is applied from that measurement's sample on, a
+      loop whose computation and write take a small part of its period);
     - ``position_gain``: k_p [N m/rad] of a proportional term -k_p (theta_hat - theta_star) / g(theta_hat)
       added to tau1 (0 = the paper's law). The bundled runs' recorded commands carry one (read
       back by :func:`tendon_jax.fit_rig_controller`), and Table 1 needs one: at gamma = 0.01 the
@@ -757,8 +765,8 @@ class Estimator(eqx.Module):
         check_positive("velocity_filter", self.velocity_filter, allow_zero=True)
         check_finite("damping_scale", self.damping_scale)
         check_finite("position_gain", self.position_gain)
-        if not (isinstance(self.delay, int) and self.delay >= 1):
-            raise ValueError(f"delay: periods of command delay, an integer >= 1, got {self.delay!r}")
+        if not (isinstance(self.delay, int) and not isinstance(self.delay, bool) and self.delay >= 0):
+            raise ValueError(f"delay: periods of command delay, an integer >= 0, got {self.delay!r}")
 
 
 class PeriodState(eqx.Module):
@@ -801,6 +809,8 @@ def control_period(ctrl: Controller, command: LengthCommand, state: PeriodState,
         new = command.lengths(out.u)
     else:  # the taut cable from the law at zero velocity, the difference from the whole law
         new = command.lengths(out.u, u_taut=as_run_law(ctrl, theta_meas, 0.0, estimator).u[..., 0])
+    if estimator.delay == 0:  # applied at once: nothing pending
+        return new, PeriodState(theta_meas, v, state.pending), out.u
     apply = state.pending[0]
     pending = jnp.concatenate([state.pending[1:], new[None, :]], axis=0)
     return apply, PeriodState(theta_meas, v, pending), out.u
@@ -880,7 +890,8 @@ def _rest_state(rig: RigPlant, lengths, theta0=0.0):
 
 
 def rig_replay(rig: RigPlant, t: Float[ArrayLike, " T"], commands: Float[ArrayLike, "T 2"],
-               substeps: int | None = None, dynamic: bool = True, tip_reading: str = "angle") -> RigTrajectory:
+               substeps: int | None = None, dynamic: bool = True, tip_reading: str = "angle",
+               rest_command: Float[ArrayLike, " 2"] | None = None) -> RigTrajectory:
     """Drive the rig open loop with recorded commanded lengths (model labels, each held until the next sample).
 
     The drives follow the command with :attr:`RigPlant.motor_lag`; the robot's mechanics
@@ -890,11 +901,16 @@ def rig_replay(rig: RigPlant, t: Float[ArrayLike, " T"], commands: Float[ArrayLi
     (:func:`tracker_theta` with ``tip_reading``: the recorded theta of a run is that estimate; the
     readings differ by up to 0.014 deg in the bundled runs' transients, where the links bend
     unequally). Each command is applied :attr:`RigPlant.command_lead` samples before its time
-    stamp (:func:`lead_commands`); the returned ``command`` is as applied.
+    stamp (:func:`lead_commands`); the returned ``command`` is as applied. The drives and the robot
+    start at rest at ``rest_command`` (default: the first command as stamped, before any lead:
+    where the drives stood before the log began; the bundled runs' first command, 252/252 mm, is
+    that placeholder and their second the controller's first).
     """
     substeps = rig.substeps if substeps is None else int(substeps)
-    cmds = lead_commands(jnp.asarray(commands), rig.command_lead)
-    return _rig_replay_jit(rig, jnp.asarray(t), cmds, substeps, bool(dynamic), tip_reading)
+    commands = jnp.asarray(commands)
+    rest = commands[0] if rest_command is None else jnp.asarray(rest_command, commands.dtype)
+    cmds = lead_commands(commands, rig.command_lead)
+    return _rig_replay_jit(rig, jnp.asarray(t), cmds, rest, substeps, bool(dynamic), tip_reading)
 
 
 def lead_commands(commands: Float[ArrayLike, "... T 2"], lead: int) -> Float[Array, "... T 2"]:
@@ -902,9 +918,9 @@ def lead_commands(commands: Float[ArrayLike, "... T 2"], lead: int) -> Float[Arr
     its time stamp: sample k gets command k + lead, the last command held over the final ``lead``
     samples (a run padded by repeating its last sample stays so)."""
     c = jnp.asarray(commands)
-    lead = int(lead)
-    if lead < 0:
+    if isinstance(lead, bool) or not isinstance(lead, (int, np.integer)) or lead < 0:
         raise ValueError(f"lead: expected an integer >= 0 [samples], got {lead!r}")
+    lead = int(lead)
     if lead == 0:
         return c
     T = c.shape[-2]
@@ -914,7 +930,7 @@ def lead_commands(commands: Float[ArrayLike, "... T 2"], lead: int) -> Float[Arr
 
 
 @eqx.filter_jit
-def _rig_replay_jit(rig, t, cmds, substeps, dynamic, tip_reading):
+def _rig_replay_jit(rig, t, cmds, rest, substeps, dynamic, tip_reading):
     from ._fast import geometry
 
     n = rig.n
@@ -928,8 +944,8 @@ def _rig_replay_jit(rig, t, cmds, substeps, dynamic, tip_reading):
         carry = _rig_substeps(rig, geo, carry, cmd, hk / substeps, substeps, dynamic)
         return carry, out
 
-    y0 = _rest_state(rig, cmds[0])
-    _, (th, L, u) = jax.lax.scan(step, (cmds[0], y0, y0[:n]), (h, cmds))
+    y0 = _rest_state(rig, rest)
+    _, (th, L, u) = jax.lax.scan(step, (rest, y0, y0[:n]), (h, cmds))
     return RigTrajectory(t=t, theta=th, lengths=L, command=cmds, u=u)
 
 
@@ -978,8 +994,9 @@ def rig_solver_options(max_steps: int = 4000, rtol: float = 1e-6, atol: float = 
 def rig_closed_loop(rig: RigPlant, ctrl: Controller, command: LengthCommand, duration: float, rate: float = 18.0,
                     substeps: int | None = None, noise_std: float = 0.0, key=None, lengths0=None,
                     dynamic: bool = True, estimator: Estimator = Estimator(), solver=None) -> RigTrajectory:
-    """The rig under ``ctrl`` as it ran: the tracker's theta, finite-difference velocity, one period of delay,
-    tensions -> lengths through ``command``, the drives' lag, the robot's mechanics.
+    """The rig under ``ctrl`` as it ran: the tracker's theta, finite-difference velocity, ``estimator.delay``
+    periods of delay (0: applied from the measurement's own sample on), tensions -> lengths through ``command``,
+    the drives' lag, the robot's mechanics.
 
     Each period runs :func:`control_period` (with ``estimator``) on the tracker's theta (:func:`tracker_theta` with
     ``estimator.tip_reading``, plus white noise of ``noise_std`` [rad]), then the plant under the held command: ``substeps`` ROS2

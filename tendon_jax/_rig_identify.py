@@ -1364,17 +1364,18 @@ def compare_structures(data: RigData, structures=CANDIDATES, base: Robot | None 
     return rows
 
 
-def _replay_residuals(rig: RigPlant, lag, damping, t, cmds, theta, mask, tip_reading: str = "angle"):
+def _replay_residuals(rig: RigPlant, lag, damping, t, cmds, theta, mask, rest, tip_reading: str = "angle"):
     return _program("rig_replay_res", lambda a: _replay_residuals_traced(*a, tip_reading=tip_reading),
-                    (rig, lag, damping, t, cmds, theta, mask), static=tip_reading)
+                    (rig, lag, damping, t, cmds, theta, mask, rest), static=tip_reading)
 
 
-def _replay_residuals_traced(rig: RigPlant, lag, damping, t, cmds, theta, mask, tip_reading: str = "angle"):
-    # The masked theta residuals of every padded run (vmapped) for one (lag, D) pair.
+def _replay_residuals_traced(rig: RigPlant, lag, damping, t, cmds, theta, mask, rest, tip_reading: str = "angle"):
+    # The masked theta residuals of every padded run (vmapped) for one (lag, D) pair; ``cmds`` as
+    # applied (any lead applied), ``rest`` each run's first command as stamped.
     from ._rig import rig_replay
 
     r = eqx.tree_at(lambda x: (x.motor_lag, x.robot.damping), rig, (lag, damping * jnp.ones_like(rig.robot.damping)))
-    pred = jax.vmap(lambda tt, cc: rig_replay(r, tt, cc, tip_reading=tip_reading).theta)(t, cmds)
+    pred = jax.vmap(lambda tt, cc, rr: rig_replay(r, tt, cc, tip_reading=tip_reading, rest_command=rr).theta)(t, cmds, rest)
     return (mask * (pred - theta)).ravel()
 
 
@@ -1590,13 +1591,17 @@ def fit_rig_dynamics(rig: RigPlant, runs, lag_bounds=(0.005, 0.5), damping_bound
     stall on the lag's bound), and the lowest replay RMSE is kept (ties to the earlier candidate);
     each candidate costs about one more fit. ``grid_points``/``diverged_grid_points`` are the kept
     candidate's. On the bundled runs
-    ``leads=(0, 1)`` keeps 1: 0.168 against 0.187 deg, and leaving one run out every fold chooses 1
-    (held-out replay RMSE 0.169 against 0.188 deg, ``experiments/rig_dynamics_probes.py --parts D``).
+    ``leads=(0, 1, 2)`` keeps 2: 0.140 against 0.149 and 0.187 deg, and leaving one run out every
+    fold chooses 2 (held-out replay RMSE 0.146 against 0.188 deg at 0,
+    ``experiments/rig_dynamics_probes.py --parts D``).
     Report keys ``command_lead`` (the one kept) and ``lead_replay_rmse_deg`` (``{lead: RMSE}``).
     """
+    from ._rig import MAX_COMMAND_LEAD
+
     leads = (rig.command_lead,) if leads is None else tuple(leads)
-    if not leads or any(isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 0 for k in leads):
-        raise ValueError(f"leads: expected one or more integers >= 0 [samples], got {leads!r}")
+    if not leads or any(isinstance(k, bool) or not isinstance(k, (int, np.integer)) or not 0 <= k <= MAX_COMMAND_LEAD
+                        for k in leads):
+        raise ValueError(f"leads: expected one or more integers in 0 .. {MAX_COMMAND_LEAD} [samples], got {leads!r}")
     leads = tuple(dict.fromkeys(int(k) for k in leads))
     shortest = min((len(np.asarray(r.t)) for r in runs), default=None)
     if shortest is not None and max(leads) >= shortest:
@@ -1625,24 +1630,34 @@ def fit_rig_dynamics(rig: RigPlant, runs, lag_bounds=(0.005, 0.5), damping_bound
         rig = dataclasses.replace(rig, substeps=min(4 * rig.substeps, max_substeps))
 
 
+def command_leads(read_back: int, lead="auto") -> tuple:
+    """The candidate :attr:`~tendon_jax.RigPlant.command_lead` values for a loop read back at
+    ``read_back`` periods of delay: all of 0 .. ``read_back`` (``lead="auto"``) or ``(lead,)``;
+    ``ValueError`` for a lead that would make the loop's delay (read-back minus lead) negative."""
+    if lead == "auto":
+        return tuple(range(read_back + 1))
+    if isinstance(lead, (int, np.integer)) and not isinstance(lead, bool) and 0 <= lead <= read_back:
+        return (int(lead),)
+    raise ValueError(f"lead: expected 'auto' or an integer in 0 .. {read_back} (at most the read-back delay of "
+                     f"{read_back} period(s): the loop's delay, read-back minus lead, is not negative), got {lead!r}")
+
+
 def fit_rig_loop_dynamics(rig: RigPlant, runs, estimator, lead="auto", **kwargs):
     """The rig's dynamics and its loop's own delay from the runs: :func:`fit_rig_dynamics` with the
     recorded commands' time alignment (:attr:`~tendon_jax.RigPlant.command_lead`) chosen among
-    0 .. ``estimator.delay`` - 1 (``lead="auto"``) or fixed (an integer), and ``estimator`` (the
+    0 .. ``estimator.delay`` (``lead="auto"``) or fixed (an integer), and ``estimator`` (the
     controller as read back from the recorded commands, :func:`fit_rig_controller`) with its delay
     the read-back delay minus the lead: a command stamped k periods late was read back k periods too
-    slow, and the loop's delay between measurement and drive stays >= 1 period. Returns ``(rig,
+    slow; a loop delay of 0 is a command applied from its measurement's own sample on (computed
+    and written within the period, as :class:`~tendon_jax.device.ControlLoop` does). On the bundled
+    runs the lead is 2 (replay RMSE 0.140 deg; 0.149 at 1, 0.187 at 0; leaving one run out, every
+    fold chooses 2, ``experiments/rig_dynamics_probes.py --parts D``): read back at 2 periods, the
+    loop's delay is 0, and the drives' lag leaves its 5 ms bound for 34 ms. Returns ``(rig,
     loop estimator, report)``, report = :func:`fit_rig_dynamics`'s plus ``read_back_delay``,
     ``loop_delay`` and ``lead_candidates``. ``kwargs`` go to :func:`fit_rig_dynamics`
     (``tip_reading`` defaults to the estimator's)."""
     read_back = estimator.delay
-    if lead == "auto":
-        leads = tuple(range(read_back))
-    elif isinstance(lead, (int, np.integer)) and not isinstance(lead, bool) and 0 <= lead < read_back:
-        leads = (int(lead),)
-    else:
-        raise ValueError(f"lead: expected 'auto' or an integer in 0 .. {read_back - 1} (below the read-back delay of "
-                         f"{read_back} period(s): the loop's delay, read-back minus lead, is at least one period), got {lead!r}")
+    leads = command_leads(read_back, lead)
     kwargs.setdefault("tip_reading", estimator.tip_reading)
     out, rep = fit_rig_dynamics(rig, runs, leads=leads, **kwargs)
     loop = dataclasses.replace(estimator, delay=read_back - rep["command_lead"])
@@ -1662,7 +1677,7 @@ def _fit_rig_dynamics_at(rig: RigPlant, runs, lag_bounds, damping_bounds, grid, 
     if not runs:
         return rig, {"motor_lag_s": lag0, "damping": D0, "replay_rmse_deg": math.nan, "at_bound": [], "replays": 0,
                      "excluded_runs": [], "diverged_grid_points": 0, "grid_points": 0,
-                     "command_lead": rig.command_lead, "lead_replay_rmse_deg": {}}
+                     "command_lead": leads[0], "lead_replay_rmse_deg": {}}
     dt = rig.motor_lag.dtype
     t, cmds0, theta, mask = _replay_arrays(runs, dt)
     m_np = np.asarray(mask)
@@ -1676,7 +1691,7 @@ def _fit_rig_dynamics_at(rig: RigPlant, runs, lag_bounds, damping_bounds, grid, 
         # program for every call (a batch of 32 pairs cost as much per pair as 32 calls, plus a
         # compilation of its own)
         return np.asarray(_replay_residuals(base, jnp.asarray(math.exp(x[0]), dt), jnp.asarray(math.exp(x[1]), dt),
-                                            t, cm, theta, mask, tip_reading)).reshape(m_np.shape)
+                                            t, cm, theta, mask, cmds0[:, 0], tip_reading)).reshape(m_np.shape)
 
     L = np.geomspace(*lag_bounds, grid[0])
     D = np.geomspace(*damping_bounds, grid[1])

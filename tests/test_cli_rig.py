@@ -46,12 +46,14 @@ def test_identify_writes_a_rig_params_file(rig_params):
     doc = json.loads(out.read_text())
     assert doc["plant"] == "rig"
     assert set(doc["rig"]) == {"k_cable", "taut_length", "u_floor", "sigma", "motor_lag", "knee", "command_lead"}
-    # the bundled runs' commands took effect a sample before their stamps: the loop's own delay is
-    # then one period, the read-back's two less that lead
+    # the bundled runs' commands took effect two samples before their stamps: the loop's own delay
+    # is then none (a command applied from its measurement's sample on), the read-back's two less
+    # that lead
     lead = doc["meta"]["command_lead"]
-    assert doc["rig"]["command_lead"] == lead["samples"] == 1 and lead["candidates"] == [0, 1]
-    assert lead["read_back_delay"] == 2 and doc["estimator"]["delay"] == lead["loop_delay"] == 1
-    assert lead["replay_rmse_deg"]["1"] < lead["replay_rmse_deg"]["0"]
+    assert doc["rig"]["command_lead"] == lead["samples"] == 2 and lead["candidates"] == [0, 1, 2]
+    assert lead["read_back_delay"] == 2 and doc["estimator"]["delay"] == lead["loop_delay"] == 0
+    r = lead["replay_rmse_deg"]
+    assert r["2"] < r["1"] < r["0"]
     assert 0.005 < doc["robot"]["g0"] < 0.1  # a lever arm in metres: the cables' stretch fixes the scale
     assert doc["controller_model"]["g0"] == pytest.approx(1.2143)
     assert doc["meta"]["model_comparison"]
@@ -286,7 +288,7 @@ def test_without_the_runs_gains_the_closed_loop_check_says_it_did_not_run(capsys
     from tendon_jax._cli_analysis import _transient_caveat
     from tendon_jax._cli_identify import _closed_loop_check
 
-    assert _closed_loop_check(None, [types.SimpleNamespace(name="run1")], None) is None
+    assert _closed_loop_check(None, [types.SimpleNamespace(name="run1")], None, None) is None
     assert "not checked" in capsys.readouterr().out
     assert "unknown" in _transient_caveat(None) and "unknown" in _transient_caveat({"runs": []})
 
@@ -390,6 +392,10 @@ def test_cv_starts_without_a_cross_validation_is_refused_in_one_line(tmp_path, c
     assert "--command-lead 1" in err and "tension-input" in err and len(err.splitlines()) == 1
     assert main(["identify", run, *rig, "--command-lead", "-1", "--out", str(out)]) == 2
     assert "--command-lead: expected auto or an integer >= 0 [samples], got '-1'" in capsys.readouterr().err
+    # a lead above the read-back delay (2 periods on the bundled runs) would make the loop's delay negative
+    assert main(["identify", run, *rig, "--compare", "none", "--command-lead", "3", "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "--command-lead 3: expected 'auto' or an integer in 0 .. 2" in err and len(err.splitlines()) == 1
     assert not out.exists()
 
 

@@ -80,18 +80,11 @@ def test_experiment_quick_mode_writes_numbers(script, tmp_path):
         assert all(np.isfinite(float(r[k])) for r in rows for k in ("rmse_theta_deg", "rmse_dL_mm"))
 
 
-def test_rig_dynamics_probes_shift_and_arguments():
-    # probe D's time alignment: each command applied k samples before its stamp, the last held;
-    # bad --shifts / --parts stop before any work (argparse's exit 2)
-    import numpy as np
-
+def test_rig_dynamics_probes_arguments():
+    # bad --shifts / --parts stop before any work (argparse's exit 2); probe D's time alignment is
+    # the library's RigPlant.command_lead (tests/test_rig.py)
     from experiments import rig_dynamics_probes as rdp
-    from tendon_jax.io import Run
 
-    L = np.arange(10.0).reshape(5, 2)
-    run = Run(t=np.arange(5) * 0.05, theta=np.zeros(5), lengths=L, name="x")
-    np.testing.assert_array_equal(np.asarray(rdp._shifted(run, 0).lengths), L)
-    np.testing.assert_array_equal(np.asarray(rdp._shifted(run, 2).lengths), np.vstack([L[2:], L[-1:], L[-1:]]))
     for argv in (["--shifts", "1,2"], ["--shifts", "0,-1"], ["--shifts", "a"], ["--parts", "AX"], ["--parts", "C"]):
         with pytest.raises(SystemExit) as e:
             rdp.main(argv)

@@ -119,6 +119,15 @@ def test_command_lead_applies_each_recorded_command_early_and_travels_in_params_
     np.testing.assert_array_equal(np.asarray(tr.theta), np.asarray(tj.rig_replay(rig, t, jnp.asarray(ref)).theta))
     np.testing.assert_array_equal(np.asarray(tr.command), ref)
     assert not np.array_equal(np.asarray(tr.theta), np.asarray(tj.rig_replay(rig, t, jnp.asarray(cmds)).theta))
+    # the drives and the robot start at rest at the first command as stamped (before the log began),
+    # not at the first command as applied: here a step at the second sample, led by one
+    step = cmds.copy()
+    step[1:4] = [0.2440, 0.2560]
+    led1 = dataclasses.replace(rig, command_lead=1)
+    at_rest = tj.rig_replay(rig, t, jnp.asarray(tj.lead_commands(step, 1)), rest_command=jnp.asarray(step[0]))
+    np.testing.assert_array_equal(np.asarray(tj.rig_replay(led1, t, jnp.asarray(step)).theta), np.asarray(at_rest.theta))
+    assert float(at_rest.theta[0]) == pytest.approx(float(tj.static_theta(rig, jnp.asarray(step[0]), 0.0)), abs=1e-9)
+    assert float(at_rest.lengths[0, 0]) == step[0, 0]  # the drives too
     assert "command_lead" not in rig_to_dict(rig) and rig_to_dict(led)["command_lead"] == 2
     assert rig_from_dict(rig.robot, rig_to_dict(led)).command_lead == 2
     assert rig_from_dict(rig.robot, rig_to_dict(rig)).command_lead == 0
@@ -488,6 +497,33 @@ def test_control_period_delay_and_velocity():
     np.testing.assert_allclose(np.asarray(u1), np.asarray(expect), rtol=1e-12)
     out2, st, _ = tj.control_period(ctrl, command, st, 0.012, 0.05)
     np.testing.assert_allclose(np.asarray(out2), np.asarray(command.lengths(expect)), rtol=1e-12)
+    # delay 0: the command from a measurement is applied from its own sample on (nothing pending)
+    est0 = tj.Estimator(delay=0)
+    st0 = tj.initial_period_state(0.0, jnp.array([0.25, 0.25]), est0)
+    out0, st0, u0 = tj.control_period(ctrl, command, st0, 0.01, 0.05, est0)
+    np.testing.assert_allclose(np.asarray(u0), np.asarray(expect), rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(out0), np.asarray(command.lengths(expect)), rtol=1e-12)
+    assert st0.pending.shape == (0, 2)
+    for bad in (-1, True, 1.0):
+        with pytest.raises(ValueError, match="delay: periods of command delay, an integer >= 0"):
+            tj.Estimator(delay=bad)
+
+
+def test_closed_loop_with_no_delay_applies_the_first_measurements_command_at_once():
+    """rig_closed_loop with Estimator.delay 0 applies the law's command from the first period on;
+    with delay 1 the drives hold lengths0 for a period and then get that same command (both loops
+    start from the same rest, so their first measurement is the same)."""
+    rig = make_rig(sigma=0.2)
+    ctrl = tj.paper_controller(math.radians(5), gamma=1.0, K_d=0.5)
+    command = tj.LengthCommand.paper(L_taut0=0.2485)
+    L0 = jnp.array([0.2490, 0.2540])
+    tr0 = tj.rig_closed_loop(rig, ctrl, command, 0.5, 20.0, lengths0=L0, estimator=tj.Estimator(delay=0))
+    tr1 = tj.rig_closed_loop(rig, ctrl, command, 0.5, 20.0, lengths0=L0, estimator=tj.Estimator(delay=1))
+    assert float(tr0.theta[0]) == float(tr1.theta[0])
+    np.testing.assert_array_equal(np.asarray(tr1.command[0]), np.asarray(L0))
+    np.testing.assert_allclose(np.asarray(tr1.command[1]), np.asarray(tr0.command[0]), rtol=0, atol=1e-15)
+    assert float(jnp.max(jnp.abs(tr0.command[0] - L0))) > 1e-4  # the law's command, not the rest
+    assert float(tr0.theta[3]) != float(tr1.theta[3])
 
 
 def test_as_run_law_adds_the_position_gain_and_scales_the_damping():

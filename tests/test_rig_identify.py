@@ -223,11 +223,12 @@ def test_fit_rig_dynamics_recovers_the_damping_and_lag_of_synthetic_replays():
 def test_fit_rig_dynamics_finds_the_commands_time_alignment_and_the_loops_delay():
     """Runs whose commands took effect a sample before their stamps (a rig with command_lead 1):
     among leads 0..2 the fit keeps 1 with the damping and lag back, where lead 0 alone leaves an
-    error; fit_rig_loop_dynamics turns a read-back delay of 2 into a loop delay of 1, considers only
-    leads below the read-back delay, and refuses a lead that would leave the loop no delay."""
+    error; fit_rig_loop_dynamics turns a read-back delay of 2 into a loop delay of 1 (of 1 into 0),
+    considers only leads up to the read-back delay, and refuses a lead that would make the loop's
+    delay negative."""
     import dataclasses
 
-    from tendon_jax._rig_identify import fit_rig_dynamics, fit_rig_loop_dynamics
+    from tendon_jax._rig_identify import fit_rig_dynamics, fit_rig_loop_dynamics, replay_runs
     from tendon_jax.io import Run
 
     robot = eqx_set_damping(tj.Robot.paper(alpha1=-0.3, alpha2=3.4, g0=0.029, g1_coef=-0.008), 0.2)
@@ -235,12 +236,18 @@ def test_fit_rig_dynamics_finds_the_commands_time_alignment_and_the_loops_delay(
                         motor_lag=0.03, command_lead=1)
     t = np.arange(0, 3.0, 0.05)
     runs = []
+    # two runs of different lengths (padded to one inside the fit, the lead applied there to the data)
     for k, (a, b) in enumerate([((0.2490, 0.2540), (0.2390, 0.2610)), ((0.2490, 0.2540), (0.2300, 0.2700))]):
-        cmds = np.where((t >= 0.5)[:, None], np.array(b), np.array(a))
-        th = np.asarray(tj.rig_replay(truth, jnp.asarray(t), jnp.asarray(cmds)).theta)
-        runs.append(Run(t=t, theta=th, lengths=cmds[:, ::-1], name=f"step{k}"))
+        tk = t[: len(t) - 15 * k]
+        cmds = np.where((tk >= 0.5)[:, None], np.array(b), np.array(a))
+        th = np.asarray(tj.rig_replay(truth, jnp.asarray(tk), jnp.asarray(cmds)).theta)
+        runs.append(Run(t=tk, theta=th, lengths=cmds[:, ::-1], name=f"step{k}"))
     start = dataclasses.replace(eqx_set_damping_rig(truth, 1.0, 0.1), command_lead=0)
     got, rep = fit_rig_dynamics(start, runs, leads=(0, 1, 2))
+    # the fit's RMSE is that of the returned rig's own replays (the lead applied inside rig_replay)
+    pred = replay_runs(got, runs)
+    err = np.concatenate([p - np.asarray(r.theta) for p, r in zip(pred, runs)])
+    assert rep["replay_rmse_deg"] == pytest.approx(math.degrees(math.sqrt(float(np.mean(err ** 2)))), rel=1e-6)
     assert rep["command_lead"] == got.command_lead == 1 and set(rep["lead_replay_rmse_deg"]) == {"0", "1", "2"}
     assert rep["replay_rmse_deg"] < 1e-3 < min(rep["lead_replay_rmse_deg"]["0"], rep["lead_replay_rmse_deg"]["2"])
     assert rep["damping"] == pytest.approx(0.2, rel=0.03) and rep["motor_lag_s"] == pytest.approx(0.03, rel=0.05)
@@ -248,15 +255,20 @@ def test_fit_rig_dynamics_finds_the_commands_time_alignment_and_the_loops_delay(
     assert rep0["command_lead"] == 0 and rep0["replay_rmse_deg"] > 10 * rep["replay_rmse_deg"]
     read_back = tj.Estimator(delay=2)
     rig, loop, rl = fit_rig_loop_dynamics(start, runs, read_back)
-    assert rl["lead_candidates"] == [0, 1] and rig.command_lead == 1 and loop.delay == rl["loop_delay"] == 1
+    assert rl["lead_candidates"] == [0, 1, 2] and rig.command_lead == 1 and loop.delay == rl["loop_delay"] == 1
     assert rl["read_back_delay"] == 2 and loop.velocity_filter == read_back.velocity_filter
-    _, loop1, rl1 = fit_rig_loop_dynamics(start, runs, tj.Estimator(delay=1))
-    assert rl1["lead_candidates"] == [0] and loop1.delay == 1
-    for bad in (2, -1, True):
-        with pytest.raises(ValueError, match="lead: expected 'auto' or an integer in 0 .. 1"):
+    rig1, loop1, rl1 = fit_rig_loop_dynamics(start, runs, tj.Estimator(delay=1))
+    assert rl1["lead_candidates"] == [0, 1] and rig1.command_lead == 1 and loop1.delay == 0
+    _, loop0, rl0 = fit_rig_loop_dynamics(start, runs, read_back, lead=0)
+    assert rl0["lead_candidates"] == [0] and loop0.delay == 2
+    for bad in (3, -1, True):
+        with pytest.raises(ValueError, match="lead: expected 'auto' or an integer in 0 .. 2"):
             fit_rig_loop_dynamics(start, runs, read_back, lead=bad)
     with pytest.raises(ValueError, match="not shorter than the shortest run"):
-        fit_rig_dynamics(start, runs, leads=(0, len(t)))
+        fit_rig_dynamics(start, runs, leads=(0, len(runs[1].t)))
+    with pytest.raises(ValueError, match=r"leads: expected one or more integers in 0 \.\. 64"):
+        fit_rig_dynamics(start, runs, leads=(0, 65))
+    assert dataclasses.replace(start, command_lead=np.int64(2)).command_lead == 2  # a numpy integer is taken
 
 
 def eqx_set_damping(robot, d):

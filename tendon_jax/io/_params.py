@@ -237,7 +237,7 @@ def load_plant(path: str | Path) -> PlantSpec:
         if not isinstance(e.get("taut_damping", True), bool):
             raise ValueError(f"{path}: estimator.taut_damping: expected true or false, got {e['taut_damping']!r}")
         if isinstance(e["delay"], bool) or not isinstance(e["delay"], int):
-            raise ValueError(f"{path}: estimator.delay: expected an integer >= 1, got {e['delay']!r}")
+            raise ValueError(f"{path}: estimator.delay: expected an integer >= 0, got {e['delay']!r}")
         fields = tuple(k for k in ("velocity_filter", "damping_scale", "position_gain") if k in e)
         v = _numbers({k: e[k] for k in fields}, fields, f"{path}: estimator")
         try:
