@@ -258,10 +258,14 @@ def _parts_bc(say, ri, tj, runs, rig, est, command, ranges, np, math, dataclasse
     batch = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *[ri.paper_controller(math.radians(a), g, k, n=rig.n)
                                                               for a, g, k, _ in cells])
 
+    # from rest where the bundled runs' logs began (their first recorded command, model labels), as
+    # closed_loop_behaviour starts the bundled loops
+    first = jnp.asarray(np.median([np.asarray(r.lengths, float)[0, ::-1] for r in runs], axis=0))
+
     @jax.jit
     def table1_loops(rg, cs):
         return jax.vmap(lambda c: tj.rig_closed_loop(rg, c, command, 11.0, rate, noise_std=math.radians(0.02),
-                                                     estimator=est).theta)(cs)
+                                                     estimator=est, lengths0=first).theta)(cs)
 
     def table1_settle(rg):
         th = np.degrees(np.asarray(table1_loops(rg, batch)))
@@ -276,7 +280,7 @@ def _parts_bc(say, ri, tj, runs, rig, est, command, ranges, np, math, dataclasse
     say("## B. The joints' friction in the dynamics (friction_range z_c)")
     say()
     say("Table 1's cells: the paper's 36 closed-loop runs (theta* / gamma / K_d), never fitted, each simulated as run "
-        "from rest; a cell settles like the robot with a 4-8 s std <= 0.1 deg and a mean within 0.5 deg of the "
+        "from rest at the bundled runs' first command; a cell settles like the robot with a 4-8 s std <= 0.1 deg and a mean within 0.5 deg of the "
         "reported one (the robot's own [min, max] over 4-8 s spans under 0.4 deg in 32 of the 36 cells).")
     say()
     say("| z_c [rad] | lag [ms] | damping [N m s/rad] | replay RMSE [deg] | replay ss error rms / max [deg] | "

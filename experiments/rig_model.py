@@ -203,9 +203,13 @@ def main(argv: list[str] | None = None) -> int:
     # the loop's rate as the runs ran it (their median sample interval: ~19.3 Hz; the paper says ~18)
     rate = runs_rate(runs)
 
+    # from rest where the runs' logs began, as closed_loop_behaviour starts them (their first
+    # recorded command: 252/252 mm on the bundled runs, the robot straight; model labels)
+    first = jnp.asarray(np.median([np.asarray(r.lengths, float)[0, ::-1] for r in runs], axis=0))
+
     def loop(dynamic):
         return jax.jit(lambda c: tj.rig_closed_loop(rig, c, data.command, 11.0, rate, noise_std=math.radians(0.02),
-                                                    estimator=loop_est, dynamic=dynamic))
+                                                    estimator=loop_est, dynamic=dynamic, lengths0=first))
 
     sim = loop(True)
     # the same loop with the robot following its statics at every instant (RigPlant mechanics

@@ -1431,14 +1431,18 @@ SETTLE_ERR_DEG = 0.5
 
 def closed_loop_behaviour(rig: RigPlant, runs, command: LengthCommand, estimator, rate: float | None = None,
                           noise_std_deg: float = 0.02, duration: float = 11.0, window=(4.0, 8.0),
-                          traces: bool = False) -> dict:
+                          traces: bool = False, start: str = "run") -> dict:
     """What the rig does in closed loop, the controller as it ran, against what the robot did.
 
     Each run whose name carries its gains (:func:`gains_as_run`) is simulated with
     :func:`~tendon_jax.rig_closed_loop` (the paper's controller with the run's gains, ``command``
     and ``estimator`` as read back from the runs, tracker noise ``noise_std_deg``, from rest), and
     so is the paper's gamma = 10 at 5 deg (K_d = 1), which oscillated on the robot (Sec. 6:
-    gamma <= 5 settles). One compiled program for all of them (the controllers batched).
+    gamma <= 5 settles). ``start``: where the drives stand at rest before the loop: ``"run"``
+    (default) each run's first recorded command, where its log began (the bundled runs': 252/252
+    mm, the robot straight; the gamma = 10 loop: the runs' median), or ``"law"`` the law's
+    zero-tension command (:func:`~tendon_jax.rig_closed_loop`'s default; before session 23, a rest
+    at ~0.6 deg on the bundled runs' kept rig where the robot started at 0). One compiled program for all of them (the controllers batched).
     ``rate`` [Hz]: the loop's rate (default: the runs' median sample rate, ~19.3 Hz for the
     bundled ones; 18 Hz, the paper's, when no run has two samples). ``rig`` should carry the
     dynamics (:func:`fit_rig_dynamics`): the loop's stability depends on the drives' lag and the
@@ -1454,16 +1458,20 @@ def closed_loop_behaviour(rig: RigPlant, runs, command: LengthCommand, estimator
     ``of_total`` (the runs that settle plus the gamma = 10 oscillation, out of all of them) and
     ``rate_hz``. ``traces=True`` adds ``traces``: ``t_s`` (the loop's sample times [s], ``(T,)``)
     and ``theta_deg``, ``(cases, T)`` numpy, one row per simulated case in the order of ``cases``,
-    a list of ``(theta_star_deg, gamma, K_d)`` (the runs', then the gamma = 10 loop): the same
-    trajectories a caller would get from :func:`~tendon_jax.rig_closed_loop` with these settings.
+    a list of ``(theta_star_deg, gamma, K_d)`` (the runs', then the gamma = 10 loop), and
+    ``lengths0`` ``(cases, 2)`` [m], each loop's rest command: the same trajectories a caller would
+    get from :func:`~tendon_jax.rig_closed_loop` with these settings.
     """
     from ._rig_tune import rig_step_metrics
 
-    cases, measured = [], []
+    if start not in ("run", "law"):
+        raise ValueError(f"start: expected 'run' or 'law', got {start!r}")
+    cases, measured, firsts = [], [], []
     for r in runs:
         gg = gains_as_run(r.name)
         if gg is None:
             continue
+        firsts.append(np.asarray(r.lengths, float)[0, ::-1])  # model labels
         ss, _, _ = r.steady_state(*window)
         cases.append((r.name, *gg, math.degrees(float(ss))))
         span = np.asarray(r.t) <= window[1]  # both step responses over 0 .. window[1]
@@ -1477,12 +1485,18 @@ def closed_loop_behaviour(rig: RigPlant, runs, command: LengthCommand, estimator
     ctrls.append(paper_controller(math.radians(gamma10[0]), gamma10[1], gamma10[2], n=rig.n))
     batch = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *ctrls)
     noise = math.radians(noise_std_deg)
+    dt = rig.motor_lag.dtype
+    if start == "run" and firsts:
+        L0 = jnp.asarray(np.vstack(firsts + [np.median(np.vstack(firsts), axis=0)]), dt)
+    else:  # the law's zero-tension command, every case
+        L0 = jnp.broadcast_to(jnp.asarray(command.lengths(jnp.zeros(2, dt)), dt), (len(ctrls), 2))
 
     def sims(a):
-        rg, cmd, est, cs = a
-        return jax.vmap(lambda c: rig_closed_loop(rg, c, cmd, duration, rate, noise_std=noise, estimator=est).theta)(cs)
+        rg, cmd, est, cs, l0 = a
+        return jax.vmap(lambda c, l: rig_closed_loop(rg, c, cmd, duration, rate, noise_std=noise, estimator=est,
+                                                     lengths0=l).theta)(cs, l0)
 
-    th = np.degrees(np.asarray(_program("rig_cl_behaviour", sims, (rig, command, estimator, batch),
+    th = np.degrees(np.asarray(_program("rig_cl_behaviour", sims, (rig, command, estimator, batch, L0),
                                         static=f"{duration!r},{rate!r},{noise!r}")))
     t = np.arange(th.shape[1]) / rate
     win = (t >= window[0]) & (t <= window[1])
@@ -1505,7 +1519,8 @@ def closed_loop_behaviour(rig: RigPlant, runs, command: LengthCommand, estimator
     out = {"runs": out_runs, "settled": int(k), "of": len(out_runs), "gamma10_std_last_3s_deg": sd10,
            "gamma10_oscillates": osc, "reproduced": int(k + osc), "of_total": len(out_runs) + 1, "rate_hz": rate}
     if traces:
-        out["traces"] = {"t_s": t, "theta_deg": th, "cases": [(c[1], c[2], c[3]) for c in cases] + [gamma10]}
+        out["traces"] = {"t_s": t, "theta_deg": th, "cases": [(c[1], c[2], c[3]) for c in cases] + [gamma10],
+                         "lengths0": np.asarray(L0)}
     return out
 
 

@@ -576,7 +576,9 @@ def test_closed_loop_behaviour_scores_each_run_as_its_own_closed_loop_and_flags_
     """Every run named with its gains is the rig's closed loop with those gains (batched: the same
     numbers as one rig_closed_loop each); a run settles when the simulation's 4-8 s mean is within
     0.5 deg of the measured steady state and its std <= 0.1 deg; a diverged loop does not settle;
-    gamma = 10 at 5 deg is added; on request the simulated trajectories come back, one row per case."""
+    gamma = 10 at 5 deg is added; on request the simulated trajectories come back, one row per case.
+    Each loop starts at rest at its run's first recorded command (the gamma = 10 loop at their
+    median), or with start="law" at the law's zero-tension command."""
     from tendon_jax._rig_identify import SETTLE_ERR_DEG, closed_loop_behaviour, paper_controller, runs_rate
 
     robot = tj.Robot.paper(alpha1=-0.3, alpha2=3.4, g0=0.029, g1_coef=-0.008)
@@ -590,20 +592,24 @@ def test_closed_loop_behaviour_scores_each_run_as_its_own_closed_loop_and_flags_
     rate = runs_rate([tj.io.Run(t=t, theta=np.zeros_like(t), lengths=np.full((t.size, 2), 0.25), name="t")])
     assert rate == pytest.approx(20.0, rel=1e-12)
 
-    def sim(th, g, kd):  # one compiled program for every case (rig_closed_loop is jitted)
+    def sim(th, g, kd, l0=None):  # one compiled program for every case (rig_closed_loop is jitted)
         return np.asarray(tj.rig_closed_loop(rig, paper_controller(math.radians(th), g, kd), command, 11.0, rate,
-                                             noise_std=math.radians(0.02), estimator=est).theta)
+                                             noise_std=math.radians(0.02), estimator=est,
+                                             lengths0=None if l0 is None else jnp.asarray(l0)).theta)
 
     # (theta*, gamma, K_d, offset of the "measured" run from its simulation [rad]): on this rig
     # K_d = 0.1 settles, K_d = 5 diverges; the third run settles 1 deg away from what it "measured"
     cases = [(5, 1.0, 0.1, 0.0), (5, 1.0, 5.0, 0.0), (5, 10.0, 0.1, math.radians(2 * SETTLE_ERR_DEG))]
     runs, sims = [], []
-    for th, g, kd, off in cases:
-        x = sim(th, g, kd)
+    firsts = [np.array([0.2500, 0.2520]), np.array([0.2505, 0.2510]), np.array([0.2490, 0.2500])]  # data labels
+    for (th, g, kd, off), first in zip(cases, firsts):
+        x = sim(th, g, kd, first[::-1])  # model labels
         sims.append(np.degrees(x))
         meas = np.where(np.isfinite(x), x, math.radians(th))[: t.size] + off
         name = f"regulation_{th}deg_Kd{str(kd).replace('.', 'p')}_gamma{str(g).replace('.', 'p')}"
-        runs.append(tj.io.Run(t=t, theta=meas, lengths=np.full((t.size, 2), 0.25), name=name))
+        lengths = np.full((t.size, 2), 0.25)
+        lengths[0] = first
+        runs.append(tj.io.Run(t=t, theta=meas, lengths=lengths, name=name))
     # a run without gains in its name, between the others: skipped, the rows stay aligned with the runs
     runs.insert(1, tj.io.Run(t=t, theta=np.zeros_like(t), lengths=np.full((t.size, 2), 0.25), name="no_gains_here"))
     b = closed_loop_behaviour(rig, runs, command, est, rate=rate, traces=True)
@@ -629,8 +635,16 @@ def test_closed_loop_behaviour_scores_each_run_as_its_own_closed_loop_and_flags_
             assert math.isnan(r["ss_deg"])
     assert [r["settled"] for r in b["runs"]] == [True, False, False]
     assert b["runs"][2]["std_deg"] <= 0.1  # steady, but 1 deg from what it measured
-    x10 = np.degrees(sim(5, 10.0, 1.0))
+    median = np.median(np.vstack(firsts), axis=0)[::-1]
+    np.testing.assert_allclose(tr["lengths0"], np.vstack([f[::-1] for f in firsts] + [median]), rtol=0, atol=1e-15)
+    x10 = np.degrees(sim(5, 10.0, 1.0, median))
     np.testing.assert_allclose(tr["theta_deg"][3], x10, rtol=1e-9, atol=1e-9)
+    # from the law's zero-tension command instead (rig_closed_loop's default)
+    law = closed_loop_behaviour(rig, runs, command, est, rate=rate, traces=True, start="law")
+    np.testing.assert_allclose(law["traces"]["theta_deg"][0], np.degrees(sim(*cases[0][:3])), rtol=1e-9, atol=1e-9)
+    assert not np.allclose(law["traces"]["theta_deg"][0], tr["theta_deg"][0])
+    with pytest.raises(ValueError, match="start: expected 'run' or 'law'"):
+        closed_loop_behaviour(rig, runs, command, est, start="rest")
     assert b["gamma10_std_last_3s_deg"] == pytest.approx(float(np.std(x10[ts >= ts[-1] - 3.0])), abs=1e-10)
     assert b["gamma10_oscillates"] == (float(np.std(x10[ts >= ts[-1] - 3.0])) > 0.1)
     assert b["settled"] == 1 and b["reproduced"] == 1 + int(b["gamma10_oscillates"])
