@@ -260,7 +260,7 @@ def _parts_bc(say, ri, tj, runs, rig, est, command, ranges, np, math, dataclasse
 
     # from rest where the bundled runs' logs began (their first recorded command, model labels), as
     # closed_loop_behaviour starts the bundled loops
-    first = jnp.asarray(np.median([np.asarray(r.lengths, float)[0, ::-1] for r in runs], axis=0))
+    first = jnp.asarray(ri.runs_start(runs))
 
     @jax.jit
     def table1_loops(rg, cs):

@@ -117,6 +117,12 @@ def _static_number(x):
 MAX_COMMAND_LEAD = 64
 
 
+def is_lead(k, hi: int | None = MAX_COMMAND_LEAD) -> bool:
+    """Whether ``k`` is a command lead [samples]: an integer (Python or numpy, not a bool) in 0 ..
+    ``hi`` (``None``: no upper bound); the one test behind every lead argument."""
+    return isinstance(k, (int, np.integer)) and not isinstance(k, bool) and 0 <= k and (hi is None or k <= hi)
+
+
 def _static_int(x):
     # a numpy integer as a Python int for a static field; anything else left for __check_init__
     return int(x) if isinstance(x, np.integer) else x
@@ -183,7 +189,7 @@ class RigPlant(eqx.Module):
 
     def __check_init__(self):
         lead = self.command_lead
-        if not (isinstance(lead, int) and not isinstance(lead, bool) and 0 <= lead <= MAX_COMMAND_LEAD):
+        if not is_lead(lead):
             raise ValueError(f"command_lead: expected an integer in 0 .. {MAX_COMMAND_LEAD} (samples by which a recorded "
                              f"command took effect before its time stamp), got {lead!r}")
         if not (isinstance(self.substeps, int) and not isinstance(self.substeps, bool) and 1 <= self.substeps <= 1024):
@@ -918,7 +924,7 @@ def lead_commands(commands: Float[ArrayLike, "... T 2"], lead: int) -> Float[Arr
     its time stamp: sample k gets command k + lead, the last command held over the final ``lead``
     samples (a run padded by repeating its last sample stays so)."""
     c = jnp.asarray(commands)
-    if isinstance(lead, bool) or not isinstance(lead, (int, np.integer)) or lead < 0:
+    if not is_lead(lead, None):
         raise ValueError(f"lead: expected an integer >= 0 [samples], got {lead!r}")
     lead = int(lead)
     if lead == 0:

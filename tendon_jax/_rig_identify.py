@@ -297,6 +297,13 @@ def runs_rate(runs, default: float = 18.0) -> float:
     return float(1.0 / np.median(dts)) if dts.size else float(default)
 
 
+def runs_start(runs) -> np.ndarray:
+    """Where the runs' logs began: the median over ``runs`` of each run's first recorded command
+    ``(2,)`` [m], model labels (the bundled runs': 252/252 mm, the robot straight), the rest a
+    simulated loop as run starts from (:func:`closed_loop_behaviour`)."""
+    return np.median(np.vstack([np.asarray(r.lengths, float)[0, ::-1] for r in runs]), axis=0)
+
+
 def transient_samples(run, t_range=(1.0, 4.0), max_rate_deg_s: float = 1.0, every: int = 2):
     """A run's slow samples between its rise and its steady state: ``(lengths (k, 2) [m], model
     labels, theta (k,) [rad], times (k,) [s])``.
@@ -1466,12 +1473,12 @@ def closed_loop_behaviour(rig: RigPlant, runs, command: LengthCommand, estimator
 
     if start not in ("run", "law"):
         raise ValueError(f"start: expected 'run' or 'law', got {start!r}")
-    cases, measured, firsts = [], [], []
+    cases, measured, as_run = [], [], []
     for r in runs:
         gg = gains_as_run(r.name)
         if gg is None:
             continue
-        firsts.append(np.asarray(r.lengths, float)[0, ::-1])  # model labels
+        as_run.append(r)
         ss, _, _ = r.steady_state(*window)
         cases.append((r.name, *gg, math.degrees(float(ss))))
         span = np.asarray(r.t) <= window[1]  # both step responses over 0 .. window[1]
@@ -1486,8 +1493,8 @@ def closed_loop_behaviour(rig: RigPlant, runs, command: LengthCommand, estimator
     batch = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *ctrls)
     noise = math.radians(noise_std_deg)
     dt = rig.motor_lag.dtype
-    if start == "run" and firsts:
-        L0 = jnp.asarray(np.vstack(firsts + [np.median(np.vstack(firsts), axis=0)]), dt)
+    if start == "run" and as_run:  # each run's own first command, the gamma = 10 loop at their median
+        L0 = jnp.asarray(np.vstack([runs_start([r]) for r in as_run] + [runs_start(as_run)]), dt)
     else:  # the law's zero-tension command, every case
         L0 = jnp.broadcast_to(jnp.asarray(command.lengths(jnp.zeros(2, dt)), dt), (len(ctrls), 2))
 
@@ -1611,11 +1618,10 @@ def fit_rig_dynamics(rig: RigPlant, runs, lag_bounds=(0.005, 0.5), damping_bound
     ``experiments/rig_dynamics_probes.py --parts D``).
     Report keys ``command_lead`` (the one kept) and ``lead_replay_rmse_deg`` (``{lead: RMSE}``).
     """
-    from ._rig import MAX_COMMAND_LEAD
+    from ._rig import MAX_COMMAND_LEAD, is_lead
 
     leads = (rig.command_lead,) if leads is None else tuple(leads)
-    if not leads or any(isinstance(k, bool) or not isinstance(k, (int, np.integer)) or not 0 <= k <= MAX_COMMAND_LEAD
-                        for k in leads):
+    if not leads or not all(is_lead(k) for k in leads):
         raise ValueError(f"leads: expected one or more integers in 0 .. {MAX_COMMAND_LEAD} [samples], got {leads!r}")
     leads = tuple(dict.fromkeys(int(k) for k in leads))
     shortest = min((len(np.asarray(r.t)) for r in runs), default=None)
@@ -1649,9 +1655,11 @@ def command_leads(read_back: int, lead="auto") -> tuple:
     """The candidate :attr:`~tendon_jax.RigPlant.command_lead` values for a loop read back at
     ``read_back`` periods of delay: all of 0 .. ``read_back`` (``lead="auto"``) or ``(lead,)``;
     ``ValueError`` for a lead that would make the loop's delay (read-back minus lead) negative."""
-    if lead == "auto":
+    from ._rig import is_lead
+
+    if isinstance(lead, str) and lead == "auto":
         return tuple(range(read_back + 1))
-    if isinstance(lead, (int, np.integer)) and not isinstance(lead, bool) and 0 <= lead <= read_back:
+    if is_lead(lead, read_back):
         return (int(lead),)
     raise ValueError(f"lead: expected 'auto' or an integer in 0 .. {read_back} (at most the read-back delay of "
                      f"{read_back} period(s): the loop's delay, read-back minus lead, is not negative), got {lead!r}")
@@ -1695,6 +1703,7 @@ def _fit_rig_dynamics_at(rig: RigPlant, runs, lag_bounds, damping_bounds, grid, 
                      "command_lead": leads[0], "lead_replay_rmse_deg": {}}
     dt = rig.motor_lag.dtype
     t, cmds0, theta, mask = _replay_arrays(runs, dt)
+    rest = cmds0[:, 0]  # each run's first command as stamped: where its replay starts at rest
     m_np = np.asarray(mask)
     keep = np.ones(len(runs), bool)  # the runs the fit uses (see the grid below)
     # the replays take the commands as given (the lead is applied here, to the data: one compiled
@@ -1706,7 +1715,7 @@ def _fit_rig_dynamics_at(rig: RigPlant, runs, lag_bounds, damping_bounds, grid, 
         # program for every call (a batch of 32 pairs cost as much per pair as 32 calls, plus a
         # compilation of its own)
         return np.asarray(_replay_residuals(base, jnp.asarray(math.exp(x[0]), dt), jnp.asarray(math.exp(x[1]), dt),
-                                            t, cm, theta, mask, cmds0[:, 0], tip_reading)).reshape(m_np.shape)
+                                            t, cm, theta, mask, rest, tip_reading)).reshape(m_np.shape)
 
     L = np.geomspace(*lag_bounds, grid[0])
     D = np.geomspace(*damping_bounds, grid[1])
