@@ -28,12 +28,17 @@ D. **The recorded commands' time alignment** (session 22): each command applied 
    refits them on the other runs at every k, chooses k by those runs' replay RMSE, and predicts
    the held-out run's replay; with the closed loops as run of each k's refit (the read-back delay).
    Adopted in session 23 (``tendon_jax.fit_rig_loop_dynamics``): parts A-C probe the model with it.
+E. **A sub-sample lead** (session 24): the lead of part D at quarter samples. Each run replayed
+   on a grid four times finer (the commands held, the kept rig's ROS2 steps per sample unchanged,
+   theta compared at the run's own samples), the lag and damping refitted at each lead (scipy's
+   bounded least squares from three starts): whether a lead between the integers, a loop delay of
+   a fraction of a period, replays the runs better than the integer lead kept.
 
 Nothing here changes the library or selects a model; it prints one line per number and writes
 ``dynamics_probes.md`` into ``--out``.
 
     python experiments/rig_dynamics_probes.py [--out DIR] [--ranges 0,1e-4,2e-4,3e-4,5e-4,1e-3]
-        [--shifts 0,1,2] [--parts ABCD]
+        [--shifts 0,1,2] [--leads 1,1.5,2,2.5,3] [--parts ABCDE]
 """
 
 from __future__ import annotations
@@ -50,7 +55,14 @@ if str(HERE.parent) not in sys.path:
     sys.path.insert(0, str(HERE.parent))
 
 #: time windows [s] of the approach table
+#: probe E's sub-intervals per sample (leads in quarter samples)
+SUBSAMPLES = 4
 WINDOWS = ((0.2, 0.5), (0.5, 1.0), (1.0, 1.5), (1.5, 2.0), (2.0, 2.5), (2.5, 3.0), (4.0, 8.0))
+
+
+def _not_shorter(lead, runs) -> bool:
+    # True when ``lead`` samples is not shorter than the shortest run
+    return lead >= min(len(r.t) for r in runs)
 
 
 def _window_mean(t, x, a, b):
@@ -67,11 +79,13 @@ def main(argv: list[str] | None = None) -> int:
                     help="probe B's pre-sliding ranges z_c [rad], comma-separated (default: %(default)s)")
     ap.add_argument("--shifts", default="0,1,2",
                     help="probe D's command time shifts [samples, >= 0], comma-separated (default: %(default)s)")
-    ap.add_argument("--parts", default="ABCD", help="which probes to run (default: %(default)s; C needs B)")
+    ap.add_argument("--leads", default="1,1.5,2,2.5,3",
+                    help="probe E's command leads [samples, multiples of 0.25, >= 0], comma-separated (default: %(default)s)")
+    ap.add_argument("--parts", default="ABCDE", help="which probes to run (default: %(default)s; C needs B)")
     args = ap.parse_args(argv)
     parts = set(args.parts.upper())
-    if not parts or not parts <= set("ABCD"):
-        ap.error(f"--parts: expected letters from ABCD, got {args.parts!r}")
+    if not parts or not parts <= set("ABCDE"):
+        ap.error(f"--parts: expected letters from ABCDE, got {args.parts!r}")
     if "C" in parts and "B" not in parts:
         ap.error("--parts: C (z_c chosen by leave-one-run-out) needs B (the z_c scan it chooses from)")
     try:
@@ -80,6 +94,12 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"--shifts: expected comma-separated integers [samples], got {args.shifts!r}")
     if any(k < 0 for k in shifts) or 0 not in shifts:
         ap.error(f"--shifts: every shift must be >= 0 and 0 must be among them, got {args.shifts!r}")
+    try:
+        fine_leads = [float(x) for x in args.leads.split(",")]
+    except ValueError:
+        ap.error(f"--leads: expected comma-separated numbers [samples], got {args.leads!r}")
+    if any(not (math.isfinite(k) and k >= 0 and float(k * SUBSAMPLES).is_integer()) for k in fine_leads):
+        ap.error(f"--leads: every lead must be >= 0 and a multiple of {1 / SUBSAMPLES:g} sample, got {args.leads!r}")
     try:
         ranges = [float(x) for x in args.ranges.split(",")]
     except ValueError:
@@ -107,6 +127,8 @@ def main(argv: list[str] | None = None) -> int:
         lines.append(s)
 
     runs = load_runs()
+    if "E" in parts and _not_shorter(max(fine_leads), runs):
+        ap.error(f"--leads: {max(fine_leads):g} samples is not shorter than the shortest run")
     if "D" in parts and max(shifts) >= min(len(r.t) for r in runs):
         ap.error(f"--shifts: {max(shifts)} samples is not shorter than the shortest run "
                  f"({min(len(r.t) for r in runs)} samples)")
@@ -133,6 +155,8 @@ def main(argv: list[str] | None = None) -> int:
         _parts_bc(say, ri, tj, runs, rig, est, command, ranges, np, math, dataclasses, "C" in parts)
     if "D" in parts:
         _part_d(say, ri, runs, fit, data.estimator, command, shifts, np, math)
+    if "E" in parts:
+        _part_e(say, ri, tj, runs, rig, data.estimator, fine_leads, np, math, jnp)
     say()
     say(f"({time.perf_counter() - t_start:.1f} s)")
     (out / "dynamics_probes.md").write_text("\n".join(lines) + "\n")
@@ -399,6 +423,74 @@ def _part_d(say, ri, runs, fit, est, command, shifts, np, math):
     say(f"Held out: replay RMSE {rms(held):.4f} deg over the nine folds with the k they chose "
         f"(chosen: {', '.join(str(k) for k in sorted(set(chosen)))}), {rms(held0):.4f} deg with k = 0; "
         f"lower in {sum(a < b - 1e-12 for a, b in zip(held, held0))} of {len(runs)} runs.")
+
+
+def _part_e(say, ri, tj, runs, rig, read_back, leads, np, math, jnp):
+    # --- E. a lead between the integers: the replays on a grid SUBSAMPLES times finer
+    import equinox as eqx
+    import jax
+    from scipy.optimize import least_squares
+
+    U = SUBSAMPLES
+    if rig.substeps % U:
+        say(f"E skipped: the kept rig's {rig.substeps} ROS2 steps per sample do not split into {U} sub-intervals")
+        return
+    dt = rig.motor_lag.dtype
+    t, cmds, theta, mask = (np.asarray(x) for x in ri._replay_arrays(runs, dt))
+    rest = cmds[:, 0]  # the drives and the robot at rest at each run's first command as stamped
+    h = np.diff(t, axis=1, append=t[:, -1:])
+    t_fine = (t[:, :, None] + h[:, :, None] * np.arange(U) / U).reshape(t.shape[0], -1)
+    cmds_fine = np.repeat(cmds, U, axis=1)  # each command held over its sample's sub-intervals
+    fine = dataclasses.replace(rig, command_lead=0, substeps=rig.substeps // U)
+    n_obs = float(mask.sum())
+
+    @jax.jit
+    def res_fine(x, cm):
+        rg = eqx.tree_at(lambda r: (r.motor_lag, r.robot.damping), fine,
+                         (jnp.exp(x[0]), jnp.exp(x[1]) * jnp.ones_like(fine.robot.damping)))
+        th = jax.vmap(lambda tt, cc, rr: tj.rig_replay(rg, tt, cc, tip_reading=read_back.tip_reading,
+                                                        rest_command=rr).theta)(t_fine, cm, rest)
+        return (mask * (th[:, ::U] - theta)).ravel()
+
+    period = float(np.median(np.diff(t[0])))
+    x0 = np.log([float(rig.motor_lag), float(jnp.mean(rig.robot.damping))])
+    lo, hi = np.log([0.005, 0.003]), np.log([0.5, 3.0])  # fit_rig_dynamics' default bounds
+    say()
+    say(f"## E. A sub-sample lead ({U} sub-intervals per sample)")
+    say()
+    say(f"Each lead: every run's commands held over {U} sub-intervals per sample and applied that many samples before "
+        f"their stamps, the kept rig's {rig.substeps} ROS2 steps per sample, theta compared at the runs' own samples; the "
+        "drives' lag and the links' damping refitted (scipy's bounded least squares, from the kept fit's values and two "
+        "more starts, inside `fit_rig_dynamics`' bounds). The kept lead is "
+        f"{rig.command_lead}, the read-back delay {read_back.delay}: a lead above it would be a command applied before "
+        f"the measurement that made it. The delay column: lead x the period ({period * 1e3:.1f} ms) minus the lag, how "
+        "far ahead of its stamp a command's response is centred.")
+    say()
+    say("| lead [samples] | lag [ms] | damping [N m s/rad] | replay RMSE [deg] | lead x period - lag [ms] | loop delay [periods] |")
+    say("|---|---|---|---|---|---|")
+    rows = []
+    for k in leads:
+        cm = jnp.asarray(tj.lead_commands(jnp.asarray(cmds_fine), int(round(k * U))))
+        fn = lambda x: np.asarray(res_fine(jnp.asarray(x), cm))  # noqa: E731
+        best = None
+        for start in (x0, np.log([0.005, 0.9]), np.log([0.08, 0.5])):
+            s = least_squares(fn, np.clip(start, lo + 1e-9, hi - 1e-9), bounds=(lo, hi), diff_step=1e-3, max_nfev=40)
+            if best is None or s.cost < best.cost:
+                best = s
+        lag, d = (math.exp(v) for v in best.x)
+        rmse = math.degrees(math.sqrt(2 * best.cost / n_obs))
+        rows.append((k, rmse, lag))
+        loop = read_back.delay - k
+        say(f"| {k:g} | {lag * 1e3:.1f} | {d:.3f} | {rmse:.4f} | {(k * period - lag) * 1e3:.1f} | "
+            f"{loop:g}" + (" (acausal)" if loop < 0 else "") + " |")
+    say()
+    causal = [r for r in rows if r[0] <= read_back.delay]
+    if causal:
+        kb = min(causal, key=lambda r: r[1])
+        say(f"Lowest replay RMSE within the causal bound: {kb[1]:.4f} deg at lead {kb[0]:g}"
+            + (f"; beyond it: {min(r[1] for r in rows if r[0] > read_back.delay):.4f} deg" if len(causal) < len(rows) else "")
+            + ". Where the lag is off its bound, lead and lag trade: the replays fix their difference (the column above), "
+            "not their split.")
 
 
 if __name__ == "__main__":

@@ -50,7 +50,8 @@ def main(argv: list[str] | None = None) -> int:
                     "see the README)")
     ap.add_argument("--transients", choices=("on", "off"), default="off",
                     help="also fit the runs' slow samples between rise and steady state as statics at the commanded "
-                    "lengths (tendon_jax._rig_identify.transient_samples; default off)")
+                    "lengths, each paired with the command in effect at the lead a first fit without them chooses "
+                    "(tendon_jax._rig_identify.transient_samples, pairing_lead; default off)")
     ap.add_argument("--taut-line", choices=("pooled", "per_run"), default="per_run",
                     help="the controller's taut-cable law read back from the runs: one line through every sample "
                     "(pooled) or one slope within the runs and the mean of their intercepts (per_run)")
@@ -79,7 +80,7 @@ def main(argv: list[str] | None = None) -> int:
     import tendon_jax as tj
     from experiments._common import DATA, load_runs
     from tendon_jax._rig_identify import (
-        CANDIDATES, COMMON_OFFSET_CANDIDATES, DEFAULT_STRUCTURE, PROGRESSIVE_CANDIDATES, SENSOR_OFFSET_CANDIDATES, SLACK_ANTAGONIST_CANDIDATES, TWO_KNEE_CANDIDATES, Structure, anchor_scores, compare_structures, fit_rig_loop_dynamics, load_rig_data,
+        CANDIDATES, COMMON_OFFSET_CANDIDATES, DEFAULT_STRUCTURE, PROGRESSIVE_CANDIDATES, SENSOR_OFFSET_CANDIDATES, SLACK_ANTAGONIST_CANDIDATES, TWO_KNEE_CANDIDATES, Structure, anchor_scores, compare_structures, fit_rig_loop_dynamics, load_rig_data, pairing_lead,
         closed_loop_behaviour, gains_as_run, paper_controller, predict, replay_runs, runs_rate, runs_start, select, sensor_setup, tension_model_scores,
     )
     from tendon_jax._rig_tune import rig_stiffness_vs_gamma, tune_gamma_rig
@@ -89,10 +90,21 @@ def main(argv: list[str] | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     runs = load_runs()
+
     def data_for(reading):
-        return load_rig_data(runs, calibration_dir=DATA, open_loop=DATA / "openloop_stiffness_vs_mu.csv",
-                             closed_loop=[(DATA / "closedloop_stiffness_vs_gamma_8deg.csv", 8.0)],
-                             transients=args.transients == "on", taut_line=args.taut_line, tip_reading=reading)
+        def load(transients, command_lead=0):
+            return load_rig_data(runs, calibration_dir=DATA, open_loop=DATA / "openloop_stiffness_vs_mu.csv",
+                                 closed_loop=[(DATA / "closedloop_stiffness_vs_gamma_8deg.csv", 8.0)],
+                                 transients=transients, taut_line=args.taut_line, tip_reading=reading,
+                                 command_lead=command_lead)
+
+        if args.transients == "off":
+            return load(False)
+        # each transient sample paired with the command in effect: the lead the kept structure's
+        # fit without the transients chooses (tendon_jax._rig_identify.pairing_lead)
+        lead = pairing_lead(runs, load(False))
+        print(f"transients ({reading}): paired with the commands in effect at lead {lead}", flush=True)
+        return load(True, lead)
 
     data = data_for(args.tip_reading)
     structures = (DEFAULT_STRUCTURE,) if args.quick else CANDIDATES + (TWO_KNEE_CANDIDATES if args.two_knees else ()) + (

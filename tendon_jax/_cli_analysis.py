@@ -397,7 +397,9 @@ def _rig_tune(args, spec, template, command) -> int:
         out["closed_loop_check"] = None if check is None else {k: check.get(k) for k in ("settled", "of", "gamma10_oscillates")}
         print(f"K_d = {kd:.6g} N m s/rad: overshoot {transient.overshoot_pct:.3g} %, 2 % settling "
               f"{transient.settling_time:.3g} s about where the rig model settles ({math.degrees(transient.final_theta):.4g} deg; "
-              f"its step from rest as run, {transient.rate:.3g} Hz, noise {args.noise:g} deg)")
+              f"its step from rest as run, " + (f"the drives at the rig's home {float(spec.rig.home[0]) * 1e3:.4g}/{float(spec.rig.home[1]) * 1e3:.4g} mm"
+                                                if spec.rig.home is not None else "the drives at the zero-tension command")
+              + f", {transient.rate:.3g} Hz, noise {args.noise:g} deg)")
         off = abs(math.degrees(transient.final_theta) - args.theta_ref)
         if off > RIG_SETPOINT_NOTE_DEG:
             out["warning"] = (f"the rig model's loop settles {off:.3g} deg from theta_ref (at "

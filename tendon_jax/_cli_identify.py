@@ -150,8 +150,10 @@ def register(sub) -> None:
                    "OctRobot-I under the paper's controller model: turn it off for another robot)")
     p.add_argument("--transients", choices=("on", "off"), default="off",
                    help="rig: also fit every run's slow samples between its rise and its steady state (t 1-4 s, "
-                   "|dtheta/dt| < 1 deg/s) as statics at the commanded lengths (default off; see the README's rig "
-                   "section for what it changes)")
+                   "|dtheta/dt| < 1 deg/s) as statics at the commanded lengths, each sample paired with the command in "
+                   "effect when it was measured (the --command-lead given, or with auto the one a first fit without "
+                   "the transients chooses, ~20 s more; the dynamics fit then keeps it) (default off; see the README's "
+                   "rig section for what it changes)")
     p.set_defaults(func=cmd_identify)
 
     r = sub.add_parser(
@@ -360,7 +362,7 @@ def _identify_rig(args, runs, cal, cal_dir) -> int:
 
     from ._rig_identify import (
         CANDIDATES, DEFAULT_STRUCTURE, PAPER_CONTROLLER_MODEL, SELECT_TOLERANCE, STANDARD, Structure, select, anchor_scores, command_leads, compare_structures,
-        fit_rig_loop_dynamics, load_rig_data, tension_model_scores,
+        fit_rig_loop_dynamics, load_rig_data, pairing_lead, tension_model_scores,
     )
     from .io import save_params
 
@@ -370,13 +372,16 @@ def _identify_rig(args, runs, cal, cal_dir) -> int:
             raise CliError(f"--stiffness-closed-loop {path}: no such file")
     if args.stiffness_open_loop is not None and not Path(args.stiffness_open_loop).is_file():
         raise CliError(f"--stiffness-open-loop {args.stiffness_open_loop}: no such file")
-    try:
-        data = load_rig_data(runs, calibration_dir=cal_dir, open_loop=args.stiffness_open_loop,
-                             closed_loop=args.stiffness_closed_loop, window=tuple(args.window), n=args.n,
-                             paper_statics=args.paper_statics == "on", transients=args.transients == "on",
-                             tip_reading=args.tip_reading or "position")
-    except ValueError as e:
-        raise CliError(str(e)) from None
+    def data_with(transients: bool, command_lead: int = 0):
+        try:
+            return load_rig_data(runs, calibration_dir=cal_dir, open_loop=args.stiffness_open_loop,
+                                 closed_loop=args.stiffness_closed_loop, window=tuple(args.window), n=args.n,
+                                 paper_statics=args.paper_statics == "on", transients=transients,
+                                 tip_reading=args.tip_reading or "position", command_lead=command_lead)
+        except ValueError as e:
+            raise CliError(str(e)) from None
+
+    data = data_with(False)
     print(f"rig identification from {len(runs)} run(s), calibration {cal_dir}, "
           f"{len(data.cl_sets)} closed-loop and {1 if len(data.ol_mu) else 0} open-loop stiffness file(s)")
     est, rep = data.estimator, data.controller_report or {}
@@ -396,6 +401,16 @@ def _identify_rig(args, runs, cal, cal_dir) -> int:
         command_leads(read_back, lead)
     except ValueError as e:
         raise CliError(f"--command-lead {lead}: {str(e).removeprefix('lead: ')}") from None
+    pairing = None
+    if args.transients == "on":
+        # each transient sample paired with the command in effect when it was measured: the lead
+        # first (given, or chosen on the experiments without the transients), then held
+        pairing = pairing_lead(runs, data, lead)
+        print(f"transients: each slow sample paired with the command in effect (lead {pairing} sample(s)"
+              + (", chosen by the kept structure's fit without the transients" if lead == "auto" and read_back else "")
+              + "); the dynamics fit keeps that lead")
+        lead = pairing
+        data = data_with(True, pairing)
     # the tension-input baseline and the anchors do not depend on the fit: computed meanwhile, on the
     # other core (a thread; XLA releases the GIL while it compiles and runs)
     from concurrent.futures import ThreadPoolExecutor
@@ -466,7 +481,7 @@ def _identify_rig(args, runs, cal, cal_dir) -> int:
         "motor_lag": {"value_s": lag, "replay_rmse_deg": lag_rmse},
         "command_lead": _json_finite({"samples": dyn["command_lead"], "candidates": dyn["lead_candidates"],
                                       "replay_rmse_deg": dyn["lead_replay_rmse_deg"], "read_back_delay": read_back,
-                                      "loop_delay": estimator.delay}),
+                                      "loop_delay": estimator.delay, "transients_paired_at": pairing}),
         "dynamics": _json_finite(dyn),
         "controller_of_the_experiments": "the paper's: alpha1 8.6114, alpha2 0.001, c1 1.2143, c2 -2.9015, ~18 Hz",
         "time_s": time.perf_counter() - t0,

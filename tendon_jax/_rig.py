@@ -172,6 +172,12 @@ class RigPlant(eqx.Module):
       it among ``leads``; on the bundled runs 2: the read-back delay of 2 periods
       (:func:`~tendon_jax.fit_rig_controller`) is then a command applied from its measurement's
       own sample on (:attr:`Estimator.delay` 0, :func:`~tendon_jax.fit_rig_loop_dynamics`).
+    - ``home``: ``(2,)`` the drives' lengths at rest before a closed loop starts [m] (model labels),
+      or ``None`` (the default): the controller's command for zero tension.
+      :func:`rig_closed_loop` (and with it ``simulate``, ``tune``'s K_d and the simulated rig
+      device) starts there unless given ``lengths0``. ``identify`` sets it to where the runs' logs
+      began (:func:`~tendon_jax.runs_start`: 252/252 mm on the bundled runs, the robot straight and
+      both cables slack; the zero-tension command is 248.6 mm, 0.6 deg bent on the kept rig).
     """
 
     robot: Robot
@@ -186,8 +192,13 @@ class RigPlant(eqx.Module):
     friction_range: float = eqx.field(static=True, converter=_static_number, default=0.0)
     substeps: int = eqx.field(static=True, default=8)
     command_lead: int = eqx.field(static=True, converter=_static_int, default=0)
+    home: Float[Array, " 2"] | None = eqx.field(converter=lambda x: None if x is None else _as_float_array(x), default=None)
 
     def __check_init__(self):
+        if self.home is not None:
+            if jnp.shape(self.home) != (2,):
+                raise ValueError(f"home: expected shape (2,) (one length per cable) [m], got {jnp.shape(self.home)}")
+            check_positive("home", self.home)
         lead = self.command_lead
         if not is_lead(lead):
             raise ValueError(f"command_lead: expected an integer in 0 .. {MAX_COMMAND_LEAD} (samples by which a recorded "
@@ -630,7 +641,8 @@ def rig_to_dict(rig: RigPlant) -> dict:
       | ({"offset_share": float(rig.offset_share)} if float(rig.offset_share) != 0.0 else {}) \
       | ({"friction_range": float(rig.friction_range)} if float(rig.friction_range) != 0.0 else {}) \
       | ({"substeps": int(rig.substeps)} if rig.substeps != 8 else {}) \
-      | ({"command_lead": int(rig.command_lead)} if rig.command_lead else {})
+      | ({"command_lead": int(rig.command_lead)} if rig.command_lead else {}) \
+      | ({"home": [float(x) for x in np.asarray(rig.home)]} if rig.home is not None else {})
 
 
 def _knee_value(knee):
@@ -641,12 +653,12 @@ def _knee_value(knee):
 
 RIG_FIELDS = ("k_cable", "taut_length", "u_floor", "sigma", "motor_lag", "knee")
 #: optional on reading (absent: 0, a linear taut branch; 0, a set-point's drive offset on cable 1's
-#: command alone; 0, no friction in the dynamics; 8 substeps; the commands as stamped; written only
-#: when not those)
-RIG_OPTIONAL_FIELDS = ("k_progressive", "offset_share", "friction_range", "substeps", "command_lead")
+#: command alone; 0, no friction in the dynamics; 8 substeps; the commands as stamped; the drives'
+#: home at the zero-tension command; written only when not those)
+RIG_OPTIONAL_FIELDS = ("k_progressive", "offset_share", "friction_range", "substeps", "command_lead", "home")
 RIG_UNITS = {"k_cable": "N/m", "taut_length": "m", "u_floor": "N", "sigma": "N m/rad/N",
              "motor_lag": "s", "knee": "m", "k_progressive": "N/m^2", "offset_share": "1", "friction_range": "rad",
-             "command_lead": "samples"}
+             "command_lead": "samples", "home": "m"}
 
 
 def rig_from_dict(robot: Robot, d: dict, *, where: str = "rig") -> RigPlant:
@@ -661,9 +673,10 @@ def rig_from_dict(robot: Robot, d: dict, *, where: str = "rig") -> RigPlant:
     def two_numbers(v):
         return isinstance(v, list) and len(v) == 2 and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v)
 
-    for f in ("k_cable", "taut_length"):
+    for f in ("k_cable", "taut_length") + (("home",) if "home" in d else ()):
         if not two_numbers(d[f]):
             raise ValueError(f"{where}.{f}: expected a list of 2 numbers, got {d[f]!r}")
+    home = np.asarray([finite_number(x, f"{where}.home") for x in d["home"]], float) if "home" in d else None
     scalars = {f: finite_number(d[f], f"{where}.{f}") for f in ("u_floor", "sigma", "motor_lag", "k_progressive", "offset_share", "friction_range")
                if f in d}
     for f in ("substeps", "command_lead"):  # checked by RigPlant itself (integers), named with ``where`` below
@@ -678,7 +691,8 @@ def rig_from_dict(robot: Robot, d: dict, *, where: str = "rig") -> RigPlant:
         scalars["knee"] = finite_number(kv, f"{where}.knee")
     try:
         return RigPlant(robot=robot, k_cable=np.asarray(d["k_cable"], float),
-                        taut_length=np.asarray(d["taut_length"], float), **scalars)
+                        taut_length=np.asarray(d["taut_length"], float),
+                        home=home, **scalars)
     except ValueError as e:
         raise ValueError(f"{where}.{e}") from None
 
@@ -1011,8 +1025,8 @@ def rig_closed_loop(rig: RigPlant, ctrl: Controller, command: LengthCommand, dur
     iteration stalls at the slack knee), the adaptive diffrax core over the period (the drives'
     lag in closed form inside the solve; a failed solve gives NaN from there on; not for a rig
     whose joints' friction acts in the dynamics, :attr:`RigPlant.friction_range` > 0: refused). ``duration``
-    [s], ``rate`` [Hz]. Starts at rest with the drives at ``lengths0`` [m] (default: the
-    command for zero tension). Sampled once per period (``t = k / rate``).
+    [s], ``rate`` [Hz]. Starts at rest with the drives at ``lengths0`` [m] (default: the rig's
+    :attr:`RigPlant.home`, else the command for zero tension). Sampled once per period (``t = k / rate``).
     """
     substeps = rig.substeps if substeps is None else int(substeps)
     if solver is not None and rig.friction_range > 0:  # static: known here even under jit
@@ -1022,6 +1036,7 @@ def rig_closed_loop(rig: RigPlant, ctrl: Controller, command: LengthCommand, dur
             "friction_range = 0)")
     steps = int(round(duration * rate)) + 1
     key = jax.random.PRNGKey(0) if key is None else key
+    lengths0 = rig.home if lengths0 is None else lengths0
     return _rig_closed_loop_jit(rig, ctrl, command, steps, 1.0 / rate, substeps, jnp.asarray(noise_std), key,
                                 None if lengths0 is None else jnp.asarray(lengths0), bool(dynamic), estimator, solver)
 

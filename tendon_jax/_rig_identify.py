@@ -304,9 +304,17 @@ def runs_start(runs) -> np.ndarray:
     return np.median(np.vstack([np.asarray(r.lengths, float)[0, ::-1] for r in runs]), axis=0)
 
 
-def transient_samples(run, t_range=(1.0, 4.0), max_rate_deg_s: float = 1.0, every: int = 2):
+def transient_samples(run, t_range=(1.0, 4.0), max_rate_deg_s: float = 1.0, every: int = 2,
+                      command_lead: int = 0):
     """A run's slow samples between its rise and its steady state: ``(lengths (k, 2) [m], model
     labels, theta (k,) [rad], times (k,) [s])``.
+
+    Each sample's lengths are the command in effect when it was measured: the one stamped
+    ``command_lead - 1`` samples after it (:attr:`~tendon_jax.RigPlant.command_lead`; clipped to
+    the run), the last command the drives were sent before that theta, as :func:`~tendon_jax.rig_replay`
+    applies them (the command stamped with a sample is the one the controller made from it). On
+    the bundled runs (lead 2) that is the next sample's; the command two samples on differs from
+    a sample's own by up to 3.5 mm (K_d = 10; rms 0.10-0.72 mm over the runs' transient samples).
 
     Samples with ``t_range[0] <= t < t_range[1]`` whose measured rate (central difference) is
     below ``max_rate_deg_s``, every ``every``-th. At these the robot moves slowly against its own
@@ -315,16 +323,21 @@ def transient_samples(run, t_range=(1.0, 4.0), max_rate_deg_s: float = 1.0, ever
     lengthened cable 6-14 mm past its steady-state length here while theta follows the low-gain
     runs: only these samples tell the fit what that cable does when released.
     """
+    from ._rig import MAX_COMMAND_LEAD, is_lead
+
+    if not is_lead(command_lead):
+        raise ValueError(f"command_lead: expected an integer in 0 .. {MAX_COMMAND_LEAD} [samples], got {command_lead!r}")
     t, th = np.asarray(run.t, float), np.asarray(run.theta, float)
     L = np.asarray(run.lengths, float)
     rate = np.degrees(np.gradient(th, t))
     keep = np.flatnonzero((t >= t_range[0]) & (t < t_range[1]) & (np.abs(rate) < max_rate_deg_s))[::max(int(every), 1)]
-    return L[keep][:, ::-1], th[keep], t[keep]
+    in_effect = np.clip(keep + int(command_lead) - 1, 0, len(t) - 1)
+    return L[in_effect][:, ::-1], th[keep], t[keep]
 
 
 def load_rig_data(runs: Sequence, *, calibration_dir=None, open_loop=None, closed_loop=(), window=(4.0, 8.0),
                   n: int = 6, paper_statics: bool = True, transients: bool = False,
-                  taut_line: str = "per_run", tip_reading: str = "angle") -> RigData:
+                  taut_line: str = "per_run", tip_reading: str = "angle", command_lead: int = 0) -> RigData:
     """Gather every experiment into a :class:`RigData` (host side).
 
     ``runs``: :class:`tendon_jax.io.Run` objects (steady states from ``window`` [s]); runs whose
@@ -345,17 +358,22 @@ def load_rig_data(runs: Sequence, *, calibration_dir=None, open_loop=None, close
     undetermined (see the README's rig section for the held-out numbers with and without it).
 
     ``transients``: also use every run's slow samples between its rise and its steady state as
-    statics at the commanded lengths (:func:`transient_samples`; experiment ``transients``).
+    statics at the commanded lengths (:func:`transient_samples`; experiment ``transients``), each
+    paired with the command in effect for the runs' ``command_lead`` (:func:`pairing_lead`).
     ``taut_line``: how the controller's taut-cable law is read back (:func:`fit_rig_controller`).
     ``tip_reading``: how the rig's tracker turned the tip pose into theta
     (:attr:`~tendon_jax.Estimator.tip_reading`; the recorded theta cannot tell, so it is a
     hypothesis: ``experiments/rig_model.py --tip-reading`` compares both by cross-validation).
     """
+    from ._rig import MAX_COMMAND_LEAD, is_lead
+
+    if not is_lead(command_lead):
+        raise ValueError(f"command_lead: expected an integer in 0 .. {MAX_COMMAND_LEAD} [samples], got {command_lead!r}")
     ss_l, ss_t, names, gl_runs, gl, setp = [], [], [], [], [], []
     tr_l, tr_t, tr_n = [np.zeros((0, 2))], [np.zeros(0)], []
     for r in runs:
         if transients:
-            L, th, tt = transient_samples(r)
+            L, th, tt = transient_samples(r, command_lead=command_lead)
             tr_l.append(L)
             tr_t.append(th)
             tr_n += [f"{r.name}@{x:.2f}s" for x in tt]
@@ -1665,6 +1683,20 @@ def command_leads(read_back: int, lead="auto") -> tuple:
                      f"{read_back} period(s): the loop's delay, read-back minus lead, is not negative), got {lead!r}")
 
 
+def pairing_lead(runs, data: "RigData", lead="auto") -> int:
+    """The command lead [samples] that pairs the runs' transient samples with the commands in
+    effect (``load_rig_data(transients=True, command_lead=...)``): ``lead`` itself when an integer
+    (checked against the read-back delay, :func:`command_leads`), else the lead
+    :func:`fit_rig_loop_dynamics` chooses for :data:`DEFAULT_STRUCTURE` fitted to ``data`` (the
+    experiments without the transients: the lead is the replays', which the statics' structure
+    hardly moves; on the bundled runs 2, chosen by every leave-one-run-out fold)."""
+    cands = command_leads(data.estimator.delay, lead)
+    if len(cands) == 1:
+        return cands[0]
+    fit = fit_rig(data, DEFAULT_STRUCTURE)
+    return int(fit_rig_loop_dynamics(fit.rig, runs, data.estimator, lead)[2]["command_lead"])
+
+
 def fit_rig_loop_dynamics(rig: RigPlant, runs, estimator, lead="auto", **kwargs):
     """The rig's dynamics and its loop's own delay from the runs: :func:`fit_rig_dynamics` with the
     recorded commands' time alignment (:attr:`~tendon_jax.RigPlant.command_lead`) chosen among
@@ -1675,16 +1707,21 @@ def fit_rig_loop_dynamics(rig: RigPlant, runs, estimator, lead="auto", **kwargs)
     and written within the period, as :class:`~tendon_jax.device.ControlLoop` does). On the bundled
     runs the lead is 2 (replay RMSE 0.140 deg; 0.149 at 1, 0.187 at 0; leaving one run out, every
     fold chooses 2, ``experiments/rig_dynamics_probes.py --parts D``): read back at 2 periods, the
-    loop's delay is 0, and the drives' lag leaves its 5 ms bound for 34 ms. Returns ``(rig,
+    loop's delay is 0, and the drives' lag leaves its 5 ms bound for 34 ms. The returned rig's
+    :attr:`~tendon_jax.RigPlant.home` is where the runs began (:func:`runs_start`), so that its
+    simulated loops (``simulate``, ``tune``'s K_d) start as the runs did. Returns ``(rig,
     loop estimator, report)``, report = :func:`fit_rig_dynamics`'s plus ``read_back_delay``,
-    ``loop_delay`` and ``lead_candidates``. ``kwargs`` go to :func:`fit_rig_dynamics`
+    ``loop_delay``, ``lead_candidates`` and ``home_m``. ``kwargs`` go to :func:`fit_rig_dynamics`
     (``tip_reading`` defaults to the estimator's)."""
     read_back = estimator.delay
     leads = command_leads(read_back, lead)
     kwargs.setdefault("tip_reading", estimator.tip_reading)
     out, rep = fit_rig_dynamics(rig, runs, leads=leads, **kwargs)
     loop = dataclasses.replace(estimator, delay=read_back - rep["command_lead"])
-    return out, loop, rep | {"read_back_delay": read_back, "loop_delay": loop.delay, "lead_candidates": list(leads)}
+    home = runs_start(runs) if runs else None  # where the runs' loops began: where a simulated loop starts
+    out = dataclasses.replace(out, home=home)
+    return out, loop, rep | {"read_back_delay": read_back, "loop_delay": loop.delay, "lead_candidates": list(leads),
+                             "home_m": None if home is None else [float(x) for x in home]}
 
 
 class _EveryReplayDiverges(ValueError):

@@ -231,7 +231,9 @@ def tune_kd_rig(rig: RigPlant, ctrl: Controller, command: LengthCommand, *, over
                 noise_std: float = math.radians(0.02), key=None, horizon: float | None = None, band: float = 0.02,
                 estimator=None, runner=None) -> RigKdTuning:
     """K_d [N m s/rad] for which the rig's step from rest meets overshoot <= ``overshoot_pct`` % and
-    2 % settling <= ``settling_time`` s, simulated as it ran (:func:`~tendon_jax.rig_closed_loop`).
+    2 % settling <= ``settling_time`` s, simulated as it ran (:func:`~tendon_jax.rig_closed_loop`:
+    from rest at the rig's :attr:`~tendon_jax.RigPlant.home`, where an identified rig's runs began,
+    else at the zero-tension command).
 
     ``ctrl``: the controller (its gamma, tau2, theta* and model; its K_d is replaced); ``estimator``
     the controller's implementation (the params file's: its damping term's scale and sign

@@ -45,7 +45,9 @@ def test_identify_writes_a_rig_params_file(rig_params):
     _, out = rig_params
     doc = json.loads(out.read_text())
     assert doc["plant"] == "rig"
-    assert set(doc["rig"]) == {"k_cable", "taut_length", "u_floor", "sigma", "motor_lag", "knee", "command_lead"}
+    assert set(doc["rig"]) == {"k_cable", "taut_length", "u_floor", "sigma", "motor_lag", "knee", "command_lead", "home"}
+    # the rig's simulated loops start where the bundled runs' logs began: 252/252 mm, the robot straight
+    assert doc["rig"]["home"] == pytest.approx([0.252, 0.252], abs=1e-9)
     # the bundled runs' commands took effect two samples before their stamps: the loop's own delay
     # is then none (a command applied from its measurement's sample on), the read-back's two less
     # that lead
@@ -400,28 +402,49 @@ def test_cv_starts_without_a_cross_validation_is_refused_in_one_line(tmp_path, c
 
 
 def test_identify_passes_transients_to_the_rig_data(tmp_path, monkeypatch, capsys):
-    """``--transients on|off`` reaches load_rig_data (stopped there: the fit itself is tested above);
-    any other value is a one-line usage error."""
+    """``--transients on|off`` reaches load_rig_data (stopped there: the fit itself is tested above),
+    with on the transients paired at a command lead: the one given, or with auto the one
+    pairing_lead chooses on the data without them; any other value is a one-line usage error."""
     import tendon_jax._rig_identify as RI
 
-    seen = {}
+    calls, asked = [], []
 
     class Stop(Exception):
         pass
 
+    real_load, real_pairing = RI.load_rig_data, RI.pairing_lead
+
     def fake(runs, **kw):
-        seen.update(kw)
-        raise Stop
+        calls.append(kw)
+        if kw["transients"]:
+            raise Stop
+        return real_load(runs, **kw)
+
+    def pairing(runs, data, lead="auto"):  # auto: the fit it would run is tested in test_rig_identify
+        asked.append(lead)
+        return 2 if lead == "auto" else real_pairing(runs, data, lead)
 
     monkeypatch.setattr(RI, "load_rig_data", fake)
+    monkeypatch.setattr(RI, "pairing_lead", pairing)
     args = ["identify", str(DATA / "closed_loop" / "regulation_5deg_Kd1_gamma1.csv"), "--stiffness-closed-loop",
             f"{DATA / 'closedloop_stiffness_vs_gamma_8deg.csv'}:8", "--calibration-dir", str(DATA),
             "--out", str(tmp_path / "p.json")]
-    for flag, want in ((["--transients", "on"], True), ([], False)):
-        seen.clear()
+    for flag, lead in ((["--transients", "on"], 2), (["--transients", "on", "--command-lead", "1"], 1)):
+        calls.clear()
         with pytest.raises(Stop):
             main(args + flag)
-        assert seen["transients"] is want
+        assert [c["transients"] for c in calls] == [False, True] and calls[-1]["command_lead"] == lead
+        assert f"paired with the command in effect (lead {lead}" in capsys.readouterr().out
+    assert asked == ["auto", 1]
+    def stop(runs, **kw):
+        calls.append(kw)
+        raise Stop
+
+    monkeypatch.setattr(RI, "load_rig_data", stop)
+    calls.clear()
+    with pytest.raises(Stop):
+        main(args)
+    assert calls == [calls[0]] and calls[0]["transients"] is False and calls[0]["command_lead"] == 0
     assert main(args + ["--transients", "maybe"]) == 2
     assert "--transients" in capsys.readouterr().err
     assert not (tmp_path / "p.json").exists()

@@ -85,7 +85,8 @@ def test_rig_dynamics_probes_arguments():
     # the library's RigPlant.command_lead (tests/test_rig.py)
     from experiments import rig_dynamics_probes as rdp
 
-    for argv in (["--shifts", "1,2"], ["--shifts", "0,-1"], ["--shifts", "a"], ["--parts", "AX"], ["--parts", "C"]):
+    for argv in (["--shifts", "1,2"], ["--shifts", "0,-1"], ["--shifts", "a"], ["--parts", "AX"], ["--parts", "C"],
+                 ["--leads", "1.1"], ["--leads", "-0.25"], ["--leads", "x"], ["--leads", "nan"]):
         with pytest.raises(SystemExit) as e:
             rdp.main(argv)
         assert e.value.code == 2

@@ -98,6 +98,40 @@ def test_substeps_travel_with_the_rig_into_replays_and_params_files():
         dataclasses.replace(rig, substeps=0)
 
 
+def test_home_is_where_a_closed_loop_starts_and_travels_in_params_files():
+    """RigPlant.home: rig_closed_loop starts at rest there by default (the same trajectory as
+    lengths0 = home), without it at the zero-tension command; an explicit lengths0 wins; a params
+    file writes it only when set and reads it back; a bad value is refused, naming rig.home."""
+    import dataclasses
+
+    from tendon_jax._rig import rig_from_dict, rig_to_dict
+
+    rig = make_rig(sigma=0.2)
+    ctrl = tj.paper_controller(math.radians(5.0), 1.0, 0.1, n=rig.n)
+    cmd = held_command()
+    zero = np.asarray(cmd.lengths(jnp.zeros(2)))
+    home = np.array([0.2520, 0.2520])  # both cables paid out past the zero-tension command
+    homed = dataclasses.replace(rig, home=home)
+    a = tj.rig_closed_loop(homed, ctrl, cmd, 1.0, 18.0)
+    b = tj.rig_closed_loop(rig, ctrl, cmd, 1.0, 18.0, lengths0=jnp.asarray(home))
+    c = tj.rig_closed_loop(rig, ctrl, cmd, 1.0, 18.0)
+    np.testing.assert_array_equal(np.asarray(a.theta), np.asarray(b.theta))
+    np.testing.assert_allclose(np.asarray(a.lengths[0]), home, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(np.asarray(c.lengths[0]), zero, rtol=0, atol=1e-15)
+    assert float(a.theta[0]) == pytest.approx(float(tj.static_theta(rig, jnp.asarray(home), 0.0)), abs=1e-9)
+    assert abs(float(a.theta[5]) - float(c.theta[5])) > 1e-4  # where the loop starts shows
+    d = tj.rig_closed_loop(homed, ctrl, cmd, 1.0, 18.0, lengths0=jnp.asarray(zero))
+    np.testing.assert_array_equal(np.asarray(d.theta), np.asarray(c.theta))
+    assert "home" not in rig_to_dict(rig) and rig_to_dict(homed)["home"] == [0.252, 0.252]
+    np.testing.assert_array_equal(np.asarray(rig_from_dict(rig.robot, rig_to_dict(homed)).home), home)
+    assert rig_from_dict(rig.robot, rig_to_dict(rig)).home is None
+    for bad in ([0.25], [0.25, -0.1], [0.25, "x"], 0.25, [0.25, float("nan")]):
+        with pytest.raises(ValueError, match=r"rig\.home"):
+            rig_from_dict(rig.robot, {**rig_to_dict(rig), "home": bad})
+    with pytest.raises(ValueError, match="home: expected shape"):
+        dataclasses.replace(rig, home=[0.25, 0.25, 0.25])
+
+
 def test_command_lead_applies_each_recorded_command_early_and_travels_in_params_files():
     """RigPlant.command_lead (static, samples): rig_replay applies command k + lead at sample k, the
     last held (a numpy reference); 0 is the commands as stamped; a params file writes it only when

@@ -1,6 +1,7 @@
 """Rig identification: recovery of known parameters from synthetic experiments, and the controller read-back."""
 
 import math
+import types
 from pathlib import Path
 
 import equinox as eqx
@@ -257,6 +258,9 @@ def test_fit_rig_dynamics_finds_the_commands_time_alignment_and_the_loops_delay(
     rig, loop, rl = fit_rig_loop_dynamics(start, runs, read_back)
     assert rl["lead_candidates"] == [0, 1, 2] and rig.command_lead == 1 and loop.delay == rl["loop_delay"] == 1
     assert rl["read_back_delay"] == 2 and loop.velocity_filter == read_back.velocity_filter
+    # the loop as run starts where the runs began (their first command; simulate and tune's K_d start there)
+    np.testing.assert_allclose(np.asarray(rig.home), [0.2490, 0.2540], rtol=0, atol=1e-15)
+    assert rl["home_m"] == pytest.approx([0.2490, 0.2540], abs=1e-15) and start.home is None
     rig1, loop1, rl1 = fit_rig_loop_dynamics(start, runs, tj.Estimator(delay=1))
     assert rl1["lead_candidates"] == [0, 1] and rig1.command_lead == 1 and loop1.delay == 0
     _, loop0, rl0 = fit_rig_loop_dynamics(start, runs, read_back, lead=0)
@@ -278,6 +282,38 @@ def eqx_set_damping(robot, d):
 def eqx_set_damping_rig(rig, d, lag):
     return eqx.tree_at(lambda r: (r.robot.damping, r.motor_lag), rig,
                        (d * jnp.ones_like(rig.robot.damping), jnp.asarray(lag, rig.motor_lag.dtype)))
+
+
+def test_transient_samples_pair_each_sample_with_the_command_in_effect():
+    """transient_samples(command_lead=k): sample i's lengths are the command stamped at i + k - 1
+    (clipped to the run; model labels), the last one the drives were sent before that theta, as
+    rig_replay applies a lead k; its theta and time stay the sample's own; a bad lead is refused by
+    it, by load_rig_data and by pairing_lead (beyond the read-back delay)."""
+    from tendon_jax._rig_identify import pairing_lead, transient_samples
+    from tendon_jax.io import Run
+
+    t = np.arange(0.0, 5.0, 0.05)
+    th = np.radians(np.where(t < 1.0, 5.0 * t, 5.0 + 0.01 * (t - 1.0)))  # slow after 1 s
+    L = np.stack([0.250 - 1e-4 * np.arange(len(t)), 0.254 + 1e-4 * np.arange(len(t))], axis=1)  # a distinct command each sample
+    run = Run(t=t, theta=th, lengths=L, name="r")
+    L0, th0, t0 = transient_samples(run)
+    idx = np.searchsorted(t, t0)
+    assert len(idx) > 10 and np.all(t0 >= 1.0)
+    for k in (0, 1, 2, 5):
+        Lk, thk, tk = transient_samples(run, command_lead=k)
+        np.testing.assert_array_equal(tk, t0)
+        np.testing.assert_array_equal(thk, th0)
+        np.testing.assert_array_equal(Lk, L[np.clip(idx + k - 1, 0, len(t) - 1)][:, ::-1])
+    assert np.array_equal(transient_samples(run, command_lead=64)[0][-1], L[-1, ::-1])  # clipped to the run
+    for bad in (-1, 1.5, True, 65):
+        with pytest.raises(ValueError, match="command_lead: expected an integer in 0 .. 64"):
+            transient_samples(run, command_lead=bad)
+    with pytest.raises(ValueError, match="command_lead: expected an integer in 0 .. 64"):
+        tj.load_rig_data([run], command_lead=-1)
+    data = types.SimpleNamespace(estimator=tj.Estimator(delay=2))
+    assert pairing_lead([run], data, 1) == 1 and pairing_lead([run], types.SimpleNamespace(estimator=tj.Estimator(delay=0))) == 0
+    with pytest.raises(ValueError, match="lead: expected 'auto' or an integer in 0 .. 2"):
+        pairing_lead([run], data, 3)
 
 
 def test_transient_samples_are_the_slow_samples_and_score_the_statics_at_their_commands():
@@ -303,7 +339,9 @@ def test_transient_samples_are_the_slow_samples_and_score_the_statics_at_their_c
     cmds = np.stack([pull, antag], 1)
     th = np.asarray(jax.jit(jax.vmap(lambda c: tj.static_theta(rig, c, 0.05)))(jnp.asarray(cmds)))
     run = Run(t, th, cmds[:, ::-1], name="regulation_5deg_Kd10_gamma1")  # data labels
-    L, th_s, ts = transient_samples(run)
+    # theta here is the statics at the command stamped with it: a log whose commands took effect a
+    # sample before their stamps (lead 1), so that each sample's command in effect is its own
+    L, th_s, ts = transient_samples(run, command_lead=1)
     rate = np.degrees(np.gradient(th, t))
     assert len(ts) > 5 and np.all((ts >= 1.0) & (ts < 4.0))
     assert np.all(np.abs(np.interp(ts, t, rate)) < 1.0)

@@ -126,6 +126,16 @@ def test_simulated_rig_device_settles_at_the_statics_of_its_commanded_lengths():
     assert max(np.ptp(q) for _, _, q in seen) > 1e-5  # the links did bend unequally
     with pytest.raises(ValueError, match="tip_reading"):
         SimulatedRig(rig, COMMAND, tip_reading="chord")
+    # a rig with a home (RigPlant.home, where an identified rig's runs began) connects with its drives
+    # there, the robot at rest at their statics, as rig_closed_loop starts
+    import dataclasses
+
+    home = np.array([0.2520, 0.2520])
+    dev = SimulatedRig(dataclasses.replace(rig, home=home), COMMAND, clock=VirtualClock())
+    with dev:
+        r = dev.read()
+    assert r.theta == pytest.approx(float(tj.static_theta(rig, jnp.asarray(home), 0.0)), abs=1e-9)
+    assert abs(r.theta - float(tj.static_theta(rig, COMMAND.lengths(jnp.zeros(2)), 0.0))) > 1e-4
 
 
 def test_run_on_the_simulated_rig(rig_file, tmp_path, capsys):

@@ -91,11 +91,14 @@ class SimulatedRig(Device):
         self._lengths = jax.jit(lambda u: command.lengths(u))  # tensions -> drive lengths, once per write
 
     def _connect(self) -> None:
+        import jax.numpy as jnp
+
         from .._rig import _rest_state, cable_tensions
 
         if self._advance is None:
             self._build()
-        self._L_cmd = self._lengths(np.zeros(2))
+        # the drives at the rig's home (RigPlant.home: where the runs began), else the zero-tension command
+        self._L_cmd = self._lengths(np.zeros(2)) if self.rig.home is None else jnp.asarray(self.rig.home)
         self._L_act = self._L_cmd
         self._y = _rest_state(self.rig, self._L_cmd)
         self._anchor = self._y[: self.n]
