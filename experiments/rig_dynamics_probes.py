@@ -129,7 +129,7 @@ def main(argv: list[str] | None = None) -> int:
     runs = load_runs()
     if "E" in parts and _not_shorter(max(fine_leads), runs):
         ap.error(f"--leads: {max(fine_leads):g} samples is not shorter than the shortest run")
-    if "D" in parts and max(shifts) >= min(len(r.t) for r in runs):
+    if "D" in parts and _not_shorter(max(shifts), runs):
         ap.error(f"--shifts: {max(shifts)} samples is not shorter than the shortest run "
                  f"({min(len(r.t) for r in runs)} samples)")
     data = tj.load_rig_data(runs, calibration_dir=DATA, open_loop=DATA / "openloop_stiffness_vs_mu.csv",

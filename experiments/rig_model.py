@@ -48,10 +48,10 @@ def main(argv: list[str] | None = None) -> int:
                     help="also compare the structures whose released cable is slack in the closed-loop runs "
                     "(tendon_jax._rig_identify.SLACK_ANTAGONIST_CANDIDATES; not among the default candidates; "
                     "see the README)")
-    ap.add_argument("--transients", choices=("on", "off"), default="off",
+    ap.add_argument("--transients", choices=("on", "off"), default="on",
                     help="also fit the runs' slow samples between rise and steady state as statics at the commanded "
-                    "lengths, each paired with the command in effect at the lead a first fit without them chooses "
-                    "(tendon_jax._rig_identify.transient_samples, pairing_lead; default off)")
+                    "lengths, each paired with the command in effect at the read-back delay "
+                    "(tendon_jax._rig_identify.transient_samples; default on since session 24)")
     ap.add_argument("--taut-line", choices=("pooled", "per_run"), default="per_run",
                     help="the controller's taut-cable law read back from the runs: one line through every sample "
                     "(pooled) or one slope within the runs and the mean of their intercepts (per_run)")
@@ -80,7 +80,7 @@ def main(argv: list[str] | None = None) -> int:
     import tendon_jax as tj
     from experiments._common import DATA, load_runs
     from tendon_jax._rig_identify import (
-        CANDIDATES, COMMON_OFFSET_CANDIDATES, DEFAULT_STRUCTURE, PROGRESSIVE_CANDIDATES, SENSOR_OFFSET_CANDIDATES, SLACK_ANTAGONIST_CANDIDATES, TWO_KNEE_CANDIDATES, Structure, anchor_scores, compare_structures, fit_rig_loop_dynamics, load_rig_data, pairing_lead,
+        CANDIDATES, COMMON_OFFSET_CANDIDATES, DEFAULT_STRUCTURE, PROGRESSIVE_CANDIDATES, SENSOR_OFFSET_CANDIDATES, SLACK_ANTAGONIST_CANDIDATES, TWO_KNEE_CANDIDATES, Structure, anchor_scores, compare_structures, fit_rig_loop_dynamics, load_rig_data,
         closed_loop_behaviour, gains_as_run, paper_controller, predict, replay_runs, runs_rate, runs_start, select, sensor_setup, tension_model_scores,
     )
     from tendon_jax._rig_tune import rig_stiffness_vs_gamma, tune_gamma_rig
@@ -92,19 +92,15 @@ def main(argv: list[str] | None = None) -> int:
     runs = load_runs()
 
     def data_for(reading):
-        def load(transients, command_lead=0):
-            return load_rig_data(runs, calibration_dir=DATA, open_loop=DATA / "openloop_stiffness_vs_mu.csv",
-                                 closed_loop=[(DATA / "closedloop_stiffness_vs_gamma_8deg.csv", 8.0)],
-                                 transients=transients, taut_line=args.taut_line, tip_reading=reading,
-                                 command_lead=command_lead)
-
-        if args.transients == "off":
-            return load(False)
-        # each transient sample paired with the command in effect: the lead the kept structure's
-        # fit without the transients chooses (tendon_jax._rig_identify.pairing_lead)
-        lead = pairing_lead(runs, load(False))
-        print(f"transients ({reading}): paired with the commands in effect at lead {lead}", flush=True)
-        return load(True, lead)
+        # with the transients (the default since session 24) each slow sample is paired with the
+        # command in effect, at the read-back delay (load_rig_data's default; the dynamics' lead is
+        # checked against it below)
+        d = load_rig_data(runs, calibration_dir=DATA, open_loop=DATA / "openloop_stiffness_vs_mu.csv",
+                          closed_loop=[(DATA / "closedloop_stiffness_vs_gamma_8deg.csv", 8.0)],
+                          transients=args.transients == "on", taut_line=args.taut_line, tip_reading=reading)
+        if args.transients == "on":
+            print(f"transients ({reading}): paired with the commands in effect at lead {d.command_lead}", flush=True)
+        return d
 
     data = data_for(args.tip_reading)
     structures = (DEFAULT_STRUCTURE,) if args.quick else CANDIDATES + (TWO_KNEE_CANDIDATES if args.two_knees else ()) + (
@@ -140,6 +136,9 @@ def main(argv: list[str] | None = None) -> int:
     fit = best["_fit"]
     # the dynamics and the recorded commands' time alignment (which sets the loop's own delay)
     rig, loop_est, dyn = fit_rig_loop_dynamics(fit.rig, runs, data.estimator)
+    if args.transients == "on" and dyn["command_lead"] != data.command_lead:
+        print(f"warning: the transients were paired at lead {data.command_lead}, the dynamics chose "
+              f"{dyn['command_lead']} (`tendon-jax identify` pairs them again and refits; this comparison does not)")
     # every structure's closed loops as the runs ran them, with its own dynamics from the runs'
     # trajectories (reported beside the comparison; not used to select)
     kept_traces = None
@@ -436,7 +435,11 @@ def _write_md(path, rep, rows, data):
              f"calibration of that cable: 0.4364 N/mm) from the law's tension "
              f"{'with' if rep['estimator']['taut_damping'] else 'without'} the damping term (rms "
              f"{rep['controller']['taut_law']['rms_mm_without_damping']:.2f} mm without, "
-             f"{rep['controller']['taut_law']['rms_mm_with_damping']:.2f} mm with); the length difference carries it.", "",
+             f"{rep['controller']['taut_law']['rms_mm_with_damping']:.2f} mm with); the length difference carries it."
+             + (f" Data: every bundled experiment, with the runs' {len(data.tr_theta)} slow transient samples as statics, each "
+              f"paired with the command in effect (lead {data.command_lead}; `--transients on`, the default since session "
+              "24)." if len(data.tr_theta) else " Data: every bundled experiment, without the runs' transients "
+              "(`--transients off`)."), "",
              "## Model comparison (in-sample / held out: leave one experiment out)", "",
              "| model | " + " | ".join(groups) + " | held-out cost | 10 deg: Table 1 ss / caption K_T (not used to select) "
              "| closed loop as run: runs that settle like the robot, gamma = 10 oscillates (not used to select) |",

@@ -91,7 +91,7 @@ _EXPORTS: dict[str, tuple[str, ...]] = {
         "CrossValidation", "DEFAULT_STRUCTURE", "RigData", "RigFit", "Structure", "compare_structures", "cross_validate",
         "held_out_cost", "held_out_cost_from_full", "held_out_cost_range",
         "fit_rig_controller", "fit_rig", "fit_rig_dynamics", "fit_rig_loop_dynamics", "load_rig_data", "paper_controller",
-        "closed_loop_behaviour", "replay_runs", "extrapolation_notes",
+        "closed_loop_behaviour", "replay_runs", "extrapolation_notes", "runs_start", "transient_samples",
     ),
     "_rig_tune": (
         "RigGammaTuning", "RigKdTuning", "rig_step_metrics", "rig_stiffness_vs_gamma", "tune_gamma_rig", "tune_kd_rig",

@@ -148,12 +148,12 @@ def register(sub) -> None:
                    help="rig: also fit the paper's own identification experiment (15 equilibria, 1-15 deg) as 'the "
                    "law's commands at theta hold the rig at theta' (default on; it describes the paper's "
                    "OctRobot-I under the paper's controller model: turn it off for another robot)")
-    p.add_argument("--transients", choices=("on", "off"), default="off",
+    p.add_argument("--transients", choices=("on", "off"), default="on",
                    help="rig: also fit every run's slow samples between its rise and its steady state (t 1-4 s, "
                    "|dtheta/dt| < 1 deg/s) as statics at the commanded lengths, each sample paired with the command in "
-                   "effect when it was measured (the --command-lead given, or with auto the one a first fit without "
-                   "the transients chooses, ~20 s more; the dynamics fit then keeps it) (default off; see the README's "
-                   "rig section for what it changes)")
+                   "effect when it was measured (at the --command-lead given; with auto at the read-back delay, and "
+                   "again at the dynamics' lead with the kept structure refitted if that differs) (default on since "
+                   "session 24: it holds the other experiments out better; see the README's rig section)")
     p.set_defaults(func=cmd_identify)
 
     r = sub.add_parser(
@@ -362,7 +362,7 @@ def _identify_rig(args, runs, cal, cal_dir) -> int:
 
     from ._rig_identify import (
         CANDIDATES, DEFAULT_STRUCTURE, PAPER_CONTROLLER_MODEL, SELECT_TOLERANCE, STANDARD, Structure, select, anchor_scores, command_leads, compare_structures,
-        fit_rig_loop_dynamics, load_rig_data, pairing_lead, tension_model_scores,
+        fit_rig_loop_dynamics, load_rig_data, tension_model_scores,
     )
     from .io import save_params
 
@@ -372,7 +372,13 @@ def _identify_rig(args, runs, cal, cal_dir) -> int:
             raise CliError(f"--stiffness-closed-loop {path}: no such file")
     if args.stiffness_open_loop is not None and not Path(args.stiffness_open_loop).is_file():
         raise CliError(f"--stiffness-open-loop {args.stiffness_open_loop}: no such file")
-    def data_with(transients: bool, command_lead: int = 0):
+    lead = "auto" if args.command_lead is None else args.command_lead
+    transients = args.transients == "on"
+
+    def load(command_lead):
+        # with the transients each slow sample is paired with the command in effect when it was
+        # measured: at the lead given, else first at the read-back delay (the causal bound, where
+        # the bundled runs' lead lies), then again at the dynamics' lead if that differs (below)
         try:
             return load_rig_data(runs, calibration_dir=cal_dir, open_loop=args.stiffness_open_loop,
                                  closed_loop=args.stiffness_closed_loop, window=tuple(args.window), n=args.n,
@@ -381,7 +387,7 @@ def _identify_rig(args, runs, cal, cal_dir) -> int:
         except ValueError as e:
             raise CliError(str(e)) from None
 
-    data = data_with(False)
+    data = load(None if lead == "auto" or not transients else int(lead))
     print(f"rig identification from {len(runs)} run(s), calibration {cal_dir}, "
           f"{len(data.cl_sets)} closed-loop and {1 if len(data.ol_mu) else 0} open-loop stiffness file(s)")
     est, rep = data.estimator, data.controller_report or {}
@@ -396,21 +402,14 @@ def _identify_rig(args, runs, cal, cal_dir) -> int:
              f"velocity "
              f"{rep['nominal_estimator_rms_mm']:.3g} mm)" if rep else ""))
     read_back = data.estimator.delay  # periods between a recorded theta and the recorded command it made
-    lead = "auto" if args.command_lead is None else args.command_lead
     try:  # refused before any fit
         command_leads(read_back, lead)
     except ValueError as e:
         raise CliError(f"--command-lead {lead}: {str(e).removeprefix('lead: ')}") from None
-    pairing = None
-    if args.transients == "on":
-        # each transient sample paired with the command in effect when it was measured: the lead
-        # first (given, or chosen on the experiments without the transients), then held
-        pairing = pairing_lead(runs, data, lead)
-        print(f"transients: each slow sample paired with the command in effect (lead {pairing} sample(s)"
-              + (", chosen by the kept structure's fit without the transients" if lead == "auto" and read_back else "")
-              + "); the dynamics fit keeps that lead")
-        lead = pairing
-        data = data_with(True, pairing)
+    if transients:
+        print(f"transients: each slow sample paired with the command in effect (lead {data.command_lead} sample(s), "
+              + ("as given" if lead != "auto" else "the read-back delay; paired again if the dynamics choose another")
+              + ")")
     # the tension-input baseline and the anchors do not depend on the fit: computed meanwhile, on the
     # other core (a thread; XLA releases the GIL while it compiles and runs)
     from concurrent.futures import ThreadPoolExecutor
@@ -434,6 +433,20 @@ def _identify_rig(args, runs, cal, cal_dir) -> int:
         best = select(rows)
         fit = best["_fit"]
         rig, estimator, dyn = fit_rig_loop_dynamics(fit.rig, runs, data.estimator, lead)
+        repaired = None
+        if transients and dyn["command_lead"] != data.command_lead:
+            # the transients were paired at another lead than the runs' dynamics choose: pair them at
+            # theirs, refit the kept structure and its dynamics at that lead (the comparison above
+            # stays at the first pairing)
+            repaired = data.command_lead
+            print(f"transients: the dynamics chose lead {dyn['command_lead']}, not {repaired}: paired again and "
+                  f"{best['label']} refitted")
+            data = load(dyn["command_lead"])
+            from ._rig_identify import fit_rig
+
+            fit = fit_rig(data, Structure(**best["structure"]))
+            best = best | {"_fit": fit, "fit": fit.scores}
+            rig, estimator, dyn = fit_rig_loop_dynamics(fit.rig, runs, data.estimator, dyn["command_lead"])
         lag, lag_rmse = dyn["motor_lag_s"], dyn["replay_rmse_deg"]
         baseline, anchors = baseline_f.result(), anchors_f.result()
     finally:  # a failed fit does not wait for them
@@ -481,7 +494,9 @@ def _identify_rig(args, runs, cal, cal_dir) -> int:
         "motor_lag": {"value_s": lag, "replay_rmse_deg": lag_rmse},
         "command_lead": _json_finite({"samples": dyn["command_lead"], "candidates": dyn["lead_candidates"],
                                       "replay_rmse_deg": dyn["lead_replay_rmse_deg"], "read_back_delay": read_back,
-                                      "loop_delay": estimator.delay, "transients_paired_at": pairing}),
+                                      "loop_delay": estimator.delay,
+                                      "transients_paired_at": data.command_lead if transients else None,
+                                      "transients_paired_first_at": repaired}),
         "dynamics": _json_finite(dyn),
         "controller_of_the_experiments": "the paper's: alpha1 8.6114, alpha2 0.001, c1 1.2143, c2 -2.9015, ~18 Hz",
         "time_s": time.perf_counter() - t0,

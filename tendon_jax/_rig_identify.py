@@ -103,6 +103,9 @@ class RigData:
     tr_lengths: np.ndarray = None
     tr_theta: np.ndarray = None
     tr_names: list = None
+    tr_setpoint: np.ndarray = None
+    #: the command lead the transients are paired at (:func:`transient_samples`)
+    command_lead: int = 0
 
     def __post_init__(self):
         if self.ps_theta is None:
@@ -111,6 +114,8 @@ class RigData:
             self.tr_lengths, self.tr_theta, self.tr_names = np.zeros((0, 2)), np.zeros(0), []
         if self.ss_setpoint is None:
             self.ss_setpoint = np.round(np.degrees(np.asarray(self.ss_theta, float)))
+        if self.tr_setpoint is None:  # each transient sample's run's set-point [deg]: NaN, none known
+            self.tr_setpoint = np.full(len(self.tr_theta), np.nan)
 
     def regulation_groups(self) -> list[str]:
         """One regulation experiment per set-point (``regulation_5deg``, ...)."""
@@ -120,6 +125,13 @@ class RigData:
         """Per steady state, the index of its regulation group in :meth:`regulation_groups`."""
         keys = sorted(set(float(x) for x in self.ss_setpoint))
         return np.asarray([keys.index(float(x)) for x in self.ss_setpoint], int)
+
+    def tr_group_index(self) -> np.ndarray:
+        """Per transient sample, the index of its run's regulation group in
+        :meth:`regulation_groups` (-1 where its set-point has no steady state here): a
+        regulation fold holds out its own runs' transients with their steady states."""
+        keys = sorted(set(float(x) for x in self.ss_setpoint))
+        return np.asarray([keys.index(float(x)) if float(x) in keys else -1 for x in self.tr_setpoint], int)
 
     def groups(self) -> list[str]:
         """Experiment names for cross-validation (non-empty ones), in residual order."""
@@ -300,8 +312,11 @@ def runs_rate(runs, default: float = 18.0) -> float:
 def runs_start(runs) -> np.ndarray:
     """Where the runs' logs began: the median over ``runs`` of each run's first recorded command
     ``(2,)`` [m], model labels (the bundled runs': 252/252 mm, the robot straight), the rest a
-    simulated loop as run starts from (:func:`closed_loop_behaviour`)."""
-    return np.median(np.vstack([np.asarray(r.lengths, float)[0, ::-1] for r in runs]), axis=0)
+    simulated loop as run starts from (:func:`closed_loop_behaviour`). Runs whose first command is
+    not finite (a corrupt record) are left out; NaN when none is finite."""
+    first = np.vstack([np.asarray(r.lengths, float)[0, ::-1] for r in runs])
+    ok = np.all(np.isfinite(first), axis=1)
+    return np.median(first[ok], axis=0) if ok.any() else np.full(2, np.nan)
 
 
 def transient_samples(run, t_range=(1.0, 4.0), max_rate_deg_s: float = 1.0, every: int = 2,
@@ -337,7 +352,7 @@ def transient_samples(run, t_range=(1.0, 4.0), max_rate_deg_s: float = 1.0, ever
 
 def load_rig_data(runs: Sequence, *, calibration_dir=None, open_loop=None, closed_loop=(), window=(4.0, 8.0),
                   n: int = 6, paper_statics: bool = True, transients: bool = False,
-                  taut_line: str = "per_run", tip_reading: str = "angle", command_lead: int = 0) -> RigData:
+                  taut_line: str = "per_run", tip_reading: str = "angle", command_lead=None) -> RigData:
     """Gather every experiment into a :class:`RigData` (host side).
 
     ``runs``: :class:`tendon_jax.io.Run` objects (steady states from ``window`` [s]); runs whose
@@ -359,7 +374,13 @@ def load_rig_data(runs: Sequence, *, calibration_dir=None, open_loop=None, close
 
     ``transients``: also use every run's slow samples between its rise and its steady state as
     statics at the commanded lengths (:func:`transient_samples`; experiment ``transients``), each
-    paired with the command in effect for the runs' ``command_lead`` (:func:`pairing_lead`).
+    paired with the command in effect at ``command_lead`` [samples] (:func:`transient_samples`;
+    the pairing before session 24, each sample with the command stamped with it, is
+    ``command_lead=1``). ``None`` (default): the read-back delay of the controller read back here
+    (:func:`fit_rig_controller`), the largest lead a causal loop allows and the one
+    :func:`fit_rig_loop_dynamics` chooses on the bundled runs (2); when the dynamics choose
+    another, pair again at theirs and refit (``identify`` does). The data's ``command_lead`` is
+    the lead used.
     ``taut_line``: how the controller's taut-cable law is read back (:func:`fit_rig_controller`).
     ``tip_reading``: how the rig's tracker turned the tip pose into theta
     (:attr:`~tendon_jax.Estimator.tip_reading`; the recorded theta cannot tell, so it is a
@@ -367,24 +388,19 @@ def load_rig_data(runs: Sequence, *, calibration_dir=None, open_loop=None, close
     """
     from ._rig import MAX_COMMAND_LEAD, is_lead
 
-    if not is_lead(command_lead):
-        raise ValueError(f"command_lead: expected an integer in 0 .. {MAX_COMMAND_LEAD} [samples], got {command_lead!r}")
+    if not (command_lead is None or is_lead(command_lead)):
+        raise ValueError(f"command_lead: expected None (the read-back delay) or an integer in 0 .. {MAX_COMMAND_LEAD} "
+                         f"[samples], got {command_lead!r}")
     ss_l, ss_t, names, gl_runs, gl, setp = [], [], [], [], [], []
-    tr_l, tr_t, tr_n = [np.zeros((0, 2))], [np.zeros(0)], []
     for r in runs:
-        if transients:
-            L, th, tt = transient_samples(r, command_lead=command_lead)
-            tr_l.append(L)
-            tr_t.append(th)
-            tr_n += [f"{r.name}@{x:.2f}s" for x in tt]
         th, _, _ = r.steady_state(*window)
+        gg = gains_as_run(r.name)
+        setp.append(round(math.degrees(th)) if gg is None else gg[0])
         m = (r.t >= window[0]) & (r.t <= window[1])
         L = np.asarray(r.lengths)[m].mean(0)
         ss_l.append([L[1], L[0]])
         ss_t.append(th)
         names.append(r.name)
-        gg = gains_as_run(r.name)
-        setp.append(round(math.degrees(th)) if gg is None else gg[0])
         if gg is not None:
             gl_runs.append(r)
             gl.append((math.radians(gg[0]), gg[1], gg[2]))
@@ -395,6 +411,14 @@ def load_rig_data(runs: Sequence, *, calibration_dir=None, open_loop=None, close
         from ._rig import Estimator
 
         command, estimator, ctrl_report = LengthCommand.paper(), Estimator(tip_reading=tip_reading), None
+    lead = (estimator.delay if command_lead is None else int(command_lead)) if transients else 0
+    tr_l, tr_t, tr_n, tr_s = [np.zeros((0, 2))], [np.zeros(0)], [], [np.zeros(0)]
+    for r, sp in zip(runs, setp) if transients else ():
+        L, th_tr, tt = transient_samples(r, command_lead=lead)
+        tr_l.append(L)
+        tr_t.append(th_tr)
+        tr_n += [f"{r.name}@{x:.2f}s" for x in tt]
+        tr_s.append(np.full(len(th_tr), float(sp)))
     if calibration_dir is not None:
         cal_l, cal_u = read_calibration_pairs(calibration_dir)
     else:
@@ -410,7 +434,7 @@ def load_rig_data(runs: Sequence, *, calibration_dir=None, open_loop=None, close
     return RigData(np.asarray(cal_l, float), np.asarray(cal_u, float), np.asarray(ss_l, float).reshape(-1, 2),
                    np.asarray(ss_t, float), names, mu, K, rel, cl, command, np.asarray(setp, float), estimator,
                    ctrl_report, np.radians(PAPER_STATICS_DEG) if (paper_statics and gl_runs) else np.zeros(0),
-                   np.concatenate(tr_l), np.concatenate(tr_t), tr_n)
+                   np.concatenate(tr_l), np.concatenate(tr_t), tr_n, np.concatenate(tr_s), lead)
 
 
 # ---------------------------------------------------------------------------------
@@ -638,6 +662,7 @@ class _Arrays(eqx.Module):
     ss_group: jax.Array
     tr_lengths: jax.Array
     tr_theta: jax.Array
+    tr_group: jax.Array
     ol_mu: jax.Array
     ol_K: jax.Array
     ol_rel_sd: jax.Array
@@ -650,7 +675,8 @@ class _Arrays(eqx.Module):
 def _arrays(data: RigData) -> _Arrays:
     f = lambda x: jnp.asarray(x, dtype=jnp.result_type(float))  # noqa: E731
     return _Arrays(f(data.cal_lengths), f(data.cal_tensions), f(data.ps_theta), f(data.ss_lengths), f(data.ss_theta),
-                   jnp.asarray(data.ss_group_index(), dtype=jnp.int32), f(data.tr_lengths), f(data.tr_theta), f(data.ol_mu), f(data.ol_K), f(data.ol_rel_sd),
+                   jnp.asarray(data.ss_group_index(), dtype=jnp.int32), f(data.tr_lengths), f(data.tr_theta),
+                   jnp.asarray(data.tr_group_index(), dtype=jnp.int32), f(data.ol_mu), f(data.ol_K), f(data.ol_rel_sd),
                    tuple((f(th), f(g), f(K)) for th, g, K, _ in data.cl_sets), data.command, data.estimator,
                    len(data.regulation_groups()) if len(data.ss_theta) else 0)
 
@@ -720,11 +746,16 @@ def _weighted_residuals(rig: RigPlant, a: _Arrays, w, rig_cal=None) -> jax.Array
         # rig's cable tension where the law holds it is the law's within a factor ~2 (no load
         # cells in the runs: without this the scale of the closed-loop tensions is free)
         r.append(_wt(jnp.log((u1 + 1.0) / (u_law + 1.0)) / SIGMA_LOG_TENSION_SCALE, w[gi])); i += 1; gi += 1
+    reg0 = gi
     if a.ss_theta.shape[0]:
         r.append(_wt((p[i] - a.ss_theta) / SIGMA_THETA, w[gi + a.ss_group])); i += 1
         gi += a.n_reg
     if a.tr_theta.shape[0]:
-        r.append(_wt((p[i] - a.tr_theta) / SIGMA_TRANSIENT, w[gi])); i += 1; gi += 1
+        # a sample goes with its own run's regulation fold too (held out with the steady states it
+        # lies next to), not with the other set-points' folds
+        own = w[reg0 + jnp.maximum(a.tr_group, 0)] if a.n_reg else jnp.ones_like(a.tr_theta)
+        w_tr = w[gi] * jnp.where(a.tr_group >= 0, own, 1.0)
+        r.append(_wt((p[i] - a.tr_theta) / SIGMA_TRANSIENT, w_tr)); i += 1; gi += 1
     if a.ol_mu.shape[0]:
         r.append(_wt(jnp.log(jnp.maximum(p[i], 1e-6) / a.ol_K) / a.ol_rel_sd, w[gi])); i += 1; gi += 1
     for _, _, K in a.cl:
@@ -976,8 +1007,9 @@ def cross_validate(data: RigData, structure: Structure | None = None, base: Robo
       alone). ``"starts"`` also names each candidate's ``"origin"``. ``"from_full"`` stays the
       fold started from the full fit as given (not the improved one in ``.full``).
 
-    A regulation fold also leaves out the ``transients`` experiment (when the data has one: its
-    runs' slow samples next to the held-out steady states would leak into the training set).
+    A regulation fold also leaves out its own runs' samples of the ``transients`` experiment (when
+    the data has one: a run's slow samples next to its held-out steady state would leak into the
+    training set); the other set-points' transients stay (before session 24 every run's went).
     ``progress(msg)``, if given, is called once per pooled round.
     Returns a :class:`CrossValidation` (``{experiment: held-out score}``, the keys of :func:`scores`).
     """
@@ -995,12 +1027,10 @@ def cross_validate(data: RigData, structure: Structure | None = None, base: Robo
     def fold_fit(i, z0):
         w = np.ones(n_folds)
         if i is not None:
+            # a regulation fold holds out its own runs' transients too (the residuals weigh each
+            # transient sample by its run's regulation group as well): their last slow samples lie
+            # next to the steady states held out, which would leak into the training set
             w[i] = 0.0
-            # a regulation fold holds out its runs' transients too (load_rig_data(transients=True)):
-            # their last slow samples lie next to the steady state held out, which would leak into
-            # the training set. The experiment has one weight, so every run's transients go with it
-            if groups[i].startswith("regulation_") and "transients" in groups:
-                w[groups.index("transients")] = 0.0
         return fit_rig(data, structure, base, z0=z0, weights=w)
 
     def held_out(pair):
@@ -1466,7 +1496,8 @@ def closed_loop_behaviour(rig: RigPlant, runs, command: LengthCommand, estimator
     gamma <= 5 settles). ``start``: where the drives stand at rest before the loop: ``"run"``
     (default) each run's first recorded command, where its log began (the bundled runs': 252/252
     mm, the robot straight; the gamma = 10 loop: the runs' median), or ``"law"`` the law's
-    zero-tension command (:func:`~tendon_jax.rig_closed_loop`'s default; before session 23, a rest
+    zero-tension command (:func:`~tendon_jax.rig_closed_loop`'s default for a rig without a
+    :attr:`~tendon_jax.RigPlant.home`; before session 23, a rest
     at ~0.6 deg on the bundled runs' kept rig where the robot started at 0). One compiled program for all of them (the controllers batched).
     ``rate`` [Hz]: the loop's rate (default: the runs' median sample rate, ~19.3 Hz for the
     bundled ones; 18 Hz, the paper's, when no run has two samples). ``rig`` should carry the
@@ -1683,20 +1714,6 @@ def command_leads(read_back: int, lead="auto") -> tuple:
                      f"{read_back} period(s): the loop's delay, read-back minus lead, is not negative), got {lead!r}")
 
 
-def pairing_lead(runs, data: "RigData", lead="auto") -> int:
-    """The command lead [samples] that pairs the runs' transient samples with the commands in
-    effect (``load_rig_data(transients=True, command_lead=...)``): ``lead`` itself when an integer
-    (checked against the read-back delay, :func:`command_leads`), else the lead
-    :func:`fit_rig_loop_dynamics` chooses for :data:`DEFAULT_STRUCTURE` fitted to ``data`` (the
-    experiments without the transients: the lead is the replays', which the statics' structure
-    hardly moves; on the bundled runs 2, chosen by every leave-one-run-out fold)."""
-    cands = command_leads(data.estimator.delay, lead)
-    if len(cands) == 1:
-        return cands[0]
-    fit = fit_rig(data, DEFAULT_STRUCTURE)
-    return int(fit_rig_loop_dynamics(fit.rig, runs, data.estimator, lead)[2]["command_lead"])
-
-
 def fit_rig_loop_dynamics(rig: RigPlant, runs, estimator, lead="auto", **kwargs):
     """The rig's dynamics and its loop's own delay from the runs: :func:`fit_rig_dynamics` with the
     recorded commands' time alignment (:attr:`~tendon_jax.RigPlant.command_lead`) chosen among
@@ -1719,6 +1736,7 @@ def fit_rig_loop_dynamics(rig: RigPlant, runs, estimator, lead="auto", **kwargs)
     out, rep = fit_rig_dynamics(rig, runs, leads=leads, **kwargs)
     loop = dataclasses.replace(estimator, delay=read_back - rep["command_lead"])
     home = runs_start(runs) if runs else None  # where the runs' loops began: where a simulated loop starts
+    home = home if home is not None and np.all(np.isfinite(home)) else None
     out = dataclasses.replace(out, home=home)
     return out, loop, rep | {"read_back_delay": read_back, "loop_delay": loop.delay, "lead_candidates": list(leads),
                              "home_m": None if home is None else [float(x) for x in home]}

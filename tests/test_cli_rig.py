@@ -402,49 +402,31 @@ def test_cv_starts_without_a_cross_validation_is_refused_in_one_line(tmp_path, c
 
 
 def test_identify_passes_transients_to_the_rig_data(tmp_path, monkeypatch, capsys):
-    """``--transients on|off`` reaches load_rig_data (stopped there: the fit itself is tested above),
-    with on the transients paired at a command lead: the one given, or with auto the one
-    pairing_lead chooses on the data without them; any other value is a one-line usage error."""
+    """``--transients on|off`` (on by default since session 24) reaches load_rig_data (stopped there:
+    the fit itself is tested above), the transients paired at the --command-lead given or, with auto,
+    at load_rig_data's default (the read-back delay, tested in test_rig_identify); any other value
+    is a one-line usage error."""
     import tendon_jax._rig_identify as RI
 
-    calls, asked = [], []
+    calls = []
 
     class Stop(Exception):
         pass
 
-    real_load, real_pairing = RI.load_rig_data, RI.pairing_lead
-
     def fake(runs, **kw):
-        calls.append(kw)
-        if kw["transients"]:
-            raise Stop
-        return real_load(runs, **kw)
-
-    def pairing(runs, data, lead="auto"):  # auto: the fit it would run is tested in test_rig_identify
-        asked.append(lead)
-        return 2 if lead == "auto" else real_pairing(runs, data, lead)
-
-    monkeypatch.setattr(RI, "load_rig_data", fake)
-    monkeypatch.setattr(RI, "pairing_lead", pairing)
-    args = ["identify", str(DATA / "closed_loop" / "regulation_5deg_Kd1_gamma1.csv"), "--stiffness-closed-loop",
-            f"{DATA / 'closedloop_stiffness_vs_gamma_8deg.csv'}:8", "--calibration-dir", str(DATA),
-            "--out", str(tmp_path / "p.json")]
-    for flag, lead in ((["--transients", "on"], 2), (["--transients", "on", "--command-lead", "1"], 1)):
-        calls.clear()
-        with pytest.raises(Stop):
-            main(args + flag)
-        assert [c["transients"] for c in calls] == [False, True] and calls[-1]["command_lead"] == lead
-        assert f"paired with the command in effect (lead {lead}" in capsys.readouterr().out
-    assert asked == ["auto", 1]
-    def stop(runs, **kw):
         calls.append(kw)
         raise Stop
 
-    monkeypatch.setattr(RI, "load_rig_data", stop)
-    calls.clear()
-    with pytest.raises(Stop):
-        main(args)
-    assert calls == [calls[0]] and calls[0]["transients"] is False and calls[0]["command_lead"] == 0
+    monkeypatch.setattr(RI, "load_rig_data", fake)
+    args = ["identify", str(DATA / "closed_loop" / "regulation_5deg_Kd1_gamma1.csv"), "--stiffness-closed-loop",
+            f"{DATA / 'closedloop_stiffness_vs_gamma_8deg.csv'}:8", "--calibration-dir", str(DATA),
+            "--out", str(tmp_path / "p.json")]
+    for flag, want, lead in ((["--transients", "on"], True, None), (["--transients", "on", "--command-lead", "1"], True, 1),
+                             ([], True, None), (["--transients", "off"], False, None)):
+        calls.clear()
+        with pytest.raises(Stop):
+            main(args + flag)
+        assert len(calls) == 1 and calls[0]["transients"] is want and calls[0]["command_lead"] == lead
     assert main(args + ["--transients", "maybe"]) == 2
     assert "--transients" in capsys.readouterr().err
     assert not (tmp_path / "p.json").exists()
@@ -506,7 +488,9 @@ def test_rig_model_quick_predicts_the_8deg_stiffness(rig_params, tmp_path):  # r
     band = rep["closed_loop_steady_state_band"]
     assert band["taut_intercept_sd_mm"] == pytest.approx(rep["controller"]["taut_law"]["run_intercept_sd_mm"])
     b5 = band["5deg"]
-    assert b5["sensitivity_deg_per_mm"] == pytest.approx(0.24, abs=0.03)  # the kept loop's (d theta_ss / d L_taut0)
+    # the kept loop's (d theta_ss / d L_taut0): 0.209 deg/mm with the transients (the default since
+    # session 24), 0.237 without
+    assert b5["sensitivity_deg_per_mm"] == pytest.approx(0.22, abs=0.03)
     assert 0.0 < b5["sd_deg"] == pytest.approx(abs(b5["sensitivity_deg_per_mm"]) * band["taut_intercept_sd_mm"])
     # within one set-point's runs (the eight 5-deg ones) the intercepts spread far less than over all nine
     icepts = np.asarray(rep["controller"]["taut_law"]["run_intercepts_mm"])

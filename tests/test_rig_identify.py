@@ -258,6 +258,11 @@ def test_fit_rig_dynamics_finds_the_commands_time_alignment_and_the_loops_delay(
     rig, loop, rl = fit_rig_loop_dynamics(start, runs, read_back)
     assert rl["lead_candidates"] == [0, 1, 2] and rig.command_lead == 1 and loop.delay == rl["loop_delay"] == 1
     assert rl["read_back_delay"] == 2 and loop.velocity_filter == read_back.velocity_filter
+    # a corrupt first command is left out of where the runs began (none finite: no home)
+    bad = Run(t=runs[0].t, theta=runs[0].theta, lengths=np.vstack([[np.nan, np.nan], np.asarray(runs[0].lengths)[1:]]),
+              name="bad")
+    np.testing.assert_array_equal(tj.runs_start([bad, runs[1]]), tj.runs_start([runs[1]]))
+    assert np.all(np.isnan(tj.runs_start([bad])))
     # the loop as run starts where the runs began (their first command; simulate and tune's K_d start there)
     np.testing.assert_allclose(np.asarray(rig.home), [0.2490, 0.2540], rtol=0, atol=1e-15)
     assert rl["home_m"] == pytest.approx([0.2490, 0.2540], abs=1e-15) and start.home is None
@@ -288,8 +293,8 @@ def test_transient_samples_pair_each_sample_with_the_command_in_effect():
     """transient_samples(command_lead=k): sample i's lengths are the command stamped at i + k - 1
     (clipped to the run; model labels), the last one the drives were sent before that theta, as
     rig_replay applies a lead k; its theta and time stay the sample's own; a bad lead is refused by
-    it, by load_rig_data and by pairing_lead (beyond the read-back delay)."""
-    from tendon_jax._rig_identify import pairing_lead, transient_samples
+    it and by load_rig_data."""
+    from tendon_jax._rig_identify import transient_samples
     from tendon_jax.io import Run
 
     t = np.arange(0.0, 5.0, 0.05)
@@ -308,12 +313,31 @@ def test_transient_samples_pair_each_sample_with_the_command_in_effect():
     for bad in (-1, 1.5, True, 65):
         with pytest.raises(ValueError, match="command_lead: expected an integer in 0 .. 64"):
             transient_samples(run, command_lead=bad)
-    with pytest.raises(ValueError, match="command_lead: expected an integer in 0 .. 64"):
-        tj.load_rig_data([run], command_lead=-1)
-    data = types.SimpleNamespace(estimator=tj.Estimator(delay=2))
-    assert pairing_lead([run], data, 1) == 1 and pairing_lead([run], types.SimpleNamespace(estimator=tj.Estimator(delay=0))) == 0
-    with pytest.raises(ValueError, match="lead: expected 'auto' or an integer in 0 .. 2"):
-        pairing_lead([run], data, 3)
+    for bad in (-1, "auto", 2.5):
+        with pytest.raises(ValueError, match=r"command_lead: expected None \(the read-back delay\) or an integer in 0 .. 64"):
+            tj.load_rig_data([run], command_lead=bad)
+
+
+def test_load_rig_data_pairs_the_transients_at_the_read_back_delay_unless_told():
+    """load_rig_data(transients=True): each run's slow samples paired as transient_samples pairs
+    them, at the read-back delay of the controller it reads back (2 on the bundled runs) or at the
+    command_lead given, recorded in the data; each sample knows its run's set-point (its
+    regulation fold); without transients nothing is paired (lead 0)."""
+    from experiments._common import load_runs
+    from tendon_jax import _rig_identify as ri
+
+    runs = load_runs()
+    d = ri.load_rig_data(runs, transients=True)
+    assert d.estimator.delay == 2 and d.command_lead == 2
+    np.testing.assert_array_equal(d.tr_lengths, np.concatenate([ri.transient_samples(r, command_lead=2)[0] for r in runs]))
+    assert set(d.tr_setpoint) == {5.0, 15.0} and len(d.tr_setpoint) == len(d.tr_theta) > 100
+    n15 = len(ri.transient_samples(runs[[r.name for r in runs].index("regulation_15deg_Kd1_gamma0p1")])[1])
+    assert int(np.sum(d.tr_setpoint == 15.0)) == n15
+    one = ri.load_rig_data(runs, transients=True, command_lead=1)
+    assert one.command_lead == 1 and not np.array_equal(one.tr_lengths, d.tr_lengths)
+    np.testing.assert_array_equal(one.tr_theta, d.tr_theta)
+    off = ri.load_rig_data(runs)
+    assert off.command_lead == 0 and off.tr_theta.size == 0
 
 
 def test_transient_samples_are_the_slow_samples_and_score_the_statics_at_their_commands():
@@ -508,9 +532,52 @@ def test_cross_validate_all_starts_keeps_the_lowest_training_cost_and_reports_th
         ri.cross_validate(D(), ri.DEFAULT_STRUCTURE, full=full, starts="best")
 
 
-def test_cross_validate_holds_out_the_transients_with_a_regulation_fold(monkeypatch):
-    """A regulation fold leaves out the transients experiment too (its runs' slow samples lie next
-    to the held-out steady states); the other folds leave out only their own experiment."""
+def test_a_regulation_fold_weighs_out_its_own_runs_transients_only():
+    """The transients' residuals carry their run's regulation weight too: a regulation fold (its
+    weight 0) zeroes its own set-point's transient samples with its steady states and keeps the
+    other set-point's; the transients' own fold zeroes them all; a sample whose set-point has no
+    steady state carries the transients' weight alone."""
+    from tendon_jax._rig_identify import _arrays, _weighted_residuals
+
+    st = Structure(friction=True, setups="shared")
+    z = np.array([{"alpha1": -0.2, "log_alpha2": math.log(2.5), "log_g0": math.log(0.027), "g1_coef": -0.006,
+                   "log_k1": math.log(12000.0), "Lambda1": 0.2535, "Lambda2": 0.2465, "log_u_floor": math.log(1.7),
+                   "log_sigma": math.log(0.3)}[k] for k in st.names()])
+    rig = make_rig(jnp.asarray(z), st, tj.Robot.paper())
+    e2, e0 = np.zeros((0, 2)), np.zeros(0)
+    ss_L = np.array([[0.2490, 0.2560], [0.2400, 0.2650]])
+    tr_L = np.array([[0.2492, 0.2558], [0.2491, 0.2559], [0.2402, 0.2648], [0.2401, 0.2649], [0.2450, 0.2600]])
+    data = RigData(e2, e2, ss_L, np.radians([5.3, 15.4]), ["a", "b"], e0, e0, e0, [], tj.LengthCommand.paper(),
+                   ss_setpoint=np.array([5.0, 15.0]), tr_lengths=tr_L, tr_theta=np.radians([5.2, 5.25, 15.3, 15.35, 9.0]),
+                   tr_names=[f"s{i}" for i in range(5)], tr_setpoint=np.array([5.0, 5.0, 15.0, 15.0, 10.0]))
+    assert data.groups() == ["regulation_5deg", "regulation_15deg", "transients"]
+    np.testing.assert_array_equal(data.tr_group_index(), [0, 0, 1, 1, -1])
+    a = _arrays(data)
+    full = np.asarray(_weighted_residuals(rig, a, jnp.ones(3)))
+    assert full.shape == (7,) and np.all(np.abs(full) > 1e-6)  # every residual nonzero at weight 1
+
+    def res(w):
+        return np.asarray(_weighted_residuals(rig, a, jnp.asarray(w, float)))
+
+    r5 = res([0.0, 1.0, 1.0])  # the 5-deg fold: its steady state and its two transient samples out
+    np.testing.assert_array_equal(r5[[0, 2, 3]], 0.0)
+    np.testing.assert_array_equal(r5[[1, 4, 5, 6]], full[[1, 4, 5, 6]])
+    r15 = res([1.0, 0.0, 1.0])
+    np.testing.assert_array_equal(r15[[1, 4, 5]], 0.0)
+    np.testing.assert_array_equal(r15[[0, 2, 3, 6]], full[[0, 2, 3, 6]])
+    np.testing.assert_array_equal(res([1.0, 1.0, 0.0])[2:], 0.0)  # the transients' own fold
+    np.testing.assert_allclose(res([1.0, 1.0, 0.5])[2:], 0.5 * full[2:], rtol=1e-15)
+    # built without set-points (RigData's default): every sample carries the transients' weight alone
+    plain = RigData(e2, e2, ss_L, data.ss_theta, ["a", "b"], e0, e0, e0, [], tj.LengthCommand.paper(),
+                    ss_setpoint=data.ss_setpoint, tr_lengths=tr_L, tr_theta=data.tr_theta, tr_names=data.tr_names)
+    np.testing.assert_array_equal(plain.tr_group_index(), [-1] * 5)
+    np.testing.assert_array_equal(np.asarray(_weighted_residuals(rig, _arrays(plain), jnp.asarray([0.0, 0.0, 1.0])))[2:],
+                                  full[2:])
+
+
+def test_cross_validate_holds_out_one_experiment_per_fold(monkeypatch):
+    """Each fold zeroes only its own experiment's weight (a regulation fold's transients go with it
+    through the residuals' weights, tested above)."""
     from types import SimpleNamespace
 
     from tendon_jax import _rig_identify as ri
@@ -531,9 +598,7 @@ def test_cross_validate_holds_out_the_transients_with_a_regulation_fold(monkeypa
 
     monkeypatch.setattr(ri, "fit_rig", fake_fit)
     ri.cross_validate(D(), ri.DEFAULT_STRUCTURE, full=SimpleNamespace(z=np.array([0.0])))
-    assert seen == {"calibration": ("calibration",), "regulation_5deg": ("regulation_5deg", "transients"),
-                    "regulation_15deg": ("regulation_15deg", "transients"), "transients": ("transients",),
-                    "closedloop_8deg": ("closedloop_8deg",)}
+    assert seen == {g: (g,) for g in groups}
 
 
 def test_cross_validate_pooled_starts_each_fold_from_the_others_optima_until_no_cost_falls(monkeypatch):

@@ -98,7 +98,8 @@ class SimulatedRig(Device):
         if self._advance is None:
             self._build()
         # the drives at the rig's home (RigPlant.home: where the runs began), else the zero-tension command
-        self._L_cmd = self._lengths(np.zeros(2)) if self.rig.home is None else jnp.asarray(self.rig.home)
+        zero = self._lengths(np.zeros(2))
+        self._L_cmd = zero if self.rig.home is None else jnp.asarray(self.rig.home, zero.dtype)
         self._L_act = self._L_cmd
         self._y = _rest_state(self.rig, self._L_cmd)
         self._anchor = self._y[: self.n]
