@@ -436,8 +436,8 @@ def _identify_rig(args, runs, cal, cal_dir) -> int:
         repaired = None
         if transients and dyn["command_lead"] != data.command_lead:
             # the transients were paired at another lead than the runs' dynamics choose: pair them at
-            # theirs, refit the kept structure and its dynamics at that lead (the comparison above
-            # stays at the first pairing)
+            # theirs, refit the kept structure and its dynamics (the comparison above stays at the
+            # first pairing)
             repaired = data.command_lead
             print(f"transients: the dynamics chose lead {dyn['command_lead']}, not {repaired}: paired again and "
                   f"{best['label']} refitted")
@@ -446,7 +446,10 @@ def _identify_rig(args, runs, cal, cal_dir) -> int:
 
             fit = fit_rig(data, Structure(**best["structure"]))
             best = best | {"_fit": fit, "fit": fit.scores}
-            rig, estimator, dyn = fit_rig_loop_dynamics(fit.rig, runs, data.estimator, dyn["command_lead"])
+            rig, estimator, dyn = fit_rig_loop_dynamics(fit.rig, runs, data.estimator, lead)
+            if dyn["command_lead"] != data.command_lead:  # no second round: said, and left to the user
+                print(f"warning: refitted, the dynamics now choose lead {dyn['command_lead']} where the transients are "
+                      f"paired at {data.command_lead}: give --command-lead to fix one")
         lag, lag_rmse = dyn["motor_lag_s"], dyn["replay_rmse_deg"]
         baseline, anchors = baseline_f.result(), anchors_f.result()
     finally:  # a failed fit does not wait for them

@@ -30,9 +30,23 @@ def rig_params(tmp_path_factory):
     shutil.copy(DATA / "closedloop_stiffness_vs_gamma_8deg.csv", d / "k_cl.csv")
     shutil.copy(DATA / "openloop_stiffness_vs_mu.csv", d / "k_ol.csv")
     out = d / "P.json"
-    rc = main(["identify", *[str(d / p.name) for p in runs], "--stiffness-closed-loop", f"{d / 'k_cl.csv'}:8",
-               "--stiffness-open-loop", str(d / "k_ol.csv"), "--calibration-dir", str(cal), "--compare", "none",
-               "--out", str(out)])
+    import tendon_jax._rig_identify as RI
+
+    real = RI.load_rig_data
+
+    def first_at_one(runs, **kw):
+        # the transients paired first at a lead the runs' dynamics do not choose (1; the default is
+        # the read-back delay, 2, which they do): identify pairs them again at the dynamics' lead and
+        # refits, the path a user's runs with another lead take, and the file is that refit's
+        if kw.get("transients") and kw.get("command_lead") is None:
+            kw["command_lead"] = 1
+        return real(runs, **kw)
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(RI, "load_rig_data", first_at_one)
+        rc = main(["identify", *[str(d / p.name) for p in runs], "--stiffness-closed-loop", f"{d / 'k_cl.csv'}:8",
+                   "--stiffness-open-loop", str(d / "k_ol.csv"), "--calibration-dir", str(cal), "--compare", "none",
+                   "--out", str(out)])
     assert rc == 0
     return d, out
 
@@ -54,6 +68,10 @@ def test_identify_writes_a_rig_params_file(rig_params):
     lead = doc["meta"]["command_lead"]
     assert doc["rig"]["command_lead"] == lead["samples"] == 2 and lead["candidates"] == [0, 1, 2]
     assert lead["read_back_delay"] == 2 and doc["estimator"]["delay"] == lead["loop_delay"] == 0
+    # the transients (on by default) were paired first at 1 (see rig_params), then again at the
+    # dynamics' lead with the kept structure refitted: the file's fit is at 2
+    assert lead["transients_paired_first_at"] == 1 and lead["transients_paired_at"] == 2
+    assert doc["meta"]["scores_in_sample"]["transients"]["max_abs_deg"] < 1.0
     r = lead["replay_rmse_deg"]
     assert r["2"] < r["1"] < r["0"]
     assert 0.005 < doc["robot"]["g0"] < 0.1  # a lever arm in metres: the cables' stretch fixes the scale
