@@ -54,9 +54,9 @@ HERE = Path(__file__).resolve().parent
 if str(HERE.parent) not in sys.path:
     sys.path.insert(0, str(HERE.parent))
 
-#: time windows [s] of the approach table
 #: probe E's sub-intervals per sample (leads in quarter samples)
 SUBSAMPLES = 4
+#: time windows [s] of the approach table
 WINDOWS = ((0.2, 0.5), (0.5, 1.0), (1.0, 1.5), (1.5, 2.0), (2.0, 2.5), (2.5, 3.0), (4.0, 8.0))
 
 

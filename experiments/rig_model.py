@@ -81,7 +81,7 @@ def main(argv: list[str] | None = None) -> int:
     from experiments._common import DATA, load_runs
     from tendon_jax._rig_identify import (
         CANDIDATES, COMMON_OFFSET_CANDIDATES, DEFAULT_STRUCTURE, PROGRESSIVE_CANDIDATES, SENSOR_OFFSET_CANDIDATES, SLACK_ANTAGONIST_CANDIDATES, TWO_KNEE_CANDIDATES, Structure, anchor_scores, compare_structures, fit_rig_loop_dynamics, load_rig_data,
-        closed_loop_behaviour, gains_as_run, paper_controller, predict, replay_runs, runs_rate, runs_start, select, sensor_setup, tension_model_scores,
+        closed_loop_behaviour, gains_as_run, paper_controller, predict, replay_runs, runs_rate, select, sensor_setup, tension_model_scores,
     )
     from tendon_jax._rig_tune import rig_stiffness_vs_gamma, tune_gamma_rig
     from tendon_jax.io import fit_calibration
@@ -214,13 +214,12 @@ def main(argv: list[str] | None = None) -> int:
     # the loop's rate as the runs ran it (their median sample interval: ~19.3 Hz; the paper says ~18)
     rate = runs_rate(runs)
 
-    # from rest where the runs' logs began, as closed_loop_behaviour starts them (their first
-    # recorded command: 252/252 mm on the bundled runs, the robot straight; model labels)
-    first = jnp.asarray(runs_start(runs))
-
+    # from rest at the rig's home, where the runs' logs began (fit_rig_loop_dynamics sets it to their
+    # first recorded command: 252/252 mm on the bundled runs, the robot straight), as
+    # closed_loop_behaviour starts them
     def loop(dynamic):
         return jax.jit(lambda c: tj.rig_closed_loop(rig, c, data.command, 11.0, rate, noise_std=math.radians(0.02),
-                                                    estimator=loop_est, dynamic=dynamic, lengths0=first))
+                                                    estimator=loop_est, dynamic=dynamic))
 
     sim = loop(True)
     # the same loop with the robot following its statics at every instant (RigPlant mechanics

@@ -362,7 +362,7 @@ def _identify_rig(args, runs, cal, cal_dir) -> int:
 
     from ._rig_identify import (
         CANDIDATES, DEFAULT_STRUCTURE, PAPER_CONTROLLER_MODEL, SELECT_TOLERANCE, STANDARD, Structure, select, anchor_scores, command_leads, compare_structures,
-        fit_rig_loop_dynamics, load_rig_data, tension_model_scores,
+        fit_rig, fit_rig_loop_dynamics, load_rig_data, tension_model_scores,
     )
     from .io import save_params
 
@@ -424,8 +424,6 @@ def _identify_rig(args, runs, cal, cal_dir) -> int:
             rows = compare_structures(data, CANDIDATES if args.compare == "all" else STANDARD, progress=print,
                                       cv_starts=args.cv_starts)
         else:
-            from ._rig_identify import fit_rig
-
             st = DEFAULT_STRUCTURE
             f = fit_rig(data, st)
             rows = [{"label": st.label, "structure": dataclasses.asdict(st), "fit": f.scores, "cv": None,
@@ -442,8 +440,6 @@ def _identify_rig(args, runs, cal, cal_dir) -> int:
             print(f"transients: the dynamics chose lead {dyn['command_lead']}, not {repaired}: paired again and "
                   f"{best['label']} refitted")
             data = load(dyn["command_lead"])
-            from ._rig_identify import fit_rig
-
             fit = fit_rig(data, Structure(**best["structure"]))
             best = best | {"_fit": fit, "fit": fit.scores}
             rig, estimator, dyn = fit_rig_loop_dynamics(fit.rig, runs, data.estimator, lead)

@@ -117,20 +117,24 @@ class RigData:
         if self.tr_setpoint is None:  # each transient sample's run's set-point [deg]: NaN, none known
             self.tr_setpoint = np.full(len(self.tr_theta), np.nan)
 
+    def _setpoints(self) -> list[float]:
+        # the regulation groups' set-points [deg], in their order
+        return sorted(set(float(x) for x in self.ss_setpoint))
+
     def regulation_groups(self) -> list[str]:
         """One regulation experiment per set-point (``regulation_5deg``, ...)."""
-        return [f"regulation_{d:g}deg" for d in sorted(set(float(x) for x in self.ss_setpoint))]
+        return [f"regulation_{d:g}deg" for d in self._setpoints()]
 
     def ss_group_index(self) -> np.ndarray:
         """Per steady state, the index of its regulation group in :meth:`regulation_groups`."""
-        keys = sorted(set(float(x) for x in self.ss_setpoint))
+        keys = self._setpoints()
         return np.asarray([keys.index(float(x)) for x in self.ss_setpoint], int)
 
     def tr_group_index(self) -> np.ndarray:
         """Per transient sample, the index of its run's regulation group in
         :meth:`regulation_groups` (-1 where its set-point has no steady state here): a
         regulation fold holds out its own runs' transients with their steady states."""
-        keys = sorted(set(float(x) for x in self.ss_setpoint))
+        keys = self._setpoints()
         return np.asarray([keys.index(float(x)) if float(x) in keys else -1 for x in self.tr_setpoint], int)
 
     def groups(self) -> list[str]:
