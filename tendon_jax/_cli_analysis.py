@@ -408,12 +408,7 @@ def _rig_tune(args, spec, template, command) -> int:
         print("note: " + _transient_caveat(check))
     print(f"controller: {law}")
     if (spec.meta or {}).get("domain"):  # the tensions and drive offset at the tuned gamma, for the notes
-        import equinox as eqx
-        import jax.numpy as jnp
-
-        ctrl = eqx.tree_at(lambda c: c.gamma, template, jnp.asarray(res.gamma, dtype=template.gamma.dtype))
-        pt = _rig_point(spec, ctrl, command, est)
-        u, b = [float(x) for x in np.asarray(pt["u"])], float(pt["b"]) * 1e3
+        u, b = list(res.tensions), res.drive_offset * 1e3
     else:
         u, b = None, None
     out["extrapolation"] = _domain_notes(spec, args.theta_ref, gamma=res.gamma, tensions=u, drive_offset_mm=b)

@@ -3,7 +3,8 @@
 The rig's K_T(gamma) is not the tension-input model's affine kappa1 gamma + kappa2: the
 cables' stretch and the joints' load-dependent friction stiffen the robot whatever gamma
 is, so the reachable range does not start near zero. :func:`tune_gamma_rig` brackets the
-target on a log grid (one vmapped, compiled evaluation), then bisects in log gamma.
+target on a log grid (one vmapped, compiled evaluation), then narrows the bracket in log gamma,
+:data:`GAMMA_BATCH` points per call of the same program.
 """
 
 from __future__ import annotations
@@ -27,7 +28,9 @@ class RigGammaTuning:
     ``gamma`` [N m/rad] (nan when infeasible), ``K_T`` [N/m] reached, ``target`` [N/m],
     ``feasible``, ``reachable`` ``(lo, hi)`` [N/m] over the searched gamma range,
     ``theta_ss`` [rad] where the rig settles, ``message``, ``monotone`` (K_T increasing in gamma
-    on the grid), ``grid`` ``(gammas, K_T)``.
+    on the grid), ``grid`` ``(gammas, K_T)``; at the tuned gamma (nan when infeasible):
+    ``drive_offset`` [m] (the taut-cable offset that holds theta_ref, :func:`~tendon_jax.taut_offset_at`)
+    and ``tensions`` ``(u1, u2)`` [N] there.
     """
 
     gamma: float
@@ -39,6 +42,8 @@ class RigGammaTuning:
     message: str
     monotone: bool
     grid: tuple
+    drive_offset: float = math.nan
+    tensions: tuple = (math.nan, math.nan)
 
     @property
     def K_T_N_per_mm(self) -> float:
@@ -59,6 +64,14 @@ def rig_stiffness_vs_gamma(rig: RigPlant, template: Controller, command: LengthC
     :data:`GAMMA_BATCH`, so that every call up to that many gammas (a grid, then a bisection's
     single points) is one compiled program (on the command line, with its cache on, also kept as
     a traced artefact: a repeated ``tune`` skips tracing it)."""
+    p = _gamma_points(rig, template, command, gammas, estimator)
+    return jnp.asarray(p["K_T"]), jnp.asarray(p["theta"])
+
+
+def _gamma_points(rig: RigPlant, template: Controller, command: LengthCommand, gammas, estimator=None) -> dict:
+    # rig_stiffness_vs_gamma's program, every output as numpy: K_T, theta (where the loop is
+    # pushed), the drive offset that holds theta_ref and the tensions there (one program: the
+    # tune command's notes need them at the tuned gamma, a second program cost ~3 s cold)
     from ._cli_cache import cached_program
 
     g = np.atleast_1d(np.asarray(jnp.asarray(gammas)))  # host side: no eager op to compile per shape
@@ -67,9 +80,9 @@ def rig_stiffness_vs_gamma(rig: RigPlant, template: Controller, command: LengthC
     m = g.shape[0]
     size = max(GAMMA_BATCH, 1 << (m - 1).bit_length())
     g = np.concatenate([g, np.full(size - m, g[-1], g.dtype)])
-    K, th = cached_program("rig_k_vs_gamma", lambda a: _stiffness_vs_gamma(*a),
-                           (rig, template, command, jnp.asarray(g), estimator))
-    return jnp.asarray(np.asarray(K)[:m]), jnp.asarray(np.asarray(th)[:m])
+    out = cached_program("rig_k_vs_gamma", lambda a: _stiffness_vs_gamma(*a),
+                         (rig, template, command, jnp.asarray(g), estimator))
+    return {k: np.asarray(v)[:m] for k, v in out.items()}
 
 
 #: :func:`rig_stiffness_vs_gamma` evaluates at least this many gammas per call (one compiled
@@ -78,8 +91,16 @@ GAMMA_BATCH = 64
 
 
 def _stiffness_vs_gamma(rig, template, command, gammas, estimator):
-    return jax.vmap(lambda g: rig_closed_loop_stiffness(rig, _with_gamma(template, g), command,
-                                                        estimator=estimator))(gammas)
+    from ._rig import cable_tensions, commanded_lengths, drive_offset, taut_offset_at
+
+    def one(g):
+        c = _with_gamma(template, g)
+        K_T, th = rig_closed_loop_stiffness(rig, c, command, estimator=estimator)
+        b = taut_offset_at(rig, c, command, th, estimator=estimator)
+        L = commanded_lengths(c, command, th, estimator=estimator) + drive_offset(b, rig.offset_share)
+        return {"K_T": K_T, "theta": th, "drive_offset": b, "tensions": cable_tensions(rig, th * jnp.ones(rig.n), L)}
+
+    return jax.vmap(one)(gammas)
 
 
 def tune_gamma_rig(rig: RigPlant, template: Controller, command: LengthCommand, target: float,
@@ -92,6 +113,11 @@ def tune_gamma_rig(rig: RigPlant, template: Controller, command: LengthCommand, 
     ``feasible=False`` with the reachable range in ``message``; so does a set-point whose law
     asks for a negative cable tension with the template's tau2 (the message names the tau2 that
     would hold it; the rig is not simulated then).
+
+    Method: ``grid`` log-spaced gammas bracket the target (the first interval that crosses it),
+    then at most ``iters`` section steps of :data:`GAMMA_BATCH` points each narrow the bracket to
+    1e-9 in log gamma (5 calls on a grid of 33 over 1e-3 .. 1e3), and one more call gives K_T,
+    theta, the drive offset and the tensions at its middle.
     """
     if not (isinstance(target, (int, float)) and math.isfinite(target) and target > 0):
         raise ValueError(f"target: expected a stiffness > 0 [N/m], got {target!r}")
@@ -137,19 +163,25 @@ def tune_gamma_rig(rig: RigPlant, template: Controller, command: LengthCommand, 
         a = b = math.log(gs[j])
     else:
         a, b = math.log(gs[idx[0]]), math.log(gs[idx[0] + 1])
+    # a section search in log gamma: each call evaluates GAMMA_BATCH points inside the bracket (the
+    # same compiled program as the grid), which shrinks it GAMMA_BATCH + 1 times (a bisection of
+    # single points, padded to that batch, shrank it twice per call: 5 calls instead of ~28)
     for _ in range(iters if a != b else 0):
-        m = 0.5 * (a + b)
-        km = float(np.asarray(rig_stiffness_vs_gamma(rig, template, command, np.array([math.exp(m)]), estimator)[0])[0])
-        if km < target:
-            a = m
-        else:
-            b = m
         if b - a < 1e-9:
             break
+        xs = np.linspace(a, b, GAMMA_BATCH + 2)[1:-1]
+        km = np.asarray(rig_stiffness_vs_gamma(rig, template, command, np.exp(xs), estimator)[0])
+        # the bisection's invariant K(a) < target <= K(b) (a NaN counts as not below): the first
+        # point not below the target closes the bracket, the one before it opens it
+        up = np.flatnonzero(~(km < target))
+        j = int(up[0]) if up.size else xs.size
+        a, b = (xs[j - 1] if j > 0 else a), (xs[j] if j < xs.size else b)
     g = math.exp(0.5 * (a + b))
-    Kg, thg = (float(np.asarray(x)[0]) for x in rig_stiffness_vs_gamma(rig, template, command, np.array([g]), estimator))
+    pt = _gamma_points(rig, template, command, np.array([g]), estimator)
+    Kg, thg = float(pt["K_T"][0]), float(pt["theta"][0])
     msg = f"gamma = {g:.6g} gives K_T = {Kg * 1e-3:.6g} N/mm on the rig at {math.degrees(thg):.4g} deg"
-    return RigGammaTuning(g, Kg, target, True, reach, thg, msg, monotone, (gs, K))
+    return RigGammaTuning(g, Kg, target, True, reach, thg, msg, monotone, (gs, K), float(pt["drive_offset"][0]),
+                          tuple(float(x) for x in pt["tensions"][0]))
 
 
 # ---------------------------------------------------------------------------------

@@ -413,6 +413,43 @@ def test_tune_on_the_rig_refuses_a_set_point_whose_law_asks_for_a_negative_tensi
     assert ok.grid[0].size == 9  # simulated: the set-point is held with that tau2*
 
 
+def test_tune_on_the_rig_hits_the_target_and_reports_the_offset_and_tensions_at_its_gamma():
+    # the section search (GAMMA_BATCH points a call) ends on the target, in a handful of calls of
+    # the grid's program; the drive offset and tensions it returns are the rig's own at that gamma
+    # (taut_offset_at and cable_tensions called directly, one by one)
+    from tendon_jax._rig import cable_tensions, commanded_lengths, drive_offset, taut_offset_at
+    from tendon_jax._rig_tune import tune_gamma_rig
+    import tendon_jax._rig_tune as RT
+
+    rig = make_rig(sigma=0.2)
+    command = tj.LengthCommand.paper(L_taut0=0.2485)
+    tpl = tj.paper_controller(math.radians(8), gamma=1.0)
+    calls = []
+    real = RT._gamma_points
+
+    def counting(*a, **k):
+        calls.append(1)
+        return real(*a, **k)
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(RT, "_gamma_points", counting)
+        K_lo, K_hi = (float(RT.rig_stiffness_vs_gamma(rig, tpl, command, np.array([g]))[0][0]) for g in (0.1, 30.0))
+        calls.clear()
+        target = math.sqrt(K_lo * K_hi)
+        res = tune_gamma_rig(rig, tpl, command, target)
+    assert res.feasible and res.K_T == pytest.approx(target, rel=1e-7)
+    assert len(calls) <= 8  # the grid, 5 section steps, the point itself (a bisection took ~30)
+    c = eqx.tree_at(lambda x: x.gamma, tpl, jnp.asarray(res.gamma))
+    ref_K, ref_th = tj.rig_closed_loop_stiffness(rig, c, command)
+    assert res.K_T == pytest.approx(float(ref_K), rel=1e-9) and res.theta_ss == pytest.approx(float(ref_th), abs=1e-12)
+    b = float(taut_offset_at(rig, c, command, ref_th))
+    L = commanded_lengths(c, command, ref_th) + drive_offset(b, rig.offset_share)
+    u = np.asarray(cable_tensions(rig, ref_th * jnp.ones(rig.n), L))
+    assert res.drive_offset == pytest.approx(b, abs=1e-12) and res.tensions == pytest.approx(tuple(u), rel=1e-9)
+    bad = tune_gamma_rig(rig, tpl, command, 1e4 * K_hi)  # beyond what gamma = 1000 reaches
+    assert not bad.feasible and math.isnan(bad.drive_offset) and all(math.isnan(x) for x in bad.tensions)
+
+
 @pytest.mark.parametrize("share", [0.0, 1.0])
 def test_stiffness_at_the_set_point_uses_the_drive_offset_that_holds_it_there(share):
     # at="set_point" linearises at theta* with the small drive offset b that makes theta* a
