@@ -82,6 +82,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--leads", default="1,1.5,2,2.5,3",
                     help="probe E's command leads [samples, multiples of 0.25, >= 0], comma-separated (default: %(default)s)")
     ap.add_argument("--parts", default="ABCDE", help="which probes to run (default: %(default)s; C needs B)")
+    ap.add_argument("--transients", choices=("on", "off"), default="on",
+                    help="fit the statics with the runs' slow transient samples too, as identify does by default "
+                         "since session 24 (off: the model the probes measured in sessions 19-24; default: %(default)s)")
     args = ap.parse_args(argv)
     parts = set(args.parts.upper())
     if not parts or not parts <= set("ABCDE"):
@@ -133,20 +136,30 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"--shifts: {max(shifts)} samples is not shorter than the shortest run "
                  f"({min(len(r.t) for r in runs)} samples)")
     data = tj.load_rig_data(runs, calibration_dir=DATA, open_loop=DATA / "openloop_stiffness_vs_mu.csv",
-                            closed_loop=[(DATA / "closedloop_stiffness_vs_gamma_8deg.csv", 8.0)], tip_reading="position")
+                            closed_loop=[(DATA / "closedloop_stiffness_vs_gamma_8deg.csv", 8.0)], tip_reading="position",
+                            transients=args.transients == "on")
     fit = tj.fit_rig(data, ri.DEFAULT_STRUCTURE)
     command = data.command
     # the kept model as identify makes it (session 23): the commands' lead chosen with the lag and
     # damping, the loop's delay the read-back's minus it
     rig, est, dyn = ri.fit_rig_loop_dynamics(fit.rig, runs, data.estimator)
+    warn = (f"warning: the transients were paired at lead {data.command_lead}, the dynamics chose {dyn['command_lead']} "
+            "(`tendon-jax identify` pairs them again and refits; these probes do not)"
+            if args.transients == "on" and dyn["command_lead"] != data.command_lead else "")
     say("# Probes of the kept rig model's dynamics")
     say()
     say(f"Kept structure ({ri.DEFAULT_STRUCTURE.label}), theta from the tip position; drives' lag "
         f"{dyn['motor_lag_s'] * 1e3:.1f} ms, link damping {dyn['damping']:.3f} N m s/rad, each recorded command applied "
         f"{rig.command_lead} sample(s) before its stamp, replay RMSE {dyn['replay_rmse_deg']:.3f} deg; the read-back "
         f"law: damping term {float(est.damping_scale):+.3f} K_d on a {float(est.velocity_filter):.2f} s filtered "
-        f"velocity, {est.delay} period(s) of loop delay ({data.estimator.delay} as read back). Parts A-C probe this "
-        "model; part D measures the lead itself (sessions 22-23), from the statics' fit at lead 0.")
+        f"velocity, {est.delay} period(s) of loop delay ({data.estimator.delay} as read back). "
+        + (f"Statics fitted with the runs' {len(data.tr_theta)} slow transient samples, each paired with the command in "
+           f"effect (lead {data.command_lead}; `--transients on`, identify's default since session 24). "
+           if len(data.tr_theta) else "Statics fitted without the runs' transients (`--transients off`). ")
+        + "Parts A-C probe this model; part D measures the lead itself (sessions 22-23), from the statics' fit.")
+    if warn:
+        say()
+        say(warn)
 
     # --- A. the approach
     if "A" in parts:
