@@ -155,7 +155,8 @@ def main(argv: list[str] | None = None) -> int:
         f"velocity, {est.delay} period(s) of loop delay ({data.estimator.delay} as read back). "
         + (f"Statics fitted with the runs' {len(data.tr_theta)} slow transient samples, each paired with the command in "
            f"effect (lead {data.command_lead}; `--transients on`, identify's default since session 24). "
-           if len(data.tr_theta) else "Statics fitted without the runs' transients (`--transients off`). ")
+           if len(data.tr_theta) else "Statics fitted without the runs' transients "
+           + ("(`--transients off`). " if args.transients == "off" else "(the runs have no slow transient samples). "))
         + "Parts A-C probe this model; part D measures the lead itself (sessions 22-23), from the statics' fit.")
     if warn:
         say()

@@ -206,17 +206,12 @@ RIG_SETPOINT_NOTE_DEG = 0.5
 def _rig_report(a):
     # K_T, the drive offset that holds theta_ref, the lengths and tensions there and the model's own
     # steady state: one program (eagerly, each solve was dispatched op by op: ~3 s of a warm command)
-    import jax.numpy as jnp
-
-    from ._rig import (cable_tensions, closed_loop_theta, commanded_lengths, drive_offset, rig_closed_loop_stiffness,
-                       taut_offset_at)
+    from ._rig import closed_loop_theta, rig_pushed_point
 
     rig, c, cmd, e = a
-    K_T, th = rig_closed_loop_stiffness(rig, c, cmd, estimator=e)
-    b = taut_offset_at(rig, c, cmd, th, estimator=e)
-    L = commanded_lengths(c, cmd, th, estimator=e) + drive_offset(b, rig.offset_share)
-    return {"K_T": K_T, "th": th, "th_model": closed_loop_theta(rig, c, cmd, estimator=e), "b": b, "L": L,
-            "u": cable_tensions(rig, th * jnp.ones(rig.n), L)}
+    p = rig_pushed_point(rig, c, cmd, estimator=e)
+    return {"K_T": p["K_T"], "th": p["theta"], "th_model": closed_loop_theta(rig, c, cmd, estimator=e),
+            "b": p["drive_offset"], "L": p["lengths"], "u": p["tensions"]}
 
 
 def _rig_point(spec, ctrl, command, est) -> dict:

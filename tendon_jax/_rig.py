@@ -599,18 +599,35 @@ def rig_closed_loop_stiffness(rig: RigPlant, ctrl: Controller, command: LengthCo
 
 @eqx.filter_jit
 def _rig_closed_loop_stiffness_jit(rig, ctrl, command, theta0, at, estimator):
+    p = rig_pushed_point(rig, ctrl, command, theta0, at, estimator)
+    return p["K_T"], p["theta"]
+
+
+def rig_pushed_point(rig: RigPlant, ctrl: Controller, command: LengthCommand, theta0=None, at: str = "set_point",
+                     estimator=None) -> dict:
+    """Where :func:`rig_closed_loop_stiffness` pushes the rig, and what holds it there (traceable).
+
+    ``{"K_T": [N/m], "theta": [rad], "drive_offset": b [m] (:func:`taut_offset_at` at theta*, 0 at
+    ``at="steady_state"``), "lengths": the commanded lengths plus that offset [m], "tensions": the
+    cables' (u1, u2) [N] there}``: one trace for the stiffness command's report and the tuner's
+    points (the offset's Newton solve once).
+    """
     if at == "steady_state":
         th = closed_loop_theta(rig, ctrl, command, theta0, estimator)
         b = jnp.zeros_like(th)
     elif at == "set_point":
         th = jnp.asarray(ctrl.theta_ref)
         b = taut_offset_at(rig, ctrl, command, th, estimator)
+    else:
+        raise ValueError(f"at: expected 'set_point' or 'steady_state', got {at!r}")
     q = th * jnp.ones((rig.n,), th.dtype)
     off = drive_offset(b, rig.offset_share)
     reading = "angle" if estimator is None else estimator.tip_reading
     K = rig_joint_stiffness(rig, q, lambda qq: commanded_lengths(ctrl, command, tracker_theta(rig.robot, qq, reading),
                                                                  estimator=estimator) + off)
-    return _transverse(rig.robot, q, K), th
+    L = commanded_lengths(ctrl, command, th, estimator=estimator) + off
+    return {"K_T": _transverse(rig.robot, q, K), "theta": th, "drive_offset": b, "lengths": L,
+            "tensions": cable_tensions(rig, q, L)}
 
 
 def rig_open_loop_stiffness(rig: RigPlant, mu) -> Float[Array, ""]:

@@ -1661,15 +1661,14 @@ def fit_rig_dynamics(rig: RigPlant, runs, lag_bounds=(0.005, 0.5), damping_bound
     compared as that reading).
 
     ``leads``: the candidate :attr:`~tendon_jax.RigPlant.command_lead` values [samples] (default:
-    the rig's own alone), the commands applied that many samples early. The largest candidate gets
-    the grid and the search (report ``grid_lead``; ``grid_points``/``diverged_grid_points`` are its
-    grid's); each other one a search from that optimum and from the grid's three best points with
-    the lag one sample period longer per sample of lead less (a lead and the drives' lag trade
-    almost one for one: ``experiments/rig_dynamics_probes.py`` part E), and from the optimum itself;
-    those searches run one per CPU core. The lowest replay RMSE is kept (ties to the earlier
-    candidate). Until session 25 each candidate had a grid of its own, the first lead's optimum
-    one more start: on the bundled runs the same optimum at every lead (RMSE to 1e-9), 105 replays
-    instead of 167, ``identify``'s dynamics 14.6 s instead of 24.9 s warm on 2 cores. On the bundled runs
+    the rig's own alone). Each candidate gets the grid and the search on the commands applied that
+    many samples early (the first candidate's optimum one more start: from it alone the search can
+    stall on the lag's bound), and the lowest replay RMSE is kept (ties to the earlier candidate);
+    the candidates after the first are searched concurrently. ``grid_points``/``diverged_grid_points``
+    are the kept candidate's. (Session 25 tried a grid at the largest lead only, the others started
+    from its optimum shifted by the lead: on the bundled runs the same optimum, but on synthetic
+    runs the search from those starts stalled at the lag's bound, 0.0016 deg where the truth
+    replays to 1e-8, ``tests/test_rig_identify.py``: every lead keeps its grid.) On the bundled runs
     ``leads=(0, 1, 2)`` keeps 2: 0.140 against 0.149 and 0.187 deg, and leaving one run out every
     fold chooses 2 (held-out replay RMSE 0.146 against 0.188 deg at 0,
     ``experiments/rig_dynamics_probes.py --parts D``).
@@ -1785,17 +1784,9 @@ def _fit_rig_dynamics_at(rig: RigPlant, runs, lag_bounds, damping_bounds, grid, 
     LL, DD = np.meshgrid(L, D, indexing="ij")
     xs = np.log(np.stack([LL.ravel(), DD.ravel()], axis=1))
     lead_cmds = {k: lead_commands(cmds0, k) for k in leads}
-    # The grid is searched at the largest lead (the read-back delay by default: the causal bound,
-    # where the bundled runs' lead lies and the lag's optimum is inside its bounds). A lead one
-    # sample smaller is the same loop with the drives one sample period slower (lead x period - lag
-    # stays within a few ms: experiments/rig_dynamics_probes.py part E), so each other lead starts
-    # from the gridded lead's best few points with the lag shifted by that many periods, and from
-    # the gridded optimum itself (5 replays instead of a grid of 32 each).
-    order = sorted(leads, key=lambda k: -k)
-    grid_lead = order[0]
-    r_first = raw(xs[0], lead_cmds[grid_lead])  # compile once, before the threads share the program
+    r_first = raw(xs[0], lead_cmds[leads[0]])  # compile once, before the threads share the program
     # the grid's replays on every core (one sequential scan each)
-    raws = [r_first] + _map_on_cores(lambda x: raw(x, lead_cmds[grid_lead]), xs[1:])
+    raws = [r_first] + _map_on_cores(lambda x: raw(x, lead_cmds[leads[0]]), xs[1:])
     # A run whose replay diverges at every grid point (the rig's statics make its step unstable,
     # e.g. a near-rigid cable at that run's tensions) would make every cost non-finite: it is left
     # out and named in the report; a grid point where a kept run diverges costs inf.
@@ -1817,9 +1808,7 @@ def _fit_rig_dynamics_at(rig: RigPlant, runs, lag_bounds, damping_bounds, grid, 
     # forward differences in log space (the Jacobian's two columns, on both cores); a step well
     # above the rounding of the replays in float32 too (1e-5 would be ~80 ulps there)
     fd = max(1e-5, 4.0 * float(np.sqrt(np.finfo(np.dtype(dt)).eps)))
-    period = float(np.median(np.diff(np.asarray(t), axis=1)[m_np[:, 1:] > 0]))  # the runs' sample interval [s]
-
-    def search(k, starts=None, rs=None):
+    def search(k, starts, rs=None):
         # the best start, then the bounded LM, on the commands at lead k: (x, mse, costs of the starts, replays)
         def res(x, cm=lead_cmds[k]):  # the kept runs' scaled residuals at x
             return kept(raw(x, cm))
@@ -1838,23 +1827,19 @@ def _fit_rig_dynamics_at(rig: RigPlant, runs, lag_bounds, damping_bounds, grid, 
             x, mse = starts[i], float(c[i])
         return x, mse, c, int(c.size + evals + 2 * jacs)
 
-    def shifted(x, k):  # the lag one sample period longer per sample of lead less than the grid's
-        lag = max(math.exp(x[0]) + (grid_lead - k) * period, lag_bounds[0])
-        return np.array([math.log(min(lag, lag_bounds[1])), x[1]])
-
-    x_grid, mse, c, replays = search(grid_lead, list(xs), [kept(rr) for rr in raws])
-    diverged = int(np.sum(~np.isfinite(c)))
-    near = [xs[j] for j in np.argsort(c)[:3]]
-    found = {grid_lead: (x_grid, mse)}
-    # the other leads' searches are independent: one per core (each replay runs on one)
-    others = order[1:]
-    for k, (x, mse, _, n) in zip(others, _map_on_cores(
-            lambda k: search(k, [shifted(x_grid, k), x_grid] + [shifted(x, k) for x in near]), others)):
-        found[k] = (x, mse)
+    x_first, mse, c, replays = search(leads[0], list(xs), [kept(rr) for rr in raws])
+    found = {leads[0]: (x_first, mse, int(np.sum(~np.isfinite(c))))}
+    # each other lead its own grid (a lead moves the valley, and its optimum can trade lag against
+    # damping elsewhere: from the first lead's optimum, or from it shifted by the lead, the search
+    # can stall on a bound), and the first lead's optimum beside it. Those searches are independent:
+    # they run concurrently (each grid spread over the cores, each search's replays on one)
+    others = leads[1:]
+    for k, (x, mse, c, n) in zip(others, _map_on_cores(lambda k: search(k, list(xs) + [x_first]), others)):
+        found[k] = (x, mse, int(np.sum(~np.isfinite(c[:len(xs)]))))
         replays += n
     by_lead = {k: found[k][1] for k in leads}
     lead = min(leads, key=lambda k: (by_lead[k], leads.index(k)))  # the lowest RMSE; ties: the earlier in ``leads``
-    x, mse = found[lead]
+    x, mse, diverged = found[lead]
     lag, Dv = float(math.exp(x[0])), float(math.exp(x[1]))
     at_bound = [name for name, v, (lo, hi) in (("motor_lag", lag, lag_bounds), ("damping", Dv, damping_bounds))
                 if v < lo * 1.05 or v > hi / 1.05]
@@ -1870,7 +1855,7 @@ def _fit_rig_dynamics_at(rig: RigPlant, runs, lag_bounds, damping_bounds, grid, 
                                           else math.inf for k in leads},
                  "at_bound": at_bound, "replays": replays,
                  "excluded_runs": [r.name for r, k in zip(runs, keep) if not k],
-                 "diverged_grid_points": diverged, "grid_points": len(xs), "grid_lead": grid_lead}
+                 "diverged_grid_points": diverged, "grid_points": len(xs)}
 
 
 def fit_rig_controller(runs, gains, n: int = 6, delays=(1, 2), filters=(0.0, 0.1, 0.2, 0.5, 1.0),

@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._control import Controller, equilibrium_tensions, is_feasible, min_feasible_tau2
-from ._rig import LengthCommand, RigPlant, final_window, rig_closed_loop, rig_closed_loop_stiffness
+from ._rig import LengthCommand, RigPlant, final_window, rig_closed_loop
 
 
 @dataclasses.dataclass
@@ -61,8 +61,8 @@ def rig_stiffness_vs_gamma(rig: RigPlant, template: Controller, command: LengthC
 
     Host side (not traceable: ``gammas`` and the results pass through numpy); a scalar gamma
     is one point, shape ``(1,)``. ``gammas`` is padded (its last value repeated) to a power of two of at least
-    :data:`GAMMA_BATCH`, so that every call up to that many gammas (a grid, then a bisection's
-    single points) is one compiled program (on the command line, with its cache on, also kept as
+    :data:`GAMMA_BATCH`, so that every call up to that many gammas (a tuning's grid, its section
+    steps and its final point) is one compiled program (on the command line, with its cache on, also kept as
     a traced artefact: a repeated ``tune`` skips tracing it)."""
     p = _gamma_points(rig, template, command, gammas, estimator)
     return jnp.asarray(p["K_T"]), jnp.asarray(p["theta"])
@@ -85,20 +85,21 @@ def _gamma_points(rig: RigPlant, template: Controller, command: LengthCommand, g
     return {k: np.asarray(v)[:m] for k, v in out.items()}
 
 
+#: :func:`tune_gamma_rig` returns a gamma only where the rig's K_T there is the target to this
+#: relative tolerance (the bracket ends 1e-9 wide in log gamma: far tighter where K_T is smooth)
+TARGET_RTOL = 1e-6
+
 #: :func:`rig_stiffness_vs_gamma` evaluates at least this many gammas per call (one compiled
-#: program for a tuning's grid and its bisection; ~3 ms a call once compiled)
+#: program for a tuning's grid, its section steps and its point; ~3 ms a call once compiled)
 GAMMA_BATCH = 64
 
 
 def _stiffness_vs_gamma(rig, template, command, gammas, estimator):
-    from ._rig import cable_tensions, commanded_lengths, drive_offset, taut_offset_at
+    from ._rig import rig_pushed_point
 
     def one(g):
-        c = _with_gamma(template, g)
-        K_T, th = rig_closed_loop_stiffness(rig, c, command, estimator=estimator)
-        b = taut_offset_at(rig, c, command, th, estimator=estimator)
-        L = commanded_lengths(c, command, th, estimator=estimator) + drive_offset(b, rig.offset_share)
-        return {"K_T": K_T, "theta": th, "drive_offset": b, "tensions": cable_tensions(rig, th * jnp.ones(rig.n), L)}
+        p = rig_pushed_point(rig, _with_gamma(template, g), command, estimator=estimator)
+        return {k: p[k] for k in ("K_T", "theta", "drive_offset", "tensions")}
 
     return jax.vmap(one)(gammas)
 
@@ -116,8 +117,11 @@ def tune_gamma_rig(rig: RigPlant, template: Controller, command: LengthCommand, 
 
     Method: ``grid`` log-spaced gammas bracket the target (the first interval that crosses it),
     then at most ``iters`` section steps of :data:`GAMMA_BATCH` points each narrow the bracket to
-    1e-9 in log gamma (5 calls on a grid of 33 over 1e-3 .. 1e3), and one more call gives K_T,
-    theta, the drive offset and the tensions at its middle.
+    1e-9 in log gamma (5 calls on a grid of 33 over 1e-3 .. 1e3; points without a K_T, where the
+    loop has no stable equilibrium, stay inside the bracket), and one more call gives K_T, theta,
+    the drive offset and the tensions at its middle. That gamma is returned only when its K_T is
+    the target within :data:`TARGET_RTOL` (else ``feasible=False``: K_T(gamma) jumps over the
+    target, or has no value, inside the bracket).
     """
     if not (isinstance(target, (int, float)) and math.isfinite(target) and target > 0):
         raise ValueError(f"target: expected a stiffness > 0 [N/m], got {target!r}")
@@ -171,18 +175,30 @@ def tune_gamma_rig(rig: RigPlant, template: Controller, command: LengthCommand, 
             break
         xs = np.linspace(a, b, GAMMA_BATCH + 2)[1:-1]
         km = np.asarray(rig_stiffness_vs_gamma(rig, template, command, np.exp(xs), estimator)[0])
-        # the bisection's invariant K(a) < target <= K(b) (a NaN counts as not below): the first
-        # point not below the target closes the bracket, the one before it opens it
-        up = np.flatnonzero(~(km < target))
-        j = int(up[0]) if up.size else xs.size
-        a, b = (xs[j - 1] if j > 0 else a), (xs[j] if j < xs.size else b)
+        # the grid's invariant K(a) <= target <= K(b), both points with a K_T (finite, > 0): the
+        # first such point at or above the target closes the bracket, the last one below it before
+        # that opens it; points without a K_T (no stable equilibrium) stay inside
+        good = np.isfinite(km) & (km > 0)
+        above = np.flatnonzero(good & (km >= target))
+        j = int(above[0]) if above.size else xs.size
+        below = np.flatnonzero(good[:j] & (km[:j] < target))
+        a2, b2 = (xs[below[-1]] if below.size else a), (xs[j] if j < xs.size else b)
+        if (a2, b2) == (a, b):  # every point inside lacks a K_T: nothing narrows it
+            break
+        a, b = a2, b2
     g = math.exp(0.5 * (a + b))
     pt = _gamma_points(rig, template, command, np.array([g]), estimator)
     Kg, thg = float(pt["K_T"][0]), float(pt["theta"][0])
+    if not (math.isfinite(Kg) and abs(Kg - target) <= TARGET_RTOL * target):
+        msg = (f"target K_T = {target * 1e-3:.4g} N/mm is not reached on this rig at theta_ref = "
+               f"{math.degrees(float(template.theta_ref)):.4g} deg although it lies inside the range searched "
+               f"([{reach[0] * 1e-3:.4g}, {reach[1] * 1e-3:.4g}] N/mm): K_T(gamma) jumps over it or has no value between "
+               f"gamma = {math.exp(a):.6g} and {math.exp(b):.6g} (K_T there {Kg * 1e-3:.4g} N/mm; a loop without a stable "
+               "equilibrium there)")
+        return RigGammaTuning(math.nan, math.nan, target, False, reach, math.nan, msg, monotone, (gs, K))
     msg = f"gamma = {g:.6g} gives K_T = {Kg * 1e-3:.6g} N/mm on the rig at {math.degrees(thg):.4g} deg"
     return RigGammaTuning(g, Kg, target, True, reach, thg, msg, monotone, (gs, K), float(pt["drive_offset"][0]),
                           tuple(float(x) for x in pt["tensions"][0]))
-
 
 # ---------------------------------------------------------------------------------
 # K_d for a transient spec, on the rig as it ran

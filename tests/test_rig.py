@@ -415,15 +415,15 @@ def test_tune_on_the_rig_refuses_a_set_point_whose_law_asks_for_a_negative_tensi
 
 def test_tune_on_the_rig_hits_the_target_and_reports_the_offset_and_tensions_at_its_gamma():
     # the section search (GAMMA_BATCH points a call) ends on the target, in a handful of calls of
-    # the grid's program; the drive offset and tensions it returns are the rig's own at that gamma
-    # (taut_offset_at and cable_tensions called directly, one by one)
-    from tendon_jax._rig import cable_tensions, commanded_lengths, drive_offset, taut_offset_at
-    from tendon_jax._rig_tune import tune_gamma_rig
+    # the grid's program; the drive offset and tensions it returns are those the stiffness
+    # command reports at that gamma (its own program, _rig_report)
     import tendon_jax._rig_tune as RT
+    from tendon_jax._cli_analysis import _rig_report
 
     rig = make_rig(sigma=0.2)
     command = tj.LengthCommand.paper(L_taut0=0.2485)
     tpl = tj.paper_controller(math.radians(8), gamma=1.0)
+    est = tj.Estimator(position_gain=2.0)
     calls = []
     real = RT._gamma_points
 
@@ -433,21 +433,48 @@ def test_tune_on_the_rig_hits_the_target_and_reports_the_offset_and_tensions_at_
 
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(RT, "_gamma_points", counting)
-        K_lo, K_hi = (float(RT.rig_stiffness_vs_gamma(rig, tpl, command, np.array([g]))[0][0]) for g in (0.1, 30.0))
+        K_lo, K_hi = (float(RT.rig_stiffness_vs_gamma(rig, tpl, command, np.array([g]), est)[0][0]) for g in (0.1, 30.0))
         calls.clear()
         target = math.sqrt(K_lo * K_hi)
-        res = tune_gamma_rig(rig, tpl, command, target)
-    assert res.feasible and res.K_T == pytest.approx(target, rel=1e-7)
+        res = RT.tune_gamma_rig(rig, tpl, command, target, estimator=est)
+    assert res.feasible and res.K_T == pytest.approx(target, rel=RT.TARGET_RTOL)
     assert len(calls) <= 8  # the grid, 5 section steps, the point itself (a bisection took ~30)
-    c = eqx.tree_at(lambda x: x.gamma, tpl, jnp.asarray(res.gamma))
-    ref_K, ref_th = tj.rig_closed_loop_stiffness(rig, c, command)
-    assert res.K_T == pytest.approx(float(ref_K), rel=1e-9) and res.theta_ss == pytest.approx(float(ref_th), abs=1e-12)
-    b = float(taut_offset_at(rig, c, command, ref_th))
-    L = commanded_lengths(c, command, ref_th) + drive_offset(b, rig.offset_share)
-    u = np.asarray(cable_tensions(rig, ref_th * jnp.ones(rig.n), L))
-    assert res.drive_offset == pytest.approx(b, abs=1e-12) and res.tensions == pytest.approx(tuple(u), rel=1e-9)
-    bad = tune_gamma_rig(rig, tpl, command, 1e4 * K_hi)  # beyond what gamma = 1000 reaches
+    ref = _rig_report((rig, eqx.tree_at(lambda x: x.gamma, tpl, jnp.asarray(res.gamma)), command, est))
+    assert res.K_T == pytest.approx(float(ref["K_T"]), rel=1e-9)
+    assert res.drive_offset == pytest.approx(float(ref["b"]), abs=1e-12) and abs(res.drive_offset) > 0
+    assert res.tensions == pytest.approx(tuple(float(x) for x in ref["u"]), rel=1e-9)
+    bad = RT.tune_gamma_rig(rig, tpl, command, 1e4 * K_hi, estimator=est)  # beyond what gamma = 1000 reaches
     assert not bad.feasible and math.isnan(bad.drive_offset) and all(math.isnan(x) for x in bad.tensions)
+
+
+def _synthetic_k(k_of_g):
+    # a stand-in for the rig's program: K_T(gamma) [N/m] given, the rest zeros
+    def points(rig, template, command, gammas, estimator=None):
+        g = np.atleast_1d(np.asarray(gammas, float))
+        return {"K_T": k_of_g(g), "theta": np.zeros_like(g), "drive_offset": np.zeros_like(g),
+                "tensions": np.zeros((g.size, 2))}
+    return points
+
+
+def test_tune_on_the_rig_brackets_around_gammas_without_a_stiffness_and_refuses_a_jump():
+    # K_T(gamma) = 100 gamma + 200 N/m, without a value (no stable equilibrium) on 1.8 < gamma < 1.94,
+    # inside the grid's bracket (1.54, 2.37) of the target 400 (gamma = 2): the search keeps those
+    # points inside its bracket and ends at 2 (closing the bracket at the first of them, as a
+    # bisection that counted NaN as "not below" did, would end at 1.8 with K_T 380). K_T that jumps
+    # over the target (400 -> 500 at gamma = 2) is refused, naming where.
+    import tendon_jax._rig_tune as RT
+
+    tpl = tj.paper_controller(math.radians(8), gamma=1.0)
+    gap = _synthetic_k(lambda g: np.where((g > 1.8) & (g < 1.94), np.nan, 100.0 * g + 200.0))
+    jump = _synthetic_k(lambda g: 100.0 * g + np.where(g < 2.0, 200.0, 300.0))
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(RT, "_gamma_points", gap)
+        res = RT.tune_gamma_rig(None, tpl, None, 400.0)
+        assert res.feasible and res.gamma == pytest.approx(2.0, rel=1e-8) and res.K_T == pytest.approx(400.0, rel=1e-9)
+        mp.setattr(RT, "_gamma_points", jump)
+        res = RT.tune_gamma_rig(None, tpl, None, 450.0)
+    assert not res.feasible and math.isnan(res.gamma) and "jumps over it" in res.message
+    assert "gamma = 2" in res.message  # the bracket closed on the jump
 
 
 @pytest.mark.parametrize("share", [0.0, 1.0])
