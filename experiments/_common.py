@@ -52,6 +52,16 @@ RATE_HZ = 18.0
 NOISE_DEG = 0.02
 
 
+def transients_lead_warning(data, dyn, what: str) -> str:
+    """The warning when ``data``'s transients were paired at another command lead than the runs'
+    dynamics chose (``dyn``: :func:`tendon_jax.fit_rig_loop_dynamics`' report), else ``""``;
+    ``what``: the script's own name for what it does not redo (``identify`` pairs again and refits)."""
+    if not len(data.tr_theta) or dyn["command_lead"] == data.command_lead:
+        return ""
+    return (f"warning: the transients were paired at lead {data.command_lead}, the dynamics chose {dyn['command_lead']} "
+            f"(`tendon-jax identify` pairs them again and refits; {what} not)")
+
+
 def load_runs():
     """The nine bundled runs as :class:`tendon_jax.io.Run` (SI), in :data:`RUNS` order."""
     from tendon_jax.io import read_run

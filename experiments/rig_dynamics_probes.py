@@ -120,7 +120,7 @@ def main(argv: list[str] | None = None) -> int:
     import numpy as np
 
     import tendon_jax as tj
-    from experiments._common import DATA, load_runs
+    from experiments._common import DATA, load_runs, transients_lead_warning
     from tendon_jax import _rig, _rig_identify as ri
 
     lines: list[str] = []
@@ -143,9 +143,7 @@ def main(argv: list[str] | None = None) -> int:
     # the kept model as identify makes it (session 23): the commands' lead chosen with the lag and
     # damping, the loop's delay the read-back's minus it
     rig, est, dyn = ri.fit_rig_loop_dynamics(fit.rig, runs, data.estimator)
-    warn = (f"warning: the transients were paired at lead {data.command_lead}, the dynamics chose {dyn['command_lead']} "
-            "(`tendon-jax identify` pairs them again and refits; these probes do not)"
-            if args.transients == "on" and dyn["command_lead"] != data.command_lead else "")
+    warn = transients_lead_warning(data, dyn, "these probes do")
     say("# Probes of the kept rig model's dynamics")
     say()
     say(f"Kept structure ({ri.DEFAULT_STRUCTURE.label}), theta from the tip position; drives' lag "

@@ -78,7 +78,7 @@ def main(argv: list[str] | None = None) -> int:
     import numpy as np
 
     import tendon_jax as tj
-    from experiments._common import DATA, load_runs
+    from experiments._common import DATA, load_runs, transients_lead_warning
     from tendon_jax._rig_identify import (
         CANDIDATES, COMMON_OFFSET_CANDIDATES, DEFAULT_STRUCTURE, PROGRESSIVE_CANDIDATES, SENSOR_OFFSET_CANDIDATES, SLACK_ANTAGONIST_CANDIDATES, TWO_KNEE_CANDIDATES, Structure, anchor_scores, compare_structures, fit_rig_loop_dynamics, load_rig_data,
         closed_loop_behaviour, gains_as_run, paper_controller, predict, replay_runs, runs_rate, select, sensor_setup, tension_model_scores,
@@ -136,9 +136,9 @@ def main(argv: list[str] | None = None) -> int:
     fit = best["_fit"]
     # the dynamics and the recorded commands' time alignment (which sets the loop's own delay)
     rig, loop_est, dyn = fit_rig_loop_dynamics(fit.rig, runs, data.estimator)
-    if args.transients == "on" and dyn["command_lead"] != data.command_lead:
-        print(f"warning: the transients were paired at lead {data.command_lead}, the dynamics chose "
-              f"{dyn['command_lead']} (`tendon-jax identify` pairs them again and refits; this comparison does not)")
+    warn = transients_lead_warning(data, dyn, "this comparison does")
+    if warn:
+        print(warn)
     # every structure's closed loops as the runs ran them, with its own dynamics from the runs'
     # trajectories (reported beside the comparison; not used to select)
     kept_traces = None

@@ -357,8 +357,6 @@ def cmd_stiffness(args) -> int:
 
 
 def _rig_tune(args, spec, template, command) -> int:
-    import numpy as np
-
     from ._rig_tune import tune_gamma_rig
 
     t0 = time.perf_counter()

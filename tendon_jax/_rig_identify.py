@@ -1664,8 +1664,8 @@ def fit_rig_dynamics(rig: RigPlant, runs, lag_bounds=(0.005, 0.5), damping_bound
     the rig's own alone). Each candidate gets the grid and the search on the commands applied that
     many samples early (the first candidate's optimum one more start: from it alone the search can
     stall on the lag's bound), and the lowest replay RMSE is kept (ties to the earlier candidate);
-    the candidates after the first are searched concurrently. ``grid_points``/``diverged_grid_points``
-    are the kept candidate's. (Session 25 tried a grid at the largest lead only, the others started
+    each candidate costs about one more fit. ``grid_points``/``diverged_grid_points`` are the kept
+    candidate's. (Session 25 tried a grid at the largest lead only, the others started
     from its optimum shifted by the lead: on the bundled runs the same optimum, but on synthetic
     runs the search from those starts stalled at the lag's bound, 0.0016 deg where the truth
     replays to 1e-8, ``tests/test_rig_identify.py``: every lead keeps its grid.) On the bundled runs
@@ -1831,10 +1831,9 @@ def _fit_rig_dynamics_at(rig: RigPlant, runs, lag_bounds, damping_bounds, grid, 
     found = {leads[0]: (x_first, mse, int(np.sum(~np.isfinite(c))))}
     # each other lead its own grid (a lead moves the valley, and its optimum can trade lag against
     # damping elsewhere: from the first lead's optimum, or from it shifted by the lead, the search
-    # can stall on a bound), and the first lead's optimum beside it. Those searches are independent:
-    # they run concurrently (each grid spread over the cores, each search's replays on one)
-    others = leads[1:]
-    for k, (x, mse, c, n) in zip(others, _map_on_cores(lambda k: search(k, list(xs) + [x_first]), others)):
+    # can stall on a bound), and the first lead's optimum beside it
+    for k in leads[1:]:
+        x, mse, c, n = search(k, list(xs) + [x_first])
         found[k] = (x, mse, int(np.sum(~np.isfinite(c[:len(xs)]))))
         replays += n
     by_lead = {k: found[k][1] for k in leads}
@@ -1851,8 +1850,8 @@ def _fit_rig_dynamics_at(rig: RigPlant, runs, lag_bounds, damping_bounds, grid, 
         out = dataclasses.replace(out, command_lead=lead)
     return out, {"motor_lag_s": lag, "damping": Dv, "replay_rmse_deg": math.degrees(math.sqrt(mse)),
                  "command_lead": lead,
-                 "lead_replay_rmse_deg": {str(k): math.degrees(math.sqrt(by_lead[k])) if math.isfinite(by_lead[k])
-                                          else math.inf for k in leads},
+                 "lead_replay_rmse_deg": {str(k): math.degrees(math.sqrt(v)) if math.isfinite(v) else math.inf
+                                          for k, v in by_lead.items()},
                  "at_bound": at_bound, "replays": replays,
                  "excluded_runs": [r.name for r, k in zip(runs, keep) if not k],
                  "diverged_grid_points": diverged, "grid_points": len(xs)}

@@ -200,6 +200,7 @@ def tune_gamma_rig(rig: RigPlant, template: Controller, command: LengthCommand, 
     return RigGammaTuning(g, Kg, target, True, reach, thg, msg, monotone, (gs, K), float(pt["drive_offset"][0]),
                           tuple(float(x) for x in pt["tensions"][0]))
 
+
 # ---------------------------------------------------------------------------------
 # K_d for a transient spec, on the rig as it ran
 # ---------------------------------------------------------------------------------
