@@ -16,23 +16,25 @@ from .cli import CliError, check_model, finite_float, load_robot, nonneg_float, 
 def _stiffness_report(robot, ctrl):
     """K_T, kappa1, kappa2 and the tip stiffness at the closed-loop equilibrium, in one compiled program.
 
-    One jit unit with one root find: K_T and its slope in gamma (implicit differentiation, as
-    :func:`~tendon_jax.kappa_linearisation`) come from one ``value_and_grad`` whose auxiliary
+    One jit unit with one root find (plain Newton steps, ``_stiffness._settled_equilibrium``): K_T
+    and its slope in gamma (implicit differentiation through one Newton correction, the derivative
+    of :func:`~tendon_jax.kappa_linearisation`) come from one ``value_and_grad`` whose auxiliary
     output is the tip stiffness itself, instead of two separately traced and compiled solves
     (and the persistent cache keeps the executable for the next call).
     """
     import equinox as eqx
     import jax
 
-    from ._stiffness import closed_loop_tip_stiffness
+    import jax.numpy as jnp
 
     from ._cli_cache import cached_program
+    from ._stiffness import _settled_tip_stiffness
 
     def report(args):
         r, c = args
 
         def kt(g):
-            st = closed_loop_tip_stiffness(r, eqx.tree_at(lambda cc: cc.gamma, c, g))
+            st = _settled_tip_stiffness(r, eqx.tree_at(lambda cc: cc.gamma, c, g), jnp.zeros((2,), c.gamma.dtype))
             return st.K_T, st
 
         (val, st), slope = jax.value_and_grad(kt, has_aux=True)(c.gamma)

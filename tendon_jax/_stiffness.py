@@ -249,6 +249,46 @@ def _equilibrium(sol, fn, args, robot, u) -> Equilibrium:
     )
 
 
+def _newton(F, q0, rtol, atol, max_steps: int):
+    # F(q) = 0 by plain Newton steps from q0 in one lax.while_loop, without derivatives (callers
+    # stop gradients and differentiate the root by one Newton correction, _settled_equilibrium).
+    # ok: the last step was within atol + rtol |q| in every component, inside max_steps, q finite.
+    def body(s):
+        q, k, _, _ = s
+        dq = jnp.linalg.solve(jax.jacfwd(F)(q), F(q))
+        q_new = q - dq
+        return q_new, k + 1, jnp.all(jnp.abs(dq) <= atol + rtol * jnp.abs(q_new)), jnp.all(jnp.isfinite(q_new))
+
+    def cond(s):
+        _, k, done, finite = s
+        return (k < max_steps) & ~done & finite
+
+    q, _, done, finite = jax.lax.while_loop(cond, body, (q0, jnp.asarray(0), jnp.asarray(False), jnp.asarray(True)))
+    return q, done & finite
+
+
+def _settled_equilibrium(plant: Robot, ctrl: Controller, f, max_steps: int = 64):
+    """The closed-loop rest state near q_star as a small traced program: ``(q, ok)``.
+
+    What :func:`closed_loop_equilibrium` solves, by plain Newton steps in one ``lax.while_loop``
+    (:func:`_newton`, at :func:`_default_tols`), then one Newton correction that carries the
+    derivatives: from the stopped root q0, q = q0 - J(q0)^-1 F(q0) with J held, so dq = -J^-1 dF,
+    the implicit-function derivative (first order; exact at the root). Where the solve fails
+    (``ok`` False) the correction starts from q_star, so no NaN reaches the linear solve. For the
+    command line's programs (``stiffness``, ``tune``): optimistix's Newton, with its linear solver,
+    error and adjoint machinery, traced ~0.5 s longer and is an import of its own (~0.3 s).
+    """
+    dtype = _dtype_of(ctrl.theta_ref, plant.alpha1)
+    rtol, atol = _default_tols(dtype)
+    stop = jax.lax.stop_gradient
+    p0, c0, f0 = stop(plant), stop(ctrl), stop(f)
+    q_root, ok = _newton(lambda q: closed_loop_static_force(p0, c0, q, f0), c0.q_ref.astype(dtype), rtol, atol,
+                         max_steps)
+    q0 = stop(jnp.where(ok, q_root, c0.q_ref.astype(dtype)))
+    F = lambda q: closed_loop_static_force(plant, ctrl, q, f)  # noqa: E731
+    return q0 - jnp.linalg.solve(stop(jax.jacfwd(F)(q0)), F(q0)), ok
+
+
 # ---------------------------------------------------------------------------------
 # Stiffness matrices
 # ---------------------------------------------------------------------------------
@@ -402,6 +442,14 @@ def _closed_loop_tip_stiffness(plant, ctrl, f):
     eq = closed_loop_equilibrium(plant, ctrl, f)
     K = closed_loop_joint_stiffness(plant, ctrl, eq.q, f)
     return tip_stiffness(plant, eq.q, K, eq.u)
+
+
+def _settled_tip_stiffness(plant, ctrl, f):
+    # closed_loop_tip_stiffness on the small traced solve (_settled_equilibrium; the command line's
+    # ``stiffness``): first derivatives alike, NaN where the solve fails (as the CLI's error mode)
+    q, ok = _settled_equilibrium(plant, ctrl, f)
+    q = jnp.where(ok, q, jnp.nan)
+    return tip_stiffness(plant, q, closed_loop_joint_stiffness(plant, ctrl, q, f), closed_loop_tensions(ctrl, q))
 
 
 def transverse_stiffness(plant: Robot, ctrl: Controller) -> Float[Array, ""]:

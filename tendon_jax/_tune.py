@@ -39,9 +39,7 @@ from ._trajectory import Trajectory
 
 if TYPE_CHECKING:
     from ._simulate import SolverOptions
-from ._stiffness import (
-    closed_loop_equilibrium, closed_loop_joint_stiffness, closed_loop_static_force, tip_stiffness, transverse_stiffness,
-)
+from ._stiffness import _settled_equilibrium, closed_loop_joint_stiffness, tip_stiffness, transverse_stiffness
 
 __all__ = [
     "GammaTuning",
@@ -123,14 +121,10 @@ def _kt_report(plant, ctrl, log_gamma):
     def kt(lg):
         c = _with(ctrl, gamma=jnp.exp(lg))
         # The root find runs without derivatives; a failed solve (NaN or a diverged Newton) is
-        # replaced by q_star, so that no NaN reaches a linear solve (lineax refuses them), and
-        # reported as not ok. One differentiable Newton correction from the stopped root gives
-        # the implicit-function derivative dq/dlog(gamma) = -J^-1 dF/dlog(gamma) exactly.
-        eq = closed_loop_equilibrium(plant, jax.lax.stop_gradient(c), throw=False)
-        ok = eq.ok & jnp.all(jnp.isfinite(eq.q))
-        q0 = jax.lax.stop_gradient(jnp.where(ok, eq.q, c.q_ref))
-        F = lambda q: closed_loop_static_force(plant, c, q, jnp.zeros((2,), q.dtype))  # noqa: E731
-        q = q0 - jnp.linalg.solve(jax.lax.stop_gradient(jax.jacfwd(F)(q0)), F(q0))
+        # reported as not ok and corrected from q_star, so that no NaN reaches a linear solve. The
+        # one differentiable Newton correction from the stopped root gives the implicit-function
+        # derivative dq/dlog(gamma) = -J^-1 dF/dlog(gamma) exactly.
+        q, ok = _settled_equilibrium(plant, c, jnp.zeros((2,), c.theta_ref.dtype))
         K = closed_loop_joint_stiffness(plant, c, q)
         out = control_law(c, q, jnp.zeros_like(q))
         st = tip_stiffness(plant, q, K, out.u)
