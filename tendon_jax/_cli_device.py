@@ -540,7 +540,7 @@ def cmd_run(args) -> int:
               f"clock: {'virtual' if args.fast else 'real time'}")
     if summary.faults:
         print(f"tendon-jax: run stopped safely: {summary.stop_reason} (stage {summary.stage}); "
-              f"drives {'disabled' if summary.disabled else 'NOT disabled'}", file=sys.stderr)
+              f"drives {'disabled' if summary.disabled else 'NOT confirmed off: check them'}", file=sys.stderr)
     return summary.exit_code
 
 

@@ -28,6 +28,7 @@ from tendon_jax.device import (
     theta_from_pose,
 )
 from tendon_jax.device import _xm430 as xm430
+from tendon_jax.device._dynamixel import TORQUE_OFF_TRIES
 from tendon_jax.device._aurora import pose_for_theta
 from tendon_jax.device._fakes import (
     ADDR,
@@ -302,14 +303,14 @@ def test_drive_configures_the_bus_in_the_right_order():
     drive, ph, port = _drive(watchdog=0.1)
     # the current cap is the tension limit: 1.5 u_max r / k_t = 0.168 A (not 1 A = ~178 N)
     units = drive.current_units
-    assert units == round(1.5 * 20.0 * 0.010 / xm430.XM430_W350_KT / xm430.CURRENT_UNIT) == 63
+    assert units == (round(1.5 * 20.0 * 0.010 / xm430.XM430_W350_KT / xm430.CURRENT_UNIT),) * 2 == (63, 63)
     with drive:
         assert port.is_open and port.baudrate == 1_000_000
         for i in (1, 2):
             m = ph.motors[i]
             assert m.get("Operating Mode") == 5  # e-manual: current-based position
-            assert m.get("Current Limit") == units
-            assert m.get("Goal Current") == units
+            assert m.get("Current Limit") == units[i - 1]
+            assert m.get("Goal Current") == units[i - 1]
             assert m.torque and m.get("Bus Watchdog") == 5  # 100 ms in 20 ms units
             # Indirect Address 1..8 map Hardware Error, Present Current, Present Position, Bus Watchdog
             assert [m.get(f"Indirect Address {k + 1}") for k in range(8)] == [70, 126, 127, 132, 133, 134, 135, 98]
@@ -323,7 +324,7 @@ def test_drive_configures_the_bus_in_the_right_order():
         # positions as goals (no jump), then torque on per drive
         syncs = [(op, ids, a, v) for op, ids, a, v in ph.packets if op.startswith("sync")]
         assert syncs == [("sync_read", (1, 2), ADDR["Indirect Data 1"], 8),
-                         ("sync_write", (1, 2), ADDR["Goal Current"], (units, units)),
+                         ("sync_write", (1, 2), ADDR["Goal Current"], units),
                          ("sync_read", (1, 2), ADDR["Indirect Data 1"], 8),
                          ("sync_write", (1, 2), ADDR["Goal Position"], (2048, 1000))]
         first_on = next(k for k, pk in enumerate(ph.packets) if pk[0] == "write1" and pk[2:] == (ADDR["Torque Enable"], 1))
@@ -341,7 +342,28 @@ def test_drive_configures_the_bus_in_the_right_order():
         np.testing.assert_allclose(tensions, [3.0, 1.0], atol=436.4 * drive.calibration[0].metres_per_pulse)
         np.testing.assert_allclose(lengths, [(111 - 3.0) / 436.4, (111 - 1.0) / 436.4], atol=2e-5)
     assert not ph.motors[1].torque and not ph.motors[2].torque and not port.is_open
-    assert ph.packets[-1][0:3] == ("write1", 2, ADDR["Torque Enable"]) and ph.packets[-1][3] == 0
+    # the last drive's torque off, then read back (a lost reply is not taken for done)
+    assert ph.packets[-2] == ("write1", 2, ADDR["Torque Enable"], 0) and ph.packets[-1][:3] == ("read1", 2, ADDR["Torque Enable"])
+
+
+def test_each_drive_caps_the_tension_of_its_own_spool():
+    """A 5 mm spool beside a 10 mm one: each drive's current cap is 1.5 u_max r_i / k_t (one cap
+    from the larger spool let the smaller one pull ~60 N at u_max = 20 N)."""
+    ph = FakePacketHandler({1: FakeXM430(), 2: FakeXM430(position=1000)})
+    cal = (DriveCalibration(), DriveCalibration(zero_position=1000, direction=-1, spool_radius=0.005))
+    kw = dict(port_handler=FakePortHandler(), packet_handler=ph, group_sync_write=FakeGroupSyncWrite,
+              group_sync_read=FakeGroupSyncRead, clock=VirtualClock(), zeroing="none")  # the 5 mm spool's window spans > 1 turn
+    drive = DynamixelCableDrive("/dev/ttyFAKE0", calibration=cal, **kw)
+    assert drive.current_units == (63, 31)
+    for i, r in ((0, 0.010), (1, 0.005)):  # the tension each cap allows, at most 1.5 u_max
+        assert drive.current_limit[i] * xm430.XM430_W350_KT / r <= 1.5 * 20.0 * (1 + 1e-2)
+    with drive:
+        assert [ph.motors[i].get("Current Limit") for i in (1, 2)] == [63, 31]
+        assert [ph.motors[i].get("Goal Current") for i in (1, 2)] == [63, 31]
+    # one current for both: refused above the smaller spool's cap, naming that cable
+    with pytest.raises(ValueError, match=r"cable 2 \(spool radius 5 mm\) pull 60 N"):
+        DynamixelCableDrive("/dev/ttyFAKE0", calibration=cal, current_limit=0.168, **kw)
+    assert DynamixelCableDrive("/dev/ttyFAKE0", calibration=cal, current_limit=0.08, **kw).current_units == (30, 30)
 
 
 def test_drive_without_sync_configures_and_talks_per_drive():
@@ -352,8 +374,8 @@ def test_drive_without_sync_configures_and_talks_per_drive():
         for i in (1, 2):
             m = ph.motors[i]
             assert m.get("Operating Mode") == 5  # e-manual: current-based position
-            assert m.get("Current Limit") == units
-            assert m.get("Goal Current") == units
+            assert m.get("Current Limit") == units[i - 1]
+            assert m.get("Goal Current") == units[i - 1]
             assert m.torque and m.get("Bus Watchdog") == 5  # 100 ms in 20 ms units
             ops = [(op, a, v) for op, dxl, a, v in ph.packets if dxl == i and op.startswith("write")]
             # torque off, then EEPROM (mode, current limit), ..., torque on, then the watchdog
@@ -370,7 +392,8 @@ def test_drive_without_sync_configures_and_talks_per_drive():
         np.testing.assert_allclose(tensions, [3.0, 1.0], atol=436.4 * drive.calibration[0].metres_per_pulse)
         np.testing.assert_allclose(lengths, [(111 - 3.0) / 436.4, (111 - 1.0) / 436.4], atol=2e-5)
     assert not ph.motors[1].torque and not ph.motors[2].torque and not port.is_open
-    assert ph.packets[-1][0:3] == ("write1", 2, ADDR["Torque Enable"]) and ph.packets[-1][3] == 0
+    # the last drive's torque off, then read back (a lost reply is not taken for done)
+    assert ph.packets[-2] == ("write1", 2, ADDR["Torque Enable"], 0) and ph.packets[-1][:3] == ("read1", 2, ADDR["Torque Enable"])
 
 
 def test_drive_position_limits_clip_commands():
@@ -549,7 +572,10 @@ def _assert_rig_safe_stop(ph, drive, *, bus_ok=True):
             lo, hi = drive.position_limits[i]
             assert goals[dxl] == min(max(drive.calibration[i].position_of_tension(0.0), lo), hi) & 0xFFFFFFFF
     offs = [dxl for op, dxl, a, v in ph.packets if op == "write1" and a == ADDR["Torque Enable"] and v == 0]
-    assert set(offs[-2:]) == set(drive.ids)
+    if bus_ok:
+        assert set(offs[-2:]) == set(drive.ids)
+    else:  # every drive tried, each TORQUE_OFF_TRIES times: no read-back confirmed it
+        assert offs[-2 * TORQUE_OFF_TRIES:] == [i for i in drive.ids for _ in range(TORQUE_OFF_TRIES)]
     assert drive.state == "finalized"
 
 
@@ -614,12 +640,13 @@ def test_rig_bus_failure_safe_stops(tmp_path):
         counts.append(ph0.transactions)
     per_period = counts[1] - counts[0]
     # the stop: 1 Sync Write of the pretension, 20 periods of hold/ramp (a read and a write
-    # each) and 2 torque off
-    setup = counts[0] - per_period - 43
+    # each) and 2 torque off, each read back
+    setup = counts[0] - per_period - 45
     loop, ph, _, _, drive = _rig(tmp_path, fail_after=setup + 10 * per_period)
     summary = loop.run(periods=100)
     assert summary.stop_reason == "bus_error" and summary.faults[0][0] == 10
     assert "no status packet" in summary.faults[0][2] and "disabling the device failed" in summary.faults[0][2]
+    assert not summary.disabled and "NOT confirmed off" in str(summary)  # before: "drives disabled"
     assert len(_rows(tmp_path / "rig.csv")) == 11
     _assert_rig_safe_stop(ph, drive, bus_ok=False)
 

@@ -123,9 +123,12 @@ def test_servo_moves_with_current_based_dynamics_not_at_once():
     assert abs(traj[-1][1] * XM430_W350_TORQUE_CONSTANT / 0.01 - u_end) < 0.5  # tension from current
 
 
-def test_drive_unwraps_the_power_up_position_and_caps_the_current(rig):
+@pytest.mark.parametrize("sync", [True, False], ids=["sync", "per_drive"])
+def test_drive_unwraps_the_power_up_position_and_caps_the_current(rig, sync):
+    # per drive (sync=False) as well: the expired watchdog is read from its own address there
+    # (before, only the sync-read block carried it, and a per-drive loop never saw it expire)
     drive = DynamixelCableDrive(rig.dynamixel_path, calibration=_cal(rig), latency_timer=8, return_delay_time=0,
-                                watchdog=0.1)
+                                watchdog=0.1, sync=sync)
     with drive:
         # the shafts are 3 turns past their single-turn reading: Homing Offset = 3 x 4096
         assert drive.homing_offsets == [3 * 4096, 3 * 4096]
@@ -137,7 +140,7 @@ def test_drive_unwraps_the_power_up_position_and_caps_the_current(rig):
             s = rig.servos[i]
             assert s.get("Operating Mode") == 5 and s.get("Torque Enable") == 1
             # Goal Current = 1.5 u_max r / k_t: ~30 N of cable tension at most, not ~180 N
-            assert s.get("Goal Current") == s.get("Current Limit") == drive.current_units == 63
+            assert s.get("Goal Current") == s.get("Current Limit") == drive.current_units[i - 1] == 63
             assert s.get("Return Delay Time") == 0 and s.get("Bus Watchdog") == 5
         drive.write([5.0, 3.0])
         for _ in range(8):  # 0.4 s, an instruction every 50 ms: the 100 ms watchdog stays quiet

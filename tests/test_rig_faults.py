@@ -29,6 +29,7 @@ from tendon_jax.device import (  # noqa: E402
     AuroraTracker,
     ControlLoop,
     DriveCalibration,
+    DisableError,
     DynamixelCableDrive,
     HardwareRig,
     MonotonicClock,
@@ -99,7 +100,9 @@ def _torque_off(rig):
 
 def _check_safe_stop(rig, loop, summary, tmp_path, kind, *, held=True):
     assert summary.stop_reason == kind, str(summary)
-    assert summary.disabled and _torque_off(rig)
+    # the simulated drives execute the torque-off write whether or not their reply is lost; the
+    # loop counts them off only where a read-back confirmed it (a silent bus cannot)
+    assert _torque_off(rig) and summary.disabled is held, str(summary)
     kinds = [c[2] for c in loop.commands]
     rows = read_log(tmp_path / "log.csv")
     run = rows["stop_phase"] == 0
@@ -196,6 +199,41 @@ def test_fault_matrix(rig, tmp_path, row):
           f"{' (verified)' if summary.hold_verified else ''}, drives off; {summary.faults[0][2][:90]}")
     if row == "bus_timeout":
         assert "the hold ended" in summary.faults[0][2] and "disabling the device failed" in summary.faults[0][2]
+        assert "torque NOT confirmed off" in summary.faults[0][2] and "NOT confirmed off: check them" in str(summary)
+    _reset(rig)
+
+
+def test_torque_off_is_retried_confirmed_and_its_failure_reported(rig, tmp_path):
+    """Turning the drives off, through the real SDK: one lost status packet is no failure (the write
+    is repeated and read back), a bus that stays silent is "torque NOT confirmed off" (before, the
+    summary said "drives disabled" whatever happened), and a tracker that fails to stop neither hides
+    the drives' state nor makes drives that did turn off count as on."""
+    _reset(rig)
+    cal = [DriveCalibration(zero_position=rig.zero_position, **c) for c in RIG_CABLES]
+    def new_drive():  # a drive object is finalized by its disconnect
+        return DynamixelCableDrive(rig.dynamixel_path, calibration=cal, latency_timer=8, return_delay_time=0)
+
+    with new_drive() as drive:
+        assert not _torque_off(rig)
+        rig.inject(drop={2: 1})  # the torque-off reply of drive 2 is lost
+        drive.disable()
+        assert _torque_off(rig)
+    with new_drive() as drive:
+        rig.inject(drop={1: 10 ** 6, 2: 10 ** 6})  # the bus goes silent
+        with pytest.raises(DisableError, match=r"id 1: .*torque NOT confirmed off.*id 2: ") as e:
+            drive.disable()
+        assert not e.value.drives_disabled
+        _reset(rig)
+    # the whole rig: the tracker fails to stop, the drives turn off
+    loop, drive, tracker = _loop(rig, tmp_path)
+
+    def tracker_fails():
+        raise RuntimeError("Aurora stop_tracking failed")
+
+    tracker._disable = tracker_fails
+    summary = loop.run(periods=40)
+    assert _torque_off(rig) and summary.disabled, str(summary)
+    assert summary.stop_reason == "device_error" and "tracker: RuntimeError: Aurora stop_tracking failed" in str(summary)
     _reset(rig)
 
 

@@ -18,6 +18,7 @@ from ._base import (
     PositionLimitError as PositionLimitError,
     Device as Device,
     DeviceError as DeviceError,
+    DisableError as DisableError,
     LifecycleError as LifecycleError,
     MotorFault as MotorFault,
     MotorStatus as MotorStatus,

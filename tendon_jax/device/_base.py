@@ -35,6 +35,15 @@ class BusError(DeviceError):
     kind = "bus_error"
 
 
+class DisableError(BusError):
+    """Turning the drives off failed or could not be confirmed. ``drives_disabled``: whether the
+    drives' torque is known to be off all the same (another part failed to stop, e.g. the tracker)."""
+
+    def __init__(self, *args, drives_disabled: bool = False):
+        super().__init__(*args)
+        self.drives_disabled = bool(drives_disabled)
+
+
 class MotorFault(DeviceError):
     """A drive reports a hardware error (overload, overheating, voltage, encoder, shock)."""
 

@@ -38,9 +38,12 @@ import math
 from typing import Sequence
 
 
-from ._base import (BusError, Cancelled, Device, DeviceError, MotorFault, MotorStatus, PositionLimitError, Reading,
-                    TensionSensor)
+from ._base import (BusError, Cancelled, Device, DeviceError, DisableError, MotorFault, MotorStatus, PositionLimitError,
+                    Reading, TensionSensor)
 from ._clock import MonotonicClock
+
+#: Writes of Torque Enable = 0 (each read back) before a drive counts as not turned off.
+TORQUE_OFF_TRIES = 3
 
 ADDR_OPERATING_MODE = 11
 ADDR_CURRENT_LIMIT = 38
@@ -273,9 +276,10 @@ class DynamixelCableDrive(Device):
     - ``calibration``: one :class:`DriveCalibration` per cable.
     - ``u_max``: the tension the position limits allow [N]; ``slack_margin`` [m] of
       extra length beyond zero tension. Every goal position is clipped to these limits.
-    - ``current_limit``: motor current cap [A] (Current Limit and Goal Current); default
-      (``None``) :func:`goal_current_for_tension` of ``u_max`` and the spool radius, the
-      hardware's own tension limit; a larger value is refused.
+    - ``current_limit``: motor current cap [A] (Current Limit and Goal Current), both drives;
+      default (``None``) each drive's :func:`goal_current_for_tension` of ``u_max`` and its own
+      spool radius, the hardware's own tension limit (``current_units`` / ``current_limit``
+      hold the pair); a value above the smaller spool's cap is refused.
     - ``latency_timer``: the USB-serial adapter's latency timer [ms], which sets the SDK's
       status-packet timeout (see :func:`_port_with_latency`; FTDI default 16).
     - ``return_delay_time``: write Return Delay Time [us] (EEPROM, even, 0..508) at
@@ -325,22 +329,27 @@ class DynamixelCableDrive(Device):
             raise ValueError(f"calibration: need one DriveCalibration per cable, got {len(calibration)}")
         if not (math.isfinite(u_max) and u_max > 0):
             raise ValueError(f"u_max: must be a finite tension > 0 N, got {u_max}")
-        if len(calibration) == 2:
-            r_max = max(c.spool_radius for c in calibration)
-            cap = goal_current_for_tension(float(u_max), r_max)
-            if current_limit is None:
-                current_limit = cap
-            elif not (math.isfinite(current_limit) and current_limit <= cap * (1 + 1e-9)):
+        # Each drive's cap from its own spool: one cap from the largest radius let the smaller
+        # spool pull k_t I / r_min (60 N on a 5 mm spool beside a 10 mm one, u_max 20 N).
+        caps = [goal_current_for_tension(float(u_max), c.spool_radius) for c in calibration]
+        if current_limit is None:
+            limits = caps
+        else:
+            k = min(range(2), key=caps.__getitem__)
+            r_min = calibration[k].spool_radius
+            if not (math.isfinite(current_limit) and current_limit <= caps[k] * (1 + 1e-9)):
                 raise ValueError(
-                    f"current_limit: {current_limit} A would let the drive pull "
-                    f"{current_limit * XM430_W350_TORQUE_CONSTANT / r_max:.0f} N, more than {CURRENT_MARGIN} x u_max = "
-                    f"{CURRENT_MARGIN * u_max:g} N; allowed <= {cap:.4f} A (u_max x r / k_t x {CURRENT_MARGIN})"
+                    f"current_limit: {current_limit} A would let the drive of cable {k + 1} (spool radius "
+                    f"{r_min * 1e3:g} mm) pull {current_limit * XM430_W350_TORQUE_CONSTANT / r_min:.0f} N, more than "
+                    f"{CURRENT_MARGIN} x u_max = {CURRENT_MARGIN * u_max:g} N; allowed <= {caps[k]:.4f} A "
+                    f"(u_max x r / k_t x {CURRENT_MARGIN}, the smaller spool's)"
                 )
-        units = int(round(current_limit / CURRENT_UNIT_A)) if current_limit is not None else 0
-        if not 1 <= units <= CURRENT_LIMIT_MAX:
-            raise ValueError(
-                f"current_limit: must be in [{CURRENT_UNIT_A}, {CURRENT_LIMIT_MAX * CURRENT_UNIT_A:.2f}] A, got {current_limit}"
-            )
+            limits = [float(current_limit)] * 2
+        units = tuple(int(round(lim / CURRENT_UNIT_A)) for lim in limits)
+        for i, (lim, un) in enumerate(zip(limits, units)):
+            if not 1 <= un <= CURRENT_LIMIT_MAX:
+                raise ValueError(f"current_limit: must be in [{CURRENT_UNIT_A}, {CURRENT_LIMIT_MAX * CURRENT_UNIT_A:.2f}] A, "
+                                 f"got {lim} for cable {i + 1}")
         if not (math.isfinite(latency_timer) and 0 < latency_timer <= 255):
             raise ValueError(f"latency_timer: must be the USB adapter's latency timer in (0, 255] ms, got {latency_timer}")
         if return_delay_time is not None and not (isinstance(return_delay_time, int) and 0 <= return_delay_time <= 508
@@ -357,8 +366,8 @@ class DynamixelCableDrive(Device):
         self.ids = tuple(int(i) for i in ids)
         self.calibration = tuple(calibration)
         self.u_max = float(u_max)
-        self.current_units = units
-        self.current_limit = units * CURRENT_UNIT_A
+        self.current_units = units  # (cable 1, cable 2): Current Limit and Goal Current [2.69 mA]
+        self.current_limit = tuple(un * CURRENT_UNIT_A for un in units)  # [A]
         self.latency_timer = float(latency_timer)
         self.return_delay_time = return_delay_time
         self.zeroing = zeroing
@@ -487,7 +496,7 @@ class DynamixelCableDrive(Device):
                 # EEPROM (torque must be off): mode, current limit, position limits.
                 self._w(1, dxl_id, ADDR_TORQUE_ENABLE, 0, "torque off")
                 self._w(1, dxl_id, ADDR_OPERATING_MODE, MODE_CURRENT_BASED_POSITION, "writing Operating Mode")
-                self._w(2, dxl_id, ADDR_CURRENT_LIMIT, self.current_units, "writing Current Limit")
+                self._w(2, dxl_id, ADDR_CURRENT_LIMIT, self.current_units[i], "writing Current Limit")
                 # Min/Max Position Limit (48/52) act in position mode (3) only; in mode 5
                 # (multi-turn) the drive ignores them, so _write clips in software.
                 if self.return_delay_time is not None:
@@ -556,13 +565,13 @@ class DynamixelCableDrive(Device):
 
     def _enable_drives(self, on):
         if self.sync:
-            self._sync_write(self._gsw_current, [self.current_units] * 2, 2, "writing Goal Current")
+            self._sync_write(self._gsw_current, list(self.current_units), 2, "writing Goal Current")
             # Hold where the motors are: no jump when the torque comes on.
             positions = self.read_state()[0]
             self._sync_write(self._gsw_position, positions, 4, "writing Goal Position")
         else:
-            for dxl_id in self.ids:
-                self._w(2, dxl_id, ADDR_GOAL_CURRENT, self.current_units, "writing Goal Current")
+            for dxl_id, units in zip(self.ids, self.current_units):
+                self._w(2, dxl_id, ADDR_GOAL_CURRENT, units, "writing Goal Current")
                 value, comm, error = self._packet.read4ByteTxRx(self._port, dxl_id, ADDR_PRESENT_POSITION)
                 self._check(dxl_id, "reading Present Position", comm, error)
                 self._w(4, dxl_id, ADDR_GOAL_POSITION, _signed(value, 4), "writing Goal Position")
@@ -592,7 +601,7 @@ class DynamixelCableDrive(Device):
         return positions, currents, hw
 
     def _read_each(self):
-        positions, currents, hw = [], [], []
+        positions, currents, hw, wd = [], [], [], []
         for dxl_id in self.ids:
             self.transactions += 1
             data, comm, error = self._packet.readTxRx(self._port, dxl_id, *PRESENT_BLOCK)
@@ -601,6 +610,17 @@ class DynamixelCableDrive(Device):
             currents.append(_signed(int.from_bytes(b[0:2], "little"), 2) * CURRENT_UNIT_A)
             positions.append(_signed(int.from_bytes(b[6:10], "little"), 4))
             hw.append(self._hardware_error(dxl_id) if error & ERRBIT_ALERT else 0)
+            if self.watchdog_ticks:
+                # Bus Watchdog (98) reads 0xFF once it expired (then the drive ignores goal writes
+                # until cleared, see _write): the sync-read block carries it, per drive it is a read
+                # of its own (one transaction more per drive and period)
+                self.transactions += 1
+                value, comm, error = self._packet.read1ByteTxRx(self._port, dxl_id, ADDR_BUS_WATCHDOG)
+                self._check(dxl_id, "reading Bus Watchdog", comm, error, allow_alert=True)
+                wd.append(int(value) == 0xFF)
+            else:
+                wd.append(False)
+        self.watchdog_expired = tuple(wd)
         return positions, currents, hw
 
     def read_state(self):
@@ -633,15 +653,27 @@ class DynamixelCableDrive(Device):
                        status=status, valid=False, current_tensions=self.current_tensions(currents))
 
     def _disable(self):
-        errors = []
-        for dxl_id in self.ids:  # try every drive, even if one fails
+        errors = [e for e in (self._torque_off(dxl_id) for dxl_id in self.ids) if e]  # every drive, even if one fails
+        if errors:
+            raise DisableError("disabling the drives: " + "; ".join(errors))
+
+    def _torque_off(self, dxl_id) -> str:
+        """Torque off on one drive, confirmed: up to :data:`TORQUE_OFF_TRIES` writes of Torque Enable
+        (64) = 0, each read back; '' once it reads 0, else what failed. One lost status packet is
+        no failure (the write is repeated), and a write whose reply was lost is not taken for done."""
+        last = ""
+        for _ in range(TORQUE_OFF_TRIES):
             try:
                 # a drive in alert still turns its torque off: that is no failure here
                 self._w(1, dxl_id, ADDR_TORQUE_ENABLE, 0, "torque off", allow_alert=True)
+                value, comm, error = self._packet.read1ByteTxRx(self._port, dxl_id, ADDR_TORQUE_ENABLE)
+                self._check(dxl_id, "reading Torque Enable back", comm, error, allow_alert=True)
+                if int(value) == 0:
+                    return ""
+                last = f"id {dxl_id}: Torque Enable reads {int(value)} after torque off"
             except DeviceError as e:
-                errors.append(str(e))
-        if errors:
-            raise BusError("disabling the drives: " + "; ".join(errors))
+                last = str(e)
+        return f"{last} ({TORQUE_OFF_TRIES} tries; torque NOT confirmed off)"
 
     def _disconnect(self):
         self._port.closePort()
@@ -708,10 +740,17 @@ class HardwareRig(Device):
         self.drive.write(u)
 
     def _disable(self):
-        try:
-            self.drive.disable()
-        finally:
-            self.tracker.disable()
+        # both parts, each whatever the other did; a tracker that fails to stop does not hide the
+        # drives' own failure, nor make drives that did turn off count as on
+        errors, drives_off = [], True
+        for part, name in ((self.drive, "drives"), (self.tracker, "tracker")):
+            try:
+                part.disable()
+            except Exception as e:  # noqa: BLE001 - stop every part, report every failure
+                errors.append(f"{name}: {type(e).__name__}: {e}")
+                drives_off = drives_off and part is not self.drive
+        if errors:
+            raise DisableError("; ".join(errors), drives_disabled=drives_off)
 
     def _disconnect(self):
         try:

@@ -305,7 +305,8 @@ class LoopSummary:
     ``hold_s``: how long the pretension was held; ``hold_tension``: the mean tensions [N]
     the drives' currents showed over the hold's second half (NaN: not measured);
     ``hold_verified``: those within ``tension_tolerance`` of the pretension (``None``: not
-    measured); ``disabled``: the device ended disabled; ``signal_latency_ms``: from the
+    measured); ``disabled``: the drives ended with their torque off, confirmed (False where
+    turning them off failed or went unanswered: check them); ``signal_latency_ms``: from the
     signal to the safe stop's pretension write (or to the abort of connect/enable).
     """
 
@@ -362,7 +363,7 @@ class LoopSummary:
             f"jitter p50 {self.jitter_p50_ms:.3f} ms, p99 {self.jitter_p99_ms:.3f} ms, max "
             f"{self.jitter_max_ms:.3f} ms; period work p50 {self.latency_p50_ms:.3f} ms, p99 {self.latency_p99_ms:.3f} ms",
             f"stop: {self.stop_reason} (stage {self.stage}); {stop}; drives "
-            + ("disabled" if self.disabled else "NOT disabled"),
+            + ("disabled" if self.disabled else "NOT confirmed off: check them"),
             f"theta(end) = {self.theta_final_deg:.4f} deg",
             "scheduling: " + (f"SCHED_FIFO priority {self.realtime_priority} ({self.realtime_scope})"
                               if self.realtime_priority else "normal (no real-time priority)"),
@@ -842,7 +843,7 @@ class ControlLoop:
                 except BaseException:  # noqa: BLE001 - disable regardless
                     pass
         finally:
-            out["disable_error"] = self._shutdown()
+            out["disable_error"], out["drives_off"] = self._shutdown()
             if self._log is not None:
                 self._log.close()
             if installed:
@@ -851,20 +852,22 @@ class ControlLoop:
                 self._restore_priority(old_prio)
         return self._summary(out, est, stats, old_prio)
 
-    def _shutdown(self) -> str:
-        """Disable and disconnect, whatever happened; returns what failed ('' = nothing)."""
-        err = ""
+    def _shutdown(self) -> tuple[str, bool]:
+        """Disable and disconnect, whatever happened; returns what failed ('' = nothing) and whether
+        the drives are known to be off (a failed or unconfirmed torque-off is not)."""
+        err, drives_off = "", True
         dev = self.device
         try:
             dev.disable()
         except Exception as e:  # noqa: BLE001 - the bus is gone: report it, never raise from here
             err = f"disabling the device failed ({type(e).__name__}: {e})"
+            drives_off = bool(getattr(e, "drives_disabled", False))
         finally:
             try:
                 dev.disconnect()
             except Exception as e:  # noqa: BLE001
                 err = (err + "; " if err else "") + f"disconnect failed ({type(e).__name__}: {e})"
-        return err
+        return err, drives_off
 
     def _summary(self, out, est, stats, old_prio) -> LoopSummary:
         faults = []
@@ -903,7 +906,7 @@ class ControlLoop:
             realtime_priority=int(self.realtime_priority) if old_prio else None,
             stage=out["stage"], pretension_written=out["pretension_written"], hold_s=out.get("hold_s", 0.0),
             hold_tension=out.get("hold_tension", (math.nan, math.nan)), hold_verified=out.get("hold_verified"),
-            disabled=self.device.state != "active", signal_latency_ms=out["signal_latency"],
+            disabled=out["drives_off"], signal_latency_ms=out["signal_latency"],
             stop_note=out.get("hold_note", ""), realtime_scope=self.realtime_scope,
         )
 
