@@ -461,13 +461,24 @@ def _hardware_device(args, robot, tables, clock):
     import numpy as np
 
     from .device import AuroraTracker, DynamixelCableDrive, HardwareRig
+    from .device._dynamixel import check_watchdog, watchdog_for_rate
 
     calibration = drive_calibrations(args, tables)
+    dyn = dict(tables.get("dynamixel", {}))
+    # the drives' own stop if this process dies or stalls: sized to the loop's rate (the fixed
+    # 100 ms default was two periods at 20 Hz, one late period from a stop)
+    dyn.setdefault("watchdog", watchdog_for_rate(args.rate))
+    why = check_watchdog(float(dyn["watchdog"]), args.rate)
+    if why:
+        raise CliError(f"--config [dynamixel] {why}")
+    if dyn["watchdog"] == 0:
+        print("tendon-jax: warning: [dynamixel] watchdog = 0: no bus watchdog; if this process dies or hangs the "
+              "drives hold their last goal", file=sys.stderr)
     drive_kw = {k: backends[k] for k in ("port_handler", "packet_handler", "group_sync_write", "group_sync_read")
                 if k in backends}
     try:
         drive = DynamixelCableDrive(args.port, baudrate=args.baudrate, ids=tuple(args.ids), calibration=calibration,
-                                    u_max=args.u_max, clock=clock, **drive_kw, **tables.get("dynamixel", {}))
+                                    u_max=args.u_max, clock=clock, **drive_kw, **dyn)
         aur = dict(tables.get("aurora", {}))
         if "base_transform" in aur:
             aur["base_transform"] = np.asarray(aur["base_transform"], float)

@@ -230,6 +230,33 @@ def test_cli_dynamixel_calibration_from_params_meta_and_errors(tmp_path, capsys,
         assert len(err.splitlines()) == 1 and msg in err, err
 
 
+def test_cli_dynamixel_watchdog_sized_to_the_rate(tmp_path, capsys, fake_rig):
+    """The drives' bus watchdog: by default three periods (at least 100 ms; 20 Hz: 0.16 s, where a
+    fixed 100 ms was two periods, one late period from a stop); a setting under two periods is
+    refused in one line before any bus traffic, 0 (off) runs with a warning."""
+    from tendon_jax.cli import main
+    from tendon_jax.device._dynamixel import watchdog_for_rate
+
+    assert watchdog_for_rate(20.0) == pytest.approx(0.16) and watchdog_for_rate(200.0) == pytest.approx(0.1)
+    assert watchdog_for_rate(1.0) == pytest.approx(2.54)  # the drive's longest
+    ph, _ = fake_rig
+    base = ["run", "--device", "dynamixel", "--theta-ref", "3", "--law", "numpy", "--overrun-streak", "0",
+            "--calibration", str(DATA)]
+    cfg = _hardware_toml(tmp_path).read_text()
+    (tmp_path / "slow.toml").write_text(cfg.replace("watchdog = 0.1", "watchdog = 0.06"))
+    assert main(base + ["--rate", "20", "--duration", "0.1", "--config", str(tmp_path / "slow.toml")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "watchdog: 0.06 s is under two periods of the 20 Hz loop" in err, err
+    assert not ph.packets  # refused before the bus was opened
+    (tmp_path / "default.toml").write_text(cfg.replace("watchdog = 0.1\n", ""))
+    assert main(base + ["--rate", "20", "--duration", "0.1", "--config", str(tmp_path / "default.toml")]) == 0
+    assert {m.get("Bus Watchdog") for m in ph.motors.values()} == {8}  # 0.16 s in 20 ms units
+    capsys.readouterr()
+    (tmp_path / "off.toml").write_text(cfg.replace("watchdog = 0.1", "watchdog = 0"))
+    assert main(base + ["--rate", "20", "--duration", "0.1", "--config", str(tmp_path / "off.toml")]) == 0
+    assert "watchdog = 0: no bus watchdog" in capsys.readouterr().err
+
+
 # ---------------------------------------------------------------------------------
 # HDF5 logs
 # ---------------------------------------------------------------------------------

@@ -6,6 +6,7 @@ Loops run on a VirtualClock (as fast as possible, deterministic).
 import csv
 import functools
 import math
+import time
 
 import numpy as np
 import pytest
@@ -629,6 +630,64 @@ def test_rig_hardware_error_safe_stops(tmp_path):
     assert summary.stop_reason == "motor_fault" and summary.faults[0][0] == 60
     assert "overload" in summary.faults[0][2]
     _assert_rig_safe_stop(ph, drive)
+
+
+def test_third_signal_interrupts_a_law_that_hangs(tmp_path):
+    """A law stuck in Python code polls no signal: the third SIGINT raises KeyboardInterrupt in it,
+    and the loop's safe stop runs from there (before, the signals were only counted, and the run
+    hung with the drives on until the law returned)."""
+    import os
+    import signal
+    import threading
+
+    from tendon_jax.device import SignalGuard
+
+    released = threading.Event()
+    inner = _numpy_ctrl()
+
+    class HangingLaw:
+        n = inner.n
+
+        def __init__(self):
+            self.calls = 0
+
+        def warmup(self):
+            pass
+
+        def __call__(self, q, q_dot):
+            self.calls += 1
+            if self.calls == 20:  # hang, and send three SIGINTs meanwhile
+                for t in timers:
+                    t.start()
+                while not released.is_set():
+                    time.sleep(0.002)
+            return inner(q, q_dot)
+
+    timers = [threading.Timer(d, os.kill, (os.getpid(), signal.SIGINT)) for d in (0.1, 0.2, 0.3)]
+    timers.append(threading.Timer(10.0, released.set))  # never hang the suite: the test fails instead
+    guard = SignalGuard()
+    sim, loop = _sim_loop(tmp_path, ctrl=HangingLaw(), signals=guard)
+    with guard:
+        try:
+            summary = loop.run(periods=400)
+        finally:
+            for t in timers:
+                t.cancel()
+    assert not released.is_set(), "the law was not interrupted"
+    assert guard.count == 3 and summary.stop_reason == "keyboard_interrupt" and summary.faults[0][0] == 19
+    assert summary.pretension_written and summary.disabled and sim.state == "finalized"
+    assert "interrupted where the program was" in summary.faults[0][2]
+
+
+def test_loop_refuses_a_bus_watchdog_under_two_periods():
+    # 100 ms at 10 Hz: one period a little late and the drives stop (ValueError naming the rate);
+    # at 20 Hz it is two periods (allowed: the CLI's default there is 0.16 s)
+    drive, _, _ = _drive(watchdog=0.1)
+    with pytest.raises(ValueError, match=r"watchdog: 0.1 s is under two periods of the 10 Hz loop \(0.2 s\)"):
+        ControlLoop(drive, _numpy_ctrl(), rate=10.0, limits=LIMITS, clock=drive.clock)
+    ControlLoop(drive, _numpy_ctrl(), rate=20.0, limits=LIMITS, clock=drive.clock)
+    off = _drive(watchdog=0.0)[0]
+    ControlLoop(off, _numpy_ctrl(), rate=1.0, limits=LIMITS, clock=off.clock)
 
 
 def test_rig_bus_failure_safe_stops(tmp_path):

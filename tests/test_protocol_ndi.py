@@ -69,9 +69,13 @@ def test_simulated_aurora_follows_the_api_guide():
     assert "Freeze Tag: AURORA Rev 008" in _ask(a, "VER:0")
     assert _ask(a, "COMM:50000") == "OKAY"  # answered at 9600, then the system runs at 115200
     assert a.baud == 115200
+    # while it changes its rate, a command at either rate is garbage (a host waits 100 ms)
+    assert _ask(a, "VER:0", 115200) is None and _ask(a, "VER:0") is None
+    time.sleep(a.COMM_SWITCH_S)
     # a host back at 9600 stands for the break a real host sends then: the system resets
     assert "Freeze Tag" in _ask(a, "VER:0") and a.baud == 9600 and _ask(a, "PHSR:02") == "ERROR10"
     assert _ask(a, "INIT:") == "OKAY" and _ask(a, "COMM:50000") == "OKAY"
+    time.sleep(a.COMM_SWITCH_S)
     assert _ask(a, "VER:0", 57600) is None and a.baud == 115200  # garbage at the wrong rate
     fast = dict(baud=115200)
     assert _ask(a, "PHSR:02", **fast) == "010A001"
@@ -95,6 +99,17 @@ def rig():
     r = RigSim(rt_priority=60)
     yield r
     r.close()
+
+
+def test_serial_client_waits_for_the_rate_change(rig, monkeypatch):
+    # the host waits ndicapi's 100 ms after COMM's OKAY before it talks at 115200: without the wait,
+    # its first command reaches the system while it changes its rate, and connecting fails
+    monkeypatch.setattr(_ndi, "COMM_SETTLE_S", 0.0)
+    with pytest.raises(OSError, match="PHSR:02"):
+        NDISerialTracker(rig.tracker_path)
+    monkeypatch.undo()
+    t = NDISerialTracker(rig.tracker_path)
+    t.close()
 
 
 def test_tracker_frames_at_40_hz_missing_tool_and_quality(rig):
@@ -148,7 +163,7 @@ def test_tracker_frames_at_40_hz_missing_tool_and_quality(rig):
 # in this process the simulated Aurora's thread could never answer it. The vendor SDK runs in
 # a child process that takes one command per line and prints one JSON line per result.
 _CHILD = textwrap.dedent("""
-    import json, math, sys, time
+    import json, math, os, sys, time
     import numpy as np
     port = sys.argv[1]
     out = lambda **kw: print(json.dumps(kw), flush=True)
@@ -178,6 +193,19 @@ _CHILD = textwrap.dedent("""
             tr = AuroraTracker(tj.Robot.paper().lengths, port=port)
             tr.connect(); tr.enable()
             out(client=type(tr._tracker).__module__)
+        elif cmd == "aurora_probe":  # no port: the library's own probe finds it among the ports listed
+            import termios, types
+            import sksurgerynditracker.nditracker as nd
+            import tendon_jax as tj
+            from tendon_jax.device import AuroraTracker
+            nd.list_ports.comports = lambda: [types.SimpleNamespace(device="/dev/null-no-aurora"),
+                                              types.SimpleNamespace(device=port)]
+            tr = AuroraTracker(tj.Robot.paper().lengths)
+            tr.connect(); tr.enable()
+            fd = os.open(port, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
+            vtime = termios.tcgetattr(fd)[6][termios.VTIME]
+            os.close(fd)
+            out(client=type(tr._tracker).__module__, port=tr.settings["serial port"], vtime=vtime)
         elif cmd == "read":
             time.sleep(0.03)  # a new frame
             t0 = time.monotonic()
@@ -281,8 +309,15 @@ def test_aurora_tracker_uses_sksurgerynditracker_and_bounds_a_silent_tracker(rig
             rig.tracker_missing = -1
         r = child.ask("read")
         assert not r["valid"] and "sensor lost" in r["why"]
-        with rig.lock:
+        with rig.lock:  # NDITracker's TX:0801 still reports the pose: the port status says why not
             rig.tracker_missing = 0
+            rig.tracker_out_of_volume = True
+        r = child.ask("read")
+        assert not r["valid"] and "out of the measurement volume (port status 0x71)" in r["why"], r
+        with rig.lock:
+            rig.tracker_out_of_volume = False
+        assert child.ask("read")["valid"]
+        with rig.lock:
             rig.tracker_silent = True
         # ndicapi would wait 5 s (VTIME 50) for the reply; AuroraTracker cuts that to 0.1 s
         r = child.ask("read")
@@ -290,5 +325,18 @@ def test_aurora_tracker_uses_sksurgerynditracker_and_bounds_a_silent_tracker(rig
         assert "timeout" in r.get("error", "") and r["dt"] < 0.5
     finally:
         with rig.lock:
-            rig.tracker_missing, rig.tracker_silent = 0, False
+            rig.tracker_missing, rig.tracker_silent, rig.tracker_out_of_volume = 0, False, False
+        child.close()
+
+
+def test_aurora_tracker_probed_port_gets_the_short_read_timeout(rig):
+    """No port given (the CLI's default): scikit-surgerynditracker's own probe finds the Aurora,
+    and the 5 s read timeout of ndicapi is cut on the port it found (before: only on a port given
+    by name, so a silent Aurora on a probed port stalled the loop and Ctrl-C for 5 s)."""
+    pytest.importorskip("sksurgerynditracker")
+    child = _Child(rig.tracker_path)
+    try:
+        r = child.ask("aurora_probe")
+        assert r == {"client": "sksurgerynditracker.nditracker", "port": rig.tracker_path, "vtime": 1}, r
+    finally:
         child.close()

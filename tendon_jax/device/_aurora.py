@@ -44,6 +44,10 @@ from ._clock import MonotonicClock
 CLIENTS = ("auto", "sksurgerynditracker", "serial")
 
 
+#: Port status bits of an NDI TX/BX reply: 0x40 out of volume, 0x80 partially out of volume.
+_OUT_OF_VOLUME_BITS = 0x40 | 0x80
+
+
 def _shorten_read_timeout(port: str, tenths: int = 1) -> None:
     """Set the serial port's read timeout (termios ``VTIME``) to ``tenths`` of a second.
 
@@ -243,13 +247,26 @@ class AuroraTracker(Device):
             raise ImportError(
                 "AuroraTracker needs scikit-surgerynditracker: pip install 'tendon_jax[hardware]'"
             ) from None
+        settings = dict(self.settings)
         try:
-            self._tracker = NDITracker(self.settings)
+            probe = None
+            if not isinstance(settings.get("serial port"), str) and "ip address" not in settings:
+                # probe (no port, or a port number) with the library's own probe, so that the port
+                # is known: ndicapi's 5 s read timeout is cut on it below (a silent Aurora would
+                # otherwise hold the interpreter lock, and with it the loop and Ctrl-C, for 5 s)
+                try:
+                    from sksurgerynditracker.nditracker import _get_serial_port_name as probe
+                except ImportError:  # another version of the library: it probes, the timeout stays
+                    probe = None
+            if probe is not None:
+                settings["serial port"] = probe(settings)
+            self._tracker = NDITracker(settings)
         except Exception as e:  # the library raises IOError/ValueError on a missing device
             raise SensorError(f"cannot connect to the Aurora ({type(e).__name__}: {e})") from None
-        port = self.settings.get("serial port")
+        port = settings.get("serial port")
         if isinstance(port, str):
             _shorten_read_timeout(port)
+            self.settings["serial port"] = port  # the probed one, for the record
 
     def _enable(self):
         self._tracker.start_tracking()
@@ -284,6 +301,11 @@ class AuroraTracker(Device):
         if pose.shape != (4, 4) or not np.all(np.isfinite(pose)):
             return Reading(t=t, theta=math.nan, valid=False, quality=q, sample_id=frame,
                            extra={"why": "sensor lost (NaN pose)"})
+        status = self._vendor_port_status()
+        if status & _OUT_OF_VOLUME_BITS:
+            return Reading(t=t, theta=math.nan, valid=False, quality=q, sample_id=frame,
+                           extra={"why": f"tool {'partially ' if not status & 0x40 else ''}out of the measurement "
+                                         f"volume (port status 0x{status:02x}): its pose is not characterised"})
         est = theta_from_pose(pose, self.base_transform, self.lengths, tip_axis=self.tip_axis)
         theta = est["theta_angle"] if self.method == "angle" else est["theta_position"]
         why = ""
@@ -298,6 +320,24 @@ class AuroraTracker(Device):
             t=t, theta=theta if not why else math.nan, pose=(est["x"], est["y"], est["angle"]),
             valid=not why, quality=q, sample_id=frame, extra={"why": why, **est},
         )
+
+    def _vendor_port_status(self) -> int:
+        # scikit-surgerynditracker asks TX:0801 / BX:0801 (0x0800: transforms out of volume too) and
+        # drops the port status, so an out-of-volume tool reads as a valid pose: ask ndicapi for the
+        # status of the reply just parsed (0 for this library's own client, whose TX:0001 reports
+        # such a tool MISSING, and for clients without these attributes)
+        t = self._tracker
+        descs, dev = getattr(t, "_tool_descriptors", None), getattr(t, "_device", None)
+        if dev is None or not descs or self.tool >= len(descs):
+            return 0
+        try:
+            import ndicapy
+
+            bx = str(getattr(t, "_capture_string", "TX")).startswith("BX")
+            fn = ndicapy.ndiGetBXPortStatus if bx else ndicapy.ndiGetTXPortStatus
+            return int(fn(dev, descs[self.tool]["c_str port handle"]))
+        except (ImportError, AttributeError, KeyError, TypeError):
+            return 0
 
     def _write(self, u):
         raise LifecycleError("AuroraTracker is a sensor: it takes no commands")

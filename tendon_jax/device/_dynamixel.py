@@ -86,6 +86,27 @@ XM430_W350_TORQUE_CONSTANT = 4.1 / 2.3
 CURRENT_MARGIN = 1.5
 
 
+def watchdog_for_rate(rate: float) -> float:
+    """The bus watchdog [s] for a loop at ``rate`` [Hz] that writes every period: three periods
+    (two late periods in a row stop the drives, one does not), at least 100 ms, in the drive's
+    20 ms units, at most 2.54 s. 20 Hz: 0.16 s; 200 Hz: 0.1 s."""
+    if not (math.isfinite(rate) and rate > 0):
+        raise ValueError(f"rate: expected a loop rate > 0 Hz, got {rate!r}")
+    ticks = math.ceil(max(0.1, 3.0 / rate) / WATCHDOG_UNIT_S - 1e-9)
+    return min(ticks, 127) * WATCHDOG_UNIT_S
+
+
+def check_watchdog(watchdog: float, rate: float) -> str:
+    """'' if a bus watchdog of ``watchdog`` [s] suits a loop at ``rate`` [Hz], else why not: under
+    two periods a period that is a little late stops the drives (0 = off is allowed: a warning is
+    the caller's)."""
+    if watchdog != 0 and watchdog < 2.0 / rate - 1e-12:
+        return (f"watchdog: {watchdog:g} s is under two periods of the {rate:g} Hz loop ({2.0 / rate:g} s): "
+                f"a period a little late would stop the drives; allowed 0 (off) or >= {2.0 / rate:g} s "
+                f"(default for this rate: {watchdog_for_rate(rate):g} s)")
+    return ""
+
+
 def goal_current_for_tension(u_max: float, spool_radius: float, margin: float = CURRENT_MARGIN,
                              torque_constant: float = XM430_W350_TORQUE_CONSTANT) -> float:
     """The Goal Current [A] that caps the cable tension near ``u_max`` [N].

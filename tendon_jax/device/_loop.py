@@ -498,6 +498,15 @@ class ControlLoop:
         self.clock = clock if clock is not None else getattr(device, "clock", None) or MonotonicClock()
         if getattr(device, "clock", self.clock) is not self.clock:
             raise ValueError("clock: the loop and the device must share one clock")
+        # drives with a bus watchdog (a DynamixelCableDrive, alone or in a HardwareRig): one that
+        # expires within two periods stops the drives whenever a period runs a little late
+        ticks = getattr(getattr(device, "drive", device), "watchdog_ticks", None)
+        if isinstance(ticks, int) and ticks > 0:
+            from ._dynamixel import WATCHDOG_UNIT_S, check_watchdog
+
+            why = check_watchdog(ticks * WATCHDOG_UNIT_S, self.rate)
+            if why:
+                raise ValueError(why)
         self.velocity_cutoff = float(velocity_cutoff)
         sample_rate = getattr(device, "sample_rate", None)
         if stale_after is None:
@@ -622,8 +631,8 @@ class ControlLoop:
             return law, u_cmd, (e.kind, str(e))
         except DeviceError as e:
             return law, u_cmd, (e.kind, str(e))
-        except KeyboardInterrupt:
-            return law, u_cmd, ("keyboard_interrupt", "KeyboardInterrupt")
+        except KeyboardInterrupt as e:
+            return law, u_cmd, ("keyboard_interrupt", f"KeyboardInterrupt: {e}" if str(e) else "KeyboardInterrupt")
         except Exception as e:  # noqa: BLE001 - any bug safe-stops
             return law, u_cmd, ("exception", f"{type(e).__name__}: {e}")
 

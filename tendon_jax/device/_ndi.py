@@ -225,6 +225,12 @@ def parse_tx(text: str) -> list[tuple[int, np.ndarray | None, float, int, int]]:
         raise ValueError(f"bad TX reply {text!r}: {e}") from None
 
 
+#: The host's wait after ``INIT``'s and ``COMM``'s ``OKAY`` [s] before its next command (at the
+#: new rate): ndicapi's 100 ms. The system changes its rate after the reply (the simulated one
+#: takes :attr:`SimulatedAurora.COMM_SWITCH_S`); a command sent sooner is garbage to it.
+COMM_SETTLE_S = 0.1
+
+
 class NDISerialTracker:
     """The Aurora over its serial protocol (pyserial), with the ``NDITracker`` methods.
 
@@ -244,9 +250,11 @@ class NDISerialTracker:
         self.timeout = float(timeout)
         self._cmd_reset()
         self.command("INIT:")
+        time.sleep(COMM_SETTLE_S)  # as ndicapi after INIT
         # 115200 baud, 8N1, no handshake (COMM:50000): a TX reply at the reset rate of 9600
         # baud would take ~0.1 s. The Aurora answers at the old rate, then switches.
         self.command("COMM:50000")
+        time.sleep(COMM_SETTLE_S)  # as ndicapi: the system switches after its OKAY, the host waits
         self.ser.baudrate = 115200
         self.handles = self._phsr("02")
         for h in self.handles:
@@ -285,6 +293,8 @@ class NDISerialTracker:
             text = check_reply(self._readline())
         except ValueError as e:
             raise OSError(f"Aurora: {cmd}: {e}") from None
+        except OSError as e:  # a timeout: name the command that went unanswered
+            raise OSError(f"Aurora: {cmd}: {str(e).removeprefix('Aurora: ')}") from None
         if text.startswith("ERROR"):
             raise OSError(f"Aurora: {cmd} answered {text}")
         return text
@@ -344,6 +354,10 @@ class SimulatedAurora:
     """
 
     VERSION = "AURORA tendon_jax simulated system\nFreeze Tag: AURORA Rev 008\n"
+    #: After ``COMM``'s ``OKAY`` the system takes this long [s] to change its rate: a command that
+    #: arrives sooner, at either rate, is garbage to it (hosts wait 100 ms, ndicapi and
+    #: :data:`COMM_SETTLE_S`).
+    COMM_SWITCH_S = 0.05
 
     def __init__(self, tools: dict[int, Callable[[], ToolFrame]]):
         self.tools = dict(tools)
@@ -359,9 +373,13 @@ class SimulatedAurora:
         self.initialised: set[int] = set()
         self.enabled: set[int] = set()
         self.tracking = False
+        self.switching_until = -math.inf  # time.monotonic() until which COMM's rate change lasts
 
     def answer(self, line: str, line_baud: int | None = None) -> bytes | None:
         """The reply to one command line (without its CR), or None."""
+        if time.monotonic() < self.switching_until:
+            self.counts["while_switching"] += 1
+            return None  # the line is changing its rate: garbage
         if line_baud is not None and line_baud != self.baud:
             if line_baud != 9600:
                 return None  # garbage at the system's rate
@@ -404,7 +422,11 @@ class SimulatedAurora:
             if len(args) != 5 or args[0].upper() not in BAUD_CODES or any(c not in "012" for c in args[1:]):
                 raise ValueError(ERR_PARAMETERS)
             baud = BAUD_CODES[args[0].upper()]
-            return "OKAY", lambda: setattr(self, "baud", baud)
+
+            def switch():
+                self.baud, self.switching_until = baud, time.monotonic() + self.COMM_SWITCH_S
+
+            return "OKAY", switch
         if name == "VER":
             return self.VERSION, None
         if name == "BEEP":

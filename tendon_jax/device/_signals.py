@@ -6,6 +6,11 @@ raised inside library code (a ``KeyboardInterrupt`` raised in a JAX callback or 
 can be swallowed, or leave the drives on). Every stage polls :meth:`SignalGuard.pending`:
 the command line between its set-up steps, the drive between its bus transactions
 (connect, enable), the loop at every period, the safe stop at every period of its hold.
+
+Where nothing polls (a law or a device call stuck in Python code), the signals pile up: the
+:data:`ESCALATE_AFTER`-th raises ``KeyboardInterrupt`` where the program is, and the loop's own
+safe stop (pretension, torque off) runs from there. A call stuck in C holding the interpreter
+lock sees no Python handler at all: the drives' bus watchdog is the stop then.
 """
 
 from __future__ import annotations
@@ -13,6 +18,9 @@ from __future__ import annotations
 import signal
 import threading
 import time
+
+#: The signal (SIGINT or SIGTERM, counted together) that interrupts where the program is.
+ESCALATE_AFTER = 3
 
 #: Exit status of a run stopped by a signal: 128 + signal number (shells' convention).
 EXIT_CODES = {"keyboard_interrupt": 128 + signal.SIGINT, "sigterm": 128 + signal.SIGTERM}
@@ -32,6 +40,8 @@ class SignalGuard:
         if self.kind is None:
             self.kind = "sigterm" if signum == signal.SIGTERM else "keyboard_interrupt"
             self.time = time.monotonic()
+        if self.count == ESCALATE_AFTER:  # nothing polled the first ones: the program is stuck
+            raise KeyboardInterrupt(f"{self.count} signals without a stop: interrupted where the program was")
 
     def install(self) -> bool:
         """Install the handlers (main thread only); returns whether they were installed."""
