@@ -211,9 +211,9 @@ def _rig_report(a):
     from ._rig import closed_loop_theta, rig_pushed_point
 
     rig, c, cmd, e = a
-    p = rig_pushed_point(rig, c, cmd, estimator=e)
+    p = rig_pushed_point(rig, c, cmd, estimator=e, stability=True)
     return {"K_T": p["K_T"], "th": p["theta"], "th_model": closed_loop_theta(rig, c, cmd, estimator=e),
-            "b": p["drive_offset"], "L": p["lengths"], "u": p["tensions"]}
+            "b": p["drive_offset"], "L": p["lengths"], "u": p["tensions"], "eig_min": p["eig_min"]}
 
 
 def _rig_point(spec, ctrl, command, est) -> dict:
@@ -252,6 +252,10 @@ def _rig_stiffness(args, spec, template, command) -> int:
         raise CliError((f"{why}; and at the model's own steady state " if at == "steady_state" else "")
                        + f"the rig has no stable closed-loop equilibrium near theta_ref = {args.theta_ref:g} deg "
                        f"at gamma = {args.gamma:g} (K_T = {K_T:.3g} N/m)")
+    if at == "set_point" and not float(r["eig_min"]) > 0:  # a positive K_T does not make K stable
+        raise CliError(f"the rig's closed-loop equilibrium at theta_ref = {args.theta_ref:g} deg is unstable at gamma = "
+                       f"{args.gamma:g}: the loop's joint stiffness has an eigenvalue of {float(r['eig_min']):.3g} N m/rad "
+                       f"(K_T = {K_T * 1e-3:.3g} N/mm would be meaningless)")
     L, u = np.asarray(r["L"]), np.asarray(r["u"])
     out = {"plant": "rig", "theta_ref_deg": args.theta_ref, "gamma": args.gamma, "tau2_N": args.tau2,
            "K_T_N_per_mm": K_T * 1e-3, "theta_ss_deg": math.degrees(th_model), "at": at,
@@ -379,11 +383,11 @@ def _rig_tune(args, spec, template, command) -> int:
     out = {"plant": "rig", "gamma": res.gamma, "K_d": kd, "tau2_N": args.tau2, "theta_ref_deg": args.theta_ref,
            "K_T_N_per_mm": res.K_T_N_per_mm, "target_N_per_mm": args.target_stiffness, "feasible": True,
            "reachable_N_per_mm": [res.reachable[0] * 1e-3, res.reachable[1] * 1e-3],
-           "theta_ss_deg": math.degrees(res.theta_ss), "monotone": res.monotone,
+           "theta_pushed_deg": math.degrees(res.theta_pushed), "monotone": res.monotone,
            "law": law_name, "tune_time_s": time.perf_counter() - t0}
     print(f"gamma = {res.gamma:.6g} N m/rad gives K_T = {res.K_T_N_per_mm:.6g} N/mm on the rig (target "
           f"{args.target_stiffness:g}; reachable [{res.reachable[0] * 1e-3:.4g}, {res.reachable[1] * 1e-3:.4g}] N/mm "
-          f"for gamma in [{args.gamma_min:g}, {args.gamma_max:g}]), pushed at {math.degrees(res.theta_ss):.4g} deg")
+          f"for gamma in [{args.gamma_min:g}, {args.gamma_max:g}]), pushed at {math.degrees(res.theta_pushed):.4g} deg")
     if transient is not None:
         out["overshoot_pct"] = _fmt(transient.overshoot_pct)
         out["settling_time_s"] = _fmt(transient.settling_time)
@@ -408,7 +412,8 @@ def _rig_tune(args, spec, template, command) -> int:
         u, b = None, None
     out["extrapolation"] = _domain_notes(spec, args.theta_ref, gamma=res.gamma, tensions=u, drive_offset_mm=b)
     if not res.monotone:
-        print("warning: K_T(gamma) is not monotone on the search grid; the smallest gamma reaching the target was taken")
+        print("warning: K_T(gamma) does not rise monotonically on the search grid; the smallest gamma reaching the "
+              "target was taken")
     if args.json:
         print(json.dumps(out))
     return 0

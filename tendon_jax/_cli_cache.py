@@ -149,12 +149,40 @@ def _source_hash() -> str:
     return _SOURCE_HASH[0]
 
 
+_DEPS: list[str] = []
+
+
+def _deps_signature() -> str:
+    # What a traced program also depends on besides jax and this source: the versions of the
+    # libraries traced into it (an upgraded equinox or diffrax may trace differently) and equinox's
+    # error mode at trace time (an artefact traced with checks returning NaN must not serve a
+    # process that asked for them to raise). Versions read once per process; the mode every call.
+    if not _DEPS:
+        from importlib import metadata
+
+        vs = []
+        for dist in ("equinox", "diffrax", "optimistix", "lineax", "jaxlib"):
+            try:
+                vs.append(f"{dist}={metadata.version(dist)}")
+            except metadata.PackageNotFoundError:
+                vs.append(f"{dist}=none")
+        _DEPS.append(",".join(vs))
+    try:
+        import equinox._errors as eqx_errors
+
+        mode = str(getattr(eqx_errors, "EQX_ON_ERROR", "?"))
+    except ImportError:
+        mode = "?"
+    return f"{_DEPS[0]};EQX_ON_ERROR={mode}"
+
+
 def cached_program(name: str, fn, args, *, static: str = ""):
     """``fn(args)`` through a ``jax.export`` artefact kept in the cache folder (or plainly when disabled).
 
     ``args`` is a pytree (equinox modules allowed): its arrays are the program's inputs, the rest
     (and ``static``, a string of host-side settings) goes into the key with the shapes, dtypes,
-    the jax version and a hash of tendon_jax's source. ``fn`` must return builtin containers
+    the jax version, a hash of tendon_jax's source, the versions of equinox, diffrax, optimistix,
+    lineax and jaxlib, and equinox's error mode (:func:`_deps_signature`). ``fn`` must return builtin containers
     (dict/tuple/list) of arrays. The first call traces and exports; a later process loads the
     artefact, so only the (persistently cached) XLA compilation of the loaded module remains.
     """
@@ -177,7 +205,7 @@ def cached_program(name: str, fn, args, *, static: str = ""):
     sig = repr((name, static, str(treedef), str(jax.tree_util.tree_structure(stat)),
                 [repr(x) for x in jax.tree_util.tree_leaves(stat)],
                 [(tuple(x.shape), str(x.dtype)) for x in leaves], jax.__version__, _source_hash(),
-                jax.config.jax_enable_x64, jax.default_backend()))
+                jax.config.jax_enable_x64, jax.default_backend(), _deps_signature()))
     key = hashlib.sha256(sig.encode()).hexdigest()[:32]
     if key in _LOADED:
         return _LOADED[key](*leaves)

@@ -58,7 +58,7 @@ def check_workspace(ctrl: Controller, theta_ref: float | None = None, *, unit: s
     if not abs(th) < lim:
         raise ValueError(
             f"theta_ref = {conv(th):.4g} {unit} is outside the assignable workspace |theta_ref| < {conv(lim):.4g} {unit}: "
-            f"g0 {'+' if th > 0 else '-'} g1_coef sin(theta) (g0 = {float(ctrl.g0):.5g}, g1_coef = "
+            f"g0 {'-' if th * float(ctrl.g1_coef) > 0 else '+'} g1_coef sin(theta) (g0 = {float(ctrl.g0):.5g}, g1_coef = "
             f"{float(ctrl.g1_coef):.5g}) reaches 0 there, so no tension can hold it")
 
 

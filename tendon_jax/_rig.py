@@ -604,13 +604,16 @@ def _rig_closed_loop_stiffness_jit(rig, ctrl, command, theta0, at, estimator):
 
 
 def rig_pushed_point(rig: RigPlant, ctrl: Controller, command: LengthCommand, theta0=None, at: str = "set_point",
-                     estimator=None) -> dict:
+                     estimator=None, stability: bool = False) -> dict:
     """Where :func:`rig_closed_loop_stiffness` pushes the rig, and what holds it there (traceable).
 
     ``{"K_T": [N/m], "theta": [rad], "drive_offset": b [m] (:func:`taut_offset_at` at theta*, 0 at
     ``at="steady_state"``), "lengths": the commanded lengths plus that offset [m], "tensions": the
     cables' (u1, u2) [N] there}``: one trace for the stiffness command's report and the tuner's
-    points (the offset's Newton solve once).
+    points (the offset's Newton solve once). ``stability=True`` adds ``"eig_min"``: the least real
+    part of the eigenvalues of the loop's joint stiffness K there [N m/rad]; at or below 0 the
+    pushed equilibrium is statically unstable, whatever K_T = 1 / (d^T K^-1 d) says (a positive K_T
+    does not imply a stable K). Off by default: the identification differentiates this point.
     """
     if at == "steady_state":
         th = closed_loop_theta(rig, ctrl, command, theta0, estimator)
@@ -626,8 +629,11 @@ def rig_pushed_point(rig: RigPlant, ctrl: Controller, command: LengthCommand, th
     K = rig_joint_stiffness(rig, q, lambda qq: commanded_lengths(ctrl, command, tracker_theta(rig.robot, qq, reading),
                                                                  estimator=estimator) + off)
     L = commanded_lengths(ctrl, command, th, estimator=estimator) + off
-    return {"K_T": _transverse(rig.robot, q, K), "theta": th, "drive_offset": b, "lengths": L,
-            "tensions": cable_tensions(rig, q, L)}
+    out = {"K_T": _transverse(rig.robot, q, K), "theta": th, "drive_offset": b, "lengths": L,
+           "tensions": cable_tensions(rig, q, L)}
+    if stability:
+        out["eig_min"] = jnp.min(jnp.real(jnp.linalg.eigvals(K)))
+    return out
 
 
 def rig_open_loop_stiffness(rig: RigPlant, mu) -> Float[Array, ""]:

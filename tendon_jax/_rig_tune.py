@@ -27,8 +27,9 @@ class RigGammaTuning:
 
     ``gamma`` [N m/rad] (nan when infeasible), ``K_T`` [N/m] reached, ``target`` [N/m],
     ``feasible``, ``reachable`` ``(lo, hi)`` [N/m] over the searched gamma range,
-    ``theta_ss`` [rad] where the rig settles, ``message``, ``monotone`` (K_T increasing in gamma
-    on the grid), ``grid`` ``(gammas, K_T)``; at the tuned gamma (nan when infeasible):
+    ``theta_pushed`` [rad] where the rig is pushed (theta_ref: the drive offset holds it there, as
+    the robot was; ``theta_ss`` is an older name of it), ``message``, ``monotone`` (K_T increasing
+    in gamma on the grid's usable points), ``grid`` ``(gammas, K_T)``; at the tuned gamma (nan when infeasible):
     ``drive_offset`` [m] (the taut-cable offset that holds theta_ref, :func:`~tendon_jax.taut_offset_at`)
     and ``tensions`` ``(u1, u2)`` [N] there.
     """
@@ -38,7 +39,7 @@ class RigGammaTuning:
     target: float
     feasible: bool
     reachable: tuple
-    theta_ss: float
+    theta_pushed: float
     message: str
     monotone: bool
     grid: tuple
@@ -49,6 +50,12 @@ class RigGammaTuning:
     def K_T_N_per_mm(self) -> float:
         """K_T in N/mm."""
         return self.K_T * 1e-3
+
+    @property
+    def theta_ss(self) -> float:
+        """:attr:`theta_pushed` (its name before session 26: where the rig is pushed, not where its
+        own loop settles; :func:`~tendon_jax.closed_loop_theta` gives that)."""
+        return self.theta_pushed
 
 
 def _with_gamma(template: Controller, gamma):
@@ -85,6 +92,13 @@ def _gamma_points(rig: RigPlant, template: Controller, command: LengthCommand, g
     return {k: np.asarray(v)[:m] for k, v in out.items()}
 
 
+def _usable(p: dict) -> np.ndarray:
+    # where a point of _gamma_points has a K_T to tune on: finite and > 0, at a statically stable
+    # equilibrium (every eigenvalue of the loop's joint stiffness with a real part > 0)
+    K, e = np.asarray(p["K_T"]), np.asarray(p["eig_min"])
+    return np.isfinite(K) & (K > 0) & np.isfinite(e) & (e > 0)
+
+
 #: :func:`tune_gamma_rig` returns a gamma only where the rig's K_T there is the target to this
 #: relative tolerance (the bracket ends 1e-9 wide in log gamma: far tighter where K_T is smooth)
 TARGET_RTOL = 1e-6
@@ -98,8 +112,8 @@ def _stiffness_vs_gamma(rig, template, command, gammas, estimator):
     from ._rig import rig_pushed_point
 
     def one(g):
-        p = rig_pushed_point(rig, _with_gamma(template, g), command, estimator=estimator)
-        return {k: p[k] for k in ("K_T", "theta", "drive_offset", "tensions")}
+        p = rig_pushed_point(rig, _with_gamma(template, g), command, estimator=estimator, stability=True)
+        return {k: p[k] for k in ("K_T", "theta", "drive_offset", "tensions", "eig_min")}
 
     return jax.vmap(one)(gammas)
 
@@ -115,13 +129,15 @@ def tune_gamma_rig(rig: RigPlant, template: Controller, command: LengthCommand, 
     asks for a negative cable tension with the template's tau2 (the message names the tau2 that
     would hold it; the rig is not simulated then).
 
-    Method: ``grid`` log-spaced gammas bracket the target (the first interval that crosses it),
-    then at most ``iters`` section steps of :data:`GAMMA_BATCH` points each narrow the bracket to
-    1e-9 in log gamma (5 calls on a grid of 33 over 1e-3 .. 1e3; points without a K_T, where the
-    loop has no stable equilibrium, stay inside the bracket), and one more call gives K_T, theta,
-    the drive offset and the tensions at its middle. That gamma is returned only when its K_T is
+    Method: ``grid`` log-spaced gammas bracket the target (the first interval from the smallest
+    gamma that crosses it, K_T rising or falling there), then at most ``iters`` section steps of
+    :data:`GAMMA_BATCH` points each narrow the bracket to 1e-9 in log gamma (5 calls on a grid of 33
+    over 1e-3 .. 1e3; unusable points stay inside the bracket), and one more call gives K_T, theta,
+    the drive offset and the tensions at its middle. A point is usable where its K_T is finite and
+    > 0 and the loop's joint stiffness K there is stable (every eigenvalue with a real part > 0: a
+    positive K_T does not imply it). That gamma is returned only when it is usable and its K_T is
     the target within :data:`TARGET_RTOL` (else ``feasible=False``: K_T(gamma) jumps over the
-    target, or has no value, inside the bracket).
+    target, has no value or an unstable K, inside the bracket).
     """
     if not (isinstance(target, (int, float)) and math.isfinite(target) and target > 0):
         raise ValueError(f"target: expected a stiffness > 0 [N/m], got {target!r}")
@@ -142,8 +158,9 @@ def tune_gamma_rig(rig: RigPlant, template: Controller, command: LengthCommand, 
         return RigGammaTuning(math.nan, math.nan, target, False, (math.nan, math.nan), math.nan, msg, False,
                               (np.empty(0), np.empty(0)))
     gs = np.geomspace(lo, hi, grid)
-    K, th = (np.asarray(x) for x in rig_stiffness_vs_gamma(rig, template, command, gs, estimator))
-    ok = np.isfinite(K) & (K > 0)
+    pts = _gamma_points(rig, template, command, gs, estimator)
+    K = pts["K_T"]
+    ok = _usable(pts)
     if not ok.any():
         from ._rig import no_offset_reason, taut_offset_at
 
@@ -152,6 +169,9 @@ def tune_gamma_rig(rig: RigPlant, template: Controller, command: LengthCommand, 
         if not math.isfinite(float(taut_offset_at(rig, template, command, template.theta_ref, estimator))):
             msg = (f"{no_offset_reason(rig, math.degrees(float(template.theta_ref)))}, so the model gives no K_T at "
                    "this set-point")
+        elif np.any(np.isfinite(K) & (K > 0)):
+            msg += (f" (K_T > 0 at some, but the loop's joint stiffness has an eigenvalue <= 0 there: least "
+                    f"{float(np.nanmax(pts['eig_min'])):.3g} N m/rad)")
         return RigGammaTuning(math.nan, math.nan, target, False, (math.nan, math.nan), math.nan, msg, False, (gs, K))
     reach = (float(K[ok].min()), float(K[ok].max()))
     monotone = bool(np.all(np.diff(K[ok]) > 0))
@@ -160,13 +180,17 @@ def tune_gamma_rig(rig: RigPlant, template: Controller, command: LengthCommand, 
                f"{math.degrees(float(template.theta_ref)):.4g} deg: gamma in [{lo:g}, {hi:g}] gives "
                f"K_T in [{reach[0] * 1e-3:.4g}, {reach[1] * 1e-3:.4g}] N/mm")
         return RigGammaTuning(math.nan, math.nan, target, False, reach, math.nan, msg, monotone, (gs, K))
-    # bracket: the first grid interval that crosses the target (K_T increasing there)
-    idx = np.flatnonzero(ok[:-1] & ok[1:] & (K[:-1] <= target) & (K[1:] >= target))
+    # bracket: the first grid interval (from the smallest gamma) that crosses the target, rising or
+    # falling; sgn orients it so that sgn (K - target) goes from <= 0 at a to >= 0 at b
+    f = K - target
+    idx = np.flatnonzero(ok[:-1] & ok[1:] & (f[:-1] * f[1:] <= 0))
     if idx.size == 0:
         j = int(np.argmin(np.abs(np.where(ok, K, np.inf) - target)))
         a = b = math.log(gs[j])
+        sgn = 1.0
     else:
         a, b = math.log(gs[idx[0]]), math.log(gs[idx[0] + 1])
+        sgn = 1.0 if K[idx[0] + 1] >= K[idx[0]] else -1.0
     # a section search in log gamma: each call evaluates GAMMA_BATCH points inside the bracket (the
     # same compiled program as the grid), which shrinks it GAMMA_BATCH + 1 times (a bisection of
     # single points, padded to that batch, shrank it twice per call: 5 calls instead of ~28)
@@ -174,27 +198,30 @@ def tune_gamma_rig(rig: RigPlant, template: Controller, command: LengthCommand, 
         if b - a < 1e-9:
             break
         xs = np.linspace(a, b, GAMMA_BATCH + 2)[1:-1]
-        km = np.asarray(rig_stiffness_vs_gamma(rig, template, command, np.exp(xs), estimator)[0])
-        # the grid's invariant K(a) <= target <= K(b), both points with a K_T (finite, > 0): the
-        # first such point at or above the target closes the bracket, the last one below it before
-        # that opens it; points without a K_T (no stable equilibrium) stay inside
-        good = np.isfinite(km) & (km > 0)
-        above = np.flatnonzero(good & (km >= target))
-        j = int(above[0]) if above.size else xs.size
-        below = np.flatnonzero(good[:j] & (km[:j] < target))
-        a2, b2 = (xs[below[-1]] if below.size else a), (xs[j] if j < xs.size else b)
-        if (a2, b2) == (a, b):  # every point inside lacks a K_T: nothing narrows it
+        pm = _gamma_points(rig, template, command, np.exp(xs), estimator)
+        fm = sgn * (pm["K_T"] - target)
+        # the invariant sgn (K(a) - target) <= 0 <= sgn (K(b) - target), both points usable (a
+        # finite K_T > 0, a stable K): the first such point at or past the target closes the
+        # bracket, the last one short of it before that opens it; unusable points stay inside
+        good = _usable(pm)
+        past = np.flatnonzero(good & (fm >= 0))
+        j = int(past[0]) if past.size else xs.size
+        short = np.flatnonzero(good[:j] & (fm[:j] < 0))
+        a2, b2 = (xs[short[-1]] if short.size else a), (xs[j] if j < xs.size else b)
+        if (a2, b2) == (a, b):  # every point inside is unusable: nothing narrows it
             break
         a, b = a2, b2
     g = math.exp(0.5 * (a + b))
     pt = _gamma_points(rig, template, command, np.array([g]), estimator)
     Kg, thg = float(pt["K_T"][0]), float(pt["theta"][0])
-    if not (math.isfinite(Kg) and abs(Kg - target) <= TARGET_RTOL * target):
+    if not (bool(_usable(pt)[0]) and abs(Kg - target) <= TARGET_RTOL * target):
+        unstable = math.isfinite(Kg) and Kg > 0 and not float(pt["eig_min"][0]) > 0
         msg = (f"target K_T = {target * 1e-3:.4g} N/mm is not reached on this rig at theta_ref = "
                f"{math.degrees(float(template.theta_ref)):.4g} deg although it lies inside the range searched "
                f"([{reach[0] * 1e-3:.4g}, {reach[1] * 1e-3:.4g}] N/mm): K_T(gamma) jumps over it or has no value between "
-               f"gamma = {math.exp(a):.6g} and {math.exp(b):.6g} (K_T there {Kg * 1e-3:.4g} N/mm; a loop without a stable "
-               "equilibrium there)")
+               f"gamma = {math.exp(a):.6g} and {math.exp(b):.6g} (K_T there {Kg * 1e-3:.4g} N/mm; "
+               + (f"the loop's joint stiffness has an eigenvalue of {float(pt['eig_min'][0]):.3g} N m/rad there: "
+                  "an unstable equilibrium)" if unstable else "a loop without a stable equilibrium there)"))
         return RigGammaTuning(math.nan, math.nan, target, False, reach, math.nan, msg, monotone, (gs, K))
     msg = f"gamma = {g:.6g} gives K_T = {Kg * 1e-3:.6g} N/mm on the rig at {math.degrees(thg):.4g} deg"
     return RigGammaTuning(g, Kg, target, True, reach, thg, msg, monotone, (gs, K), float(pt["drive_offset"][0]),
@@ -326,7 +353,9 @@ def tune_kd_rig(rig: RigPlant, ctrl: Controller, command: LengthCommand, *, over
     from ._tune import _ratios  # the tension plant's spec ratios (an overshoot spec of 0 counts as 1e-3 %)
 
     def ratio(o, s):
-        return float(max(*_ratios(o, s, spec[0], spec[1], np)))
+        # the worse of the two, inf where either is not a number (max(nan, x) depends on the order)
+        r = float(np.max(_ratios(o, s, spec[0], spec[1], np)))
+        return math.inf if math.isnan(r) else r
 
     kd1 = np.geomspace(lo, hi, n_batch)
     m1 = run(kd1)
@@ -341,7 +370,7 @@ def tune_kd_rig(rig: RigPlant, ctrl: Controller, command: LengthCommand, *, over
     feasible = bool(r[j] <= 1.0)
     cands = tuple((float(k), float(o), float(s)) for k, o, s in zip(kds, m["overshoot_pct"], m["settling_time"]))
     msg = "" if feasible else (
-        f"no K_d in [{lo:g}, {hi:g}] meets overshoot <= {spec[0]:g} % and 2 % settling <= {spec[1]:g} s on the rig "
+        f"no K_d in [{lo:g}, {hi:g}] meets overshoot <= {spec[0]:g} % and {100 * band:g} % settling <= {spec[1]:g} s on the rig "
         f"({rate:.3g} Hz, noise {math.degrees(noise_std):.3g} deg): best K_d = "
         f"{kds[j]:.4g} gives overshoot {m['overshoot_pct'][j]:.3g} %, settling {m['settling_time'][j]:.3g} s")
     return RigKdTuning(K_d=float(kds[j]) if feasible else math.nan, feasible=feasible,

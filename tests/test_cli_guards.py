@@ -1,6 +1,7 @@
 """Never stuck, never destructive: every bad input of issue 13 ends quickly with one line, exit 2, no file touched."""
 
 import hashlib
+import math
 import json
 import os
 import shutil
@@ -94,12 +95,41 @@ def test_atomic_write_failure_leaves_old_file_and_no_temporary(tmp_path):
     assert target.read_text() == "new\n" and sorted(p.name for p in tmp_path.iterdir()) == ["out.csv"]
 
 
+@pytest.mark.parametrize("g1, theta, factor", [(-2.9015, 30.0, "g0 + g1_coef"), (-2.9015, -30.0, "g0 - g1_coef"),
+                                               (2.9015, 30.0, "g0 - g1_coef"), (2.9015, -30.0, "g0 + g1_coef")])
+def test_workspace_message_names_the_factor_that_reaches_zero(g1, theta, factor):
+    # g0 + g1 sin(theta) (cable 1's lever) reaches 0 where g1 sin(theta) < 0, g0 - g1 sin(theta)
+    # (cable 2's) where it is > 0: the factor named is the one that is negative there
+    import tendon_jax as tj
+    from tendon_jax._diagnose import check_workspace
+
+    c = tj.Controller(theta_ref=math.radians(theta), gamma=1.0, K_d=1.0, tau2=0.0, alpha1=8.6, alpha2=0.6,
+                      g0=1.2143, g1_coef=g1)
+    sign = 1.0 if factor.startswith("g0 +") else -1.0
+    assert 1.2143 + sign * g1 * math.sin(math.radians(theta)) < 0  # the premise
+    with pytest.raises(ValueError, match=f"{factor.replace('+', '[+]')} sin"):
+        check_workspace(c)
+
+
 def test_cache_dir_environment():
     assert cache_dir({"TENDON_JAX_CACHE": "off"}) is None
     assert cache_dir({"TENDON_JAX_CACHE": "0"}) is None
     assert str(cache_dir({"TENDON_JAX_CACHE": "/x/y"})) == "/x/y"
     assert str(cache_dir({"XDG_CACHE_HOME": "/c"})) == "/c/tendon_jax/jax"
     assert str(cache_dir({})).endswith(os.path.join(".cache", "tendon_jax", "jax"))
+
+
+def test_traced_programs_are_keyed_on_the_libraries_and_equinox_error_mode(monkeypatch):
+    # an artefact traced with another equinox/diffrax/optimistix/lineax, or with equinox's checks
+    # returning NaN, must not serve a process that would trace it differently (or asked them to raise)
+    import equinox._errors as eqx_errors
+
+    from tendon_jax._cli_cache import _deps_signature
+
+    a = _deps_signature()
+    assert all(f"{d}=" in a for d in ("equinox", "diffrax", "optimistix", "lineax", "jaxlib"))
+    monkeypatch.setattr(eqx_errors, "EQX_ON_ERROR", "raise" if eqx_errors.EQX_ON_ERROR == "nan" else "nan")
+    assert _deps_signature() != a
 
 
 def test_cli_fills_and_reuses_the_persistent_cache(tmp_path):

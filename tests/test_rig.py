@@ -447,13 +447,74 @@ def test_tune_on_the_rig_hits_the_target_and_reports_the_offset_and_tensions_at_
     assert not bad.feasible and math.isnan(bad.drive_offset) and all(math.isnan(x) for x in bad.tensions)
 
 
-def _synthetic_k(k_of_g):
-    # a stand-in for the rig's program: K_T(gamma) [N/m] given, the rest zeros
+def _synthetic_k(k_of_g, eig_of_g=None):
+    # a stand-in for the rig's program: K_T(gamma) [N/m] given (and the least eigenvalue of the
+    # loop's joint stiffness, default 1: stable), the rest zeros
     def points(rig, template, command, gammas, estimator=None):
         g = np.atleast_1d(np.asarray(gammas, float))
         return {"K_T": k_of_g(g), "theta": np.zeros_like(g), "drive_offset": np.zeros_like(g),
-                "tensions": np.zeros((g.size, 2))}
+                "tensions": np.zeros((g.size, 2)), "eig_min": np.ones_like(g) if eig_of_g is None else eig_of_g(g)}
     return points
+
+
+def test_tune_on_the_rig_falling_and_valley_shaped_stiffness_and_an_unstable_loop():
+    # K_T(gamma) falling (600 - 100 log10 gamma: the target 500 at gamma = 10; before, only a rising
+    # crossing bracketed, and this was refused as "jumps over it"), valley-shaped (400 + 50
+    # log10(gamma)^2: 600 first at gamma = 0.01, the smallest gamma that reaches it), and a K_T > 0
+    # where the loop's joint stiffness has a negative eigenvalue (unusable: refused, with why)
+    import tendon_jax._rig_tune as RT
+
+    tpl = tj.paper_controller(math.radians(8), gamma=1.0)
+    falling = _synthetic_k(lambda g: 600.0 - 100.0 * np.log10(g))
+    valley = _synthetic_k(lambda g: 400.0 + 50.0 * np.log10(g) ** 2)
+    unstable = _synthetic_k(lambda g: 100.0 * g + 200.0, lambda g: np.where(g > 1.5, -3.0, 1.0))
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(RT, "_gamma_points", falling)
+        res = RT.tune_gamma_rig(None, tpl, None, 500.0)
+        assert res.feasible and res.gamma == pytest.approx(10.0, rel=1e-8) and not res.monotone
+        mp.setattr(RT, "_gamma_points", valley)
+        res = RT.tune_gamma_rig(None, tpl, None, 600.0)
+        assert res.feasible and res.gamma == pytest.approx(0.01, rel=1e-8)
+        mp.setattr(RT, "_gamma_points", unstable)
+        res = RT.tune_gamma_rig(None, tpl, None, 400.0)  # K_T 400 at gamma = 2, where K is unstable
+        assert not res.feasible and "not reachable" in res.message and "[0.2001, 0.3] N/mm" in res.message
+        res = RT.tune_gamma_rig(None, tpl, None, 300.0)  # at gamma = 1: stable
+        assert res.feasible and res.gamma == pytest.approx(1.0, rel=1e-8)
+
+
+def test_tune_kd_on_the_rig_never_picks_a_candidate_without_metrics():
+    # a candidate whose overshoot is not a number (a degenerate step) ranks last: before, the
+    # Python max(nan, x) kept the NaN for the first such candidate, np.argmin chose it, and the
+    # spec was declared unmet although K_d = 1 meets it
+    from tendon_jax._rig_tune import tune_kd_rig
+
+    tpl = tj.paper_controller(math.radians(8), gamma=1.0)
+
+    def runner(name, fn, args):  # the batch's metrics, given: overshoot 10 |log10 K_d| %, NaN below 0.05
+        kd = np.asarray(args[3])
+        z = np.zeros_like(kd)
+        return {"overshoot_pct": np.where(kd < 0.05, np.nan, 10.0 * np.abs(np.log10(kd))),
+                "settling_time": z + 0.1, "final_theta": z, "std_last": z}
+
+    res = tune_kd_rig(None, tpl, None, overshoot_pct=5.0, settling_time=2.0, runner=runner)
+    assert res.feasible and res.K_d == pytest.approx(1.0, rel=0.15) and res.overshoot_pct <= 5.0
+
+
+def test_tune_on_the_rig_refuses_a_stiffness_of_an_unstable_loop():
+    # a position gain of the wrong sign: K_T > 0 over gamma in [0.01, 1] on this rig, but K has a
+    # negative eigenvalue there (before: "gamma = 0.522 gives K_T = 4 N/mm", min eig K -125 N m/rad)
+    from tendon_jax._rig import rig_pushed_point
+    from tendon_jax._rig_tune import tune_gamma_rig
+
+    rig = make_rig(sigma=0.2)
+    command = tj.LengthCommand.paper(L_taut0=0.2485)
+    tpl = tj.paper_controller(math.radians(8), gamma=0.5)
+    est = tj.Estimator(position_gain=-60.0)
+    p = rig_pushed_point(rig, tpl, command, estimator=est, stability=True)
+    assert float(p["K_T"]) > 0 and float(p["eig_min"]) < 0  # the premise, at gamma = 0.5
+    res = tune_gamma_rig(rig, tpl, command, 4000.0, gamma_range=(0.01, 1.0), estimator=est)
+    assert not res.feasible and math.isnan(res.gamma)
+    assert "eigenvalue <= 0" in res.message or "eigenvalue of" in res.message, res.message
 
 
 def test_tune_on_the_rig_brackets_around_gammas_without_a_stiffness_and_refuses_a_jump():
