@@ -231,14 +231,16 @@ def test_cli_dynamixel_calibration_from_params_meta_and_errors(tmp_path, capsys,
 
 
 def test_cli_dynamixel_watchdog_sized_to_the_rate(tmp_path, capsys, fake_rig):
-    """The drives' bus watchdog: by default three periods (at least 100 ms; 20 Hz: 0.16 s, where a
+    """The drives' bus watchdog: by default five periods (at least 200 ms; 20 Hz: 0.26 s, where a
     fixed 100 ms was two periods, one late period from a stop); a setting under two periods is
     refused in one line before any bus traffic, 0 (off) runs with a warning."""
     from tendon_jax.cli import main
     from tendon_jax.device._dynamixel import watchdog_for_rate
 
-    assert watchdog_for_rate(20.0) == pytest.approx(0.16) and watchdog_for_rate(200.0) == pytest.approx(0.1)
-    assert watchdog_for_rate(1.0) == pytest.approx(2.54)  # the drive's longest
+    assert watchdog_for_rate(20.0) == pytest.approx(0.26) and watchdog_for_rate(200.0) == pytest.approx(0.2)
+    assert watchdog_for_rate(10.0) == pytest.approx(0.5)
+    assert watchdog_for_rate(1.0) == pytest.approx(2.54)  # the drive's longest, still over two periods
+    assert watchdog_for_rate(0.5) == 0.0  # 2.54 s would be under two periods: off (the CLI warns)
     ph, _ = fake_rig
     base = ["run", "--device", "dynamixel", "--theta-ref", "3", "--law", "numpy", "--overrun-streak", "0",
             "--calibration", str(DATA)]
@@ -250,7 +252,7 @@ def test_cli_dynamixel_watchdog_sized_to_the_rate(tmp_path, capsys, fake_rig):
     assert not ph.packets  # refused before the bus was opened
     (tmp_path / "default.toml").write_text(cfg.replace("watchdog = 0.1\n", ""))
     assert main(base + ["--rate", "20", "--duration", "0.1", "--config", str(tmp_path / "default.toml")]) == 0
-    assert {m.get("Bus Watchdog") for m in ph.motors.values()} == {8}  # 0.16 s in 20 ms units
+    assert {m.get("Bus Watchdog") for m in ph.motors.values()} == {13}  # 0.26 s in 20 ms units
     capsys.readouterr()
     (tmp_path / "off.toml").write_text(cfg.replace("watchdog = 0.1", "watchdog = 0"))
     assert main(base + ["--rate", "20", "--duration", "0.1", "--config", str(tmp_path / "off.toml")]) == 0

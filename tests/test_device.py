@@ -25,6 +25,7 @@ from tendon_jax.device import (
     SafetyLimits,
     SimFault,
     SimulatedRobot,
+    TensionSensor,
     VirtualClock,
     theta_from_pose,
 )
@@ -542,7 +543,7 @@ def test_tracker_quality_checks():
         assert not tr2.read().valid
 
 
-def _rig(tmp_path, *, drop=(), repeat=None, fail_after=None, error_at=None):
+def _rig(tmp_path, *, drop=(), repeat=None, fail_after=None, error_at=None, tension_sensor=None):
     clock = VirtualClock()
     drive, ph, port = _drive(clock)
     th = math.radians(4.0)
@@ -556,7 +557,7 @@ def _rig(tmp_path, *, drop=(), repeat=None, fail_after=None, error_at=None):
     # that many reads per frame instead)
     fake = FakeNDITracker(pose=pose, drop=drop, repeat=repeat, clock=clock)
     tracker = AuroraTracker(PLANT.lengths, tracker=fake, clock=clock)
-    rig = HardwareRig(drive, tracker, clock=clock)
+    rig = HardwareRig(drive, tracker, clock=clock, tension_sensor=tension_sensor)
     if fail_after is not None:
         ph.fail_after(fail_after, COMM_RX_TIMEOUT, n=1000)
     loop = ControlLoop(rig, _numpy_ctrl(), rate=RATE, limits=LIMITS, clock=clock, log=tmp_path / "rig.csv",
@@ -622,6 +623,53 @@ def test_rig_at_the_aurora_rate_is_not_stale(tmp_path):
     _assert_rig_safe_stop(ph, drive)
 
 
+class _LoadCells(TensionSensor):
+    """Load cells whose reading goes bad at the ``at``-th read: ``value`` (a pair) from there on."""
+
+    def __init__(self, at, value, full_scale=None):
+        self.at, self.value, self.full_scale, self.reads = at, value, full_scale, 0
+
+    def read(self):
+        self.reads += 1
+        return self.value if self.reads >= self.at else (3.0, 2.0)
+
+
+@pytest.mark.parametrize("value, full_scale, kind, text", [
+    ((3.0, 31.0), None, "overtension", "cable 2 reads 31 N, above 1.5 x u_max = 30 N"),
+    ((float("nan"), 2.0), None, "sensor_error", "not a number"),
+    ((49.0, 2.0), 49.0, "sensor_error", "load cell saturated"),  # under 1.5 u_max, but at the cell's end
+])
+def test_rig_load_cell_fault_safe_stops(tmp_path, value, full_scale, kind, text):
+    # a cable pulled by an outside load, a failed amplifier, a saturated cell: each safe-stops on
+    # the read that shows it, and the drives are still brought down and turned off
+    cells = _LoadCells(30, value, full_scale)
+    loop, ph, _, _, drive = _rig(tmp_path, tension_sensor=cells)
+    summary = loop.run(periods=100)
+    assert summary.stop_reason == kind and text in summary.faults[0][2]
+    assert summary.faults[0][0] == 29  # the 30th read (period 0 is the first)
+    fault_row = _rows(tmp_path / "rig.csv")[29]
+    assert fault_row["fault"] == kind
+    if full_scale is None:  # the loop's own check: the row logs what was read
+        assert float(fault_row["meas_u2_N"]) == value[1]
+    _assert_rig_safe_stop(ph, drive)
+    assert summary.disabled
+
+
+def test_rig_load_cells_in_range_run_and_are_logged(tmp_path):
+    cells = _LoadCells(10**9, None, full_scale=50.0)
+    loop, ph, _, _, drive = _rig(tmp_path, tension_sensor=cells)
+    summary = loop.run(periods=40)
+    assert summary.stop_reason == "completed"
+    rows = _rows(tmp_path / "rig.csv")
+    assert {(float(r["meas_u1_N"]), float(r["meas_u2_N"])) for r in rows} == {(3.0, 2.0)}
+    _assert_rig_safe_stop(ph, drive)
+
+
+def test_overtension_factor_is_validated():
+    with pytest.raises(ValueError, match="overtension: must be a finite factor >= 1 of u_max, got 0.9"):
+        SafetyLimits(overtension=0.9)
+
+
 def test_rig_hardware_error_safe_stops(tmp_path):
     loop, ph, _, _, drive = _rig(tmp_path, error_at=12)
     summary = loop.run(periods=100)
@@ -681,7 +729,7 @@ def test_third_signal_interrupts_a_law_that_hangs(tmp_path):
 
 def test_loop_refuses_a_bus_watchdog_under_two_periods():
     # 100 ms at 10 Hz: one period a little late and the drives stop (ValueError naming the rate);
-    # at 20 Hz it is two periods (allowed: the CLI's default there is 0.16 s)
+    # at 20 Hz it is two periods (allowed; the CLI's default there is 0.26 s)
     drive, _, _ = _drive(watchdog=0.1)
     with pytest.raises(ValueError, match=r"watchdog: 0.1 s is under two periods of the 10 Hz loop \(0.2 s\)"):
         ControlLoop(drive, _numpy_ctrl(), rate=10.0, limits=LIMITS, clock=drive.clock)

@@ -1,13 +1,17 @@
-"""The Aurora's serial protocol: CRC, commands and TX replies, the simulated Aurora's state
+"""The Aurora's serial protocol: CRC, commands and TX/BX replies, the simulated Aurora's state
 machine, and the tracker layer against the simulated Aurora of rig-sim (frames at its own
 40 Hz, missing tool, out of volume, quality figures), through this library's client and
-through scikit-surgerynditracker's NDITracker (ndicapi, the vendor SDK)."""
+through scikit-surgerynditracker's NDITracker (ndicapi, the vendor SDK); the binary BX replies
+(firmware other than Rev 007/008) through NDITracker against a SimulatedAurora on its own
+pseudo-terminal."""
 
 import json
 import math
 import subprocess
 import sys
+import termios
 import textwrap
+import threading
 import time
 
 import numpy as np
@@ -19,7 +23,7 @@ import tendon_jax as tj  # noqa: E402
 from tendon_jax.device import AuroraTracker, MonotonicClock, NDISerialTracker  # noqa: E402
 from tendon_jax.device import _ndi  # noqa: E402
 from tendon_jax.device._aurora import pose_for_theta  # noqa: E402
-from tendon_jax.device._rigsim import RigSim  # noqa: E402
+from tendon_jax.device._rigsim import _BAUD, PtyServer, RigSim  # noqa: E402
 
 PLANT = tj.Robot.paper(input_model="lumped")
 
@@ -99,6 +103,31 @@ def rig():
     r = RigSim(rt_priority=60)
     yield r
     r.close()
+
+
+def test_rig_sim_pose_is_the_robots_own_kinematics(rig):
+    """rig-sim's tool pose comes from the robot's joint angles through its geometry, not from the
+    tracker's code under test: for an unequal bend its position is the model's tip
+    (``tendon_jax.tip_pose``, the mass-matrix kinematics), its z axis the tip tangent, and
+    ``theta_from_pose`` reads back the mean joint angle (the tip angle / n)."""
+    import tendon_jax as tj
+    from tendon_jax.device import theta_from_pose
+
+    q = np.radians(np.linspace(-1.0, 7.5, rig.plant.n) + np.arange(rig.plant.n) % 2)  # unequal joints
+    with rig.lock:
+        saved = rig.q
+        rig.q = q
+        try:
+            pose = rig._pose()
+        finally:
+            rig.q = saved
+    x, y, a = (float(v) for v in tj.tip_pose(rig.plant, q))
+    np.testing.assert_allclose(pose[:3, 3], [1e3 * x, 1e3 * y, 0.0], atol=1e-9)
+    np.testing.assert_allclose(pose[:3, 2], [math.cos(a), math.sin(a), 0.0], atol=1e-12)
+    np.testing.assert_allclose(pose[:3, :3] @ pose[:3, :3].T, np.eye(3), atol=1e-12)
+    assert np.linalg.det(pose[:3, :3]) == pytest.approx(1.0)
+    est = theta_from_pose(pose, np.eye(4), np.asarray(rig.plant.lengths))
+    assert est["theta_angle"] == pytest.approx(float(np.mean(q)), abs=1e-12)
 
 
 def test_serial_client_waits_for_the_rate_change(rig, monkeypatch):
@@ -192,7 +221,7 @@ _CHILD = textwrap.dedent("""
             from tendon_jax.device import AuroraTracker
             tr = AuroraTracker(tj.Robot.paper().lengths, port=port)
             tr.connect(); tr.enable()
-            out(client=type(tr._tracker).__module__)
+            out(client=type(tr._tracker).__module__, capture=getattr(tr._tracker, "_capture_string", None))
         elif cmd == "aurora_probe":  # no port: the library's own probe finds it among the ports listed
             import termios, types
             import sksurgerynditracker.nditracker as nd
@@ -215,6 +244,29 @@ _CHILD = textwrap.dedent("""
                     dt=time.monotonic() - t0)
             except Exception as e:
                 out(error=f"{type(e).__name__}: {e}", dt=time.monotonic() - t0)
+        elif cmd == "bx":  # one NDITracker frame, then what ndicapi's BX getters hold
+            import ndicapy
+            time.sleep(0.03)  # a new frame
+            d, ph = nt._device, nt._tool_descriptors[0]["c_str port handle"]
+            rec = {}
+            try:
+                _, _, fr, tracking, q = nt.get_frame()
+                rec.update(frame=int(fr[0]), pose=np.asarray(tracking[0], float).tolist(), q=float(q[0]))
+            except Exception as e:
+                rec.update(error=f"{type(e).__name__}: {e}")
+            tr = ndicapy.ndiGetBXTransform(d, ph)
+            out(capture=nt._capture_string, raw=tr if isinstance(tr, str) else list(tr),
+                status=int(ndicapy.ndiGetBXPortStatus(d, ph)), bxframe=int(ndicapy.ndiGetBXFrame(d, ph)),
+                system=int(ndicapy.ndiGetBXSystemStatus(d)), errnum=int(ndicapy.ndiGetError(d)), **rec)
+        elif cmd == "stop":
+            nt.stop_tracking()
+            out(stopped=True)
+        elif cmd == "ndicommand":  # one raw ndicapy command
+            import ndicapy
+            try:
+                out(reply=ndicapy.ndiCommand(nt._device, arg[0]))
+            except Exception as e:
+                out(error=f"{type(e).__name__}: {e}", errnum=int(ndicapy.ndiGetError(nt._device)))
         elif cmd == "quit":
             break
 """)
@@ -300,7 +352,8 @@ def test_aurora_tracker_uses_sksurgerynditracker_and_bounds_a_silent_tracker(rig
     pytest.importorskip("sksurgerynditracker")
     child = _Child(rig.tracker_path)
     try:
-        assert child.ask("aurora") == {"client": "sksurgerynditracker.nditracker"}  # client="auto"
+        # client="auto"; rig-sim's Aurora has Rev 008 firmware, which NDITracker asks for text TX replies
+        assert child.ask("aurora") == {"client": "sksurgerynditracker.nditracker", "capture": "TX:0801"}
         r = child.ask("read")
         with rig.lock:
             theta = rig.theta
@@ -340,3 +393,239 @@ def test_aurora_tracker_probed_port_gets_the_short_read_timeout(rig):
         assert r == {"client": "sksurgerynditracker.nditracker", "port": rig.tracker_path, "vtime": 1}, r
     finally:
         child.close()
+
+
+# --- BX: the binary TX, which scikit-surgerynditracker asks of firmware other than Aurora Rev 007/008
+
+
+def _le16(x: int) -> bytes:
+    return x.to_bytes(2, "little")
+
+
+def test_bx_reply_byte_layout_against_the_guide():
+    # q = (0.5, -0.5, 0.5, 0.5): its rotation matrix written out by hand; every float exact in float32
+    pose = np.array([[0.0, -1.0, 0.0, 1.5], [0.0, 0.0, 1.0, -2.25], [-1.0, 0.0, 0.0, 300.0], [0.0, 0.0, 0.0, 1.0]])
+    raw = _ndi.bx_reply([(0x0A, _ndi.ToolFrame(pose, 0.125, 0x01020304))])
+    body = bytes.fromhex(
+        "01"  # number of handles
+        "0a" "01"  # handle 0x0A, status valid
+        "0000003f" "000000bf" "0000003f" "0000003f"  # Q0 Qx Qy Qz: 0.5 -0.5 0.5 0.5, float32 little-endian
+        "0000c03f" "000010c0" "00009643"  # Tx Ty Tz: 1.5 -2.25 300.0 [mm]
+        "0000003e"  # RMS error 0.125
+        "31000000"  # port status: occupied, initialised, enabled
+        "04030201"  # frame number 0x01020304
+        "0000")  # system status
+    header = bytes.fromhex("c4a5" "2d00")  # start sequence 0xA5C4, reply length 45 = the body (no CRCs)
+    assert len(body) == 0x2D
+    assert raw == header + _le16(_ndi.crc16_arc(header)) + body + _le16(_ndi.crc16_arc(body))
+    # ndicapi's check: one CRC over all but the last 2 bytes, header included (= the body's CRC)
+    assert _ndi.crc16_arc(raw[:-2]) == int.from_bytes(raw[-2:], "little")
+    # a missing handle: its port status and frame number only; a disabled one: nothing after its status
+    two = _ndi.bx_reply([(0x0B, _ndi.ToolFrame(None, math.nan, 7)), (0x0C, None)])
+    assert two[:4] == bytes.fromhex("c4a5" "0f00") and two[6:-2] == bytes.fromhex(
+        "02" "0b02" "31000000" "07000000" "0c04" "0000")
+    # out of volume: MISSING without reply option 0x0800, the transform with it; status bit 0x40 either way
+    oov = _ndi.ToolFrame(pose, 0.125, 7, out_of_volume=True)
+    assert _ndi.bx_reply([(0x0A, oov)], 0x0001)[6:-2] == bytes.fromhex("01" "0a02" "71000000" "07000000" "0000")
+    full = _ndi.bx_reply([(0x0A, oov)], 0x0801)
+    assert full[6:9] == bytes.fromhex("010a01") and full[9:41] == body[3:35]
+    assert full[41:-2] == bytes.fromhex("71000000" "07000000" "0000")
+
+
+def test_simulated_aurora_firmware_picks_tx_or_bx():
+    tool = {10: lambda: _ndi.ToolFrame(np.eye(4), 0.25, 5)}
+
+    def ask(a, cmd):  # at no particular line rate: the reply bytes
+        return a.answer(_ndi.command_bytes(cmd)[:-1].decode(), None)
+
+    def track(a):
+        for cmd in ("INIT:", "PINIT:0a", "PENA:0aD", "TSTART:"):
+            assert ask(a, cmd) == _ndi.with_crc("OKAY"), cmd
+
+    old = _ndi.SimulatedAurora(tool)  # the default: Rev 008, text TX only, as before
+    assert ask(old, "VER:0") == _ndi.with_crc("AURORA tendon_jax simulated system\nFreeze Tag: AURORA Rev 008\n")
+    track(old)
+    assert ask(old, "BX:0801") == _ndi.with_crc("ERROR01")
+    assert _ndi.parse_tx(_ndi.check_reply(ask(old, "TX:0801")))[0][3] == 5
+    new = _ndi.SimulatedAurora(tool, firmware="AURORA Rev 009")
+    assert "Freeze Tag: AURORA Rev 009\n" in _ndi.check_reply(ask(new, "VER:0"))
+    assert ask(new, "BX:0801") == _ndi.with_crc("ERROR10")  # before INIT
+    assert ask(new, "INIT:") == _ndi.with_crc("OKAY")
+    assert ask(new, "BX:0801") == _ndi.with_crc("ERROR0C")  # not tracking (an error is text, also to BX)
+    track(new)
+    assert ask(new, "BX:0002") == _ndi.with_crc("ERROR23")  # a reply option that is not simulated
+    assert ask(new, "BX:0801") == _ndi.bx_reply([(10, _ndi.ToolFrame(np.eye(4), 0.25, 5))], 0x0801)
+    assert _ndi.parse_tx(_ndi.check_reply(ask(new, "TX:0801")))[0][3] == 5  # TX still answered
+    assert new.counts["BX:0801"] == 3 and new.counts["TX:0801"] == 1
+    for bad in ("", "Freeze Tag: X", "AURORA\nRev 9"):
+        with pytest.raises(ValueError, match="firmware"):
+            _ndi.SimulatedAurora(tool, firmware=bad)
+
+
+class _PtyAurora:
+    """A SimulatedAurora on its own pseudo-terminal (framed as rig-sim's: commands split at CR,
+    the host's line rate from the terminal's settings, replies written as they are), with one
+    tool on handle 10 at a pose the test sets, frames at 40 Hz of its own clock, and switches:
+    ``missing``, ``out_of_volume``, ``corrupt`` (a list of byte offsets: the next BX reply gets
+    the byte at the first offset inverted)."""
+
+    RATE = 40.0
+
+    def __init__(self, firmware="AURORA Rev 009"):
+        self.lock = threading.Lock()
+        self.t0 = time.monotonic()
+        self.reset()
+        self.aurora = _ndi.SimulatedAurora({10: self._tool}, firmware=firmware)
+        self._line = bytearray()
+        self.server = PtyServer(self._on_bytes, "test aurora (BX)")
+        self.path = self.server.path
+
+    def reset(self, pose=None):
+        with self.lock:
+            self.pose = np.eye(4) if pose is None else np.asarray(pose, float)
+            self.rms = 0.0625
+            self.missing = self.out_of_volume = False
+            self.corrupt, self.corrupted = [], []
+
+    def _tool(self):
+        with self.lock:
+            frame = int((time.monotonic() - self.t0) * self.RATE)
+            return _ndi.ToolFrame(None if self.missing else self.pose.copy(), math.nan if self.missing else self.rms,
+                                  frame, self.out_of_volume)
+
+    def _on_bytes(self, data):
+        self._line += data
+        out = []
+        while b"\r" in self._line:
+            i = self._line.index(b"\r")
+            cmd = bytes(self._line[:i]).decode("ascii", errors="replace")
+            del self._line[:i + 1]
+            baud = _BAUD.get(termios.tcgetattr(self.server.slave)[2] & termios.CBAUD)
+            reply = self.aurora.answer(cmd, baud)
+            if reply is None:
+                continue
+            with self.lock:
+                if self.corrupt and reply[:2] == b"\xc4\xa5":
+                    k = self.corrupt.pop(0) % len(reply)
+                    reply = reply[:k] + bytes([reply[k] ^ 0xFF]) + reply[k + 1:]
+                    self.corrupted.append(k)
+            out.append(reply)
+        return out
+
+    def close(self):
+        self.server.close()
+
+
+@pytest.fixture(scope="module")
+def bx_aurora():
+    pytest.importorskip("sksurgerynditracker")
+    a = _PtyAurora()
+    yield a
+    a.close()
+
+
+def _rotation(axis, angle):
+    """Rodrigues' rotation matrix and the quaternion (q0, qx, qy, qz) of an axis-angle rotation."""
+    k = np.asarray(axis, float) / np.linalg.norm(axis)
+    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    r = np.eye(3) + math.sin(angle) * kx + (1 - math.cos(angle)) * kx @ kx
+    return r, np.array([math.cos(angle / 2), *(math.sin(angle / 2) * k)])
+
+
+def test_sksurgerynditracker_bx_pose_missing_tool_and_40_hz(bx_aurora):
+    r, q = _rotation([1.0, -2.0, 3.0], 0.7)  # every quaternion component distinct
+    pose = np.eye(4)
+    pose[:3, :3], pose[:3, 3] = r, [12.5, -40.25, 150.75]  # exact in float32
+    bx_aurora.reset(pose)
+    bx_aurora.aurora.counts.clear()
+    child = _Child(bx_aurora.path)
+    try:
+        assert child.ask("nditracker")["tools"] == [10]
+        rec = child.ask("bx")
+        assert rec["capture"] == "BX:0801" and rec["errnum"] == 0, rec  # firmware Rev 009: binary replies
+        raw = np.array(rec["raw"])
+        assert np.all(raw.astype(np.float32) == raw)  # float32 on the wire
+        np.testing.assert_allclose(raw[:4], q, rtol=0, atol=6e-8)  # Q0 Qx Qy Qz to float32 precision
+        assert list(raw[4:]) == [12.5, -40.25, 150.75, 0.0625]  # Tx Ty Tz [mm], RMS error: exact
+        assert (rec["status"], rec["system"], rec["frame"]) == (0x31, 0, rec["bxframe"])
+        np.testing.assert_allclose(np.array(rec["pose"])[:3, :3], r, rtol=0, atol=1e-6)  # NDITracker's 4x4
+        np.testing.assert_allclose(np.array(rec["pose"])[:3, 3], pose[:3, 3], rtol=1e-7)
+        assert rec["q"] == 0.0625
+        with bx_aurora.lock:
+            bx_aurora.missing = True
+        rec = child.ask("bx")
+        assert rec["raw"] == "MISSING" and rec["status"] == 0x31 and rec["errnum"] == 0, rec
+        assert np.all(np.isnan(np.array(rec["pose"])[:3])) and math.isnan(rec["q"])  # NaN, as for TX
+        with bx_aurora.lock:
+            bx_aurora.missing = False
+        child.send("frames 0.8")
+        recs = []
+        while not (rec := child.line()).get("end"):
+            recs.append(rec)
+        rate = (recs[-1]["frame"] - recs[0]["frame"]) / (recs[-1]["t"] - recs[0]["t"])
+        print(f"\nNDITracker over BX: {len(recs)} get_frame in {recs[-1]['t']:.2f} s, frame rate {rate:.1f} Hz")
+        assert 36 <= rate <= 44 and all(r["finite"] and r["q"] == 0.0625 for r in recs)
+        assert child.ask("close") == {"closed": True}
+    finally:
+        child.close()
+        bx_aurora.reset()
+    counts = dict(bx_aurora.aurora.counts)
+    assert counts["BX:0801"] == len(recs) + 2 and "TX:0801" not in counts, counts
+
+
+def test_sksurgerynditracker_rejects_a_corrupt_bx_reply(bx_aurora):
+    bx_aurora.reset()
+    child = _Child(bx_aurora.path)
+    try:
+        child.ask("nditracker")
+        good = child.ask("bx")
+        assert "error" not in good and good["errnum"] == 0, good
+        # the body's CRC, the header's CRC, a byte of the body (Q0): each a bad CRC to ndicapi (it checks one CRC
+        # over the whole reply), raised by ndicapy as OSError; its BX getters keep the last good reply's data
+        for where in (-1, 4, 10):
+            with bx_aurora.lock:
+                bx_aurora.corrupt = [where]
+            bad = child.ask("bx")
+            assert bad["error"].startswith("OSError: Error 0x0100: Bad CRC") and bad["errnum"] == 0x0100, (where, bad)
+            assert bad["bxframe"] == good["bxframe"] and bad["raw"] == good["raw"], (where, bad)
+        assert bx_aurora.corrupted == [52, 4, 10]  # offsets in the 53-byte reply (6 header, 45 body, 2 CRC)
+        again = child.ask("bx")
+        assert "error" not in again and again["errnum"] == 0 and again["frame"] > good["frame"], again
+        # a text ERRORxx in answer to BX (here ERROR0C: not tracking) is checked as binary: a bad CRC too
+        assert child.ask("stop") == {"stopped": True}
+        n = bx_aurora.aurora.counts["errors"]
+        r = child.ask("ndicommand BX:0801")
+        assert r["errnum"] == 0x0100 and "Bad CRC" in r["error"] and bx_aurora.aurora.counts["errors"] == n + 1, r
+        assert bx_aurora.aurora.commands[-1].startswith("BX:0801")
+    finally:
+        child.close()
+        bx_aurora.reset()
+
+
+def test_aurora_tracker_over_bx_reads_out_of_volume_as_invalid(bx_aurora):
+    theta = 0.1
+    bx_aurora.reset(pose_for_theta(PLANT.lengths, theta))
+    child = _Child(bx_aurora.path)
+    try:
+        assert child.ask("aurora") == {"client": "sksurgerynditracker.nditracker", "capture": "BX:0801"}
+        r = child.ask("read")
+        assert r["valid"] and abs(r["theta"] - theta) < 1e-5, r
+        with bx_aurora.lock:  # BX:0801 still reports the pose: ndiGetBXPortStatus says why not
+            bx_aurora.out_of_volume = True
+        r = child.ask("read")
+        assert not r["valid"] and "out of the measurement volume (port status 0x71)" in r["why"], r
+        with bx_aurora.lock:
+            bx_aurora.out_of_volume = False
+            bx_aurora.missing = True
+        r = child.ask("read")
+        assert not r["valid"] and "sensor lost" in r["why"], r
+        with bx_aurora.lock:
+            bx_aurora.missing = False
+            bx_aurora.corrupt = [-1]
+        r = child.ask("read")
+        assert r["error"].startswith("SensorError") and "Bad CRC" in r["error"], r
+        r = child.ask("read")
+        assert r["valid"] and abs(r["theta"] - theta) < 1e-5, r
+    finally:
+        child.close()
+        bx_aurora.reset()

@@ -71,9 +71,11 @@ class _Law:
 
     def __call__(self, q, q_dot):
         self.calls += 1
-        if self.hook is not None:
-            self.hook(self.calls)
-        return numpy_control_law(self.params, q, q_dot)
+        act = self.hook(self.calls) if self.hook is not None else None
+        out = numpy_control_law(self.params, q, q_dot)
+        if act == "nan":  # the law's tensions NaN (a hook's own way to say so)
+            return type(out)(*(np.full_like(out[0], np.nan),) + tuple(out[1:]))
+        return out
 
 
 def _loop(rig, tmp_path, law=None, **kw):
@@ -183,14 +185,14 @@ def test_fault_matrix(rig, tmp_path, row):
             if row == "law_exception":
                 raise ZeroDivisionError("injected bug in the law")
             if row == "nan_command":
-                raise FloatingPointError("injected")  # NaN on the virtual clock below; here an error
+                return "nan"
             inject()
 
     loop, drive, tracker = _loop(rig, tmp_path, law=_Law(law_hook))
     summary = loop.run(periods=400)
     kind = {"bus_timeout": "bus_error", "dropped_reply": "bus_error", "hardware_error": "motor_fault",
             "tracker_dropout": "sensor_error", "missing_tool": "invalid_reading", "stale_frame": "stale_reading",
-            "law_exception": "exception", "nan_command": "exception"}[row]
+            "law_exception": "exception", "nan_command": "nan_command"}[row]
     # a silent bus cannot hold the pretension (its reads fail): the hold ends, truthfully
     held = row not in ("bus_timeout",)
     _check_safe_stop(rig, loop, summary, tmp_path, kind, held=held)
@@ -200,6 +202,42 @@ def test_fault_matrix(rig, tmp_path, row):
     if row == "bus_timeout":
         assert "the hold ended" in summary.faults[0][2] and "disabling the device failed" in summary.faults[0][2]
         assert "torque NOT confirmed off" in summary.faults[0][2] and "NOT confirmed off: check them" in str(summary)
+    _reset(rig)
+
+
+def test_rig_at_the_papers_rate_with_the_watchdog_sized_for_it(rig, tmp_path):
+    """The rig at the rate the paper's ran (~20 Hz, here 20), its bus watchdog the one the CLI sizes
+    for that rate (5 periods: 0.26 s, 13 units in the drives' register), the loop at SCHED_FIFO 50
+    as `run` puts it where it may: the run completes (no period outlives the watchdog, the 40 Hz
+    Aurora is never stale), and the pretension is held, verified. (Three periods, 0.16 s, expired
+    here mid-run without real-time priority on a loaded machine: the loop woke 112 ms late.)"""
+    from tendon_jax.device._dynamixel import watchdog_for_rate
+
+    _reset(rig)
+    rate, wd = 20.0, watchdog_for_rate(20.0)
+    assert wd == pytest.approx(0.26)
+    clock = MonotonicClock()
+    cal = [DriveCalibration(zero_position=rig.zero_position, **c) for c in RIG_CABLES]
+    drive = DynamixelCableDrive(rig.dynamixel_path, calibration=cal, latency_timer=8, return_delay_time=0,
+                                watchdog=wd, clock=clock)
+    tracker = AuroraTracker(PLANT.lengths, port=rig.tracker_path, client="auto", clock=clock)
+    seen = []
+    law = _Law(lambda calls: seen.append([rig.register(i, "Bus Watchdog") for i in rig.ids]) if calls == 20 else None)
+    loop = ControlLoop(HardwareRig(drive, tracker, clock=clock), law, rate=rate,
+                       limits=SafetyLimits(pretension=PRETENSION), clock=clock, hold_time=0.5, ramp_time=0.1,
+                       tension_tolerance=1.5, log=tmp_path / "log.csv", overrun_streak=0, realtime_priority=50)
+    assert loop.stale_after == pytest.approx(3 / 20.0)  # 3 periods: the tracker is read once a period
+    summary = loop.run(periods=50)  # 2.5 s
+    # a loaded machine may skip a deadline (counted, not run): every period is run or counted missed
+    assert summary.stop_reason == "completed" and summary.periods + summary.missed == 50, str(summary)
+    assert seen == [[13, 13]]  # armed while the loop ran: 13 x 20 ms
+    assert summary.pretension_written and summary.hold_verified and summary.disabled, str(summary)
+    assert _torque_off(rig)
+    rows = read_log(tmp_path / "log.csv")
+    run = rows["stop_phase"] == 0
+    assert np.all(rows["fault"][run] == "") and np.all(np.isfinite(rows["theta_deg"][run]))
+    # the law ran: the tip moved toward the 5 deg set-point from where it rested
+    assert abs(rows["theta_deg"][run][-1] - 5.0) < abs(rows["theta_deg"][run][0] - 5.0)
     _reset(rig)
 
 

@@ -33,6 +33,8 @@ from ._dynamixel import (
     HardwareRig as HardwareRig,
     XM430_W350_TORQUE_CONSTANT as XM430_W350_TORQUE_CONSTANT,
     goal_current_for_tension as goal_current_for_tension,
+    check_watchdog as check_watchdog,
+    watchdog_for_rate as watchdog_for_rate,
 )
 from ._loop import (
     FAULTS as FAULTS,

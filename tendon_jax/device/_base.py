@@ -250,7 +250,12 @@ class TensionSensor:
     """Optional load cells: ``read() -> (u1, u2)`` [N] (model cable labels).
 
     The interface for the robot's tension sensors; subclass it for a real amplifier.
+    ``full_scale`` [N] (``None``: not known): a reading at or beyond it is a saturated cell, whose
+    true tension may be anything above: :class:`~tendon_jax.device.HardwareRig` raises a
+    :class:`SensorError` (the loop safe-stops).
     """
+
+    full_scale: float | None = None
 
     def connect(self) -> None:
         pass

@@ -39,7 +39,7 @@ from typing import Sequence
 
 
 from ._base import (BusError, Cancelled, Device, DeviceError, DisableError, MotorFault, MotorStatus, PositionLimitError,
-                    Reading, TensionSensor)
+                    Reading, SensorError, TensionSensor)
 from ._clock import MonotonicClock
 
 #: Writes of Torque Enable = 0 (each read back) before a drive counts as not turned off.
@@ -87,13 +87,22 @@ CURRENT_MARGIN = 1.5
 
 
 def watchdog_for_rate(rate: float) -> float:
-    """The bus watchdog [s] for a loop at ``rate`` [Hz] that writes every period: three periods
-    (two late periods in a row stop the drives, one does not), at least 100 ms, in the drive's
-    20 ms units, at most 2.54 s. 20 Hz: 0.16 s; 200 Hz: 0.1 s."""
+    """The bus watchdog [s] for a loop at ``rate`` [Hz] that writes every period: five periods, at
+    least 200 ms, in the drive's 20 ms units, at most its longest (2.54 s). 20 Hz: 0.26 s (a
+    period may start up to 210 ms late before the drives stop); 200 Hz: 0.2 s; under 0.79 Hz,
+    where even 2.54 s is under two periods, 0 (off).
+
+    Why that long: an expired watchdog makes the drives hold where they are and ignore goals, the
+    same hold as a host that stopped writing, so a short one buys little safety, and a spurious
+    expiry stops the experiment. Measured on the rig in software at 20 Hz without real-time
+    priority, on 2 loaded cores (``tests/test_rig_faults.py``, session 27): the loop woke up to
+    112-150 ms late, and three periods (0.16 s) expired mid-run."""
     if not (math.isfinite(rate) and rate > 0):
         raise ValueError(f"rate: expected a loop rate > 0 Hz, got {rate!r}")
-    ticks = math.ceil(max(0.1, 3.0 / rate) / WATCHDOG_UNIT_S - 1e-9)
-    return min(ticks, 127) * WATCHDOG_UNIT_S
+    ticks = math.ceil(max(0.2, 5.0 / rate) / WATCHDOG_UNIT_S - 1e-9)
+    if ticks > 127:
+        ticks = 127 if 127 * WATCHDOG_UNIT_S >= 2.0 / rate - 1e-12 else 0
+    return ticks * WATCHDOG_UNIT_S
 
 
 def check_watchdog(watchdog: float, rate: float) -> str:
@@ -748,6 +757,10 @@ class HardwareRig(Device):
         _, currents, lengths, tensions, status = self.drive.read_state()
         if self.tension_sensor is not None:
             tensions = tuple(float(x) for x in self.tension_sensor.read())
+            fs = getattr(self.tension_sensor, "full_scale", None)
+            if fs is not None and any(abs(x) >= fs for x in tensions):
+                raise SensorError(f"load cell saturated: tensions ({tensions[0]:.3g}, {tensions[1]:.3g}) N at its "
+                                  f"full scale of {fs:g} N (the true tension may be higher)")
         return dataclasses.replace(r, tensions=tuple(tensions), lengths=tuple(lengths), status=status,
                                    current_tensions=self.drive.current_tensions(currents))
 

@@ -63,6 +63,7 @@ FAULTS = (
     "sensor_error",
     "device_error",
     "workspace",
+    "overtension",
     "overrun_streak",
     "exception",
     "keyboard_interrupt",
@@ -223,6 +224,10 @@ class SafetyLimits:
     - ``theta_min``, ``theta_max``: workspace [rad]; a reading outside it safe-stops.
       :func:`tendon_jax.device.workspace_limit` gives the model's own bound.
     - ``pretension``: ``(u1, u2)`` [N] commanded by a safe stop, within [u_min, u_max].
+    - ``overtension``: a measured cable tension (the reading's ``tensions``: load cells, or the
+      drives' length calibration) above ``overtension`` x u_max safe-stops (default 1.5: the
+      drives' current cap, so a reading beyond it is an external load or a failed sensor); a
+      tension that is not a number safe-stops as a sensor error.
     """
 
     u_min: float = 0.0
@@ -231,6 +236,7 @@ class SafetyLimits:
     theta_min: float = math.radians(-22.0)
     theta_max: float = math.radians(22.0)
     pretension: tuple[float, float] = (0.5, 0.5)
+    overtension: float = 1.5
 
     def __post_init__(self):
         if not (math.isfinite(self.u_min) and self.u_min >= 0):
@@ -239,6 +245,8 @@ class SafetyLimits:
             raise ValueError(f"u_max: must be > u_min = {self.u_min} N, got {self.u_max}")
         if not self.slew_rate > 0:
             raise ValueError(f"slew_rate: must be > 0 N/s (inf = none), got {self.slew_rate}")
+        if not (math.isfinite(self.overtension) and self.overtension >= 1.0):
+            raise ValueError(f"overtension: must be a finite factor >= 1 of u_max, got {self.overtension}")
         if not self.theta_max > self.theta_min:
             raise ValueError(f"theta_max: must be > theta_min = {self.theta_min} rad, got {self.theta_max}")
         pt = tuple(float(x) for x in self.pretension)
@@ -575,11 +583,24 @@ class ControlLoop:
         self.commands.append((self.clock.now(), np.array(u, dtype=float), kind))
 
     # --- one period, in parts -------------------------------------------------------------
-    def _sense(self, wake: float) -> Reading:
-        """Read the device and check the reading; raises :class:`_Fault`."""
+    def _sense(self, wake: float, row: dict) -> Reading:
+        """Read the device and check the reading; raises :class:`_Fault`. The reading's tensions go
+        into ``row`` first, so a period that faults on them logs what was read."""
         r: Reading = self.device.read()
+        row["meas"], row["cur"] = r.tensions, r.current_tensions
         if not r.status.ok:
             raise _Fault("motor_fault", r.status.message or f"hardware error {r.status.hardware_error}")
+        lim = self.limits
+        if r.tensions is not None:
+            u = [float(x) for x in r.tensions]
+            if not all(math.isfinite(x) for x in u):
+                raise _Fault("sensor_error", f"cable tensions read ({u[0]}, {u[1]}) N: not a number (a failed load "
+                                             "cell or calibration)")
+            cap = lim.overtension * lim.u_max
+            if max(u) > cap:
+                k = int(np.argmax(u))
+                raise _Fault("overtension", f"cable {k + 1} reads {u[k]:.3g} N, above {lim.overtension:g} x u_max = "
+                                            f"{cap:.3g} N (an external load or a failed sensor)")
         if not r.valid:
             why = (r.extra or {}).get("why") or "lost frame or bad quality"
             raise _Fault("invalid_reading", f"the sensor has no valid sample ({why})")
@@ -588,7 +609,6 @@ class ControlLoop:
         age = wake - r.t
         if age > self.stale_after:
             raise _Fault("stale_reading", f"sample is {1e3 * age:.1f} ms old (limit {1e3 * self.stale_after:.1f} ms)")
-        lim = self.limits
         if not (lim.theta_min <= r.theta <= lim.theta_max):
             raise _Fault("workspace", f"theta = {math.degrees(r.theta):.3f} deg outside [{math.degrees(lim.theta_min):.3f}, "
                                       f"{math.degrees(lim.theta_max):.3f}] deg")
@@ -621,8 +641,7 @@ class ControlLoop:
         try:
             if self._guard.pending():
                 raise _Fault(self._guard.kind, "signal received")
-            r = self._sense(wake)
-            row["meas"], row["cur"] = r.tensions, r.current_tensions
+            r = self._sense(wake, row)
             self._estimate(r, est)
             law, u_cmd = self._command(est, u_prev)
             self._write(u_cmd, "law")

@@ -1,8 +1,9 @@
 """The NDI Aurora serial protocol (what a tracking session uses), both ends.
 
 Source: NDI "Aurora Application Program Interface Guide", as the ndicapi library implements it
-(``ndicapi.cxx``: ``ndiCommandVA``, ``ndiSerialProbe``, ``ndiTXHelper``, ``ndiGetTXTransform``),
-which scikit-surgerynditracker wraps. Framing:
+(``ndicapi.cxx``: ``ndiCommandVA``, ``ndiSerialProbe``, ``ndiTXHelper``, ``ndiGetTXTransform``,
+``ndiBXHelper``, ``ndiGetBXTransform``/``PortStatus``/``Frame``/``SystemStatus``;
+``ndicapi_serial_unix.cxx``: ``ndiSerialRead``), which scikit-surgerynditracker wraps. Framing:
 
 - A command is ASCII ``NAME:args`` + CRC16 (4 upper-case hex digits, over ``NAME:args``) + CR;
   the space form ``NAME args`` + CR carries no CRC. A wrong CRC is answered ``ERROR04``.
@@ -14,8 +15,9 @@ which scikit-surgerynditracker wraps. Framing:
 Commands (as scikit-surgerynditracker sends them for an Aurora): ``INIT:``, ``COMM:50000``
 (115200 baud, 8N1, no handshake: the host changes its own rate 100 ms after ``OKAY``),
 ``PHSR:02`` (handles to initialise), ``PINIT:hh``, ``PHSR:03`` (to enable), ``PENA:hhD``,
-``VER:0`` (its ``Freeze Tag:`` line picks text ``TX`` replies for ``AURORA Rev 007/008``),
-``TSTART:``, ``TX:0801``, ``TSTOP:``; ``ndiProbe`` first sends ``INIT:``, ``GETINFO:...``
+``VER:0`` (its ``Freeze Tag:`` line picks text ``TX:0801`` replies for ``AURORA Rev 007/008``,
+binary ``BX:0801`` for any other firmware), ``TSTART:``, ``TX:0801`` or ``BX:0801``, ``TSTOP:``;
+``ndiProbe`` first sends ``INIT:``, ``GETINFO:...``
 and, when that is an error, ``VER:0``. Port handles may come in lower-case hex (``PINIT:0a``).
 
 ``PHSR`` reply: the number of handles (2 hex), then per handle its number (2 hex) and status
@@ -28,10 +30,30 @@ then the port status (8 hex: 0x01 occupied, 0x10 initialised, 0x20 enabled, 0x40
 volume, 0x80 partially out of volume) and the frame number (8 hex); or ``DISABLED`` alone.
 Each handle ends in LF; the reply ends in the 4-hex system status.
 
+``BX`` reply (the binary ``TX``: the same reply options, handles and rules; multi-byte fields
+little-endian, floats IEEE-754 float32), not CR-terminated:
+
+- header: start sequence 0xA5C4 (bytes ``C4 A5``), reply length (2 bytes: the body's bytes,
+  from the handle count through the system status, without the CRCs), header CRC16 (2 bytes,
+  over the start sequence and the length);
+- body: the number of handles (1 byte), then per handle its number (1 byte) and status (1 byte:
+  0x01 valid, 0x02 missing, 0x04 disabled); a valid handle: Q0 Qx Qy Qz Tx Ty Tz [mm] and the
+  RMS error (8 float32), then the port status (4 bytes, the bits of ``TX``) and the frame number
+  (4 bytes); a missing one: only the port status and frame number; a disabled one: nothing more.
+  Then the system status (2 bytes);
+- the body's CRC16 (2 bytes).
+
+ndicapi reads a binary reply up to the length its header gives (+ 8 bytes) and checks one CRC
+over everything before the last 2 bytes, header included, which equals the body's CRC when the
+header CRC is right (CRC-16/ARC over data followed by its own CRC, low byte first, is 0): a
+wrong CRC, or a text ``ERRORxx`` reply (which it checks as binary), is ``NDI_BAD_CRC`` (0x0100),
+raised by ``ndicapy`` as ``OSError``; the ``ndiGetBX*`` getters then keep the previous reply's
+data.
+
 :class:`NDISerialTracker` is the host side on pyserial with the ``NDITracker`` methods
 that :class:`tendon_jax.device.AuroraTracker` calls (``start_tracking``, ``get_frame``,
-``stop_tracking``, ``close``). :class:`SimulatedAurora` is the device side
-(``tendon-jax rig-sim``).
+``stop_tracking``, ``close``), text ``TX`` only. :class:`SimulatedAurora` is the device side
+(``tendon-jax rig-sim``), ``TX`` and, with firmware other than Rev 007/008, ``BX``.
 """
 
 from __future__ import annotations
@@ -39,6 +61,7 @@ from __future__ import annotations
 import collections
 import dataclasses
 import math
+import struct
 import time
 from typing import Callable
 
@@ -186,6 +209,34 @@ def tx_reply(handles: list[tuple[int, ToolFrame | None]], mode: int = TX_TRANSFO
     return "".join(out)
 
 
+#: BX reply: the start sequence (0xA5C4, sent little-endian: ``C4 A5``) and the handle status
+#: byte (0x01 valid, 0x02 missing, 0x04 disabled).
+BX_START = 0xA5C4
+BX_VALID, BX_MISSING, BX_DISABLED = 0x01, 0x02, 0x04
+
+
+def bx_reply(handles: list[tuple[int, ToolFrame | None]], mode: int = TX_TRANSFORMS, system_status: int = 0) -> bytes:
+    """The bytes of a ``BX`` reply (the binary ``TX``, see the module docstring): ``handles`` as
+    for :func:`tx_reply`, the same rules for an out-of-volume tool (its transform only with
+    ``mode`` & 0x0800, else MISSING; status bit 0x40 either way). Not CR-terminated."""
+    body = bytearray([len(handles)])
+    for h, f in handles:
+        if f is None:
+            body += bytes([h & 0xFF, BX_DISABLED])
+            continue
+        status = OCCUPIED | INITIALISED | ENABLED | (OUT_OF_VOLUME if f.out_of_volume else 0)
+        if f.pose is None or (f.out_of_volume and not mode & TX_ALL_TRANSFORMS):
+            body += bytes([h & 0xFF, BX_MISSING])
+        else:
+            q = quaternion_of_matrix(f.pose[:3, :3])
+            t = f.pose[:3, 3]
+            body += bytes([h & 0xFF, BX_VALID]) + struct.pack("<8f", *q, *t, f.rms)
+        body += struct.pack("<II", status, f.frame & 0xFFFFFFFF)
+    body += struct.pack("<H", system_status & 0xFFFF)
+    header = struct.pack("<HH", BX_START, len(body))
+    return header + struct.pack("<H", crc16_arc(header)) + bytes(body) + struct.pack("<H", crc16_arc(bytes(body)))
+
+
 def parse_tx(text: str) -> list[tuple[int, np.ndarray | None, float, int, int]]:
     """The handles of a ``TX`` reply text (see :func:`tx_reply`): (handle, 4x4 pose [mm] or None,
     rms, frame number, port status); a DISABLED handle has frame -1 and status 0. Raises ValueError."""
@@ -235,7 +286,9 @@ class NDISerialTracker:
     """The Aurora over its serial protocol (pyserial), with the ``NDITracker`` methods.
 
     ``port``: the serial device; ``baudrate`` 9600 at reset (the Aurora's default);
-    ``timeout``: reply timeout [s] (30 ms: a TX reply takes ~9 ms at 115200 baud). Connecting
+    ``timeout``: reply timeout [s] (30 ms: a TX reply takes ~9 ms at 115200 baud). It speaks
+    text ``TX`` only, whatever the firmware (scikit-surgerynditracker uses ``BX`` on firmware other
+    than :data:`TX_ONLY_FIRMWARE`; this client never parses a binary reply). Connecting
     sends a break (expects ``RESET``), ``INIT:``, ``COMM:50000`` (115200 baud), then initialises
     and enables every port handle that ``PHSR:02`` reports. Every command carries its CRC, as
     ndicapi's. ``get_frame()`` sends ``TX:0001`` (an out-of-volume tool is MISSING) and returns,
@@ -330,15 +383,28 @@ class NDISerialTracker:
         self.ser.close()
 
 
+#: ``Freeze Tag`` firmware of the Aurora for which scikit-surgerynditracker asks text ``TX``
+#: replies (``_set_use_bx_transforms``); it asks binary ``BX`` of any other.
+TX_ONLY_FIRMWARE = ("AURORA Rev 007", "AURORA Rev 008")
+
 _KNOWN = ("INIT", "COMM", "VER", "BEEP", "GETINFO", "PHSR", "PINIT", "PENA", "PDIS", "TSTART", "TSTOP", "TX", "BX")
 
 
 class SimulatedAurora:
     """The Aurora's side of the serial protocol, for a simulated system.
 
-    ``tools``: ``{port handle: callable -> ToolFrame}`` (called for each ``TX`` while the handle
-    is enabled). :meth:`answer` takes one command line and the host's line rate [baud] (None =
-    unknown) and returns the reply bytes (with CRC and CR), or None for no reply.
+    ``tools``: ``{port handle: callable -> ToolFrame}`` (called for each ``TX``/``BX`` while the
+    handle is enabled). :meth:`answer` takes one command line and the host's line rate [baud]
+    (None = unknown) and returns the reply bytes (with CRC and CR; a ``BX`` reply is binary, with
+    no CR), or None for no reply.
+
+    ``firmware``: the ``Freeze Tag`` of the ``VER:0`` reply, which picks the host's reply format.
+    The default ``"AURORA Rev 008"`` (as ``"AURORA Rev 007"``, :data:`TX_ONLY_FIRMWARE`) makes
+    scikit-surgerynditracker ask text ``TX:0801`` replies (its ``_set_use_bx_transforms``
+    lists them); such a system answers ``BX`` with ``ERROR01``. Any other tag (e.g.
+    ``"AURORA Rev 009"``) makes it ask binary ``BX:0801`` replies, which the system then answers
+    (:func:`bx_reply`; ``TX`` too). This library's :class:`NDISerialTracker` asks ``TX``
+    whatever the firmware.
 
     State, as the guide's: the line rate (9600 after a reset; ``COMM`` changes it *after* its
     ``OKAY``), whether ``INIT`` was done, each handle's initialised / enabled state, tracking
@@ -347,22 +413,31 @@ class SimulatedAurora:
     that a real host sends after an unanswered ``INIT``: the system resets (``RESET`` is not
     sent: the host expects it in answer to the break it cannot send here).
     ``ERROR`` codes: 0x01 unknown command (also ``GETINFO``, which Aurora firmware Rev 008
-    lacks; ``BX``: binary replies are not simulated and this firmware's host asks for ``TX``),
-    0x04 bad CRC, 0x07 bad parameters, 0x08 unknown handle, 0x09 bad ``PENA`` mode,
+    lacks, whatever ``firmware`` says; ``BX`` on :data:`TX_ONLY_FIRMWARE`, whose host asks for
+    ``TX``), 0x04 bad CRC, 0x07 bad parameters, 0x08 unknown handle, 0x09 bad ``PENA`` mode,
     0x0C invalid while (not) tracking, 0x0E handle not initialised, 0x10 ``INIT`` not done,
-    0x23 a ``TX`` reply option not simulated.
+    0x23 a ``TX``/``BX`` reply option not simulated (only 0x0001 and 0x0800 are). An ``ERRORxx``
+    is text (with CRC and CR) in answer to ``BX`` as well.
     """
 
+    #: The ``VER:0`` reply (its ``Freeze Tag`` line is ``firmware``'s).
     VERSION = "AURORA tendon_jax simulated system\nFreeze Tag: AURORA Rev 008\n"
     #: After ``COMM``'s ``OKAY`` the system takes this long [s] to change its rate: a command that
     #: arrives sooner, at either rate, is garbage to it (hosts wait 100 ms, ndicapi and
     #: :data:`COMM_SETTLE_S`).
     COMM_SWITCH_S = 0.05
 
-    def __init__(self, tools: dict[int, Callable[[], ToolFrame]]):
+    def __init__(self, tools: dict[int, Callable[[], ToolFrame]], *, firmware: str = "AURORA Rev 008"):
+        if not isinstance(firmware, str) or not firmware.strip() or any(c in firmware for c in ":\r\n"):
+            raise ValueError(f"firmware: a Freeze Tag such as 'AURORA Rev 008' (no ':' or line break), got {firmware!r}")
+        self.firmware = firmware
+        self.VERSION = f"AURORA tendon_jax simulated system\nFreeze Tag: {firmware}\n"
+        #: whether ``BX`` is answered (scikit-surgerynditracker asks it of this firmware)
+        self.binary = firmware not in TX_ONLY_FIRMWARE
         self.tools = dict(tools)
         self.commands: collections.deque[str] = collections.deque(maxlen=64)  # the last lines received
-        #: commands answered, by name (``TX`` also as ``TX:mode``), and ``errors``: ERROR replies
+        #: commands answered, by name (``TX``, ``BX`` also as ``TX:mode``, ``BX:mode``), and
+        #: ``errors``: ERROR replies
         self.counts: collections.Counter[str] = collections.Counter()
         self.reset()
 
@@ -388,14 +463,14 @@ class SimulatedAurora:
         try:
             name, args = parse_command(line)
             self.counts[name if name in _KNOWN else "other"] += 1
-            if name == "TX":
-                self.counts[f"TX:{args.strip().upper()}"[:7]] += 1
+            if name in ("TX", "BX"):
+                self.counts[f"{name}:{args.strip().upper()}"[:7]] += 1
             text, then = self._execute(name, args.strip())
         except ValueError as e:
             code = e.args[0] if e.args and isinstance(e.args[0], int) else ERR_PARAMETERS
             text, then = f"ERROR{code:02X}", None
             self.counts["errors"] += 1
-        reply = with_crc(text)
+        reply = text if isinstance(text, bytes) else with_crc(text)  # a BX reply is binary
         if then is not None:
             then()
         return reply
@@ -431,9 +506,11 @@ class SimulatedAurora:
             return self.VERSION, None
         if name == "BEEP":
             return "1", None
+        if name == "BX" and not self.binary:
+            raise ValueError(ERR_INVALID)  # this firmware's host asks for TX
         if not self.initialised_system:
-            raise ValueError(ERR_NOT_INITIALISED) if name in ("PHSR", "PINIT", "PENA", "PDIS", "TSTART", "TSTOP", "TX") \
-                else ValueError(ERR_INVALID)
+            raise ValueError(ERR_NOT_INITIALISED) \
+                if name in ("PHSR", "PINIT", "PENA", "PDIS", "TSTART", "TSTOP", "TX", "BX") else ValueError(ERR_INVALID)
         if name == "PHSR":
             which = int(args or "00", 16) if all(c in "0123456789abcdefABCDEF" for c in args) else -1
             sel = {0: lambda h: True, 1: lambda h: False, 2: lambda h: h not in self.initialised,
@@ -464,7 +541,7 @@ class SimulatedAurora:
                 raise ValueError(ERR_BAD_MODE)
             self.tracking = name == "TSTART"
             return "OKAY", None
-        if name == "TX":
+        if name in ("TX", "BX"):
             try:
                 mode = int(args, 16) if args else TX_TRANSFORMS
             except ValueError:
@@ -474,5 +551,5 @@ class SimulatedAurora:
             if not self.tracking:
                 raise ValueError(ERR_BAD_MODE)
             hs = [(h, self.tools[h]() if h in self.enabled else None) for h in sorted(self.initialised)]
-            return tx_reply(hs, mode), None
+            return (tx_reply if name == "TX" else bx_reply)(hs, mode), None
         raise ValueError(ERR_INVALID)

@@ -41,7 +41,6 @@ import tty
 import numpy as np
 
 from . import _ndi, _protocol2 as p2
-from ._aurora import pose_for_theta
 from ._xm430 import PULSES_PER_REV, Bus, XM430
 
 #: termios speed constants -> baud
@@ -157,6 +156,7 @@ class RigSim:
         self.robot.enable()
         self.u = np.zeros(2)
         self.theta = 0.0
+        self.q = np.zeros(self.plant.n)
         self.frame = 0
         self.frame_pose = None
         self.reset_faults()  # no fault injected: the tracker's switches at their defaults
@@ -174,7 +174,7 @@ class RigSim:
         self.tracker = PtyServer(self._on_tracker_bytes, "rig-sim aurora", self.rt_priority)
         self.physics = threading.Thread(target=self._physics, name="rig-sim physics", daemon=True)
         self._step(self.physics_dt)  # one step before the threads: nothing compiles while a client waits
-        self.frame_pose = self._pose(self.theta)
+        self.frame_pose = self._pose()
         import gc
 
         gc.collect()
@@ -324,14 +324,31 @@ class RigSim:
         h = dt / self.substeps
         with self.lock:
             self.theta = float(r.extra["theta_true"])
+            self.q = np.asarray(r.extra["q"], float)
             for _ in range(self.substeps):
                 for k, dxl_id in enumerate(self.ids):
                     c = self.cables[k]
                     self.servos[dxl_id].step(h, -c["direction"] * self.cable_tension(k) * c["spool_radius"])
             self.u = u
 
-    def _pose(self, theta: float) -> np.ndarray:
-        return pose_for_theta(np.asarray(self.plant.lengths), theta)
+    def _pose(self) -> np.ndarray:
+        """The tip sensor's 4x4 pose [mm] in the tracker's frame for the robot's present joint angles,
+        written from the robot's geometry, not from the tracker code under test (``AuroraTracker``
+        inverts a pose to theta; the two are never each other's check): link k lies at the
+        cumulative angle phi_k = q_1 + ... + q_k in the bending plane (z = 0), the tip at
+        sum_k l_k (cos phi_k, sin phi_k); the sensor coil's axis, which an Aurora 5-DOF sensor
+        reports as its z axis, is the tip tangent (cos phi_n, sin phi_n, 0); its x axis the
+        in-plane normal (-sin phi_n, cos phi_n, 0), its y axis z cross x = (0, 0, 1), the plane's
+        normal (x, y, z right-handed)."""
+        lengths = np.asarray(self.plant.lengths, float)
+        phi = np.cumsum(self.q)
+        a = float(phi[-1])
+        z = np.array([math.cos(a), math.sin(a), 0.0])
+        x = np.array([-math.sin(a), math.cos(a), 0.0])
+        t = np.eye(4)
+        t[:3, 0], t[:3, 1], t[:3, 2] = x, np.cross(z, x), z
+        t[:3, 3] = [1e3 * float(np.sum(lengths * np.cos(phi))), 1e3 * float(np.sum(lengths * np.sin(phi))), 0.0]
+        return t
 
     def _physics(self):
         _realtime(max(self.rt_priority - 1, 0))
@@ -367,7 +384,7 @@ class RigSim:
             frame = int((time.monotonic() - self.t0) * self.tracker_rate)
             if (frame != self.frame or self.frame_pose is None) and not self.tracker_freeze:
                 self.frame = frame
-                self.frame_pose = self._pose(self.theta)
+                self.frame_pose = self._pose()
                 if self.tracker_missing > 0:
                     self.tracker_missing -= 1
             missing = self.tracker_missing != 0
