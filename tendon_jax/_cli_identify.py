@@ -6,6 +6,7 @@ Thin: parses, calls :mod:`tendon_jax._identify` and :mod:`tendon_jax.io`, prints
 from __future__ import annotations
 
 import math
+import sys
 from pathlib import Path
 
 from .cli import CliError, finite_float, positive_float, require_matplotlib, save_figure, setup_jax, write_csv
@@ -414,6 +415,9 @@ def _identify_rig(args, runs, cal, cal_dir) -> int:
     # other core (a thread; XLA releases the GIL while it compiles and runs)
     from concurrent.futures import ThreadPoolExecutor
 
+    def progress(msg):  # the long parts as they end, on stderr (stdout keeps the report)
+        print(f"identify: [{time.perf_counter() - t0:6.1f} s] {msg}", file=sys.stderr, flush=True)
+
     side = ThreadPoolExecutor(1)
     baseline_f = side.submit(tension_model_scores, runs, data, cal)
     anchors_f = side.submit(anchor_scores, data)
@@ -425,12 +429,16 @@ def _identify_rig(args, runs, cal, cal_dir) -> int:
                                       cv_starts=args.cv_starts)
         else:
             st = DEFAULT_STRUCTURE
-            f = fit_rig(data, st)
+            progress(f"static fit of {st.label} (Levenberg-Marquardt through the solves; the first start compiles "
+                     "it unless cached)")
+            f = fit_rig(data, st, progress=progress)
             rows = [{"label": st.label, "structure": dataclasses.asdict(st), "fit": f.scores, "cv": None,
                      "held_out_cost": float("nan"), "n_params": len(st.names()), "_fit": f}]
         best = select(rows)
         fit = best["_fit"]
-        rig, estimator, dyn = fit_rig_loop_dynamics(fit.rig, runs, data.estimator, lead)
+        progress(f"dynamics of {best['label']}: drives' lag and link damping from the {len(runs)} runs' replays, "
+                 f"command lead {'0 .. ' + str(read_back) if lead == 'auto' else lead}")
+        rig, estimator, dyn = fit_rig_loop_dynamics(fit.rig, runs, data.estimator, lead, progress=progress)
         repaired = None
         if transients and dyn["command_lead"] != data.command_lead:
             # the transients were paired at another lead than the runs' dynamics choose: pair them at
@@ -440,13 +448,15 @@ def _identify_rig(args, runs, cal, cal_dir) -> int:
             print(f"transients: the dynamics chose lead {dyn['command_lead']}, not {repaired}: paired again and "
                   f"{best['label']} refitted")
             data = load(dyn["command_lead"])
-            fit = fit_rig(data, Structure(**best["structure"]))
+            fit = fit_rig(data, Structure(**best["structure"]), progress=progress)
             best = best | {"_fit": fit, "fit": fit.scores}
-            rig, estimator, dyn = fit_rig_loop_dynamics(fit.rig, runs, data.estimator, lead)
+            rig, estimator, dyn = fit_rig_loop_dynamics(fit.rig, runs, data.estimator, lead, progress=progress)
             if dyn["command_lead"] != data.command_lead:  # no second round: said, and left to the user
                 print(f"warning: refitted, the dynamics now choose lead {dyn['command_lead']} where the transients are "
                       f"paired at {data.command_lead}: give --command-lead to fix one")
         lag, lag_rmse = dyn["motor_lag_s"], dyn["replay_rmse_deg"]
+        if not (baseline_f.done() and anchors_f.done()):
+            progress("waiting for the tension-input baseline and the anchors (computed alongside)")
         baseline, anchors = baseline_f.result(), anchors_f.result()
     finally:  # a failed fit does not wait for them
         side.shutdown(wait=False, cancel_futures=True)

@@ -907,7 +907,7 @@ def _starts(structure: Structure) -> list[np.ndarray]:
 
 
 def fit_rig(data: RigData, structure: Structure | None = None, base: Robot | None = None,
-            z0=None, max_steps: int = 300, weights=None) -> RigFit:
+            z0=None, max_steps: int = 300, weights=None, progress=None) -> RigFit:
     """Fit the rig's static parameters to every experiment in ``data`` (Levenberg-Marquardt).
 
     Gradient-based through the equilibrium and stiffness solves. One compiled program serves
@@ -916,7 +916,8 @@ def fit_rig(data: RigData, structure: Structure | None = None, base: Robot | Non
     seven starts, across the basins (lever constant or varying with the bend; soft or stiff
     cables; the bundled data's optimum, :data:`BUNDLED_OPTIMUM`).
     Returns a :class:`RigFit` with the Gauss-Newton covariance s^2 (J^T J)^-1 (s^2 = cost / dof)
-    of the free parameters.
+    of the free parameters. ``progress(msg)``, if given, is called after the first start (which
+    compiles the program) and after the others.
     """
     base = Robot.paper() if base is None else base
     structure = DEFAULT_STRUCTURE if structure is None else structure
@@ -937,7 +938,11 @@ def fit_rig(data: RigData, structure: Structure | None = None, base: Robot | Non
 
     starts = [np.asarray(z0, float)] if z0 is not None else _starts(structure)
     # the first start compiles the program (once per data shape), the others share it on every core
-    results = [run(starts[0])] + _map_on_cores(run, starts[1:])
+    results = [run(starts[0])]
+    if progress is not None and len(starts) > 1:
+        progress(f"static fit of {structure.label}: start 1 of {len(starts)} (cost {results[0][0]:.4g}); "
+                 f"the other {len(starts) - 1} on every core")
+    results += _map_on_cores(run, starts[1:])
     best = None
     for res in results:  # in the starts' order: the same choice as one after another
         if best is None or (np.isfinite(res[0]) and not res[0] >= best[0]):
@@ -957,6 +962,8 @@ def fit_rig(data: RigData, structure: Structure | None = None, base: Robot | Non
         # Jacobian at the best: no covariance (the cost stays what it is, NaN or not)
         cov = np.full((k, k), np.nan)
     rig = make_rig(z, structure, base)
+    if progress is not None:
+        progress(f"static fit of {structure.label}: cost {cost:.4g} (best of {len(starts)} start(s), {int(steps)} steps)")
     return RigFit(structure, z, cov, rig, cost, used, scores(rig, data, sensor_setup(rig, z, structure)), int(steps))
 
 
@@ -1629,7 +1636,7 @@ def _replay_arrays(runs, dt):
 
 def fit_rig_dynamics(rig: RigPlant, runs, lag_bounds=(0.005, 0.5), damping_bounds=(0.003, 3.0), grid=(4, 8),
                      refine: int = 20, max_substeps: int = 32, tip_reading: str = "angle",
-                     leads=None) -> tuple[RigPlant, dict]:
+                     leads=None, progress=None) -> tuple[RigPlant, dict]:
     """The rig's dynamic parameters from the runs' trajectories: the drives' lag [s] and the links'
     viscous damping D [N m s/rad] (one value for every link) that best replay the recorded
     commanded lengths (:func:`~tendon_jax.rig_replay`; the static experiments see neither).
@@ -1673,6 +1680,8 @@ def fit_rig_dynamics(rig: RigPlant, runs, lag_bounds=(0.005, 0.5), damping_bound
     fold chooses 2 (held-out replay RMSE 0.146 against 0.188 deg at 0,
     ``experiments/rig_dynamics_probes.py --parts D``).
     Report keys ``command_lead`` (the one kept) and ``lead_replay_rmse_deg`` (``{lead: RMSE}``).
+    ``progress(msg)``, if given, is called after each candidate lead's search (and before a refit
+    at finer substeps).
     """
     from ._rig import MAX_COMMAND_LEAD, is_lead
 
@@ -1690,20 +1699,24 @@ def fit_rig_dynamics(rig: RigPlant, runs, lag_bounds=(0.005, 0.5), damping_bound
         if not any(finite):
             raise ValueError(f"fit_rig_dynamics: every run has non-finite samples ({', '.join(corrupt)})")
         out, rep = fit_rig_dynamics(rig, [r for r, f in zip(runs, finite) if f], lag_bounds, damping_bounds, grid,
-                                    refine, max_substeps, tip_reading, leads)
+                                    refine, max_substeps, tip_reading, leads, progress)
         return out, rep | {"excluded_runs": corrupt + rep["excluded_runs"], "non_finite_runs": corrupt}
     tried = []
     while True:
         tried.append(rig.substeps)
         finer = rig.substeps < max_substeps
         try:
-            out, rep = _fit_rig_dynamics_at(rig, runs, lag_bounds, damping_bounds, grid, refine, tip_reading, leads)
+            out, rep = _fit_rig_dynamics_at(rig, runs, lag_bounds, damping_bounds, grid, refine, tip_reading, leads,
+                                            progress)
         except _EveryReplayDiverges:
             if not finer:
                 raise
         else:
             if not (rep["excluded_runs"] or rep["diverged_grid_points"]) or not finer:
                 return out, rep | {"substeps": rig.substeps, "substeps_tried": tried, "non_finite_runs": []}
+        if progress is not None:
+            progress(f"dynamics: replays diverged at {rig.substeps} ROS2 steps per sample; again at "
+                     f"{min(4 * rig.substeps, max_substeps)}")
         rig = dataclasses.replace(rig, substeps=min(4 * rig.substeps, max_substeps))
 
 
@@ -1754,7 +1767,7 @@ class _EveryReplayDiverges(ValueError):
 
 
 def _fit_rig_dynamics_at(rig: RigPlant, runs, lag_bounds, damping_bounds, grid, refine,
-                         tip_reading: str = "angle", leads=(0,)) -> tuple[RigPlant, dict]:
+                         tip_reading: str = "angle", leads=(0,), progress=None) -> tuple[RigPlant, dict]:
     # fit_rig_dynamics at the rig's own substeps
     from ._rig import lead_commands
 
@@ -1827,13 +1840,22 @@ def _fit_rig_dynamics_at(rig: RigPlant, runs, lag_bounds, damping_bounds, grid, 
             x, mse = starts[i], float(c[i])
         return x, mse, c, int(c.size + evals + 2 * jacs)
 
+    def said(k, x, mse, n):
+        if progress is not None:
+            progress(f"dynamics, command lead {k} ({leads.index(k) + 1} of {len(leads)}): lag {1e3 * math.exp(x[0]):.1f} ms, "
+                     f"damping {math.exp(x[1]):.3g} N m s/rad, replay RMSE "
+                     f"{math.degrees(math.sqrt(mse)) if math.isfinite(mse) else math.inf:.3f} deg ({n} replays of the "
+                     f"{int(keep.sum())} runs)")
+
     x_first, mse, c, replays = search(leads[0], list(xs), [kept(rr) for rr in raws])
+    said(leads[0], x_first, mse, replays)
     found = {leads[0]: (x_first, mse, int(np.sum(~np.isfinite(c))))}
     # each other lead its own grid (a lead moves the valley, and its optimum can trade lag against
     # damping elsewhere: from the first lead's optimum, or from it shifted by the lead, the search
     # can stall on a bound), and the first lead's optimum beside it
     for k in leads[1:]:
         x, mse, c, n = search(k, list(xs) + [x_first])
+        said(k, x, mse, n)
         found[k] = (x, mse, int(np.sum(~np.isfinite(c[:len(xs)]))))
         replays += n
     by_lead = {k: found[k][1] for k in leads}

@@ -42,13 +42,41 @@ def rig_params(tmp_path_factory):
             kw["command_lead"] = 1
         return real(runs, **kw)
 
-    with pytest.MonkeyPatch.context() as mp:
+    import contextlib
+    import io
+    import sys
+
+    err = io.StringIO()
+
+    class Tee(io.TextIOBase):  # stderr kept for the progress test, and still shown
+        def write(self, text):
+            err.write(text)
+            return sys.__stderr__.write(text)
+
+    with pytest.MonkeyPatch.context() as mp, contextlib.redirect_stderr(Tee()):
         mp.setattr(RI, "load_rig_data", first_at_one)
         rc = main(["identify", *[str(d / p.name) for p in runs], "--stiffness-closed-loop", f"{d / 'k_cl.csv'}:8",
                    "--stiffness-open-loop", str(d / "k_ol.csv"), "--calibration-dir", str(cal), "--compare", "none",
                    "--out", str(out)])
     assert rc == 0
+    _IDENTIFY_STDERR.append(err.getvalue())
     return d, out
+
+
+_IDENTIFY_STDERR = []  # what rig_params' identify wrote on stderr
+
+
+def test_identify_reports_its_progress_on_stderr(rig_params):
+    # ~1 min of fitting is never silent: each long part says when it ended, with the time so far
+    # (the first pairing at lead 1 makes identify refit: both rounds are reported)
+    err = _IDENTIFY_STDERR[-1]
+    lines = [ln for ln in err.splitlines() if ln.startswith("identify: [")]
+    times = [float(ln.split("[", 1)[1].split("s]", 1)[0]) for ln in lines]
+    assert times == sorted(times) and len(lines) >= 10, err
+    assert sum("static fit of rig+friction +knee: cost" in ln for ln in lines) == 2, err
+    for k in range(3):
+        assert sum(f"dynamics, command lead {k} ({k + 1} of 3)" in ln for ln in lines) == 2, err
+    assert any("replay RMSE" in ln and "replays of the 9 runs" in ln for ln in lines)
 
 
 def _json_last(capsys):
