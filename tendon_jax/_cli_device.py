@@ -487,6 +487,14 @@ def _hardware_device(args, robot, tables, clock):
         tracker = AuroraTracker(np.asarray(robot.lengths), port=args.tracker_port, clock=clock, **aur)
     except TypeError as e:
         raise CliError(f"--config: {e}") from None
+    bus = drive.period_bus_time()
+    if bus > 0.8 / args.rate:  # the law, the tracker and the log need the rest of the period
+        print(f"tendon-jax: warning: one period's bus traffic takes ~{1e3 * bus:.1f} ms at {drive.baudrate} baud "
+              f"(latency timer {drive.latency_timer:g} ms, Return Delay Time "
+              f"{'500 (factory)' if drive.return_delay_time is None else drive.return_delay_time} us), "
+              f"over 80 % of the {1e3 / args.rate:g} ms period: expect overruns; raise the drives' baud rate "
+              "(1 Mbps), set the adapter's latency timer and [dynamixel] latency_timer to 1 ms, or lower --rate",
+              file=sys.stderr)
     return HardwareRig(drive, tracker, clock=clock)
 
 

@@ -259,6 +259,25 @@ def test_cli_dynamixel_watchdog_sized_to_the_rate(tmp_path, capsys, fake_rig):
     assert "watchdog = 0: no bus watchdog" in capsys.readouterr().err
 
 
+def test_cli_warns_when_the_bus_cannot_keep_the_rate(tmp_path, capsys, fake_rig):
+    """At 200 Hz the FTDI adapter's default 16 ms latency timer (the drive's default too) leaves no
+    period to the law: run warns, naming the bus time and the fixes; at 1 ms and Return Delay 0 the
+    bus takes ~1.8 ms and nothing is said."""
+    from tendon_jax.cli import main
+
+    base = ["run", "--device", "dynamixel", "--theta-ref", "3", "--law", "numpy", "--overrun-streak", "0",
+            "--calibration", str(DATA), "--rate", "200", "--duration", "0.05"]
+    cfg = _hardware_toml(tmp_path).read_text()
+    (tmp_path / "slow.toml").write_text(cfg)
+    assert main(base + ["--config", str(tmp_path / "slow.toml")]) == 0
+    err = capsys.readouterr().err
+    assert "one period's bus traffic takes ~17.8 ms at 1000000 baud (latency timer 16 ms" in err, err
+    assert "expect overruns" in err
+    (tmp_path / "fast.toml").write_text(cfg.replace("watchdog = 0.1", "watchdog = 0.1\nlatency_timer = 1\nreturn_delay_time = 0"))
+    assert main(base + ["--config", str(tmp_path / "fast.toml")]) == 0
+    assert "bus traffic" not in capsys.readouterr().err
+
+
 # ---------------------------------------------------------------------------------
 # HDF5 logs
 # ---------------------------------------------------------------------------------

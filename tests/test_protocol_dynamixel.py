@@ -62,6 +62,99 @@ def test_crc_and_stuffing_agree_with_the_sdk():
     assert pkts == [(2, p2.INST_STATUS, bytes((0,)) + body, True), (1, p2.INST_PING, b"", True)]
 
 
+def test_bus_answers_only_at_the_drives_baud_rate(rig):
+    # the drives' Baud Rate register holds the rig's 1 Mbps (code 3 in the e-manual's table); a
+    # host at the factory 57600 gets no status packet at all (the servo reads framing garbage), and
+    # DynamixelCableDrive's connect says so instead of running
+    assert {rig.register(i, "Baud Rate") for i in rig.ids} == {3}
+    from tendon_jax.device._dynamixel import _port_with_latency
+
+    port = _port_with_latency(sdk, rig.dynamixel_path, 8)
+    assert port.openPort() and port.setBaudRate(57600)
+    ph = sdk.PacketHandler(2.0)
+    before = rig.baud_mismatches
+    try:
+        _, comm, _ = ph.ping(port, 1)
+    finally:
+        port.closePort()
+    assert comm == sdk.COMM_RX_TIMEOUT and rig.baud_mismatches > before
+    drive = DynamixelCableDrive(rig.dynamixel_path, baudrate=57600, calibration=_cal(rig), latency_timer=8)
+    with pytest.raises(BusError):
+        drive.connect()
+    drive.disconnect()
+    port, ph = _port(rig)  # at 1 Mbps it answers
+    try:
+        assert ph.ping(port, 1)[1] == sdk.COMM_SUCCESS
+    finally:
+        port.closePort()
+
+
+def test_each_packet_takes_its_time_on_the_wire():
+    # at 57600 baud (a drive left at the factory rate, the host set to match) a Read of the 4-byte
+    # Present Position is 14 bytes out and 15 back: 29 bytes x 10 bits = 5.03 ms on the wire before
+    # the SDK has its reply (a lower bound: no absolute upper bound on a shared machine); the rig's
+    # two-drive Sync Read of the 8-byte status blocks is 16 + 2 x 19 bytes, 9.4 ms: over a 200 Hz period
+    from tendon_jax.device._dynamixel import _port_with_latency
+    from tendon_jax.device._rigsim import wire_time
+
+    slow = RigSim(baudrate=57600)
+    try:
+        assert {slow.register(i, "Baud Rate") for i in slow.ids} == {1}
+        port = _port_with_latency(sdk, slow.dynamixel_path, 8)
+        assert port.openPort() and port.setBaudRate(57600)
+        ph = sdk.PacketHandler(2.0)
+        try:
+            times = []
+            for _ in range(5):
+                t0 = time.perf_counter()
+                _, comm, err = ph.read4ByteTxRx(port, 1, ITEMS["Present Position"].addr)
+                times.append(time.perf_counter() - t0)
+                assert comm == sdk.COMM_SUCCESS and err == 0
+        finally:
+            port.closePort()
+        rdt = slow.servos[1].get("Return Delay Time") * 2e-6  # the factory 500 us
+        assert min(times) >= wire_time(14 + 15, 57600) + rdt - 2e-4, times
+        assert wire_time(16 + 2 * 19, 57600) > 1 / 200.0 > wire_time(16 + 2 * 19, 1_000_000)
+    finally:
+        slow.close()
+    with pytest.raises(ValueError, match="baudrate: must be one of the XM430's rates"):
+        RigSim(baudrate=12345)
+
+
+@pytest.fixture(scope="module")
+def own_rig():
+    # a rig of its own: a connected drive leaves the servos configured (operating mode, limits),
+    # which the factory-state tests on ``rig`` must not see
+    r = RigSim()
+    yield r
+    r.close()
+
+
+@pytest.mark.parametrize("sync", [True, False])
+def test_period_bus_time_counts_the_sdks_own_bytes(own_rig, sync):
+    # DynamixelCableDrive.period_bus_time (the CLI warns when it exceeds 80 % of a period) against
+    # the bytes the real SDK put on the simulated bus for one period's write and read
+    rig = own_rig
+    drive = DynamixelCableDrive(rig.dynamixel_path, calibration=_cal(rig), latency_timer=8, return_delay_time=0,
+                                sync=sync)
+    with drive:
+        drive.enable()
+        u = (2.0, 2.0)
+        drive.write(u)
+        drive.read_state()
+        n0 = sum(rig.bus_bytes)
+        drive.write(u)
+        drive.read_state()
+        n = sum(rig.bus_bytes) - n0
+        drive.disable()
+    reads = 1 if sync else 2 * 3  # per drive: the goal's write, the block's read and the watchdog's
+    est = drive.period_bus_time()
+    assert est == pytest.approx(10.0 * n / 1_000_000 + reads * 8e-3, rel=1e-12), (n, est)
+    slow = DynamixelCableDrive(rig.dynamixel_path, baudrate=57600, calibration=_cal(rig), latency_timer=1)
+    assert slow.period_bus_time() > 1 / 200.0 > DynamixelCableDrive(
+        rig.dynamixel_path, calibration=_cal(rig), latency_timer=1, return_delay_time=0).period_bus_time()
+
+
 def test_control_table_is_the_manuals():
     # spot checks against the XM430-W350 e-manual (address, size)
     for name, addr, size in (("Operating Mode", 11, 1), ("Homing Offset", 20, 4), ("Current Limit", 38, 2),

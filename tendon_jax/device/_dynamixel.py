@@ -672,6 +672,26 @@ class DynamixelCableDrive(Device):
         self.last_currents = tuple(currents)
         return positions, currents, lengths, tensions, status
 
+    def period_bus_time(self) -> float:
+        """An estimate [s] of one period's bus time: the goals' write and the status read on the wire
+        (10 bits a byte at ``baudrate``; Protocol 2.0 packet sizes: a Sync Write of 14 + 5 n bytes,
+        a Sync Read of 14 + n, each status packet 11 + 8; with ``sync=False`` each drive's own
+        packets and their replies), the Return Delay Time before each status packet (500 us when
+        left at the factory value) and the USB adapter's latency timer, which holds a reply that
+        short until it expires, once per reply awaited.
+        At 1 Mbps, Return Delay 0 and a 1 ms timer: ~1.8 ms for two drives; at the factory 57600
+        baud and 500 us: 14.5 ms + the timer, over a 200 Hz period."""
+        n = len(self.ids)
+        if self.sync:  # a Sync Write (no reply), a Sync Read and each drive's status packet
+            wire, replies, reads = (14 + 5 * n) + (14 + n) + n * (11 + SYNC_READ_BLOCK[1]), n, 1
+        else:  # per drive: a Write of the 4-byte goal (16 bytes, its 11-byte status), a Read of
+            # PRESENT_BLOCK (14, its status 11 + 10) and, with a watchdog, of Bus Watchdog (14, 12)
+            per = (16 + 11) + (14 + 11 + PRESENT_BLOCK[1]) + ((14 + 12) if self.watchdog_ticks else 0)
+            replies = n * (3 if self.watchdog_ticks else 2)
+            wire, reads = n * per, replies
+        rdt = (500 if self.return_delay_time is None else self.return_delay_time) * 1e-6
+        return 10.0 * wire / self.baudrate + replies * rdt + reads * 1e-3 * self.latency_timer
+
     def current_tensions(self, currents) -> tuple[float, float]:
         """Cable tensions [N] that the present currents [A] hold: direction k_t I / r (0 if pushing)."""
         return tuple(max(c.direction * XM430_W350_TORQUE_CONSTANT * i / c.spool_radius, 0.0)

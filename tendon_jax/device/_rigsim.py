@@ -19,6 +19,14 @@ Behind them:
   error as the quality figure. The host's line rate is read from the pseudo-terminal's
   settings, so a host that does not follow ``COMM`` to 115200 baud gets no replies.
 
+The bus, as the wire is: the servos' Baud Rate register holds ``baudrate`` (1 Mbps, as the lab
+sets it; the factory's is 57600), a host whose pseudo-terminal is at another rate gets no reply
+(``baud_mismatches`` counts them), and every packet takes its time on the wire, 10 bits a byte
+(start, 8 data, stop) at that rate, before its reply goes out: a Sync Read of the two drives'
+status blocks (54 bytes each way together) takes 0.54 ms at 1 Mbps and 9.4 ms at 57600, which a
+200 Hz loop cannot afford. (The USB adapter's latency timer is not simulated: a pseudo-terminal
+has none.)
+
 One physics thread keeps the simulation on the monotonic clock; one thread per port
 answers the client. The servos start with their shafts ``turns`` whole turns past the
 single-turn reading (so the client must unwrap the power-up position, as on the rig).
@@ -41,11 +49,17 @@ import tty
 import numpy as np
 
 from . import _ndi, _protocol2 as p2
-from ._xm430 import PULSES_PER_REV, Bus, XM430
+from ._xm430 import BAUD_RATES, ITEMS, PULSES_PER_REV, Bus, XM430
 
 #: termios speed constants -> baud
-_BAUD = {getattr(termios, f"B{b}"): b for b in (9600, 19200, 38400, 57600, 115200, 230400, 921600)
+_BAUD = {getattr(termios, f"B{b}"): b for b in (9600, 19200, 38400, 57600, 115200, 230400, 921600, 1000000, 2000000,
+                                                 3000000, 4000000)
          if hasattr(termios, f"B{b}")}
+
+
+def wire_time(n_bytes: int, baud: int) -> float:
+    """Seconds that ``n_bytes`` take on a UART line at ``baud`` (10 bits a byte: start, 8 data, stop)."""
+    return 10.0 * n_bytes / baud
 
 
 def _realtime(priority: int) -> bool:
@@ -125,12 +139,15 @@ class RigSim:
     where the cable length is ``zero_length`` (``turns`` whole turns above the power-up
     reading), ``tracker_rate`` [Hz], ``tracker_rms`` (quality figure reported),
     ``physics_dt`` [s], ``servo_substeps``, ``tool_handle``, ``rt_priority``: SCHED_FIFO
-    priority of the port threads (the physics thread one less; 0 = normal scheduling).
+    priority of the port threads (the physics thread one less; 0 = normal scheduling);
+    ``baudrate``: the drives' line rate (one of the XM430's: 9600, 57600, 115200, 1M, 2M, 3M, 4M,
+    4.5M), written to their Baud Rate register (see the module docstring).
     """
 
     def __init__(self, plant=None, *, ids=(1, 2), cables=RIG_CABLES, zero_position: int = 2048, turns: int = 3,
                  tracker_rate: float = 40.0, tracker_rms: float = 0.12, physics_dt: float = 0.002,
-                 servo_substeps: int = 8, tool_handle: int = 10, rt_priority: int = 0):
+                 servo_substeps: int = 8, tool_handle: int = 10, rt_priority: int = 0,
+                 baudrate: int = 1_000_000):
         import tendon_jax as tj
 
         from ._clock import VirtualClock
@@ -149,6 +166,14 @@ class RigSim:
         self.lock = threading.RLock()
         # shafts at the calibrated zero: the cables at u(L0) (taut, ~1.9 N with the paper's law)
         self.servos = {i: XM430(i, position=self.zero_position) for i in self.ids}
+        codes = {b: c for c, b in BAUD_RATES.items()}
+        if baudrate not in codes:
+            raise ValueError(f"baudrate: must be one of the XM430's rates {sorted(codes)}, got {baudrate!r}")
+        self.baudrate = int(baudrate)
+        for s in self.servos.values():  # an EEPROM item: it survives a reboot
+            s._store(ITEMS["Baud Rate"].addr, 1, codes[self.baudrate])
+        self.baud_mismatches = 0
+        self.bus_bytes = [0, 0]  # bytes the drives received and sent (at the right rate)
         self.bus = Bus(self.servos)
         self.clock = VirtualClock()
         self.robot = SimulatedRobot(self.plant, clock=self.clock, ros2_chunk=self.physics_dt)
@@ -209,7 +234,7 @@ class RigSim:
         lines = [
             "# tendon-jax rig-sim: the simulated rig's configuration",
             f"ids = [{self.ids[0]}, {self.ids[1]}]",
-            "baudrate = 1000000",
+            f"baudrate = {self.baudrate}",
             "# a pretension the drives' current can verify (1 unit of Present Current ~ 0.48 N on the",
             "# 10 mm spool, gear friction ~0.4 N, and the servo still settling)",
             "pretension = [2.0, 2.0]",
@@ -366,15 +391,37 @@ class RigSim:
                 k = int((time.monotonic() - self.t0) / self.physics_dt)
             self._step(self.physics_dt)
 
+    def _bus_baud(self) -> int | None:
+        """The host's line rate on the bus [baud] (None if unknown: a rate set by BOTHER)."""
+        try:
+            return _BAUD.get(termios.tcgetattr(self.dxl.slave)[2] & termios.CBAUD)
+        except (termios.error, OSError):
+            return None
+
     def _on_bus_bytes(self, data: bytes):
+        host = self._bus_baud()
+        if host is not None and host != self.baudrate:
+            # at another rate the drives see framing garbage: nothing is answered
+            self.baud_mismatches += 1
+            self._reader = p2.PacketReader()
+            return []
+        # the instruction's bytes took their time on the wire (a pseudo-terminal delivers them at
+        # once), then each status packet its Return Delay Time and its own bytes' time
+        due = time.monotonic() + wire_time(len(data), self.baudrate)
         out = []
         for dxl_id, inst, params, ok in self._reader.feed(data):
             with self.lock:
                 replies = self.bus.handle(dxl_id, inst, params, ok)
                 delay = max((self.servos[i].get("Return Delay Time") for i in self.servos), default=0) * 2e-6
-            if replies and delay > 0:
-                time.sleep(delay)
+            for reply in replies:
+                due += delay + wire_time(len(reply), self.baudrate)
             out += replies
+        self.bus_bytes[0] += len(data)
+        self.bus_bytes[1] += sum(len(r) for r in out)
+        if out:
+            wait = due - time.monotonic()
+            if wait > 0:
+                time.sleep(wait)
         return out
 
     def _tool_frame(self) -> _ndi.ToolFrame:

@@ -116,6 +116,10 @@ CONTROL_TABLE = (
     *(Item(f"Indirect Data {k + 1}", 224 + k, 1, "RW", 0, 0, 255) for k in range(28)),
 )
 ITEMS = {it.name: it for it in CONTROL_TABLE}
+
+#: Baud Rate (8) values and their line rates [baud] (e-manual, XM430-W350 *Baud Rate*; factory 1:
+#: 57600). A drive understands nothing sent at another rate.
+BAUD_RATES = {0: 9600, 1: 57600, 2: 115200, 3: 1_000_000, 4: 2_000_000, 5: 3_000_000, 6: 4_000_000, 7: 4_500_000}
 _BY_ADDR = {it.addr: it for it in CONTROL_TABLE}
 EEPROM_END = 64
 TABLE_SIZE = 252
