@@ -649,8 +649,7 @@ def test_rig_load_cell_fault_safe_stops(tmp_path, value, full_scale, kind, text)
     assert summary.faults[0][0] == 29  # the 30th read (period 0 is the first)
     fault_row = _rows(tmp_path / "rig.csv")[29]
     assert fault_row["fault"] == kind
-    if full_scale is None:  # the loop's own check: the row logs what was read
-        assert float(fault_row["meas_u2_N"]) == value[1]
+    assert float(fault_row["meas_u2_N"]) == value[1]  # the row logs what was read
     _assert_rig_safe_stop(ph, drive)
     assert summary.disabled
 
@@ -666,8 +665,9 @@ def test_rig_load_cells_in_range_run_and_are_logged(tmp_path):
 
 
 def test_overtension_factor_is_validated():
-    with pytest.raises(ValueError, match="overtension: must be a finite factor >= 1 of u_max, got 0.9"):
-        SafetyLimits(overtension=0.9)
+    for bad in (0.9, 1.0, float("inf")):
+        with pytest.raises(ValueError, match=f"overtension: must be a finite factor > 1 of u_max, got {bad}"):
+            SafetyLimits(overtension=bad)
 
 
 def test_rig_hardware_error_safe_stops(tmp_path):

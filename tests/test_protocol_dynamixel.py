@@ -114,7 +114,6 @@ def test_each_packet_takes_its_time_on_the_wire():
             port.closePort()
         rdt = slow.servos[1].get("Return Delay Time") * 2e-6  # the factory 500 us
         assert min(times) >= wire_time(14 + 15, 57600) + rdt - 2e-4, times
-        assert wire_time(16 + 2 * 19, 57600) > 1 / 200.0 > wire_time(16 + 2 * 19, 1_000_000)
     finally:
         slow.close()
     with pytest.raises(ValueError, match="baudrate: must be one of the XM430's rates"):
@@ -130,26 +129,30 @@ def own_rig():
     r.close()
 
 
-@pytest.mark.parametrize("sync", [True, False])
-def test_period_bus_time_counts_the_sdks_own_bytes(own_rig, sync):
+@pytest.mark.parametrize("sync, rdt", [(True, 0), (False, 0), (True, 100)])
+def test_period_bus_time_counts_the_sdks_own_bytes(own_rig, sync, rdt):
     # DynamixelCableDrive.period_bus_time (the CLI warns when it exceeds 80 % of a period) against
-    # the bytes the real SDK put on the simulated bus for one period's write and read
+    # what the real SDK put on the simulated bus for one period's write and read: its bytes, and
+    # the status packets (each one Return Delay Time and one latency-timer wait)
     rig = own_rig
-    drive = DynamixelCableDrive(rig.dynamixel_path, calibration=_cal(rig), latency_timer=8, return_delay_time=0,
+    drive = DynamixelCableDrive(rig.dynamixel_path, calibration=_cal(rig), latency_timer=8, return_delay_time=rdt,
                                 sync=sync)
     with drive:
         drive.enable()
         u = (2.0, 2.0)
         drive.write(u)
         drive.read_state()
-        n0 = sum(rig.bus_bytes)
+        n0, k0 = sum(rig.bus_bytes), rig.bus_replies
         drive.write(u)
         drive.read_state()
-        n = sum(rig.bus_bytes) - n0
+        n, k = sum(rig.bus_bytes) - n0, rig.bus_replies - k0
         drive.disable()
-    reads = 1 if sync else 2 * 3  # per drive: the goal's write, the block's read and the watchdog's
+    # status packets awaited: sync, one Sync Read's two (one latency wait for the two); per drive,
+    # the goal's write, the block's read and the watchdog's, each its own wait
+    assert k == (2 if sync else 6)
+    waits = 1 if sync else k
     est = drive.period_bus_time()
-    assert est == pytest.approx(10.0 * n / 1_000_000 + reads * 8e-3, rel=1e-12), (n, est)
+    assert est == pytest.approx(10.0 * n / 1_000_000 + k * rdt * 1e-6 + waits * 8e-3, rel=1e-12), (n, k, est)
     slow = DynamixelCableDrive(rig.dynamixel_path, baudrate=57600, calibration=_cal(rig), latency_timer=1)
     assert slow.period_bus_time() > 1 / 200.0 > DynamixelCableDrive(
         rig.dynamixel_path, calibration=_cal(rig), latency_timer=1, return_delay_time=0).period_bus_time()

@@ -267,12 +267,21 @@ class DriveCalibration:
         return self.tension_of_length(self.length_of_position(position))
 
 
-def _port_with_latency(dynamixel_sdk, port: str, latency_ms: float):
+#: Bytes of the longest instruction this drive sends (a Sync Write of two goals: 24; a Sync Read: 16):
+#: its time on the wire precedes the reply the SDK waits for.
+INSTRUCTION_BYTES = 32
+
+
+def _port_with_latency(dynamixel_sdk, port: str, latency_ms: float, reply_delay_ms: float = 0.0):
     """The SDK's PortHandler with its packet timeout from this adapter's latency timer [ms].
 
     The SDK times a status packet out after ``tx time + 2 LATENCY_TIMER + 2`` ms with a
     module-wide LATENCY_TIMER of 16 ms (the FTDI default: a dropped reply costs ~34 ms, 7
-    periods at 200 Hz). Reads wait in the kernel (``select``) instead of the SDK's busy
+    periods at 200 Hz), its tx time over the reply's bytes alone. Here the instruction's own
+    bytes (:data:`INSTRUCTION_BYTES`) and ``reply_delay_ms`` (the drives' Return Delay Times
+    before their status packets) are added: at 57600 baud with the factory 500 us and a 1 ms
+    timer the SDK's 10.6 ms for the two-drive Sync Read ended before its second reply
+    (~10.4 ms on the wire alone). Reads wait in the kernel (``select``) instead of the SDK's busy
     poll. Set the adapter's timer to 1 ms
     (``echo 1 > /sys/bus/usb-serial/devices/ttyUSB0/latency_timer``) and pass the same here.
     """
@@ -282,7 +291,8 @@ def _port_with_latency(dynamixel_sdk, port: str, latency_ms: float):
     class _Port(dynamixel_sdk.PortHandler):
         def setPacketTimeout(self, packet_length):  # noqa: N802 - the SDK's name
             self.packet_start_time = self.getCurrentTime()
-            self.packet_timeout = self.tx_time_per_byte * packet_length + 2.0 * latency_ms + 2.0
+            self.packet_timeout = (self.tx_time_per_byte * (packet_length + INSTRUCTION_BYTES) + 2.0 * latency_ms
+                                   + 2.0 + reply_delay_ms)
 
         def readPort(self, length):  # noqa: N802
             # The SDK polls with a zero timeout: a busy spin for the whole wait (at SCHED_FIFO it
@@ -318,7 +328,9 @@ class DynamixelCableDrive(Device):
       into its calibrated window through Homing Offset (:meth:`_home`), refusing to start
       if no turn fits; ``"none"``: the drives were zeroed by hand (README).
     - ``watchdog``: bus watchdog [s] (multiple of 20 ms, <= 2.54 s): if no instruction
-      reaches a drive for this long it stops; 0 disables.
+      reaches a drive for this long it stops; 0 disables. Default 0.2 s, :func:`watchdog_for_rate`
+      at 200 Hz (``run`` sizes it from its rate: 0.26 s at 20 Hz; a loop refuses one under two
+      of its periods).
     - ``sync``: one Sync Write / Sync Read per period for both drives (default, protocol
       2.0); ``False``: one write and one read per drive.
     - ``port_handler``, ``packet_handler``, ``group_sync_write``, ``group_sync_read``:
@@ -341,7 +353,7 @@ class DynamixelCableDrive(Device):
         u_max: float = 20.0,
         slack_margin: float = 0.005,
         current_limit: float | None = None,
-        watchdog: float = 0.1,
+        watchdog: float = 0.2,
         sync: bool = True,
         latency_timer: float = 16.0,
         return_delay_time: int | None = None,
@@ -486,7 +498,9 @@ class DynamixelCableDrive(Device):
                     "DynamixelCableDrive needs dynamixel-sdk: pip install 'tendon_jax[hardware]'"
                 ) from None
             if self._port is None:
-                self._port = _port_with_latency(dynamixel_sdk, self.port, self.latency_timer)
+                rdt_us = 500 if self.return_delay_time is None else self.return_delay_time
+                self._port = _port_with_latency(dynamixel_sdk, self.port, self.latency_timer,
+                                                1e-3 * rdt_us * len(self.ids))
             if self._packet is None:
                 self._packet = dynamixel_sdk.PacketHandler(2.0)
         gsw, gsr = self._group_classes
@@ -779,8 +793,9 @@ class HardwareRig(Device):
             tensions = tuple(float(x) for x in self.tension_sensor.read())
             fs = getattr(self.tension_sensor, "full_scale", None)
             if fs is not None and any(abs(x) >= fs for x in tensions):
-                raise SensorError(f"load cell saturated: tensions ({tensions[0]:.3g}, {tensions[1]:.3g}) N at its "
-                                  f"full scale of {fs:g} N (the true tension may be higher)")
+                # the loop safe-stops on it (a sensor error) after the drives' own status, and logs
+                # the reading
+                r = dataclasses.replace(r, extra={**(r.extra or {}), "load_cell_full_scale": float(fs)})
         return dataclasses.replace(r, tensions=tuple(tensions), lengths=tuple(lengths), status=status,
                                    current_tensions=self.drive.current_tensions(currents))
 

@@ -224,10 +224,12 @@ class SafetyLimits:
     - ``theta_min``, ``theta_max``: workspace [rad]; a reading outside it safe-stops.
       :func:`tendon_jax.device.workspace_limit` gives the model's own bound.
     - ``pretension``: ``(u1, u2)`` [N] commanded by a safe stop, within [u_min, u_max].
-    - ``overtension``: a measured cable tension (the reading's ``tensions``: load cells, or the
-      drives' length calibration) above ``overtension`` x u_max safe-stops (default 1.5: the
-      drives' current cap, so a reading beyond it is an external load or a failed sensor); a
-      tension that is not a number safe-stops as a sensor error.
+    - ``overtension``: a measured cable tension (the reading's ``tensions``) above
+      ``overtension`` x u_max (a factor > 1; default 1.5, the drives' current cap) safe-stops: an
+      outside load or a failed sensor; a tension that is not a number safe-stops as a sensor error.
+      It needs load cells (:class:`~tendon_jax.device.TensionSensor`): without them the tensions
+      are the drives' length calibration of goals clipped to u_max, which an outside load only
+      lowers (the drive yields at its current cap and the cable pays out).
     """
 
     u_min: float = 0.0
@@ -245,8 +247,8 @@ class SafetyLimits:
             raise ValueError(f"u_max: must be > u_min = {self.u_min} N, got {self.u_max}")
         if not self.slew_rate > 0:
             raise ValueError(f"slew_rate: must be > 0 N/s (inf = none), got {self.slew_rate}")
-        if not (math.isfinite(self.overtension) and self.overtension >= 1.0):
-            raise ValueError(f"overtension: must be a finite factor >= 1 of u_max, got {self.overtension}")
+        if not (math.isfinite(self.overtension) and self.overtension > 1.0):
+            raise ValueError(f"overtension: must be a finite factor > 1 of u_max, got {self.overtension}")
         if not self.theta_max > self.theta_min:
             raise ValueError(f"theta_max: must be > theta_min = {self.theta_min} rad, got {self.theta_max}")
         pt = tuple(float(x) for x in self.pretension)
@@ -591,6 +593,11 @@ class ControlLoop:
         if not r.status.ok:
             raise _Fault("motor_fault", r.status.message or f"hardware error {r.status.hardware_error}")
         lim = self.limits
+        fs = (r.extra or {}).get("load_cell_full_scale")
+        if fs is not None:
+            u = [float(x) for x in r.tensions]
+            raise _Fault("sensor_error", f"load cell saturated: tensions ({u[0]:.3g}, {u[1]:.3g}) N at its full scale "
+                                         f"of {fs:g} N (the true tension may be higher)")
         if r.tensions is not None:
             u = [float(x) for x in r.tensions]
             if not all(math.isfinite(x) for x in u):

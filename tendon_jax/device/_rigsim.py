@@ -62,6 +62,17 @@ def wire_time(n_bytes: int, baud: int) -> float:
     return 10.0 * n_bytes / baud
 
 
+def take_lines(buf: bytearray) -> list[str]:
+    """The CR-terminated command lines at the start of ``buf``, removed from it, as ASCII text (the
+    Aurora's framing); a partial line stays in ``buf`` for the next chunk."""
+    out = []
+    while b"\r" in buf:
+        i = buf.index(b"\r")
+        out.append(bytes(buf[:i]).decode("ascii", errors="replace"))
+        del buf[:i + 1]
+    return out
+
+
 def _realtime(priority: int) -> bool:
     """SCHED_FIFO for the calling thread (a simulated device answers at once, as the hardware
     does, even on a loaded machine); False without the privilege."""
@@ -174,6 +185,8 @@ class RigSim:
             s._store(ITEMS["Baud Rate"].addr, 1, codes[self.baudrate])
         self.baud_mismatches = 0
         self.bus_bytes = [0, 0]  # bytes the drives received and sent (at the right rate)
+        self.bus_replies = 0  # status packets sent
+        self._bus_free = 0.0  # when the line is free again (monotonic clock)
         self.bus = Bus(self.servos)
         self.clock = VirtualClock()
         self.robot = SimulatedRobot(self.plant, clock=self.clock, ros2_chunk=self.physics_dt)
@@ -405,9 +418,11 @@ class RigSim:
             self.baud_mismatches += 1
             self._reader = p2.PacketReader()
             return []
-        # the instruction's bytes took their time on the wire (a pseudo-terminal delivers them at
-        # once), then each status packet its Return Delay Time and its own bytes' time
-        due = time.monotonic() + wire_time(len(data), self.baudrate)
+        # the instruction's bytes take their time on the wire (a pseudo-terminal delivers them at
+        # once), after whatever the line still carries (a Sync Write has no reply, but the read
+        # sent after it waits for its bytes), then each status packet its Return Delay Time and
+        # its own bytes' time
+        due = max(time.monotonic(), self._bus_free) + wire_time(len(data), self.baudrate)
         out = []
         for dxl_id, inst, params, ok in self._reader.feed(data):
             with self.lock:
@@ -418,6 +433,8 @@ class RigSim:
             out += replies
         self.bus_bytes[0] += len(data)
         self.bus_bytes[1] += sum(len(r) for r in out)
+        self.bus_replies += len(out)
+        self._bus_free = due
         if out:
             wait = due - time.monotonic()
             if wait > 0:
@@ -450,10 +467,7 @@ class RigSim:
     def _on_tracker_bytes(self, data: bytes):
         self._line += data
         out = []
-        while b"\r" in self._line:
-            i = self._line.index(b"\r")
-            cmd = bytes(self._line[:i]).decode("ascii", errors="replace")
-            del self._line[:i + 1]
+        for cmd in take_lines(self._line):
             if self.tracker_silent:
                 continue
             reply = self.aurora.answer(cmd, self._line_baud())
