@@ -543,7 +543,7 @@ def test_tracker_quality_checks():
         assert not tr2.read().valid
 
 
-def _rig(tmp_path, *, drop=(), repeat=None, fail_after=None, error_at=None, tension_sensor=None):
+def _rig(tmp_path, *, drop=(), repeat=None, fail_after=None, error_at=None, tension_sensor=None, on_frame=None):
     clock = VirtualClock()
     drive, ph, port = _drive(clock)
     th = math.radians(4.0)
@@ -551,6 +551,8 @@ def _rig(tmp_path, *, drop=(), repeat=None, fail_after=None, error_at=None, tens
     def pose(frame):
         if error_at is not None and frame == error_at:
             ph.motors[1].hardware_error = 0x20
+        if on_frame is not None:
+            on_frame(frame, ph)
         return pose_for_theta(PLANT.lengths, th + 1e-3 * math.sin(frame))
 
     # the fake tracker delivers frames at the Aurora's 40 Hz on the loop's clock (``repeat``:
@@ -661,6 +663,37 @@ def test_rig_load_cells_in_range_run_and_are_logged(tmp_path):
     assert summary.stop_reason == "completed"
     rows = _rows(tmp_path / "rig.csv")
     assert {(float(r["meas_u1_N"]), float(r["meas_u2_N"])) for r in rows} == {(3.0, 2.0)}
+    _assert_rig_safe_stop(ph, drive)
+
+
+@pytest.mark.parametrize("brief", [False, True])
+def test_rig_drive_held_at_its_current_cap_safe_stops(tmp_path, brief):
+    # no load cells: a cable pulled by an outside load shows as its drive's current at the cap
+    # (Present Current 63 units = 0.169 A, 30 N on the 10 mm spool); held 0.5 s (cap_time) it
+    # safe-stops as overtension, a shorter peak (a fast move) does not
+    def load(frame, ph):
+        # from frame 10 of the 40 Hz tracker (t = 0.25 s) drive 1's current at its cap; brief:
+        # for 0.3 s only (12 frames)
+        m = ph.motors[1]
+        on = frame >= 10 and (not brief or frame < 22)
+        m.current = (m.get("Current Limit") if on else 0) * xm430.CURRENT_UNIT
+        m._update_present()
+
+    loop, ph, _, _, drive = _rig(tmp_path, on_frame=load)
+    cap_units = drive.current_units[0]
+    # k_t I / r, from the e-manual's current unit: ~30 N, 1.5 u_max
+    assert loop.device.cap_tensions[0] == pytest.approx(xm430.XM430_W350_KT * cap_units * xm430.CURRENT_UNIT / 0.010)
+    assert loop.device.cap_tensions[0] == pytest.approx(1.5 * 20.0, rel=0.02)
+    summary = loop.run(periods=300)  # 1.5 s at 200 Hz
+    if brief:
+        assert summary.stop_reason == "completed", str(summary)
+        return
+    assert summary.stop_reason == "overtension", str(summary)
+    k, _, msg = summary.faults[0]
+    assert "cable 1's drive has held its current cap" in msg and "an outside load or a jam" in msg
+    # the cap from the first read of frame 10 (period 50: the tracker read every 5th period) on,
+    # 0.5 s = 100 periods later
+    assert k == 150, summary.faults
     _assert_rig_safe_stop(ph, drive)
 
 

@@ -773,6 +773,13 @@ class HardwareRig(Device):
             raise
 
     @property
+    def cap_tensions(self) -> tuple[float, float]:
+        """The cable tension [N] each drive's current cap holds, k_t Current Limit / r (1.5 u_max by
+        default; :attr:`SafetyLimits.cap_time` safe-stops a drive held there)."""
+        return tuple(XM430_W350_TORQUE_CONSTANT * i / c.spool_radius
+                     for c, i in zip(self.drive.calibration, self.drive.current_limit))
+
+    @property
     def sample_rate(self):
         """The tracker's frame rate [Hz] (the drives answer every period)."""
         return getattr(self.tracker, "sample_rate", None)

@@ -53,6 +53,9 @@ from ._clock import MonotonicClock
 from ._signals import EXIT_CODES, SignalGuard
 
 #: What ends a run early; ``fault`` column values.
+#: :attr:`SafetyLimits.cap_time`: a current at or above this fraction of the drive's cap counts as at the cap.
+CAP_FRACTION = 0.95
+
 FAULTS = (
     "stale_reading",
     "invalid_reading",
@@ -230,6 +233,11 @@ class SafetyLimits:
       It needs load cells (:class:`~tendon_jax.device.TensionSensor`): without them the tensions
       are the drives' length calibration of goals clipped to u_max, which an outside load only
       lowers (the drive yields at its current cap and the cable pays out).
+    - ``cap_time`` [s]: a drive whose current holds at least :data:`CAP_FRACTION` of its cap (the
+      device's ``cap_tensions``, e.g. :class:`~tendon_jax.device.HardwareRig`'s: 1.5 u_max) for
+      this long, without a break, safe-stops as ``overtension``: with or without load cells, a
+      cable pulled by an outside load or a jammed drive (a move's current peak lasts far
+      shorter). Default 0.5 s; 0 = off.
     """
 
     u_min: float = 0.0
@@ -239,6 +247,7 @@ class SafetyLimits:
     theta_max: float = math.radians(22.0)
     pretension: tuple[float, float] = (0.5, 0.5)
     overtension: float = 1.5
+    cap_time: float = 0.5
 
     def __post_init__(self):
         if not (math.isfinite(self.u_min) and self.u_min >= 0):
@@ -247,6 +256,8 @@ class SafetyLimits:
             raise ValueError(f"u_max: must be > u_min = {self.u_min} N, got {self.u_max}")
         if not self.slew_rate > 0:
             raise ValueError(f"slew_rate: must be > 0 N/s (inf = none), got {self.slew_rate}")
+        if not (math.isfinite(self.cap_time) and self.cap_time >= 0):
+            raise ValueError(f"cap_time: must be a finite time >= 0 s (0 = off), got {self.cap_time}")
         if not (math.isfinite(self.overtension) and self.overtension > 1.0):
             raise ValueError(f"overtension: must be a finite factor > 1 of u_max, got {self.overtension}")
         if not self.theta_max > self.theta_min:
@@ -598,6 +609,16 @@ class ControlLoop:
             u = [float(x) for x in r.tensions]
             raise _Fault("sensor_error", f"load cell saturated: tensions ({u[0]:.3g}, {u[1]:.3g}) N at its full scale "
                                          f"of {fs:g} N (the true tension may be higher)")
+        caps = getattr(self.device, "cap_tensions", None)
+        if caps is not None and lim.cap_time > 0 and r.current_tensions is not None:
+            for k, (c, cap) in enumerate(zip(r.current_tensions, caps)):
+                if c >= CAP_FRACTION * cap:
+                    since = self._cap_since[k] = wake if self._cap_since[k] is None else self._cap_since[k]
+                    if wake - since >= lim.cap_time - 1e-9:
+                        raise _Fault("overtension", f"cable {k + 1}'s drive has held its current cap ({c:.3g} of "
+                                                    f"{cap:.3g} N) for {wake - since:.2f} s: an outside load or a jam")
+                else:
+                    self._cap_since[k] = None
         if r.tensions is not None:
             u = [float(x) for x in r.tensions]
             if not all(math.isfinite(x) for x in u):
@@ -855,6 +876,7 @@ class ControlLoop:
         self._log = None
         old_prio = None
         self._t_start = self.clock.now()
+        self._cap_since = [None, None]  # since when each drive's current holds its cap
         try:
             self.controller.warmup()
             if self.log_path is not None:
