@@ -120,10 +120,12 @@ def test_each_packet_takes_its_time_on_the_wire():
         RigSim(baudrate=12345)
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture
 def own_rig():
     # a rig of its own: a connected drive leaves the servos configured (operating mode, limits),
-    # which the factory-state tests on ``rig`` must not see
+    # which the factory-state tests on ``rig`` must not see; closed after each test (a second
+    # rig's physics thread left running beside ``rig``'s starved it on a loaded machine: a CI run
+    # saw the other tests' servo transients)
     r = RigSim()
     yield r
     r.close()
