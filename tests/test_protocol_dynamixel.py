@@ -120,12 +120,10 @@ def test_each_packet_takes_its_time_on_the_wire():
         RigSim(baudrate=12345)
 
 
-@pytest.fixture
+@pytest.fixture(scope="module")
 def own_rig():
     # a rig of its own: a connected drive leaves the servos configured (operating mode, limits),
-    # which the factory-state tests on ``rig`` must not see; closed after each test (a second
-    # rig's physics thread left running beside ``rig``'s starved it on a loaded machine: a CI run
-    # saw the other tests' servo transients)
+    # which the factory-state tests on ``rig`` must not see
     r = RigSim()
     yield r
     r.close()

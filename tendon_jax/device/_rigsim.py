@@ -24,7 +24,7 @@ sets it; the factory's is 57600), a host whose pseudo-terminal is at another rat
 (``baud_mismatches`` counts them), and every packet takes its time on the wire, 10 bits a byte
 (start, 8 data, stop) at that rate, before its reply goes out: a Sync Read of the two drives'
 status blocks (54 bytes each way together) takes 0.54 ms at 1 Mbps and 9.4 ms at 57600, which a
-200 Hz loop cannot afford (waits under :data:`WIRE_SLEEP_MIN_S` are counted, not slept). (The USB adapter's latency timer is not simulated: a pseudo-terminal
+200 Hz loop cannot afford. (The USB adapter's latency timer is not simulated: a pseudo-terminal
 has none.)
 
 One physics thread keeps the simulation on the monotonic clock; one thread per port
@@ -55,13 +55,6 @@ from ._xm430 import BAUD_RATES, ITEMS, PULSES_PER_REV, Bus, XM430
 _BAUD = {getattr(termios, f"B{b}"): b for b in (9600, 19200, 38400, 57600, 115200, 230400, 921600, 1000000, 2000000,
                                                  3000000, 4000000)
          if hasattr(termios, f"B{b}")}
-
-
-#: A reply's wire time shorter than this [s] is not slept (at 1 Mbps a period's ~0.8 ms): measured,
-#: those sub-millisecond sleeps in the port thread made the servos' transients in
-#: ``tests/test_protocol_dynamixel.py`` fail about one full run in two (cause not found); at 57600
-#: baud (9.4 ms for the Sync Read) the wait is simulated.
-WIRE_SLEEP_MIN_S = 2e-3
 
 
 def wire_time(n_bytes: int, baud: int) -> float:
@@ -444,7 +437,7 @@ class RigSim:
         self._bus_free = due
         if out:
             wait = due - time.monotonic()
-            if wait >= WIRE_SLEEP_MIN_S:
+            if wait > 0:
                 time.sleep(wait)
         return out
 
