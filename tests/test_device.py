@@ -677,7 +677,7 @@ def test_rig_drive_held_at_its_current_cap_safe_stops(tmp_path, brief):
         m = ph.motors[1]
         on = frame >= 10 and (not brief or frame < 22)
         m.current = (m.get("Current Limit") if on else 0) * xm430.CURRENT_UNIT
-        m._update_present()
+        m.publish()
 
     loop, ph, _, _, drive = _rig(tmp_path, on_frame=load)
     cap_units = drive.current_units[0]

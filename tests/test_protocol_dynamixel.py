@@ -120,10 +120,11 @@ def test_each_packet_takes_its_time_on_the_wire():
         RigSim(baudrate=12345)
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture
 def own_rig():
     # a rig of its own: a connected drive leaves the servos configured (operating mode, limits),
-    # which the factory-state tests on ``rig`` must not see
+    # which the factory-state tests on ``rig`` must not see; closed after each test, so that no
+    # second physics thread runs beside ``rig``'s in the later (timing-sensitive) tests
     r = RigSim()
     yield r
     r.close()

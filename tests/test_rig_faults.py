@@ -37,6 +37,7 @@ from tendon_jax.device import (  # noqa: E402
     SignalGuard,
     read_log,
 )
+from tendon_jax.device._loop import CAP_FRACTION  # noqa: E402
 from tendon_jax.device._rigsim import RIG_CABLES, RigSimProcess  # noqa: E402
 
 T = 1 / 200.0
@@ -161,7 +162,7 @@ def test_rig_runs_cleanly_through_the_real_sdk(rig, tmp_path):
 
 @pytest.mark.parametrize("row", [
     "bus_timeout", "dropped_reply", "hardware_error", "tracker_dropout", "missing_tool", "stale_frame",
-    "law_exception", "nan_command",
+    "law_exception", "nan_command", "outside_load",
 ])
 def test_fault_matrix(rig, tmp_path, row):
     _reset(rig)
@@ -179,6 +180,10 @@ def test_fault_matrix(rig, tmp_path, row):
             rig.inject(tracker_missing=-1)
         elif row == "stale_frame":
             rig.inject(tracker_freeze=True)
+        elif row == "outside_load":
+            # 45 N pulling cable 1 out at its spool, past its drive's 30 N current cap (no load
+            # cells here: only the drive's Present Current can show it)
+            rig.inject(outside_load={1: 45.0})
 
     def law_hook(calls):
         if calls == 40:
@@ -192,13 +197,25 @@ def test_fault_matrix(rig, tmp_path, row):
     summary = loop.run(periods=400)
     kind = {"bus_timeout": "bus_error", "dropped_reply": "bus_error", "hardware_error": "motor_fault",
             "tracker_dropout": "sensor_error", "missing_tool": "invalid_reading", "stale_frame": "stale_reading",
-            "law_exception": "exception", "nan_command": "nan_command"}[row]
+            "law_exception": "exception", "nan_command": "nan_command", "outside_load": "overtension"}[row]
     # a silent bus cannot hold the pretension (its reads fail): the hold ends, truthfully
     held = row not in ("bus_timeout",)
-    _check_safe_stop(rig, loop, summary, tmp_path, kind, held=held)
+    rows = _check_safe_stop(rig, loop, summary, tmp_path, kind, held=held)
     print(f"\nfault matrix: {row:15s} -> {summary.stop_reason} at period {summary.faults[0][0]}, pretension "
           f"{summary.safe_stop_latency_ms:.2f} ms after the deadline, held {summary.hold_s:.2f} s"
           f"{' (verified)' if summary.hold_verified else ''}, drives off; {summary.faults[0][2][:90]}")
+    if row == "outside_load":
+        # the stop comes SafetyLimits.cap_time (0.5 s) after drive 1's current reached 95 % of
+        # its cap and stayed there (its Present Current in the log's cur_u1_N), within a period
+        assert "cable 1's drive has held its current cap" in summary.faults[0][2]
+        run = rows["stop_phase"] == 0
+        t, cur = rows["time_s"][run], rows["cur_u1_N"][run]
+        capped = cur >= CAP_FRACTION * loop.device.cap_tensions[0]
+        onset = len(capped) - int(np.argmin(capped[::-1]))  # the last run of capped rows (the start's
+        assert capped[-1] and rows["period"][run][onset] >= 40  # transient can touch the cap too)
+        assert t[-1] - t[onset] == pytest.approx(loop.limits.cap_time, abs=1.5 * T), (t[onset], t[-1])
+        rig.reset_faults()
+        rig.wind_back()  # the load paid out cable 1: wound back for the tests after this one
     if row == "bus_timeout":
         assert "the hold ended" in summary.faults[0][2] and "disabling the device failed" in summary.faults[0][2]
         assert "torque NOT confirmed off" in summary.faults[0][2] and "NOT confirmed off: check them" in str(summary)

@@ -129,7 +129,7 @@ class FakeXM430(XM430):
             # the shaft at the goal at once: Present Position = goal (see present_position())
             pulses = super().get("Goal Position") - super().get("Homing Offset") + self.turn_offset
             self.phi = pulses * 2 * math.pi / PULSES_PER_REV
-            self._update_present()
+            self.publish()
         return err
 
 

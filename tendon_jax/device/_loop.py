@@ -323,8 +323,9 @@ class LoopSummary:
 
     ``stage``: where the run ended (``connect``, ``enable``, ``run``, ``stop``);
     ``pretension_written``: whether the safe stop's first pretension write succeeded;
-    ``hold_s``: how long the pretension was held; ``hold_tension``: the mean tensions [N]
-    the drives' currents showed over the hold's second half (NaN: not measured);
+    ``hold_s``: how long the pretension was held; ``hold_tension``: the median tensions [N]
+    the drives' currents showed over the hold's second half (NaN: not measured; the median,
+    so that a drive still settling early in that half does not count as a failed hold);
     ``hold_verified``: those within ``tension_tolerance`` of the pretension (``None``: not
     measured); ``disabled``: the drives ended with their torque off, confirmed (False where
     turning them off failed or went unanswered: check them); ``signal_latency_ms``: from the
@@ -453,7 +454,8 @@ class ControlLoop:
       currents to verify the tension), then ``ramp_time`` [s] ramps it down to ``u_min``,
       then disables. A signal during the hold (a second one, after a signal) disables at once.
     - ``tension_tolerance`` [N]: the hold is *verified* when the drives' current shows
-      each pretension within this, and at least half of it (XM430 current resolution:
+      each pretension within this, and at least half of it (the median over the hold's
+      second half) (XM430 current resolution:
       2.69 mA, ~0.48 N of tension on a 10 mm spool).
     - ``log``: log path (``None`` = no file): CSV, or HDF5 if it ends in ``.h5``/``.hdf5``.
     - ``handle_signals``: catch SIGINT/SIGTERM (main thread only) to safe-stop;
@@ -613,7 +615,9 @@ class ControlLoop:
         if caps is not None and lim.cap_time > 0 and r.current_tensions is not None:
             for k, (c, cap) in enumerate(zip(r.current_tensions, caps)):
                 if c >= CAP_FRACTION * cap:
-                    since = self._cap_since[k] = wake if self._cap_since[k] is None else self._cap_since[k]
+                    if self._cap_since[k] is None:
+                        self._cap_since[k] = wake
+                    since = self._cap_since[k]
                     if wake - since >= lim.cap_time - 1e-9:
                         raise _Fault("overtension", f"cable {k + 1}'s drive has held its current cap ({c:.3g} of "
                                                     f"{cap:.3g} N) for {wake - since:.2f} s: an outside load or a jam")
@@ -762,7 +766,11 @@ class ControlLoop:
             end = self.clock.now()
             self._row(row, est, None, u, wake - deadline, end - wake, end > deadline + T, None, phase)
         if samples:
-            m = np.mean(np.asarray(samples, float), axis=0)
+            # the median of the hold's second half: a drive still settling onto the pretension
+            # early in that half (on rig-sim at 200 Hz its current sits at the cap for up to
+            # ~0.2 s while the spool moves, then rests) is no failed hold; a hold that never
+            # reaches it is
+            m = np.median(np.asarray(samples, float), axis=0)
             out["hold_tension"] = (float(m[0]), float(m[1]))
             # within the tolerance, and taut: at least half the pretension (a drive without
             # current, or a slack cable, is no hold)

@@ -31,7 +31,7 @@ One physics thread keeps the simulation on the monotonic clock; one thread per p
 answers the client. The servos start with their shafts ``turns`` whole turns past the
 single-turn reading (so the client must unwrap the power-up position, as on the rig).
 Fault injection (tests): ``bus.drop`` / ``bus.corrupt``, :meth:`set_hardware_error`,
-``tracker_missing``, ``tracker_out_of_volume``, ``tracker_quality``, ``tracker_freeze``,
+``outside_load`` (a force pulling a cable out at its spool), ``tracker_missing``, ``tracker_out_of_volume``, ``tracker_quality``, ``tracker_freeze``,
 ``tracker_silent``.
 """
 
@@ -280,20 +280,31 @@ class RigSim:
                       "tracker_silent")
 
     def inject(self, *, drop: dict | None = None, corrupt: dict | None = None,
-               hardware_error: dict | None = None, **tracker) -> None:
+               hardware_error: dict | None = None, outside_load: dict | None = None, **tracker) -> None:
         """Inject faults: ``drop`` / ``corrupt`` {id: number of status packets to lose / corrupt},
-        ``hardware_error`` {id: Hardware Error Status bits}, and any of :data:`TRACKER_FAULTS`
+        ``hardware_error`` {id: Hardware Error Status bits}, ``outside_load`` {id: force [N]}
+        (something pulls that drive's cable out between spool and guide: the force adds to the
+        cable's tension on the spool, the drive's current rises to hold it, up to its Goal
+        Current; past that the spool pays out cable and the robot's side goes slack; the robot
+        itself feels only the cable's own tension), and any of :data:`TRACKER_FAULTS`
         as keywords (``tracker_missing=-1``: MISSING until cleared, ``tracker_silent=True``...)."""
         bad = sorted(set(tracker) - set(self.TRACKER_FAULTS))
         if bad:
             raise ValueError(f"inject: unknown fault {bad[0]!r}; allowed: drop, corrupt, hardware_error, "
-                             + ", ".join(self.TRACKER_FAULTS))
+                             "outside_load, " + ", ".join(self.TRACKER_FAULTS))
+        loads = {int(i): float(f) for i, f in (outside_load or {}).items()}
+        for dxl_id, force in loads.items():
+            if dxl_id not in self.ids or not (math.isfinite(force) and force >= 0.0):
+                raise ValueError(f"outside_load: expected {{drive id in {list(self.ids)}: a finite force >= 0 N}}, "
+                                 f"got {{{dxl_id}: {force}}}")
         with self.lock:
             for table, faults in ((self.bus.drop, drop), (self.bus.corrupt, corrupt)):
                 for dxl_id, n in (faults or {}).items():
                     table[int(dxl_id)] = int(n)
             for dxl_id, bits in (hardware_error or {}).items():
                 self.servos[int(dxl_id)].set_hardware_error(int(bits))
+            for dxl_id, force in loads.items():
+                self.outside_load[self.ids.index(dxl_id)] = force
             for name, v in tracker.items():
                 setattr(self, name, v)
 
@@ -304,11 +315,25 @@ class RigSim:
             self.bus.corrupt.clear()
             for s in self.servos.values():
                 s.set_hardware_error(0)
+            self.outside_load = [0.0] * len(self.ids)  # [N] on each drive's spool beside its cable
             self.tracker_missing = 0  # frames reported MISSING (-1 = until cleared)
             self.tracker_out_of_volume = False  # the tool outside the characterised volume
             self.tracker_quality = None  # overrides the RMS figure when set
             self.tracker_freeze = False  # repeat the last frame (its number stays)
             self.tracker_silent = False  # no replies at all
+
+    def wind_back(self) -> None:
+        """Turn the shafts back to the calibrated zero by hand, as a technician would after an
+        outside load paid out cable (:meth:`inject`'s ``outside_load``): each shaft at
+        ``zero_position``, at rest; only with the drives' torque off (``RuntimeError`` otherwise)."""
+        with self.lock:
+            on = [i for i, s in self.servos.items() if s.get("Torque Enable")]
+            if on:
+                raise RuntimeError(f"wind_back: drive(s) {on} have torque on; a shaft is turned by hand only when off")
+            for s in self.servos.values():
+                s.phi = self.zero_position * 2 * math.pi / PULSES_PER_REV
+                s.omega = s.current = 0.0
+                s.publish()
 
     def register(self, dxl_id: int, name: str) -> int:
         """A drive's control-table item by name (e.g. ``"Torque Enable"``), as it is now."""
@@ -317,7 +342,7 @@ class RigSim:
 
     def control(self, request: dict) -> dict:
         """Answer one request of ``tendon-jax rig-sim --control`` (see :class:`RigSimProcess`):
-        ``{"op": "info" | "inject" | "reset" | "register" | "theta", ...}`` -> ``{"ok": true, ...}``
+        ``{"op": "info" | "inject" | "reset" | "wind_back" | "register" | "theta", ...}`` -> ``{"ok": true, ...}``
         or ``{"ok": false, "error": ...}``."""
         try:
             op = request.get("op")
@@ -330,12 +355,15 @@ class RigSim:
             if op == "reset":
                 self.reset_faults()
                 return dict(ok=True)
+            if op == "wind_back":
+                self.wind_back()
+                return dict(ok=True)
             if op == "register":
                 return dict(ok=True, value=self.register(request["id"], request["name"]))
             if op == "theta":
                 with self.lock:
                     return dict(ok=True, value=self.theta, overruns=self.overruns)
-            return dict(ok=False, error=f"op: unknown {op!r}; allowed: info, inject, reset, register, theta")
+            return dict(ok=False, error=f"op: unknown {op!r}; allowed: info, inject, reset, wind_back, register, theta")
         except Exception as e:  # noqa: BLE001 - the reply names it; the simulator keeps serving
             return dict(ok=False, error=f"{type(e).__name__}: {e}")
 
@@ -363,10 +391,12 @@ class RigSim:
         with self.lock:
             self.theta = float(r.extra["theta_true"])
             self.q = np.asarray(r.extra["q"], float)
-            for _ in range(self.substeps):
+            for j in range(self.substeps):
+                last = j == self.substeps - 1  # the registers once, after the last (all under the lock)
                 for k, dxl_id in enumerate(self.ids):
                     c = self.cables[k]
-                    self.servos[dxl_id].step(h, -c["direction"] * self.cable_tension(k) * c["spool_radius"])
+                    pull = self.cable_tension(k) + self.outside_load[k]
+                    self.servos[dxl_id].step(h, -c["direction"] * pull * c["spool_radius"], publish=last)
             self.u = u
 
     def _pose(self) -> np.ndarray:
@@ -547,6 +577,10 @@ class RigSimProcess:
     def reset_faults(self) -> None:
         """As :meth:`RigSim.reset_faults`."""
         self._ask("reset")
+
+    def wind_back(self) -> None:
+        """As :meth:`RigSim.wind_back`."""
+        self._ask("wind_back")
 
     def register(self, dxl_id: int, name: str) -> int:
         """As :meth:`RigSim.register`."""

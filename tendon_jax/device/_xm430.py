@@ -162,7 +162,7 @@ class XM430:
         self.turn_offset = math.floor(raw / PULSES_PER_REV) * PULSES_PER_REV
         self.omega = self.current = 0.0
         self._store(ITEMS["Goal Position"].addr, 4, int(round(self.present_position())))
-        self._update_present()
+        self.publish()
 
     def _store(self, addr, size, value):
         self.mem[addr:addr + size] = (int(value) & ((1 << (8 * size)) - 1)).to_bytes(size, "little")
@@ -229,7 +229,7 @@ class XM430:
             self.watchdog_idle = 0.0
         self._store(it.addr, it.size, v)
         if it.name == "Homing Offset":
-            self._update_present()
+            self.publish()
 
     def set_hardware_error(self, bits: int) -> None:
         """Set Hardware Error Status bits (fault injection); the Shutdown bits turn the torque off."""
@@ -251,8 +251,12 @@ class XM430:
         """Any instruction resets the Bus Watchdog's timer."""
         self.watchdog_idle = 0.0
 
-    def step(self, dt: float, load_torque: float) -> None:
-        """Advance ``dt`` [s] with ``load_torque`` [N m] on the shaft (positive = towards +position)."""
+    def step(self, dt: float, load_torque: float, publish: bool = True) -> None:
+        """Advance ``dt`` [s] with ``load_torque`` [N m] on the shaft (positive = towards +position).
+
+        ``publish=False`` leaves the Present Position/Current/Velocity registers as they were
+        (a caller that takes several substeps under one lock, so that no packet can read
+        between them, writes them once after the last: :meth:`publish`)."""
         wd = self.get("Bus Watchdog")
         torque_on = bool(self.get("Torque Enable"))
         if torque_on and 0 < wd <= 127:
@@ -272,15 +276,15 @@ class XM430:
             self.current = 0.0
         # semi-implicit Euler on the shaft, with Coulomb friction tau_c (sticks at rest)
         tau = self.kt * self.current + load_torque - self.b * self.omega
-        if self.omega == 0.0 and abs(tau) <= self.tau_c:
-            self._update_present()
-            return
-        w = self.omega + dt * (tau - math.copysign(self.tau_c, self.omega if self.omega else tau)) / self.J
-        self.omega = 0.0 if self.omega and w * self.omega < 0 else w
-        self.phi += dt * self.omega
-        self._update_present()
+        if not (self.omega == 0.0 and abs(tau) <= self.tau_c):
+            w = self.omega + dt * (tau - math.copysign(self.tau_c, self.omega if self.omega else tau)) / self.J
+            self.omega = 0.0 if self.omega and w * self.omega < 0 else w
+            self.phi += dt * self.omega
+        if publish:
+            self.publish()
 
-    def _update_present(self) -> None:
+    def publish(self) -> None:
+        """Write the present state into the Present Position/Current/Velocity registers."""
         self._store(ITEMS["Present Position"].addr, 4, int(round(self.present_position())))
         self._store(ITEMS["Present Current"].addr, 2, int(round(self.current / CURRENT_UNIT)))
         self._store(ITEMS["Present Velocity"].addr, 4, int(round(self.omega / VELOCITY_UNIT)))
