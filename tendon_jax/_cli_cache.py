@@ -27,6 +27,7 @@ repeated command loads them instead of compiling again. The CLI turns this on by
 from __future__ import annotations
 
 import os
+import threading
 from pathlib import Path
 
 #: Values of ``TENDON_JAX_CACHE`` that disable the cache.
@@ -133,6 +134,8 @@ _SOURCE_HASH: list[str] = []
 _CLI_CACHE_ON: list[bool] = [False]
 #: key -> the loaded program, jitted once per process (a command calls one program many times).
 _LOADED: dict = {}
+_LOCKS: dict = {}  # key -> the lock its first build holds (cached_program)
+_LOCKS_LOCK = threading.Lock()
 
 
 def _source_hash() -> str:
@@ -176,6 +179,26 @@ def _deps_signature() -> str:
     return f"{_DEPS[0]};EQX_ON_ERROR={mode}"
 
 
+def program_key(name: str, args, *, static: str = "") -> str:
+    """The key :func:`cached_program` files ``fn(args)`` under: the name, the settings, the
+    structure, static values, shapes and dtypes of ``args`` (not their values), and the versions
+    (see :func:`cached_program`). Same key, same compiled program."""
+    import hashlib
+
+    import equinox as eqx
+    import jax
+
+    dyn, stat = eqx.partition(args, eqx.is_array)
+    leaves, treedef = jax.tree_util.tree_flatten(dyn)
+    # Same name, settings, structure, static values and shapes: the same program (the caller's
+    # contract), so one jitted callable per key serves every later call in this process.
+    sig = repr((name, static, str(treedef), str(jax.tree_util.tree_structure(stat)),
+                [repr(x) for x in jax.tree_util.tree_leaves(stat)],
+                [(tuple(x.shape), str(x.dtype)) for x in leaves], jax.__version__, _source_hash(),
+                jax.config.jax_enable_x64, jax.default_backend(), _deps_signature()))
+    return hashlib.sha256(sig.encode()).hexdigest()[:32]
+
+
 def cached_program(name: str, fn, args, *, static: str = ""):
     """``fn(args)`` through a ``jax.export`` artefact kept in the cache folder (or plainly when disabled).
 
@@ -186,8 +209,6 @@ def cached_program(name: str, fn, args, *, static: str = ""):
     (dict/tuple/list) of arrays. The first call traces and exports; a later process loads the
     artefact, so only the (persistently cached) XLA compilation of the loaded module remains.
     """
-    import hashlib
-
     import equinox as eqx
     import jax
     from jax._src import compilation_cache as cc
@@ -200,15 +221,26 @@ def cached_program(name: str, fn, args, *, static: str = ""):
     def flat(*lv):
         return fn(eqx.combine(jax.tree_util.tree_unflatten(treedef, list(lv)), stat))
 
-    # Same name, settings, structure, static values and shapes: the same program (the caller's
-    # contract), so one jitted callable per key serves every later call in this process.
-    sig = repr((name, static, str(treedef), str(jax.tree_util.tree_structure(stat)),
-                [repr(x) for x in jax.tree_util.tree_leaves(stat)],
-                [(tuple(x.shape), str(x.dtype)) for x in leaves], jax.__version__, _source_hash(),
-                jax.config.jax_enable_x64, jax.default_backend(), _deps_signature()))
-    key = hashlib.sha256(sig.encode()).hexdigest()[:32]
+    key = program_key(name, args, static=static)
     if key in _LOADED:
         return _LOADED[key](*leaves)
+    # one thread builds (traces, compiles, first runs) a program; another that wants it meanwhile
+    # (identify's prewarm beside its fit, prewarm_programs) waits for it instead of compiling it twice
+    with _key_lock(key):
+        if key in _LOADED:
+            return _LOADED[key](*leaves)
+        return _build(key, name, flat, leaves, enabled, folder)
+
+
+def _key_lock(key: str):
+    with _LOCKS_LOCK:
+        return _LOCKS.setdefault(key, threading.RLock())
+
+
+def _build(key, name, flat, leaves, enabled, folder):
+    # cached_program's first call of a program in this process: loaded, or traced and exported
+    import jax
+
     if not enabled:
         _LOADED[key] = jax.jit(flat)
         return _LOADED[key](*leaves)

@@ -363,7 +363,7 @@ def _identify_rig(args, runs, cal, cal_dir) -> int:
 
     from ._rig_identify import (
         CANDIDATES, DEFAULT_STRUCTURE, PAPER_CONTROLLER_MODEL, SELECT_TOLERANCE, STANDARD, Structure, select, anchor_scores, command_leads, compare_structures,
-        fit_rig, fit_rig_loop_dynamics, load_rig_data, tension_model_scores,
+        fit_rig, fit_rig_loop_dynamics, load_rig_data, prewarm_programs, tension_model_scores,
     )
     from .io import save_params
 
@@ -421,6 +421,8 @@ def _identify_rig(args, runs, cal, cal_dir) -> int:
     side = ThreadPoolExecutor(1)
     baseline_f = side.submit(tension_model_scores, runs, data, cal)
     anchors_f = side.submit(anchor_scores, data)
+    # then, on that core, the programs that come after the static fit (while it compiles its own)
+    side.submit(prewarm_programs, data, runs, lead=lead if args.closed_loop_check == "on" else None)
     try:
         if args.compare in ("standard", "all"):
             print("model comparison (leave one experiment out; held-out cost = geometric mean of the held-out errors "

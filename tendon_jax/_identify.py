@@ -187,19 +187,14 @@ def predict_static_theta(
 
 @functools.lru_cache(maxsize=256)
 def _t_quantile(level: float, dof: int) -> float:
-    """Two-sided Student-t quantile, e.g. 1.96 for level 0.95 and dof -> inf (no scipy needed)."""
+    """Two-sided Student-t quantile, e.g. 1.96 for level 0.95 and dof -> inf: scipy's inverse of
+    the t CDF (scipy comes with jax; a jitted incomplete beta here cost a 1.5 s compilation in
+    every cold ``identify``)."""
     if dof <= 0:
         return float("nan")
-    p = 0.5 + level / 2.0
+    from scipy.special import stdtrit
 
-    # bisection on the t CDF, vectorised: 1 - I_{d/(d+x^2)}(d/2, 1/2) / 2, on a grid refined 4 times
-    lo, hi = 0.0, 1e3
-    for _ in range(4):
-        x = np.linspace(lo, hi, 1001)
-        cdf = 1.0 - 0.5 * np.asarray(jax.scipy.special.betainc(dof / 2.0, 0.5, dof / (dof + x * x)))
-        j = int(np.searchsorted(cdf, p))
-        lo, hi = x[max(j - 1, 0)], x[min(j, 1000)]
-    return float(0.5 * (lo + hi))
+    return float(stdtrit(float(dof), 0.5 + level / 2.0))
 
 
 @dataclasses.dataclass(frozen=True)

@@ -1762,6 +1762,61 @@ def fit_rig_loop_dynamics(rig: RigPlant, runs, estimator, lead="auto", **kwargs)
                              "home_m": None if home is None else [float(x) for x in home]}
 
 
+def prewarm_programs(data: RigData, runs, structure: Structure | None = None, base: Robot | None = None,
+                     tip_reading: str | None = None, lead=None) -> list[str]:
+    """Compile the programs an identification runs after its static fit, so that a second thread
+    can do it while the fit compiles its own: the scores' prediction (``rig_predict``) and the
+    dynamics' replay of every run (``rig_replay_res``), each called once at the fit's first start
+    (a program is made by the shapes and static settings of its inputs, not by their values, so
+    the fitted rig later finds it compiled; on the command line its cache keeps it for the next
+    process too). Returns the names of the programs it compiled; one that fails is skipped (this
+    is only a head start: the identification compiles whatever is missing itself). On 2 cores
+    cold ``identify`` finishes ~20-25 s sooner (see the CHANGELOG, session 28). ``tip_reading``:
+    the replays' (default: ``data.estimator``'s, as :func:`fit_rig_loop_dynamics` takes it; "angle"
+    without one). ``lead``: with the runs' estimator (``data.estimator``) given, the closed-loop
+    check's program too (``rig_cl_behaviour``, :func:`closed_loop_behaviour` of the runs as they
+    ran), for the rig at that command lead (``"auto"``: the read-back delay, the lead the bundled
+    runs choose; another lead, chosen by the dynamics, is another program). ``None``: not that one.
+    """
+    base = Robot.paper() if base is None else base
+    structure = DEFAULT_STRUCTURE if structure is None else structure
+    if tip_reading is None:
+        tip_reading = data.estimator.tip_reading if data.estimator is not None else "angle"
+    z0 = _starts(structure)[0]
+    rig = make_rig(z0, structure, base)
+    done = []
+    try:
+        scores(rig, data, sensor_setup(rig, z0, structure))
+        done.append("rig_predict")
+    except Exception:  # noqa: BLE001 -- a head start only
+        pass
+    finite = [r for r in runs if all(np.all(np.isfinite(np.asarray(x))) for x in (r.t, r.lengths, r.theta))]
+    if finite:
+        try:
+            # as _fit_rig_dynamics_at calls it: the commands as applied, the lead on the data
+            plain = dataclasses.replace(rig, command_lead=0) if rig.command_lead else rig
+            dt = plain.motor_lag.dtype
+            t, cmds, theta, mask = _replay_arrays(finite, dt)
+            _replay_residuals(plain, jnp.asarray(float(plain.motor_lag), dt),
+                              jnp.asarray(float(jnp.mean(plain.robot.damping)), dt), t, cmds, theta, mask,
+                              cmds[:, 0], tip_reading)
+            done.append("rig_replay_res")
+        except Exception:  # noqa: BLE001
+            pass
+    if lead is not None and data.estimator is not None and data.command is not None and finite:
+        try:
+            # as fit_rig_loop_dynamics returns them: the lead on the rig, the rest in the delay
+            k = data.estimator.delay if lead == "auto" else int(lead)
+            home = runs_start(runs)
+            looped = dataclasses.replace(rig, command_lead=k, home=home if np.all(np.isfinite(home)) else None)
+            closed_loop_behaviour(looped, runs, data.command,
+                                  dataclasses.replace(data.estimator, delay=data.estimator.delay - k))
+            done.append("rig_cl_behaviour")
+        except Exception:  # noqa: BLE001
+            pass
+    return done
+
+
 class _EveryReplayDiverges(ValueError):
     pass
 

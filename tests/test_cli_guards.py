@@ -132,6 +132,35 @@ def test_traced_programs_are_keyed_on_the_libraries_and_equinox_error_mode(monke
     assert _deps_signature() != a
 
 
+def test_a_program_two_threads_want_at_once_is_built_once():
+    """cached_program: a second thread asking for a program another is still tracing waits for
+    it (identify's prewarm thread beside its fit) instead of tracing and compiling it again."""
+    import threading
+    import time
+
+    import jax.numpy as jnp
+
+    from tendon_jax._cli_cache import cached_program
+
+    traces = []
+
+    def fn(a):
+        traces.append(1)  # once per trace
+        time.sleep(0.3)  # the second thread arrives while this one traces
+        return a["x"] * 2.0
+
+    args = {"x": jnp.arange(3.0) + 0.25 * len(str(time.time()))}  # a value: no effect on the key
+    out = []
+    threads = [threading.Thread(target=lambda: out.append(cached_program("two_threads_test", fn, args)))
+               for _ in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert len(out) == 2 and len(traces) == 1
+    assert jnp.allclose(out[0], out[1]) and jnp.allclose(out[0], args["x"] * 2.0)
+
+
 def test_cli_fills_and_reuses_the_persistent_cache(tmp_path):
     """Two processes on one cache folder: the first writes whole entries (no temporaries left), the second reads them."""
     env = dict(os.environ, TENDON_JAX_CACHE=str(tmp_path / "cache"), JAX_PLATFORMS="cpu")

@@ -808,3 +808,56 @@ def test_fit_rig_dynamics_refines_the_step_where_a_stiff_rig_replay_diverges():
     # transient 32 and 64 still differ by up to ~0.4 deg on this rig: the knee, see the CHANGELOG)
     d = np.abs(np.degrees(th - np.asarray(tj.rig_replay(got, t, cmds, substeps=64).theta)))
     assert np.max(d[np.asarray(run.t) >= 4.0]) < 1e-3
+
+
+def test_prewarm_compiles_the_very_programs_the_fit_and_its_dynamics_call_next(monkeypatch):
+    """prewarm_programs (run by `identify` on its second core while the static fit compiles)
+    calls rig_predict and rig_replay_res with the same keys (structure, static values, shapes)
+    as the scores after the fit and the dynamics' replays at the fitted rig: otherwise its work
+    would be thrown away and the programs compiled again."""
+    import tendon_jax._rig_identify as ri
+    from tendon_jax._cli_cache import program_key
+    from tendon_jax.io import Run
+
+    structure = ri.DEFAULT_STRUCTURE
+    data = _synthetic(structure, ri.initial_vector(structure))
+    t = np.arange(0, 8.5, 0.05)  # past the closed-loop check's steady-state window (4-8 s)
+    runs = []
+    for k, b in enumerate([(0.2390, 0.2610), (0.2300, 0.2700)]):
+        cmds = np.where((t >= 0.5)[:, None], np.array(b), np.array((0.2490, 0.2540)))
+        runs.append(Run(t=t, theta=np.zeros_like(t), lengths=cmds[:, ::-1], name=f"step{k}"))
+    seen = []
+    real = ri._program
+
+    def spy(name, fn, args, static=""):
+        seen.append((name, program_key(name, args, static=static)))
+        return real(name, fn, args, static=static)
+
+    monkeypatch.setattr(ri, "_program", spy)
+    assert ri.prewarm_programs(data, runs) == ["rig_predict", "rig_replay_res"]
+    warm = set(seen)
+    seen.clear()
+    # from another start (its values differ from the prewarm's: the keys do not); the LM program
+    # is the one the first test compiled (same data shapes, every structure one program)
+    fit = ri.fit_rig(data, structure, z0=ri.initial_vector(structure) + 0.05)
+    _, rep = ri.fit_rig_dynamics(fit.rig, runs, grid=(2, 2), refine=1, leads=(0, 1))
+    first = {n: k for n, k in reversed(seen)}  # each program's first key
+    assert set(first) >= {"rig_predict", "rig_replay_res"}
+    assert {(n, first[n]) for n in ("rig_predict", "rig_replay_res")} <= warm, (first, warm, rep["substeps_tried"])
+    # (a refit at finer substeps, where replays diverged, is another program: not prewarmed)
+    # the closed-loop check's program, for runs read back at 2 periods and the lead given
+    import dataclasses
+
+    named = [Run(t=r.t, theta=r.theta, lengths=r.lengths, name=f"regulation_5deg_Kd1_gamma{g}")
+             for r, g in zip(runs, ("1", "0p1"))]
+    data2 = dataclasses.replace(data, estimator=tj.Estimator(delay=2))
+    seen.clear()
+    assert "rig_cl_behaviour" in ri.prewarm_programs(data2, named, lead=1)
+    warm = set(seen)
+    seen.clear()
+    # (these made-up runs' replays diverge at some grid points: no refit at finer substeps here)
+    rig, est, _ = ri.fit_rig_loop_dynamics(fit.rig, named, data2.estimator, lead=1, grid=(2, 2), refine=1,
+                                           max_substeps=8)
+    ri.closed_loop_behaviour(rig, named, data2.command, est)
+    first = {n: k for n, k in reversed(seen)}
+    assert ("rig_cl_behaviour", first["rig_cl_behaviour"]) in warm
