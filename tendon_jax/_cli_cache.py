@@ -241,9 +241,13 @@ def _build(key, name, flat, leaves, enabled, folder):
     # cached_program's first call of a program in this process: loaded, or traced and exported
     import jax
 
+    # (each path files the program in _LOADED only after its first call: a thread that finds it
+    # there outside the lock finds it built)
     if not enabled:
-        _LOADED[key] = jax.jit(flat)
-        return _LOADED[key](*leaves)
+        call = jax.jit(flat)
+        out = call(*leaves)
+        _LOADED[key] = call
+        return out
     path = folder / "programs" / f"{name}-{key}.jaxexport"
     call = None
     if path.exists():
@@ -257,8 +261,9 @@ def _build(key, name, flat, leaves, enabled, folder):
             exp = jax.export.export(jax.jit(flat))(*leaves)
         except Exception:  # noqa: BLE001 -- not exportable (e.g. a host callback with EQX_ON_ERROR=raise)
             call = jax.jit(flat)
+            out = call(*leaves)
             _LOADED[key] = call
-            return call(*leaves)
+            return out
         from .io._atomic import write_bytes_atomic
 
         try:

@@ -184,7 +184,7 @@ def register(subparsers) -> None:
     r.add_argument("--control", action="store_true",
                    help="take fault-injection requests on stdin, one JSON object a line, and answer each on stdout "
                         "({\"op\": \"inject\", \"drop\": {\"2\": 1}} loses drive 2's next status packet; ops: info, "
-                        "inject, reset, register, theta); EOF on stdin stops the simulator")
+                        "inject, reset, wind_back, register, theta); EOF on stdin stops the simulator")
     r.set_defaults(func=cmd_rig_sim)
 
 

@@ -418,11 +418,16 @@ def _identify_rig(args, runs, cal, cal_dir) -> int:
     def progress(msg):  # the long parts as they end, on stderr (stdout keeps the report)
         print(f"identify: [{time.perf_counter() - t0:6.1f} s] {msg}", file=sys.stderr, flush=True)
 
+    import threading
+
     side = ThreadPoolExecutor(1)
+    # first, on that core, the programs that come after the static fit (while it compiles its own:
+    # the scores' prediction is wanted right after it, the dynamics' replay next), then the
+    # baseline and the anchors (wanted only for the report at the end)
+    prewarm_stop = threading.Event()
+    side.submit(prewarm_programs, data, runs, lead=lead if args.closed_loop_check == "on" else None, stop=prewarm_stop)
     baseline_f = side.submit(tension_model_scores, runs, data, cal)
     anchors_f = side.submit(anchor_scores, data)
-    # then, on that core, the programs that come after the static fit (while it compiles its own)
-    side.submit(prewarm_programs, data, runs, lead=lead if args.closed_loop_check == "on" else None)
     try:
         if args.compare in ("standard", "all"):
             print("model comparison (leave one experiment out; held-out cost = geometric mean of the held-out errors "
@@ -460,7 +465,8 @@ def _identify_rig(args, runs, cal, cal_dir) -> int:
         if not (baseline_f.done() and anchors_f.done()):
             progress("waiting for the tension-input baseline and the anchors (computed alongside)")
         baseline, anchors = baseline_f.result(), anchors_f.result()
-    finally:  # a failed fit does not wait for them
+    finally:  # a failed fit does not wait for them (nor for more than the prewarm's program in progress)
+        prewarm_stop.set()
         side.shutdown(wait=False, cancel_futures=True)
     _print_comparison(rows, baseline, anchors, data.groups(), best["label"])
     print(f"kept: {best['label']}" + (f" (within {100 * SELECT_TOLERANCE:g} % of the lowest held-out cost, the fewest parameters; the structure in use on a tie)"

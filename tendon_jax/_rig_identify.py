@@ -1763,7 +1763,7 @@ def fit_rig_loop_dynamics(rig: RigPlant, runs, estimator, lead="auto", **kwargs)
 
 
 def prewarm_programs(data: RigData, runs, structure: Structure | None = None, base: Robot | None = None,
-                     tip_reading: str | None = None, lead=None) -> list[str]:
+                     tip_reading: str | None = None, lead=None, stop=None) -> list[str]:
     """Compile the programs an identification runs after its static fit, so that a second thread
     can do it while the fit compiles its own: the scores' prediction (``rig_predict``) and the
     dynamics' replay of every run (``rig_replay_res``), each called once at the fit's first start
@@ -1776,7 +1776,10 @@ def prewarm_programs(data: RigData, runs, structure: Structure | None = None, ba
     without one). ``lead``: with the runs' estimator (``data.estimator``) given, the closed-loop
     check's program too (``rig_cl_behaviour``, :func:`closed_loop_behaviour` of the runs as they
     ran), for the rig at that command lead (``"auto"``: the read-back delay, the lead the bundled
-    runs choose; another lead, chosen by the dynamics, is another program). ``None``: not that one.
+    runs choose; another lead, chosen by the dynamics, is another program). ``None``: not that one
+    (nor when no run's name carries its gains: the check does not run then). ``stop``: a
+    ``threading.Event``; once set, no further program is started (a failed identification does
+    not wait for them).
     """
     base = Robot.paper() if base is None else base
     structure = DEFAULT_STRUCTURE if structure is None else structure
@@ -1785,25 +1788,31 @@ def prewarm_programs(data: RigData, runs, structure: Structure | None = None, ba
     z0 = _starts(structure)[0]
     rig = make_rig(z0, structure, base)
     done = []
+
+    def stopped():
+        return stop is not None and stop.is_set()
+
     try:
         scores(rig, data, sensor_setup(rig, z0, structure))
         done.append("rig_predict")
     except Exception:  # noqa: BLE001 -- a head start only
         pass
     finite = [r for r in runs if all(np.all(np.isfinite(np.asarray(x))) for x in (r.t, r.lengths, r.theta))]
-    if finite:
+    if finite and not stopped():
         try:
             # as _fit_rig_dynamics_at calls it: the commands as applied, the lead on the data
             plain = dataclasses.replace(rig, command_lead=0) if rig.command_lead else rig
             dt = plain.motor_lag.dtype
             t, cmds, theta, mask = _replay_arrays(finite, dt)
-            _replay_residuals(plain, jnp.asarray(float(plain.motor_lag), dt),
-                              jnp.asarray(float(jnp.mean(plain.robot.damping)), dt), t, cmds, theta, mask,
+            # (numpy for the start values: an eager jnp op is one more compilation)
+            _replay_residuals(plain, jnp.asarray(np.asarray(plain.motor_lag), dt),
+                              jnp.asarray(np.mean(np.asarray(plain.robot.damping)), dt), t, cmds, theta, mask,
                               cmds[:, 0], tip_reading)
             done.append("rig_replay_res")
         except Exception:  # noqa: BLE001
             pass
-    if lead is not None and data.estimator is not None and data.command is not None and finite:
+    if (lead is not None and data.estimator is not None and data.command is not None and finite and not stopped()
+            and any(gains_as_run(r.name) is not None for r in runs)):
         try:
             # as fit_rig_loop_dynamics returns them: the lead on the rig, the rest in the delay
             k = data.estimator.delay if lead == "auto" else int(lead)

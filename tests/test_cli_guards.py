@@ -149,10 +149,10 @@ def test_a_program_two_threads_want_at_once_is_built_once():
         time.sleep(0.3)  # the second thread arrives while this one traces
         return a["x"] * 2.0
 
-    args = {"x": jnp.arange(3.0) + 0.25 * len(str(time.time()))}  # a value: no effect on the key
+    args = {"x": jnp.arange(3.0)}
+    name = f"two_threads_test_{time.time_ns()}"  # a program no earlier run of this test built
     out = []
-    threads = [threading.Thread(target=lambda: out.append(cached_program("two_threads_test", fn, args)))
-               for _ in range(2)]
+    threads = [threading.Thread(target=lambda: out.append(cached_program(name, fn, args))) for _ in range(2)]
     for t in threads:
         t.start()
     for t in threads:

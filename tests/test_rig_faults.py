@@ -194,6 +194,15 @@ def test_fault_matrix(rig, tmp_path, row):
             inject()
 
     loop, drive, tracker = _loop(rig, tmp_path, law=_Law(law_hook))
+    try:
+        _fault_matrix_row(rig, loop, tmp_path, row)
+    finally:
+        _reset(rig)
+        if row == "outside_load" and _torque_off(rig):
+            rig.wind_back()  # the load paid out cable 1: wound back for the tests after this one
+
+
+def _fault_matrix_row(rig, loop, tmp_path, row):
     summary = loop.run(periods=400)
     kind = {"bus_timeout": "bus_error", "dropped_reply": "bus_error", "hardware_error": "motor_fault",
             "tracker_dropout": "sensor_error", "missing_tool": "invalid_reading", "stale_frame": "stale_reading",
@@ -209,17 +218,18 @@ def test_fault_matrix(rig, tmp_path, row):
         # its cap and stayed there (its Present Current in the log's cur_u1_N), within a period
         assert "cable 1's drive has held its current cap" in summary.faults[0][2]
         run = rows["stop_phase"] == 0
-        t, cur = rows["time_s"][run], rows["cur_u1_N"][run]
-        capped = cur >= CAP_FRACTION * loop.device.cap_tensions[0]
+        # when each period woke (its deadline plus its jitter): the loop times the cap from there
+        wake = rows["time_s"][run] + 1e-3 * rows["jitter_ms"][run]
+        capped = rows["cur_u1_N"][run] >= CAP_FRACTION * loop.device.cap_tensions[0]
+        assert capped[-1] and not capped.all()
         onset = len(capped) - int(np.argmin(capped[::-1]))  # the last run of capped rows (the start's
-        assert capped[-1] and rows["period"][run][onset] >= 40  # transient can touch the cap too)
-        assert t[-1] - t[onset] == pytest.approx(loop.limits.cap_time, abs=1.5 * T), (t[onset], t[-1])
-        rig.reset_faults()
-        rig.wind_back()  # the load paid out cable 1: wound back for the tests after this one
+        assert rows["period"][run][onset] >= 40  # transient can touch the cap too)
+        # the stop in the first period that woke cap_time or more after the onset's
+        cap = loop.limits.cap_time
+        assert wake[-1] - wake[onset] >= cap - 1e-6 and wake[-2] - wake[onset] < cap + 1e-6, (wake[onset], wake[-2:])
     if row == "bus_timeout":
         assert "the hold ended" in summary.faults[0][2] and "disabling the device failed" in summary.faults[0][2]
         assert "torque NOT confirmed off" in summary.faults[0][2] and "NOT confirmed off: check them" in str(summary)
-    _reset(rig)
 
 
 def test_rig_at_the_papers_rate_with_the_watchdog_sized_for_it(rig, tmp_path):

@@ -840,24 +840,27 @@ def test_prewarm_compiles_the_very_programs_the_fit_and_its_dynamics_call_next(m
     # from another start (its values differ from the prewarm's: the keys do not); the LM program
     # is the one the first test compiled (same data shapes, every structure one program)
     fit = ri.fit_rig(data, structure, z0=ri.initial_vector(structure) + 0.05)
-    _, rep = ri.fit_rig_dynamics(fit.rig, runs, grid=(2, 2), refine=1, leads=(0, 1))
+    # (these made-up runs' replays diverge at some grid points: a refit at finer substeps is
+    # another program, not prewarmed; max_substeps=8 keeps to the first)
+    ri.fit_rig_dynamics(fit.rig, runs, grid=(2, 2), refine=1, leads=(0, 1), max_substeps=8)
     first = {n: k for n, k in reversed(seen)}  # each program's first key
     assert set(first) >= {"rig_predict", "rig_replay_res"}
-    assert {(n, first[n]) for n in ("rig_predict", "rig_replay_res")} <= warm, (first, warm, rep["substeps_tried"])
-    # (a refit at finer substeps, where replays diverged, is another program: not prewarmed)
+    assert {(n, first[n]) for n in ("rig_predict", "rig_replay_res")} <= warm, (first, warm)
     # the closed-loop check's program, for runs read back at 2 periods and the lead given
     import dataclasses
 
     named = [Run(t=r.t, theta=r.theta, lengths=r.lengths, name=f"regulation_5deg_Kd1_gamma{g}")
              for r, g in zip(runs, ("1", "0p1"))]
-    data2 = dataclasses.replace(data, estimator=tj.Estimator(delay=2))
+    # (the tracker read as `identify` reads it by default; the lead "auto" = the read-back delay)
+    data2 = dataclasses.replace(data, estimator=tj.Estimator(delay=2, tip_reading="position"))
     seen.clear()
-    assert "rig_cl_behaviour" in ri.prewarm_programs(data2, named, lead=1)
+    assert ri.prewarm_programs(data2, runs, lead="auto") == ["rig_predict", "rig_replay_res"]  # no gains: no check
+    seen.clear()
+    assert ri.prewarm_programs(data2, named, lead="auto") == ["rig_predict", "rig_replay_res", "rig_cl_behaviour"]
     warm = set(seen)
     seen.clear()
-    # (these made-up runs' replays diverge at some grid points: no refit at finer substeps here)
-    rig, est, _ = ri.fit_rig_loop_dynamics(fit.rig, named, data2.estimator, lead=1, grid=(2, 2), refine=1,
+    rig, est, _ = ri.fit_rig_loop_dynamics(fit.rig, named, data2.estimator, lead=2, grid=(2, 2), refine=1,
                                            max_substeps=8)
     ri.closed_loop_behaviour(rig, named, data2.command, est)
     first = {n: k for n, k in reversed(seen)}
-    assert ("rig_cl_behaviour", first["rig_cl_behaviour"]) in warm
+    assert {(n, first[n]) for n in ("rig_replay_res", "rig_cl_behaviour")} <= warm, (first, warm)

@@ -454,9 +454,8 @@ class ControlLoop:
       currents to verify the tension), then ``ramp_time`` [s] ramps it down to ``u_min``,
       then disables. A signal during the hold (a second one, after a signal) disables at once.
     - ``tension_tolerance`` [N]: the hold is *verified* when the drives' current shows
-      each pretension within this, and at least half of it (the median over the hold's
-      second half) (XM430 current resolution:
-      2.69 mA, ~0.48 N of tension on a 10 mm spool).
+      each pretension within this, and at least half of it, as the median over the hold's
+      second half (XM430 current resolution: 2.69 mA, ~0.48 N of tension on a 10 mm spool).
     - ``log``: log path (``None`` = no file): CSV, or HDF5 if it ends in ``.h5``/``.hdf5``.
     - ``handle_signals``: catch SIGINT/SIGTERM (main thread only) to safe-stop;
       ``signals``: a :class:`SignalGuard` already installed by the caller (the CLI, so

@@ -31,7 +31,8 @@ One physics thread keeps the simulation on the monotonic clock; one thread per p
 answers the client. The servos start with their shafts ``turns`` whole turns past the
 single-turn reading (so the client must unwrap the power-up position, as on the rig).
 Fault injection (tests): ``bus.drop`` / ``bus.corrupt``, :meth:`set_hardware_error`,
-``outside_load`` (a force pulling a cable out at its spool), ``tracker_missing``, ``tracker_out_of_volume``, ``tracker_quality``, ``tracker_freeze``,
+``outside_load`` (a force pulling a cable out at its spool; :meth:`wind_back` after it),
+``tracker_missing``, ``tracker_out_of_volume``, ``tracker_quality``, ``tracker_freeze``,
 ``tracker_silent``.
 """
 
@@ -525,7 +526,7 @@ class RigSimProcess:
     """:class:`RigSim` in its own process (``tendon-jax rig-sim --control``), as the rig's
     devices are: their replies never wait on the client's interpreter lock, and the client's
     busy-polling SDK never waits on the simulator's physics. Same fault-injection API as
-    :class:`RigSim` (:meth:`inject`, :meth:`reset_faults`, :meth:`register`), over a pipe
+    :class:`RigSim` (:meth:`inject`, :meth:`reset_faults`, :meth:`wind_back`, :meth:`register`), over a pipe
     (JSON lines on the child's stdin/stdout; about 0.1 ms a request).
 
     **Arguments:** ``rt_priority`` (the simulator's SCHED_FIFO priority, 0 = off),
