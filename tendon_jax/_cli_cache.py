@@ -183,13 +183,20 @@ def program_key(name: str, args, *, static: str = "") -> str:
     """The key :func:`cached_program` files ``fn(args)`` under: the name, the settings, the
     structure, static values, shapes and dtypes of ``args`` (not their values), and the versions
     (see :func:`cached_program`). Same key, same compiled program."""
-    import hashlib
-
     import equinox as eqx
     import jax
 
     dyn, stat = eqx.partition(args, eqx.is_array)
     leaves, treedef = jax.tree_util.tree_flatten(dyn)
+    return _key(name, static, treedef, stat, leaves)
+
+
+def _key(name, static, treedef, stat, leaves) -> str:
+    # program_key from the arguments already split (cached_program splits them once, for both)
+    import hashlib
+
+    import jax
+
     # Same name, settings, structure, static values and shapes: the same program (the caller's
     # contract), so one jitted callable per key serves every later call in this process.
     sig = repr((name, static, str(treedef), str(jax.tree_util.tree_structure(stat)),
@@ -221,7 +228,7 @@ def cached_program(name: str, fn, args, *, static: str = ""):
     def flat(*lv):
         return fn(eqx.combine(jax.tree_util.tree_unflatten(treedef, list(lv)), stat))
 
-    key = program_key(name, args, static=static)
+    key = _key(name, static, treedef, stat, leaves)
     if key in _LOADED:
         return _LOADED[key](*leaves)
     # one thread builds (traces, compiles, first runs) a program; another that wants it meanwhile

@@ -1693,7 +1693,7 @@ def fit_rig_dynamics(rig: RigPlant, runs, lag_bounds=(0.005, 0.5), damping_bound
     if shortest is not None and max(leads) >= shortest:
         raise ValueError(f"leads: {max(leads)} samples is not shorter than the shortest run ({shortest} samples)")
     # a run with non-finite samples (a corrupt record) is left out up front: no step size mends it
-    finite = [all(np.all(np.isfinite(np.asarray(x))) for x in (r.t, r.lengths, r.theta)) for r in runs]
+    finite = [_finite_run(r) for r in runs]
     if not all(finite):
         corrupt = [r.name for r, f in zip(runs, finite) if not f]
         if not any(finite):
@@ -1754,10 +1754,8 @@ def fit_rig_loop_dynamics(rig: RigPlant, runs, estimator, lead="auto", **kwargs)
     leads = command_leads(read_back, lead)
     kwargs.setdefault("tip_reading", estimator.tip_reading)
     out, rep = fit_rig_dynamics(rig, runs, leads=leads, **kwargs)
-    loop = dataclasses.replace(estimator, delay=read_back - rep["command_lead"])
-    home = runs_start(runs) if runs else None  # where the runs' loops began: where a simulated loop starts
-    home = home if home is not None and np.all(np.isfinite(home)) else None
-    out = dataclasses.replace(out, home=home)
+    out, loop = _looped(out, runs, estimator, rep["command_lead"])  # home: where a simulated loop starts
+    home = out.home
     return out, loop, rep | {"read_back_delay": read_back, "loop_delay": loop.delay, "lead_candidates": list(leads),
                              "home_m": None if home is None else [float(x) for x in home]}
 
@@ -1765,13 +1763,15 @@ def fit_rig_loop_dynamics(rig: RigPlant, runs, estimator, lead="auto", **kwargs)
 def prewarm_programs(data: RigData, runs, structure: Structure | None = None, base: Robot | None = None,
                      tip_reading: str | None = None, lead=None, stop=None) -> list[str]:
     """Compile the programs an identification runs after its static fit, so that a second thread
-    can do it while the fit compiles its own: the scores' prediction (``rig_predict``) and the
-    dynamics' replay of every run (``rig_replay_res``), each called once at the fit's first start
-    (a program is made by the shapes and static settings of its inputs, not by their values, so
-    the fitted rig later finds it compiled; on the command line its cache keeps it for the next
-    process too). Returns the names of the programs it compiled; one that fails is skipped (this
-    is only a head start: the identification compiles whatever is missing itself). On 2 cores
-    cold ``identify`` finishes ~20-25 s sooner (see the CHANGELOG, session 28). ``tip_reading``:
+    can do it while the fit compiles its own: the scores' prediction (``rig_predict``), the
+    dynamics' replay of every run (``rig_replay_res``) and, with ``lead``, the closed-loop check
+    (``rig_cl_behaviour``), each called once at the fit's first start (a program is made by the
+    shapes and static settings of its inputs, not by their values, so the fitted rig later finds
+    it compiled; on the command line its cache keeps it for the next process too). Returns the
+    names of the programs it compiled; one that fails is skipped (this is only a head start: the
+    identification compiles whatever is missing itself). On 2 cores cold ``identify`` (bundled
+    data, ``--compare none``) took 104-108 s against 115.6 s without it (CHANGELOG, session 28):
+    the fit's own first start is slower beside it. ``tip_reading``:
     the replays' (default: ``data.estimator``'s, as :func:`fit_rig_loop_dynamics` takes it; "angle"
     without one). ``lead``: with the runs' estimator (``data.estimator``) given, the closed-loop
     check's program too (``rig_cl_behaviour``, :func:`closed_loop_behaviour` of the runs as they
@@ -1797,33 +1797,53 @@ def prewarm_programs(data: RigData, runs, structure: Structure | None = None, ba
         done.append("rig_predict")
     except Exception:  # noqa: BLE001 -- a head start only
         pass
-    finite = [r for r in runs if all(np.all(np.isfinite(np.asarray(x))) for x in (r.t, r.lengths, r.theta))]
+    finite = [r for r in runs if _finite_run(r)]
     if finite and not stopped():
         try:
-            # as _fit_rig_dynamics_at calls it: the commands as applied, the lead on the data
-            plain = dataclasses.replace(rig, command_lead=0) if rig.command_lead else rig
+            plain, t, cmds, theta, mask, rest = _replay_inputs(rig, finite)  # as _fit_rig_dynamics_at
             dt = plain.motor_lag.dtype
-            t, cmds, theta, mask = _replay_arrays(finite, dt)
             # (numpy for the start values: an eager jnp op is one more compilation)
             _replay_residuals(plain, jnp.asarray(np.asarray(plain.motor_lag), dt),
                               jnp.asarray(np.mean(np.asarray(plain.robot.damping)), dt), t, cmds, theta, mask,
-                              cmds[:, 0], tip_reading)
+                              rest, tip_reading)
             done.append("rig_replay_res")
         except Exception:  # noqa: BLE001
             pass
     if (lead is not None and data.estimator is not None and data.command is not None and finite and not stopped()
             and any(gains_as_run(r.name) is not None for r in runs)):
         try:
-            # as fit_rig_loop_dynamics returns them: the lead on the rig, the rest in the delay
             k = data.estimator.delay if lead == "auto" else int(lead)
-            home = runs_start(runs)
-            looped = dataclasses.replace(rig, command_lead=k, home=home if np.all(np.isfinite(home)) else None)
-            closed_loop_behaviour(looped, runs, data.command,
-                                  dataclasses.replace(data.estimator, delay=data.estimator.delay - k))
+            looped, est = _looped(rig, runs, data.estimator, k)  # as fit_rig_loop_dynamics returns them
+            closed_loop_behaviour(looped, runs, data.command, est)
             done.append("rig_cl_behaviour")
         except Exception:  # noqa: BLE001
             pass
     return done
+
+
+def _finite_run(run) -> bool:
+    # no non-finite sample in the run's times, lengths or theta (a corrupt record)
+    return all(np.all(np.isfinite(np.asarray(x))) for x in (run.t, run.lengths, run.theta))
+
+
+def _replay_inputs(rig: RigPlant, runs):
+    # What the dynamics' replays (_replay_residuals) take, for _fit_rig_dynamics_at and
+    # prewarm_programs alike: the rig without its lead (the replays take the commands as given:
+    # a lead is applied to the data, so one compiled program serves every candidate), the runs
+    # padded (t, commands, theta, mask) and each run's first command as stamped (its rest).
+    base = dataclasses.replace(rig, command_lead=0) if rig.command_lead else rig
+    t, cmds, theta, mask = _replay_arrays(runs, base.motor_lag.dtype)
+    return base, t, cmds, theta, mask, cmds[:, 0]
+
+
+def _looped(rig: RigPlant, runs, estimator, lead: int):
+    # The rig and the loop's estimator as fit_rig_loop_dynamics returns them for a command lead:
+    # the lead on the rig, the rest of the read-back delay in the estimator, the rig's home where
+    # the runs' loops began (None without a finite one)
+    home = runs_start(runs) if runs else None
+    home = home if home is not None and np.all(np.isfinite(home)) else None
+    return (dataclasses.replace(rig, command_lead=lead, home=home),
+            dataclasses.replace(estimator, delay=estimator.delay - lead))
 
 
 class _EveryReplayDiverges(ValueError):
@@ -1840,14 +1860,10 @@ def _fit_rig_dynamics_at(rig: RigPlant, runs, lag_bounds, damping_bounds, grid, 
         return rig, {"motor_lag_s": lag0, "damping": D0, "replay_rmse_deg": math.nan, "at_bound": [], "replays": 0,
                      "excluded_runs": [], "diverged_grid_points": 0, "grid_points": 0,
                      "command_lead": leads[0], "lead_replay_rmse_deg": {}}
-    dt = rig.motor_lag.dtype
-    t, cmds0, theta, mask = _replay_arrays(runs, dt)
-    rest = cmds0[:, 0]  # each run's first command as stamped: where its replay starts at rest
+    base, t, cmds0, theta, mask, rest = _replay_inputs(rig, runs)
+    dt = base.motor_lag.dtype
     m_np = np.asarray(mask)
     keep = np.ones(len(runs), bool)  # the runs the fit uses (see the grid below)
-    # the replays take the commands as given (the lead is applied here, to the data: one compiled
-    # program serves every candidate), the returned rig carries the lead kept
-    base = dataclasses.replace(rig, command_lead=0) if rig.command_lead else rig
 
     def raw(x, cm):
         # the residuals at x = (log lag, log D) on the commands cm, (runs, samples): one compiled
