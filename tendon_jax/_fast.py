@@ -80,6 +80,8 @@ from ._robot import (
     kinetic_force_from_weights,
     mass_matrix_from_weights,
     potential_gradient,
+    prefix_sums,
+    small_matvec,
     suffix_sums,
 )
 
@@ -385,9 +387,9 @@ def _ros2_blocks(mass, force_at, q, p, v, g, m_w, g_q, g_v, nn, h):
     lu = lu_nopivot(m_w + c * (nn - g_v) - (c * c) * g_q)
 
     def stage(a, b):
-        s = lu_solve_nopivot(lu, b + (c * g_q - nn) @ a)
+        s = lu_solve_nopivot(lu, b + small_matvec(c * g_q - nn, a))
         x = a + c * s
-        return x, m_w @ s + nn @ x
+        return x, small_matvec(m_w, s) + small_matvec(nn, x)
 
     k1q, k1p = stage(v, g)
     q2, p2 = q + h * k1q, p + h * k1p
@@ -409,25 +411,28 @@ def _kinetic(geo, q, v):
     #   d(dT/dphi)/domega = -diag(Sn omega) - diag(omega) Sn,
     #   N_phi = d(M_phi omega)/dphi = -diag(Sn omega) + Sn diag(omega),
     # and every q- or v-derivative is A^T (.) A (A the lower-triangular ones).
-    n = q.shape[0]
-    a = jnp.tril(jnp.ones((n, n), q.dtype))
-    phi, om = a @ q, a @ v
+    # (A^T X A as suffix sums over both axes, written out: see prefix_sums)
+    phi, om = prefix_sums(q), prefix_sums(v)
     c, s = jnp.cos(phi), jnp.sin(phi)
     sc = geo.S * (c[:, None] * c[None, :] + s[:, None] * s[None, :])
     sn = geo.S * (s[:, None] * c[None, :] - c[:, None] * s[None, :])
-    m = a.T @ (sc + jnp.diag(geo.inertias)) @ a
-    snw, scw = sn @ om, sc @ om
-    kin = a.T @ (-om * snw)
-    kin_q = a.T @ (om[:, None] * sc * om[None, :] - jnp.diag(om * scw)) @ a
-    kin_v = a.T @ (-jnp.diag(snw) - om[:, None] * sn) @ a
-    nn = a.T @ (sn * om[None, :] - jnp.diag(snw)) @ a
+
+    def ata(x):
+        return suffix_sums(suffix_sums(x, 0), 1)
+
+    m = ata(sc + jnp.diag(geo.inertias))
+    snw, scw = small_matvec(sn, om), small_matvec(sc, om)
+    kin = suffix_sums(-om * snw, 0)
+    kin_q = ata(om[:, None] * sc * om[None, :] - jnp.diag(om * scw))
+    kin_v = ata(-jnp.diag(snw) - om[:, None] * sn)
+    nn = ata(sn * om[None, :] - jnp.diag(snw))
     return 0.5 * (m + m.T), kin, kin_q, kin_v, nn
 
 
 def _local_force(plant, q, v, u_of, tip_force, joint_torque=None):
     # The cheap (O(n)) part of p_dot: -grad U - D v + G(q) u(q, v) + J_tip^T f (+ a joint torque).
     u, aux = u_of(q, v)
-    g = _passive_local_force(plant, q, v, tip_force) + input_matrix(plant, q) @ u
+    g = _passive_local_force(plant, q, v, tip_force) + small_matvec(input_matrix(plant, q), u)
     return (g if joint_torque is None else g + joint_torque(q, v)), aux
 
 

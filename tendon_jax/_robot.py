@@ -233,16 +233,50 @@ def inertia_weights(robot: Robot) -> Float[Array, "n n"]:
     return robot.lengths[:, None] * robot.lengths[None, :] * s
 
 
+#: Up to this many terms :func:`prefix_sums` / :func:`suffix_sums` are written out as a chain of
+#: additions, which XLA fuses with their neighbours: its cumulative sum (a reduce-window) and a
+#: product with the triangular ones cost ~4x more inside the fixed-step loops (session 29: the
+#: closed-form M(q) and its derivatives, 9.1 -> 2.1 us per step of a 6-link robot on CPU).
+UNROLLED_SUMS_MAX = 32
+
+
+def _running_sums(x, axis: int, reverse: bool):
+    x = jnp.asarray(x)
+    n = x.shape[axis]
+    if n > UNROLLED_SUMS_MAX:
+        return jnp.flip(jnp.cumsum(jnp.flip(x, axis), axis), axis) if reverse else jnp.cumsum(x, axis)
+    xs = jnp.moveaxis(x, axis, 0)
+    order = range(n - 1, -1, -1) if reverse else range(n)
+    out = [None] * n
+    acc = None
+    for i in order:
+        acc = xs[i] if acc is None else acc + xs[i]
+        out[i] = acc
+    return jnp.moveaxis(jnp.stack(out), 0, axis)
+
+
+def prefix_sums(x, axis: int = 0):
+    """A x along ``axis``, A the lower-triangular ones: x_1, x_1 + x_2, ... (``jnp.cumsum``, unrolled)."""
+    return _running_sums(x, axis, reverse=False)
+
+
 def suffix_sums(x, axis: int = 0):
-    """A^T x along ``axis``, A the lower-triangular ones (phi = A q): suffix sums."""
-    return jnp.flip(jnp.cumsum(jnp.flip(x, axis), axis), axis)
+    """A^T x along ``axis``, A the lower-triangular ones (phi = A q): suffix sums (unrolled, see
+    :data:`UNROLLED_SUMS_MAX`)."""
+    return _running_sums(x, axis, reverse=True)
+
+
+def small_matvec(m, x):
+    """``m @ x`` for a small matrix ``(k, n)`` and vector ``(n,)`` as one fused multiply-and-sum:
+    in the fixed-step loops XLA's dot for a 6 x 6 matrix costs several times the arithmetic."""
+    return jnp.sum(m * x[None, :], axis=-1)
 
 
 def mass_matrix_from_weights(
     weights: Float[ArrayLike, "n n"], inertias: Float[ArrayLike, " n"], q: Float[ArrayLike, " n"]
 ) -> Float[Array, "n n"]:
     """M(q) = A^T (S o cos(phi_k - phi_l) + diag(I)) A [kg m^2] from :func:`inertia_weights` S."""
-    phi = jnp.cumsum(jnp.asarray(q))
+    phi = prefix_sums(jnp.asarray(q))
     c, s = jnp.cos(phi), jnp.sin(phi)
     m_phi = weights * (c[:, None] * c[None, :] + s[:, None] * s[None, :]) + jnp.diag(inertias)
     m = suffix_sums(suffix_sums(m_phi, 0), 1)
@@ -257,10 +291,10 @@ def kinetic_force_from_weights(
     With omega = A v: dT/dphi_k = -omega_k sum_l S_kl sin(phi_k - phi_l) omega_l and
     grad_q T = A^T dT/dphi. It is the velocity term of p_dot: -grad_q H at fixed p.
     """
-    phi = jnp.cumsum(jnp.asarray(q))
+    phi = prefix_sums(jnp.asarray(q))
     c, s = jnp.cos(phi), jnp.sin(phi)
-    omega = jnp.cumsum(jnp.asarray(v))
-    return -suffix_sums(omega * (s * (weights @ (c * omega)) - c * (weights @ (s * omega))), 0)
+    omega = prefix_sums(jnp.asarray(v))
+    return -suffix_sums(omega * (s * small_matvec(weights, c * omega) - c * small_matvec(weights, s * omega)), 0)
 
 
 def mass_matrix(robot: Robot, q: Float[ArrayLike, " n"]) -> Float[Array, "n n"]:

@@ -189,3 +189,24 @@ def test_shape_mismatch_is_reported():
     with pytest.raises(ValueError, match="masses: expected shape"):
         tj.Robot(lengths=r.lengths, masses=r.masses[:3], inertias=r.inertias, damping=r.damping,
                  alpha1=1.0, alpha2=1.0, g0=1.0, g1_coef=-1.0)
+
+
+def test_unrolled_running_sums_and_small_matvec_equal_cumsum_and_dot():
+    """prefix_sums / suffix_sums (written out up to UNROLLED_SUMS_MAX terms, XLA's cumsum beyond)
+    and small_matvec against jnp.cumsum and the dot, along every axis, values and derivatives."""
+    from tendon_jax._robot import UNROLLED_SUMS_MAX, prefix_sums, small_matvec, suffix_sums
+
+    rng = np.random.default_rng(3)
+    for shape in ((6,), (6, 5), (3, UNROLLED_SUMS_MAX + 8)):
+        x = jnp.asarray(rng.normal(size=shape))
+        for axis in range(-x.ndim, x.ndim):
+            np.testing.assert_allclose(prefix_sums(x, axis), jnp.cumsum(x, axis), rtol=1e-13, atol=1e-13)
+            rev = jnp.flip(jnp.cumsum(jnp.flip(x, axis), axis), axis)
+            np.testing.assert_allclose(suffix_sums(x, axis), rev, rtol=1e-13, atol=1e-13)
+    x = jnp.asarray(rng.normal(size=6))
+    w = jnp.asarray(rng.normal(size=6))
+    g_unrolled = jax.grad(lambda z: w @ suffix_sums(prefix_sums(z)))(x)
+    g_cumsum = jax.grad(lambda z: w @ jnp.flip(jnp.cumsum(jnp.flip(jnp.cumsum(z)))))(x)
+    np.testing.assert_allclose(g_unrolled, g_cumsum, rtol=1e-13)
+    m = jnp.asarray(rng.normal(size=(4, 6)))
+    np.testing.assert_allclose(small_matvec(m, x), m @ x, rtol=1e-13, atol=1e-13)
