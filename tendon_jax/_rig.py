@@ -736,7 +736,7 @@ def tracker_theta(robot: Robot, q, tip_reading: str = "angle", iters: int = 8) -
     whose tip is nearest the tip point, both in-plane coordinates (Gauss-Newton from the chord's
     direction, ``iters`` steps: exact on an equal-angle bend, and within 1e-13 rad of the
     converged estimate of :func:`tendon_jax.device.theta_from_position`, which the hardware loop
-    runs, for links spread by 10 deg about 8 deg). Differentiable (unrolled). One configuration
+    runs, for links spread by 10 deg about 8 deg). Differentiable (a fixed-length loop). One configuration
     at a time (vmap for a batch).
     """
     q = jnp.asarray(q)
@@ -752,12 +752,17 @@ def tracker_theta(robot: Robot, q, tip_reading: str = "angle", iters: int = 8) -
     xy = jnp.stack([jnp.sum(l * jnp.cos(phi)), jnp.sum(l * jnp.sin(phi))])
     k = jnp.arange(1, n + 1, dtype=q.dtype)
     th = 2.0 * jnp.arctan2(xy[1], xy[0]) / (n + 1)  # exact for equal links on an equal-angle bend
-    for _ in range(iters):
+
+    def gauss_newton(_, th):
         c, s = jnp.cos(k * th), jnp.sin(k * th)
         r = jnp.stack([jnp.sum(l * c), jnp.sum(l * s)]) - xy
         j = jnp.stack([-jnp.sum(l * k * s), jnp.sum(l * k * c)])
-        th = th - (j @ r) / (j @ j)
-    return th
+        return th - (j @ r) / (j @ j)
+
+    # a loop, not unrolled: the same iterates (bitwise, on the bundled runs), and in the programs
+    # that differentiate it twice (the rig's K_T inside the identification's Jacobian) ~0.6 s less
+    # XLA compilation each (session 29)
+    return jax.lax.fori_loop(0, iters, gauss_newton, th)
 
 
 class Estimator(eqx.Module):
@@ -959,8 +964,10 @@ def rig_replay(rig: RigPlant, t: Float[ArrayLike, " T"], commands: Float[ArrayLi
 def lead_commands(commands: Float[ArrayLike, "... T 2"], lead: int) -> Float[Array, "... T 2"]:
     """Recorded commands ``(..., T, 2)`` as applied when each took effect ``lead`` samples before
     its time stamp: sample k gets command k + lead, the last command held over the final ``lead``
-    samples (a run padded by repeating its last sample stays so)."""
-    c = jnp.asarray(commands)
+    samples (a run padded by repeating its last sample stays so). A numpy array in gives a numpy
+    array out (no compilation: the identification shifts its runs' commands so on the host)."""
+    xp = np if isinstance(commands, np.ndarray) else jnp
+    c = xp.asarray(commands)
     if not is_lead(lead, None):
         raise ValueError(f"lead: expected an integer >= 0 [samples], got {lead!r}")
     lead = int(lead)
@@ -969,7 +976,7 @@ def lead_commands(commands: Float[ArrayLike, "... T 2"], lead: int) -> Float[Arr
     T = c.shape[-2]
     if lead >= T:
         raise ValueError(f"lead: {lead} samples is not shorter than the {T} commands given")
-    return jnp.concatenate([c[..., lead:, :], jnp.repeat(c[..., -1:, :], lead, axis=-2)], axis=-2)
+    return xp.concatenate([c[..., lead:, :], xp.repeat(c[..., -1:, :], lead, axis=-2)], axis=-2)
 
 
 @eqx.filter_jit

@@ -870,7 +870,7 @@ def _lm_traced(y0, weights, E, c, mask, prior_mu, prior_sd, arrays: _Arrays, bas
 
     from ._lm import levenberg_marquardt
 
-    return levenberg_marquardt(fn, y0, weights, max_steps, free=mask, max_step=jnp.inf)
+    return levenberg_marquardt(fn, y0, weights, max_steps, free=mask, max_step=jnp.inf, jacobian_at_trials=True)
 
 
 #: One more start: the optimum the full comparison reaches on the bundled data
@@ -924,17 +924,25 @@ def fit_rig(data: RigData, structure: Structure | None = None, base: Robot | Non
     names = structure.names()
     m, k = len(GENERAL), len(names)
     dt = jnp.result_type(float)
-    mask = jnp.zeros(m, dt).at[:k].set(1.0)
-    mu = jnp.zeros(m, dt).at[:k].set(jnp.asarray([PRIORS[n][0] for n in names], dt))
-    sd = jnp.ones(m, dt).at[:k].set(jnp.asarray([PRIORS[n][1] for n in names], dt))
+    # (numpy, then one transfer each: an eager jnp op is a compilation of its own, and on a cold
+    # start one waits seconds behind the other thread's compilations, see prewarm_programs)
+    def padded(values, fill):
+        out = np.full(m, fill, float)
+        out[:k] = values
+        return jnp.asarray(out, dt)
+
+    mask = padded(1.0, 0.0)
+    mu = padded([PRIORS[n][0] for n in names], 0.0)
+    sd = padded([PRIORS[n][1] for n in names], 1.0)
     E, c = (jnp.asarray(x, dt) for x in expansion(structure))
     groups = data.groups()
-    w = jnp.ones(len(groups), dt) if weights is None else jnp.asarray(weights, dt)
+    w = jnp.asarray(np.ones(len(groups)) if weights is None else np.asarray(weights, float), dt)
     arrays = _arrays(data)
     def run(z_start):
-        y0 = jnp.zeros(m, dt).at[:k].set(jnp.asarray(z_start, dt))
+        y0 = padded(np.asarray(z_start, float), 0.0)
         y, r, J, steps = _lm(y0, w, E, c, mask, mu, sd, arrays, base, max_steps)
-        return float(jnp.sum(r**2)), y, r, J, steps
+        r_np = np.asarray(r)
+        return float(r_np @ r_np), y, r, J, steps
 
     starts = [np.asarray(z0, float)] if z0 is not None else _starts(structure)
     # the first start compiles the program (once per data shape), the others share it on every core
@@ -1629,9 +1637,10 @@ def _replay_arrays(runs, dt):
     # the runs padded to one length (last sample repeated), with a mask; lengths in model labels
     from ._identify import batch_runs
 
+    # (the reversal in numpy: an eager jnp op is a compilation, see fit_rig)
     b = batch_runs(runs)
-    t, theta, mask = (jnp.asarray(x, dt) for x in (b.ts, b.theta, b.mask))
-    return t, jnp.asarray(b.lengths[..., ::-1], dt), theta, mask
+    t, theta, mask = (jnp.asarray(np.asarray(x), dt) for x in (b.ts, b.theta, b.mask))
+    return t, jnp.asarray(np.asarray(b.lengths)[..., ::-1], dt), theta, mask
 
 
 def fit_rig_dynamics(rig: RigPlant, runs, lag_bounds=(0.005, 0.5), damping_bounds=(0.003, 3.0), grid=(4, 8),
@@ -1833,7 +1842,7 @@ def _replay_inputs(rig: RigPlant, runs):
     # padded (t, commands, theta, mask) and each run's first command as stamped (its rest).
     base = dataclasses.replace(rig, command_lead=0) if rig.command_lead else rig
     t, cmds, theta, mask = _replay_arrays(runs, base.motor_lag.dtype)
-    return base, t, cmds, theta, mask, cmds[:, 0]
+    return base, t, cmds, theta, mask, jnp.asarray(np.asarray(cmds)[:, 0])
 
 
 def _looped(rig: RigPlant, runs, estimator, lead: int):
@@ -1855,7 +1864,7 @@ def _fit_rig_dynamics_at(rig: RigPlant, runs, lag_bounds, damping_bounds, grid, 
     # fit_rig_dynamics at the rig's own substeps
     from ._rig import lead_commands
 
-    lag0, D0 = float(rig.motor_lag), float(jnp.mean(rig.robot.damping))
+    lag0, D0 = float(rig.motor_lag), float(np.mean(np.asarray(rig.robot.damping)))
     if not runs:
         return rig, {"motor_lag_s": lag0, "damping": D0, "replay_rmse_deg": math.nan, "at_bound": [], "replays": 0,
                      "excluded_runs": [], "diverged_grid_points": 0, "grid_points": 0,
@@ -1876,7 +1885,7 @@ def _fit_rig_dynamics_at(rig: RigPlant, runs, lag_bounds, damping_bounds, grid, 
     D = np.geomspace(*damping_bounds, grid[1])
     LL, DD = np.meshgrid(L, D, indexing="ij")
     xs = np.log(np.stack([LL.ravel(), DD.ravel()], axis=1))
-    lead_cmds = {k: lead_commands(cmds0, k) for k in leads}
+    lead_cmds = {k: jnp.asarray(lead_commands(np.asarray(cmds0), k)) for k in leads}  # (numpy: see fit_rig)
     r_first = raw(xs[0], lead_cmds[leads[0]])  # compile once, before the threads share the program
     # the grid's replays on every core (one sequential scan each)
     raws = [r_first] + _map_on_cores(lambda x: raw(x, lead_cmds[leads[0]]), xs[1:])

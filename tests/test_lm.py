@@ -56,6 +56,25 @@ def test_stops_before_the_step_budget_in_either_precision(dtype):
     np.testing.assert_allclose(np.asarray(z), [1.0, 1.0], atol=1e-3 if dtype == jnp.float32 else 1e-8)
 
 
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
+def test_jacobian_at_trials_takes_the_very_same_steps(dtype):
+    # one call site (residual and Jacobian at every trial) against two (the residual at trials, the
+    # Jacobian after accepted ones): the same iterates, residuals, Jacobian and step count, through
+    # rejected steps, the step budget, a frozen entry, a NaN start and an unseen direction
+    if dtype == jnp.float64 and not jax.config.jax_enable_x64:
+        pytest.skip("x64 off")
+    bad = lambda z, a: jnp.stack([jnp.sqrt(z[0] - 5.0), z[1]])  # noqa: E731
+    faint = lambda z, a: jnp.stack([10.0 * (z[0] - 1.0), 1e-9 * jnp.sin(3.0 * z[1]) + 1e-3])  # noqa: E731
+    cases = [(rosenbrock, [-1.2, 1.0], {"max_steps": s}) for s in (0, 1, 2, 7, 300)]
+    cases += [(rosenbrock, [0.5, 1.0], {"max_steps": 100, "free": jnp.array([1.0, 0.0], dtype)}),
+              (bad, [0.0, 2.0], {"max_steps": 50}), (faint, [0.0, 0.2], {"max_steps": 50})]
+    for fn, z0, kw in cases:
+        a = _run(fn, jnp.asarray(z0, dtype), **kw)
+        b = _run(fn, jnp.asarray(z0, dtype), jacobian_at_trials=True, **kw)
+        for x, y in zip(a, b):
+            np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
 # --- the host-side bounded LM of the rig's dynamics fit (tendon_jax._rig_identify._bounded_lm) ---
 
 
