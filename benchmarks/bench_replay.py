@@ -1,12 +1,13 @@
 """The rig's fixed-step replay (what ``identify``'s dynamics fit runs ~170 times): now against the
-formulation before session 29, in the same process.
+arithmetic before session 29, in the same process.
 
 Since session 29 the closed-form M(q), its derivatives and the velocity term (``_fast._kinetic``,
 ``_robot.mass_matrix_from_weights``, ``kinetic_force_from_weights``) write their sums over the
 links out as chains of additions (``_robot.prefix_sums`` / ``suffix_sums``) and their small
 matrix-vector products as fused multiply-and-sums (``_robot.small_matvec``), where they were
 products with the triangular ones matrix, XLA cumulative sums and dots. The baseline here is
-that earlier formulation, rebuilt in this file (dense ``A^T X A`` products, ``jnp.cumsum``).
+that earlier arithmetic, rebuilt in this file (dense ``A^T X A`` products, ``jnp.cumsum``, dots);
+everything else (e.g. the tracker's loop, also session 29) is today's in both.
 
 Prints, per formulation: one ROS2 step of the rig (vmapped over 9 configurations, in a scan of
 1600 steps, as a replay runs it) in us per configuration-step, and one replay of the nine bundled

@@ -261,7 +261,7 @@ def _passive_local_force(robot, q, v, tip_force):
     g = -potential_gradient(robot, q) - robot.damping * v
     if tip_force is not None:
         f = jnp.asarray(tip_force)
-        phi = jnp.cumsum(q)
+        phi = prefix_sums(q)
         # J_tip^T f: d tip / d phi_k = l_k (-sin phi_k, cos phi_k), then A^T.
         g = g + suffix_sums(robot.lengths * (-jnp.sin(phi) * f[0] + jnp.cos(phi) * f[1]), 0)
     return g

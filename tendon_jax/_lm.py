@@ -10,7 +10,9 @@ both before it starts, and a third of optimistix's Levenberg-Marquardt on the sa
 
 ``jacobian_at_trials=True`` goes one call site further: every trial point gets its residual
 and its Jacobian from one forward-mode sweep, so the program holds the residual function once.
-It takes the very same steps (tested). Where a Jacobian costs about what a residual does (the
+It takes the same steps wherever the forward sweep's primal output equals ``fn`` bitwise (XLA
+may compile the two differently): tested on analytic residuals, and measured bitwise equal on
+the rig's bundled data (seven starts). Where a Jacobian costs about what a residual does (the
 rig's static fit, its forward sweeps batched over the parameters: 5.6 against 5.2 ms) it is the
 better program: on the bundled data its XLA compilation 13.8 -> 11.1 s and its seven starts
 9.1 -> 6.8 s (session 29, 2 cores); where a Jacobian costs several residuals, every rejected
@@ -34,9 +36,14 @@ def levenberg_marquardt(fn, z0, args, max_steps: int = 300, lam0: float = 1e-2, 
     diagonal is floored at 1e-8 of its largest entry and every entry of a step is clipped to
     ``max_step`` (with a nearly singular J^T J, e.g. a parameter the data do not fix, the
     undamped step jumped to 1e-183 of it and stalled there). ``jacobian_at_trials``: the Jacobian
-    evaluated with every trial's residual (one call site, see the module notes; the same steps).
+    evaluated with every trial's residual (one call site, see the module notes).
     Returns ``(z, residuals at z, J at z, accepted steps)``.
     """
+    return _loop(fn, z0, args, max_steps, lam0, tol, free, max_step, jacobian_at_trials)[:4]
+
+
+def _loop(fn, z0, args, max_steps, lam0, tol, free, max_step, jacobian_at_trials):
+    # levenberg_marquardt's loop; it also returns the trial steps taken and the final lam (tests)
     z0 = jnp.asarray(z0)
     free = jnp.ones_like(z0) if free is None else jnp.asarray(free, z0.dtype)
     # in float32 an accepted step lowers the cost by at least one ulp, so a tolerance below a few
@@ -108,5 +115,5 @@ def levenberg_marquardt(fn, z0, args, max_steps: int = 300, lam0: float = 1e-2, 
     init = (z0, r_init, J_init, jnp.asarray(False), jnp.asarray(lam0, z0.dtype), jnp.asarray(0, jnp.int32),
             jnp.asarray(0, jnp.int32),
             jnp.asarray(False))
-    z, r, J, _, _, _, acc, _ = jax.lax.while_loop(cond, body_at_trials if jacobian_at_trials else body, init)
-    return z, r, J, acc
+    z, r, J, _, lam, k, acc, _ = jax.lax.while_loop(cond, body_at_trials if jacobian_at_trials else body, init)
+    return z, r, J, acc, k, lam

@@ -961,13 +961,13 @@ def rig_replay(rig: RigPlant, t: Float[ArrayLike, " T"], commands: Float[ArrayLi
     return _rig_replay_jit(rig, jnp.asarray(t), cmds, rest, substeps, bool(dynamic), tip_reading)
 
 
-def lead_commands(commands: Float[ArrayLike, "... T 2"], lead: int) -> Float[Array, "... T 2"]:
+def lead_commands(commands: Float[ArrayLike, "... T 2"], lead: int) -> Float[ArrayLike, "... T 2"]:
     """Recorded commands ``(..., T, 2)`` as applied when each took effect ``lead`` samples before
     its time stamp: sample k gets command k + lead, the last command held over the final ``lead``
     samples (a run padded by repeating its last sample stays so). A numpy array in gives a numpy
-    array out (no compilation: the identification shifts its runs' commands so on the host)."""
+    array out, a copy (no compilation: the identification shifts its runs' commands so on the host)."""
     xp = np if isinstance(commands, np.ndarray) else jnp
-    c = xp.asarray(commands)
+    c = np.array(commands) if xp is np else jnp.asarray(commands)
     if not is_lead(lead, None):
         raise ValueError(f"lead: expected an integer >= 0 [samples], got {lead!r}")
     lead = int(lead)

@@ -942,6 +942,8 @@ def fit_rig(data: RigData, structure: Structure | None = None, base: Robot | Non
         y0 = padded(np.asarray(z_start, float), 0.0)
         y, r, J, steps = _lm(y0, w, E, c, mask, mu, sd, arrays, base, max_steps)
         r_np = np.asarray(r)
+        # (summed on the host: where two starts reach one optimum, the tie can break otherwise than
+        # in XLA's own sum, by an ulp of the cost)
         return float(r_np @ r_np), y, r, J, steps
 
     starts = [np.asarray(z0, float)] if z0 is not None else _starts(structure)
@@ -1779,7 +1781,8 @@ def prewarm_programs(data: RigData, runs, structure: Structure | None = None, ba
     it compiled; on the command line its cache keeps it for the next process too). Returns the
     names of the programs it compiled; one that fails is skipped (this is only a head start: the
     identification compiles whatever is missing itself). On 2 cores cold ``identify`` (bundled
-    data, ``--compare none``) took 104-108 s against 115.6 s without it (CHANGELOG, session 28):
+    data, ``--compare none``) took 104-108 s against 115.6 s without it (CHANGELOG, session 28, a
+    slower day of this machine: session 29 measured that code at 81 s):
     the fit's own first start is slower beside it. ``tip_reading``:
     the replays' (default: ``data.estimator``'s, as :func:`fit_rig_loop_dynamics` takes it; "angle"
     without one). ``lead``: with the runs' estimator (``data.estimator``) given, the closed-loop

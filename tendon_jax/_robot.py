@@ -243,7 +243,7 @@ UNROLLED_SUMS_MAX = 32
 def _running_sums(x, axis: int, reverse: bool):
     x = jnp.asarray(x)
     n = x.shape[axis]
-    if n > UNROLLED_SUMS_MAX:
+    if n == 0 or n > UNROLLED_SUMS_MAX:
         return jnp.flip(jnp.cumsum(jnp.flip(x, axis), axis), axis) if reverse else jnp.cumsum(x, axis)
     xs = jnp.moveaxis(x, axis, 0)
     order = range(n - 1, -1, -1) if reverse else range(n)
@@ -256,7 +256,8 @@ def _running_sums(x, axis: int, reverse: bool):
 
 
 def prefix_sums(x, axis: int = 0):
-    """A x along ``axis``, A the lower-triangular ones: x_1, x_1 + x_2, ... (``jnp.cumsum``, unrolled)."""
+    """A x along ``axis``, A the lower-triangular ones: x_1, x_1 + x_2, ... (``jnp.cumsum``, written out
+    up to :data:`UNROLLED_SUMS_MAX` terms)."""
     return _running_sums(x, axis, reverse=False)
 
 
@@ -269,6 +270,9 @@ def suffix_sums(x, axis: int = 0):
 def small_matvec(m, x):
     """``m @ x`` for a small matrix ``(k, n)`` and vector ``(n,)`` as one fused multiply-and-sum:
     in the fixed-step loops XLA's dot for a 6 x 6 matrix costs several times the arithmetic."""
+    if jnp.ndim(m) != 2 or jnp.ndim(x) != 1:
+        raise ValueError(f"small_matvec: expected a matrix (k, n) and a vector (n,), got shapes {jnp.shape(m)} "
+                         f"and {jnp.shape(x)} (vmap for a batch)")
     return jnp.sum(m * x[None, :], axis=-1)
 
 

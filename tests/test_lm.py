@@ -63,16 +63,25 @@ def test_jacobian_at_trials_takes_the_very_same_steps(dtype):
     # rejected steps, the step budget, a frozen entry, a NaN start and an unseen direction
     if dtype == jnp.float64 and not jax.config.jax_enable_x64:
         pytest.skip("x64 off")
-    bad = lambda z, a: jnp.stack([jnp.sqrt(z[0] - 5.0), z[1]])  # noqa: E731
+    from tendon_jax._lm import _loop
+
+    bad = lambda z, a: jnp.stack([jnp.sqrt(z[0] - 5.0), z[1]])  # noqa: E731  (NaN residual at the start)
+    kink = lambda z, a: jnp.stack([jnp.sqrt(jnp.abs(z[0])), z[1] - 1.0])  # noqa: E731  (finite, NaN Jacobian at 0)
     faint = lambda z, a: jnp.stack([10.0 * (z[0] - 1.0), 1e-9 * jnp.sin(3.0 * z[1]) + 1e-3])  # noqa: E731
     cases = [(rosenbrock, [-1.2, 1.0], {"max_steps": s}) for s in (0, 1, 2, 7, 300)]
     cases += [(rosenbrock, [0.5, 1.0], {"max_steps": 100, "free": jnp.array([1.0, 0.0], dtype)}),
-              (bad, [0.0, 2.0], {"max_steps": 50}), (faint, [0.0, 0.2], {"max_steps": 50})]
+              (bad, [0.0, 2.0], {"max_steps": 50}), (kink, [0.0, 3.0], {"max_steps": 40}),
+              (faint, [0.0, 0.2], {"max_steps": 50})]
+    defaults = {"lam0": 1e-2, "tol": 1e-12, "free": None, "max_step": 2.0}
     for fn, z0, kw in cases:
-        a = _run(fn, jnp.asarray(z0, dtype), **kw)
-        b = _run(fn, jnp.asarray(z0, dtype), jacobian_at_trials=True, **kw)
+        kw = defaults | kw
+        # z, r, J, accepted steps, trial steps taken, final lam
+        a = jax.jit(lambda z: _loop(fn, z, None, jacobian_at_trials=False, **kw))(jnp.asarray(z0, dtype))
+        b = jax.jit(lambda z: _loop(fn, z, None, jacobian_at_trials=True, **kw))(jnp.asarray(z0, dtype))
         for x, y in zip(a, b):
             np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+        if fn is bad:  # a NaN start takes no step at all, in either loop
+            assert int(a[4]) == 0
 
 
 # --- the host-side bounded LM of the rig's dynamics fit (tendon_jax._rig_identify._bounded_lm) ---
