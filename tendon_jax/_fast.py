@@ -79,6 +79,7 @@ from ._robot import (
     input_matrix,
     kinetic_force_from_weights,
     mass_matrix_from_weights,
+    ones_congruence,
     potential_gradient,
     prefix_sums,
     small_matvec,
@@ -411,21 +412,17 @@ def _kinetic(geo, q, v):
     #   d(dT/dphi)/domega = -diag(Sn omega) - diag(omega) Sn,
     #   N_phi = d(M_phi omega)/dphi = -diag(Sn omega) + Sn diag(omega),
     # and every q- or v-derivative is A^T (.) A (A the lower-triangular ones).
-    # (A^T X A as suffix sums over both axes, written out: see prefix_sums)
+    # (A^T X A: ones_congruence, suffix sums over both axes written out, see prefix_sums)
     phi, om = prefix_sums(q), prefix_sums(v)
     c, s = jnp.cos(phi), jnp.sin(phi)
     sc = geo.S * (c[:, None] * c[None, :] + s[:, None] * s[None, :])
     sn = geo.S * (s[:, None] * c[None, :] - c[:, None] * s[None, :])
-
-    def ata(x):
-        return suffix_sums(suffix_sums(x, 0), 1)
-
-    m = ata(sc + jnp.diag(geo.inertias))
+    m = ones_congruence(sc + jnp.diag(geo.inertias))
     snw, scw = small_matvec(sn, om), small_matvec(sc, om)
     kin = suffix_sums(-om * snw, 0)
-    kin_q = ata(om[:, None] * sc * om[None, :] - jnp.diag(om * scw))
-    kin_v = ata(-jnp.diag(snw) - om[:, None] * sn)
-    nn = ata(sn * om[None, :] - jnp.diag(snw))
+    kin_q = ones_congruence(om[:, None] * sc * om[None, :] - jnp.diag(om * scw))
+    kin_v = ones_congruence(-jnp.diag(snw) - om[:, None] * sn)
+    nn = ones_congruence(sn * om[None, :] - jnp.diag(snw))
     return 0.5 * (m + m.T), kin, kin_q, kin_v, nn
 
 

@@ -267,6 +267,11 @@ def suffix_sums(x, axis: int = 0):
     return _running_sums(x, axis, reverse=True)
 
 
+def ones_congruence(x):
+    """A^T x A for a square ``x`` ``(n, n)``, A the lower-triangular ones: suffix sums over both axes."""
+    return suffix_sums(suffix_sums(x, 0), 1)
+
+
 def small_matvec(m, x):
     """``m @ x`` for a small matrix ``(k, n)`` and vector ``(n,)`` as one fused multiply-and-sum:
     in the fixed-step loops XLA's dot for a 6 x 6 matrix costs several times the arithmetic."""
@@ -283,7 +288,7 @@ def mass_matrix_from_weights(
     phi = prefix_sums(jnp.asarray(q))
     c, s = jnp.cos(phi), jnp.sin(phi)
     m_phi = weights * (c[:, None] * c[None, :] + s[:, None] * s[None, :]) + jnp.diag(inertias)
-    m = suffix_sums(suffix_sums(m_phi, 0), 1)
+    m = ones_congruence(m_phi)
     return 0.5 * (m + m.T)
 
 
