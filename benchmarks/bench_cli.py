@@ -57,7 +57,16 @@ def _commands(tmp: Path) -> dict[str, list[str]]:
         "stiffness_rig": ["stiffness", "--theta-ref", "8", "--gamma", "1", "--params", str(tmp / "rig.json"), "--json"],
         "tune_transient_rig": ["tune", "--target-stiffness", "0.3", "--theta-ref", "8", "--overshoot", "5", "--settling",
                                "3", "--params", str(tmp / "rig.json"), "--json"],
+        # where no drive offset holds the rig (3 deg): K_T where the model's own loop settles
+        "stiffness_rig_3deg": ["stiffness", "--theta-ref", "3", "--gamma", "1", "--params", str(tmp / "rig.json"), "--json"],
+        "simulate_rig": ["simulate", "--theta-ref", "5", "--params", str(tmp / "rig.json"), "--out", str(tmp / "sim_rig.csv")],
+        "replay_rig": ["replay", run, "--params", str(tmp / "rig.json"), "--out", str(tmp / "pred_rig.csv")],
+        "sweep_rig": ["sweep", "--gamma", "0.1:10:4:log", "--kd", "0.1:10:4:log", "--theta-ref", "5", "--rate", "18", "--no-progress",
+                      "--params", str(tmp / "rig.json"), "--out", str(tmp / "sweep_rig.csv")],
     }
+
+#: the commands that read identify_rig's params file
+RIG_READERS = ("stiffness_rig", "tune_transient_rig", "stiffness_rig_3deg", "simulate_rig", "replay_rig", "sweep_rig")
 
 
 #: what the ``tendon-jax`` console script runs
@@ -231,7 +240,7 @@ def main(argv=None) -> int:
                 ap.error(f"--only: unknown {unknown}; known {list(cmds)}")
         if "replay" in names and "identify" not in names:
             names.insert(names.index("replay"), "identify")  # replay reads identify's params file
-        for rig_cmd in ("stiffness_rig", "tune_transient_rig"):  # they read identify_rig's params file
+        for rig_cmd in RIG_READERS:  # they read identify_rig's params file
             if rig_cmd in names and "identify_rig" not in names:
                 names.insert(names.index(rig_cmd), "identify_rig")
         base = _baselines(names, a.smoke)

@@ -223,6 +223,30 @@ def _rig_point(spec, ctrl, command, est) -> dict:
     return cached_program("rig_stiffness", _rig_report, (spec.rig, ctrl, command, est))
 
 
+def _rig_report_at_steady_state(a):
+    # the stiffness command's fallback where no drive offset holds theta_ref: K_T where the model's
+    # own loop settles, with the lengths and tensions there (one program, as _rig_report)
+    import jax.numpy as jnp
+
+    from ._rig import cable_tensions, commanded_lengths, rig_closed_loop_stiffness
+
+    rig, c, cmd, e, th0 = a
+    K_T, th = rig_closed_loop_stiffness(rig, c, cmd, theta0=th0, at="steady_state", estimator=e)
+    L = commanded_lengths(c, cmd, th, estimator=e)
+    return {"K_T": K_T, "th": th, "L": L, "u": cable_tensions(rig, th * jnp.ones((rig.n,), th.dtype), L)}
+
+
+def _rig_point_at_steady_state(spec, ctrl, command, est, theta0) -> dict:
+    """:func:`_rig_report_at_steady_state` as one cached program (a warm command traces nothing:
+    at 2 deg, warm 4.9 -> 2.8 s, session 30)."""
+    import jax.numpy as jnp
+
+    from ._cli_cache import cached_program
+
+    th0 = jnp.asarray(theta0, dtype=ctrl.theta_ref.dtype)
+    return cached_program("rig_stiffness_ss", _rig_report_at_steady_state, (spec.rig, ctrl, command, est, th0))
+
+
 def _rig_stiffness(args, spec, template, command) -> int:
     import equinox as eqx
     import jax.numpy as jnp
@@ -237,16 +261,14 @@ def _rig_stiffness(args, spec, template, command) -> int:
     if not math.isfinite(b):
         # no drive offset holds theta_ref: push the robot where the model's own loop settles instead
         # (said in a warning), or refuse when it has no steady state near theta_ref either
-        from ._rig import cable_tensions, commanded_lengths, no_offset_reason, rig_closed_loop_stiffness
+        from ._rig import no_offset_reason
 
         why = no_offset_reason(spec.rig, args.theta_ref)
         if not math.isfinite(th_model):
             raise CliError(f"{why}, and the model's own loop has no steady state near it either, so the model gives "
                            "no K_T at this set-point")
-        K_T, th = (float(x) for x in rig_closed_loop_stiffness(spec.rig, ctrl, command, theta0=math.radians(args.theta_ref),
-                                                                at="steady_state", estimator=est))
-        L = np.asarray(commanded_lengths(ctrl, command, th, estimator=est))
-        r = {"L": L, "u": np.asarray(cable_tensions(spec.rig, th * jnp.ones(spec.rig.n), jnp.asarray(L)))}
+        r = _rig_point_at_steady_state(spec, ctrl, command, est, math.radians(args.theta_ref))
+        K_T, th = float(r["K_T"]), float(r["th"])
         at, b = "steady_state", math.nan
     if not (math.isfinite(K_T) and K_T > 0 and math.isfinite(th)):
         raise CliError((f"{why}; and at the model's own steady state " if at == "steady_state" else "")

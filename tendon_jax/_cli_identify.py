@@ -177,6 +177,11 @@ def register(sub) -> None:
                    help="actuator lag [s] (default: the params file's, else 0.001 = quasi-static)")
     r.add_argument("--delay", type=finite_float, default=None, metavar="S",
                    help="input delay [s] (default: the params file's, else 0)")
+    r.add_argument("--solver", choices=("fast", "diffrax"), default="fast",
+                   help="tension-input plant: 'fast' (default) = 8 ROS2 steps per sample interval on a fixed grid "
+                        "(what the trajectory fit runs; within 0.007-0.020 deg of the adaptive core at rtol 1e-8 on the "
+                        "nine bundled runs), 'diffrax' = the adaptive Kvaerno5 core (rtol 1e-6, 20 000-step budget). "
+                        "A rig params file always replays on its own fixed grid (RigPlant.substeps ROS2 steps per sample)")
     r.set_defaults(func=cmd_replay)
 
 
@@ -675,6 +680,10 @@ def cmd_replay(args) -> int:
 
     spec = load_plant(args.params)
     if spec.rig is not None:
+        if args.solver != "fast":
+            raise CliError("--solver diffrax: a rig params file replays on its own fixed grid only (the rig's substeps "
+                           "ROS2 steps per sample); the adaptive core is for the tension-input plant (simulate --solver "
+                           "diffrax runs the rig's closed loop on it)")
         return _replay_rig(args, run, spec)
     robot, meta = spec.robot, spec.meta  # the file read once
     if args.calibration_dir is not None:
@@ -691,10 +700,12 @@ def cmd_replay(args) -> int:
     import jax.numpy as jnp
 
     from ._cli_cache import cached_program
-    from ._identify import simulate_replay
+    from ._identify import simulate_replay, simulate_replay_fast
 
-    # replay_theta's solve, kept as a traced program in the CLI's cache (a warm replay skips tracing)
-    theta = np.asarray(cached_program("replay", lambda a: simulate_replay(*a), (
+    # the solve kept as a traced program in the CLI's cache (a warm replay skips tracing): by default
+    # the fixed-grid ROS2 replay the trajectory fit runs, else replay_theta's adaptive core
+    solve = simulate_replay_fast if args.solver == "fast" else simulate_replay
+    theta = np.asarray(cached_program(f"replay_{args.solver}", lambda a: solve(*a), (
         robot, cal, jnp.asarray(float(lag)), jnp.asarray(float(delay)), jnp.asarray(run.t), jnp.asarray(run.lengths))))
     if not np.all(np.isfinite(theta)):
         raise CliError("the solver failed on this run (non-finite prediction)")
@@ -709,7 +720,9 @@ def cmd_replay(args) -> int:
                   f"error {ss_err:+.4f} deg")
     else:
         ss_txt = "steady state (4..8 s): the run does not cover the window"
-    print(f"{run.name}: RMSE {rmse:.4f} deg over {run.t.shape[0]} samples (lag {float(lag):.3g} s, delay {float(delay):.3g} s)")
+    how = "8 ROS2 steps per sample" if args.solver == "fast" else "adaptive Kvaerno5"
+    print(f"{run.name}: RMSE {rmse:.4f} deg over {run.t.shape[0]} samples (lag {float(lag):.3g} s, delay {float(delay):.3g} s; "
+          f"{how})")
     print(ss_txt)
     if args.plot:
         plt = require_matplotlib()

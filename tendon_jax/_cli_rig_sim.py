@@ -144,13 +144,23 @@ def rig_sweep(args, spec, template, command, axes: dict) -> int:
     grid = np.array(list(itertools.product(*(np.asarray(axes[k], float) for k in names))))
     est = spec.estimator if spec.estimator is not None else Estimator()
 
-    def one(x, key):
-        c = eqx.tree_at(lambda c: (c.gamma, c.K_d, c.tau2, c.theta_ref), template, (x[0], x[1], x[2], x[3]))
-        tr = rig_closed_loop(spec.rig, c, command, args.duration, args.rate, noise_std=math.radians(args.noise),
-                             key=key, estimator=est)
-        return rig_run_metrics(tr, x[3])
+    from ._cli_cache import cached_program
 
-    batch = jax.jit(jax.vmap(one))
+    def chunk_metrics(a):  # one chunk of runs, vmapped: one program, its traced artefact cached
+        rig, tmpl, cmd, e, xs, ks = a
+
+        def one(x, key):
+            c = eqx.tree_at(lambda c: (c.gamma, c.K_d, c.tau2, c.theta_ref), tmpl, (x[0], x[1], x[2], x[3]))
+            tr = rig_closed_loop(rig, c, cmd, args.duration, args.rate, noise_std=math.radians(args.noise),
+                                 key=key, estimator=e)
+            return rig_run_metrics(tr, x[3])
+
+        return jax.vmap(one)(xs, ks)
+
+    def batch(xs, ks):
+        # (a repeated sweep of the same chunk size and settings skips tracing: warm 6.9 -> 3.6 s for 16 runs, session 30)
+        return cached_program("rig_sweep", chunk_metrics, (spec.rig, template, command, est, xs, ks),
+                              static=f"duration={args.duration!r} rate={args.rate!r} noise={args.noise!r}")
     n = len(grid)
     chunk = max(1, min(args.chunk, n))
     keys = jax.random.split(jax.random.PRNGKey(args.seed), n)

@@ -499,6 +499,21 @@ def test_rig_stiffness_is_one_cached_program_on_the_command_line(rig_params, tmp
     assert json.loads(second.stdout.strip().splitlines()[-1]) == json.loads(first.stdout.strip().splitlines()[-1])
     assert sorted((tmp_path / "cache").glob("*-cache")) == entries
     assert sorted(p.name for p in (tmp_path / "cache" / "programs").iterdir()) == programs
+    # where no drive offset holds the rig (2 deg, see above) K_T is taken where the model's loop
+    # settles: one more program (the report's is the same), kept too (it was traced again on
+    # every call: ~12 s a command)
+    argv[argv.index("8")] = "2"
+    low = subprocess.run(argv, env=env, capture_output=True, text=True, timeout=300)
+    assert low.returncode == 0, low.stderr
+    assert json.loads(low.stdout.strip().splitlines()[-1])["at"] == "steady_state"
+    programs = sorted(p.name for p in (tmp_path / "cache" / "programs").iterdir())
+    assert [p.split("-")[0] for p in programs] == ["rig_stiffness", "rig_stiffness_ss"]
+    entries = sorted((tmp_path / "cache").glob("*-cache"))
+    again = subprocess.run(argv, env=env, capture_output=True, text=True, timeout=300)
+    assert again.returncode == 0, again.stderr
+    assert json.loads(again.stdout.strip().splitlines()[-1]) == json.loads(low.stdout.strip().splitlines()[-1])
+    assert sorted((tmp_path / "cache").glob("*-cache")) == entries
+    assert sorted(p.name for p in (tmp_path / "cache" / "programs").iterdir()) == programs
 
 
 # The rig model's experiment (experiments/rig_model.py --quick) runs here, after the identification

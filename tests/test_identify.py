@@ -6,7 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import DATA
+from conftest import DATA, REPO
 
 import tendon_jax as tj
 import tendon_jax.io  # noqa: F401  (tj.io)
@@ -246,6 +246,42 @@ def test_cli_identify_static_writes_params(tmp_path, capsys):
     assert main(["replay", files[0], "--params", str(tmp_path / "missing.json"), "--out", str(tmp_path / "x.csv")]) == 2
     err = capsys.readouterr().err
     assert err.count("tendon-jax") >= 3 and "Traceback" not in err
+
+
+def test_cli_replay_runs_the_fast_path_by_default_within_its_stated_accuracy_of_the_core(tmp_path, capsys):
+    # `replay` on the tension-input plant: by default the fixed-grid ROS2 replay (8 steps per sample),
+    # `--solver diffrax` the adaptive core; --help states 0.007-0.020 deg between them on the bundled
+    # runs. One bundled run cut to its first 3 s (the step and its approach: where they differ most),
+    # the paper's robot with a 60 ms actuator lag and a 50 ms delay
+    import csv
+
+    from tendon_jax.cli import main
+
+    src = DATA / "closed_loop" / "regulation_5deg_Kd1_gamma1.csv"
+    rows = list(csv.reader(src.read_text().splitlines()))
+    t_col = rows[0].index("time_s") if "time_s" in rows[0] else 0
+    run = tmp_path / "run.csv"
+    run.write_text("\n".join(",".join(r) for r in [rows[0]] + [r for r in rows[1:] if float(r[t_col]) <= 3.0]) + "\n")
+    n_rows = sum(1 for r in rows[1:] if float(r[t_col]) <= 3.0)
+    params = tmp_path / "p.json"
+    tj.io.save_params(params, tj.Robot.paper())
+    out = {}
+    for solver in ("fast", "diffrax"):
+        argv = ["replay", str(run), "--params", str(params), "--calibration-dir", str(DATA), "--lag", "0.06",
+                "--delay", "0.05", "--out", str(tmp_path / f"{solver}.csv")]
+        assert main(argv + ([] if solver == "fast" else ["--solver", "diffrax"])) == 0
+        said = capsys.readouterr().out
+        assert ("8 ROS2 steps per sample" if solver == "fast" else "adaptive Kvaerno5") in said
+        out[solver] = np.loadtxt(tmp_path / f"{solver}.csv", delimiter=",", skiprows=1)
+        assert out[solver].shape == (n_rows, 2)  # one row per run row
+    np.testing.assert_array_equal(out["fast"][:, 0], out["diffrax"][:, 0])
+    moved = np.ptp(out["diffrax"][:, 1])
+    err = np.max(np.abs(out["fast"][:, 1] - out["diffrax"][:, 1]))
+    assert moved > 3.0 and err <= 0.03, (moved, err)  # [deg]
+    # a rig params file has no adaptive replay: refused in one line, nothing written
+    rig = REPO / "tests" / "data" / "stiff_cable_rig.json"
+    assert main(["replay", str(run), "--params", str(rig), "--solver", "diffrax", "--out", str(tmp_path / "r.csv")]) == 2
+    assert "fixed grid" in capsys.readouterr().err and not (tmp_path / "r.csv").exists()
 
 
 def test_gauss_newton_covariance_survives_a_near_null_direction():
