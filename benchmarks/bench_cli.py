@@ -47,6 +47,9 @@ def _commands(tmp: Path) -> dict[str, list[str]]:
                            "--settling", "1", "--json"],
         "identify": ["identify", *runs, "--out", str(tmp / "params.json")],
         "replay": ["replay", run, "--params", str(tmp / "params.json"), "--out", str(tmp / "pred.csv")],
+        # the adaptive core (replay's default before session 30)
+        "replay_diffrax": ["replay", run, "--params", str(tmp / "params.json"), "--solver", "diffrax",
+                           "--out", str(tmp / "pred_diffrax.csv")],
         "export": ["export", "--theta-ref", "5", "--out", str(tmp / "ctrl.json")],
         "sweep": ["sweep", "--gamma", "0.1:10:4:log", "--kd", "0.1:10:4:log", "--no-progress",
                   "--out", str(tmp / "sweep.csv")],
@@ -238,8 +241,9 @@ def main(argv=None) -> int:
             unknown = [s for s in names if s not in cmds]
             if unknown:
                 ap.error(f"--only: unknown {unknown}; known {list(cmds)}")
-        if "replay" in names and "identify" not in names:
-            names.insert(names.index("replay"), "identify")  # replay reads identify's params file
+        for r in ("replay", "replay_diffrax"):  # they read identify's params file
+            if r in names and "identify" not in names:
+                names.insert(names.index(r), "identify")
         for rig_cmd in RIG_READERS:  # they read identify_rig's params file
             if rig_cmd in names and "identify_rig" not in names:
                 names.insert(names.index(rig_cmd), "identify_rig")

@@ -225,26 +225,21 @@ def _rig_point(spec, ctrl, command, est) -> dict:
 
 def _rig_report_at_steady_state(a):
     # the stiffness command's fallback where no drive offset holds theta_ref: K_T where the model's
-    # own loop settles, with the lengths and tensions there (one program, as _rig_report)
-    import jax.numpy as jnp
+    # own loop settles (from theta_ref), with the lengths, tensions and the loop's stability there
+    # (one program, as _rig_report)
+    from ._rig import rig_pushed_point
 
-    from ._rig import cable_tensions, commanded_lengths, rig_closed_loop_stiffness
-
-    rig, c, cmd, e, th0 = a
-    K_T, th = rig_closed_loop_stiffness(rig, c, cmd, theta0=th0, at="steady_state", estimator=e)
-    L = commanded_lengths(c, cmd, th, estimator=e)
-    return {"K_T": K_T, "th": th, "L": L, "u": cable_tensions(rig, th * jnp.ones((rig.n,), th.dtype), L)}
+    rig, c, cmd, e = a
+    p = rig_pushed_point(rig, c, cmd, at="steady_state", estimator=e, stability=True)
+    return {"K_T": p["K_T"], "th": p["theta"], "L": p["lengths"], "u": p["tensions"], "eig_min": p["eig_min"]}
 
 
-def _rig_point_at_steady_state(spec, ctrl, command, est, theta0) -> dict:
+def _rig_point_at_steady_state(spec, ctrl, command, est) -> dict:
     """:func:`_rig_report_at_steady_state` as one cached program (a warm command traces nothing:
     at 2 deg, warm 4.9 -> 2.8 s, session 30)."""
-    import jax.numpy as jnp
-
     from ._cli_cache import cached_program
 
-    th0 = jnp.asarray(theta0, dtype=ctrl.theta_ref.dtype)
-    return cached_program("rig_stiffness_ss", _rig_report_at_steady_state, (spec.rig, ctrl, command, est, th0))
+    return cached_program("rig_stiffness_ss", _rig_report_at_steady_state, (spec.rig, ctrl, command, est))
 
 
 def _rig_stiffness(args, spec, template, command) -> int:
@@ -267,15 +262,17 @@ def _rig_stiffness(args, spec, template, command) -> int:
         if not math.isfinite(th_model):
             raise CliError(f"{why}, and the model's own loop has no steady state near it either, so the model gives "
                            "no K_T at this set-point")
-        r = _rig_point_at_steady_state(spec, ctrl, command, est, math.radians(args.theta_ref))
+        r = _rig_point_at_steady_state(spec, ctrl, command, est)
         K_T, th = float(r["K_T"]), float(r["th"])
         at, b = "steady_state", math.nan
     if not (math.isfinite(K_T) and K_T > 0 and math.isfinite(th)):
         raise CliError((f"{why}; and at the model's own steady state " if at == "steady_state" else "")
                        + f"the rig has no stable closed-loop equilibrium near theta_ref = {args.theta_ref:g} deg "
                        f"at gamma = {args.gamma:g} (K_T = {K_T:.3g} N/m)")
-    if at == "set_point" and not float(r["eig_min"]) > 0:  # a positive K_T does not make K stable
-        raise CliError(f"the rig's closed-loop equilibrium at theta_ref = {args.theta_ref:g} deg is unstable at gamma = "
+    if not float(r["eig_min"]) > 0:  # a positive K_T does not make K stable
+        where = (f"at theta_ref = {args.theta_ref:g} deg" if at == "set_point" else
+                 f"where the model's own loop settles ({math.degrees(th):.4g} deg; {why})")
+        raise CliError(f"the rig's closed-loop equilibrium {where} is unstable at gamma = "
                        f"{args.gamma:g}: the loop's joint stiffness has an eigenvalue of {float(r['eig_min']):.3g} N m/rad "
                        f"(K_T = {K_T * 1e-3:.3g} N/mm would be meaningless)")
     L, u = np.asarray(r["L"]), np.asarray(r["u"])

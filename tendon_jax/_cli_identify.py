@@ -178,7 +178,7 @@ def register(sub) -> None:
     r.add_argument("--delay", type=finite_float, default=None, metavar="S",
                    help="input delay [s] (default: the params file's, else 0)")
     r.add_argument("--solver", choices=("fast", "diffrax"), default="fast",
-                   help="tension-input plant: 'fast' (default) = 8 ROS2 steps per sample interval on a fixed grid "
+                   help=f"tension-input plant: 'fast' (default) = {REPLAY_SUBSTEPS} ROS2 steps per sample interval on a fixed grid "
                         "(what the trajectory fit runs; within 0.007-0.020 deg of the adaptive core at rtol 1e-8 on the "
                         "nine bundled runs), 'diffrax' = the adaptive Kvaerno5 core (rtol 1e-6, 20 000-step budget). "
                         "A rig params file always replays on its own fixed grid (RigPlant.substeps ROS2 steps per sample)")
@@ -667,6 +667,11 @@ def _replay_rig(args, run, spec) -> int:
     return 0
 
 
+#: ``replay --solver fast``: ROS2 steps per sample interval (the trajectory fit's default, see
+#: :func:`tendon_jax._identify.simulate_replay_fast`)
+REPLAY_SUBSTEPS = 8
+
+
 def cmd_replay(args) -> int:
     """Run ``tendon-jax replay``."""
     setup_jax()
@@ -704,7 +709,9 @@ def cmd_replay(args) -> int:
 
     # the solve kept as a traced program in the CLI's cache (a warm replay skips tracing): by default
     # the fixed-grid ROS2 replay the trajectory fit runs, else replay_theta's adaptive core
-    solve = simulate_replay_fast if args.solver == "fast" else simulate_replay
+    def solve(*a):
+        return simulate_replay_fast(*a, substeps=REPLAY_SUBSTEPS) if args.solver == "fast" else simulate_replay(*a)
+
     theta = np.asarray(cached_program(f"replay_{args.solver}", lambda a: solve(*a), (
         robot, cal, jnp.asarray(float(lag)), jnp.asarray(float(delay)), jnp.asarray(run.t), jnp.asarray(run.lengths))))
     if not np.all(np.isfinite(theta)):
@@ -720,7 +727,7 @@ def cmd_replay(args) -> int:
                   f"error {ss_err:+.4f} deg")
     else:
         ss_txt = "steady state (4..8 s): the run does not cover the window"
-    how = "8 ROS2 steps per sample" if args.solver == "fast" else "adaptive Kvaerno5"
+    how = f"{REPLAY_SUBSTEPS} ROS2 steps per sample" if args.solver == "fast" else "adaptive Kvaerno5"
     print(f"{run.name}: RMSE {rmse:.4f} deg over {run.t.shape[0]} samples (lag {float(lag):.3g} s, delay {float(delay):.3g} s; "
           f"{how})")
     print(ss_txt)

@@ -224,6 +224,21 @@ def test_a_set_point_the_law_cannot_hold_is_refused_and_a_far_one_is_flagged(rig
     res = _json_last(capsys)
     assert res["at"] == "steady_state" and res["drive_offset_mm"] is None and res["K_T_N_per_mm"] > 0
     assert abs(res["theta_ss_deg"] - 2) > 0.1 and "no drive offset (cable 1's command alone)" in res["warning"]
+    # that K_T, and the lengths and tensions reported with it, are the library's at the loop's own
+    # steady state (the command runs them as one cached program)
+    import jax.numpy as jnp
+
+    from tendon_jax import Controller, cable_tensions, commanded_lengths, rig_closed_loop_stiffness
+    from tendon_jax.io import load_plant
+
+    spec = load_plant(out)
+    c = Controller(theta_ref=math.radians(2), gamma=1.0, K_d=1.0, tau2=0.0, n=spec.robot.n, **spec.controller_model)
+    K_T, th = rig_closed_loop_stiffness(spec.rig, c, spec.length_command, at="steady_state", estimator=spec.estimator)
+    L = commanded_lengths(c, spec.length_command, th, estimator=spec.estimator)
+    assert res["K_T_N_per_mm"] == pytest.approx(float(K_T) * 1e-3, rel=1e-9)
+    np.testing.assert_allclose(res["lengths_mm"], 1e3 * np.asarray(L), rtol=1e-12)
+    np.testing.assert_allclose(res["tensions_N"], np.asarray(cable_tensions(spec.rig, th * jnp.ones(spec.robot.n), L)),
+                               rtol=1e-9)
     assert main(["tune", "--target-stiffness", "0.3", "--theta-ref", "2", "--params", str(out)]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "no drive offset (cable 1's command alone) holds this rig" in err

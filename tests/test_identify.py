@@ -277,7 +277,8 @@ def test_cli_replay_runs_the_fast_path_by_default_within_its_stated_accuracy_of_
     np.testing.assert_array_equal(out["fast"][:, 0], out["diffrax"][:, 0])
     moved = np.ptp(out["diffrax"][:, 1])
     err = np.max(np.abs(out["fast"][:, 1] - out["diffrax"][:, 1]))
-    assert moved > 3.0 and err <= 0.03, (moved, err)  # [deg]
+    # two integrators (so the default is not the core under another name), within what --help says
+    assert moved > 3.0 and 1e-6 < err <= 0.02, (moved, err)  # [deg]
     # a rig params file has no adaptive replay: refused in one line, nothing written
     rig = REPO / "tests" / "data" / "stiff_cable_rig.json"
     assert main(["replay", str(run), "--params", str(rig), "--solver", "diffrax", "--out", str(tmp_path / "r.csv")]) == 2

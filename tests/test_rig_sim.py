@@ -84,6 +84,22 @@ def test_sweep_on_a_rig_params_file(rig_file, tmp_path):
     # each row is its own run: a larger gamma brings the rig closer to theta*
     err = {(float(r["gamma"]), float(r["K_d"])): abs(float(r["ss_error_deg"])) for r in rows}
     assert err[(5.0, 1.0)] < err[(0.5, 1.0)]
+    # the chunk's program is cached with its settings (duration, rate, noise) in its key: another
+    # duration in the same process is another program, and its rows are that run's (a stale 3 s
+    # program would give the 3 s metrics)
+    out2 = tmp_path / "s2.csv"
+    assert main(["sweep", "--params", str(rig_file), "--gamma", "5", "--kd", "1", "--rate", "18",
+                 "--duration", "2", "--no-progress", "--out", str(out2)]) == 0
+    (row,) = list(csv.DictReader(out2.open()))
+    ctrl = tj.paper_controller(math.radians(5), gamma=5.0, K_d=1.0)
+    spec = tj.io.load_plant(rig_file)
+    ref = rig_run_metrics(rig_closed_loop(spec.rig, ctrl, spec.length_command, 2.0, 18.0, estimator=spec.estimator),
+                          math.radians(5))
+    for k in ("final_theta_deg", "std_last_deg", "max_tension_N"):
+        assert float(row[k]) == pytest.approx(float(ref[k]), rel=1e-9, abs=1e-12), k
+    assert float(row["final_theta_deg"]) != pytest.approx(float(next(r for r in rows if float(r["gamma"]) == 5.0
+                                                                     and float(r["K_d"]) == 1.0)["final_theta_deg"]),
+                                                          abs=1e-9)
 
 
 def test_simulated_rig_device_settles_at_the_statics_of_its_commanded_lengths():
