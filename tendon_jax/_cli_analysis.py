@@ -205,41 +205,31 @@ def rig_setup(params: str | None, controller_params: str | None, theta_ref_deg: 
 RIG_SETPOINT_NOTE_DEG = 0.5
 
 
-def _rig_report(a):
-    # K_T, the drive offset that holds theta_ref, the lengths and tensions there and the model's own
-    # steady state: one program (eagerly, each solve was dispatched op by op: ~3 s of a warm command)
+def _rig_report(a, at: str = "set_point"):
+    # K_T where rig_pushed_point pushes (``at``), the drive offset that holds it there, the lengths,
+    # tensions and the loop's stability there, and (at the set-point) the model's own steady state:
+    # one program (eagerly, each solve was dispatched op by op: ~3 s of a warm command)
     from ._rig import closed_loop_theta, rig_pushed_point
 
     rig, c, cmd, e = a
-    p = rig_pushed_point(rig, c, cmd, estimator=e, stability=True)
-    return {"K_T": p["K_T"], "th": p["theta"], "th_model": closed_loop_theta(rig, c, cmd, estimator=e),
-            "b": p["drive_offset"], "L": p["lengths"], "u": p["tensions"], "eig_min": p["eig_min"]}
+    p = rig_pushed_point(rig, c, cmd, at=at, estimator=e, stability=True)
+    out = {"K_T": p["K_T"], "th": p["theta"], "b": p["drive_offset"], "L": p["lengths"], "u": p["tensions"],
+           "eig_min": p["eig_min"]}
+    if at == "set_point":
+        out["th_model"] = closed_loop_theta(rig, c, cmd, estimator=e)
+    return out
 
 
-def _rig_point(spec, ctrl, command, est) -> dict:
-    """:func:`_rig_report` of the rig file ``spec`` under ``ctrl`` (one cached program)."""
+def _rig_point(spec, ctrl, command, est, at: str = "set_point") -> dict:
+    """:func:`_rig_report` of the rig file ``spec`` under ``ctrl`` (one cached program per ``at``).
+
+    ``at="steady_state"``: the stiffness command's fallback where no drive offset holds theta_ref,
+    K_T where the model's own loop settles (a program of its own, cached too: at 2 deg, warm
+    4.9 -> 2.8 s, session 30)."""
     from ._cli_cache import cached_program
 
-    return cached_program("rig_stiffness", _rig_report, (spec.rig, ctrl, command, est))
-
-
-def _rig_report_at_steady_state(a):
-    # the stiffness command's fallback where no drive offset holds theta_ref: K_T where the model's
-    # own loop settles (from theta_ref), with the lengths, tensions and the loop's stability there
-    # (one program, as _rig_report)
-    from ._rig import rig_pushed_point
-
-    rig, c, cmd, e = a
-    p = rig_pushed_point(rig, c, cmd, at="steady_state", estimator=e, stability=True)
-    return {"K_T": p["K_T"], "th": p["theta"], "L": p["lengths"], "u": p["tensions"], "eig_min": p["eig_min"]}
-
-
-def _rig_point_at_steady_state(spec, ctrl, command, est) -> dict:
-    """:func:`_rig_report_at_steady_state` as one cached program (a warm command traces nothing:
-    at 2 deg, warm 4.9 -> 2.8 s, session 30)."""
-    from ._cli_cache import cached_program
-
-    return cached_program("rig_stiffness_ss", _rig_report_at_steady_state, (spec.rig, ctrl, command, est))
+    name = "rig_stiffness" if at == "set_point" else "rig_stiffness_ss"
+    return cached_program(name, lambda a: _rig_report(a, at), (spec.rig, ctrl, command, est), static=f"at={at}")
 
 
 def _rig_stiffness(args, spec, template, command) -> int:
@@ -262,7 +252,7 @@ def _rig_stiffness(args, spec, template, command) -> int:
         if not math.isfinite(th_model):
             raise CliError(f"{why}, and the model's own loop has no steady state near it either, so the model gives "
                            "no K_T at this set-point")
-        r = _rig_point_at_steady_state(spec, ctrl, command, est)
+        r = _rig_point(spec, ctrl, command, est, at="steady_state")
         K_T, th = float(r["K_T"]), float(r["th"])
         at, b = "steady_state", math.nan
     if not (math.isfinite(K_T) and K_T > 0 and math.isfinite(th)):

@@ -501,34 +501,35 @@ def test_rig_stiffness_is_one_cached_program_on_the_command_line(rig_params, tmp
     import sys
 
     _, out = rig_params
-    env = dict(os.environ, TENDON_JAX_CACHE=str(tmp_path / "cache"), JAX_PLATFORMS="cpu")
+    cache = tmp_path / "cache"
+    env = dict(os.environ, TENDON_JAX_CACHE=str(cache), JAX_PLATFORMS="cpu")
     code = "import sys; from tendon_jax.cli import main; sys.exit(main(sys.argv[1:]))"
-    argv = [sys.executable, "-c", code, "stiffness", "--theta-ref", "8", "--gamma", "2", "--params", str(out), "--json"]
-    first = subprocess.run(argv, env=env, capture_output=True, text=True, timeout=300)
-    assert first.returncode == 0, first.stderr
-    programs = sorted(p.name for p in (tmp_path / "cache" / "programs").iterdir())
-    assert [p.split("-")[0] for p in programs] == ["rig_stiffness"]
-    entries = sorted((tmp_path / "cache").glob("*-cache"))
-    second = subprocess.run(argv, env=env, capture_output=True, text=True, timeout=300)
-    assert second.returncode == 0, second.stderr
-    assert json.loads(second.stdout.strip().splitlines()[-1]) == json.loads(first.stdout.strip().splitlines()[-1])
-    assert sorted((tmp_path / "cache").glob("*-cache")) == entries
-    assert sorted(p.name for p in (tmp_path / "cache" / "programs").iterdir()) == programs
+
+    def programs():
+        return [p.name.split("-")[0] for p in sorted((cache / "programs").iterdir())]
+
+    def twice(theta_ref: str) -> dict:
+        # the command run, then again: the same answer, and no new XLA entry or traced artefact
+        argv = [sys.executable, "-c", code, "stiffness", "--theta-ref", theta_ref, "--gamma", "2", "--params", str(out),
+                "--json"]
+        first = subprocess.run(argv, env=env, capture_output=True, text=True, timeout=300)
+        assert first.returncode == 0, first.stderr
+        built, entries = sorted((cache / "programs").iterdir()), sorted(cache.glob("*-cache"))
+        second = subprocess.run(argv, env=env, capture_output=True, text=True, timeout=300)
+        assert second.returncode == 0, second.stderr
+        res = json.loads(first.stdout.strip().splitlines()[-1])
+        assert json.loads(second.stdout.strip().splitlines()[-1]) == res
+        assert sorted(cache.glob("*-cache")) == entries
+        assert sorted((cache / "programs").iterdir()) == built
+        return res
+
+    twice("8")
+    assert programs() == ["rig_stiffness"]
     # where no drive offset holds the rig (2 deg, see above) K_T is taken where the model's loop
     # settles: one more program (the report's is the same), kept too (it was traced again on
     # every call: ~12 s a command)
-    argv[argv.index("8")] = "2"
-    low = subprocess.run(argv, env=env, capture_output=True, text=True, timeout=300)
-    assert low.returncode == 0, low.stderr
-    assert json.loads(low.stdout.strip().splitlines()[-1])["at"] == "steady_state"
-    programs = sorted(p.name for p in (tmp_path / "cache" / "programs").iterdir())
-    assert [p.split("-")[0] for p in programs] == ["rig_stiffness", "rig_stiffness_ss"]
-    entries = sorted((tmp_path / "cache").glob("*-cache"))
-    again = subprocess.run(argv, env=env, capture_output=True, text=True, timeout=300)
-    assert again.returncode == 0, again.stderr
-    assert json.loads(again.stdout.strip().splitlines()[-1]) == json.loads(low.stdout.strip().splitlines()[-1])
-    assert sorted((tmp_path / "cache").glob("*-cache")) == entries
-    assert sorted(p.name for p in (tmp_path / "cache" / "programs").iterdir()) == programs
+    assert twice("2")["at"] == "steady_state"
+    assert programs() == ["rig_stiffness", "rig_stiffness_ss"]
 
 
 # The rig model's experiment (experiments/rig_model.py --quick) runs here, after the identification

@@ -258,11 +258,10 @@ def test_cli_replay_runs_the_fast_path_by_default_within_its_stated_accuracy_of_
     from tendon_jax.cli import main
 
     src = DATA / "closed_loop" / "regulation_5deg_Kd1_gamma1.csv"
-    rows = list(csv.reader(src.read_text().splitlines()))
-    t_col = rows[0].index("time_s") if "time_s" in rows[0] else 0
+    header, *rows = csv.reader(src.read_text().splitlines())
+    kept = [r for r in rows if float(r[header.index("time_s")]) <= 3.0]
     run = tmp_path / "run.csv"
-    run.write_text("\n".join(",".join(r) for r in [rows[0]] + [r for r in rows[1:] if float(r[t_col]) <= 3.0]) + "\n")
-    n_rows = sum(1 for r in rows[1:] if float(r[t_col]) <= 3.0)
+    run.write_text("\n".join(",".join(r) for r in [header, *kept]) + "\n")
     params = tmp_path / "p.json"
     tj.io.save_params(params, tj.Robot.paper())
     out = {}
@@ -273,7 +272,7 @@ def test_cli_replay_runs_the_fast_path_by_default_within_its_stated_accuracy_of_
         said = capsys.readouterr().out
         assert ("8 ROS2 steps per sample" if solver == "fast" else "adaptive Kvaerno5") in said
         out[solver] = np.loadtxt(tmp_path / f"{solver}.csv", delimiter=",", skiprows=1)
-        assert out[solver].shape == (n_rows, 2)  # one row per run row
+        assert out[solver].shape == (len(kept), 2)  # one row per run row
     np.testing.assert_array_equal(out["fast"][:, 0], out["diffrax"][:, 0])
     moved = np.ptp(out["diffrax"][:, 1])
     err = np.max(np.abs(out["fast"][:, 1] - out["diffrax"][:, 1]))

@@ -97,9 +97,8 @@ def test_sweep_on_a_rig_params_file(rig_file, tmp_path):
                           math.radians(5))
     for k in ("final_theta_deg", "std_last_deg", "max_tension_N"):
         assert float(row[k]) == pytest.approx(float(ref[k]), rel=1e-9, abs=1e-12), k
-    assert float(row["final_theta_deg"]) != pytest.approx(float(next(r for r in rows if float(r["gamma"]) == 5.0
-                                                                     and float(r["K_d"]) == 1.0)["final_theta_deg"]),
-                                                          abs=1e-9)
+    (same_gains_3s,) = [r for r in rows if (float(r["gamma"]), float(r["K_d"])) == (5.0, 1.0)]
+    assert float(row["final_theta_deg"]) != pytest.approx(float(same_gains_3s["final_theta_deg"]), abs=1e-9)
 
 
 def test_simulated_rig_device_settles_at_the_statics_of_its_commanded_lengths():
