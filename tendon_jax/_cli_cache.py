@@ -17,6 +17,12 @@ repeated command loads them instead of compiling again. The CLI turns this on by
   with a host callback; so the CLI sets equinox's error mode to ``"nan"`` (unless the user
   set ``EQX_ON_ERROR``), and every command checks its results for NaN and ``ok`` flags instead,
   ending with its one-line error;
+- quick programs compile for compile speed: a program that runs for milliseconds (one root
+  find, one run, a batch of a few dozen runs: :data:`QUICK_PROGRAMS`) is compiled with
+  :data:`QUICK_COMPILE_OPTIONS` (XLA's legacy CPU emitters and no backend optimisation), which
+  takes about a third of the default compile time and runs a few times slower, still in
+  milliseconds; the heavy programs (the identification's fit and replays, sweeps) keep XLA's
+  defaults. ``TENDON_JAX_QUICK_COMPILE=off`` compiles every program with the defaults;
 - writes are atomic: JAX's own file cache writes an entry in place, so a second process
   reading the same key at that moment sees a truncated file (JAX then warns and compiles);
   here each entry is written to a temporary file and renamed, so two processes sharing the
@@ -34,6 +40,42 @@ from pathlib import Path
 OFF_VALUES = ("off", "0", "none", "false", "no", "")
 
 _SUFFIX = "-cache"
+
+#: XLA options for :data:`QUICK_PROGRAMS` (passed per program as ``jax.jit(compiler_options=...)``,
+#: so that an XLA without them raises a catchable error, where an unknown flag in ``XLA_FLAGS``
+#: aborts the process). Measured on 2 cores, 2026-12-25 (``benchmarks/bench_cli.py``, cold, XLA's
+#: defaults -> these options on the quick programs, same hour): ``tune --overshoot --settling``
+#: 13.1 -> 8.4 s (its K_d batch program compiles in 1.2 s instead of 5.3 s), ``simulate``
+#: 11.4 -> 6.7 s, ``stiffness`` 7.1 -> 5.0 s, ``replay`` 5.7 -> 4.3 s; warm times unchanged but for
+#: ``tune --overshoot --settling``, +0.4 s (its 64 runs without optimisation). Not quick, measured:
+#: a 10^4-run sweep's warm run takes 27.7 s, 31.3 s with the legacy emitters alone and 74 s with no
+#: optimisation too; the rig's transient tune (``rig_tune_kd``: warm 3.6 -> 6.2 s, cold no faster),
+#: the rig fit's predictions and closed-loop check (cold no faster, warm +1 s), the adaptive
+#: ``replay --solver diffrax`` (warm +0.5 s); the rig fit itself with the legacy emitters alone is
+#: within the noise (cold 61 -> 58 s).
+QUICK_COMPILE_OPTIONS = {"xla_cpu_use_fusion_emitters": False, "xla_backend_optimization_level": 0}
+
+#: The command line's programs that run for milliseconds, by their :func:`cached_program` name.
+QUICK_PROGRAMS = frozenset({
+    "stiffness", "kt_report", "kd_batch", "linearisation", "simulate_fast", "replay_fast",
+    "rig_replay", "rig_simulate", "rig_stiffness", "rig_stiffness_ss", "rig_k_vs_gamma",
+})
+#: set by :func:`enable_quick_compile` (the command line); False once XLA refused the options
+_QUICK_ON: list[bool] = [False]
+
+
+def enable_quick_compile(environ=None) -> bool:
+    """Compile :data:`QUICK_PROGRAMS` with :data:`QUICK_COMPILE_OPTIONS` in this process (the CLI
+    calls it once) unless ``TENDON_JAX_QUICK_COMPILE`` is one of :data:`OFF_VALUES`. Returns
+    whether it is on."""
+    env = os.environ if environ is None else environ
+    _QUICK_ON[0] = env.get("TENDON_JAX_QUICK_COMPILE", "on").strip().lower() not in OFF_VALUES
+    return _QUICK_ON[0]
+
+
+def compile_options(name: str) -> dict:
+    """The XLA compile options :func:`cached_program` compiles the program ``name`` with ({}: XLA's defaults)."""
+    return dict(QUICK_COMPILE_OPTIONS) if _QUICK_ON[0] and name in QUICK_PROGRAMS else {}
 
 
 def cache_dir(environ=None) -> Path | None:
@@ -228,7 +270,8 @@ def cached_program(name: str, fn, args, *, static: str = ""):
     def flat(*lv):
         return fn(eqx.combine(jax.tree_util.tree_unflatten(treedef, list(lv)), stat))
 
-    key = _key(name, static, treedef, stat, leaves)
+    base = _key(name, static, treedef, stat, leaves)  # the traced program's key (its artefact's name)
+    key = base + ("-quick" if compile_options(name) else "")  # + how it is compiled (one callable each)
     if key in _LOADED:
         return _LOADED[key](*leaves)
     # one thread builds (traces, compiles, first runs) a program; another that wants it meanwhile
@@ -236,7 +279,7 @@ def cached_program(name: str, fn, args, *, static: str = ""):
     with _key_lock(key):
         if key in _LOADED:
             return _LOADED[key](*leaves)
-        return _build(key, name, flat, leaves, enabled, folder)
+        return _build(key, base, name, flat, leaves, enabled, folder)
 
 
 def _key_lock(key: str):
@@ -244,31 +287,47 @@ def _key_lock(key: str):
         return _LOCKS.setdefault(key, threading.RLock())
 
 
-def _build(key, name, flat, leaves, enabled, folder):
+def _first_call(fn, leaves, options: dict):
+    # jax.jit(fn) with the compile options, called once: (the jitted callable, its output). An XLA
+    # that does not know an option refuses it at compile time ("No such compile option"): then the
+    # options are dropped for the rest of the process and the program compiles with the defaults.
+    import jax
+
+    if options and _QUICK_ON[0]:
+        call = jax.jit(fn, compiler_options=options)
+        try:
+            return call, call(*leaves)
+        except Exception as e:  # noqa: BLE001 -- jax's JaxRuntimeError; anything else is re-raised
+            if "compile option" not in str(e):
+                raise
+            _QUICK_ON[0] = False
+    call = jax.jit(fn)
+    return call, call(*leaves)
+
+
+def _build(key, base, name, flat, leaves, enabled, folder):
     # cached_program's first call of a program in this process: loaded, or traced and exported
     import jax
 
+    options = compile_options(name)
     # (each path files the program in _LOADED only after its first call: a thread that finds it
     # there outside the lock finds it built)
     if not enabled:
-        call = jax.jit(flat)
-        out = call(*leaves)
+        call, out = _first_call(flat, leaves, options)
         _LOADED[key] = call
         return out
-    path = folder / "programs" / f"{name}-{key}.jaxexport"
+    path = folder / "programs" / f"{name}-{base}.jaxexport"
     call = None
     if path.exists():
         try:
-            call = jax.jit(jax.export.deserialize(bytearray(path.read_bytes())).call)
-            out = call(*leaves)
+            call, out = _first_call(jax.export.deserialize(bytearray(path.read_bytes())).call, leaves, options)
         except Exception:  # noqa: BLE001 -- a damaged or incompatible artefact: rebuild it
             call = None
     if call is None:
         try:
             exp = jax.export.export(jax.jit(flat))(*leaves)
         except Exception:  # noqa: BLE001 -- not exportable (e.g. a host callback with EQX_ON_ERROR=raise)
-            call = jax.jit(flat)
-            out = call(*leaves)
+            call, out = _first_call(flat, leaves, options)
             _LOADED[key] = call
             return out
         from .io._atomic import write_bytes_atomic
@@ -277,7 +336,6 @@ def _build(key, name, flat, leaves, enabled, folder):
             write_bytes_atomic(path, exp.serialize())
         except OSError:
             pass
-        call = jax.jit(exp.call)
-        out = call(*leaves)
+        call, out = _first_call(exp.call, leaves, options)
     _LOADED[key] = call
     return out

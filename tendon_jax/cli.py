@@ -64,16 +64,18 @@ class _Parser(argparse.ArgumentParser):
 
 
 def setup_jax() -> None:
-    """float64, and the persistent compilation cache (``TENDON_JAX_CACHE``; see :mod:`tendon_jax._cli_cache`).
+    """float64, the persistent compilation cache (``TENDON_JAX_CACHE``) and quick compilation of the
+    programs that run for milliseconds (``TENDON_JAX_QUICK_COMPILE``; see :mod:`tendon_jax._cli_cache`).
 
     Only the command line changes ``jax.config``; the library works in float32 and float64.
     """
     import jax
 
-    from ._cli_cache import enable_compilation_cache
+    from ._cli_cache import enable_compilation_cache, enable_quick_compile
 
     jax.config.update("jax_enable_x64", True)
     enable_compilation_cache()
+    enable_quick_compile()
 
 
 def load_robot(params: str | None, n: int | None = None):

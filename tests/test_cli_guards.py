@@ -161,6 +161,61 @@ def test_a_program_two_threads_want_at_once_is_built_once():
     assert jnp.allclose(out[0], out[1]) and jnp.allclose(out[0], args["x"] * 2.0)
 
 
+def test_quick_compile_switch_and_the_programs_it_covers():
+    from tendon_jax import _cli_cache as cc
+
+    saved = cc._QUICK_ON[0]
+    try:
+        assert not cc.enable_quick_compile({"TENDON_JAX_QUICK_COMPILE": "off"})
+        assert cc.compile_options("kd_batch") == {}
+        assert cc.enable_quick_compile({})
+        assert cc.compile_options("kd_batch") == cc.QUICK_COMPILE_OPTIONS
+        # the heavy programs keep XLA's defaults: a sweep of 10^4 runs and the identification's fit
+        assert cc.compile_options("sweep") == {} and cc.compile_options("rig_lm") == {}
+    finally:
+        cc._QUICK_ON[0] = saved
+
+
+def test_an_option_xla_refuses_drops_quick_compile_and_the_program_still_runs(monkeypatch):
+    """The options reach XLA (an unknown one is refused by the compiler itself); the program then
+    compiles with the defaults, and so does every later one in the process."""
+    import jax.numpy as jnp
+
+    from tendon_jax import _cli_cache as cc
+
+    name = f"refused_option_test_{time.time_ns()}"
+    monkeypatch.setattr(cc, "QUICK_PROGRAMS", cc.QUICK_PROGRAMS | {name})
+    monkeypatch.setattr(cc, "QUICK_COMPILE_OPTIONS", {"xla_tendon_jax_no_such_option": True})
+    monkeypatch.setattr(cc, "_QUICK_ON", [True])
+    out = cc.cached_program(name, lambda a: jnp.sin(a["x"]) * 2.0, {"x": jnp.arange(3.0)})
+    assert jnp.allclose(out, jnp.sin(jnp.arange(3.0)) * 2.0)
+    assert cc._QUICK_ON[0] is False and cc.compile_options(name) == {}
+
+
+@pytest.mark.parametrize("argv", [
+    ["stiffness", "--theta-ref", "8", "--gamma", "1", "--json"],
+    ["tune", "--target-stiffness", "0.3", "--theta-ref", "8", "--overshoot", "5", "--settling", "1", "--json"],
+])
+def test_quick_compiled_programs_answer_what_the_defaults_do(capsys, monkeypatch, argv):
+    """The same command with the quick programs compiled without optimisation and with XLA's
+    defaults: the same numbers (K_T, gamma to rounding; the tuned K_d and its metrics exactly)."""
+    from tendon_jax import _cli_cache as cc
+
+    outs = {}
+    for mode in ("off", "on"):
+        monkeypatch.setenv("TENDON_JAX_QUICK_COMPILE", mode)
+        assert main(argv) == 0
+        outs[mode] = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert cc._QUICK_ON[0] is True  # XLA took the options
+    off, on = outs["off"], outs["on"]
+    assert math.isclose(on["K_T_N_per_mm"], off["K_T_N_per_mm"], rel_tol=1e-9)
+    if "K_d" in off:
+        assert math.isclose(on["gamma"], off["gamma"], rel_tol=1e-9)
+        assert on["K_d"] == off["K_d"]
+        assert math.isclose(on["overshoot_pct"], off["overshoot_pct"], rel_tol=1e-6, abs_tol=1e-9)
+        assert on["settling_time_s"] == off["settling_time_s"]
+
+
 def test_cli_fills_and_reuses_the_persistent_cache(tmp_path):
     """Two processes on one cache folder: the first writes whole entries (no temporaries left), the second reads them."""
     env = dict(os.environ, TENDON_JAX_CACHE=str(tmp_path / "cache"), JAX_PLATFORMS="cpu")
