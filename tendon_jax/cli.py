@@ -63,12 +63,57 @@ class _Parser(argparse.ArgumentParser):
 # ---------------------------------------------------------------------------------
 
 
+def preload_scipy_lapack() -> bool:
+    """Load scipy's two Cython LAPACK/BLAS extension modules without the ``scipy.linalg`` package.
+
+    On CPU, jaxlib takes its LAPACK kernels from ``scipy.linalg.cython_lapack`` and
+    ``cython_blas`` the first time a program with a linear solve or an eigenvalue problem is
+    lowered (every exported program, whatever it contains), and importing them by name runs the
+    whole ``scipy.linalg`` package first. Loaded from their files and filed in ``sys.modules``
+    under their names, they are what jaxlib gets (the same modules, the same kernels) in ~0.01 s:
+    a warm ``stiffness`` took 2.15 -> 2.01 s (mean of 8 interleaved runs each, 2 cores; session
+    31). A later ``import scipy.linalg`` works as usual (only its ``cython_lapack`` attribute is
+    not set: Cython code cimports the module). Does nothing when ``scipy.linalg`` is loaded
+    already, and nothing (leaving no partial entry) when anything fails, so jaxlib imports them
+    as usual. Only the command line calls it. Returns whether it loaded them.
+    """
+    import importlib.util
+    import sys
+
+    names = ("scipy.linalg.cython_blas", "scipy.linalg.cython_lapack")
+    if "scipy.linalg" in sys.modules or all(n in sys.modules for n in names):
+        return False
+    added = []
+    try:
+        import scipy
+
+        folder = Path(scipy.__file__).resolve().parent / "linalg"
+        for name in names:
+            if name in sys.modules:
+                continue
+            stem = name.rsplit(".", 1)[1]
+            files = sorted(p for p in folder.glob(stem + ".*") if p.suffix in (".so", ".pyd"))
+            if not files:
+                raise ImportError(name)
+            spec = importlib.util.spec_from_file_location(name, files[0])
+            module = importlib.util.module_from_spec(spec)
+            sys.modules[name] = module
+            added.append(name)
+            spec.loader.exec_module(module)
+    except Exception:  # noqa: BLE001 -- any failure: jaxlib imports them through scipy.linalg as usual
+        for name in added:
+            sys.modules.pop(name, None)
+        return False
+    return True
+
+
 def setup_jax() -> None:
     """float64, the persistent compilation cache (``TENDON_JAX_CACHE``) and quick compilation of the
     programs that run for milliseconds (``TENDON_JAX_QUICK_COMPILE``; see :mod:`tendon_jax._cli_cache`).
 
     Only the command line changes ``jax.config``; the library works in float32 and float64.
     """
+    preload_scipy_lapack()
     import jax
 
     from ._cli_cache import enable_compilation_cache, enable_quick_compile

@@ -216,6 +216,31 @@ def test_quick_compiled_programs_answer_what_the_defaults_do(capsys, monkeypatch
         assert on["settling_time_s"] == off["settling_time_s"]
 
 
+def test_lapack_preloaded_without_scipy_linalg_gives_jax_its_kernels():
+    """The CLI's start-up loads scipy's Cython LAPACK/BLAS modules alone; jax's solves and
+    eigenvalues then run on them (against numpy's), and scipy.linalg still imports afterwards."""
+    code = """
+import sys
+from tendon_jax.cli import preload_scipy_lapack
+assert preload_scipy_lapack() and "scipy.linalg" not in sys.modules
+import jax
+jax.config.update("jax_enable_x64", True)
+import jax.numpy as jnp, numpy as np
+a = np.array([[4.0, 1.0, 0.5], [2.0, 3.0, 1.0], [0.1, 0.2, 5.0]]); b = np.array([1.0, 2.0, 3.0])
+assert np.allclose(np.asarray(jnp.linalg.solve(a, b)), np.linalg.solve(a, b), rtol=1e-13)
+assert np.allclose(np.sort_complex(np.asarray(jnp.linalg.eigvals(a))), np.sort_complex(np.linalg.eigvals(a)), rtol=1e-12)
+assert np.allclose(np.asarray(jnp.linalg.cholesky(a @ a.T)), np.linalg.cholesky(a @ a.T), rtol=1e-13)
+assert "scipy.linalg" not in sys.modules
+import scipy.linalg
+assert np.allclose(scipy.linalg.solve(a, b), np.linalg.solve(a, b))
+assert not preload_scipy_lapack()  # scipy.linalg is loaded now: nothing to do
+print("ok")
+"""
+    p = subprocess.run([sys.executable, "-c", code], env=dict(os.environ, JAX_PLATFORMS="cpu"),
+                       capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0 and p.stdout.strip() == "ok", p.stderr
+
+
 def test_cli_fills_and_reuses_the_persistent_cache(tmp_path):
     """Two processes on one cache folder: the first writes whole entries (no temporaries left), the second reads them."""
     env = dict(os.environ, TENDON_JAX_CACHE=str(tmp_path / "cache"), JAX_PLATFORMS="cpu")
