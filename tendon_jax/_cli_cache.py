@@ -19,10 +19,10 @@ repeated command loads them instead of compiling again. The CLI turns this on by
   ending with its one-line error;
 - quick programs compile for compile speed: a program that runs for milliseconds (one root
   find, one run, a batch of a few dozen runs: :data:`QUICK_PROGRAMS`) is compiled with
-  :data:`QUICK_COMPILE_OPTIONS` (XLA's legacy CPU emitters and no backend optimisation), which
-  takes about a third of the default compile time and runs a few times slower, still in
-  milliseconds; the heavy programs (the identification's fit and replays, sweeps) keep XLA's
-  defaults. ``TENDON_JAX_QUICK_COMPILE=off`` compiles every program with the defaults;
+  :data:`QUICK_COMPILE_OPTIONS` (XLA's legacy CPU emitters, its code generator before the MLIR
+  fusion emitters), which take ~60 % of the default compile time and run at the same speed within ~15 %;
+  the heavy programs (the identification's fit and replays, sweeps) keep XLA's defaults.
+  ``TENDON_JAX_QUICK_COMPILE=off`` compiles every program with the defaults;
 - writes are atomic: JAX's own file cache writes an entry in place, so a second process
   reading the same key at that moment sees a truncated file (JAX then warns and compiles);
   here each entry is written to a temporary file and renamed, so two processes sharing the
@@ -43,17 +43,17 @@ _SUFFIX = "-cache"
 
 #: XLA options for :data:`QUICK_PROGRAMS` (passed per program as ``jax.jit(compiler_options=...)``,
 #: so that an XLA without them raises a catchable error, where an unknown flag in ``XLA_FLAGS``
-#: aborts the process). Measured on 2 cores, 2026-12-25 (``benchmarks/bench_cli.py``, cold, XLA's
-#: defaults -> these options on the quick programs, same hour): ``tune --overshoot --settling``
-#: 13.1 -> 8.4 s (its K_d batch program compiles in 1.2 s instead of 5.3 s), ``simulate``
-#: 11.4 -> 6.7 s, ``stiffness`` 7.1 -> 5.0 s, ``replay`` 5.7 -> 4.3 s; warm times unchanged but for
-#: ``tune --overshoot --settling``, +0.4 s (its 64 runs without optimisation). Not quick, measured:
-#: a 10^4-run sweep's warm run takes 27.7 s, 31.3 s with the legacy emitters alone and 74 s with no
-#: optimisation too; the rig's transient tune (``rig_tune_kd``: warm 3.6 -> 6.2 s, cold no faster),
-#: the rig fit's predictions and closed-loop check (cold no faster, warm +1 s), the adaptive
-#: ``replay --solver diffrax`` (warm +0.5 s); the rig fit itself with the legacy emitters alone is
-#: within the noise (cold 61 -> 58 s).
-QUICK_COMPILE_OPTIONS = {"xla_cpu_use_fusion_emitters": False, "xla_backend_optimization_level": 0}
+#: aborts the process). Measured on 2 cores, 2026-12-25 (session 31): tune's K_d batch program
+#: compiles in 2.95-3.2 s against 4.6-5.3 s; ``benchmarks/bench_cli.py`` cold, defaults -> these
+#: options on the quick programs: ``tune --overshoot --settling`` 14.6 -> 12.0 s, ``simulate``
+#: 12.9 -> 10.6 s, ``stiffness`` 7.6 -> 6.8 s, ``replay`` 6.8 -> 4.9 s. Not kept:
+#: ``xla_backend_optimization_level = 0`` besides (the K_d batch in 1.2 s, ``tune --overshoot
+#: --settling`` 8.4-9.9 s cold): with both, XLA miscompiles the vmapped diffrax loop of
+#: ``tests/test_simulate.py`` (one of four runs takes 99784 steps to its budget instead of 222,
+#: identical to 1e-12 before; either option alone is right), and without optimisation a 10^4-run
+#: sweep runs 2.7x longer. The sweeps, the rig's transient tune and the rig fit keep the defaults
+#: (a 10^4-run sweep: warm 27.7 s, 31.3 s with the legacy emitters).
+QUICK_COMPILE_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
 
 #: The command line's programs that run for milliseconds, by their :func:`cached_program` name.
 QUICK_PROGRAMS = frozenset({

@@ -216,6 +216,54 @@ def test_quick_compiled_programs_answer_what_the_defaults_do(capsys, monkeypatch
         assert on["settling_time_s"] == off["settling_time_s"]
 
 
+def test_quick_compiled_runs_equal_the_defaults(tmp_path, capsys, monkeypatch):
+    """simulate and replay (one fixed-grid run each) with the quick programs on and off: the
+    same theta at every sample (the two code generators differ by rounding only)."""
+    import csv
+
+    save_params(tmp_path / "paper.json", tj.Robot.paper())
+    cmds = {
+        "sim": ["simulate", "--theta-ref", "5", "--duration", "3"],
+        "pred": ["replay", str(RUN), "--params", str(tmp_path / "paper.json")],
+    }
+    for mode in ("off", "on"):
+        monkeypatch.setenv("TENDON_JAX_QUICK_COMPILE", mode)
+        for name, argv in cmds.items():
+            assert main(argv + ["--out", str(tmp_path / f"{name}_{mode}.csv")]) == 0
+    capsys.readouterr()
+    for name in cmds:
+        cols = [[float(r["theta_deg"]) for r in csv.DictReader(open(tmp_path / f"{name}_{m}.csv"))] for m in ("off", "on")]
+        assert len(cols[0]) == len(cols[1]) > 10
+        assert max(abs(a - b) for a, b in zip(*cols)) < 1e-9, name
+
+
+def test_quick_compile_options_compile_a_vmapped_diffrax_loop_right():
+    """The options compile the library's programs right: the vmapped continuous loop of
+    test_simulate.py takes the same steps to the same end. (With ``xla_backend_optimization_level
+    = 0`` besides, XLA miscompiled it: one run took 99784 steps to its budget instead of 222.)"""
+    import jax
+    import jax.numpy as jnp
+
+    from tendon_jax._cli_cache import QUICK_COMPILE_OPTIONS
+
+    robot = tj.Robot.paper()
+    cases = [(5, 1.0, 1.0, 0.0), (15, 0.5, 0.1, 2.0), (-8, 5.0, 0.5, 10.0), (10, 2.0, 0.1, 0.0)]
+    ctrls = [tj.Controller.for_robot(robot, theta_ref=math.radians(th), gamma=g, K_d=kd, tau2=t2)
+             for th, g, kd, t2 in cases]
+    batch = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *ctrls)
+    ts = jnp.linspace(0.0, 12.0, 61)
+
+    def run(c):
+        tr = jax.vmap(lambda ci: tj.simulate_closed_loop(robot, ci, ts, throw=False))(c)
+        return tr.theta, tr.num_steps
+
+    th0, n0 = jax.jit(run)(batch)
+    th1, n1 = jax.jit(run, compiler_options=QUICK_COMPILE_OPTIONS)(batch)
+    # the same steps (rounding may move the step controller by a step or two), the same path
+    assert all(abs(int(a) - int(b)) <= 5 for a, b in zip(n0, n1)) and max(map(int, n0)) < 1000
+    assert bool(jnp.all(jnp.isfinite(th1))) and float(jnp.max(jnp.abs(th1 - th0))) < 1e-9
+
+
 def test_lapack_preloaded_without_scipy_linalg_gives_jax_its_kernels():
     """The CLI's start-up loads scipy's Cython LAPACK/BLAS modules alone; jax's solves and
     eigenvalues then run on them (against numpy's), and scipy.linalg still imports afterwards."""
