@@ -44,9 +44,8 @@ _SUFFIX = "-cache"
 #: XLA options for :data:`QUICK_PROGRAMS` (passed per program as ``jax.jit(compiler_options=...)``,
 #: so that an XLA without them raises a catchable error, where an unknown flag in ``XLA_FLAGS``
 #: aborts the process). Measured on 2 cores, 2026-12-25 (session 31): tune's K_d batch program
-#: compiles in 2.95-3.2 s against 4.6-5.3 s; ``benchmarks/bench_cli.py`` cold, defaults -> these
-#: options on the quick programs: ``tune --overshoot --settling`` 14.6 -> 12.0 s, ``simulate``
-#: 12.9 -> 10.6 s, ``stiffness`` 7.6 -> 6.8 s, ``replay`` 6.8 -> 4.9 s. Not kept:
+#: compiles in 2.95-3.2 s against 4.6-5.3 s; for the commands' cold times, same-hour A/B runs, see
+#: the CHANGELOG's session 31. Not kept:
 #: ``xla_backend_optimization_level = 0`` besides (the K_d batch in 1.2 s, ``tune --overshoot
 #: --settling`` 8.4-9.9 s cold): with both, XLA miscompiles the vmapped diffrax loop of
 #: ``tests/test_simulate.py`` (one of four runs takes 99784 steps to its budget instead of 222,
@@ -60,16 +59,20 @@ QUICK_PROGRAMS = frozenset({
     "stiffness", "kt_report", "kd_batch", "linearisation", "simulate_fast", "replay_fast",
     "rig_replay", "rig_simulate", "rig_stiffness", "rig_stiffness_ss", "rig_k_vs_gamma",
 })
-#: set by :func:`enable_quick_compile` (the command line); False once XLA refused the options
+#: set by :func:`enable_quick_compile` (the command line: every command calls it, so a library
+#: session that ran a command in-process compiles the quick programs this way too)
 _QUICK_ON: list[bool] = [False]
+#: True once this jax/XLA refused the options: then they stay off for the process
+_QUICK_REFUSED: list[bool] = [False]
 
 
 def enable_quick_compile(environ=None) -> bool:
-    """Compile :data:`QUICK_PROGRAMS` with :data:`QUICK_COMPILE_OPTIONS` in this process (the CLI
-    calls it once) unless ``TENDON_JAX_QUICK_COMPILE`` is one of :data:`OFF_VALUES`. Returns
-    whether it is on."""
+    """Compile :data:`QUICK_PROGRAMS` with :data:`QUICK_COMPILE_OPTIONS` in this process (every
+    command calls it) unless ``TENDON_JAX_QUICK_COMPILE`` is one of :data:`OFF_VALUES` or this
+    jax/XLA refused the options before. Returns whether it is on."""
     env = os.environ if environ is None else environ
-    _QUICK_ON[0] = env.get("TENDON_JAX_QUICK_COMPILE", "on").strip().lower() not in OFF_VALUES
+    on = env.get("TENDON_JAX_QUICK_COMPILE", "on").strip().lower() not in OFF_VALUES
+    _QUICK_ON[0] = on and not _QUICK_REFUSED[0]
     return _QUICK_ON[0]
 
 
@@ -288,21 +291,34 @@ def _key_lock(key: str):
 
 
 def _first_call(fn, leaves, options: dict):
-    # jax.jit(fn) with the compile options, called once: (the jitted callable, its output). An XLA
-    # that does not know an option refuses it at compile time ("No such compile option"): then the
-    # options are dropped for the rest of the process and the program compiles with the defaults.
+    # jax.jit(fn) with the compile options, called once: (the jitted callable, its output, whether
+    # the options were used). An XLA that does not know an option refuses it at compile time ("No
+    # such compile option"), a jax without ``compiler_options`` at jit time (TypeError): then the
+    # options stay off for the rest of the process and the program compiles with the defaults.
     import jax
 
     if options and _QUICK_ON[0]:
-        call = jax.jit(fn, compiler_options=options)
         try:
-            return call, call(*leaves)
+            call = jax.jit(fn, compiler_options=options)
+            return call, call(*leaves), True
+        except TypeError as e:  # a jax.jit without the keyword; any other TypeError is re-raised
+            if "compiler_options" not in str(e):
+                raise
         except Exception as e:  # noqa: BLE001 -- jax's JaxRuntimeError; anything else is re-raised
             if "compile option" not in str(e):
                 raise
-            _QUICK_ON[0] = False
+        _QUICK_ON[0] = False
+        _QUICK_REFUSED[0] = True
     call = jax.jit(fn)
-    return call, call(*leaves)
+    return call, call(*leaves), False
+
+
+def _file(key, base, call, used: bool):
+    # the callable under its key and, when the options were refused (the key has the "-quick"
+    # suffix, later calls compute the plain one), under the plain key too: built once either way
+    _LOADED[key] = call
+    if not used and key != base:
+        _LOADED[base] = call
 
 
 def _build(key, base, name, flat, leaves, enabled, folder):
@@ -313,22 +329,22 @@ def _build(key, base, name, flat, leaves, enabled, folder):
     # (each path files the program in _LOADED only after its first call: a thread that finds it
     # there outside the lock finds it built)
     if not enabled:
-        call, out = _first_call(flat, leaves, options)
-        _LOADED[key] = call
+        call, out, used = _first_call(flat, leaves, options)
+        _file(key, base, call, used)
         return out
     path = folder / "programs" / f"{name}-{base}.jaxexport"
     call = None
     if path.exists():
         try:
-            call, out = _first_call(jax.export.deserialize(bytearray(path.read_bytes())).call, leaves, options)
+            call, out, used = _first_call(jax.export.deserialize(bytearray(path.read_bytes())).call, leaves, options)
         except Exception:  # noqa: BLE001 -- a damaged or incompatible artefact: rebuild it
             call = None
     if call is None:
         try:
             exp = jax.export.export(jax.jit(flat))(*leaves)
         except Exception:  # noqa: BLE001 -- not exportable (e.g. a host callback with EQX_ON_ERROR=raise)
-            call, out = _first_call(flat, leaves, options)
-            _LOADED[key] = call
+            call, out, used = _first_call(flat, leaves, options)
+            _file(key, base, call, used)
             return out
         from .io._atomic import write_bytes_atomic
 
@@ -336,6 +352,6 @@ def _build(key, base, name, flat, leaves, enabled, folder):
             write_bytes_atomic(path, exp.serialize())
         except OSError:
             pass
-        call, out = _first_call(exp.call, leaves, options)
-    _LOADED[key] = call
+        call, out, used = _first_call(exp.call, leaves, options)
+    _file(key, base, call, used)
     return out

@@ -74,36 +74,36 @@ def preload_scipy_lapack() -> bool:
     a warm ``stiffness`` took 2.15 -> 2.01 s (mean of 8 interleaved runs each, 2 cores; session
     31). A later ``import scipy.linalg`` works as usual (only its ``cython_lapack`` attribute is
     not set: Cython code cimports the module). Does nothing when ``scipy.linalg`` is loaded
-    already, and nothing (leaving no partial entry) when anything fails, so jaxlib imports them
-    as usual. Only the command line calls it. Returns whether it loaded them.
+    already; when a module cannot be found or loaded, it leaves no entry for it (one that loaded
+    stays, whole), so jaxlib imports it as usual. Only the command line calls it. Returns whether
+    it loaded them.
     """
+    import importlib.machinery
     import importlib.util
     import sys
 
     names = ("scipy.linalg.cython_blas", "scipy.linalg.cython_lapack")
     if "scipy.linalg" in sys.modules or all(n in sys.modules for n in names):
         return False
-    added = []
     try:
         import scipy
 
-        folder = Path(scipy.__file__).resolve().parent / "linalg"
-        for name in names:
-            if name in sys.modules:
-                continue
-            stem = name.rsplit(".", 1)[1]
-            files = sorted(p for p in folder.glob(stem + ".*") if p.suffix in (".so", ".pyd"))
-            if not files:
-                raise ImportError(name)
-            spec = importlib.util.spec_from_file_location(name, files[0])
-            module = importlib.util.module_from_spec(spec)
-            sys.modules[name] = module
-            added.append(name)
-            spec.loader.exec_module(module)
-    except Exception:  # noqa: BLE001 -- any failure: jaxlib imports them through scipy.linalg as usual
-        for name in added:
-            sys.modules.pop(name, None)
+        folder = str(Path(scipy.__file__).resolve().parent / "linalg")
+        # the files this interpreter would import (its own extension suffixes), found before either runs
+        specs = {n: importlib.machinery.PathFinder.find_spec(n, [folder]) for n in names if n not in sys.modules}
+        if not all(sp is not None and isinstance(sp.loader, importlib.machinery.ExtensionFileLoader)
+                   for sp in specs.values()):
+            return False
+    except Exception:  # noqa: BLE001 -- not found: jaxlib imports them through scipy.linalg as usual
         return False
+    for name, spec in specs.items():
+        try:
+            module = importlib.util.module_from_spec(spec)  # (an extension module loads here)
+            sys.modules[name] = module
+            spec.loader.exec_module(module)
+        except Exception:  # noqa: BLE001 -- this one did not load: jaxlib imports it as usual
+            sys.modules.pop(name, None)  # (a module that did load stays: it is whole)
+            return False
     return True
 
 

@@ -176,9 +176,36 @@ def test_quick_compile_switch_and_the_programs_it_covers():
         cc._QUICK_ON[0] = saved
 
 
+def _record_builds(monkeypatch):
+    # (program name, whether its first call compiled with the quick options) per program built
+    from tendon_jax import _cli_cache as cc
+
+    built = []
+    first_call = cc._first_call
+
+    def recording(fn, leaves, options):
+        call, out, used = first_call(fn, leaves, options)
+        built.append(used)
+        return call, out, used
+
+    build = cc._build
+
+    def named(key, base, name, *rest):
+        n = len(built)
+        out = build(key, base, name, *rest)
+        built[n:] = [(name, any(built[n:]))]
+        return out
+
+    monkeypatch.setattr(cc, "_first_call", recording)
+    monkeypatch.setattr(cc, "_build", named)
+    monkeypatch.setattr(cc, "_LOADED", {})  # every program is built in the test, whatever ran before
+    return built
+
+
 def test_an_option_xla_refuses_drops_quick_compile_and_the_program_still_runs(monkeypatch):
     """The options reach XLA (an unknown one is refused by the compiler itself); the program then
-    compiles with the defaults, and so does every later one in the process."""
+    compiles with the defaults, once (a second call neither traces nor builds it again), and so
+    does every later one in the process, also after a command turns quick compilation on again."""
     import jax.numpy as jnp
 
     from tendon_jax import _cli_cache as cc
@@ -187,9 +214,20 @@ def test_an_option_xla_refuses_drops_quick_compile_and_the_program_still_runs(mo
     monkeypatch.setattr(cc, "QUICK_PROGRAMS", cc.QUICK_PROGRAMS | {name})
     monkeypatch.setattr(cc, "QUICK_COMPILE_OPTIONS", {"xla_tendon_jax_no_such_option": True})
     monkeypatch.setattr(cc, "_QUICK_ON", [True])
-    out = cc.cached_program(name, lambda a: jnp.sin(a["x"]) * 2.0, {"x": jnp.arange(3.0)})
-    assert jnp.allclose(out, jnp.sin(jnp.arange(3.0)) * 2.0)
+    monkeypatch.setattr(cc, "_QUICK_REFUSED", [False])
+    built = _record_builds(monkeypatch)
+    traces = []
+
+    def fn(a):
+        traces.append(1)
+        return jnp.sin(a["x"]) * 2.0
+
+    for _ in range(2):
+        out = cc.cached_program(name, fn, {"x": jnp.arange(3.0)})
+        assert jnp.allclose(out, jnp.sin(jnp.arange(3.0)) * 2.0)
+    assert built == [(name, False)] and len(traces) == 1
     assert cc._QUICK_ON[0] is False and cc.compile_options(name) == {}
+    assert not cc.enable_quick_compile({})  # the refusal sticks
 
 
 @pytest.mark.parametrize("argv", [
@@ -197,16 +235,20 @@ def test_an_option_xla_refuses_drops_quick_compile_and_the_program_still_runs(mo
     ["tune", "--target-stiffness", "0.3", "--theta-ref", "8", "--overshoot", "5", "--settling", "1", "--json"],
 ])
 def test_quick_compiled_programs_answer_what_the_defaults_do(capsys, monkeypatch, argv):
-    """The same command with the quick programs compiled without optimisation and with XLA's
-    defaults: the same numbers (K_T, gamma to rounding; the tuned K_d and its metrics exactly)."""
-    from tendon_jax import _cli_cache as cc
-
-    outs = {}
+    """The same command with the quick programs compiled with the quick options and with XLA's
+    defaults: the same numbers (K_T, gamma to rounding; the tuned K_d and its metrics exactly),
+    each program built anew with the options (not the defaults' callable again)."""
+    outs, builds = {}, {}
+    built = _record_builds(monkeypatch)
     for mode in ("off", "on"):
         monkeypatch.setenv("TENDON_JAX_QUICK_COMPILE", mode)
+        del built[:]
         assert main(argv) == 0
         outs[mode] = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    assert cc._QUICK_ON[0] is True  # XLA took the options
+        builds[mode] = dict(built)
+    want = {"stiffness"} if argv[0] == "stiffness" else {"kt_report", "kd_batch"}
+    assert all(builds["on"].get(n) is True for n in want), builds  # built with the options, by name
+    assert not any(builds["off"].values()), builds
     off, on = outs["off"], outs["on"]
     assert math.isclose(on["K_T_N_per_mm"], off["K_T_N_per_mm"], rel_tol=1e-9)
     if "K_d" in off:
@@ -226,11 +268,14 @@ def test_quick_compiled_runs_equal_the_defaults(tmp_path, capsys, monkeypatch):
         "sim": ["simulate", "--theta-ref", "5", "--duration", "3"],
         "pred": ["replay", str(RUN), "--params", str(tmp_path / "paper.json")],
     }
+    built = _record_builds(monkeypatch)
     for mode in ("off", "on"):
         monkeypatch.setenv("TENDON_JAX_QUICK_COMPILE", mode)
         for name, argv in cmds.items():
             assert main(argv + ["--out", str(tmp_path / f"{name}_{mode}.csv")]) == 0
     capsys.readouterr()
+    assert ("simulate_fast", True) in built and ("replay_fast", True) in built, built
+    assert ("simulate_fast", False) in built and ("replay_fast", False) in built, built
     for name in cmds:
         cols = [[float(r["theta_deg"]) for r in csv.DictReader(open(tmp_path / f"{name}_{m}.csv"))] for m in ("off", "on")]
         assert len(cols[0]) == len(cols[1]) > 10
