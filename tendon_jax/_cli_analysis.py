@@ -229,7 +229,7 @@ def _rig_point(spec, ctrl, command, est, at: str = "set_point") -> dict:
     from ._cli_cache import cached_program
 
     name = "rig_stiffness" if at == "set_point" else "rig_stiffness_ss"
-    return cached_program(name, lambda a: _rig_report(a, at), (spec.rig, ctrl, command, est), static=f"at={at}")
+    return cached_program(name, lambda a: _rig_report(a, at), (spec.rig, ctrl, command, est))  # the name keys ``at``
 
 
 def _rig_stiffness(args, spec, template, command) -> int:

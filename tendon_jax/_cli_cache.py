@@ -273,8 +273,9 @@ def cached_program(name: str, fn, args, *, static: str = ""):
     def flat(*lv):
         return fn(eqx.combine(jax.tree_util.tree_unflatten(treedef, list(lv)), stat))
 
+    options = compile_options(name)
     base = _key(name, static, treedef, stat, leaves)  # the traced program's key (its artefact's name)
-    key = base + ("-quick" if compile_options(name) else "")  # + how it is compiled (one callable each)
+    key = base + ("-quick" if options else "")  # + how it is compiled (one callable each)
     if key in _LOADED:
         return _LOADED[key](*leaves)
     # one thread builds (traces, compiles, first runs) a program; another that wants it meanwhile
@@ -282,7 +283,7 @@ def cached_program(name: str, fn, args, *, static: str = ""):
     with _key_lock(key):
         if key in _LOADED:
             return _LOADED[key](*leaves)
-        return _build(key, base, name, flat, leaves, enabled, folder)
+        return _build(key, base, name, options, flat, leaves, enabled, folder)
 
 
 def _key_lock(key: str):
@@ -321,11 +322,11 @@ def _file(key, base, call, used: bool):
         _LOADED[base] = call
 
 
-def _build(key, base, name, flat, leaves, enabled, folder):
-    # cached_program's first call of a program in this process: loaded, or traced and exported
+def _build(key, base, name, options, flat, leaves, enabled, folder):
+    # cached_program's first call of a program in this process: loaded, or traced and exported,
+    # then compiled with ``options`` (compile_options(name), read once for the key and the build)
     import jax
 
-    options = compile_options(name)
     # (each path files the program in _LOADED only after its first call: a thread that finds it
     # there outside the lock finds it built)
     if not enabled:

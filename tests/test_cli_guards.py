@@ -161,19 +161,17 @@ def test_a_program_two_threads_want_at_once_is_built_once():
     assert jnp.allclose(out[0], out[1]) and jnp.allclose(out[0], args["x"] * 2.0)
 
 
-def test_quick_compile_switch_and_the_programs_it_covers():
+def test_quick_compile_switch_and_the_programs_it_covers(monkeypatch):
     from tendon_jax import _cli_cache as cc
 
-    saved = cc._QUICK_ON[0]
-    try:
-        assert not cc.enable_quick_compile({"TENDON_JAX_QUICK_COMPILE": "off"})
-        assert cc.compile_options("kd_batch") == {}
-        assert cc.enable_quick_compile({})
-        assert cc.compile_options("kd_batch") == cc.QUICK_COMPILE_OPTIONS
-        # the heavy programs keep XLA's defaults: a sweep of 10^4 runs and the identification's fit
-        assert cc.compile_options("sweep") == {} and cc.compile_options("rig_lm") == {}
-    finally:
-        cc._QUICK_ON[0] = saved
+    monkeypatch.setattr(cc, "_QUICK_ON", [False])
+    monkeypatch.setattr(cc, "_QUICK_REFUSED", [False])
+    assert not cc.enable_quick_compile({"TENDON_JAX_QUICK_COMPILE": "off"})
+    assert cc.compile_options("kd_batch") == {}
+    assert cc.enable_quick_compile({})
+    assert cc.compile_options("kd_batch") == cc.QUICK_COMPILE_OPTIONS
+    # the heavy programs keep XLA's defaults: a sweep of 10^4 runs and the identification's fit
+    assert cc.compile_options("sweep") == {} and cc.compile_options("rig_lm") == {}
 
 
 def _record_builds(monkeypatch):
